@@ -1,0 +1,137 @@
+"""Excessive-force safety: the paper's thresholds and the sliding-window impulse monitor.
+
+F_net  = ‖wrench[0:3]‖ averaged over the previous δt_react (torques never count).
+F_peak = max over all taxels of the triaxial force norm, averaged over the previous δt_react
+         (max over taxels first, then the time average).
+I = F · δt_react; an episode fails with excessive force when I_net ≥ 20.8 N·s or
+I_peak ≥ 4.8 N·s. Samples before the first count as zero force.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from forcediff.schema import CONTROL_HZ, N_ACTION_STEPS
+
+F_NET: float = 26.0
+"""Net force threshold on ‖F_wrench‖, N."""
+F_PEAK: float = 6.0
+"""Peak per-taxel force threshold, N."""
+DT_REACT: float = N_ACTION_STEPS / CONTROL_HZ
+"""δt_react = n_act / f_s = 0.8 s, a task constant (fixed even if the rate changes)."""
+I_NET_LIMIT: float = F_NET * DT_REACT
+"""20.8 N·s."""
+I_PEAK_LIMIT: float = F_PEAK * DT_REACT
+"""4.8 N·s."""
+WARNING_FRACTION: float = 0.8
+"""The operator's warning shows beyond this fraction of a force threshold."""
+TACTILE_NOISE_FLOOR: float = 0.5
+"""Smallest tactile signal change distinguishable from noise, N (paper §III.A)."""
+WRENCH_NOISE_FLOOR: float = 3.3
+"""Smallest wrench force change distinguishable from noise while moving, N."""
+
+
+class Outcome(str, Enum):
+    """Episode outcome; the string values are what records and summaries store."""
+
+    SUCCESS = "success"
+    TIMEOUT = "timeout"
+    EXCESSIVE_FORCE = "excessive_force"
+    RUNNING = "running"
+
+
+def net_force(wrench) -> np.ndarray:
+    """‖F‖ of (..., 6) wrenches (force part only), N."""
+    return np.linalg.norm(np.asarray(wrench, dtype=np.float64)[..., 0:3], axis=-1)
+
+
+def peak_taxel_force(tactile) -> np.ndarray:
+    """Max over both arrays' taxels of the triaxial norm; (..., 2, 49, 3) -> (...), N."""
+    t = np.asarray(tactile, dtype=np.float64)
+    return np.linalg.norm(t, axis=-1).max(axis=(-1, -2))
+
+
+@dataclass(frozen=True)
+class ImpulseStatus:
+    """One monitor update. Forces in N, impulses in N·s."""
+
+    f_net: float
+    f_peak: float
+    i_net: float
+    i_peak: float
+    exceeded: bool
+    limit: str | None
+    """'net', 'peak' (or 'net+peak') when exceeded, else None."""
+    warning: bool
+    """Either averaged force ≥ warning_fraction x its threshold."""
+    f_net_now: float
+    """Instantaneous (this sample's) net force, N."""
+    f_peak_now: float
+    """Instantaneous peak taxel force, N."""
+
+
+class ImpulseMonitor:
+    """Sliding-window impulse monitor over measured signals.
+
+    Args:
+        fs: sample rate of ``update`` calls, Hz. The window holds round(DT_REACT·fs) samples.
+        warning_fraction: fraction of a force threshold that raises ``warning``.
+    """
+
+    def __init__(self, fs: float = CONTROL_HZ, warning_fraction: float = WARNING_FRACTION,
+                 f_net: float = F_NET, f_peak: float = F_PEAK, dt_react: float = DT_REACT):
+        if fs <= 0:
+            raise ValueError(f"fs must be positive, got {fs}")
+        self.fs = float(fs)
+        self.dt_react = float(dt_react)
+        self.window = max(1, int(round(self.dt_react * self.fs)))
+        self.warning_fraction = float(warning_fraction)
+        self.f_net_threshold = float(f_net)
+        self.f_peak_threshold = float(f_peak)
+        self.i_net_limit = self.f_net_threshold * self.dt_react
+        self.i_peak_limit = self.f_peak_threshold * self.dt_react
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all samples (they count as zero force again)."""
+        self._net = deque([0.0] * self.window, maxlen=self.window)
+        self._peak = deque([0.0] * self.window, maxlen=self.window)
+        self.last: ImpulseStatus | None = None
+
+    def update(self, wrench, tactile) -> ImpulseStatus:
+        """Add one measured sample: wrench (6,) N/N·m, tactile (2, 49, 3) N."""
+        fn = float(net_force(wrench))
+        fp = float(peak_taxel_force(tactile))
+        self._net.append(fn)
+        self._peak.append(fp)
+        f_net = float(np.mean(self._net))
+        f_peak = float(np.mean(self._peak))
+        i_net, i_peak = f_net * self.dt_react, f_peak * self.dt_react
+        over_net = i_net >= self.i_net_limit - 1e-9
+        over_peak = i_peak >= self.i_peak_limit - 1e-9
+        limit = "+".join(n for n, o in (("net", over_net), ("peak", over_peak)) if o) or None
+        warning = (f_net >= self.warning_fraction * self.f_net_threshold
+                   or f_peak >= self.warning_fraction * self.f_peak_threshold)
+        self.last = ImpulseStatus(f_net, f_peak, i_net, i_peak, bool(over_net or over_peak),
+                                  limit, bool(warning), fn, fp)
+        return self.last
+
+
+def classify_outcome(succeeded: bool, exceeded: bool, elapsed_s: float,
+                     timeout_s: float | None = None) -> Outcome:
+    """Outcome of an episode at one step: excessive force wins over success (the limit is
+    judged first), success over timeout; otherwise still running."""
+    from forcediff.schema import EPISODE_TIMEOUT_S
+
+    timeout_s = EPISODE_TIMEOUT_S if timeout_s is None else timeout_s
+    if exceeded:
+        return Outcome.EXCESSIVE_FORCE
+    if succeeded:
+        return Outcome.SUCCESS
+    if elapsed_s >= timeout_s - 1e-9:
+        return Outcome.TIMEOUT
+    return Outcome.RUNNING

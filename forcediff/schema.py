@@ -1,0 +1,234 @@
+"""The one definition of forcediff's data: keys, shapes, dtypes, units and frames.
+
+Everything that produces or consumes observations and actions — the replay buffer, the
+dataset, the policy, the simulator and the robot adapter — imports its names from here.
+
+Units are SI throughout (m, N, N·m, s) except suction line pressure, in kPa gauge.
+
+Frames
+------
+Cabinet frame
+    Origin at the centre of the shelf opening on the shelf floor; +x into the cabinet,
+    +y to the left (seen from the opening), +z up. Grid column 0 lies at the left wall
+    (+y side), column 4 at the right wall; row 0 at the opening, row 6 at the back wall.
+TCP frame
+    At the suction cup on the end-effector's tip. x_tcp points out of the tip (into the
+    cabinet at yaw 0), z_tcp up, y_tcp to the left. Roll and pitch stay level; operators
+    and the expert command x, y, z and yaw. The home orientation is the identity.
+Wrench sign
+    ``wrench`` is the force and torque that the *environment exerts on the end-effector*,
+    expressed in the TCP frame: pushing the tip into a wall ahead reads negative F_x.
+Tactile sensor frames
+    Two identical 7x7 skins, mirrored on the two side faces, each right-handed:
+    z = outward normal of the face (a press reads negative z), x = along the
+    end-effector pointing back toward the wrist, y = z × x, which points *up* on the
+    left sensor and *down* on the right one. Taxel i of an array sits at row i // 7
+    (0 = top edge) and column i % 7 (0 = nearest the tip).
+Quaternions
+    Stored x, y, z, w (scalar last). MuJoCo and Flexiv RDK are w-first: convert only
+    with :func:`quat_wxyz_to_xyzw` / :func:`quat_xyzw_to_wxyz`. Canonical sign is the
+    hemisphere of the home orientation (q · q_home ≥ 0), see :func:`canonicalize_quat`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+# --------------------------------------------------------------------------------------
+# Rates and horizons (the paper's Diffusion Policy settings)
+# --------------------------------------------------------------------------------------
+CONTROL_HZ: float = 10.0
+"""f_s: observation and action rate of the control loop, Hz."""
+CONTROL_DT: float = 1.0 / CONTROL_HZ
+"""Control period, s."""
+EPISODE_TIMEOUT_S: float = 120.0
+"""Task timeout, s (≈ 1,200 steps at 10 Hz)."""
+MAX_EPISODE_STEPS: int = int(round(EPISODE_TIMEOUT_S * CONTROL_HZ))
+N_OBS_STEPS: int = 2
+"""Observation frames the policy conditions on."""
+N_ACTION_STEPS: int = 8
+"""n_act: actions executed per inference (the reaction window is n_act / f_s)."""
+HORIZON: int = 16
+"""Actions predicted per inference."""
+
+# --------------------------------------------------------------------------------------
+# Suction
+# --------------------------------------------------------------------------------------
+GRASP_PRESSURE_KPA: float = -6.9
+"""Binary grasp signal = 1 when line pressure < this gauge pressure (kPa)."""
+
+# --------------------------------------------------------------------------------------
+# Tactile layout
+# --------------------------------------------------------------------------------------
+N_TACTILE_SENSORS: int = 2
+"""[left, right] skins."""
+TAXEL_ROWS: int = 7
+TAXEL_COLS: int = 7
+N_TAXELS: int = TAXEL_ROWS * TAXEL_COLS
+"""49 taxels per array; taxel i at row i // 7 (0 = top), column i % 7 (0 = at the tip)."""
+LEFT, RIGHT = 0, 1
+"""Indices of the two sensors along the tactile array's first axis."""
+AXIS_X, AXIS_Y, AXIS_Z = 0, 1, 2
+"""Last-axis indices of a triaxial force: x shear, y shear, z normal."""
+
+
+def taxel_row_col(i: int | np.ndarray) -> tuple:
+    """Row (0 = top edge) and column (0 = nearest the tip) of taxel ``i`` in its 7x7 array."""
+    return np.asarray(i) // TAXEL_COLS, np.asarray(i) % TAXEL_COLS
+
+
+# --------------------------------------------------------------------------------------
+# Observation and action keys
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Field:
+    """One signal of the schema: its per-step shape, dtype, unit and frame."""
+
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    unit: str
+    doc: str
+
+
+CAMERA_SIZE: int = 128
+OBS_FIELDS: dict[str, Field] = {
+    "camera": Field((CAMERA_SIZE, CAMERA_SIZE, 3), np.dtype(np.uint8), "-",
+                    "eye-in-hand RGB image, H x W x 3"),
+    "tactile": Field((N_TACTILE_SENSORS, N_TAXELS, 3), np.dtype(np.float32), "N",
+                     "[left, right] x taxel x (x shear, y shear, z normal), sensor frames, "
+                     "compression negative"),
+    "wrench": Field((6,), np.dtype(np.float32), "N, N·m",
+                    "force (3) and torque (3) on the end-effector, TCP frame"),
+    "tcp_pose": Field((7,), np.dtype(np.float32), "m, -",
+                      "TCP position xyz in the cabinet frame + quaternion x, y, z, w"),
+    "pressure": Field((1,), np.dtype(np.float32), "kPa", "suction line gauge pressure"),
+}
+OBS_KEYS: tuple[str, ...] = tuple(OBS_FIELDS)
+LOWDIM_OBS_KEYS: tuple[str, ...] = ("tcp_pose", "wrench", "pressure")
+
+ACTION_KEY: str = "action"
+ACTION_DIM: int = 8
+ACTION_FIELD = Field((ACTION_DIM,), np.dtype(np.float32), "m, -, -",
+                     "[x, y, z, qx, qy, qz, qw, g]: commanded TCP pose + binary suction command")
+ACTION_POS = slice(0, 3)
+ACTION_QUAT = slice(3, 7)
+ACTION_GRIPPER = 7
+POSE_POS = slice(0, 3)
+POSE_QUAT = slice(3, 7)
+
+ALL_FIELDS: dict[str, Field] = {**OBS_FIELDS, ACTION_KEY: ACTION_FIELD}
+"""Every array a replay buffer episode holds, per time step."""
+
+FLOAT_KEYS: tuple[str, ...] = tuple(k for k, f in ALL_FIELDS.items() if f.dtype.kind == "f")
+
+
+class SchemaError(ValueError):
+    """An array does not match the schema; the message names the key at fault."""
+
+
+def validate_step_arrays(arrays: Mapping[str, np.ndarray], keys=None, leading: int = 1,
+                         check_finite: bool = True) -> int:
+    """Check arrays with ``leading`` leading (time/batch) axes against the schema.
+
+    Args:
+        arrays: key -> array of shape (*lead, *Field.shape).
+        keys: keys required (default: all of :data:`ALL_FIELDS`).
+        leading: number of leading axes; all keys must agree on their sizes.
+        check_finite: reject NaN/inf in float signals.
+
+    Returns:
+        The size of the first leading axis.
+
+    Raises:
+        SchemaError: naming the missing key, wrong dtype or shape, length mismatch or
+        non-finite values.
+    """
+    keys = tuple(ALL_FIELDS) if keys is None else tuple(keys)
+    missing = [k for k in keys if k not in arrays]
+    if missing:
+        raise SchemaError(f"missing key(s) {missing}; expected {list(keys)}")
+    lead_shape = None
+    for k in keys:
+        field = ALL_FIELDS[k]
+        a = np.asarray(arrays[k])
+        if a.dtype != field.dtype:
+            raise SchemaError(f"key '{k}': dtype {a.dtype}, schema wants {field.dtype}")
+        if a.ndim != leading + len(field.shape) or tuple(a.shape[leading:]) != field.shape:
+            raise SchemaError(
+                f"key '{k}': shape {tuple(a.shape)}, schema wants (*{leading} leading axes, "
+                f"{', '.join(map(str, field.shape))})")
+        if lead_shape is None:
+            lead_shape = a.shape[:leading]
+        elif a.shape[:leading] != lead_shape:
+            raise SchemaError(f"key '{k}': leading shape {a.shape[:leading]} differs from "
+                              f"{lead_shape} of the other keys (length mismatch)")
+        if check_finite and field.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            raise SchemaError(f"key '{k}': contains NaN or inf")
+    return int(lead_shape[0]) if lead_shape else 0
+
+
+# --------------------------------------------------------------------------------------
+# Quaternion helpers (x, y, z, w everywhere in forcediff)
+# --------------------------------------------------------------------------------------
+HOME_QUAT_XYZW = np.array([0.0, 0.0, 0.0, 1.0])
+"""Home orientation (identity), defines the canonical quaternion hemisphere."""
+
+
+def quat_wxyz_to_xyzw(q):
+    """w-first (MuJoCo, Flexiv RDK) -> schema x, y, z, w. Works on (..., 4) numpy arrays."""
+    q = np.asarray(q)
+    return np.concatenate([q[..., 1:4], q[..., 0:1]], axis=-1)
+
+
+def quat_xyzw_to_wxyz(q):
+    """Schema x, y, z, w -> w-first (MuJoCo, Flexiv RDK). Works on (..., 4) numpy arrays."""
+    q = np.asarray(q)
+    return np.concatenate([q[..., 3:4], q[..., 0:3]], axis=-1)
+
+
+def canonicalize_quat(q):
+    """Flip (..., 4) x,y,z,w quaternions into the home hemisphere (q · q_home ≥ 0).
+
+    Works for numpy arrays and torch tensors alike.
+    """
+    home = HOME_QUAT_XYZW
+    if hasattr(q, "new_tensor"):  # torch
+        h = q.new_tensor(home)
+        dot = (q * h).sum(-1, keepdim=True)
+        return q * (1.0 - 2.0 * (dot < 0).to(q.dtype))
+    q = np.asarray(q)
+    dot = (q * home).sum(-1, keepdims=True)
+    return np.where(dot < 0, -q, q)
+
+
+def yaw_to_quat(yaw):
+    """Level orientation with yaw ``yaw`` (rad, about +z) as x, y, z, w; (...,) -> (..., 4)."""
+    yaw = np.asarray(yaw, dtype=np.float64)
+    z = np.zeros_like(yaw)
+    return np.stack([z, z, np.sin(yaw / 2), np.cos(yaw / 2)], axis=-1)
+
+
+def quat_to_yaw(q):
+    """Yaw (rad) of (..., 4) x, y, z, w quaternions (exact for level orientations)."""
+    q = np.asarray(q, dtype=np.float64)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def make_action(pos, yaw, suction: bool) -> np.ndarray:
+    """Build an 8-d action from a TCP position (m, cabinet frame), yaw (rad) and suction."""
+    a = np.zeros(ACTION_DIM, dtype=np.float32)
+    a[ACTION_POS] = pos
+    a[ACTION_QUAT] = canonicalize_quat(yaw_to_quat(yaw))
+    a[ACTION_GRIPPER] = 1.0 if suction else 0.0
+    return a
+
+
+def binary_pressure(pressure_kpa):
+    """Binary grasp signal: 1.0 where line pressure < :data:`GRASP_PRESSURE_KPA` (numpy or torch)."""
+    if hasattr(pressure_kpa, "new_tensor"):
+        return (pressure_kpa < GRASP_PRESSURE_KPA).to(pressure_kpa.dtype)
+    return (np.asarray(pressure_kpa) < GRASP_PRESSURE_KPA).astype(np.float32)

@@ -1,0 +1,265 @@
+"""Demonstration collection into a replay buffer: worker processes run episodes, one writer
+appends them.
+
+As in the paper (§V.D), a demonstration that exceeds a force limit or times out is discarded
+and the scene replaced; only successful episodes enter the buffer. Collection is resumable:
+re-running tops the buffer up to ``n_demos`` and skips every seed already recorded or
+discarded (discards are logged in ``<buffer>/collection_attempts.jsonl``). Each append is
+atomic, so Ctrl-C or a kill leaves a consistent buffer.
+
+Environments and agents are given as Hydra-style specs (``{"_target_": "pkg.Class", ...}``)
+so that every worker process builds its own; agents are called with ``env=<the env>``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import multiprocessing as mp
+import os
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+from forcediff.safety import Outcome
+from forcediff.task import train_seed
+
+ATTEMPTS_LOG = "collection_attempts.jsonl"
+DATA_ROOT = Path("data")
+
+DEFAULT_ENV: dict[str, Any] = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True}
+DEFAULT_AGENT: dict[str, Any] = {"_target_": "forcediff.sim.expert.ScriptedExpert"}
+
+
+class CollectionError(RuntimeError):
+    """Collection could not reach its target (the agent keeps failing, or bad settings)."""
+
+
+def default_dataset_path(task: str, n_demos: int, root: str | os.PathLike = DATA_ROOT) -> Path:
+    """Where a collection of ``n_demos`` for ``task`` lives by default: keyed by task and
+    size, so a small and a paper-size collection never top each other up."""
+    return Path(root) / task / f"demos_{int(n_demos)}.zarr"
+
+
+@dataclass
+class CollectionReport:
+    path: Path
+    n_demos: int
+    added: int = 0
+    discarded: int = 0
+    discarded_by_outcome: dict[str, int] = field(default_factory=dict)
+    attempts: int = 0
+    wall_time: float = 0.0
+    interrupted: bool = False
+
+    def summary(self) -> str:
+        by = ", ".join(f"{k}: {v}" for k, v in sorted(self.discarded_by_outcome.items())) or "none"
+        return (f"{self.path}: +{self.added} demonstrations ({self.n_demos} wanted), "
+                f"{self.discarded} discarded ({by}), {self.attempts} attempts, "
+                f"{self.wall_time:.0f} s" + (" [interrupted]" if self.interrupted else ""))
+
+
+def build(spec: Mapping[str, Any], **kwargs):
+    """Instantiate a ``{"_target_": ...}`` spec (Hydra's instantiate), adding ``kwargs``."""
+    from hydra.utils import instantiate
+
+    spec = dict(spec)
+    if "_target_" not in spec:
+        raise CollectionError(f"spec {spec} has no _target_")
+    return instantiate(spec, **kwargs)
+
+
+def make_agent(agent_spec: Mapping[str, Any], env):
+    """Build an agent from its spec, giving it the environment (experts plan with it)."""
+    return build(agent_spec, env=env)
+
+
+# ----------------------------------------------------------------------------- worker side
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(env_spec: dict, agent_spec: dict) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover
+        pass
+    env = build(env_spec)
+    _WORKER["env"] = env
+    _WORKER["agent"] = make_agent(agent_spec, env)
+
+
+def _run_seed(seed: int):
+    from forcediff.rollout import run_episode
+
+    return run_episode(_WORKER["env"], _WORKER["agent"], seed=seed, record=True)
+
+
+# ----------------------------------------------------------------------------- writer side
+def _read_attempts(path: Path) -> list[dict]:
+    log = path / ATTEMPTS_LOG
+    if not log.exists():
+        return []
+    rows = []
+    for line in log.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:  # a line torn by a kill: ignore it
+            continue
+    return rows
+
+
+def _log_attempt(path: Path, row: dict) -> None:
+    with open(path / ATTEMPTS_LOG, "a") as f:
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _seed_stream(skip: set[int]) -> Iterator[int]:
+    for i in itertools.count():
+        seed = train_seed(i)
+        if seed not in skip:
+            yield seed
+
+
+def resolve_workers(workers: int | str | None) -> int:
+    if workers in (None, "auto"):
+        return max(1, os.cpu_count() or 1)
+    w = int(workers)
+    if w < 0:
+        raise CollectionError(f"workers must be >= 0 or 'auto', got {workers}")
+    return w
+
+
+def collect_demos(out: str | os.PathLike, n_demos: int, env: Mapping[str, Any] | None = None,
+                  agent: Mapping[str, Any] | None = None, workers: int | str | None = "auto",
+                  max_attempts: int | None = None, progress: bool = True,
+                  keep: str = "success") -> CollectionReport:
+    """Top the buffer at ``out`` up to ``n_demos`` episodes.
+
+    Args:
+        out: replay buffer directory (created if missing).
+        n_demos: episodes wanted in the buffer.
+        env, agent: Hydra-style specs (defaults: the simulator with sensor noise and the
+            scripted expert).
+        workers: processes running episodes ('auto' = one per core; 0 or 1 = in this process).
+        max_attempts: cap on new attempts in this run (default 5 x missing + 10); reaching it
+            raises :class:`CollectionError`.
+        progress: show a tqdm bar with successes, discards and ETA.
+        keep: 'success' (the paper's rule) or 'all' (keep every episode; for debugging).
+
+    Returns:
+        A :class:`CollectionReport`.
+    """
+    from tqdm.auto import tqdm
+
+    from forcediff.data.replay_buffer import ReplayBuffer
+
+    if n_demos < 0:
+        raise CollectionError(f"n_demos must be >= 0, got {n_demos}")
+    if keep not in ("success", "all"):
+        raise CollectionError(f"keep must be 'success' or 'all', got {keep!r}")
+    env = dict(env or DEFAULT_ENV)
+    agent = dict(agent or DEFAULT_AGENT)
+    path = Path(out)
+    buffer = ReplayBuffer.open(path, mode="a") if path.exists() else ReplayBuffer.create(path)
+    report = CollectionReport(path=path, n_demos=int(n_demos))
+    missing = int(n_demos) - buffer.n_episodes
+    if missing <= 0:
+        return report
+    max_attempts = 5 * missing + 10 if max_attempts is None else int(max_attempts)
+    recorded = {int(s) for s in buffer.meta_values("seed") if s is not None}
+    discarded = {int(r["seed"]) for r in _read_attempts(path) if not r.get("kept", False)}
+    seeds = _seed_stream(recorded | discarded)
+    n_workers = resolve_workers(workers)
+    t0 = time.perf_counter()
+    bar = tqdm(total=missing, desc=f"collecting {path.name}", unit="demo", disable=not progress,
+               dynamic_ncols=True)
+
+    def accept(result) -> None:
+        kept = keep == "all" or result.outcome == Outcome.SUCCESS
+        if kept and report.added < missing:
+            buffer.add_episode(result.episode, meta=result.meta)
+            report.added += 1
+            bar.update(1)
+        elif not kept:
+            report.discarded += 1
+            key = result.outcome.value
+            report.discarded_by_outcome[key] = report.discarded_by_outcome.get(key, 0) + 1
+        else:
+            return  # an extra success beyond the target: not logged, free for a later run
+        _log_attempt(path, {"seed": result.seed, "outcome": result.outcome.value, "kept": kept,
+                            "steps": result.n_steps, "wall_time": round(result.wall_time, 3),
+                            "agent": result.meta.get("agent")})
+        bar.set_postfix(ok=report.added, discarded=report.discarded, attempts=report.attempts)
+
+    def cap_error() -> CollectionError:
+        return CollectionError(
+            f"gave up after {report.attempts} attempts: {report.added}/{missing} new successful "
+            f"demonstrations ({report.discarded} discarded: {report.discarded_by_outcome}). "
+            f"The agent '{agent.get('_target_')}' keeps failing; raise max_attempts or check it.")
+
+    try:
+        if n_workers <= 1:
+            _init_worker(env, agent)
+            while report.added < missing:
+                if report.attempts >= max_attempts:
+                    raise cap_error()
+                report.attempts += 1
+                accept(_run_seed(next(seeds)))
+        else:
+            ctx = mp.get_context("spawn")
+            with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker,
+                                     initargs=(env, agent)) as pool:
+                in_flight: set = set()
+                try:
+                    while report.added < missing:
+                        while (len(in_flight) < n_workers and report.attempts < max_attempts
+                               and report.added + len(in_flight) < missing + n_workers):
+                            in_flight.add(pool.submit(_run_seed, next(seeds)))
+                            report.attempts += 1
+                        if not in_flight:
+                            raise cap_error()
+                        finished, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
+                        for fut in finished:
+                            accept(fut.result())
+                finally:
+                    for fut in in_flight:
+                        fut.cancel()
+    except KeyboardInterrupt:
+        report.interrupted = True
+        raise
+    finally:
+        bar.close()
+        report.wall_time = time.perf_counter() - t0
+    return report
+
+
+def ensure_dataset(path: str | os.PathLike, n_demos: int, env: Mapping[str, Any] | None = None,
+                   agent: Mapping[str, Any] | None = None, workers: int | str | None = "auto",
+                   max_attempts: int | None = None, progress: bool = True) -> Path:
+    """Make sure ``path`` holds at least ``n_demos`` demonstrations, collecting the missing
+    ones with the agent (default: the scripted expert) under a file lock, so that concurrent
+    callers (several ranks, multirun jobs) collect only once."""
+    from filelock import FileLock
+
+    from forcediff.data.replay_buffer import ReplayBuffer
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(path) + ".lock"):
+        have = ReplayBuffer.open(path, mode="r").n_episodes if path.exists() else 0
+        if have >= n_demos:
+            return path
+        print(f"[forcediff] dataset {path} has {have}/{n_demos} demonstrations: collecting the "
+              f"missing {n_demos - have} with {(agent or DEFAULT_AGENT)['_target_']} first "
+              f"(this happens once).", flush=True)
+        report = collect_demos(path, n_demos, env=env, agent=agent, workers=workers,
+                               max_attempts=max_attempts, progress=progress)
+        print(f"[forcediff] {report.summary()}", flush=True)
+    return path

@@ -1,0 +1,202 @@
+"""Per-episode evaluation records and the per-policy ``summary.json``.
+
+Layout of an evaluation folder (one policy)::
+
+    DIR/summary.json                       counts, success time mean ± sem, failed reactions
+    DIR/episodes/episode_0000.npz          one record per scene index (numpy, no pickle)
+    DIR/videos/episode_0000.mp4            first few episodes (optional)
+
+An episode file holds the per-step traces — ``f_net`` (T + 1,) and ``f_peak`` (T + 1,)
+instantaneous measured forces in N, ``tcp_pos`` (T + 1, 3) in m over the T + 1 observations,
+``action`` (T, 8) — and a JSON string
+``meta`` with the scalars (policy, seed, index, outcome, success_time in s, n_steps, ...).
+Files are written to a temporary name and renamed, so a crash never leaves half a record.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from forcediff.analysis.reactions import failed_reactions
+from forcediff.analysis.stats import mean_sem, wilson_interval
+from forcediff.safety import Outcome
+
+TRACE_KEYS: tuple[str, ...] = ("f_net", "f_peak", "tcp_pos", "action")
+EPISODES_DIR = "episodes"
+SUMMARY_FILE = "summary.json"
+OUTCOMES: tuple[str, ...] = (Outcome.SUCCESS.value, Outcome.TIMEOUT.value, Outcome.EXCESSIVE_FORCE.value)
+"""The three final outcomes the table reports."""
+
+
+@dataclass
+class EpisodeRecord:
+    """One evaluation episode.
+
+    Attributes:
+        policy: policy name (e.g. ``wrench_tactile``).
+        seed: scene seed (an evaluation seed, :func:`forcediff.task.eval_seed`).
+        index: scene index i (seed = eval_seed(i)); same index = same scene for every policy.
+        outcome: an :class:`~forcediff.safety.Outcome` value string; ``running`` means the
+            episode was cut off by a step limit below the 120 s timeout.
+        success_time: s from the episode start to success, None unless successful.
+        n_steps: control steps executed.
+        f_net, f_peak: (T + 1,) instantaneous measured net / peak taxel force of every
+            observation (the rollout loop's traces: T actions, T + 1 observations), N.
+        tcp_pos: (T + 1, 3) TCP position, m.
+        action: (T, 8) executed actions (action[t] follows observation t); a (T + 1, 8)
+            trace is accepted too.
+        meta: further plain-JSON values (checkpoint, modalities, wall time, ...).
+    """
+
+    policy: str
+    seed: int
+    index: int
+    outcome: str
+    success_time: float | None
+    n_steps: int
+    f_net: np.ndarray
+    f_peak: np.ndarray
+    tcp_pos: np.ndarray
+    action: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.outcome = Outcome(self.outcome).value
+        self.f_net = np.asarray(self.f_net, dtype=np.float32).reshape(-1)
+        self.f_peak = np.asarray(self.f_peak, dtype=np.float32).reshape(-1)
+        self.tcp_pos = np.asarray(self.tcp_pos, dtype=np.float32)
+        self.action = np.asarray(self.action, dtype=np.float32)
+        if self.tcp_pos.ndim == 2 and self.tcp_pos.shape[1] == 7:
+            self.tcp_pos = self.tcp_pos[:, 0:3]
+        T = len(self.f_net)
+        for k, shape in (("f_peak", (T,)), ("tcp_pos", (T, 3)), ("action", (T - 1, 8))):
+            got = getattr(self, k).shape
+            if got != shape and not (k == "action" and got == (T, 8)):
+                raise ValueError(f"episode {self.index} (seed {self.seed}): trace '{k}' has shape "
+                                 f"{got}, expected {shape} (f_net has {T} observations)")
+
+    @classmethod
+    def from_result(cls, result, policy: str, index: int, meta: dict | None = None) -> "EpisodeRecord":
+        """Build a record from a :class:`forcediff.rollout.EpisodeResult`."""
+        tr = result.traces
+        extra = {"sim_time": float(result.sim_time), "wall_time": float(result.wall_time),
+                 "limit": result.limit, **(meta or {})}
+        return cls(policy=policy, seed=int(result.seed), index=int(index),
+                   outcome=getattr(result.outcome, "value", result.outcome),
+                   success_time=result.success_time, n_steps=int(result.n_steps),
+                   f_net=tr["f_net"], f_peak=tr["f_peak"], tcp_pos=tr["tcp_pos"], action=tr["action"],
+                   meta=extra)
+
+    @property
+    def failed_reactions(self) -> int:
+        return failed_reactions(self.f_net, self.f_peak, self.tcp_pos).count
+
+
+def episode_path(out_dir, index: int) -> Path:
+    return Path(out_dir) / EPISODES_DIR / f"episode_{index:04d}.npz"
+
+
+def write_record(out_dir, rec: EpisodeRecord) -> Path:
+    """Write one record atomically; returns its path."""
+    path = episode_path(out_dir, rec.index)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = dict(rec.meta, policy=rec.policy, seed=int(rec.seed), index=int(rec.index),
+                outcome=rec.outcome, n_steps=int(rec.n_steps),
+                success_time=None if rec.success_time is None else float(rec.success_time))
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez_compressed(tmp, meta=np.array(json.dumps(meta)),
+                        **{k: getattr(rec, k) for k in TRACE_KEYS})
+    os.replace(tmp, path)
+    return path
+
+
+def read_record(path) -> EpisodeRecord:
+    """Read one episode file written by :func:`write_record`."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            traces = {k: z[k] for k in TRACE_KEYS}
+    except KeyError as e:
+        raise ValueError(f"{path}: not an evaluation record (missing {e})") from None
+    scalars = {k: meta.pop(k) for k in ("policy", "seed", "index", "outcome", "success_time", "n_steps")}
+    return EpisodeRecord(**scalars, **traces, meta=meta)
+
+
+def read_records(out_dir) -> list[EpisodeRecord]:
+    """All episode records of one evaluation folder, ordered by scene index."""
+    d = Path(out_dir) / EPISODES_DIR
+    if not d.is_dir():
+        raise FileNotFoundError(f"no '{EPISODES_DIR}/' folder of evaluation records in {out_dir}")
+    recs = [read_record(p) for p in sorted(d.glob("episode_*.npz")) if ".tmp" not in p.name]
+    return sorted(recs, key=lambda r: r.index)
+
+
+def summarize(records, policy: str | None = None) -> dict:
+    """Per-policy summary: outcome counts, success rate with its Wilson 95 % interval,
+    success time mean ± sem (s, successful episodes only), failed reactions (total and by
+    net / peak force)."""
+    records = list(records)
+    counts = {o: sum(r.outcome == o for r in records) for o in OUTCOMES}
+    truncated = sum(r.outcome == Outcome.RUNNING.value for r in records)
+    times = [r.success_time for r in records if r.outcome == Outcome.SUCCESS.value]
+    t_mean, t_sem = mean_sem(times)
+    reports = [failed_reactions(r.f_net, r.f_peak, r.tcp_pos) for r in records]
+    n = len(records)
+    lo, hi = wilson_interval(counts["success"], n) if n else (float("nan"), float("nan"))
+    names = sorted({r.policy for r in records})
+    out = {
+        "policy": policy if policy is not None else (names[0] if len(names) == 1 else names),
+        "n": n,
+        **counts,
+        "truncated": truncated,
+        "success_rate": counts["success"] / n if n else float("nan"),
+        "success_ci95": [lo, hi],
+        "success_time_mean": t_mean,
+        "success_time_sem": t_sem,
+        "failed_reactions": sum(r.count for r in reports),
+        "failed_reactions_net": sum(r.net for r in reports),
+        "failed_reactions_peak": sum(r.peak for r in reports),
+        "steps": int(sum(r.n_steps for r in records)),
+        "seeds": [int(r.seed) for r in records],
+    }
+    return out
+
+
+def _json_safe(x):
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.generic):
+        return _json_safe(x.item())
+    return x
+
+
+def write_summary(out_dir, summary: dict) -> Path:
+    """Write ``DIR/summary.json`` (non-finite numbers become null)."""
+    path = Path(out_dir) / SUMMARY_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(_json_safe(summary), indent=2) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def read_summary(out_dir) -> dict:
+    """Read ``DIR/summary.json``; null numbers come back as NaN."""
+    path = Path(out_dir) / SUMMARY_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"no {SUMMARY_FILE} in {out_dir}")
+    s = json.loads(path.read_text())
+    for k in ("success_time_mean", "success_time_sem", "success_rate"):
+        if s.get(k) is None:
+            s[k] = float("nan")
+    return s

@@ -1,0 +1,340 @@
+"""Episode replay buffer on a zarr v3 directory store, with atomic appends.
+
+Layout (one zarr group per buffer)::
+
+    <path>/                     root attrs: format, version, keys
+      data/<key>                (n_steps_total, *field_shape) per schema key, concatenated over time
+      meta/episode_ends         (n_episodes,) int64, exclusive end step of each episode
+      meta  (group attrs)       "episodes": [ {per-episode record, JSON}, ... ]
+
+A per-episode record holds what the caller passed as ``meta`` (scene ``seed``, ``outcome``,
+``source`` sim/real, ``agent`` ...) plus ``length`` (steps), filled in by the buffer.
+
+Atomic append
+-------------
+``add_episode`` writes, in this order: (1) every ``data/<key>`` (resize, then the slice),
+(2) the episode record list in the ``meta`` attributes, (3) ``meta/episode_ends`` (resize,
+then the value) — the commit. An episode is committed only when ``episode_ends[k]`` equals
+the cumulative sum of the records' lengths up to ``k``; since the records are written after
+all data, a matching pair implies every byte of the episode is on disk. Readers trust only
+the committed prefix; anything beyond (a torn tail) is ignored, and opening with
+``mode="a"`` truncates it away.
+
+Why committed bytes cannot be torn: an episode usually starts inside a chunk that already
+holds the end of the previous (committed) episode. zarr 3.1.6's ``LocalStore`` writes every
+chunk (and every ``zarr.json``) to ``<name>.<uuid>.partial`` and then ``os.replace``-s it
+over the old file, i.e. a chunk is rewritten as *read old, merge, write new file, rename*.
+A process killed at any point leaves either the old chunk file (still holding the committed
+bytes) or the new complete one (committed bytes copied unchanged), never a half-written
+chunk; a stray ``*.partial`` file may remain and is deleted on the next ``mode="a"`` open.
+``tests/test_data_replay_buffer.py`` checks this store behaviour (a rewritten chunk gets a
+new inode) so a zarr upgrade that wrote in place would fail loudly. The guarantee covers
+process death (SIGKILL, crash); surviving power loss would additionally need fsync, which
+zarr does not do.
+
+Chunking: chunks span :data:`CHUNK_BYTES` of raw data per key (camera: 64 steps, 3 MiB raw;
+tactile 2048 steps; low-dim signals 8192 steps), compressed with Blosc-zstd level 3 with
+byte shuffle, so a random window read decodes one or two small chunks per key.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import math
+import os
+from enum import Enum
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+
+from forcediff.schema import ALL_FIELDS, SchemaError, validate_step_arrays
+
+FORMAT_NAME = "forcediff.replay_buffer"
+FORMAT_VERSION = 1
+CHUNK_BYTES: int = 3 << 20
+"""Target raw bytes per chunk (per key); the step count is rounded to a power of two."""
+MAX_CHUNK_STEPS: int = 8192
+LOCK_NAME = ".writer.lock"
+
+
+class ReplayBufferError(ValueError):
+    """The path is not a (readable) replay buffer, or a write request is invalid."""
+
+
+def default_chunk_steps(key: str) -> int:
+    """Steps per chunk for ``key``: largest power of two with ≤ CHUNK_BYTES raw, ≤ 8192."""
+    f = ALL_FIELDS[key]
+    step_bytes = int(np.prod(f.shape)) * f.dtype.itemsize
+    return int(min(MAX_CHUNK_STEPS, 2 ** int(math.floor(math.log2(max(1, CHUNK_BYTES // step_bytes))))))
+
+
+def _jsonable(name: str, value: Any) -> Any:
+    """Convert numpy scalars/arrays and enums to JSON values; raise naming ``name`` otherwise."""
+    if isinstance(value, (np.generic,)):
+        value = value.item()
+    elif isinstance(value, np.ndarray):
+        value = value.tolist()
+    elif isinstance(value, Enum):
+        value = value.value  # Enum, e.g. safety.Outcome
+    elif isinstance(value, Mapping):
+        value = {str(k): _jsonable(f"{name}.{k}", v) for k, v in value.items()}
+    elif isinstance(value, (list, tuple)):
+        value = [_jsonable(f"{name}[{i}]", v) for i, v in enumerate(value)]
+    try:
+        json.dumps(value, allow_nan=False)
+    except (TypeError, ValueError) as e:
+        raise ReplayBufferError(f"episode meta '{name}' is not JSON-serialisable: {value!r}") from e
+    return value
+
+
+class ReplayBuffer:
+    """Episodes of schema arrays in a zarr v3 group. Use :meth:`create` or :meth:`open`.
+
+    Attributes:
+        path: the directory.
+        keys: the data keys every episode holds (subset of :data:`forcediff.schema.ALL_FIELDS`).
+        mode: 'r' (read only) or 'a' (append; one writer at a time, held by a file lock).
+    """
+
+    def __init__(self, path: Path, group: zarr.Group, mode: str, lock_fd: int | None):
+        self.path = Path(path)
+        self._root = group
+        self.mode = mode
+        self._lock_fd = lock_fd
+        self.keys: tuple[str, ...] = tuple(group.attrs["keys"])
+        self._data = {k: group[f"data/{k}"] for k in self.keys}
+        self._meta = group["meta"]
+        self._ends_arr = group["meta/episode_ends"]
+        self._load_committed()
+
+    # ------------------------------------------------------------------ open/create
+    @classmethod
+    def create(cls, path, keys: Iterable[str] | None = None,
+               chunk_steps: Mapping[str, int] | None = None, overwrite: bool = False) -> "ReplayBuffer":
+        """Create an empty buffer at ``path`` (a directory) and open it for appending.
+
+        Args:
+            keys: data keys (default: every key of the schema, observations and action).
+            chunk_steps: optional per-key override of steps per chunk.
+            overwrite: replace an existing buffer; otherwise an existing path is an error.
+        """
+        path = Path(path)
+        keys = tuple(ALL_FIELDS) if keys is None else tuple(keys)
+        unknown = [k for k in keys if k not in ALL_FIELDS]
+        if unknown:
+            raise ReplayBufferError(f"unknown key(s) {unknown}; schema keys are {list(ALL_FIELDS)}")
+        if path.exists() and any(path.iterdir()) and not overwrite:
+            raise ReplayBufferError(f"{path} already exists and is not empty (pass overwrite=True)")
+        root = zarr.open_group(str(path), mode="w", zarr_format=3)
+        data = root.create_group("data")
+        meta = root.create_group("meta")
+        for k in keys:
+            f = ALL_FIELDS[k]
+            c = int((chunk_steps or {}).get(k, default_chunk_steps(k)))
+            data.create_array(k, shape=(0, *f.shape), chunks=(c, *f.shape), dtype=f.dtype,
+                              fill_value=0,
+                              compressors=BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"))
+        meta.create_array("episode_ends", shape=(0,), chunks=(4096,), dtype=np.int64, fill_value=0)
+        meta.attrs.update({"episodes": []})
+        root.attrs.update({"format": FORMAT_NAME, "version": FORMAT_VERSION, "keys": list(keys)})
+        return cls.open(path, mode="a")
+
+    @classmethod
+    def open(cls, path, mode: str = "r") -> "ReplayBuffer":
+        """Open an existing buffer. ``mode="a"`` locks it for this writer and truncates any
+        uncommitted tail left by a killed writer; ``mode="r"`` changes nothing on disk."""
+        path = Path(path)
+        if mode not in ("r", "a"):
+            raise ValueError(f"mode must be 'r' or 'a', got {mode!r}")
+        if not path.is_dir():
+            raise ReplayBufferError(f"{path}: no such directory (not a replay buffer)")
+        try:
+            root = zarr.open_group(str(path), mode="r" if mode == "r" else "r+", zarr_format=3)
+            attrs = dict(root.attrs)
+        except Exception as e:  # zarr raises several types for a non-group path
+            raise ReplayBufferError(f"{path} is not a zarr v3 group (not a replay buffer): {e}") from e
+        if attrs.get("format") != FORMAT_NAME:
+            raise ReplayBufferError(f"{path} is a zarr group but not a forcediff replay buffer "
+                                    f"(root attribute format={attrs.get('format')!r})")
+        if attrs.get("version") != FORMAT_VERSION:
+            raise ReplayBufferError(f"{path}: replay buffer version {attrs.get('version')} "
+                                    f"unsupported (this code reads {FORMAT_VERSION})")
+        for name in [f"data/{k}" for k in attrs["keys"]] + ["meta/episode_ends"]:
+            if name not in root:
+                raise ReplayBufferError(f"{path}: replay buffer is missing array '{name}'")
+        lock_fd = None
+        if mode == "a":
+            lock_fd = os.open(path / LOCK_NAME, os.O_CREAT | os.O_RDWR, 0o644)
+            try:
+                fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError as e:
+                os.close(lock_fd)
+                raise ReplayBufferError(f"{path} is open for appending by another process") from e
+        buf = cls(path, root, mode, lock_fd)
+        if mode == "a":
+            buf._truncate_tail()
+        return buf
+
+    def close(self) -> None:
+        """Release the writer lock (if any)."""
+        if self._lock_fd is not None:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    # ------------------------------------------------------------------ commit logic
+    def _load_committed(self) -> None:
+        """Find the committed prefix: episode_ends matching the records' cumulative lengths."""
+        records = list(self._meta.attrs.get("episodes", []))
+        ends = np.asarray(self._ends_arr[:], dtype=np.int64)
+        lengths = np.array([int(r.get("length", 0)) for r in records], dtype=np.int64)
+        m = min(len(records), len(ends))
+        data_len = min((int(a.shape[0]) for a in self._data.values()), default=0)
+        ok = (ends[:m] == np.cumsum(lengths[:m])) & (lengths[:m] > 0) & (ends[:m] <= data_len)
+        n = int(np.argmin(ok)) if not ok.all() else m
+        self._records = records[:n]
+        self._ends = ends[:n].copy()
+        self._ends.setflags(write=False)
+        self._torn = (len(records) != n or len(ends) != n
+                      or any(int(a.shape[0]) != self.n_steps for a in self._data.values()))
+
+    def _truncate_tail(self) -> None:
+        """Drop everything a killed writer left beyond the committed prefix (mode 'a')."""
+        for p in self.path.rglob("*.partial"):
+            p.unlink(missing_ok=True)
+        if not self._torn:
+            return
+        n, steps = self.n_episodes, self.n_steps
+        if self._ends_arr.shape[0] != n:
+            self._ends_arr.resize((n,))
+        if len(self._meta.attrs.get("episodes", [])) != n:
+            self._meta.attrs.update({"episodes": self._records})
+        for a in self._data.values():
+            if a.shape[0] != steps:
+                a.resize((steps, *a.shape[1:]))
+        self._torn = False
+
+    # ------------------------------------------------------------------ writing
+    def add_episode(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any] | None = None) -> int:
+        """Append one episode atomically; returns its index.
+
+        Args:
+            arrays: key -> (T, *field_shape) array for every key of the buffer, schema dtypes,
+                finite floats, T ≥ 1 equal across keys.
+            meta: JSON-able per-episode record (seed, outcome, source, agent, ...).
+        Raises:
+            SchemaError: missing/unexpected key, wrong dtype/shape, length mismatch, NaN/inf.
+            ReplayBufferError: read-only buffer, non-JSON meta, empty episode.
+        """
+        if self.mode != "a":
+            raise ReplayBufferError(f"{self.path} is open read-only; open(path, mode='a') to append")
+        extra = [k for k in arrays if k not in self.keys]
+        if extra:
+            raise SchemaError(f"unexpected key(s) {extra}; this buffer holds {list(self.keys)}")
+        T = validate_step_arrays(arrays, keys=self.keys, leading=1, check_finite=True)
+        if T < 1:
+            raise ReplayBufferError("episode has no steps")
+        record = {str(k): _jsonable(str(k), v) for k, v in dict(meta or {}).items()}
+        if "length" in record and record["length"] != T:
+            raise ReplayBufferError(f"episode meta length={record['length']} but arrays have {T} steps")
+        record["length"] = T
+        start, end = self.n_steps, self.n_steps + T
+        # (1) data
+        for k in self.keys:
+            a = self._data[k]
+            a.resize((end, *a.shape[1:]))
+            a[start:end] = np.asarray(arrays[k])
+        # (2) records (written after all data: a record proves its data is complete)
+        records = self._records + [record]
+        self._meta.attrs.update({"episodes": records})
+        # (3) commit
+        n = len(self._ends)
+        self._ends_arr.resize((n + 1,))
+        self._ends_arr[n] = end
+        self._records = records
+        ends = np.append(self._ends, end)
+        ends.setflags(write=False)
+        self._ends = ends
+        return n
+
+    # ------------------------------------------------------------------ reading
+    @property
+    def n_episodes(self) -> int:
+        return len(self._ends)
+
+    @property
+    def n_steps(self) -> int:
+        return int(self._ends[-1]) if len(self._ends) else 0
+
+    @property
+    def episode_ends(self) -> np.ndarray:
+        """(n_episodes,) int64, exclusive end step of each committed episode (read-only)."""
+        return self._ends
+
+    @property
+    def episode_starts(self) -> np.ndarray:
+        return np.concatenate([[0], self._ends[:-1]]).astype(np.int64)
+
+    def episode_lengths(self) -> np.ndarray:
+        return np.diff(np.concatenate([[0], self._ends])).astype(np.int64)
+
+    def _check_episode(self, i: int) -> int:
+        n = self.n_episodes
+        if not -n <= i < n:
+            raise IndexError(f"episode {i} out of range for a buffer of {n} episodes ({self.path})")
+        return i % n
+
+    def get_episode(self, i: int, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+        """Arrays of episode ``i``: key -> (T, *field_shape) numpy."""
+        i = self._check_episode(i)
+        s, e = int(self.episode_starts[i]), int(self._ends[i])
+        return {k: self.zarr_array(k)[s:e] for k in (keys or self.keys)}
+
+    def episode_meta(self, i: int) -> dict:
+        """The JSON record of episode ``i`` (a copy)."""
+        return json.loads(json.dumps(self._records[self._check_episode(i)]))
+
+    def meta_values(self, name: str, default: Any = None) -> list:
+        """``[record.get(name, default) for every committed episode]``."""
+        return [r.get(name, default) for r in self._records]
+
+    def zarr_array(self, key: str) -> zarr.Array:
+        """The on-disk array of ``key`` (may extend past :attr:`n_steps` in read mode after a
+        crash; slice within ``[0, n_steps)``)."""
+        if key not in self._data:
+            raise KeyError(f"replay buffer {self.path} has no key '{key}'; keys: {list(self.keys)}")
+        return self._data[key]
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        """All committed steps of ``key``: (n_steps, *field_shape) numpy (reads from disk)."""
+        return self.zarr_array(key)[: self.n_steps]
+
+    def __contains__(self, key: str) -> bool:
+        return key in self._data
+
+    def __len__(self) -> int:
+        return self.n_episodes
+
+    def load(self, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+        """In-memory copy: key -> (n_steps, ...) numpy of the committed steps."""
+        return {k: self[k] for k in (keys or self.keys)}
+
+    def __repr__(self) -> str:
+        return (f"ReplayBuffer({str(self.path)!r}, mode={self.mode!r}, episodes={self.n_episodes}, "
+                f"steps={self.n_steps}, keys={list(self.keys)})")

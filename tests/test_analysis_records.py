@@ -89,3 +89,15 @@ def test_missing_folder_is_a_clear_error(tmp_path):
     np.savez(bad, a=np.zeros(1))
     with pytest.raises(ValueError, match="not an evaluation record"):
         read_record(bad)
+
+
+def test_find_evaluations_single_folder_or_one_per_policy(tmp_path):
+    for p in ("baseline", "wrench"):
+        for r in synthetic_records(p, n=2):
+            write_record(tmp_path / f"run_{p}", r)
+    found = find_evaluations(tmp_path)
+    assert found == {"baseline": tmp_path / "run_baseline", "wrench": tmp_path / "run_wrench"}
+    assert list(find_evaluations(tmp_path / "run_wrench")) == ["wrench"]
+    assert [len(v) for v in load_evaluations(tmp_path).values()] == [2, 2]
+    with pytest.raises(FileNotFoundError, match="no evaluation records"):
+        find_evaluations(tmp_path / "run_wrench" / "episodes")

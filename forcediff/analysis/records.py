@@ -200,3 +200,29 @@ def read_summary(out_dir) -> dict:
         if s.get(k) is None:
             s[k] = float("nan")
     return s
+
+
+def find_evaluations(root) -> dict[str, Path]:
+    """Evaluation folders under ``root``: ``root`` itself when it holds ``episodes/``, else
+    each subfolder that does (as ``eval.py checkpoints=[...]`` writes them). Returns
+    {policy name (from the records): folder}."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"evaluation folder {root} does not exist")
+    dirs = [root] if (root / EPISODES_DIR).is_dir() else sorted(
+        d for d in root.iterdir() if (d / EPISODES_DIR).is_dir())
+    if not dirs:
+        raise FileNotFoundError(f"no evaluation records ({EPISODES_DIR}/) in {root} or its subfolders")
+    found: dict[str, Path] = {}
+    for d in dirs:
+        first = next(iter(sorted((d / EPISODES_DIR).glob("episode_*.npz"))), None)
+        name = read_record(first).policy if first is not None else d.name
+        if name in found:
+            name = f"{name}@{d.name}"
+        found[name] = d
+    return found
+
+
+def load_evaluations(root) -> dict[str, list[EpisodeRecord]]:
+    """{policy name: records} for every evaluation folder found by :func:`find_evaluations`."""
+    return {name: read_records(d) for name, d in find_evaluations(root).items()}

@@ -11,6 +11,8 @@ from scipy import stats as st
 from forcediff.analysis.reactions import count_failed_reactions
 from forcediff.analysis.records import (
     EpisodeRecord,
+    find_evaluations,
+    load_evaluations,
     read_record,
     read_records,
     read_summary,

@@ -1,0 +1,101 @@
+"""The shared rollout loop: horizon stacking, chunk execution, outcome from the env, traces,
+recording into a replay buffer."""
+
+import numpy as np
+import pytest
+
+from forcediff.rollout import ObsHistory, run_episode
+from forcediff.safety import Outcome
+from forcediff.schema import N_ACTION_STEPS, validate_step_arrays
+
+from _trace_env import CountingAgent, ForceTraceEnv
+
+
+def test_net_force_above_limit_ends_episode_at_the_right_step():
+    # 0 N for 5 steps, then 30 N: the 8-sample mean reaches 26 N after ceil(26*8/30) = 7
+    # samples of 30 N, i.e. at step 5 + 7 = 12 (obs after step t reads trace[t]).
+    env = ForceTraceEnv(net_trace=[0.0] * 6 + [30.0] * 100)
+    res = run_episode(env, CountingAgent(), seed=1)
+    assert res.outcome == Outcome.EXCESSIVE_FORCE
+    assert res.n_steps == 12
+    assert res.limit == "net"
+    assert res.traces["i_net"][-1] >= 20.8 > res.traces["i_net"][-2]
+
+
+def test_peak_force_limit_fires_separately_from_net():
+    env = ForceTraceEnv(peak_trace=[0.0] * 3 + [7.0] * 100)
+    res = run_episode(env, CountingAgent(), seed=1)
+    # 7 N x k / 8 >= 6 N  ->  k = 7 samples: steps 3..9
+    assert res.outcome == Outcome.EXCESSIVE_FORCE and res.limit == "peak"
+    assert res.n_steps == 9
+
+
+def test_force_just_below_limit_times_out():
+    env = ForceTraceEnv(net_trace=[25.9] * 2000, max_steps=50)
+    res = run_episode(env, CountingAgent(), seed=1)
+    assert res.outcome == Outcome.TIMEOUT and res.n_steps == 50
+
+
+def test_success_time_and_traces():
+    env = ForceTraceEnv(success_seeds={3}, success_step=13)
+    res = run_episode(env, CountingAgent(), seed=3)
+    assert res.outcome == Outcome.SUCCESS and res.success_time == pytest.approx(1.3)
+    assert res.n_steps == 13
+    assert res.traces["f_net"].shape == (14,) and res.traces["tcp_pos"].shape == (14, 3)
+    assert res.traces["action"].shape == (13, 8)
+    np.testing.assert_allclose(res.traces["tcp_pos"][1:, 0], 0.001 * np.arange(1, 14), atol=1e-7)
+
+
+def test_history_is_padded_with_first_frame_and_chunks_are_executed_whole():
+    agent = CountingAgent(chunk=N_ACTION_STEPS)
+    env = ForceTraceEnv(max_steps=20)
+    res = run_episode(env, agent, seed=0)
+    assert res.n_steps == 20
+    assert len(agent.calls) == 3  # steps 0, 8, 16
+    first = agent.calls[0]["tcp_pose"]
+    assert first.shape == (2, 7) and np.array_equal(first[0], first[1])
+    second = agent.calls[1]["tcp_pose"]  # frames after 7 and 8 actions
+    np.testing.assert_allclose(second[:, 0], [0.007, 0.008], atol=1e-7)
+
+
+def test_simulated_latency_holds_command_and_skips_past_actions():
+    agent = CountingAgent(chunk=8)
+    env = ForceTraceEnv(max_steps=16)
+    res = run_episode(env, agent, seed=0, latency_steps=2)
+    x = res.traces["action"][:, 0] * 1000
+    # chunk 1 (actions 1..8) whole; then 2 steps holding 8; chunk 2 = 9..16 minus its first 2
+    np.testing.assert_allclose(x, [1, 2, 3, 4, 5, 6, 7, 8, 8, 8, 11, 12, 13, 14, 15, 16], atol=1e-4)
+
+
+def test_obs_history_rejects_zero_horizon():
+    with pytest.raises(ValueError, match="n_obs_steps"):
+        ObsHistory(0)
+
+
+def test_bad_chunk_shape_names_the_agent():
+    agent = CountingAgent()
+    agent.act = lambda h, i: np.zeros((8, 7), np.float32)
+    with pytest.raises(ValueError, match="counting.*\\(8, 7\\)"):
+        run_episode(ForceTraceEnv(max_steps=5), agent, seed=0)
+
+
+def test_recorded_episode_matches_schema_and_lands_in_buffer(tmp_path):
+    from forcediff.data.replay_buffer import ReplayBuffer
+
+    buf = ReplayBuffer.create(tmp_path / "b.zarr")
+    res = run_episode(ForceTraceEnv(success_seeds={5}, success_step=11), CountingAgent(), seed=5,
+                      buffer=buf, meta={"note": "x"})
+    assert validate_step_arrays(res.episode) == 11
+    assert buf.n_episodes == 1 and buf.n_steps == 11
+    meta = buf.episode_meta(0)
+    assert meta["seed"] == 5 and meta["outcome"] == "success" and meta["length"] == 11
+    assert meta["agent"] == "counting" and meta["source"] == "sim" and meta["note"] == "x"
+    ep = buf.get_episode(0)
+    np.testing.assert_array_equal(ep["action"], res.episode["action"])
+
+
+def test_rollout_is_deterministic_given_seed_and_agent():
+    a = run_episode(ForceTraceEnv(max_steps=12), CountingAgent(), seed=4)
+    b = run_episode(ForceTraceEnv(max_steps=12), CountingAgent(), seed=4)
+    for k in a.episode:
+        np.testing.assert_array_equal(a.episode[k], b.episode[k])

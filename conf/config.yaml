@@ -1,0 +1,63 @@
+# Training configuration: `python train.py +ablation=NAME [scale=paper|smoke|test] [key=value ...]`
+# Checked against the structured schema forcediff/workspace/config.py (train_schema): a mistyped
+# key or a wrong type fails at start-up naming the key.
+defaults:
+  - train_schema
+  - _self_
+  - task: sim_cabinet
+  - policy: diffusion_unet
+  - scale: paper
+  # - ablation: (not here: pick exactly one with +ablation=baseline|wrench|tactile|wrench_tactile)
+
+modalities: ???        # set by +ablation=...; true = the policy sees it (hidden = zero-masked)
+seed: 0
+resume: false          # continue <run_dir>/checkpoints/latest.pt exactly (model, EMA, optimiser, LR, RNG, epoch)
+run_dir: null          # null = Hydra's run directory below; give an existing one with resume=true
+
+data:
+  batch_size: 64
+  val_fraction: 0.1    # held-out episodes for the validation loss
+  split_seed: 0
+  in_memory: true
+
+training:              # Diffusion Policy's image-UNet defaults, the same for all four ablations
+  num_epochs: 200
+  lr: 1.0e-4
+  betas: [0.95, 0.999]
+  weight_decay: 1.0e-6
+  lr_scheduler: cosine
+  lr_warmup_steps: 500
+  grad_clip_norm: null
+  bf16: false          # bf16 autocast (CPU with AMX or GPU); weights stay fp32
+  device: auto         # auto = CUDA when present, else CPU
+  max_steps_per_epoch: null
+  val_every: 1
+  val_max_batches: null
+  checkpoint_every: 1
+  ema: {enabled: true, power: 0.75, max_value: 0.9999, min_value: 0.0, inv_gamma: 1.0, update_after_step: 0}
+
+logging:
+  mode: disabled       # disabled | offline | online (wandb; only `online` needs an account)
+  project: forcediff
+  entity: null
+  group: null
+  name: null
+  tags: []
+  progress_bar: true
+
+distributed:           # used under torchrun (WORLD_SIZE > 1)
+  backend: auto        # nccl on CUDA, gloo on CPU
+  timeout_s: 7200      # ranks wait at a barrier while rank 0 collects the dataset
+  find_unused_parameters: false
+
+hydra:
+  job:
+    chdir: false       # paths stay relative to where train.py was started
+  run:
+    dir: outputs/train/${now:%Y-%m-%d}/${now:%H-%M-%S}_${task.name}_${oc.select:hydra.runtime.choices.ablation,none}_${scale_name}
+  sweep:
+    dir: multirun/train/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}_${oc.select:hydra.runtime.choices.ablation,none}_seed${seed}
+  callbacks:
+    ensure_dataset:    # collect the (sim) dataset once before a multirun's jobs
+      _target_: forcediff.workspace.train.EnsureDatasetCallback

@@ -1,0 +1,10 @@
+# Demonstrations recorded on the Flexiv Rizon (experiments/teleop.py robot=flexiv out=...).
+# Nothing is collected automatically: the buffer must exist.
+name: real_cabinet
+source: real
+dataset_path: data/real_cabinet/demos.zarr
+n_demos: 0            # 0 = every episode in the buffer
+collect_workers: 1
+only_successful: true
+env: null
+agent: null

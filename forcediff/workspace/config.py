@@ -1,0 +1,264 @@
+"""Structured training configuration: the schema ``conf/config.yaml`` is checked against.
+
+The dataclasses below are registered in Hydra's ConfigStore as ``train_schema`` and sit first
+in ``conf/config.yaml``'s defaults list, so
+
+- a mistyped key (``training.lrr=1``) or a value of the wrong type (``training.lr=fast``)
+  fails while Hydra composes the config, naming the key;
+- impossible combinations (negative learning rate, a validation fraction outside (0, 1), an
+  unknown device) fail in :func:`validate_config` before any data is touched, naming the key.
+
+The policy block stays an open dict: it mirrors the constructor of
+:class:`forcediff.model.policy.DiffusionPolicy` one-to-one (a Hydra ``_target_`` block), and a
+wrong argument name fails when the policy is built, which happens before data collection.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+ABLATIONS: dict[str, dict[str, bool]] = {
+    "baseline": {"wrench": False, "tactile": False},
+    "wrench": {"wrench": True, "tactile": False},
+    "tactile": {"wrench": False, "tactile": True},
+    "wrench_tactile": {"wrench": True, "tactile": True},
+}
+"""The paper's four policies: which force modalities each sees (true = visible)."""
+
+TASK_SOURCES = ("sim", "real")
+DEVICES = ("auto", "cpu", "cuda")
+LOGGING_MODES = ("disabled", "offline", "online")
+LR_SCHEDULERS = ("cosine", "constant")
+ALLOWED_TARGET_PREFIX = "forcediff."
+"""Objects are only ever built from ``_target_``s inside the forcediff package."""
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message names the key at fault."""
+
+
+def missing_ablation_message() -> str:
+    """The message a run without ``+ablation=...`` stops with."""
+    names = ", ".join(ABLATIONS)
+    return (
+        "no ablation chosen: `modalities` is mandatory. Pick one of the four policies with "
+        f"+ablation=NAME, NAME one of: {names} "
+        "(e.g. `python train.py +ablation=wrench_tactile scale=smoke`)."
+    )
+
+
+@dataclass
+class ModalitiesConfig:
+    """Which force modalities the policy sees (true = visible; hidden ones are zero-masked)."""
+
+    wrench: bool = MISSING
+    tactile: bool = MISSING
+
+
+@dataclass
+class TaskConfig:
+    """Where the demonstrations come from.
+
+    ``source: sim`` collects ``n_demos`` expert demonstrations into ``dataset_path`` when it does
+    not exist; ``source: real`` requires the recorded dataset to exist.
+    """
+
+    name: str = MISSING
+    source: str = "sim"
+    dataset_path: str = MISSING
+    """zarr replay buffer; relative paths are resolved against the directory train.py was run from."""
+    n_demos: int = 100
+    """Successful demonstrations to collect (sim) / at most to train on (0 = all in the buffer)."""
+    collect_workers: int = 2
+    """Worker processes for first-use collection."""
+    only_successful: bool = True
+    """Train only on episodes whose recorded outcome is 'success' (as the paper discards failures)."""
+    env: Any = None
+    """Environment ``_target_`` block used for first-use collection (sim only)."""
+    agent: Any = None
+    """Demonstrating agent ``_target_`` block (default: the scripted expert)."""
+
+
+@dataclass
+class DataConfig:
+    """Batching and the episode-level train/validation split."""
+
+    batch_size: int = 64
+    val_fraction: float = 0.1
+    """Fraction of episodes held out for validation (at least one episode when > 0)."""
+    split_seed: int = 0
+    in_memory: bool = True
+    """Load the whole buffer into RAM (fast vectorised batches) instead of streaming from disk."""
+
+
+@dataclass
+class EMAConfig:
+    """Exponential moving average of the weights (Diffusion Policy's EMAModel schedule)."""
+
+    enabled: bool = True
+    power: float = 0.75
+    max_value: float = 0.9999
+    min_value: float = 0.0
+    inv_gamma: float = 1.0
+    update_after_step: int = 0
+
+
+@dataclass
+class TrainingConfig:
+    """Optimiser, schedule and loop settings (Diffusion Policy's image-UNet defaults)."""
+
+    num_epochs: int = 200
+    lr: float = 1.0e-4
+    betas: list[float] = field(default_factory=lambda: [0.95, 0.999])
+    weight_decay: float = 1.0e-6
+    lr_scheduler: str = "cosine"
+    lr_warmup_steps: int = 500
+    grad_clip_norm: Optional[float] = None
+    bf16: bool = False
+    """bf16 autocast for forward/backward (CPU with AMX, or GPU); weights stay fp32."""
+    device: str = "auto"
+    """auto (CUDA when present) | cpu | cuda | cuda:N."""
+    max_steps_per_epoch: Optional[int] = None
+    """Cap on optimiser steps per epoch (null = one full pass over the training windows)."""
+    val_every: int = 1
+    """Validate every N epochs (and always after the last)."""
+    val_max_batches: Optional[int] = None
+    checkpoint_every: int = 1
+    """Write `latest` every N epochs (and always after the last)."""
+    ema: EMAConfig = field(default_factory=EMAConfig)
+
+
+@dataclass
+class LoggingConfig:
+    """Weights & Biases; ``disabled`` (default) and ``offline`` need no account."""
+
+    mode: str = "disabled"
+    project: str = "forcediff"
+    entity: Optional[str] = None
+    group: Optional[str] = None
+    name: Optional[str] = None
+    tags: list[str] = field(default_factory=list)
+    progress_bar: bool = True
+
+
+@dataclass
+class DistributedConfig:
+    """torchrun / DistributedDataParallel settings (read only when WORLD_SIZE > 1)."""
+
+    backend: str = "auto"
+    """auto (nccl on CUDA, gloo on CPU) | gloo | nccl."""
+    timeout_s: int = 7200
+    """Collective timeout; covers ranks waiting at the barrier while rank 0 collects data."""
+    find_unused_parameters: bool = False
+
+
+@dataclass
+class TrainConfig:
+    """Top-level training configuration (``conf/config.yaml``)."""
+
+    task: TaskConfig = field(default_factory=TaskConfig)
+    policy: Any = MISSING
+    """The policy's ``_target_`` block (forcediff.model.policy.DiffusionPolicy arguments)."""
+    modalities: ModalitiesConfig = field(default_factory=ModalitiesConfig)
+    scale_name: str = "paper"
+    data: DataConfig = field(default_factory=DataConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+    distributed: DistributedConfig = field(default_factory=DistributedConfig)
+    seed: int = 0
+    resume: bool = False
+    """Continue from ``<run_dir>/checkpoints/latest.pt`` exactly where it stopped."""
+    run_dir: Optional[str] = None
+    """Output directory (null = Hydra's run directory); set it with resume=true."""
+
+
+def ablation_name(modalities) -> str:
+    """The ablation whose masks equal ``modalities`` (a mapping with ``wrench``, ``tactile``)."""
+    want = {"wrench": bool(modalities["wrench"]), "tactile": bool(modalities["tactile"])}
+    for name, mods in ABLATIONS.items():
+        if mods == want:
+            return name
+    raise ConfigError(f"config key `modalities`: {dict(modalities)} matches no ablation")  # unreachable
+
+
+def register_configs() -> None:
+    """Register the schema in Hydra's ConfigStore (idempotent)."""
+    ConfigStore.instance().store(name="train_schema", node=TrainConfig)
+
+
+register_configs()
+
+
+def _check(ok: bool, key: str, msg: str) -> None:
+    if not ok:
+        raise ConfigError(f"config key `{key}`: {msg}")
+
+
+def check_targets(node: Any, key: str = "policy") -> None:
+    """Refuse any ``_target_`` outside the forcediff package (recursively), naming its key."""
+    if isinstance(node, DictConfig) or isinstance(node, dict):
+        items = node.items() if isinstance(node, dict) else node.items_ex(resolve=False)
+        for k, v in items:
+            if k == "_target_":
+                _check(isinstance(v, str) and v.startswith(ALLOWED_TARGET_PREFIX), f"{key}._target_",
+                       f"{v!r} is not inside the forcediff package; only `forcediff.*` "
+                       "targets are instantiated")
+            else:
+                check_targets(v, f"{key}.{k}")
+    elif isinstance(node, (list, tuple)) or OmegaConf.is_list(node):
+        for i, v in enumerate(node):
+            check_targets(v, f"{key}[{i}]")
+
+
+def validate_config(cfg: DictConfig) -> TrainConfig:
+    """Check a composed config and return it as a :class:`TrainConfig` object.
+
+    Raises:
+        SystemExit: ``modalities`` is missing (no ``+ablation=``), naming the four choices.
+        ConfigError: an impossible value, naming the key.
+    """
+    if OmegaConf.is_missing(cfg, "modalities") or any(
+        OmegaConf.is_missing(cfg.modalities, k) for k in ("wrench", "tactile")
+    ):
+        raise SystemExit(missing_ablation_message())
+    missing = sorted(OmegaConf.missing_keys(cfg))
+    _check(not missing, missing[0] if missing else "", "is mandatory (???) but was not set")
+    check_targets(cfg.policy, "policy")
+    for k in ("env", "agent"):
+        check_targets(cfg.task.get(k), f"task.{k}")
+    c: TrainConfig = OmegaConf.to_object(cfg)  # type: ignore[assignment]
+    t, tr, d = c.task, c.training, c.data
+    _check(t.source in TASK_SOURCES, "task.source", f"{t.source!r} not in {TASK_SOURCES}")
+    _check(t.n_demos >= 0, "task.n_demos", f"must be >= 0, got {t.n_demos}")
+    _check(t.collect_workers >= 1, "task.collect_workers", f"must be >= 1, got {t.collect_workers}")
+    _check(bool(t.dataset_path), "task.dataset_path", "must be a path")
+    _check(d.batch_size >= 1, "data.batch_size", f"must be >= 1, got {d.batch_size}")
+    _check(0.0 <= d.val_fraction < 1.0, "data.val_fraction", f"must be in [0, 1), got {d.val_fraction}")
+    _check(tr.num_epochs >= 1, "training.num_epochs", f"must be >= 1, got {tr.num_epochs}")
+    _check(tr.lr > 0, "training.lr", f"must be > 0, got {tr.lr}")
+    _check(len(tr.betas) == 2 and all(0.0 <= b < 1.0 for b in tr.betas), "training.betas",
+           f"must be two values in [0, 1), got {tr.betas}")
+    _check(tr.weight_decay >= 0, "training.weight_decay", f"must be >= 0, got {tr.weight_decay}")
+    _check(tr.lr_scheduler in LR_SCHEDULERS, "training.lr_scheduler",
+           f"{tr.lr_scheduler!r} not in {LR_SCHEDULERS}")
+    _check(tr.lr_warmup_steps >= 0, "training.lr_warmup_steps", f"must be >= 0, got {tr.lr_warmup_steps}")
+    _check(tr.grad_clip_norm is None or tr.grad_clip_norm > 0, "training.grad_clip_norm",
+           f"must be null or > 0, got {tr.grad_clip_norm}")
+    _check(tr.device in DEVICES or tr.device.startswith("cuda:"), "training.device",
+           f"{tr.device!r} not in {DEVICES} or cuda:N")
+    _check(tr.max_steps_per_epoch is None or tr.max_steps_per_epoch >= 1, "training.max_steps_per_epoch",
+           f"must be null or >= 1, got {tr.max_steps_per_epoch}")
+    _check(tr.val_every >= 1, "training.val_every", f"must be >= 1, got {tr.val_every}")
+    _check(tr.checkpoint_every >= 1, "training.checkpoint_every", f"must be >= 1, got {tr.checkpoint_every}")
+    e = tr.ema
+    _check(0.0 <= e.min_value <= e.max_value <= 1.0, "training.ema.max_value",
+           f"need 0 <= min_value <= max_value <= 1, got {e.min_value}, {e.max_value}")
+    _check(e.power > 0, "training.ema.power", f"must be > 0, got {e.power}")
+    _check(c.logging.mode in LOGGING_MODES, "logging.mode", f"{c.logging.mode!r} not in {LOGGING_MODES}")
+    _check(c.distributed.backend in ("auto", "gloo", "nccl"), "distributed.backend",
+           f"{c.distributed.backend!r} not in ('auto', 'gloo', 'nccl')")
+    return c

@@ -1,0 +1,148 @@
+"""Checkpoint files: atomic writes, weights_only loading, clear errors for truncated/corrupt/unsafe
+files, RNG states that restore exactly, and no `_target_` outside forcediff."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from forcediff.workspace import checkpoint as ck
+from forcediff.workspace.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from forcediff.workspace.config import ConfigError
+
+
+def _payload(seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    model = torch.nn.Linear(4, 3)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
+    model(torch.randn(2, 4, generator=g)).sum().backward()
+    opt.step()
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5)
+    return {"config_yaml": "a: 1\n", "modalities": {"wrench": True, "tactile": False},
+            "model": model.state_dict(), "ema_model": None, "optimizer": opt.state_dict(),
+            "lr_scheduler": sched.state_dict(), "shapes": {"action": [8]},
+            "rng": [ck.rng_state()], "progress": {"epoch": 1, "global_step": 3, "best_val_loss": 0.5}}
+
+
+def test_roundtrip_is_plain_tensors_and_values(tmp_path):
+    p = save_checkpoint(_payload(), tmp_path / "ckpt" / "latest.pt")
+    # the documented loader path: torch.load(weights_only=True) must accept it as is
+    raw = torch.load(p, weights_only=True)
+    assert raw["format"] == ck.FORMAT and raw["format_version"] == ck.FORMAT_VERSION
+    data = load_checkpoint(p)
+    ref = _payload()
+    for k, v in ref["model"].items():
+        assert torch.equal(data["model"][k], v)
+    assert data["optimizer"]["param_groups"][0]["betas"] == (0.95, 0.999)
+    assert data["modalities"] == {"wrench": True, "tactile": False}
+    # no temp files left beside it
+    assert sorted(os.listdir(p.parent)) == ["latest.pt"]
+
+
+def test_crash_during_write_keeps_the_previous_file(tmp_path, monkeypatch):
+    p = save_checkpoint(_payload(0), tmp_path / "latest.pt")
+    before = p.read_bytes()
+
+    def boom(obj, f, *a, **k):
+        f.write(b"partial garbage")
+        raise KeyboardInterrupt("killed mid-write")
+
+    monkeypatch.setattr(ck.torch, "save", boom)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(_payload(1), p)
+    assert p.read_bytes() == before
+    assert os.listdir(tmp_path) == ["latest.pt"]
+
+
+def test_truncated_checkpoint_gives_a_clear_error(tmp_path):
+    p = save_checkpoint(_payload(), tmp_path / "latest.pt")
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match=r"latest\.pt.*(truncated|corrupt)"):
+        load_checkpoint(p)
+
+
+def test_corrupt_bytes_and_missing_file_give_clear_errors(tmp_path):
+    p = tmp_path / "junk.pt"
+    p.write_bytes(os.urandom(4096))
+    with pytest.raises(CheckpointError, match=r"junk\.pt"):
+        load_checkpoint(p)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "nope.pt")
+
+
+def test_other_formats_and_versions_are_refused(tmp_path):
+    p = tmp_path / "other.pt"
+    torch.save({"state_dict": {}}, p)
+    with pytest.raises(CheckpointError, match="not a forcediff checkpoint"):
+        load_checkpoint(p)
+    torch.save({**_payload(), "format": ck.FORMAT, "format_version": 999}, p)
+    with pytest.raises(CheckpointError, match="format_version 999"):
+        load_checkpoint(p)
+
+
+class _Evil:
+    """Unpickling this would create a marker file (stand-in for arbitrary code)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
+def test_loading_runs_no_pickled_code(tmp_path):
+    marker = tmp_path / "pwned"
+    p = tmp_path / "evil.pt"
+    payload = {**_payload(), "format": ck.FORMAT, "format_version": ck.FORMAT_VERSION,
+               "extra": _Evil(marker)}
+    torch.save(payload, p)
+    with pytest.raises(CheckpointError, match="cannot be read safely"):
+        load_checkpoint(p)
+    assert not marker.exists()
+    # a plain pickle file (not a torch zip) is refused too, without running it
+    with open(p, "wb") as f:
+        pickle.dump(_Evil(marker), f)
+    with pytest.raises(CheckpointError):
+        load_checkpoint(p)
+    assert not marker.exists()
+
+
+def test_rng_state_restores_every_generator_exactly():
+    torch.manual_seed(1)
+    np.random.seed(2)
+    random.seed(3)
+    state = ck.rng_state()
+    a = (torch.rand(5), np.random.rand(5), [random.random() for _ in range(5)], np.random.randn(3))
+    ck.set_rng_state(state)
+    b = (torch.rand(5), np.random.rand(5), [random.random() for _ in range(5)], np.random.randn(3))
+    assert torch.equal(a[0], b[0])
+    assert np.array_equal(a[1], b[1]) and a[2] == b[2] and np.array_equal(a[3], b[3])
+
+
+def test_rng_state_survives_weights_only_roundtrip(tmp_path):
+    np.random.randn(1)  # leave a cached gaussian in numpy's state
+    state = ck.rng_state()
+    p = tmp_path / "rng.pt"
+    torch.save(state, p)
+    back = torch.load(p, weights_only=True)
+    ck.set_rng_state(back)
+    x = np.random.rand(3), torch.rand(3)
+    ck.set_rng_state(state)
+    y = np.random.rand(3), torch.rand(3)
+    assert np.array_equal(x[0], y[0]) and torch.equal(x[1], y[1])
+
+
+def test_build_policy_refuses_targets_outside_forcediff():
+    with pytest.raises(ConfigError, match="forcediff"):
+        ck.build_policy({"_target_": "os.system", "command": "echo hi"}, {"wrench": 1, "tactile": 0})
+    with pytest.raises(ConfigError, match=r"policy\.encoder\._target_"):
+        ck.build_policy({"_target_": "forcediff.model.policy.DiffusionPolicy",
+                         "encoder": {"_target_": "builtins.eval"}}, {"wrench": 1, "tactile": 0})

@@ -156,8 +156,6 @@ def collect_demos(out: str | os.PathLike, n_demos: int, env: Mapping[str, Any] |
     Returns:
         A :class:`CollectionReport`.
     """
-    from tqdm.auto import tqdm
-
     from forcediff.data.replay_buffer import ReplayBuffer
 
     if n_demos < 0:
@@ -169,7 +167,18 @@ def collect_demos(out: str | os.PathLike, n_demos: int, env: Mapping[str, Any] |
     path = Path(out)
     buffer = ReplayBuffer.open(path, mode="a") if path.exists() else ReplayBuffer.create(path)
     report = CollectionReport(path=path, n_demos=int(n_demos))
-    missing = int(n_demos) - buffer.n_episodes
+    try:
+        return _top_up(buffer, report, env, agent, workers, max_attempts, progress, keep)
+    finally:
+        buffer.close()
+
+
+def _top_up(buffer, report: CollectionReport, env: dict, agent: dict, workers, max_attempts,
+            progress: bool, keep: str) -> CollectionReport:
+    from tqdm.auto import tqdm
+
+    path = report.path
+    missing = report.n_demos - buffer.n_episodes
     if missing <= 0:
         return report
     max_attempts = 5 * missing + 10 if max_attempts is None else int(max_attempts)

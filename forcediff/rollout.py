@@ -21,8 +21,7 @@ from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 import numpy as np
 
 from forcediff.safety import Outcome, net_force, peak_taxel_force
-from forcediff.schema import (ACTION_DIM, ACTION_KEY, CONTROL_HZ, MAX_EPISODE_STEPS, OBS_KEYS,
-                              POSE_POS)
+from forcediff.schema import ACTION_DIM, ACTION_KEY, CONTROL_HZ, MAX_EPISODE_STEPS, OBS_KEYS, POSE_POS
 
 ROLLOUT_FORMAT_VERSION = 1
 

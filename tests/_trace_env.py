@@ -18,7 +18,9 @@ class ForceTraceEnv:
     source = "sim"
 
     def __init__(self, net_trace=(), peak_trace=(), success_seeds=(), success_step=10,
-                 max_steps=None):
+                 max_steps=None, success_every=None, step_sleep=0.0, **ignored):
+        self.success_every = success_every
+        self.step_sleep = float(step_sleep)
         self.net_trace = np.asarray(net_trace, dtype=np.float64)
         self.peak_trace = np.asarray(peak_trace, dtype=np.float64)
         self.success_seeds = set(success_seeds)
@@ -48,7 +50,13 @@ class ForceTraceEnv:
         self.pos = np.asarray(action[:3], np.float32)
         obs = self._obs()
         status = self.monitor.update(obs["wrench"], obs["tactile"])
-        succeeded = self.seed in self.success_seeds and self.t >= self.success_step
+        if self.step_sleep:
+            import time
+
+            time.sleep(self.step_sleep)
+        lucky = self.seed in self.success_seeds or (
+            self.success_every and self.seed is not None and self.seed % self.success_every == 0)
+        succeeded = bool(lucky) and self.t >= self.success_step
         limit_s = self.max_steps * CONTROL_DT if self.max_steps else 120.0
         outcome = classify_outcome(succeeded, status.exceeded, self.t * CONTROL_DT, limit_s)
         info = {"outcome": outcome.value, "impulse": status, "sim_time": self.t * CONTROL_DT,

@@ -3,12 +3,11 @@ recording into a replay buffer."""
 
 import numpy as np
 import pytest
+from _trace_env import CountingAgent, ForceTraceEnv
 
 from forcediff.rollout import ObsHistory, run_episode
 from forcediff.safety import Outcome
 from forcediff.schema import N_ACTION_STEPS, validate_step_arrays
-
-from _trace_env import CountingAgent, ForceTraceEnv
 
 
 def test_net_force_above_limit_ends_episode_at_the_right_step():

@@ -1,0 +1,92 @@
+"""Demonstration collection: only successes are kept, discards are counted and never
+retried, resume tops up exactly the missing demonstrations, a kill leaves a clean buffer."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from forcediff.collect import CollectionError, collect_demos, default_dataset_path
+from forcediff.data.replay_buffer import ReplayBuffer
+from forcediff.task import train_seed
+
+ENV = {"_target_": "_trace_env.ForceTraceEnv", "success_every": 2, "success_step": 5,
+       "max_steps": 12}
+AGENT = {"_target_": "_trace_env.CountingAgent"}
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def seeds_of(path):
+    return ReplayBuffer.open(path, mode="r").meta_values("seed")
+
+
+def test_only_successes_kept_and_resume_tops_up_exactly(tmp_path):
+    out = tmp_path / "demos.zarr"
+    r1 = collect_demos(out, 3, env=ENV, agent=AGENT, workers=1, progress=False)
+    assert r1.added == 3 and r1.discarded == 2 and r1.discarded_by_outcome == {"timeout": 2}
+    assert seeds_of(out) == [train_seed(0), train_seed(2), train_seed(4)]
+    r2 = collect_demos(out, 5, env=ENV, agent=AGENT, workers=1, progress=False)
+    # seeds 1 and 3 were discarded before and are not retried; 5 and 7 fail, 6 and 8 succeed
+    assert r2.added == 2 and r2.discarded == 2
+    assert seeds_of(out) == [train_seed(i) for i in (0, 2, 4, 6, 8)]
+    buf = ReplayBuffer.open(out, mode="r")
+    assert all(buf.episode_meta(i)["outcome"] == "success" for i in range(buf.n_episodes))
+    r3 = collect_demos(out, 5, env=ENV, agent=AGENT, workers=1, progress=False)
+    assert r3.added == 0 and r3.attempts == 0
+
+
+def test_worker_processes_fill_the_buffer(tmp_path):
+    out = tmp_path / "demos.zarr"
+    r = collect_demos(out, 4, env=ENV, agent=AGENT, workers=2, progress=False)
+    assert r.added == 4
+    seeds = seeds_of(out)
+    assert len(set(seeds)) == 4 and all(s % 2 == 0 for s in seeds)
+
+
+def test_agent_that_keeps_failing_stops_with_a_clear_error(tmp_path):
+    env = dict(ENV, success_every=None)
+    with pytest.raises(CollectionError, match="gave up after 7 attempts.*keeps failing"):
+        collect_demos(tmp_path / "d.zarr", 2, env=env, agent=AGENT, workers=1, max_attempts=7,
+                      progress=False)
+
+
+def test_default_path_is_keyed_by_task_and_size():
+    assert default_dataset_path("sim_cabinet", 5) != default_dataset_path("sim_cabinet", 100)
+    assert default_dataset_path("sim_cabinet", 5).parts[-2:] == ("sim_cabinet", "demos_5.zarr")
+
+
+def test_killed_collection_keeps_every_completed_demonstration(tmp_path):
+    out = tmp_path / "demos.zarr"
+    cmd = [sys.executable, str(ROOT / "experiments" / "collect_sim_demos.py"), "n_demos=50",
+           f"out={out}", "workers=1", "progress=false", "env._target_=_trace_env.ForceTraceEnv",
+           "+env.success_every=1", "+env.success_step=6", "+env.step_sleep=0.01",
+           "agent._target_=_trace_env.CountingAgent", f"hydra.run.dir={tmp_path}/hydra"]
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "tests"))
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        time.sleep(0.3)
+        try:
+            if out.exists() and ReplayBuffer.open(out, mode="r").n_episodes >= 3:
+                break
+        except Exception:
+            pass
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    buf = ReplayBuffer.open(out, mode="a")  # reopens cleanly for appending after the kill
+    n = buf.n_episodes
+    assert n >= 3
+    for i in range(n):
+        ep = buf.get_episode(i)
+        assert ep["action"].shape == (6, 8)
+        np.testing.assert_allclose(ep["action"][:, 0], 0.001 * np.arange(1, 7), atol=1e-6)
+    buf.close()
+    # and it resumes on top of what survived
+    r = collect_demos(out, n + 2, env=dict(ENV, success_every=1), agent=AGENT, workers=1,
+                      progress=False)
+    assert r.added == 2 and ReplayBuffer.open(out, mode="r").n_episodes == n + 2

@@ -1,0 +1,526 @@
+"""``CabinetEnv``: the lateral-access cabinet retrieval task as a gymnasium environment.
+
+Registered as ``forcediff/CabinetRetrieval-v0`` on import of :mod:`forcediff.sim`.
+
+Step semantics (10 Hz control, 5 ms physics, 20 physics steps per control step)
+-------------------------------------------------------------------------------
+``step(action)`` takes the schema's 8-d action ``[x, y, z, qx, qy, qz, qw, g]``: an absolute
+TCP pose target in the cabinet frame and a suction command (g > 0.5 = on). The quaternion is
+projected to its yaw (roll and pitch are held level). The target is clipped to the safe
+workspace :data:`WORKSPACE_LOW` .. :data:`WORKSPACE_HIGH` (x, y, z, yaw); the drive set-point
+then moves toward it at most :data:`MAX_LIN_SPEED` / :data:`MAX_YAW_SPEED` (the arm's
+trajectory generator), and the compliant, force-limited drive tracks the set-point.
+
+Observation (schema ``OBS_FIELDS``): ``camera`` eye-in-hand RGB at the end of the period;
+``tactile`` and ``wrench`` the mean over the period's physics steps plus Gaussian noise
+(σ 0.15 N per taxel axis, 1 N per force axis, 0.02 N·m per torque axis; off with
+``sensor_noise=False``); ``tcp_pose`` (xyz + quat xyzw, canonical hemisphere) and
+``pressure`` (kPa) at the end of the period.
+
+``info`` per step: ``outcome`` (an :class:`~forcediff.safety.Outcome` value), ``impulse``
+(the env's one :class:`~forcediff.safety.ImpulseMonitor`, fed the measured noisy signals),
+``success_time`` (s at release, or None), ``sim_time`` (s), ``privileged`` (object names,
+kinds, cells, xyz, yaw, tilt, target pose, held state, true wrench and tactile, contacts on
+the end-effector), ``clipped`` (whether the action target was clipped).
+
+Planner interface (lookahead; the chosen motion must still be executed by ``step``)
+-------------------------------------------------------------------------------------
+``get_state()`` -> :class:`SimState` (a full copy: MuJoCo integration state + warm start,
+drive set-point, suction state); ``set_state(state)`` restores it. ``simulate_ahead(actions)``
+steps the physics for one control period per action without rendering, noise, the monitor,
+the episode clock or the success bookkeeping, returning the noise-free sensor values; use it
+inside ``with env.lookahead():`` (restores the state on exit) or pair it with get/set_state.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from forcediff.safety import ImpulseMonitor, Outcome, classify_outcome, net_force, peak_taxel_force
+from forcediff.schema import (
+    ACTION_DIM,
+    ACTION_GRIPPER,
+    ACTION_POS,
+    ACTION_QUAT,
+    CAMERA_SIZE,
+    CONTROL_DT,
+    EPISODE_TIMEOUT_S,
+    MAX_EPISODE_STEPS,
+    N_TAXELS,
+    OBS_FIELDS,
+    canonicalize_quat,
+    quat_to_yaw,
+    quat_wxyz_to_xyzw,
+    yaw_to_quat,
+)
+from forcediff.sim import gl
+from forcediff.sim.mjcf import PhysicsConfig, build_mjcf
+from forcediff.sim.scene import CABINET_DEPTH, CABINET_WIDTH, Scene, sample_scene
+from forcediff.sim.sensors import ContactSensors, SkinConfig
+from forcediff.sim.suction import Suction, SuctionConfig, SuctionState
+from forcediff.task import HOME_POSE, SETTLE_TIME, at_home, success_test
+
+WORKSPACE_LOW: np.ndarray = np.array([-0.20, -CABINET_WIDTH / 2, 0.035, -math.pi / 3])
+"""Lower clip of the action target (x, y, z m; yaw rad). z keeps the plate 5 mm off the floor."""
+WORKSPACE_HIGH: np.ndarray = np.array([CABINET_DEPTH - 0.005, CABINET_WIDTH / 2, 0.24, math.pi / 3])
+"""Upper clip (x, y, z, yaw); z keeps the wrist mount below the 32 cm ceiling."""
+MAX_LIN_SPEED: float = 0.25
+"""Set-point speed limit, m/s."""
+MAX_YAW_SPEED: float = 1.5
+"""Set-point yaw-rate limit, rad/s."""
+
+
+@dataclass
+class NoiseConfig:
+    """Gaussian measurement noise, per axis per observation (DESIGN.md §2)."""
+
+    tactile: float = 0.15
+    """N per taxel axis."""
+    wrench_force: float = 1.0
+    """N per force axis."""
+    wrench_torque: float = 0.02
+    """N·m per torque axis."""
+    pressure: float = 0.1
+    """kPa."""
+
+
+@dataclass
+class SimState:
+    """A full snapshot for lookahead: restore with :meth:`CabinetEnv.set_state`."""
+
+    physics: np.ndarray
+    setpoint: np.ndarray
+    target: np.ndarray
+    command: bool
+    suction: SuctionState
+    extra: dict = field(default_factory=dict)
+
+
+_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION | mujoco.mjtState.mjSTATE_WARMSTART
+
+
+def _obs_space() -> gym.spaces.Dict:
+    spaces = {}
+    for k, f in OBS_FIELDS.items():
+        if f.dtype == np.uint8:
+            spaces[k] = gym.spaces.Box(0, 255, f.shape, np.uint8)
+        else:
+            spaces[k] = gym.spaces.Box(-np.inf, np.inf, f.shape, np.float32)
+    return gym.spaces.Dict(spaces)
+
+
+def _action_space() -> gym.spaces.Box:
+    low = np.array([*WORKSPACE_LOW[:3], -1, -1, -1, -1, 0], dtype=np.float32)
+    high = np.array([*WORKSPACE_HIGH[:3], 1, 1, 1, 1, 1], dtype=np.float32)
+    return gym.spaces.Box(low, high, (ACTION_DIM,), np.float32)
+
+
+class CabinetEnv(gym.Env):
+    """The cabinet retrieval task (see the module docstring for the full semantics).
+
+    Args:
+        sensor_noise: add the measurement noise of :class:`NoiseConfig`.
+        render_size: (width, height) of :meth:`render`'s external view, px.
+        camera: render the eye-in-hand camera (False: zeros, for physics-only speed).
+        render_mode: "rgb_array" (the only mode) or None.
+        render_camera: "overhead" or "front" for :meth:`render`.
+        fisheye: apply a fisheye-like barrel warp to the eye-in-hand image.
+        physics, skin, suction, noise: configuration dataclasses.
+        max_episode_steps: truncation (default 120 s at 10 Hz).
+        settle_time: physics time (s) run at reset so objects settle before the first obs.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, sensor_noise: bool = True, render_size: tuple[int, int] = (480, 480),
+                 camera: bool = True, render_mode: str | None = "rgb_array",
+                 render_camera: str = "overhead", fisheye: bool = False,
+                 physics: PhysicsConfig | None = None, skin: SkinConfig | None = None,
+                 suction: SuctionConfig | None = None, noise: NoiseConfig | None = None,
+                 max_episode_steps: int = MAX_EPISODE_STEPS, settle_time: float = 0.2):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.sensor_noise = bool(sensor_noise)
+        self.render_size = (int(render_size[0]), int(render_size[1]))
+        self.camera_enabled = bool(camera)
+        self.render_mode = render_mode
+        self.render_camera = render_camera
+        self.fisheye = bool(fisheye)
+        self.physics_cfg = physics or PhysicsConfig()
+        self.skin_cfg = skin or SkinConfig()
+        self.suction_cfg = suction or SuctionConfig()
+        self.noise_cfg = noise or NoiseConfig()
+        self.max_episode_steps = int(max_episode_steps)
+        self.settle_time = float(settle_time)
+        self.observation_space = _obs_space()
+        self.action_space = _action_space()
+        self.n_substeps = int(round(CONTROL_DT / self.physics_cfg.timestep))
+        self.model: mujoco.MjModel | None = None
+        self.data: mujoco.MjData | None = None
+        self.scene: Scene | None = None
+        self._cam_renderer = None
+        self._ext_renderer = None
+        self._fisheye_maps = None
+        self.monitor = ImpulseMonitor()
+        self.timing = {"physics": 0.0, "sensors": 0.0, "render": 0.0, "steps": 0}
+
+    # ----------------------------------------------------------------------------------
+    # Model lifecycle
+    # ----------------------------------------------------------------------------------
+    def _build(self, scene: Scene) -> None:
+        self._close_renderers()
+        w, h = self.render_size
+        xml = build_mjcf(scene, self.physics_cfg, offscreen_size=(max(w, CAMERA_SIZE), max(h, CAMERA_SIZE)),
+                         weld_solref=self.suction_cfg.weld_solref)
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.scene = scene
+        self.obj_names = [f"obj{i}" for i in range(len(scene.objects))]
+        self.obj_kinds = [p.kind for p in scene.objects]
+        self.obj_cells = [p.cell for p in scene.objects]
+        self.obj_body = np.array([m.body(n).id for n in self.obj_names])
+        self.obj_qadr = np.array([m.jnt_qposadr[m.body_jntadr[b]] for b in self.obj_body])
+        self.obj_vadr = np.array([m.jnt_dofadr[m.body_jntadr[b]] for b in self.obj_body])
+        self.ee_body = m.body("ee").id
+        self.ee_qadr = np.array([m.joint(n).qposadr[0] for n in ("ee_x", "ee_y", "ee_z", "ee_yaw")])
+        self.sensors = ContactSensors(m, self.skin_cfg)
+        half = np.array([p.spec.half_extents for p in scene.objects])
+        self.suction = Suction(m, [p.spec.shape for p in scene.objects], half, self.suction_cfg)
+        self._body_label = {int(b): n for b, n in zip(self.obj_body, self.obj_names)}
+        for gname in ("wall_left", "wall_right", "wall_back", "ceiling", "floor"):
+            self._body_label.setdefault(int(m.geom(gname).bodyid[0]), "world")
+        self._ext_option = mujoco.MjvOption()
+        self._ext_option.geomgroup[3] = 0  # hide the ceiling in external views
+
+    def _close_renderers(self) -> None:
+        for r in (self._cam_renderer, self._ext_renderer):
+            if r is not None:
+                r.close()
+        self._cam_renderer = None
+        self._ext_renderer = None
+
+    def close(self) -> None:
+        """Release the renderers (GL contexts)."""
+        self._close_renderers()
+
+    # ----------------------------------------------------------------------------------
+    # gymnasium API
+    # ----------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Build ``seed``'s scene (:func:`~forcediff.sim.scene.sample_scene`), put the TCP
+        at HOME_POSE, settle the objects and return (obs, info). Same seed, same obs.
+
+        ``options={"scene": Scene}`` uses a given scene (its seed still seeds the noise).
+        """
+        super().reset(seed=seed)
+        options = options or {}
+        if "scene" in options:
+            scene = options["scene"]
+        else:
+            if seed is None:
+                seed = int(self.np_random.integers(0, 2**31 - 1))
+            scene = sample_scene(seed)
+        self._noise_rng = np.random.default_rng(np.random.SeedSequence([int(scene.seed), 1]))
+        self._build(scene)
+        m, d = self.model, self.data
+        mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+        self.suction.reset(d)
+        home = np.array([*HOME_POSE[0:3], quat_to_yaw(HOME_POSE[3:7])])
+        self._setpoint = home.copy()
+        self._target = home.copy()
+        self._command = False
+        d.ctrl[:] = home
+        mujoco.mj_forward(m, d)
+        for _ in range(int(round(self.settle_time / m.opt.timestep))):
+            mujoco.mj_step(m, d)
+        self.monitor.reset()
+        self._step_count = 0
+        self._success_time: float | None = None
+        self._release: dict | None = None
+        self._outcome = Outcome.RUNNING
+        self._last_clipped = False
+        self.sensors.reset_period()
+        for _ in range(self.n_substeps):
+            mujoco.mj_step(m, d)
+            self.sensors.accumulate(d, self._held_body())
+        obs, true = self._observe()
+        status = self.monitor.update(obs["wrench"], obs["tactile"])
+        return obs, self._info(status, true)
+
+    def step(self, action):
+        """Execute one 0.1 s control step; returns (obs, reward, terminated, truncated, info)."""
+        if self.data is None:
+            raise RuntimeError("call reset() before step()")
+        if self._outcome != Outcome.RUNNING:
+            raise RuntimeError(f"episode already ended with outcome '{self._outcome.value}'; "
+                               "call reset()")
+        target, command = self._parse_action(action)
+        t_cmd = self._step_count * CONTROL_DT
+        release = self._command and not command and self.suction.state.held == 0
+        if release:
+            self._release = {"time": t_cmd, "at_home": at_home(self._tcp_pose()), "steps": 0}
+        self._target, self._command = target, command
+        self._run_period(record=True)
+        self._step_count += 1
+        obs, true = self._observe()
+        status = self.monitor.update(obs["wrench"], obs["tactile"])
+        succeeded = self._check_success()
+        sim_time = self._step_count * CONTROL_DT
+        self._outcome = classify_outcome(succeeded, status.exceeded, sim_time,
+                                         timeout_s=self.max_episode_steps * CONTROL_DT)
+        terminated = self._outcome in (Outcome.SUCCESS, Outcome.EXCESSIVE_FORCE)
+        truncated = self._outcome == Outcome.TIMEOUT
+        reward = 1.0 if self._outcome == Outcome.SUCCESS else 0.0
+        return obs, reward, terminated, truncated, self._info(status, true)
+
+    def render(self):
+        """External view (``render_camera``: "overhead" or "front"), (H, W, 3) uint8."""
+        if self.data is None:
+            raise RuntimeError("call reset() before render()")
+        return self.render_view(self.render_camera)
+
+    def render_view(self, camera: str = "overhead") -> np.ndarray:
+        """Render a named camera of the model ("overhead", "front", "eye_in_hand") at
+        ``render_size``, ceiling hidden except for the eye-in-hand view."""
+        import time
+
+        if self._ext_renderer is None:
+            w, h = self.render_size
+            self._ext_renderer = gl.make_renderer(self.model, h, w)
+        t0 = time.perf_counter()
+        opt = None if camera == "eye_in_hand" else self._ext_option
+        self._ext_renderer.update_scene(self.data, camera=camera, scene_option=opt)
+        img = self._ext_renderer.render()
+        self.timing["render"] += time.perf_counter() - t0
+        return img
+
+    # ----------------------------------------------------------------------------------
+    # Planner interface
+    # ----------------------------------------------------------------------------------
+    def get_state(self) -> SimState:
+        """Full copy of the simulation state (physics, set-point, suction)."""
+        m, d = self.model, self.data
+        buf = np.empty(mujoco.mj_stateSize(m, _STATE_SPEC))
+        mujoco.mj_getState(m, d, buf, _STATE_SPEC)
+        return SimState(buf, self._setpoint.copy(), self._target.copy(), self._command,
+                        self.suction.state.copy())
+
+    def set_state(self, state: SimState) -> None:
+        """Restore a :meth:`get_state` snapshot (the episode clock and monitor are untouched)."""
+        m, d = self.model, self.data
+        mujoco.mj_setState(m, d, state.physics, _STATE_SPEC)
+        self._setpoint = state.setpoint.copy()
+        self._target = state.target.copy()
+        self._command = state.command
+        self.suction.restore(state.suction, d)
+        mujoco.mj_forward(m, d)
+
+    @contextlib.contextmanager
+    def lookahead(self):
+        """``with env.lookahead(): env.simulate_ahead(...)`` restores the state afterwards."""
+        snap = self.get_state()
+        try:
+            yield snap
+        finally:
+            self.set_state(snap)
+
+    def simulate_ahead(self, actions, objects: bool = True) -> list[dict]:
+        """Simulate one control period per action (k, 8) or (8,) — physics only.
+
+        No rendering, noise, monitor update, episode clock or success bookkeeping. The
+        physics state *is* advanced: wrap in :meth:`lookahead` or restore with set_state.
+
+        Returns:
+            One dict per action: ``wrench`` (6,), ``tactile`` (2, 49, 3) (noise-free means
+            over the period), ``f_net``, ``f_peak`` (N, instantaneous: this period's mean),
+            ``tcp_pose`` (7,), ``pressure`` (kPa), ``held`` (object index or -1),
+            ``clipped`` and, with ``objects``, ``object_xyz`` (n, 3) and ``object_tilt`` (n,).
+        """
+        acts = np.atleast_2d(np.asarray(actions, dtype=np.float64))
+        out = []
+        for a in acts:
+            self._target, self._command = self._parse_action(a)
+            self._run_period(record=False)
+            wrench, tactile = self.sensors.period_means()
+            r = {"wrench": wrench, "tactile": tactile, "f_net": float(net_force(wrench)),
+                 "f_peak": float(peak_taxel_force(tactile)), "tcp_pose": self._tcp_pose(),
+                 "pressure": float(self.suction.state.pressure),
+                 "held": int(self.suction.state.held), "clipped": self._last_clipped}
+            if objects:
+                r["object_xyz"] = self.data.xpos[self.obj_body].copy()
+                r["object_tilt"] = self._tilts()
+            out.append(r)
+        return out
+
+    # ----------------------------------------------------------------------------------
+    # Internals
+    # ----------------------------------------------------------------------------------
+    def _parse_action(self, action) -> tuple[np.ndarray, bool]:
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action contains NaN/inf: {a}")
+        q = a[ACTION_QUAT]
+        if np.linalg.norm(q) < 1e-6:
+            raise ValueError(f"action quaternion (x, y, z, w) has zero norm: {q}")
+        raw = np.array([*a[ACTION_POS], quat_to_yaw(q / np.linalg.norm(q))])
+        target = np.clip(raw, WORKSPACE_LOW, WORKSPACE_HIGH)
+        self._last_clipped = bool(np.any(np.abs(target - raw) > 1e-9))
+        return target, bool(a[ACTION_GRIPPER] > 0.5)
+
+    def _held_body(self) -> int:
+        h = self.suction.state.held
+        return int(self.obj_body[h]) if h >= 0 else -1
+
+    def _run_period(self, record: bool) -> None:
+        import time
+
+        m, d = self.model, self.data
+        dt = m.opt.timestep
+        max_step = np.array([MAX_LIN_SPEED * dt] * 3 + [MAX_YAW_SPEED * dt])
+        self.sensors.reset_period()
+        t_phys = t_sens = 0.0
+        for _ in range(self.n_substeps):
+            t0 = time.perf_counter()
+            self._setpoint += np.clip(self._target - self._setpoint, -max_step, max_step)
+            d.ctrl[:] = self._setpoint
+            self.suction.step(d, self._command, dt)
+            mujoco.mj_step(m, d)
+            t1 = time.perf_counter()
+            self.sensors.accumulate(d, self._held_body())
+            t2 = time.perf_counter()
+            t_phys += t1 - t0
+            t_sens += t2 - t1
+        if record:
+            self.timing["physics"] += t_phys
+            self.timing["sensors"] += t_sens
+            self.timing["steps"] += 1
+
+    def _tcp_pose(self) -> np.ndarray:
+        q = self.data.qpos[self.ee_qadr]
+        return np.concatenate([q[0:3], canonicalize_quat(yaw_to_quat(q[3]))])
+
+    def _tilts(self) -> np.ndarray:
+        """Angle (rad) between each object's z axis and the vertical."""
+        zz = self.data.xmat[self.obj_body][:, 8]
+        return np.arccos(np.clip(zz, -1.0, 1.0))
+
+    def _camera(self) -> np.ndarray:
+        import time
+
+        if not self.camera_enabled:
+            return np.zeros(OBS_FIELDS["camera"].shape, np.uint8)
+        t0 = time.perf_counter()
+        if self._cam_renderer is None:
+            self._cam_renderer = gl.make_renderer(self.model, CAMERA_SIZE, CAMERA_SIZE)
+        self._cam_renderer.update_scene(self.data, camera="eye_in_hand")
+        img = self._cam_renderer.render()
+        if self.fisheye:
+            img = self._warp(img)
+        self.timing["render"] += time.perf_counter() - t0
+        return img
+
+    def _warp(self, img: np.ndarray) -> np.ndarray:
+        """Fisheye-like barrel warp (r_src = r (1 + k r²), k = 0.35 on unit radius)."""
+        import cv2
+
+        if self._fisheye_maps is None:
+            n = CAMERA_SIZE
+            u = (np.arange(n) + 0.5) / n * 2 - 1
+            xx, yy = np.meshgrid(u, u)
+            r2 = xx ** 2 + yy ** 2
+            s = 1.0 / (1.0 + 0.35) * (1 + 0.35 * r2)
+            mx = ((xx * s + 1) / 2 * n - 0.5).astype(np.float32)
+            my = ((yy * s + 1) / 2 * n - 0.5).astype(np.float32)
+            self._fisheye_maps = (mx, my)
+        return cv2.remap(img, *self._fisheye_maps, interpolation=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT)
+
+    def _observe(self) -> tuple[dict, dict]:
+        wrench, tactile = self.sensors.period_means()
+        true = {"wrench": wrench, "tactile": tactile}
+        pressure = self.suction.state.pressure
+        if self.sensor_noise:
+            nc, rng = self.noise_cfg, self._noise_rng
+            wrench = wrench + rng.normal(0, 1, 6) * np.r_[[nc.wrench_force] * 3, [nc.wrench_torque] * 3]
+            tactile = tactile + rng.normal(0, nc.tactile, tactile.shape)
+            pressure = pressure + rng.normal(0, nc.pressure)
+        obs = {
+            "camera": self._camera(),
+            "tactile": tactile.astype(np.float32),
+            "wrench": wrench.astype(np.float32),
+            "tcp_pose": self._tcp_pose().astype(np.float32),
+            "pressure": np.array([pressure], dtype=np.float32),
+        }
+        return obs, true
+
+    def _check_success(self) -> bool:
+        if self._success_time is not None:
+            return True
+        rel = self._release
+        if rel is None:
+            return False
+        rel["steps"] += 1
+        v = self.data.qvel[self.obj_vadr[0]:self.obj_vadr[0] + 3]
+        xy = self.data.xpos[self.obj_body[0], 0:2]
+        if success_test(rel["at_home"], xy, float(np.linalg.norm(v)), self.suction.state.held == 0):
+            self._success_time = rel["time"]
+            return True
+        if rel["steps"] * CONTROL_DT > SETTLE_TIME:
+            self._release = None
+        return False
+
+    def privileged(self) -> dict:
+        """Ground-truth state for experts and analysis (see the module docstring)."""
+        d = self.data
+        xyz = d.xpos[self.obj_body].copy()
+        quat = d.xquat[self.obj_body]
+        yaw = np.array([quat_to_yaw(quat_wxyz_to_xyzw(q)) for q in quat])
+        held = self.suction.state.held
+        t_pose = np.concatenate([xyz[0], quat_wxyz_to_xyzw(quat[0])])
+        contacts = {}
+        for b, f in self.sensors.last_ee_contacts:
+            name = self._body_label.get(b, "world")
+            contacts[name] = contacts.get(name, 0.0) + f
+        return {
+            "names": list(self.obj_names),
+            "kinds": list(self.obj_kinds),
+            "cells": list(self.obj_cells),
+            "target_index": 0,
+            "xyz": xyz,
+            "yaw": yaw,
+            "tilt": self._tilts(),
+            "target_pose": t_pose,
+            "target_held": held == 0,
+            "held_object": None if held < 0 else self.obj_names[held],
+            "pressure_true": float(self.suction.state.pressure),
+            "setpoint": self._setpoint.copy(),
+            "n_contacts": int(d.ncon),
+            "ee_contacts": contacts,
+            "scene_seed": self.scene.seed,
+        }
+
+    def _info(self, status, true: dict) -> dict:
+        priv = self.privileged()
+        priv["wrench_true"] = true["wrench"]
+        priv["tactile_true"] = true["tactile"]
+        return {
+            "outcome": self._outcome.value,
+            "impulse": status,
+            "success_time": self._success_time,
+            "sim_time": self._step_count * CONTROL_DT,
+            "privileged": priv,
+            "clipped": self._last_clipped,
+            "step": self._step_count,
+        }
+
+
+assert N_TAXELS == 49 and EPISODE_TIMEOUT_S == 120.0

@@ -168,15 +168,16 @@ def summarize(records, policy: str | None = None) -> dict:
     return out
 
 
-def _json_safe(x):
+def json_safe(x):
+    """Replace non-finite floats by None (strict JSON), recursively; numpy scalars to Python."""
     if isinstance(x, float) and not np.isfinite(x):
         return None
     if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
+        return {k: json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
+        return [json_safe(v) for v in x]
     if isinstance(x, np.generic):
-        return _json_safe(x.item())
+        return json_safe(x.item())
     return x
 
 
@@ -185,7 +186,7 @@ def write_summary(out_dir, summary: dict) -> Path:
     path = Path(out_dir) / SUMMARY_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(_json_safe(summary), indent=2) + "\n")
+    tmp.write_text(json.dumps(json_safe(summary), indent=2) + "\n")
     os.replace(tmp, path)
     return path
 

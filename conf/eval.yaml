@@ -1,0 +1,27 @@
+# Evaluation: `python eval.py checkpoint=PATH n_scenes=40 out=DIR`
+#         or  `python eval.py 'checkpoints=[A.pt,B.pt,C.pt,D.pt]' n_scenes=40 out=DIR`
+# Every policy runs on the same unseen scenes, seeds forcediff.task.eval_seed(first_scene ...),
+# with the modality masks stored in its checkpoint, the env's impulse monitor and the 120 s timeout.
+checkpoint: null        # one checkpoint (a .pt written by train.py) ...
+checkpoints: []         # ... or several (one summary each + a combined table)
+names: null             # policy names (default: from the stored modalities, e.g. wrench_tactile)
+n_scenes: 40            # the paper's 40 evaluations per policy
+first_scene: 0          # scene indices first_scene .. first_scene + n_scenes - 1
+out: outputs/eval       # DIR: summary.json, episodes/, videos/, table.md/.csv, heatmaps.png/.pdf
+workers: auto           # worker processes (auto = one per core; 1 = in this process)
+device: cpu             # policy inference device in the workers
+seed: 0                 # base seed of the diffusion sampling noise (+ scene seed per episode)
+max_steps: null         # cut episodes after this many steps (counted as timeout); null = 120 s
+n_videos: 2             # videos (external | eye-in-hand | tactile) of the first scenes per policy
+latency_steps: 0        # simulated inference latency, control steps
+num_inference_steps: null  # override the policy's denoising steps (null = as trained)
+resume: false           # keep episodes already recorded for the same checkpoint and max_steps
+progress: true
+env: null               # null = the checkpoint's training task env (task.env); else a _target_ block
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: ${out}
+  output_subdir: .hydra

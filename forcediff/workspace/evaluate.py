@@ -1,0 +1,342 @@
+"""Evaluation driver behind ``eval.py``: roll trained policies out on the evaluation scenes.
+
+Every checkpoint is evaluated on the same scenes, seeds ``eval_seed(0 .. n_scenes - 1)``
+(disjoint from all training seeds), through the shared rollout loop
+(:func:`forcediff.rollout.run_episode`) with the environment's impulse monitor and the
+task's 120 s timeout; the policy applies the modality masks stored in its checkpoint.
+Episodes run in worker processes (one per core by default); each worker writes its
+episodes' records itself, the parent shows a progress bar and writes the summaries.
+
+Output (one checkpoint)::
+
+    OUT/summary.json  OUT/episodes/episode_0000.npz ...  OUT/videos/episode_0000.mp4 ...
+    OUT/table.md, table.csv, heatmaps.png/.pdf, outcomes.png/.pdf
+
+Several checkpoints: one such folder per policy, ``OUT/<policy name>/``, and the combined
+table and figures in ``OUT/``. Re-running with ``resume=True`` keeps finished episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from forcediff.analysis.records import (
+    EpisodeRecord,
+    episode_path,
+    json_safe,
+    read_record,
+    read_records,
+    summarize,
+    write_record,
+    write_summary,
+)
+from forcediff.task import eval_seed
+
+DEFAULT_ENV: dict[str, Any] = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True}
+VIDEO_DIR = "videos"
+
+
+class EvaluationError(RuntimeError):
+    """Evaluation could not run (bad settings, unreadable checkpoint, failing worker)."""
+
+
+@dataclass(frozen=True)
+class PolicyJob:
+    """One policy to evaluate: its name, output folder and how to build its agent.
+
+    ``agent`` is a Hydra-style spec (``{"_target_": ..., ...}``, built with ``env=``) or a
+    zero-argument-plus-``env`` callable; ``meta`` is stored in every record.
+    """
+
+    name: str
+    out: Path
+    agent: Any
+    meta: Mapping[str, Any]
+
+
+def policy_name(modalities: Mapping[str, bool]) -> str:
+    """The ablation name of a modality mask: baseline, wrench, tactile or wrench_tactile."""
+    w, t = bool(modalities.get("wrench")), bool(modalities.get("tactile"))
+    return {(False, False): "baseline", (True, False): "wrench", (False, True): "tactile",
+            (True, True): "wrench_tactile"}[(w, t)]
+
+
+def checkpoint_info(path) -> dict:
+    """Name, modalities and provenance of a checkpoint (reads it safely, builds nothing)."""
+    from forcediff.workspace.checkpoint import load_checkpoint
+
+    data = load_checkpoint(path)
+    mods = {k: bool(v) for k, v in dict(data["modalities"]).items()}
+    return {"checkpoint": str(path), "modalities": mods, "policy": policy_name(mods),
+            "epoch": int(data.get("progress", {}).get("epoch", -1)),
+            "forcediff_version": str(data.get("forcediff_version", "")),
+            "config_yaml": str(data.get("config_yaml", ""))}
+
+
+def checkpoint_jobs(checkpoints, out, names=None, device: str = "cpu", seed: int = 0,
+                    num_inference_steps: int | None = None) -> list[PolicyJob]:
+    """One :class:`PolicyJob` per checkpoint. Names come from the stored modalities unless
+    given; duplicates get ``_2``, ``_3``, ... With one checkpoint the output is ``out``
+    itself, with several ``out/<name>``."""
+    checkpoints = [str(c) for c in checkpoints]
+    if not checkpoints:
+        raise EvaluationError("no checkpoint given: pass checkpoint=PATH or checkpoints=[A,B]")
+    if names is not None and len(names) != len(checkpoints):
+        raise EvaluationError(f"{len(names)} names for {len(checkpoints)} checkpoints")
+    jobs, seen = [], {}
+    for i, ck in enumerate(checkpoints):
+        info = checkpoint_info(ck)
+        name = names[i] if names is not None else info["policy"]
+        seen[name] = seen.get(name, 0) + 1
+        if seen[name] > 1:
+            name = f"{name}_{seen[name]}"
+        agent = {"_target_": "forcediff.workspace.evaluate.policy_agent", "checkpoint": ck,
+                 "device": device, "seed": seed, "num_inference_steps": num_inference_steps}
+        meta = {k: info[k] for k in ("checkpoint", "modalities", "epoch")}
+        jobs.append(PolicyJob(name, Path(out) if len(checkpoints) == 1 else Path(out) / name, agent, meta))
+    return jobs
+
+
+def policy_agent(checkpoint: str, device: str = "cpu", seed: int = 0, num_inference_steps: int | None = None,
+                 env=None):
+    """The rollout agent of a checkpoint (:class:`forcediff.agents.PolicyAgent`), optionally
+    with fewer denoising steps at inference (when the policy exposes ``num_inference_steps``)."""
+    from forcediff.agents import load_policy_agent
+
+    agent = load_policy_agent(checkpoint, device=device, seed=seed)
+    if num_inference_steps is not None:
+        if not hasattr(agent.policy, "num_inference_steps"):
+            raise EvaluationError(f"policy of {checkpoint} has no num_inference_steps to override")
+        agent.policy.num_inference_steps = int(num_inference_steps)
+    return agent
+
+
+def _build(spec, **kwargs):
+    if callable(spec) and not isinstance(spec, Mapping):
+        return spec(**kwargs)
+    from forcediff.collect import build
+
+    return build(spec, **kwargs)
+
+
+# ----------------------------------------------------------------------------- videos
+def _frame(env, obs: Mapping[str, np.ndarray], height: int = 256) -> np.ndarray:
+    """external view | eye-in-hand camera | tactile image, side by side, uint8 RGB."""
+    import cv2
+
+    from forcediff.tactile import tactile_image
+
+    panels = []
+    render = getattr(getattr(env, "unwrapped", env), "render_external", None) or getattr(env, "render", None)
+    if render is not None:
+        try:
+            ext = render()
+        except Exception:  # noqa: BLE001 - a renderer-less machine still gets the other panels
+            ext = None
+        if isinstance(ext, np.ndarray) and ext.ndim == 3:
+            panels.append(ext)
+    panels.append(np.asarray(obs["camera"]))
+    tac = tactile_image(obs["tactile"])
+    panels.append(cv2.resize(tac, (tac.shape[1] * height // tac.shape[0], height),
+                             interpolation=cv2.INTER_NEAREST))
+    scaled = [p if p.shape[0] == height else cv2.resize(p, (p.shape[1] * height // p.shape[0], height))
+              for p in panels]
+    return np.concatenate([np.ascontiguousarray(p[..., :3], dtype=np.uint8) for p in scaled], axis=1)
+
+
+def write_video(frames, path, fps: float) -> Path:
+    """Write RGB frames (list of (H, W, 3) uint8) to an mp4 (imageio-ffmpeg, else OpenCV)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames[0].shape[:2]
+    frames = [f[: h - h % 2, : w - w % 2] for f in frames]
+    try:
+        import imageio.v2 as imageio
+
+        with imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1) as wr:
+            for f in frames:
+                wr.append_data(f)
+    except Exception:  # noqa: BLE001 - no ffmpeg: fall back to OpenCV's writer
+        import cv2
+
+        wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, frames[0].shape[1::-1])
+        for f in frames:
+            wr.write(f[..., ::-1])
+        wr.release()
+    return path
+
+
+# ----------------------------------------------------------------------------- workers
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(env_spec, threads: int = 1) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
+    import torch
+
+    torch.set_num_threads(threads)
+    _WORKER.clear()
+    _WORKER["env_spec"] = env_spec
+    _WORKER["agents"] = {}
+
+
+def _env():
+    if "env" not in _WORKER:
+        _WORKER["env"] = _build(_WORKER["env_spec"])
+    return _WORKER["env"]
+
+
+def _run_task(job: PolicyJob, index: int, max_steps: int | None, video: bool, latency_steps: int) -> dict:
+    """Run scene ``index`` for ``job`` in this worker; writes the record (and video)."""
+    from forcediff.rollout import run_episode
+    from forcediff.schema import CONTROL_HZ
+
+    env = _env()
+    agents = _WORKER["agents"]
+    if job.name not in agents:
+        agents[job.name] = _build(job.agent, env=env)
+    frames: list[np.ndarray] = []
+    on_step = None
+    if video:
+        def on_step(obs, info):  # noqa: ARG001
+            frames.append(_frame(env, obs))
+    seed = eval_seed(index)
+    t0 = time.perf_counter()
+    res = run_episode(env, agents[job.name], seed=seed, record=False, max_steps=max_steps,
+                      latency_steps=latency_steps, on_step=on_step)
+    rec = EpisodeRecord.from_result(res, job.name, index,
+                                    meta={**job.meta, "max_steps": max_steps, "latency_steps": latency_steps})
+    write_record(job.out, rec)
+    if video and frames:
+        write_video(frames, Path(job.out) / VIDEO_DIR / f"episode_{index:04d}.mp4", CONTROL_HZ)
+    return {"policy": job.name, "index": index, "outcome": rec.outcome, "success_time": rec.success_time,
+            "n_steps": rec.n_steps, "wall_time": time.perf_counter() - t0}
+
+
+def _done(job: PolicyJob, index: int, max_steps) -> bool:
+    """A finished record of this scene, same checkpoint and step limit, already exists."""
+    p = episode_path(job.out, index)
+    if not p.exists():
+        return False
+    try:
+        r = read_record(p)
+    except Exception:  # noqa: BLE001 - unreadable: redo it
+        return False
+    return r.meta.get("checkpoint") == job.meta.get("checkpoint") and r.meta.get("max_steps") == max_steps
+
+
+def resolve_workers(workers) -> int:
+    if workers in (None, "auto"):
+        return max(1, os.cpu_count() or 1)
+    if int(workers) < 0:
+        raise EvaluationError(f"workers must be >= 0 or 'auto', got {workers}")
+    return max(1, int(workers))
+
+
+def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto",
+             max_steps: int | None = None, n_videos: int = 2, latency_steps: int = 0,
+             resume: bool = False, progress: bool = True, first_scene: int = 0,
+             on_result: Callable[[dict], None] | None = None) -> dict[str, dict]:
+    """Evaluate every job on scenes ``first_scene .. first_scene + n_scenes - 1``.
+
+    Args:
+        jobs: see :func:`checkpoint_jobs`.
+        n_scenes: scenes per policy (paper: 40).
+        out: output root (combined table and figures).
+        env: environment spec or callable (default: the simulator with sensor noise).
+        workers: processes ('auto' = one per core; 1 = in this process).
+        max_steps: stop episodes after this many steps (counted as timeout); default 120 s.
+        n_videos: record videos of the first ``n_videos`` scenes of every policy.
+        latency_steps: simulated inference latency (see run_episode).
+        resume: keep records already written for the same checkpoint and step limit.
+
+    Returns:
+        {policy name: summary dict} (also written to each job's ``summary.json``).
+    """
+    from tqdm.auto import tqdm
+
+    if n_scenes < 1:
+        raise EvaluationError(f"n_scenes must be >= 1, got {n_scenes}")
+    env = env if env is not None else dict(DEFAULT_ENV)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    scenes = range(first_scene, first_scene + n_scenes)
+    tasks = []
+    for job in jobs:
+        stale = Path(job.out) / "episodes"
+        if not resume and stale.is_dir():
+            for p in stale.glob("episode_*.npz"):
+                p.unlink()
+        for i in scenes:
+            if not (resume and _done(job, i, max_steps)):
+                tasks.append((job, i, max_steps, i - first_scene < n_videos, latency_steps))
+    # interleave policies scene by scene, so a partial run has every policy on the same scenes
+    tasks.sort(key=lambda t: (t[1], [j.name for j in jobs].index(t[0].name)))
+    n_workers = min(resolve_workers(workers), max(1, len(tasks)))
+    bar = tqdm(total=len(tasks), desc=f"evaluating {len(jobs)} policy(ies) x {n_scenes} scenes", unit="ep",
+               disable=not progress, dynamic_ncols=True)
+    counts: dict[str, int] = {}
+
+    def done(r: dict) -> None:
+        counts[r["outcome"]] = counts.get(r["outcome"], 0) + 1
+        bar.update(1)
+        bar.set_postfix(counts)
+        if on_result is not None:
+            on_result(r)
+
+    try:
+        if n_workers <= 1:
+            _init_worker(env, threads=max(1, os.cpu_count() or 1))
+            for t in tasks:
+                done(_run_task(*t))
+        else:
+            ctx = mp.get_context("spawn")
+            with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker,
+                                     initargs=(env, 1)) as pool:
+                futs = [pool.submit(_run_task, *t) for t in tasks]
+                try:
+                    for f in as_completed(futs):
+                        done(f.result())
+                finally:
+                    for f in futs:
+                        f.cancel()
+    finally:
+        bar.close()
+    return write_outputs(jobs, out, scenes, max_steps=max_steps)
+
+
+def write_outputs(jobs: list[PolicyJob], out, scenes=None, max_steps: int | None = None,
+                  figures: bool = True) -> dict[str, dict]:
+    """Summaries per job, then the combined table (md/csv), heatmaps and outcome figure."""
+    from forcediff.analysis.heatmaps import force_motion_samples, plot_force_motion
+    from forcediff.analysis.tables import plot_outcomes, write_table
+
+    out = Path(out)
+    summaries, records = {}, {}
+    for job in jobs:
+        recs = read_records(job.out)
+        if scenes is not None:
+            recs = [r for r in recs if r.index in set(scenes)]
+        s = summarize(recs, policy=job.name)
+        s.update({k: v for k, v in job.meta.items() if k in ("checkpoint", "modalities", "epoch")})
+        s["max_steps"] = max_steps
+        write_summary(job.out, s)
+        summaries[job.name], records[job.name] = s, recs
+    write_table(summaries, out / "table")
+    if figures:
+        import matplotlib.pyplot as plt
+
+        samples = {k: force_motion_samples(v) for k, v in records.items()}
+        plt.close(plot_force_motion(samples, out / "heatmaps"))
+        plt.close(plot_outcomes(summaries, out / "outcomes"))
+    (out / "summaries.json").write_text(json.dumps(json_safe(summaries), indent=2) + "\n")
+    return summaries

@@ -1,0 +1,10 @@
+"""Policy model: ResNet-18 encoders with modality masks, ConditionalUnet1D, DDPM/DDIM, EMA, DiffusionPolicy."""
+
+from forcediff.model.ema import EMAModel
+from forcediff.model.obs_encoder import ObsEncoder
+from forcediff.model.policy import PRESETS, DiffusionPolicy, make_policy
+from forcediff.model.schedulers import DDIMScheduler, DDPMScheduler
+from forcediff.model.unet import ConditionalUnet1D
+
+__all__ = ["ConditionalUnet1D", "DDIMScheduler", "DDPMScheduler", "DiffusionPolicy", "EMAModel", "ObsEncoder",
+           "PRESETS", "make_policy"]

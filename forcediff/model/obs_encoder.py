@@ -1,0 +1,115 @@
+"""Observation encoder: camera ResNet-18, tactile ResNet-18, low-dim vector, modality masks.
+
+Per observation frame the feature is ``[camera (512), tactile (512), low-dim (14 or MLP)]``;
+the features of the ``n_obs_steps`` frames are concatenated into the diffusion head's global
+condition, (B, n_obs_steps * frame_dim).
+
+Modality masks (the paper's ablations): ``modalities = {"wrench": bool, "tactile": bool}``,
+true = the policy sees it. A hidden modality's *normalised* input (the wrench vector, the
+tactile image) is replaced by zeros in :meth:`ObsEncoder.apply_masks` — the one place, used by
+training and inference alike — before its encoder; the architecture is the same in all four
+ablations, so they differ only in what they see.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from forcediff.model.vision import ResNet18Encoder, crop_images
+from forcediff.schema import CAMERA_SIZE, OBS_FIELDS
+from forcediff.tactile import TACTILE_IMAGE_SHAPE
+
+MASKABLE = ("wrench", "tactile")
+"""Modalities that can be hidden; the keys of ``modalities``."""
+LOWDIM_DIM = OBS_FIELDS["tcp_pose"].shape[0] + OBS_FIELDS["wrench"].shape[0] + OBS_FIELDS["pressure"].shape[0]
+"""7 (tcp_pose) + 6 (wrench) + 1 (binary pressure) = 14."""
+
+
+def check_modalities(modalities) -> dict[str, bool]:
+    """Validate ``{"wrench": bool, "tactile": bool}`` and return it as a plain dict."""
+    if modalities is None or set(dict(modalities)) != set(MASKABLE):
+        raise ValueError(f"modalities must have exactly the keys {list(MASKABLE)} (true = visible), "
+                         f"got {None if modalities is None else dict(modalities)}")
+    out = {}
+    for k in MASKABLE:
+        v = dict(modalities)[k]
+        if not isinstance(v, bool):
+            raise ValueError(f"modalities.{k} must be a bool, got {v!r}")
+        out[k] = v
+    return out
+
+
+class ObsEncoder(nn.Module):
+    """Normalised observations -> global condition.
+
+    Args:
+        modalities: which force modalities are visible, ``{"wrench": bool, "tactile": bool}``.
+        n_obs_steps: frames per condition (2).
+        crop_size: (H, W) camera crop; random in training, centred in evaluation (≈ 0.9 x 128).
+        camera_pool, num_keypoints: pooling of the camera ResNet (``"avg"`` -> 512-d).
+        camera_pretrained, camera_pretrained_path: ImageNet weights (see forcediff.model.vision).
+        use_tactile_encoder: build the tactile ResNet-18 (False: camera + low-dim only).
+        tactile_pool: pooling of the tactile ResNet (``"avg"``).
+        tactile_pretrained, tactile_pretrained_path: as for the camera.
+        tactile_upsample: None, or (H, W) to upsample the 20x5 image to before its ResNet.
+        lowdim_mlp: hidden sizes of an optional MLP (Linear + Mish) on the 14-d low-dim vector;
+            empty/None = the normalised vector itself.
+        channels_last: channels-last ResNets.
+    """
+
+    def __init__(self, modalities, n_obs_steps: int = 2, crop_size=(116, 116), camera_pool: str = "avg",
+                 num_keypoints: int = 32, camera_pretrained: bool = False,
+                 camera_pretrained_path: str | None = None, use_tactile_encoder: bool = True,
+                 tactile_pool: str = "avg", tactile_pretrained: bool = False,
+                 tactile_pretrained_path: str | None = None, tactile_upsample=None, lowdim_mlp=None,
+                 channels_last: bool = True):
+        super().__init__()
+        self.modalities = check_modalities(modalities)
+        self.n_obs_steps = int(n_obs_steps)
+        self.crop_size = tuple(int(v) for v in crop_size)
+        if len(self.crop_size) != 2 or not all(0 < v <= CAMERA_SIZE for v in self.crop_size):
+            raise ValueError(f"crop_size must be (H, W) within the {CAMERA_SIZE}x{CAMERA_SIZE} camera image, "
+                             f"got {list(crop_size)}")
+        self.camera = ResNet18Encoder(self.crop_size, camera_pool, num_keypoints, camera_pretrained,
+                                      camera_pretrained_path, "unit", None, channels_last)
+        self.tactile = None
+        if use_tactile_encoder:
+            self.tactile = ResNet18Encoder(TACTILE_IMAGE_SHAPE[:2], tactile_pool, num_keypoints,
+                                           tactile_pretrained, tactile_pretrained_path, "symmetric",
+                                           tactile_upsample, channels_last)
+        layers, width = [], LOWDIM_DIM
+        for hdim in (lowdim_mlp or []):
+            layers += [nn.Linear(width, int(hdim)), nn.Mish()]
+            width = int(hdim)
+        self.lowdim = nn.Sequential(*layers)
+        self.frame_dim = self.camera.feature_dim + (self.tactile.feature_dim if self.tactile else 0) + width
+        self.output_dim = self.n_obs_steps * self.frame_dim
+
+    def apply_masks(self, nobs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Zero the normalised input of every hidden modality (the one place masks are applied)."""
+        out = dict(nobs)
+        for k in MASKABLE:
+            if not self.modalities[k]:
+                out[k] = torch.zeros_like(nobs[k])
+        return out
+
+    def forward(self, nobs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Encode normalised frames.
+
+        Args:
+            nobs: ``camera`` (B, T, 3, H, W) in [0, 1]; ``tactile`` (B, T, 3, 20, 5) in [-1, 1];
+                ``tcp_pose`` (B, T, 7), ``wrench`` (B, T, 6), ``pressure`` (B, T, 1) normalised.
+        Returns:
+            (B, T * frame_dim) global condition, float32.
+        """
+        nobs = self.apply_masks(nobs)
+        b, t = nobs["tcp_pose"].shape[:2]
+        cam = nobs["camera"].flatten(0, 1)
+        cam = crop_images(cam, self.crop_size, random=self.training)
+        feats = [self.camera(cam)]
+        if self.tactile is not None:
+            feats.append(self.tactile(nobs["tactile"].flatten(0, 1)))
+        low = torch.cat([nobs["tcp_pose"], nobs["wrench"], nobs["pressure"]], dim=-1).flatten(0, 1)
+        feats.append(self.lowdim(low.to(feats[0].dtype)).float())
+        return torch.cat(feats, dim=-1).reshape(b, t * self.frame_dim)

@@ -1,0 +1,304 @@
+"""DiffusionPolicy: the paper's force-informed Diffusion Policy (Chi et al.), in one file.
+
+Inputs are the raw schema tensors (``forcediff.schema``), the same for training and inference:
+
+====================  ===================================  =====================================
+key                   shape, dtype                         what the policy does with it
+====================  ===================================  =====================================
+``camera``            (B, To, 128, 128, 3) uint8           /255, random (train) / centre crop
+``tactile``           (B, To, 2, 49, 3) float N            tactile image 20x5 (paper §III.B), [-1, 1]
+``wrench``            (B, To, 6) float N, N·m              'limits' normalised
+``tcp_pose``          (B, To, 7) float m + quat xyzw       canonical quaternion, normalised
+``pressure``          (B, To, 1) float kPa                 binary grasp (< −6.9 kPa), {−1, 1}
+``action``            (B, horizon, 8) float (training)     normalised, the diffusion target
+====================  ===================================  =====================================
+
+To = n_obs_steps = 2, horizon = 16, predicted from the first observation frame. The tactile
+image, the binary pressure and all normalisation are derived here, in :meth:`normalize_obs`
+(the normaliser is a submodule, so it travels in ``state_dict``); modality masks are applied in
+:meth:`ObsEncoder.apply_masks`. ``predict_action`` returns the n_action_steps = 8 actions that
+start at the current step (horizon indices n_obs_steps − 1 … n_obs_steps + 6, as Diffusion
+Policy executes), with unit quaternions in the canonical hemisphere and the gripper in {0, 1}.
+
+Sampling defaults to DDIM with 10 steps (``scheduler="ddpm"``, ``num_inference_steps=100`` for
+ancestral DDPM). Speed: ``inference_dtype="bfloat16"`` keeps persistent bf16 copies of the
+U-Net weights (halving the bytes streamed per denoising step, the batch-1 bottleneck) and runs
+the ResNets under bf16 autocast; the FiLM parameters of all steps are computed before the loop,
+and the loop itself never synchronises with the device. ``train_bf16=True`` runs the networks
+of ``compute_loss`` under bf16 autocast (the loss in fp32).
+
+The constructor takes plain values only (ints, floats, bools, strings, lists, dicts) so that a
+Hydra ``_target_: forcediff.model.policy.DiffusionPolicy`` block builds it and a checkpoint can
+store :attr:`DiffusionPolicy.config`. :data:`PRESETS` holds a small (tests, smoke runs) and
+the paper-scale configuration.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from forcediff.data.normalizer import Normalizer
+from forcediff.model.obs_encoder import ObsEncoder, check_modalities
+from forcediff.model.schedulers import DDPMScheduler, make_scheduler
+from forcediff.model.unet import ConditionalUnet1D
+from forcediff.schema import (
+    ACTION_DIM,
+    ACTION_GRIPPER,
+    ACTION_KEY,
+    ACTION_QUAT,
+    HORIZON,
+    N_ACTION_STEPS,
+    N_OBS_STEPS,
+    OBS_FIELDS,
+    OBS_KEYS,
+    SchemaError,
+    binary_pressure,
+    canonicalize_quat,
+)
+from forcediff.tactile import tactile_image_torch
+
+INFERENCE_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
+
+PRESETS: dict[str, dict] = {
+    # tests and smoke runs: full ResNet-18 encoders (same structure), a narrow U-Net
+    "small": {"down_dims": [32, 64, 128], "crop_size": [116, 116]},
+    # the paper's scale (Diffusion Policy's image U-Net)
+    "paper": {"down_dims": [512, 1024, 2048], "crop_size": [116, 116]},
+}
+"""Named policy configurations (merge with ``modalities`` and any override)."""
+
+
+def make_policy(preset: str, modalities, **overrides) -> "DiffusionPolicy":
+    """Build a :class:`DiffusionPolicy` from :data:`PRESETS` ``preset`` plus overrides."""
+    if preset not in PRESETS:
+        raise ValueError(f"policy preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    return DiffusionPolicy(modalities=modalities, **{**PRESETS[preset], **overrides})
+
+
+class DiffusionPolicy(nn.Module):
+    """Observation-conditioned DDPM over 16-step action chunks.
+
+    Args:
+        modalities: ``{"wrench": bool, "tactile": bool}``, true = visible (hidden -> zeros).
+        n_obs_steps, horizon, n_action_steps: 2, 16, 8 (n_action_steps ≤ horizon − n_obs_steps + 1).
+        down_dims, kernel_size, n_groups, step_embed_dim: the ConditionalUnet1D.
+        crop_size: [H, W] camera crop (default ≈ 0.9 x 128).
+        camera_pool, num_keypoints, camera_pretrained, camera_pretrained_path: camera ResNet-18.
+        use_tactile_encoder, tactile_pool, tactile_pretrained, tactile_pretrained_path: tactile ResNet-18.
+        use_tactile_upsample, tactile_upsample_size: upsample the 20x5 image (nearest) first
+            (off by default, the paper's variant; see forcediff.model.vision).
+        lowdim_mlp: hidden sizes of an MLP on the 14-d low-dim vector (None: concatenated as is).
+        num_train_timesteps, beta_schedule, clip_sample, prediction_type: the diffusion process.
+        scheduler: ``"ddim"`` (default) or ``"ddpm"`` sampler for ``predict_action``.
+        num_inference_steps: sampler steps (10).
+        ddim_eta: DDIM stochasticity (0 = deterministic).
+        inference_dtype: ``"float32"`` or ``"bfloat16"`` (persistent bf16 U-Net weights + autocast
+            encoders in ``predict_action``).
+        train_bf16: bf16 autocast for the networks in ``compute_loss``.
+        channels_last: channels-last ResNets.
+    """
+
+    def __init__(self, modalities, n_obs_steps: int = N_OBS_STEPS, horizon: int = HORIZON,
+                 n_action_steps: int = N_ACTION_STEPS, down_dims=(512, 1024, 2048), kernel_size: int = 5,
+                 n_groups: int = 8, step_embed_dim: int = 128, crop_size=(116, 116),
+                 camera_pool: str = "avg", num_keypoints: int = 32, camera_pretrained: bool = False,
+                 camera_pretrained_path: str | None = None, use_tactile_encoder: bool = True,
+                 tactile_pool: str = "avg", tactile_pretrained: bool = False,
+                 tactile_pretrained_path: str | None = None, use_tactile_upsample: bool = False,
+                 tactile_upsample_size=(80, 20), lowdim_mlp=None, num_train_timesteps: int = 100,
+                 beta_schedule: str = "squaredcos_cap_v2", clip_sample: bool = True,
+                 prediction_type: str = "epsilon", scheduler: str = "ddim", num_inference_steps: int = 10,
+                 ddim_eta: float = 0.0, inference_dtype: str = "float32", train_bf16: bool = False,
+                 channels_last: bool = True):
+        super().__init__()
+        args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
+        self.modalities = check_modalities(modalities)
+        args["modalities"] = dict(self.modalities)
+        self.config = copy.deepcopy(_plain(args))
+        """The constructor arguments as plain values (what a checkpoint stores)."""
+        self.n_obs_steps, self.horizon, self.n_action_steps = int(n_obs_steps), int(horizon), int(n_action_steps)
+        if self.n_obs_steps < 1 or self.horizon < 1 or self.n_action_steps < 1:
+            raise ValueError("n_obs_steps, horizon and n_action_steps must be >= 1, got "
+                             f"{n_obs_steps}, {horizon}, {n_action_steps}")
+        if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
+            raise ValueError(f"n_action_steps={n_action_steps} must be <= horizon - n_obs_steps + 1 = "
+                             f"{self.horizon - self.n_obs_steps + 1}")
+        multiple = 2 ** (len(down_dims) - 1)
+        if self.horizon % multiple:
+            raise ValueError(f"horizon={horizon} must be a multiple of {multiple} for down_dims={list(down_dims)}")
+        if inference_dtype not in INFERENCE_DTYPES:
+            raise ValueError(f"inference_dtype must be one of {list(INFERENCE_DTYPES)}, got {inference_dtype!r}")
+        if not 1 <= int(num_inference_steps) <= int(num_train_timesteps):
+            raise ValueError(f"num_inference_steps={num_inference_steps} must be in [1, num_train_timesteps="
+                             f"{num_train_timesteps}]")
+        self.normalizer = Normalizer()
+        self.obs_encoder = ObsEncoder(
+            self.modalities, self.n_obs_steps, crop_size, camera_pool, num_keypoints, camera_pretrained,
+            camera_pretrained_path, use_tactile_encoder, tactile_pool, tactile_pretrained,
+            tactile_pretrained_path, tactile_upsample_size if use_tactile_upsample else None, lowdim_mlp,
+            channels_last)
+        self.unet = ConditionalUnet1D(ACTION_DIM, self.obs_encoder.output_dim, down_dims, kernel_size,
+                                      n_groups, step_embed_dim)
+        process = dict(num_train_timesteps=num_train_timesteps, beta_schedule=beta_schedule,
+                       clip_sample=clip_sample, prediction_type=prediction_type)
+        self.noise_scheduler = DDPMScheduler(**process)
+        self.sampler = make_scheduler(scheduler, **process)
+        self.num_inference_steps = int(num_inference_steps)
+        self.ddim_eta = float(ddim_eta)
+        self.train_bf16 = bool(train_bf16)
+        self.set_inference_dtype(inference_dtype)
+
+    # ------------------------------------------------------------------ setup
+    def set_normalizer(self, normalizer: Normalizer) -> None:
+        """Copy a fitted :class:`Normalizer`'s tensors into the policy's own (keeps the device)."""
+        self.normalizer.range_eps = normalizer.range_eps
+        self.normalizer.load_state_dict(normalizer.state_dict())
+
+    def set_inference_dtype(self, dtype: str) -> None:
+        """``"float32"`` or ``"bfloat16"`` for :meth:`predict_action` (training is unaffected)."""
+        if dtype not in INFERENCE_DTYPES:
+            raise ValueError(f"inference_dtype must be one of {list(INFERENCE_DTYPES)}, got {dtype!r}")
+        self.inference_dtype = dtype
+        self.unet.set_inference_dtype(INFERENCE_DTYPES[dtype])
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def _autocast(self, enabled: bool):
+        if not enabled:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+
+    # ------------------------------------------------------------------ inputs
+    def normalize_obs(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Raw schema observations (B, n_obs_steps, ...) -> normalised network inputs.
+
+        The one place the policy derives the tactile image and the binary pressure and
+        normalises. Returns camera (B, To, 3, H, W) in [0, 1], tactile (B, To, 3, 20, 5) in
+        [-1, 1], tcp_pose / wrench / pressure (B, To, D) on the policy's device.
+
+        Raises:
+            SchemaError: a key is missing or has the wrong shape or dtype (the key is named).
+        """
+        check_obs(obs, self.n_obs_steps)
+        dev = self.device
+        x = {k: obs[k].to(dev, non_blocking=True) for k in OBS_KEYS}
+        n = self.normalizer
+        return {
+            "camera": n.normalize("camera", x["camera"]).permute(0, 1, 4, 2, 3),
+            "tactile": n.normalize("tactile", tactile_image_torch(x["tactile"])).permute(0, 1, 4, 2, 3),
+            "tcp_pose": n.normalize("tcp_pose", x["tcp_pose"]),
+            "wrench": n.normalize("wrench", x["wrench"]),
+            "pressure": n.normalize("pressure", binary_pressure(x["pressure"].float())),
+        }
+
+    # ------------------------------------------------------------------ training
+    def compute_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Denoising loss of one batch: MSE between the U-Net output and ε (or x_0).
+
+        Args:
+            batch: the raw observation keys (B, n_obs_steps, ...) and ``action`` (B, horizon, 8).
+        Returns:
+            scalar float32 loss.
+        """
+        nobs = self.normalize_obs(batch)
+        if ACTION_KEY not in batch:
+            raise SchemaError(f"compute_loss: batch has no key '{ACTION_KEY}' (B, {self.horizon}, {ACTION_DIM})")
+        action = batch[ACTION_KEY]
+        b = nobs["tcp_pose"].shape[0]
+        if tuple(action.shape) != (b, self.horizon, ACTION_DIM) or not action.is_floating_point():
+            raise SchemaError(f"key '{ACTION_KEY}': shape {tuple(action.shape)} {action.dtype}, expected float "
+                              f"({b}, {self.horizon}, {ACTION_DIM})")
+        naction = self.normalizer.normalize(ACTION_KEY, action.to(self.device))
+        noise = torch.randn_like(naction)
+        t = torch.randint(0, self.noise_scheduler.num_train_timesteps, (b,), device=naction.device)
+        noisy = self.noise_scheduler.add_noise(naction, noise, t)
+        with self._autocast(self.train_bf16):
+            cond = self.obs_encoder(nobs)
+            pred = self.unet(noisy, t, cond)
+        target = self.noise_scheduler.training_target(naction, noise, t)
+        return F.mse_loss(pred.float(), target)
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def conditional_sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Run the sampler from N(0, I) to a normalised action sequence (B, horizon, 8)."""
+        b, dev = cond.shape[0], cond.device
+        self.sampler.set_timesteps(self.num_inference_steps)
+        steps = self.sampler.timesteps.tolist()
+        noise_dev = generator.device if generator is not None else dev
+        x = torch.randn((b, self.horizon, ACTION_DIM), generator=generator, device=noise_dev).to(dev)
+        film = self.unet.film_params(torch.tensor(steps, device=dev), cond)   # all steps at once
+        extra = {"eta": self.ddim_eta} if hasattr(self.sampler, "set_alpha_to_one") else {}
+        for k, t in enumerate(steps):
+            out = self.unet(x, None, None, film=[f[k] for f in film])
+            x = self.sampler.step(out, t, x, generator=generator, **extra).prev_sample
+        return x
+
+    @torch.no_grad()
+    def predict_action(self, obs: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+        """Sample an action chunk for a batch of observation histories.
+
+        Args:
+            obs: raw schema observations, each (B, n_obs_steps, ...) (see the module docstring).
+            generator: torch.Generator for the sampling noise (same seed -> same actions).
+        Returns:
+            (B, n_action_steps, 8) float32 actions [x, y, z, qx, qy, qz, qw, g] from the current
+            step on: unit quaternions in the canonical hemisphere, gripper in {0, 1}.
+        """
+        nobs = self.normalize_obs(obs)
+        with self._autocast(self.inference_dtype == "bfloat16"):
+            cond = self.obs_encoder(nobs).float()
+        naction = self.conditional_sample(cond, generator)
+        action = self.normalizer.unnormalize(ACTION_KEY, naction)
+        start = self.n_obs_steps - 1
+        action = action[:, start:start + self.n_action_steps]
+        quat = action[..., ACTION_QUAT]
+        quat = canonicalize_quat(quat / quat.norm(dim=-1, keepdim=True).clamp_min(1e-8))
+        grip = (action[..., ACTION_GRIPPER:ACTION_GRIPPER + 1] > 0.5).to(action.dtype)
+        return torch.cat([action[..., :ACTION_QUAT.start], quat, grip], dim=-1)
+
+
+def check_obs(obs, n_obs_steps: int) -> int:
+    """Check raw observations against the schema with (B, n_obs_steps) leading axes; return B.
+
+    Raises:
+        SchemaError: naming the missing key, wrong shape, dtype or batch size.
+    """
+    if not hasattr(obs, "keys"):
+        raise SchemaError(f"observations must be a dict of tensors, got {type(obs).__name__}")
+    missing = [k for k in OBS_KEYS if k not in obs]
+    if missing:
+        raise SchemaError(f"missing observation key(s) {missing}; expected {list(OBS_KEYS)}")
+    batch = None
+    for k in OBS_KEYS:
+        x, field = obs[k], OBS_FIELDS[k]
+        if not isinstance(x, torch.Tensor):
+            raise SchemaError(f"key '{k}': expected a torch.Tensor, got {type(x).__name__}")
+        want = ("B", n_obs_steps, *field.shape)
+        if x.ndim != len(want) or x.shape[1] != n_obs_steps or tuple(x.shape[2:]) != field.shape:
+            raise SchemaError(f"key '{k}': shape {tuple(x.shape)}, expected {want}")
+        if field.dtype.kind == "u" and x.dtype != torch.uint8:
+            raise SchemaError(f"key '{k}': dtype {x.dtype}, expected torch.uint8")
+        if field.dtype.kind == "f" and not x.is_floating_point():
+            raise SchemaError(f"key '{k}': dtype {x.dtype}, expected a float tensor ({field.unit})")
+        if batch is None:
+            batch = x.shape[0]
+        elif x.shape[0] != batch:
+            raise SchemaError(f"key '{k}': batch size {x.shape[0]} differs from {batch} of the other keys")
+    return int(batch)
+
+
+def _plain(v):
+    """Tuples -> lists, recursively (plain values for configs and checkpoints)."""
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    return v

@@ -1,0 +1,179 @@
+"""ResNet-18 image encoders for the eye-in-hand camera and the 20x5 tactile image.
+
+Both are torchvision's ResNet-18 with the classifier removed (``fc``), ending in either global
+average pooling (a 512-d feature, the default) or a spatial soft-argmax over learned keypoints
+(Diffusion Policy / LeRobot's variant: 2 x num_keypoints coordinates through Linear + ReLU).
+
+Normalisation layers — a departure from the paper
+-------------------------------------------------
+The paper used an ImageNet-pretrained ResNet-18. Nothing can be downloaded at run time here,
+so the default is **random initialisation with every BatchNorm replaced by GroupNorm**
+(groups = channels // 16), as Diffusion Policy trains its encoders (GroupNorm is also
+indifferent to batch size and to EMA averaging). ``pretrained=True`` loads ImageNet weights
+from ``pretrained_path`` (a torchvision ``resnet18`` state dict) or from the torch hub cache
+(``$TORCH_HOME/hub/checkpoints/resnet18-f37072fd.pth``), keeps BatchNorm (replacing it would
+ruin the weights) and normalises its [0, 1] input with the ImageNet mean and std.
+
+The tactile image on a ResNet-18
+--------------------------------
+A 20x5 input meets five stride-2 stages: conv1 (7x7, stride 2) 20x5 -> 10x3, max-pool
+(stride 2) -> 5x2, layer1 -> 5x2, layer2 -> 3x1, layer3 -> 2x1, layer4 -> 1x1. So after the
+stem a "pixel" spans four taxel columns, and the last stages run on 2x1 and 1x1 maps whose
+3x3 convolutions see mostly zero padding. That is the paper's variant and the default here.
+``upsample_to=(H, W)`` (e.g. (80, 20) or (64, 64)) first enlarges the image (nearest
+neighbour, so each taxel stays a constant block) so the strides act on blocks rather than on
+single taxels; it costs compute (80x20 is 16x the pixels), not parameters.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import torchvision
+from torch import nn
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+RESNET18_HUB_FILE = "resnet18-f37072fd.pth"
+"""File name torchvision uses for ImageNet ResNet-18 weights in the hub cache."""
+POOLS = ("avg", "spatial_softmax")
+
+
+def replace_batchnorm_with_groupnorm(module: nn.Module, group_size: int = 16) -> nn.Module:
+    """Replace every BatchNorm2d of ``module`` (in place) by GroupNorm(channels // group_size)."""
+    for name, child in module.named_children():
+        if isinstance(child, nn.BatchNorm2d):
+            setattr(module, name, nn.GroupNorm(max(1, child.num_features // group_size), child.num_features))
+        else:
+            replace_batchnorm_with_groupnorm(child, group_size)
+    return module
+
+
+def find_pretrained_resnet18(path: str | os.PathLike | None) -> Path:
+    """The ImageNet ResNet-18 state dict to load: ``path`` or the torch hub cache file."""
+    if path:
+        p = Path(path).expanduser()
+        if not p.is_file():
+            raise FileNotFoundError(f"pretrained_path {str(p)!r} does not exist (expected a torchvision "
+                                    "resnet18 state dict saved with torch.save)")
+        return p
+    p = Path(torch.hub.get_dir()) / "checkpoints" / RESNET18_HUB_FILE
+    if not p.is_file():
+        raise FileNotFoundError(f"pretrained=True but no pretrained_path and no hub cache file {p}; "
+                                "nothing can be downloaded at run time here: save torchvision's "
+                                "resnet18 ImageNet state dict there or pass pretrained_path")
+    return p
+
+
+class SpatialSoftmax(nn.Module):
+    """Soft-argmax keypoints: (N, C, H, W) -> (N, 2 * K) expected (x, y) in [-1, 1] per keypoint."""
+
+    def __init__(self, in_channels: int, height: int, width: int, num_keypoints: int):
+        super().__init__()
+        self.keypoints = nn.Conv2d(in_channels, num_keypoints, kernel_size=1)
+        xs, ys = np.meshgrid(np.linspace(-1.0, 1.0, width), np.linspace(-1.0, 1.0, height))
+        grid = torch.from_numpy(np.stack([xs.ravel(), ys.ravel()], axis=1)).float()  # (H*W, 2)
+        self.register_buffer("grid", grid, persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        k = self.keypoints(x)
+        attn = torch.softmax(k.flatten(2).float(), dim=-1)       # (N, K, H*W)
+        return (attn @ self.grid).flatten(1)                      # (N, 2K)
+
+
+class ResNet18Encoder(nn.Module):
+    """torchvision ResNet-18 trunk -> feature vector.
+
+    Args:
+        input_size: (H, W) of the images the encoder will see (after cropping/upsampling);
+            needed for the spatial-softmax grid.
+        pool: ``"avg"`` (512-d) or ``"spatial_softmax"`` (2 * num_keypoints, Linear + ReLU).
+        num_keypoints: keypoints of the spatial softmax.
+        pretrained: load ImageNet weights (see module docstring); keeps BatchNorm.
+        pretrained_path: local torchvision resnet18 state dict (default: hub cache).
+        input_range: ``"unit"`` for inputs in [0, 1] (camera) or ``"symmetric"`` for [-1, 1]
+            (tactile); only matters for the ImageNet normalisation of a pretrained encoder.
+        upsample_to: optional (H, W) nearest-neighbour upsampling applied first.
+        channels_last: run the convolutions in channels-last memory format (faster on CPU/GPU).
+
+    Input (N, 3, H, W) float; output (N, feature_dim).
+    """
+
+    def __init__(self, input_size=(128, 128), pool: str = "avg", num_keypoints: int = 32,
+                 pretrained: bool = False, pretrained_path: str | None = None,
+                 input_range: str = "unit", upsample_to=None, channels_last: bool = True):
+        super().__init__()
+        if pool not in POOLS:
+            raise ValueError(f"pool must be one of {POOLS}, got {pool!r}")
+        if input_range not in ("unit", "symmetric"):
+            raise ValueError(f"input_range must be 'unit' or 'symmetric', got {input_range!r}")
+        net = torchvision.models.resnet18(weights=None)
+        self.pretrained = bool(pretrained)
+        if self.pretrained:
+            src = find_pretrained_resnet18(pretrained_path)
+            state = torch.load(src, map_location="cpu", weights_only=True)
+            missing, unexpected = net.load_state_dict(state, strict=False)
+            missing = [k for k in missing if not k.startswith("fc.")]
+            unexpected = [k for k in unexpected if not k.startswith("fc.")]
+            if missing or unexpected:
+                raise ValueError(f"pretrained_path {str(src)!r} is not a torchvision resnet18 state dict: "
+                                 f"missing {missing[:5]}, unexpected {unexpected[:5]}")
+        else:
+            replace_batchnorm_with_groupnorm(net)
+        self.trunk = nn.Sequential(*list(net.children())[:-2])   # up to layer4, (N, 512, h, w)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.input_range = input_range
+        self.upsample_to = tuple(int(v) for v in upsample_to) if upsample_to else None
+        self.channels_last = bool(channels_last)
+        self.pool_kind = pool
+        if pool == "avg":
+            self.pool = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten())
+            self.feature_dim = 512
+        else:
+            h, w = self.upsample_to or tuple(input_size)
+            with torch.no_grad():
+                fh, fw = self.trunk(torch.zeros(2, 3, h, w)).shape[-2:]
+            self.pool = nn.Sequential(SpatialSoftmax(512, fh, fw, num_keypoints),
+                                      nn.Linear(2 * num_keypoints, 2 * num_keypoints), nn.ReLU())
+            self.feature_dim = 2 * num_keypoints
+        if self.channels_last:
+            self.trunk.to(memory_format=torch.channels_last)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (N, 3, H, W) float in [0, 1] ('unit') or [-1, 1] ('symmetric') -> (N, feature_dim)."""
+        if self.upsample_to is not None:
+            x = F.interpolate(x, size=self.upsample_to, mode="nearest")
+        if self.pretrained:
+            if self.input_range == "symmetric":
+                x = (x + 1.0) * 0.5
+            x = (x - self.mean.to(x.dtype)) / self.std.to(x.dtype)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        return self.pool(self.trunk(x)).float()
+
+
+def crop_images(x: torch.Tensor, size: tuple[int, int], random: bool,
+                generator: torch.Generator | None = None) -> torch.Tensor:
+    """Crop (N, C, H, W) images to ``size``: centre crop, or an independent random crop per image."""
+    n, _, h, w = x.shape
+    ch, cw = size
+    if (ch, cw) == (h, w):
+        return x
+    if ch > h or cw > w:
+        raise ValueError(f"crop size {size} is larger than the image {(h, w)}")
+    if not random:
+        top, left = (h - ch) // 2, (w - cw) // 2
+        return x[:, :, top:top + ch, left:left + cw]
+    dev = generator.device if generator is not None else x.device
+    top = torch.randint(0, h - ch + 1, (n,), generator=generator, device=dev).to(x.device)
+    left = torch.randint(0, w - cw + 1, (n,), generator=generator, device=dev).to(x.device)
+    rows = (top[:, None] + torch.arange(ch, device=x.device))[:, None, :, None]   # (N, 1, ch, 1)
+    cols = (left[:, None] + torch.arange(cw, device=x.device))[:, None, None, :]  # (N, 1, 1, cw)
+    idx_n = torch.arange(n, device=x.device)[:, None, None, None]
+    idx_c = torch.arange(x.shape[1], device=x.device)[None, :, None, None]
+    return x[idx_n, idx_c, rows, cols]

@@ -146,3 +146,11 @@ def test_build_policy_refuses_targets_outside_forcediff():
     with pytest.raises(ConfigError, match=r"policy\.encoder\._target_"):
         ck.build_policy({"_target_": "forcediff.model.policy.DiffusionPolicy",
                          "encoder": {"_target_": "builtins.eval"}}, {"wrench": 1, "tactile": 0})
+
+
+def test_objects_are_refused_at_save_time_naming_the_key(tmp_path):
+    with pytest.raises(TypeError, match=r"checkpoint\.meta\.version.*TorchVersion"):
+        save_checkpoint({**_payload(), "meta": {"version": torch.__version__}}, tmp_path / "x.pt")
+    with pytest.raises(TypeError, match=r"checkpoint\.arr.*ndarray"):
+        save_checkpoint({**_payload(), "arr": np.zeros(3)}, tmp_path / "x.pt")
+    assert not (tmp_path / "x.pt").exists()

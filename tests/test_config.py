@@ -119,6 +119,6 @@ def test_targets_outside_forcediff_are_refused():
     cfg = _compose(["+ablation=baseline", "policy._target_=os.system"])
     with pytest.raises(ConfigError, match=r"policy\._target_"):
         validate_config(cfg)
-    cfg = _compose(["+ablation=baseline", "task.agent._target_=subprocess.run"])
-    with pytest.raises(ConfigError, match=r"task\.agent\._target_"):
+    cfg = _compose(["+ablation=baseline", "+policy.encoder={_target_: builtins.eval}"])
+    with pytest.raises(ConfigError, match=r"policy\.encoder\._target_"):
         validate_config(cfg)

@@ -1,6 +1,38 @@
 # The paper's force-informed diffusion policy (forcediff/model/policy.py): camera and tactile
-# ResNet-18 encoders + normalised low-dim inputs -> ConditionalUnet1D, DDPM training, DDIM inference.
-# Keys mirror DiffusionPolicy's constructor one-to-one.
+# ResNet-18 encoders + normalised low-dim inputs -> ConditionalUnet1D; DDPM training, DDIM
+# inference. Keys mirror DiffusionPolicy's constructor one-to-one.
 _target_: forcediff.model.policy.DiffusionPolicy
-modalities: ${modalities}      # the ablation's masks (true = visible), read by the encoder
-down_dims: [512, 1024, 2048]   # paper-size UNet
+modalities: ${modalities}          # the ablation's masks (true = visible), applied in ObsEncoder
+n_obs_steps: 2
+horizon: 16
+n_action_steps: 8
+# ConditionalUnet1D
+down_dims: [512, 1024, 2048]       # paper-size UNet
+kernel_size: 5
+n_groups: 8
+step_embed_dim: 128
+# camera ResNet-18 (random init + GroupNorm: no download at run time; the paper used ImageNet weights)
+crop_size: [116, 116]
+camera_pool: avg
+num_keypoints: 32
+camera_pretrained: false
+camera_pretrained_path: null
+# tactile ResNet-18 on the 20x5 tactile image
+use_tactile_encoder: true
+tactile_pool: avg
+tactile_pretrained: false
+tactile_pretrained_path: null
+use_tactile_upsample: false
+tactile_upsample_size: [80, 20]
+lowdim_mlp: null
+# diffusion process and sampler
+num_train_timesteps: 100
+beta_schedule: squaredcos_cap_v2
+clip_sample: true
+prediction_type: epsilon
+scheduler: ddim
+num_inference_steps: 10
+ddim_eta: 0.0
+inference_dtype: float32
+train_bf16: ${training.bf16}        # the training.bf16 switch
+channels_last: true

@@ -12,4 +12,4 @@ training:
   lr_warmup_steps: 10
   bf16: true
 policy:
-  down_dims: [64, 128, 256]
+  down_dims: [32, 64, 128]

@@ -16,3 +16,4 @@ logging:
   progress_bar: false
 policy:
   down_dims: [16, 32]
+  crop_size: [32, 32]

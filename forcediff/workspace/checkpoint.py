@@ -32,6 +32,7 @@ from __future__ import annotations
 import os
 import random
 import tempfile
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -88,12 +89,36 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+_PLAIN = (str, int, float, bool, type(None))
+
+
+def check_plain(obj: Any, key: str = "checkpoint") -> None:
+    """Refuse anything but tensors, str/int/float/bool/None, lists, tuples and str-keyed dicts
+    (what ``torch.load(weights_only=True)`` reads), naming the offending key."""
+    if isinstance(obj, torch.Tensor) or type(obj) in _PLAIN:
+        return
+    if type(obj) in (list, tuple):
+        for i, v in enumerate(obj):
+            check_plain(v, f"{key}[{i}]")
+        return
+    if type(obj) in (dict, OrderedDict):
+        for k, v in obj.items():
+            if type(k) not in (str, int):
+                raise TypeError(f"{key}: dict key {k!r} of type {type(k).__name__} is not str or int")
+            check_plain(v, f"{key}.{k}")
+        return
+    raise TypeError(f"{key}: {type(obj).__module__}.{type(obj).__qualname__} is not a tensor or plain "
+                    "value; checkpoints hold tensors and plain values only")
+
+
 def save_checkpoint(payload: Mapping[str, Any], path: str | os.PathLike) -> Path:
     """Write ``payload`` to ``path`` atomically: temp file in the same directory, fsync, rename.
 
     A crash at any point leaves either the previous file or the new one, never a torn file.
-    The format and version keys are added here.
+    The format and version keys are added here; the payload is checked with
+    :func:`check_plain` first.
     """
+    check_plain(dict(payload))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = {"format": FORMAT, "format_version": FORMAT_VERSION, **payload}

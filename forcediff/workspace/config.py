@@ -227,9 +227,7 @@ def validate_config(cfg: DictConfig) -> TrainConfig:
         raise SystemExit(missing_ablation_message())
     missing = sorted(OmegaConf.missing_keys(cfg))
     _check(not missing, missing[0] if missing else "", "is mandatory (???) but was not set")
-    check_targets(cfg.policy, "policy")
-    for k in ("env", "agent"):
-        check_targets(cfg.task.get(k), f"task.{k}")
+    check_targets(cfg.policy, "policy")  # the policy is rebuilt from checkpoints: forcediff only
     c: TrainConfig = OmegaConf.to_object(cfg)  # type: ignore[assignment]
     t, tr, d = c.task, c.training, c.data
     _check(t.source in TASK_SOURCES, "task.source", f"{t.source!r} not in {TASK_SOURCES}")

@@ -1,0 +1,641 @@
+"""The training driver behind ``python train.py +ablation=NAME``: data, loop, validation,
+checkpoints, exact resume, DDP and wandb, top to bottom.
+
+Order of work (each step fails early with a message naming the key or file at fault):
+
+1. validate the config (:func:`forcediff.workspace.config.validate_config`);
+2. start ``torch.distributed`` when launched by ``torchrun`` (gloo on CPU, NCCL on CUDA);
+3. pick the run directory (rank 0's, shared with every rank) and save the resolved config;
+4. build the policy from its ``_target_`` block (a wrong argument fails here, in seconds);
+5. make sure the dataset exists: the simulator's is collected with the expert on first use, by
+   rank 0 only, under a file lock, while the other ranks wait at a barrier; a missing real
+   dataset is an error naming its path;
+6. split episodes into train/validation, fit the normaliser on the training episodes;
+7. train: AdamW + cosine schedule with warm-up, EMA, optional bf16 autocast, a tqdm bar per
+   epoch; validation loss on the held-out episodes; ``latest`` and ``best`` checkpoints;
+8. write ``summary.json`` (losses, timings, the episodes trained on, per-rank weight digests).
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from forcediff.workspace.checkpoint import (
+    CheckpointError,
+    build_policy,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from forcediff.workspace.config import ABLATIONS, TaskConfig, TrainConfig, ablation_name, validate_config
+
+CHECKPOINT_DIR = "checkpoints"
+LATEST = "latest.pt"
+BEST = "best.pt"
+SUMMARY = "summary.json"
+RESOLVED_CONFIG = "config.yaml"
+PAPER_CPU_STEP_S = 3.5
+"""Rough seconds per paper-scale training step (batch 64) on a 2-core CPU, for the warning
+printed before measuring; the measured figure follows after the first steps."""
+
+
+def log(msg: str, rank: int = 0) -> None:
+    """Print a line from rank 0 only (every rank when ``rank`` is None)."""
+    if rank == 0:
+        print(f"[forcediff.train] {msg}", flush=True)
+
+
+# ----------------------------------------------------------------------------- paths
+def original_cwd() -> Path:
+    """The directory train.py was started from (Hydra's original cwd when inside Hydra)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        if HydraConfig.initialized():
+            from hydra.utils import get_original_cwd
+
+            return Path(get_original_cwd())
+    except Exception:
+        pass
+    return Path.cwd()
+
+
+def resolve_path(p: str | os.PathLike) -> Path:
+    """Resolve a config path against the original working directory."""
+    p = Path(os.path.expanduser(str(p)))
+    return p if p.is_absolute() else (original_cwd() / p)
+
+
+def hydra_run_dir() -> Path | None:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        if HydraConfig.initialized():
+            return Path(HydraConfig.get().runtime.output_dir)
+    except Exception:
+        pass
+    return None
+
+
+# ----------------------------------------------------------------------------- distributed
+@dataclass
+class Dist:
+    """Process layout: single process (world_size 1) or one torchrun rank."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.enabled:
+            torch.distributed.barrier()
+
+    def broadcast_object(self, obj: Any) -> Any:
+        if not self.enabled:
+            return obj
+        box = [obj]
+        torch.distributed.broadcast_object_list(box, src=0)
+        return box[0]
+
+    def all_gather_object(self, obj: Any) -> list:
+        if not self.enabled:
+            return [obj]
+        out: list = [None] * self.world_size
+        torch.distributed.all_gather_object(out, obj)
+        return out
+
+    def mean(self, total: float, count: float) -> float:
+        """Global mean of per-rank sums ``total`` over per-rank counts ``count``."""
+        if self.enabled:
+            t = torch.tensor([total, count], dtype=torch.float64)
+            if self.device.type == "cuda":
+                t = t.to(self.device)
+            torch.distributed.all_reduce(t)
+            total, count = float(t[0]), float(t[1])
+        return total / max(count, 1.0)
+
+
+def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+    """``auto`` = CUDA (this rank's GPU) when present, else CPU."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"training.device={name} but CUDA is not available; use training.device=cpu")
+    if name == "cuda":
+        return torch.device("cuda", local_rank)
+    return torch.device(name)
+
+
+def init_distributed(c: TrainConfig) -> Dist:
+    """Start the process group when launched by torchrun (``WORLD_SIZE`` > 1)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    device = resolve_device(c.training.device, local)
+    if world > 1 and not torch.distributed.is_initialized():
+        backend = c.distributed.backend
+        if backend == "auto":
+            backend = "nccl" if device.type == "cuda" else "gloo"
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        torch.distributed.init_process_group(
+            backend=backend, timeout=datetime.timedelta(seconds=c.distributed.timeout_s))
+    return Dist(rank=rank, world_size=world, local_rank=local, device=device)
+
+
+class LossModule(torch.nn.Module):
+    """``forward(batch) = policy.compute_loss(batch)``, so DDP can wrap the loss computation."""
+
+    def __init__(self, policy: torch.nn.Module):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.policy.compute_loss(batch)
+
+
+# ----------------------------------------------------------------------------- dataset
+def _collect(path: Path, task: TaskConfig) -> None:
+    """Collect the simulator dataset with the expert (lazy import of forcediff.collect, which
+    holds a file lock so concurrent callers collect only once)."""
+    from forcediff.collect import ensure_dataset
+
+    ensure_dataset(path, task.n_demos, env=dict(task.env) if task.env else None,
+                   agent=dict(task.agent) if task.agent else None, workers=task.collect_workers,
+                   progress=True)
+
+
+def dataset_ready(path: Path, n_demos: int) -> bool:
+    """True when ``path`` is a replay buffer with at least ``n_demos`` episodes."""
+    if not path.exists():
+        return False
+    from forcediff.data.replay_buffer import ReplayBuffer
+
+    buf = ReplayBuffer.open(path, mode="r")
+    try:
+        return buf.n_episodes >= n_demos
+    finally:
+        buf.close()
+
+
+def ensure_task_dataset(c: TrainConfig, dist: Dist) -> Path:
+    """The task's dataset path, collecting it first for the simulator (rank 0, once)."""
+    path = resolve_path(c.task.dataset_path)
+    if c.task.source == "real":
+        if not path.exists():
+            raise FileNotFoundError(
+                f"task {c.task.name}: recorded dataset {path} does not exist (task.dataset_path). "
+                "Record demonstrations on the robot first (experiments/teleop.py robot=flexiv "
+                f"out={path}) or point task.dataset_path at an existing buffer.")
+        return path
+    if dist.is_main and not dataset_ready(path, c.task.n_demos):
+        log(f"dataset {path} is missing or has fewer than {c.task.n_demos} demonstrations: "
+            f"collecting them with the expert first ({c.task.collect_workers} workers)")
+        _collect(path, c.task)
+    dist.barrier()  # other ranks wait here while rank 0 collects
+    return path
+
+
+def select_episodes(buffer, c: TrainConfig) -> list[int]:
+    """Episodes to use: successful ones only (``task.only_successful``), at most ``n_demos``."""
+    outcomes = buffer.meta_values("outcome")
+    eps = [i for i in range(buffer.n_episodes)
+           if not c.task.only_successful or outcomes[i] in (None, "success")]
+    if c.task.n_demos > 0:
+        eps = eps[: c.task.n_demos]
+    if not eps:
+        raise ValueError(f"dataset {buffer.path}: no usable episodes (only_successful="
+                         f"{c.task.only_successful}, outcomes {sorted(set(map(str, outcomes)))})")
+    return eps
+
+
+# ----------------------------------------------------------------------------- schedule
+def cosine_with_warmup(warmup: int, total: int):
+    """LR multiplier: linear warm-up over ``warmup`` steps, then half a cosine to 0 at ``total``
+    (diffusers' ``get_cosine_schedule_with_warmup``)."""
+
+    def f(step: int) -> float:
+        if step < warmup:
+            return float(step) / float(max(1, warmup))
+        progress = float(step - warmup) / float(max(1, total - warmup))
+        return max(0.0, 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress))))
+
+    return f
+
+
+def make_scheduler(optimizer, c: TrainConfig, total_steps: int):
+    if c.training.lr_scheduler == "constant":
+        warm = c.training.lr_warmup_steps
+        fn = (lambda s: min(1.0, float(s) / max(1, warm)))  # noqa: E731
+    else:
+        fn = cosine_with_warmup(c.training.lr_warmup_steps, total_steps)
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, fn)
+
+
+# ----------------------------------------------------------------------------- helpers
+def weights_digest(module: torch.nn.Module) -> str:
+    """SHA-256 of every parameter and buffer (names and bytes): equal digests = equal weights."""
+    h = hashlib.sha256()
+    for name, t in sorted(module.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def shape_metadata(policy) -> dict[str, Any]:
+    from forcediff.schema import ALL_FIELDS, HORIZON, N_ACTION_STEPS, N_OBS_STEPS
+
+    return {"fields": {k: list(f.shape) for k, f in ALL_FIELDS.items()},
+            "horizon": int(getattr(policy, "horizon", HORIZON)),
+            "n_obs_steps": int(getattr(policy, "n_obs_steps", N_OBS_STEPS)),
+            "n_action_steps": int(getattr(policy, "n_action_steps", N_ACTION_STEPS))}
+
+
+class WandbLogger:
+    """wandb on rank 0 (``logging.mode`` disabled | offline | online); a no-op elsewhere."""
+
+    def __init__(self, c: TrainConfig, cfg: DictConfig, run_dir: Path, enabled: bool,
+                 run_id: str | None):
+        self.run = None
+        if not enabled or c.logging.mode == "disabled":
+            return
+        import wandb
+
+        os.environ.setdefault("WANDB_SILENT", "true")
+        self.run = wandb.init(
+            project=c.logging.project, entity=c.logging.entity, group=c.logging.group,
+            name=c.logging.name or run_dir.name, tags=list(c.logging.tags), mode=c.logging.mode,
+            dir=str(run_dir), id=run_id, resume="allow",
+            config=OmegaConf.to_container(cfg, resolve=True))
+
+    @property
+    def run_id(self) -> str | None:
+        return None if self.run is None else self.run.id
+
+    def log(self, data: dict[str, float], step: int) -> None:
+        if self.run is not None:
+            self.run.log(data, step=step)
+
+    def finish(self) -> None:
+        if self.run is not None:
+            self.run.finish()
+
+
+# ----------------------------------------------------------------------------- main
+def train(cfg: DictConfig) -> float:
+    """Run one training job from a composed config; returns the best validation loss (or the
+    last training loss when nothing is held out). See the module docstring for the steps."""
+    c = validate_config(cfg)
+    torch.set_num_threads(max(1, int(os.environ.get("OMP_NUM_THREADS", torch.get_num_threads()))))
+    dist = init_distributed(c)
+    try:
+        return _train(cfg, c, dist)
+    finally:
+        if dist.enabled and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+def _run_dir(c: TrainConfig, dist: Dist) -> Path:
+    if dist.is_main:
+        if c.run_dir is not None:
+            run_dir = resolve_path(c.run_dir)
+        else:
+            run_dir = hydra_run_dir() or resolve_path(
+                f"outputs/train/{time.strftime('%Y-%m-%d/%H-%M-%S')}")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        run_dir = run_dir.resolve()
+    else:
+        run_dir = None
+    return Path(dist.broadcast_object(str(run_dir) if run_dir else None))
+
+
+def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
+    from forcediff.data.normalizer import Normalizer
+    from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.data.sampler import split_episodes
+    from forcediff.model.ema import EMAModel
+
+    t_start = time.perf_counter()
+    main = dist.is_main
+    run_dir = _run_dir(c, dist)
+    ckpt_dir = run_dir / CHECKPOINT_DIR
+    name = ablation_name(OmegaConf.to_container(cfg.modalities))
+    modalities = dict(ABLATIONS[name])
+    resolved_yaml = OmegaConf.to_yaml(cfg, resolve=True)
+    if main:
+        (run_dir / RESOLVED_CONFIG).write_text(resolved_yaml)
+    log(f"ablation {name} {modalities}, scale {c.scale_name}, task {c.task.name}, device {dist.device}, "
+        f"world size {dist.world_size}, run dir {run_dir}", dist.rank)
+    if c.scale_name == "paper" and dist.device.type == "cpu":
+        log(f"paper scale on a CPU-only machine: {c.training.num_epochs} epochs of batch "
+            f"{c.data.batch_size} take very long here (roughly {PAPER_CPU_STEP_S:.1f} s per step; "
+            "a measured estimate follows after the first steps). For a CPU run use scale=smoke: "
+            f"python train.py +ablation={name} scale=smoke", dist.rank)
+
+    # ---- policy first: a wrong argument fails before any data work
+    torch.manual_seed(c.seed)
+    policy = build_policy(cfg.policy, modalities)
+
+    # ---- data
+    data_path = ensure_task_dataset(c, dist)
+    buffer = ReplayBuffer.open(data_path, mode="r")
+    episodes = select_episodes(buffer, c)
+    train_mask, val_mask = split_episodes(len(episodes), c.data.val_fraction, c.data.split_seed)
+    train_eps = [e for e, m in zip(episodes, train_mask) if m]
+    val_eps = [e for e, m in zip(episodes, val_mask) if m]
+    log(f"dataset {data_path}: {len(episodes)} episodes used of {buffer.n_episodes} "
+        f"({len(train_eps)} train, {len(val_eps)} validation)", dist.rank)
+    train_data, val_data = make_datasets(buffer, train_eps, val_eps, policy, c.data.in_memory)
+    normalizer = Normalizer().fit(normalizer_source(buffer, train_eps))
+    policy.set_normalizer(normalizer)
+    policy.to(dist.device)
+
+    # ---- optimisation
+    batches = train_data.batches(c.data.batch_size, shuffle=True, seed=c.seed, rank=dist.rank,
+                                 world_size=dist.world_size)
+    steps_per_epoch = len(batches)
+    if c.training.max_steps_per_epoch is not None:
+        steps_per_epoch = min(steps_per_epoch, c.training.max_steps_per_epoch)
+    total_steps = steps_per_epoch * c.training.num_epochs
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=c.training.lr, betas=tuple(c.training.betas),
+                                  weight_decay=c.training.weight_decay)
+    scheduler = make_scheduler(optimizer, c, total_steps)
+    e = c.training.ema
+    ema = EMAModel(policy, power=e.power, max_value=e.max_value, min_value=e.min_value,
+                   inv_gamma=e.inv_gamma, update_after_step=e.update_after_step) if e.enabled else None
+    model: torch.nn.Module = LossModule(policy)
+    if dist.enabled:
+        model = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
+            find_unused_parameters=c.distributed.find_unused_parameters)
+
+    # ---- resume
+    epoch0, global_step, best_val = 0, 0, math.inf
+    wandb_id = None
+    if c.resume:
+        latest = ckpt_dir / LATEST
+        if not latest.exists():
+            raise CheckpointError(f"resume=true but {latest} does not exist; give the run to continue "
+                                  "with run_dir=PATH (its checkpoints/latest.pt is read)")
+        ck = load_checkpoint(latest, map_location=dist.device)
+        policy.load_state_dict(ck["model"])
+        if ema is not None and ck.get("ema_model") is not None:
+            ema.averaged_model.load_state_dict(ck["ema_model"])
+            ema.load_state_dict(ck["ema_state"])
+        optimizer.load_state_dict(ck["optimizer"])
+        scheduler.load_state_dict(ck["lr_scheduler"])
+        prog = ck["progress"]
+        epoch0, global_step = int(prog["epoch"]), int(prog["global_step"])
+        best_val = float(prog["best_val_loss"])
+        wandb_id = ck.get("wandb_run_id")
+        if "sampler" in prog:
+            batches.load_state_dict(prog["sampler"])  # same windows, batch size and world size
+        rngs = ck["rng"]
+        if len(rngs) == dist.world_size:
+            set_rng_state(rngs[dist.rank])
+        else:
+            log(f"resume: checkpoint has RNG states of {len(rngs)} ranks, this run has "
+                f"{dist.world_size}: reseeding (not bit-exact)", dist.rank)
+            torch.manual_seed(c.seed + 7919 * (dist.rank + 1) + epoch0)
+        log(f"resumed from {latest} at epoch {epoch0} (step {global_step})", dist.rank)
+    else:
+        seed_everything(c.seed + 7919 * (dist.rank + 1))
+    logger = WandbLogger(c, cfg, run_dir, main, wandb_id)
+
+    # ---- loop
+    history: list[dict[str, float]] = []
+    last_train = math.nan
+    val_loss = math.nan
+    measured_eta = False
+    for epoch in range(epoch0, c.training.num_epochs):
+        model.train()
+        total, count = 0.0, 0
+        batches.set_epoch(epoch)
+        bar = _progress(iter_limited(batches, steps_per_epoch), steps_per_epoch,
+                        f"epoch {epoch + 1}/{c.training.num_epochs}", c.logging.progress_bar and main)
+        t_epoch = time.perf_counter()
+        for i, batch in enumerate(bar):
+            batch = to_device(batch, dist.device)
+            loss = model(batch)  # bf16 autocast inside the policy when training.bf16 (train_bf16)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if c.training.grad_clip_norm is not None:
+                torch.nn.utils.clip_grad_norm_(policy.parameters(), c.training.grad_clip_norm)
+            optimizer.step()
+            scheduler.step()
+            if ema is not None:
+                ema.step(policy)
+            global_step += 1
+            lv = float(loss.detach())
+            total, count = total + lv, count + 1
+            if hasattr(bar, "set_postfix"):
+                bar.set_postfix(loss=f"{lv:.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
+            logger.log({"train/loss": lv, "train/lr": scheduler.get_last_lr()[0]}, global_step)
+            if not measured_eta and main and i == 4 and c.scale_name == "paper" and dist.device.type == "cpu":
+                per = (time.perf_counter() - t_epoch) / 5
+                log(f"measured {per:.2f} s per step: the {total_steps} steps of this run need about "
+                    f"{per * total_steps / 3600:.1f} h on this machine (scale=smoke runs in minutes)")
+                measured_eta = True
+        last_train = dist.mean(total, count)
+        last_epoch = epoch + 1 == c.training.num_epochs
+        metrics = {"epoch": epoch + 1, "train_loss": last_train, "lr": scheduler.get_last_lr()[0],
+                   "epoch_time_s": time.perf_counter() - t_epoch}
+        if val_data is not None and ((epoch + 1) % c.training.val_every == 0 or last_epoch):
+            val_policy = ema.averaged_model if ema is not None else policy
+            val_loss = validate(val_policy, val_data, c, dist)
+            metrics["val_loss"] = val_loss
+        history.append(metrics)
+        logger.log({f"epoch/{k}": v for k, v in metrics.items()}, global_step)
+        log(" ".join(f"{k}={v:.5g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items()),
+            dist.rank)
+        improved = "val_loss" in metrics and metrics["val_loss"] < best_val
+        if improved:
+            best_val = metrics["val_loss"]
+        want_latest = (epoch + 1) % c.training.checkpoint_every == 0 or last_epoch
+        if want_latest or improved:
+            rngs = dist.all_gather_object(rng_state())
+            if main:
+                payload = {
+                    "config_yaml": resolved_yaml, "modalities": modalities,
+                    "model": policy.state_dict(),
+                    "ema_model": ema.averaged_model.state_dict() if ema is not None else None,
+                    "ema_state": ema.state_dict() if ema is not None else None,
+                    "normalizer": normalizer.state_dict(),
+                    "optimizer": optimizer.state_dict(), "lr_scheduler": scheduler.state_dict(),
+                    "shapes": shape_metadata(policy), "rng": rngs,
+                    "progress": {"epoch": epoch + 1, "global_step": global_step, "best_val_loss": best_val,
+                                 "sampler": {**batches.state_dict(), "epoch": epoch + 1, "position": 0}},
+                    "metrics": {k: float(v) for k, v in metrics.items()},
+                    "forcediff_version": _version(), "torch_version": str(torch.__version__),
+                    "wandb_run_id": logger.run_id,
+                    "dataset": {"path": str(data_path), "train_episodes": train_eps, "val_episodes": val_eps},
+                }
+                if want_latest:
+                    save_checkpoint(payload, ckpt_dir / LATEST)
+                if improved:
+                    save_checkpoint(payload, ckpt_dir / BEST)
+
+    # ---- summary
+    digests = dist.all_gather_object(weights_digest(policy))
+    result = best_val if math.isfinite(best_val) else last_train
+    if main:
+        outcomes = buffer.meta_values("outcome")
+        summary = {
+            "ablation": name, "modalities": modalities, "scale": c.scale_name, "seed": c.seed,
+            "world_size": dist.world_size, "device": str(dist.device),
+            "epochs": c.training.num_epochs, "start_epoch": epoch0, "global_step": global_step,
+            "steps_per_epoch": steps_per_epoch, "history": history,
+            "final_train_loss": last_train, "final_val_loss": val_loss, "best_val_loss": best_val,
+            "dataset": str(data_path), "train_episodes": train_eps, "val_episodes": val_eps,
+            "episode_outcomes": {str(i): outcomes[i] for i in train_eps + val_eps},
+            "rank_weight_digests": digests, "wall_time_s": time.perf_counter() - t_start,
+            "checkpoints": {"latest": str(ckpt_dir / LATEST), "best": str(ckpt_dir / BEST)},
+        }
+        (run_dir / SUMMARY).write_text(json.dumps(summary, indent=2, default=float))
+        if len(set(digests)) != 1:
+            raise RuntimeError(f"DDP ranks ended with different weights: {digests}")
+        log(f"done in {summary['wall_time_s']:.0f} s: final train loss {last_train:.5g}, best val loss "
+            f"{best_val:.5g}; checkpoints in {ckpt_dir}")
+    logger.finish()
+    buffer.close()
+    return float(result)
+
+
+def seed_everything(seed: int) -> None:
+    import random
+
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+@torch.no_grad()
+def validate(policy, data, c: TrainConfig, dist: Dist) -> float:
+    """Mean diffusion loss over the held-out episodes, with fixed noise (its own RNG stream, so
+    the training RNG is untouched and epochs are comparable)."""
+    was_training = policy.training
+    policy.eval()
+    total, count = 0.0, 0
+    devices = [dist.device] if dist.device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices):
+        torch.manual_seed(c.seed + 104_729 + dist.rank)
+        loader = data.batches(c.data.batch_size, shuffle=False, rank=dist.rank, world_size=dist.world_size)
+        for batch in iter_limited(loader, c.training.val_max_batches):
+            batch = to_device(batch, dist.device)
+            loss = policy.compute_loss(batch)
+            n = next(iter(batch.values())).shape[0]
+            total, count = total + float(loss) * n, count + n
+    policy.train(was_training)
+    return dist.mean(total, count)
+
+
+def _progress(it, total: int, desc: str, enabled: bool):
+    if not enabled:
+        return it
+    from tqdm.auto import tqdm
+
+    return tqdm(it, total=total, desc=desc, leave=True, dynamic_ncols=True, file=sys.stderr)
+
+
+def _version() -> str:
+    from forcediff import __version__
+
+    return __version__
+
+
+# ----------------------------------------------------------------------------- datasets
+def make_datasets(buffer, train_eps: list[int], val_eps: list[int], policy, in_memory: bool):
+    """:class:`forcediff.data.dataset.SequenceDataset` over the training and validation
+    episodes, with the policy's window geometry. The training windows live in RAM when
+    ``in_memory``; validation (a few episodes) reads from the zarr store, so the buffer is
+    not copied twice."""
+    from forcediff.data.dataset import SequenceDataset
+    from forcediff.schema import ALL_FIELDS, HORIZON, N_ACTION_STEPS, N_OBS_STEPS
+
+    keys = [k for k in ALL_FIELDS if k in buffer.keys]
+    geo = dict(horizon=int(getattr(policy, "horizon", HORIZON)),
+               n_obs_steps=int(getattr(policy, "n_obs_steps", N_OBS_STEPS)),
+               n_action_steps=int(getattr(policy, "n_action_steps", N_ACTION_STEPS)))
+
+    def mask(eps):
+        m = np.zeros(buffer.n_episodes, dtype=bool)
+        m[list(eps)] = True
+        return m
+
+    train = SequenceDataset(buffer, keys=keys, episode_mask=mask(train_eps), in_memory=in_memory, **geo)
+    val = SequenceDataset(buffer, keys=keys, episode_mask=mask(val_eps), in_memory=False, **geo) \
+        if val_eps else None
+    return train, val
+
+
+def normalizer_source(buffer, episodes: list[int]) -> dict[str, np.ndarray]:
+    """Every step of ``episodes`` for the fitted (low-dim) keys, key -> (N, ...), for
+    ``Normalizer.fit``: the normaliser sees the training episodes only."""
+    from forcediff.data.normalizer import FITTED_KEYS
+
+    parts = [buffer.get_episode(i, keys=FITTED_KEYS) for i in episodes]
+    return {k: np.concatenate([p[k] for p in parts]) for k in FITTED_KEYS}
+
+
+def iter_limited(loader, max_batches: int | None):
+    """At most ``max_batches`` batches of ``loader``'s current epoch."""
+    for j, batch in enumerate(loader):
+        if max_batches is not None and j >= max_batches:
+            break
+        yield batch
+
+
+# ----------------------------------------------------------------------------- multirun hook
+try:
+    from hydra.experimental.callback import Callback as _HydraCallback
+except Exception:  # pragma: no cover
+    _HydraCallback = object
+
+
+class EnsureDatasetCallback(_HydraCallback):
+    """Hydra callback: collect the simulator dataset once before a multirun launches its jobs.
+
+    Skipped when the sweep varies the task or scale (then each job's file-locked
+    ``ensure_dataset`` collects what it needs, still only once per dataset).
+    """
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        overrides = list(config.hydra.overrides.task)
+        swept = [o for o in overrides if "," in o or "range(" in o or "choice(" in o]
+        if any(o.lstrip("+~").startswith(("task", "scale")) for o in swept):
+            return
+        if config.task.source != "sim":
+            return
+        task: TaskConfig = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(TaskConfig),
+                                                               config.task))
+        path = resolve_path(task.dataset_path)
+        if not dataset_ready(path, task.n_demos):
+            log(f"multirun: collecting the dataset {path} once before the jobs start")
+            _collect(path, task)

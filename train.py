@@ -1,0 +1,46 @@
+"""Train a force-informed diffusion policy: ``python train.py +ablation=NAME [scale=smoke] [k=v ...]``.
+
+NAME is one of baseline, wrench, tactile, wrench_tactile (which force modalities the policy
+sees). Examples::
+
+    python train.py +ablation=wrench_tactile scale=smoke          # minutes on a CPU
+    python train.py +ablation=wrench_tactile                      # paper scale (GPU)
+    python train.py -m +ablation=baseline,wrench,tactile,wrench_tactile seed=0,1,2
+    torchrun --nproc_per_node=4 train.py +ablation=wrench_tactile # DDP
+    python train.py +ablation=wrench run_dir=outputs/train/... resume=true
+
+Configs live in conf/ (checked against forcediff/workspace/config.py); the loop is
+forcediff/workspace/train.py.
+"""
+
+import atexit
+import os
+import shutil
+import sys
+import tempfile
+
+import hydra
+from omegaconf import DictConfig
+
+import forcediff.workspace.config  # noqa: F401  (registers the structured schema `train_schema`)
+
+
+def _non_main_rank_overrides() -> None:
+    """Under torchrun only rank 0 owns a Hydra run directory: other ranks get a throw-away one
+    (they use rank 0's, broadcast by the driver) and write no .hydra/ files."""
+    if int(os.environ.get("RANK", "0")) > 0 and "-m" not in sys.argv and "--multirun" not in sys.argv:
+        scratch = tempfile.mkdtemp(prefix=f"forcediff_rank{os.environ['RANK']}_")
+        atexit.register(shutil.rmtree, scratch, ignore_errors=True)
+        sys.argv += [f"hydra.run.dir={scratch}", "hydra.output_subdir=null"]
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="config")
+def main(cfg: DictConfig) -> float:
+    from forcediff.workspace.train import train
+
+    return train(cfg)
+
+
+if __name__ == "__main__":
+    _non_main_rank_overrides()
+    main()

@@ -89,6 +89,7 @@ def plot_force_motion(samples_by_policy: dict[str, dict], out_stem=None, edges: 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm
+    from matplotlib.ticker import FuncFormatter
 
     from forcediff.analysis.tables import ordered_policies
 
@@ -119,9 +120,15 @@ def plot_force_motion(samples_by_policy: dict[str, dict], out_stem=None, edges: 
             ax.set_xlabel(label, fontsize=8)
             if j == 0:
                 ax.set_ylabel("displacement next 0.8 s (cm)", fontsize=8)
-    fig.tight_layout(rect=(0, 0, 0.9, 1))
-    cax = fig.add_axes((0.92, 0.1, 0.02, 0.8))
-    fig.colorbar(mesh, cax=cax, label="timesteps")
+    fig.tight_layout(rect=(0, 0, 0.86, 1))
+    cax = fig.add_axes((0.89, 0.12, 0.02, 0.76))
+    cb = fig.colorbar(mesh, cax=cax)
+    cb.set_label("timesteps per cell (log)", fontsize=8)
+    plain = FuncFormatter(lambda v, _: f"{v:g}")
+    cb.ax.yaxis.set_major_formatter(plain)
+    if vmax < 10:  # less than a decade: label the minor ticks too
+        cb.ax.yaxis.set_minor_formatter(plain)
+    cb.ax.tick_params(labelsize=7, which="both")
     if out_stem is not None:
         out_stem = Path(out_stem)
         out_stem.parent.mkdir(parents=True, exist_ok=True)

@@ -25,6 +25,7 @@ import numpy as np
 from forcediff.analysis.reactions import failed_reactions
 from forcediff.analysis.stats import mean_sem, wilson_interval
 from forcediff.safety import Outcome
+from forcediff.schema import MAX_EPISODE_STEPS
 
 TRACE_KEYS: tuple[str, ...] = ("f_net", "f_peak", "tcp_pos", "action")
 EPISODES_DIR = "episodes"
@@ -140,10 +141,13 @@ def read_records(out_dir) -> list[EpisodeRecord]:
 def summarize(records, policy: str | None = None) -> dict:
     """Per-policy summary: outcome counts, success rate with its Wilson 95 % interval,
     success time mean ± sem (s, successful episodes only), failed reactions (total and by
-    net / peak force)."""
+    net / peak force). ``truncated`` counts timeouts cut by a step limit before the task's
+    120 s (smoke runs), which are not real timeouts."""
     records = list(records)
     counts = {o: sum(r.outcome == o for r in records) for o in OUTCOMES}
-    truncated = sum(r.outcome == Outcome.RUNNING.value for r in records)
+    truncated = sum(r.outcome == Outcome.RUNNING.value
+                    or (r.outcome == Outcome.TIMEOUT.value and r.n_steps < MAX_EPISODE_STEPS)
+                    for r in records)
     times = [r.success_time for r in records if r.outcome == Outcome.SUCCESS.value]
     t_mean, t_sem = mean_sem(times)
     reports = [failed_reactions(r.f_net, r.f_peak, r.tcp_pos) for r in records]

@@ -131,48 +131,20 @@ def _build(spec, **kwargs):
 # ----------------------------------------------------------------------------- videos
 def _frame(env, obs: Mapping[str, np.ndarray], height: int = 256) -> np.ndarray:
     """external view | eye-in-hand camera | tactile image, side by side, uint8 RGB."""
-    import cv2
-
+    from forcediff.sim.video import side_by_side
     from forcediff.tactile import tactile_image
 
     panels = []
-    render = getattr(getattr(env, "unwrapped", env), "render_external", None) or getattr(env, "render", None)
+    render = getattr(env, "render", None)
     if render is not None:
         try:
             ext = render()
         except Exception:  # noqa: BLE001 - a renderer-less machine still gets the other panels
             ext = None
         if isinstance(ext, np.ndarray) and ext.ndim == 3:
-            panels.append(ext)
-    panels.append(np.asarray(obs["camera"]))
-    tac = tactile_image(obs["tactile"])
-    panels.append(cv2.resize(tac, (tac.shape[1] * height // tac.shape[0], height),
-                             interpolation=cv2.INTER_NEAREST))
-    scaled = [p if p.shape[0] == height else cv2.resize(p, (p.shape[1] * height // p.shape[0], height))
-              for p in panels]
-    return np.concatenate([np.ascontiguousarray(p[..., :3], dtype=np.uint8) for p in scaled], axis=1)
-
-
-def write_video(frames, path, fps: float) -> Path:
-    """Write RGB frames (list of (H, W, 3) uint8) to an mp4 (imageio-ffmpeg, else OpenCV)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    h, w = frames[0].shape[:2]
-    frames = [f[: h - h % 2, : w - w % 2] for f in frames]
-    try:
-        import imageio.v2 as imageio
-
-        with imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1) as wr:
-            for f in frames:
-                wr.append_data(f)
-    except Exception:  # noqa: BLE001 - no ffmpeg: fall back to OpenCV's writer
-        import cv2
-
-        wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, frames[0].shape[1::-1])
-        for f in frames:
-            wr.write(f[..., ::-1])
-        wr.release()
-    return path
+            panels.append(np.ascontiguousarray(ext[..., :3], dtype=np.uint8))
+    panels += [np.asarray(obs["camera"], dtype=np.uint8), tactile_image(obs["tactile"])]
+    return side_by_side(*panels, height=height)
 
 
 # ----------------------------------------------------------------------------- workers
@@ -217,7 +189,9 @@ def _run_task(job: PolicyJob, index: int, max_steps: int | None, video: bool, la
                                     meta={**job.meta, "max_steps": max_steps, "latency_steps": latency_steps})
     write_record(job.out, rec)
     if video and frames:
-        write_video(frames, Path(job.out) / VIDEO_DIR / f"episode_{index:04d}.mp4", CONTROL_HZ)
+        from forcediff.sim.video import write_mp4
+
+        write_mp4(Path(job.out) / VIDEO_DIR / f"episode_{index:04d}.mp4", frames, fps=CONTROL_HZ)
     return {"policy": job.name, "index": index, "outcome": rec.outcome, "success_time": rec.success_time,
             "n_steps": rec.n_steps, "wall_time": time.perf_counter() - t0}
 

@@ -1,0 +1,68 @@
+"""`python eval.py` end to end: tiny checkpoints trained by train.py (scale=test, synthetic
+buffer), rolled out in the real CabinetEnv on two evaluation scenes with a short step limit."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from forcediff.task import eval_seed
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow   # two train.py runs + two eval.py runs: ~1-2 min on 2 busy cores
+
+
+def _run(args, cwd):
+    env = dict(os.environ, OMP_NUM_THREADS="1", WANDB_MODE="disabled", HYDRA_FULL_ERROR="1")
+    r = subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, f"{args[0]} failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+    return r
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    from forcediff.data.synthetic import make_synthetic_buffer
+
+    d = tmp_path_factory.mktemp("evalcli")
+    make_synthetic_buffer(d / "buf.zarr", 3, 30)
+    out = {}
+    for abl in ("baseline", "wrench_tactile"):
+        _run([str(ROOT / "train.py"), f"+ablation={abl}", "scale=test", f"task.dataset_path={d / 'buf.zarr'}",
+              f"run_dir={d / abl}"], cwd=d)
+        out[abl] = d / abl / "checkpoints" / "latest.pt"
+    return d, out
+
+
+def test_eval_cli_one_checkpoint_two_scenes(checkpoints):
+    d, ck = checkpoints
+    out = d / "eval_one"
+    r = _run([str(ROOT / "eval.py"), f"checkpoint={ck['wrench_tactile']}", "n_scenes=2", "max_steps=12",
+              "workers=1", "n_videos=1", f"out={out}"], cwd=d)
+    s = json.loads((out / "summary.json").read_text())
+    for k in ("n", "success", "timeout", "excessive_force", "success_time_mean", "success_time_sem",
+              "failed_reactions"):
+        assert k in s
+    assert s["n"] == 2 and s["success"] + s["timeout"] + s["excessive_force"] == 2
+    assert s["seeds"] == [eval_seed(0), eval_seed(1)] and s["modalities"] == {"wrench": True, "tactile": True}
+    assert s["policy"] == "wrench_tactile" and s["steps"] <= 24
+    assert sorted(p.name for p in (out / "episodes").iterdir()) == ["episode_0000.npz", "episode_0001.npz"]
+    assert (out / "videos" / "episode_0000.mp4").stat().st_size > 1000
+    assert (out / "table.md").exists() and (out / "heatmaps.png").exists()
+    assert "wrench_tactile: " in r.stdout
+
+
+def test_eval_cli_several_checkpoints_same_scenes_and_combined_table(checkpoints):
+    d, ck = checkpoints
+    out = d / "eval_two"
+    _run([str(ROOT / "eval.py"), f"checkpoints=[{ck['baseline']},{ck['wrench_tactile']}]", "n_scenes=2",
+          "max_steps=10", "workers=2", "n_videos=0", f"out={out}"], cwd=d)
+    seeds = {p: json.loads((out / p / "summary.json").read_text())["seeds"]
+             for p in ("baseline", "wrench_tactile")}
+    assert seeds["baseline"] == seeds["wrench_tactile"] == [eval_seed(0), eval_seed(1)]
+    table = (out / "table.md").read_text()
+    assert "| baseline | 2 |" in table and "| wrench_tactile | 2 |" in table
+    assert json.loads((out / "baseline" / "summary.json").read_text())["modalities"] == {"wrench": False,
+                                                                                          "tactile": False}

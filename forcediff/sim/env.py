@@ -94,15 +94,13 @@ class NoiseConfig:
 class SimState:
     """A full snapshot for lookahead: restore with :meth:`CabinetEnv.set_state`."""
 
-    physics: np.ndarray
+    physics: mujoco.MjData
+    """A copy of the full MjData (mj_copyData: state, warm start, sleep state)."""
     setpoint: np.ndarray
     target: np.ndarray
     command: bool
     suction: SuctionState
     extra: dict = field(default_factory=dict)
-
-
-_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION | mujoco.mjtState.mjSTATE_WARMSTART
 
 
 def _obs_space() -> gym.spaces.Dict:
@@ -307,20 +305,19 @@ class CabinetEnv(gym.Env):
     def get_state(self) -> SimState:
         """Full copy of the simulation state (physics, set-point, suction)."""
         m, d = self.model, self.data
-        buf = np.empty(mujoco.mj_stateSize(m, _STATE_SPEC))
-        mujoco.mj_getState(m, d, buf, _STATE_SPEC)
+        buf = mujoco.MjData(m)
+        mujoco.mj_copyData(buf, m, d)
         return SimState(buf, self._setpoint.copy(), self._target.copy(), self._command,
                         self.suction.state.copy())
 
     def set_state(self, state: SimState) -> None:
         """Restore a :meth:`get_state` snapshot (the episode clock and monitor are untouched)."""
         m, d = self.model, self.data
-        mujoco.mj_setState(m, d, state.physics, _STATE_SPEC)
+        mujoco.mj_copyData(d, m, state.physics)
         self._setpoint = state.setpoint.copy()
         self._target = state.target.copy()
         self._command = state.command
         self.suction.restore(state.suction, d)
-        mujoco.mj_forward(m, d)
 
     @contextlib.contextmanager
     def lookahead(self):

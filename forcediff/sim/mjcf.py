@@ -20,6 +20,9 @@ Physics choices (see the ``sim`` README section):
   * timestep 5 ms, pyramidal friction cones, Newton solver, implicitfast integrator: a
     scratch study found it ≈ 2.8x faster than 2 ms elliptic and stable under jam loads;
     speed matters because the expert simulates ahead.
+  * objects at rest sleep (MuJoCo 4 sleeping islands, woken by any contact with an awake
+    body; the end-effector never sleeps): about 2x faster in a packed scene.
+  * rendering: no shadows, no multisampling, 16-slice cylinders (software GL cost).
   * contact solimp "0.95 0.99 0.001" (stiff, least interpenetration between upright cans).
   * Coulomb friction (one coefficient: sliding pushes are governed by kinetic friction):
     floor and walls 0.25 (cardboard / painted aluminium on melamine laminate: kinetic
@@ -58,6 +61,12 @@ class PhysicsConfig:
     iterations: int = 50
     ls_iterations: int = 10
     tolerance: float = 1e-7
+    sleep: bool = True
+    """Let objects at rest sleep (MuJoCo islands): ≈2x faster; a touch wakes them."""
+    sleep_tolerance: float = 1e-3
+    """Velocity (m/s, rad/s) below which a resting object may fall asleep."""
+    memory: str = "8M"
+    """MuJoCo arena size (keeps lookahead snapshots small)."""
     friction_floor: float = 0.25
     friction_object: float = 0.2
     friction_ee: float = 0.1
@@ -136,10 +145,13 @@ def build_mjcf(scene: Scene, cfg: PhysicsConfig | None = None,
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{cfg.timestep}" cone="{cfg.cone}" solver="Newton" integrator="implicitfast"
           iterations="{cfg.iterations}" ls_iterations="{cfg.ls_iterations}"
-          tolerance="{cfg.tolerance}"/>
+          tolerance="{cfg.tolerance}" sleep_tolerance="{cfg.sleep_tolerance}">
+    <flag sleep="{'enable' if cfg.sleep else 'disable'}"/>
+  </option>
+  <size memory="{cfg.memory}"/>
   <visual>
     <global offwidth="{offscreen_size[0]}" offheight="{offscreen_size[1]}"/>
-    <quality shadowsize="0"/>
+    <quality shadowsize="0" offsamples="0" numslices="16" numstacks="1" numquads="1"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.45 0.45 0.45" specular="0 0 0"/>
   </visual>
   <default>
@@ -175,7 +187,7 @@ def build_mjcf(scene: Scene, cfg: PhysicsConfig | None = None,
     {goal_lines}
     <camera name="overhead" pos="{D / 2 - 0.1} 0 1.05" xyaxes="0 -1 0 1 0 0" fovy="45"/>
     <camera name="front" pos="-0.55 0.0 0.45" xyaxes="0 -1 0 0.55 0 0.835" fovy="50"/>
-    <body name="ee" pos="0 0 0" gravcomp="1">
+    <body name="ee" pos="0 0 0" gravcomp="1" sleep="never">
       <joint name="ee_x" type="slide" axis="1 0 0" damping="{cfg.damping_lin}" ref="0"/>
       <joint name="ee_y" type="slide" axis="0 1 0" damping="{cfg.damping_lin}"/>
       <joint name="ee_z" type="slide" axis="0 0 1" damping="{cfg.damping_lin}"/>

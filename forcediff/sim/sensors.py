@@ -42,6 +42,7 @@ class SkinConfig:
         distal_x: x_tcp of the patch's distal edge (the patch wraps the nose's flank).
         sigma: Gaussian spread of a contact over the taxels, m; 0 bins each contact onto its
             nearest taxel (a whole contact force on one taxel).
+        edge_tolerance: see the attribute.
         min_side_offset: a contact counts as on a side face only if |y_tcp| exceeds this, m
             (head-on nose contacts reach only the wrench).
     """
@@ -51,6 +52,9 @@ class SkinConfig:
     distal_x: float = -0.004
     sigma: float = 0.01
     min_side_offset: float = 0.004
+    edge_tolerance: float = 0.001
+    """Contacts up to this far outside the patch edge still count (MuJoCo puts a face's
+    contact points exactly on the plate's top and bottom edges, which the patch spans)."""
 
     @property
     def center_x(self) -> float:
@@ -92,6 +96,13 @@ def tcp_to_sensor(f_tcp: np.ndarray, side: int) -> np.ndarray:
     return np.stack([-f[..., 0], -f[..., 2], -f[..., 1]], axis=-1)  # z = -y, x = -x, y = -z
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of (..., 3) arrays (faster than np.cross on tiny inputs)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
 class ContactSensors:
     """Per-physics-step contact bookkeeping and per-control-period means.
 
@@ -124,13 +135,6 @@ class ContactSensors:
         self._n = 0
         self.last_ee_contacts: list[tuple[int, float]] = []
 
-    def _contact_world_force(self, data, i: int, on_geom: int) -> np.ndarray:
-        """World-frame force of contact i acting on geom ``on_geom`` (N)."""
-        mujoco.mj_contactForce(self.model, data, i, self._f6)
-        frame = data.contact.frame[i].reshape(3, 3)
-        f = frame.T @ self._f6[:3]  # force on geom2 (normal points from geom1 to geom2)
-        return f if data.contact.geom2[i] == on_geom else -f
-
     def accumulate(self, data: mujoco.MjData, held_body: int = -1) -> None:
         """Add this physics step's contact forces to the period's sums.
 
@@ -146,46 +150,64 @@ class ContactSensors:
         torque = np.zeros(3)
         self.last_ee_contacts = []
         if ncon:
-            g1 = data.contact.geom1[:ncon]
-            g2 = data.contact.geom2[:ncon]
-            b1, b2 = self._geom_body[g1], self._geom_body[g2]
-            ee1, ee2 = self._is_ee[g1], self._is_ee[g2]
-            rel = np.flatnonzero(ee1 | ee2)
-            for i in rel:
-                ee_g = g1[i] if ee1[i] else g2[i]
-                other_b = b2[i] if ee1[i] else b1[i]
-                f = self._contact_world_force(data, i, ee_g)
-                p = data.contact.pos[i]
-                self.last_ee_contacts.append((int(other_b), float(np.linalg.norm(f))))
-                if self._is_skin[ee_g]:
-                    self._add_skin(R.T @ (p - tcp), R.T @ f)
-                if other_b == held_body:
-                    continue  # internal to the rigid (end-effector + held object) pair
-                force += f
-                torque += np.cross(p - tcp, f)
+            geom = data.contact.geom[:ncon]
+            ee = self._is_ee[geom]  # (n, 2)
+            sel = ee[:, 0] | ee[:, 1]
             if held_body >= 0:
-                for i in np.flatnonzero(((b1 == held_body) & ~ee2) | ((b2 == held_body) & ~ee1)):
-                    og = g1[i] if b1[i] == held_body else g2[i]
-                    f = self._contact_world_force(data, i, og)
-                    force += f
-                    torque += np.cross(data.contact.pos[i] - tcp, f)
+                hb = self._geom_body[geom] == held_body
+                held_c = (hb[:, 0] & ~ee[:, 1]) | (hb[:, 1] & ~ee[:, 0])
+                sel = sel | held_c
+            idx = np.flatnonzero(sel)
+            if idx.size:
+                self._add_contacts(data, idx, geom[idx], ee[idx], held_body, tcp, R, force, torque)
         if held_body >= 0:
             w = np.array([0.0, 0.0, -GRAVITY * self.model.body_mass[held_body]])
             force += w
-            torque += np.cross(data.xipos[held_body] - tcp, w)
+            torque += _cross(data.xipos[held_body] - tcp, w)
         self._wrench_sum[0:3] += R.T @ force
         self._wrench_sum[3:6] += R.T @ torque
 
+    def _add_contacts(self, data, idx, geom, ee, held_body, tcp, R, force, torque) -> None:
+        k = idx.size
+        f_c = np.empty((k, 3))
+        for j, i in enumerate(idx):
+            mujoco.mj_contactForce(self.model, data, int(i), self._f6)
+            f_c[j] = self._f6[:3]
+        frames = data.contact.frame[idx].reshape(k, 3, 3)
+        f_w = np.einsum("kji,kj->ki", frames, f_c)  # force on geom2 (normal: geom1 -> geom2)
+        body = self._geom_body[geom]
+        is_ee = ee[:, 0] | ee[:, 1]
+        # the geom a force acts on: the end-effector's for its contacts, else the held object's
+        on2 = np.where(is_ee, ee[:, 1], body[:, 1] == held_body)
+        f_w = np.where(on2[:, None], f_w, -f_w)
+        other = np.where(ee[:, 0], body[:, 1], body[:, 0])
+        internal = is_ee & (other == held_body)  # ee <-> held object: inside the rigid pair
+        ext = ~internal
+        pos = data.contact.pos[idx]
+        force += f_w[ext].sum(axis=0)
+        torque += _cross(pos[ext] - tcp, f_w[ext]).sum(axis=0)
+        if is_ee.any():
+            norms = np.linalg.norm(f_w[is_ee], axis=1)
+            self.last_ee_contacts = list(zip(other[is_ee].tolist(), norms.tolist()))
+            ee_geom = np.where(ee[:, 0], geom[:, 0], geom[:, 1])
+            skin = is_ee & self._is_skin[ee_geom]
+            if skin.any():
+                p_l = (pos[skin] - tcp) @ R  # rows: R.T @ (p - tcp)
+                f_l = f_w[skin] @ R
+                self._add_skin(p_l, f_l)
+
     def _add_skin(self, p_tcp: np.ndarray, f_tcp: np.ndarray) -> None:
+        """Keep the contacts (k, 3) TCP frame that lie on a patch, per side."""
         s = self.skin
-        y = p_tcp[1]
-        if abs(y) < s.min_side_offset:
-            return
-        if abs(p_tcp[0] - s.center_x) > s.patch_size / 2 or abs(p_tcp[2]) > s.patch_size / 2:
-            return
-        side = LEFT if y > 0 else RIGHT
-        self._skin_pts[side].append(np.array([p_tcp[0], p_tcp[2]]))
-        self._skin_f[side].append(tcp_to_sensor(f_tcp, side))
+        y = p_tcp[:, 1]
+        half = s.patch_size / 2 + s.edge_tolerance
+        on = ((np.abs(y) >= s.min_side_offset)
+              & (np.abs(p_tcp[:, 0] - s.center_x) <= half)
+              & (np.abs(p_tcp[:, 2]) <= half))
+        for side, mask in ((LEFT, on & (y > 0)), (RIGHT, on & (y < 0))):
+            if mask.any():
+                self._skin_pts[side].append(p_tcp[mask][:, [0, 2]])
+                self._skin_f[side].append(tcp_to_sensor(f_tcp[mask], side))
 
     # ----------------------------------------------------------------------------------
     def period_means(self) -> tuple[np.ndarray, np.ndarray]:
@@ -199,6 +221,6 @@ class ContactSensors:
         tactile = np.zeros((2, N_TAXELS, 3))
         for side in (LEFT, RIGHT):
             if self._skin_pts[side]:
-                w = kernel_weights(np.array(self._skin_pts[side]), self.skin)  # (k, 49)
-                tactile[side] = w.T @ np.array(self._skin_f[side])
+                w = kernel_weights(np.concatenate(self._skin_pts[side]), self.skin)  # (k, 49)
+                tactile[side] = w.T @ np.concatenate(self._skin_f[side])
         return self._wrench_sum / n, tactile / n

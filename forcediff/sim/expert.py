@@ -1,0 +1,300 @@
+"""The scripted expert: plays the paper's teleoperator (§V.C) in simulation.
+
+``ScriptedExpert(env)`` implements the rollout :class:`~forcediff.rollout.Agent` protocol
+(``n_obs_steps = 1``; ``act`` returns chunks of ``chunk`` = 8 actions, like the policy's
+n_action_steps). It acts only through the 8-d action; the lookahead it uses to *choose* a
+motion runs on a copy of the state (``env.lookahead()``), and every executed motion goes
+through ``env.step`` via the rollout loop.
+
+Behaviour (the paper's criteria, with privileged state for deciding):
+
+1. **Lane.** The target sits in the back row; the expert heads for it along a lane on the
+   column boundary beside it (the rounded nose wedges between two columns), chosen by the
+   room its rows have (:func:`~forcediff.sim.expert_geometry.lane_room`); on a tie the
+   initial bias alternates +y (even seeds) / -y (odd seeds), as the operator alternated
+   forward-left and forward-right. The lane merges diagonally onto the target's face.
+2. **Push (snaking).** Every 0.8 s a handful of candidate motions (advance, diagonal,
+   sweep, yaw, back off while shifting, relax) are simulated ahead; the expert executes the
+   one making most progress along the lane while the predicted forces stay under the
+   warning level — pushing obstacles aside gives the sinusoidal snaking motion.
+3. **Warning reaction.** When every forward candidate would pass the force budget, the
+   best feasible one is a back-off / sideways re-orientation (moving away from the jammed
+   cluster); the reaction is visible in the measured forces.
+4. **Re-entry.** When progress stalls for ``stall_s`` seconds the expert retracts to the
+   opening and re-enters on the next lane.
+5. **Grasp, retract, drop.** Near the target the suction is switched on; the cup seals
+   (the pressure confirms, the lookahead predicts which object is held); the target is
+   pulled back along the lane to HOME_POSE and released above the goal region.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping
+
+import numpy as np
+
+from forcediff.schema import make_action, quat_to_yaw
+from forcediff.sim.expert_geometry import (
+    ENTRY_X,
+    Path,
+    approach_path,
+    diagonal_yaw,
+    grasp_pose,
+    lane_room,
+    lane_y,
+    wrap,
+)
+from forcediff.sim.expert_search import WINDOW, Candidate, Limits, chunk_actions, evaluate
+from forcediff.task import HOME_POSE, at_home
+
+EXPERT_VERSION = "0.1"
+Z_TRAVEL: float = float(HOME_POSE[2])
+"""TCP height during the whole episode, m (the plate's mid-height on the objects)."""
+MAX_LEAD: float = 0.004
+"""Largest distance (m) a new chunk starts from the measured TCP (caps the stored spring
+force of the compliant drive at ~12 N)."""
+
+
+class ScriptedExpert:
+    """Privileged scripted expert (see the module docstring).
+
+    Args:
+        env: the :class:`~forcediff.sim.env.CabinetEnv` it plans with (required to act).
+        chunk: actions per ``act`` call (8 = the policy's n_action_steps).
+        stall_s: seconds without 1 cm of progress before retracting and re-entering.
+        max_lanes: lane attempts before giving up (then it keeps trying the last lane).
+        limits: force budget of the lookahead (:class:`~forcediff.sim.expert_search.Limits`).
+        x_merge: depth (m) where a lane turns diagonally onto the target's face.
+        verbose: print phase changes.
+    """
+
+    name = "scripted_expert"
+    version = EXPERT_VERSION
+    n_obs_steps = 1
+
+    def __init__(self, env=None, chunk: int = WINDOW, stall_s: float = 6.4,
+                 max_lanes: int = 4, limits: Limits | dict | None = None,
+                 x_merge: float = 0.30, verbose: bool = False):
+        self.env = env
+        if int(chunk) != WINDOW:
+            raise ValueError(f"chunk must be {WINDOW} (the lookahead window), got {chunk}")
+        self.chunk = int(chunk)
+        self.stall_chunks = max(2, int(round(stall_s / (0.1 * self.chunk))))
+        self.max_lanes = int(max_lanes)
+        self.limits = Limits(**limits) if isinstance(limits, dict) else (limits or Limits())
+        self.x_merge = float(x_merge)
+        self.verbose = bool(verbose)
+        self.reset(None)
+
+    # ------------------------------------------------------------------------------ API
+    def reset(self, seed: int | None) -> None:
+        self.seed = seed
+        self.bias = 1 if (seed is None or int(seed) % 2 == 0) else -1
+        self.phase = "plan"
+        self.lanes: list[float] = []
+        self.lane_i = 0
+        self.path: Path | None = None
+        self.cmd: np.ndarray | None = None
+        self.hist_net = np.zeros(WINDOW)
+        self.hist_peak = np.zeros(WINDOW)
+        self.best_to_go = math.inf
+        self.stall = 0
+        self.release_steps = 0
+        self.last_label = ""
+        self.events: list[tuple[float, str]] = []
+        self.n_evals = 0
+        self.t = 0.0
+
+    def act(self, obs_history: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> np.ndarray:
+        if self.env is None:
+            raise RuntimeError("ScriptedExpert needs the environment it plans with: "
+                               "ScriptedExpert(env=env)")
+        env = getattr(self.env, "unwrapped", self.env)
+        priv = info["privileged"]
+        tcp = np.asarray(obs_history["tcp_pose"][-1], dtype=np.float64)
+        pose = np.array([tcp[0], tcp[1], float(quat_to_yaw(tcp[3:7]))])
+        self.t = float(info.get("sim_time", 0.0))
+        if self.cmd is None:
+            self.cmd = pose.copy()
+        if self.phase == "plan":
+            self._plan(priv)
+        if self.phase in ("push", "reenter") and priv["target_held"]:
+            self._set_phase("retract")
+            self._retract_path(pose)
+        if self.phase == "retract" and tcp[0] < ENTRY_X + 0.01:
+            self._set_phase("home")
+        if self.phase == "home" and at_home(tcp) and priv["target_held"]:
+            self._set_phase("release")
+        if self.phase in ("retract", "home") and not priv["target_held"]:
+            # lost the target: go back in on the same lane
+            self._set_phase("reenter")
+            self.path = Path([(pose[0], pose[1], pose[2]), (ENTRY_X, pose[1], 0.0)])
+        if self.phase == "release":
+            return self._hold_home(suction=False)
+        if self.phase == "home":
+            return self._go_home(pose)
+        suction = self.phase == "retract" or (self.phase == "push" and self._near_grasp(pose))
+        want = 0 if self.phase == "retract" else None
+        cand = self._search(env, pose, priv, suction, want)
+        if self.phase == "reenter" and self.path.to_go(pose) < 0.01:
+            self._next_lane(priv)
+        elif self.phase == "push":
+            self._track_progress(pose)
+        return cand.actions
+
+    # ------------------------------------------------------------------------ planning
+    def _set_phase(self, phase: str) -> None:
+        self.phase = phase
+        self.events.append((self.t, phase))
+        if self.verbose:
+            print(f"[expert] t={self.t:5.1f} s {phase}")
+
+    def _plan(self, priv) -> None:
+        ty = float(priv["xyz"][0, 1])
+        sides = [self.bias, -self.bias]
+        rooms = [lane_room(priv["cells"][1:], priv["kinds"][1:], lane_y(ty, s)) for s in sides]
+        order = sorted(range(2), key=lambda i: -rooms[i] + (0.0 if i == 0 else 0.005))
+        self.lanes = [lane_y(ty, sides[i]) for i in order]
+        self.lanes += self.lanes  # a second try of each
+        self.lane_i = 0
+        self._push_path(priv)
+        self._set_phase("push")
+
+    def _push_path(self, priv) -> None:
+        lane = self.lanes[min(self.lane_i, len(self.lanes) - 1)]
+        txy = priv["xyz"][0, :2]
+        th = diagonal_yaw(lane, txy, self.x_merge)
+        g = grasp_pose(priv["kinds"][0], priv["xyz"][0], float(priv["yaw"][0]), th)
+        self.grasp = g
+        self.path = approach_path(lane, g, self.x_merge)
+        self.best_to_go = math.inf
+        self.stall = 0
+
+    def _retract_path(self, pose) -> None:
+        lane = self.lanes[min(self.lane_i, len(self.lanes) - 1)]
+        wps = [(pose[0], pose[1], pose[2]), (self.x_merge, lane, 0.0), (ENTRY_X - 0.01, lane, 0.0)]
+        if pose[0] < self.x_merge:
+            wps = [wps[0], (ENTRY_X - 0.01, pose[1], 0.0)]
+        self.path = Path(wps)
+
+    def _next_lane(self, priv) -> None:
+        self.lane_i += 1
+        self._push_path(priv)
+        self._set_phase("push")
+
+    def _track_progress(self, pose) -> None:
+        tg = self.path.to_go(pose)
+        if tg < self.best_to_go - 0.01:
+            self.best_to_go = tg
+            self.stall = 0
+        else:
+            self.stall += 1
+        if self.stall >= self.stall_chunks and self.lane_i < self.max_lanes - 1:
+            self._set_phase("reenter")
+            lane = self.lanes[min(self.lane_i, len(self.lanes) - 1)]
+            nxt = self.lanes[min(self.lane_i + 1, len(self.lanes) - 1)]
+            wps = [(pose[0], pose[1], pose[2])]
+            if pose[0] > self.x_merge:
+                wps.append((self.x_merge, lane, 0.0))
+            wps += [(ENTRY_X, lane, 0.0), (ENTRY_X, nxt, 0.0)]
+            self.path = Path(wps)
+
+    def _near_grasp(self, pose) -> bool:
+        s, lat = self.path.project(pose[:2])
+        return self.path.length - s < 0.05 and lat < 0.03
+
+    # -------------------------------------------------------------------------- search
+    def _start(self, pose) -> np.ndarray:
+        """Start of the next chunk: the last command, pulled to within MAX_LEAD of the TCP."""
+        c = self.cmd.copy()
+        d = c[:2] - pose[:2]
+        n = float(np.linalg.norm(d))
+        if n > MAX_LEAD:
+            c[:2] = pose[:2] + d * (MAX_LEAD / n)
+        dy = wrap(c[2] - pose[2])
+        c[2] = pose[2] + float(np.clip(dy, -0.05, 0.05))
+        return c
+
+    def _candidates(self, pose, start) -> list[Candidate]:
+        path = self.path
+        s0, _ = path.project(pose[:2])
+        out = []
+
+        def frame(s):
+            p = path.at(s)
+            i = int(np.clip(np.searchsorted(path.cum, s, side="right") - 1, 0, len(path.seg_len) - 1))
+            u = path.seg_dir[i]
+            return p, u, np.array([-u[1], u[0]])
+
+        # signed lateral offset of the TCP from the path
+        p0, u0, n0 = frame(s0)
+        lat0 = float((pose[:2] - p0[:2]) @ n0)
+
+        def make(label, a, lat, dyaw=0.0):
+            p, u, n = frame(s0 + a)
+            lat = float(np.clip(lat, -0.035, 0.035))
+            xy = p[:2] + lat * n
+            yaw = float(np.clip(wrap(p[2] + dyaw), -math.pi / 3, math.pi / 3))
+            out.append(Candidate(label, np.array([xy[0], xy[1], yaw])))
+
+        make("advance", 0.024, 0.3 * lat0)
+        make("advance_slow", 0.010, 0.5 * lat0)
+        for sgn, tag in ((1, "L"), (-1, "R")):
+            make(f"diag{tag}", 0.016, lat0 + sgn * 0.010)
+            make(f"sweep{tag}", 0.004, lat0 + sgn * 0.012)
+            make(f"yaw{tag}", 0.008, lat0, sgn * 0.15)
+            make(f"back{tag}", -0.015, lat0 + sgn * 0.008)
+        out.append(Candidate("relax", pose.copy()))
+        return out
+
+    def _search(self, env, pose, priv, suction: bool, want_held) -> Candidate:
+        start = self._start(pose)
+        tilt0 = np.asarray(priv["tilt"], dtype=np.float64)
+        cands = self._candidates(pose, start)
+        z = Z_TRAVEL
+        best = None
+        for i, c in enumerate(cands):
+            c.actions = chunk_actions(start, c.end, z, suction)
+            evaluate(env, c, self.path, pose, self.hist_net, self.hist_peak, tilt0,
+                     self.limits, want_held)
+            self.n_evals += 1
+            if c.feasible and c.label == self.last_label:
+                c.score += 0.002  # hysteresis against left/right dithering
+            if i == 0 and c.feasible and c.progress > 0.014:
+                best = c
+                break
+        if best is None:
+            feas = [c for c in cands if c.feasible]
+            if feas:
+                best = max(feas, key=lambda c: c.score)
+            else:
+                best = min(cands, key=lambda c: c.violation)
+        self._commit(best)
+        return best
+
+    def _commit(self, c: Candidate) -> None:
+        self.cmd = c.end.copy()
+        self.last_label = c.label
+        self.hist_net = np.r_[self.hist_net, c.f_net][-WINDOW:]
+        self.hist_peak = np.r_[self.hist_peak, c.f_peak][-WINDOW:]
+
+    # ---------------------------------------------------------------- outside the shelf
+    def _go_home(self, pose) -> np.ndarray:
+        home = np.array([HOME_POSE[0], HOME_POSE[1], 0.0])
+        start = self._start(pose)
+        d = home - start
+        d[2] = wrap(d[2])
+        step = min(1.0, 0.06 / max(float(np.linalg.norm(d[:2])), 1e-9))
+        end = start + d * step
+        if np.linalg.norm(home[:2] - end[:2]) < 0.004:
+            end = home
+        acts = chunk_actions(start, end, Z_TRAVEL, True, self.chunk)
+        self.cmd = end.copy()
+        self.hist_net = np.zeros(WINDOW)
+        self.hist_peak = np.zeros(WINDOW)
+        return acts
+
+    def _hold_home(self, suction: bool) -> np.ndarray:
+        a = make_action(HOME_POSE[0:3], 0.0, suction)
+        return np.repeat(a[None], self.chunk, axis=0)

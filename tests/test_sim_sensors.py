@@ -1,0 +1,181 @@
+"""Tactile skin and wrench, checked against independent quantities: the analytic peak of the
+Gaussian kernel, MuJoCo's own contact forces, the drive's actuator force, and the frames."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from forcediff.schema import AXIS_X, AXIS_Y, AXIS_Z, LEFT, RIGHT, make_action
+from forcediff.sim.calibration import custom_scene, move_to
+from forcediff.sim.objects import OBJECT_KINDS
+from forcediff.sim.sensors import SkinConfig, kernel_weights, tcp_to_sensor
+from forcediff.tactile import tactile_image
+
+WALL_Y = 0.19
+
+
+@pytest.fixture(scope="module")
+def env():
+    from forcediff.sim import CabinetEnv
+
+    e = CabinetEnv(sensor_noise=False, camera=False)
+    yield e
+    e.close()
+
+
+# ------------------------------------------------------------------------------------
+# Kernel and frames (no simulation)
+# ------------------------------------------------------------------------------------
+def test_taxel_layout_row_major_top_row_first_column_zero_at_tip():
+    cfg = SkinConfig()
+    xz = cfg.taxel_xz()
+    assert xz.shape == (49, 2)
+    assert xz[0, 1] > xz[7, 1]  # row 0 is the top edge
+    assert xz[0, 0] > xz[1, 0]  # column 0 nearest the tip (largest x_tcp)
+    np.testing.assert_allclose(np.diff(xz[:7, 0]), -cfg.pitch)
+    np.testing.assert_allclose(xz[24], [cfg.center_x, 0.0], atol=1e-12)  # centre taxel
+
+
+def test_kernel_conserves_force_for_any_point():
+    cfg = SkinConfig()
+    rng = np.random.default_rng(0)
+    pts = np.stack([cfg.center_x + rng.uniform(-0.03, 0.03, 100), rng.uniform(-0.03, 0.03, 100)], 1)
+    w = kernel_weights(pts, cfg)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, rtol=1e-12)
+    assert (w >= 0).all()
+
+
+@pytest.mark.parametrize("sigma", [0.01, 0.0086, 0.005])
+def test_point_load_peak_matches_analytic_gaussian(sigma):
+    """Point load on the centre taxel: peak fraction = 1 / (Σ_i exp(-(i p)² / 2σ²))², the
+    separable 1-D sum over the 7 taxel offsets (i = -3..3)."""
+    cfg = SkinConfig(sigma=sigma)
+    i = np.arange(-3, 4)
+    analytic = 1.0 / np.exp(-(i * cfg.pitch) ** 2 / (2 * sigma ** 2)).sum() ** 2
+    w = kernel_weights(cfg.taxel_xz()[24:25], cfg)
+    assert w.max() == pytest.approx(analytic, rel=1e-12)
+    assert w.argmax() == 24
+    if sigma == 0.01:
+        assert analytic == pytest.approx(0.1181, abs=5e-4)  # the σ = 1 cm skin: 11.8 %
+    # corner taxel: one-sided sums (i = 0..6)
+    j = np.arange(7)
+    corner = 1.0 / np.exp(-(j * cfg.pitch) ** 2 / (2 * sigma ** 2)).sum() ** 2
+    assert kernel_weights(cfg.taxel_xz()[0:1], cfg).max() == pytest.approx(corner, rel=1e-12)
+
+
+def test_sigma_zero_bins_on_nearest_taxel():
+    cfg = SkinConfig(sigma=0.0)
+    w = kernel_weights(cfg.taxel_xz()[[3, 30]] + 0.001, cfg)
+    assert w[0, 3] == 1.0 and w[1, 30] == 1.0 and w.sum() == 2.0
+
+
+def test_sensor_frames_follow_schema():
+    # a press into the left face from outside: force on the EE along -y_tcp -> z negative
+    f = np.array([0.0, -2.0, 0.0])
+    assert tcp_to_sensor(f, LEFT)[AXIS_Z] == -2.0
+    assert tcp_to_sensor(-f, RIGHT)[AXIS_Z] == -2.0
+    up = np.array([0.0, 0.0, 1.0])
+    assert tcp_to_sensor(up, LEFT)[AXIS_Y] == 1.0   # y up on the left sensor
+    assert tcp_to_sensor(up, RIGHT)[AXIS_Y] == -1.0  # y down on the right one
+    back = np.array([-1.0, 0.0, 0.0])  # toward the wrist
+    assert tcp_to_sensor(back, LEFT)[AXIS_X] == tcp_to_sensor(back, RIGHT)[AXIS_X] == 1.0
+
+
+# ------------------------------------------------------------------------------------
+# In simulation: press objects against a side face
+# ------------------------------------------------------------------------------------
+def _press(env, kind, yaw=0.0, side=+1, extra=0.005, x_obj=0.2):
+    """Push ``kind`` (backed by the side wall) with the end-effector's left (side=+1) or
+    right (side=-1) face, the patch centre level with the object; returns the last info."""
+    k = OBJECT_KINDS[kind]
+    half = k.radius if (k.shape == "can" or yaw == 0) else k.radius * np.sqrt(2)
+    y_obj = side * (WALL_Y - half - 0.0005)
+    scene = custom_scene([("red_small_can", 0.49, -side * 0.15), (kind, x_obj, y_obj, yaw)])
+    env.reset(seed=0, options={"scene": scene})
+    tip_x = x_obj - SkinConfig().center_x
+    y_face = y_obj - side * half
+    y0 = y_face - side * 0.0225
+    move_to(env, [-0.05, y0, 0.06], speed=0.2)
+    move_to(env, [tip_x, y0, 0.06], speed=0.2)
+    return move_to(env, [tip_x, y_face - side * (0.0125 - extra), 0.06], speed=0.02, settle=10)[-1][1]
+
+
+def _patch_contact_total(env, side):
+    """Independent sum of MuJoCo's contact forces on one side patch (TCP frame, force on
+    the end-effector), straight from mj_contactForce."""
+    m, d = env.model, env.data
+    cfg = env.skin_cfg
+    R = d.xmat[env.ee_body].reshape(3, 3)
+    tcp = d.xpos[env.ee_body]
+    skin = {m.geom("ee_plate").id, m.geom("ee_nose").id}
+    total = np.zeros(3)
+    f6 = np.zeros(6)
+    for i in range(d.ncon):
+        g1, g2 = int(d.contact.geom1[i]), int(d.contact.geom2[i])
+        if not ({g1, g2} & skin):
+            continue
+        mujoco.mj_contactForce(m, d, i, f6)
+        f = d.contact.frame[i].reshape(3, 3).T @ f6[:3]
+        f = f if g2 in skin else -f
+        p = R.T @ (d.contact.pos[i] - tcp)
+        tol = cfg.patch_size / 2 + cfg.edge_tolerance
+        on = abs(p[0] - cfg.center_x) <= tol and abs(p[2]) <= tol and np.sign(p[1]) == side
+        if on and abs(p[1]) >= cfg.min_side_offset:
+            total += R.T @ f
+    return total
+
+
+PEAKS = {}
+
+
+@pytest.mark.parametrize("case", ["flat_box_face", "can_line", "box_corner"])
+def test_patch_taxels_sum_to_mujoco_contact_force(env, case):
+    kind, yaw = {"flat_box_face": ("yellow", 0.0), "can_line": ("green", 0.0),
+                 "box_corner": ("black", np.pi / 4)}[case]
+    info = _press(env, kind, yaw)
+    from forcediff.sim.sensors import ContactSensors
+
+    # one physics step accumulated alone, compared with the same step's contact forces
+    s = ContactSensors(env.model, env.skin_cfg)
+    s.accumulate(env.data)
+    wrench, tactile = s.period_means()
+    ref = tcp_to_sensor(_patch_contact_total(env, +1), LEFT)
+    assert np.linalg.norm(ref) > 5.0  # a real press
+    np.testing.assert_allclose(tactile[LEFT].sum(axis=0), ref, rtol=1e-9, atol=1e-9)
+    assert np.abs(tactile[RIGHT]).max() == 0.0
+    # the press balances the drive: contact force along y ≈ −(y actuator force)
+    np.testing.assert_allclose(info["privileged"]["wrench_true"][1], -env.data.actuator_force[1],
+                               atol=0.6)
+    # peak per taxel: spread, never above the single-point (corner taxel) kernel bound
+    total = np.linalg.norm(ref)
+    peak = np.linalg.norm(tactile, axis=-1).max()
+    j = np.arange(7)
+    corner = 1.0 / np.exp(-(j * env.skin_cfg.pitch) ** 2 / (2 * env.skin_cfg.sigma ** 2)).sum() ** 2
+    assert 0.0 < peak <= corner * total + 1e-9
+    PEAKS[case] = (peak, total)
+    print(f"{case}: contact {total:.2f} N on the patch -> peak taxel {peak:.2f} N "
+          f"({100 * peak / total:.1f} %)")
+
+
+def test_wrench_sign_pushing_ahead_reads_negative_fx(env):
+    scene = custom_scene([("red_small_can", 0.49, -0.15), ("yellow", 0.4925, 0.0)])
+    env.reset(seed=0, options={"scene": scene})
+    info = move_to(env, [0.47, 0.0, 0.06], speed=0.1, settle=10)[-1][1]
+    w = info["privileged"]["wrench_true"]
+    assert w[0] < -10.0  # box against the back wall, pushed by the tip
+    np.testing.assert_allclose(w[0], -env.data.actuator_force[0], atol=0.6)
+
+
+@pytest.mark.parametrize("side", [+1, -1])
+def test_shear_up_the_end_effector_raises_green(env, side):
+    """Press an object, then move the end-effector down: friction on the skin points up
+    the end-effector, so G rises above 127 on the pressed block (left or right alike)."""
+    _press(env, "yellow", 0.0, side=side)
+    sp = env.privileged()["setpoint"]
+    for k in range(5):
+        info = env.step(make_action([sp[0], sp[1], sp[2] - 0.003 * (k + 1)], 0.0, False))[4]
+    img = tactile_image(info["privileged"]["tactile_true"])
+    block = img[0:10] if side > 0 else img[10:20]
+    pressed = block[..., 0] > 10
+    assert pressed.sum() >= 5
+    assert block[..., 1][pressed].mean() > 130

@@ -71,7 +71,7 @@ def test_default_chunks_are_compressed_and_window_sized(tmp_path):
     cam = buf.zarr_array("camera")
     assert cam.chunks == (64, 128, 128, 3)
     assert buf.zarr_array("wrench").chunks == (8192, 6)
-    assert "zstd" in repr(cam.compressors)
+    assert "lz4" in repr(cam.compressors) and "zstd" in repr(buf.zarr_array("tactile").compressors)
 
 
 def test_pinned_zarr_rewrites_a_partial_chunk_by_rename_not_in_place(tmp_path):

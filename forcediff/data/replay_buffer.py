@@ -33,8 +33,9 @@ process death (SIGKILL, crash); surviving power loss would additionally need fsy
 zarr does not do.
 
 Chunking: chunks span :data:`CHUNK_BYTES` of raw data per key (camera: 64 steps, 3 MiB raw;
-tactile 2048 steps; low-dim signals 8192 steps), compressed with Blosc-zstd level 3 with
-byte shuffle, so a random window read decodes one or two small chunks per key.
+tactile 2048 steps; low-dim signals 8192 steps), compressed with Blosc and byte shuffle —
+lz4 for camera frames (about 3x faster to decode than zstd on this machine), zstd level 3
+for the float signals — so a window read decodes one or two small chunks per key.
 """
 
 from __future__ import annotations
@@ -70,6 +71,13 @@ def default_chunk_steps(key: str) -> int:
     f = ALL_FIELDS[key]
     step_bytes = int(np.prod(f.shape)) * f.dtype.itemsize
     return int(min(MAX_CHUNK_STEPS, 2 ** int(math.floor(math.log2(max(1, CHUNK_BYTES // step_bytes))))))
+
+
+def _codec(key: str) -> BloscCodec:
+    """Blosc-lz4 (fast decode) for camera frames, Blosc-zstd level 3 for the other signals."""
+    if ALL_FIELDS[key].dtype == np.uint8:
+        return BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
+    return BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
 
 
 def _jsonable(name: str, value: Any) -> Any:
@@ -137,7 +145,7 @@ class ReplayBuffer:
             c = int((chunk_steps or {}).get(k, default_chunk_steps(k)))
             data.create_array(k, shape=(0, *f.shape), chunks=(c, *f.shape), dtype=f.dtype,
                               fill_value=0,
-                              compressors=BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"))
+                              compressors=_codec(k))
         meta.create_array("episode_ends", shape=(0,), chunks=(4096,), dtype=np.int64, fill_value=0)
         meta.attrs.update({"episodes": []})
         root.attrs.update({"format": FORMAT_NAME, "version": FORMAT_VERSION, "keys": list(keys)})

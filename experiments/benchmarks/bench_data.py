@@ -1,0 +1,99 @@
+"""Data-loading throughput: per-item DataLoader baseline vs batched in-RAM vs streaming.
+
+Builds a synthetic replay buffer of 100 episodes x 600 steps (all schema keys; camera frames
+are smooth random images shifted per step, so they compress like rendered frames) in a temp
+directory, then prints samples/s at batch 64 and the ratio of each path to the baseline:
+
+* per-item baseline: ``torch.utils.data.DataLoader(dataset, batch_size=64, shuffle=True)``,
+  one ``__getitem__`` per sample + default collate (data in RAM);
+* batched in-RAM: ``SequenceDataset.batches(64)`` (one vectorised gather per key);
+* batched from disk: ``SequenceDataset(in_memory=False).get_batch`` (random windows, zarr);
+* streaming: ``StreamingLoader`` (block shuffle, 8 episodes per block read from zarr).
+
+Usage: ``python experiments/benchmarks/bench_data.py [--episodes 100 --steps 600 --batch 64]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+from forcediff.data.dataset import SequenceDataset, StreamingLoader
+from forcediff.data.replay_buffer import ReplayBuffer
+from forcediff.data.synthetic import synthetic_episode
+from forcediff.schema import ALL_FIELDS
+
+
+def build(path, n_episodes: int, steps: int) -> ReplayBuffer:
+    buf = ReplayBuffer.create(path)
+    rng = np.random.default_rng(0)
+    others = [k for k in ALL_FIELDS if k != "camera"]
+    for i in range(n_episodes):
+        ep = synthetic_episode(steps, seed=i, keys=others)
+        base = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8).repeat(8, 0).repeat(8, 1)
+        shift = np.arange(steps) % 128
+        cols = (np.arange(128)[None, :] + shift[:, None]) % 128
+        ep["camera"] = base[:, cols].transpose(1, 0, 2, 3).copy()  # (T, 128, 128, 3)
+        buf.add_episode(ep, {"seed": i, "source": "synthetic"})
+    return buf
+
+
+def rate(fn, n_batches: int, batch: int) -> float:
+    fn()  # warm-up
+    t = time.perf_counter()
+    for _ in range(n_batches):
+        fn()
+    return n_batches * batch / (time.perf_counter() - t)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--batches", type=int, default=100)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    B = args.batch
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "bench.zarr")
+        t = time.perf_counter()
+        build(path, args.episodes, args.steps).close()
+        t_build = time.perf_counter() - t
+        t = time.perf_counter()
+        ds = SequenceDataset(path)
+        t_load = time.perf_counter() - t
+        print(f"buffer: {args.episodes} episodes x {args.steps} steps, {len(ds)} windows; "
+              f"built in {t_build:.1f} s, loaded into RAM in {t_load:.1f} s")
+
+        dl = torch.utils.data.DataLoader(ds, batch_size=B, shuffle=True, num_workers=0)
+        it = iter(dl)
+        base = rate(lambda: next(it), max(10, args.batches // 5), B)
+
+        loader = ds.batches(B, seed=0)
+        itb = iter(loader)
+        ram = rate(lambda: next(itb), args.batches, B)
+
+        disk = SequenceDataset(path, in_memory=False)
+        rng = np.random.default_rng(0)
+        rand_disk = rate(lambda: disk.get_batch(rng.integers(0, len(disk), B)), max(5, args.batches // 10), B)
+
+        sl = StreamingLoader(path, B, episodes_per_block=8, seed=0)
+        its = iter(sl)
+        n_stream = min(len(sl) - 1, 3 * args.batches)  # spans several block loads
+        stream = rate(lambda: next(its), n_stream, B)
+
+    rows = [("per-item DataLoader (baseline)", base), ("batched, in RAM", ram),
+            ("batched random windows, from disk", rand_disk), ("streaming (block shuffle), disk", stream)]
+    print(f"\n| path (batch {B}) | samples/s | x baseline |\n| --- | ---: | ---: |")
+    for name, r in rows:
+        print(f"| {name} | {r:,.0f} | {r / base:.1f} |")
+
+
+if __name__ == "__main__":
+    main()

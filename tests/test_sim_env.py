@@ -40,3 +40,93 @@ def test_step_returns_five_tuple_and_info(env):
     for key in ("xyz", "yaw", "tilt", "target_pose", "target_held", "wrench_true", "tactile_true",
                 "ee_contacts", "names", "kinds"):
         assert key in info["privileged"], key
+
+
+def _rollout(env, seed, n=15):
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for i in range(n):
+        out.append(env.step(make_action([-0.12 + 0.02 * i, 0.01 * np.sin(i), 0.06], 0.0, False))[0])
+    return out
+
+
+def test_same_seed_same_observations_including_noise_and_camera(env):
+    a, b = _rollout(env, 5), _rollout(env, 5)
+    for oa, ob in zip(a, b):
+        for k in OBS_KEYS:
+            np.testing.assert_array_equal(oa[k], ob[k], err_msg=k)
+    c = _rollout(env, 6, n=2)
+    assert not np.array_equal(a[0]["camera"], c[0]["camera"])
+
+
+def test_set_state_then_simulate_ahead_reproduces_step_exactly():
+    from forcediff.sim import CabinetEnv
+
+    env = CabinetEnv(sensor_noise=False, camera=False)
+    env.reset(seed=2)
+    for i in range(30):  # get into the clutter first
+        env.step(make_action([-0.12 + 0.01 * i, 0.0, 0.06], 0.0, False))
+    acts = [make_action([0.18 + 0.004 * k, 0.005 * k, 0.06], 0.05 * k, k > 4) for k in range(8)]
+    snap = env.get_state()
+    t0, mon0 = env._step_count, env.monitor.last
+    with env.lookahead():
+        pred = env.simulate_ahead(np.stack(acts))
+    assert env._step_count == t0 and env.monitor.last is mon0  # clock and monitor untouched
+    np.testing.assert_array_equal(env.data.qpos, snap.physics.qpos)
+    for a, p in zip(acts, pred):
+        info = env.step(a)[4]
+        np.testing.assert_array_equal(info["privileged"]["wrench_true"], p["wrench"])
+        np.testing.assert_array_equal(info["privileged"]["tactile_true"], p["tactile"])
+        np.testing.assert_array_equal(info["privileged"]["xyz"], p["object_xyz"])
+    assert max(p["f_net"] for p in pred) > 0.0  # the check was made in contact
+    env.set_state(snap)
+    np.testing.assert_array_equal(env.data.qpos, snap.physics.qpos)
+    env.close()
+
+
+def test_action_is_clipped_and_level_roll_pitch():
+    from forcediff.sim import CabinetEnv
+    from forcediff.sim.env import WORKSPACE_HIGH
+
+    env = CabinetEnv(sensor_noise=False, camera=False)
+    env.reset(seed=0)
+    a = make_action([-5.0, 0.0, 0.06], 0.0, False)
+    a[3:7] = [0.3, 0.2, 0.0, 0.93]  # roll/pitch requested: projected to yaw (here 0)
+    obs, _, _, _, info = env.step(a)
+    assert info["clipped"]
+    np.testing.assert_allclose(obs["tcp_pose"][3:5], 0.0, atol=1e-7)
+    assert info["privileged"]["setpoint"][0] >= -0.2 - 1e-9
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(7, np.float32))
+    assert WORKSPACE_HIGH[2] < 0.32
+    env.close()
+
+
+def test_timeout_truncates():
+    from forcediff.sim import CabinetEnv
+
+    env = CabinetEnv(sensor_noise=False, camera=False, max_episode_steps=3)
+    env.reset(seed=0)
+    for _ in range(3):
+        _, _, term, trunc, info = env.step(make_action([-0.12, 0.0, 0.06], 0.0, False))
+    assert trunc and not term and info["outcome"] == Outcome.TIMEOUT.value
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(make_action([-0.12, 0.0, 0.06], 0.0, False))
+    env.close()
+
+
+def test_gymnasium_make_checker_render_and_close():
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    from forcediff.sim import ENV_ID
+
+    env = gym.make(ENV_ID, render_size=(96, 96))
+    check_env(env.unwrapped, skip_render_check=False)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (96, 96, 3) and frame.dtype == np.uint8 and frame.std() > 5
+    inner = env.unwrapped
+    assert inner._cam_renderer is not None
+    env.close()
+    assert inner._cam_renderer is None and inner._ext_renderer is None

@@ -25,13 +25,21 @@ from omegaconf import DictConfig
 import forcediff.workspace.config  # noqa: F401  (registers the structured schema `train_schema`)
 
 
-def _non_main_rank_overrides() -> None:
-    """Under torchrun only rank 0 owns a Hydra run directory: other ranks get a throw-away one
-    (they use rank 0's, broadcast by the driver) and write no .hydra/ files."""
-    if int(os.environ.get("RANK", "0")) > 0 and "-m" not in sys.argv and "--multirun" not in sys.argv:
+def _run_dir_overrides() -> None:
+    """Single runs: ``run_dir=PATH`` is also Hydra's run directory (logs and .hydra/ beside the
+    checkpoints). Under torchrun only rank 0 owns a run directory: the other ranks get a
+    throw-away one (the driver hands them rank 0's) and write no .hydra/ files."""
+    args = sys.argv[1:]
+    if "-m" in args or "--multirun" in args or any(a.startswith("hydra.run.dir=") for a in args):
+        return
+    if int(os.environ.get("RANK", "0")) > 0:
         scratch = tempfile.mkdtemp(prefix=f"forcediff_rank{os.environ['RANK']}_")
         atexit.register(shutil.rmtree, scratch, ignore_errors=True)
         sys.argv += [f"hydra.run.dir={scratch}", "hydra.output_subdir=null"]
+        return
+    run_dir = [a.split("=", 1)[1] for a in args if a.startswith("run_dir=")]
+    if run_dir and run_dir[-1] not in ("null", "None", ""):
+        sys.argv.append(f"hydra.run.dir={run_dir[-1]}")
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
@@ -42,5 +50,5 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
-    _non_main_rank_overrides()
+    _run_dir_overrides()
     main()

@@ -34,6 +34,7 @@ training:              # Diffusion Policy's image-UNet defaults, the same for al
   val_every: 1
   val_max_batches: null
   checkpoint_every: 1
+  stop_after_epoch: null   # end this process after N epochs (time-limited jobs); resume=true continues
   ema: {enabled: true, power: 0.75, max_value: 0.9999, min_value: 0.0, inv_gamma: 1.0, update_after_step: 0}
 
 logging:

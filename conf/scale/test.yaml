@@ -10,7 +10,7 @@ data:
 training:
   num_epochs: 2
   lr_warmup_steps: 2
-  max_steps_per_epoch: 3
+  max_steps_per_epoch: 2
   val_max_batches: 2
 logging:
   progress_bar: false

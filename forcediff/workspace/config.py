@@ -129,6 +129,9 @@ class TrainingConfig:
     val_max_batches: Optional[int] = None
     checkpoint_every: int = 1
     """Write `latest` every N epochs (and always after the last)."""
+    stop_after_epoch: Optional[int] = None
+    """End this process (after checkpointing) once this many epochs are done, e.g. for a
+    time-limited cluster job; ``resume=true`` continues the same schedule."""
     ema: EMAConfig = field(default_factory=EMAConfig)
 
 
@@ -252,6 +255,8 @@ def validate_config(cfg: DictConfig) -> TrainConfig:
            f"must be null or >= 1, got {tr.max_steps_per_epoch}")
     _check(tr.val_every >= 1, "training.val_every", f"must be >= 1, got {tr.val_every}")
     _check(tr.checkpoint_every >= 1, "training.checkpoint_every", f"must be >= 1, got {tr.checkpoint_every}")
+    _check(tr.stop_after_epoch is None or tr.stop_after_epoch >= 1, "training.stop_after_epoch",
+           f"must be null or >= 1, got {tr.stop_after_epoch}")
     e = tr.ema
     _check(0.0 <= e.min_value <= e.max_value <= 1.0, "training.ema.max_value",
            f"need 0 <= min_value <= max_value <= 1, got {e.min_value}, {e.max_value}")

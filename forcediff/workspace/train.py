@@ -405,7 +405,14 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
             raise CheckpointError(f"resume=true but {latest} does not exist; give the run to continue "
                                   "with run_dir=PATH (its checkpoints/latest.pt is read)")
         ck = load_checkpoint(latest, map_location=dist.device)
-        policy.load_state_dict(ck["model"])
+        if dict(ck["modalities"]) != modalities:
+            raise CheckpointError(f"resume: {latest} was trained with modalities {dict(ck['modalities'])}, "
+                                  f"this run asks for {modalities} (+ablation={name})")
+        try:
+            policy.load_state_dict(ck["model"])
+        except RuntimeError as err:
+            raise CheckpointError(f"resume: the weights in {latest} do not fit the policy this config "
+                                  f"builds: {str(err).splitlines()[0][:300]}") from err
         if ema is not None and ck.get("ema_model") is not None:
             ema.averaged_model.load_state_dict(ck["ema_model"])
             ema.load_state_dict(ck["ema_state"])
@@ -464,6 +471,7 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
                     f"{per * total_steps / 3600:.1f} h on this machine (scale=smoke runs in minutes)")
                 measured_eta = True
         last_train = dist.mean(total, count)
+        stopping = c.training.stop_after_epoch is not None and epoch + 1 >= c.training.stop_after_epoch
         last_epoch = epoch + 1 == c.training.num_epochs
         metrics = {"epoch": epoch + 1, "train_loss": last_train, "lr": scheduler.get_last_lr()[0],
                    "epoch_time_s": time.perf_counter() - t_epoch}
@@ -478,7 +486,7 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
         improved = "val_loss" in metrics and metrics["val_loss"] < best_val
         if improved:
             best_val = metrics["val_loss"]
-        want_latest = (epoch + 1) % c.training.checkpoint_every == 0 or last_epoch
+        want_latest = (epoch + 1) % c.training.checkpoint_every == 0 or last_epoch or stopping
         if want_latest or improved:
             rngs = dist.all_gather_object(rng_state())
             if main:
@@ -501,6 +509,10 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
                     save_checkpoint(payload, ckpt_dir / LATEST)
                 if improved:
                     save_checkpoint(payload, ckpt_dir / BEST)
+        if stopping and not last_epoch:
+            log(f"stopping after epoch {epoch + 1} (training.stop_after_epoch); continue with "
+                f"run_dir={run_dir} resume=true", dist.rank)
+            break
 
     # ---- summary
     digests = dist.all_gather_object(weights_digest(policy))

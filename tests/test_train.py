@@ -1,0 +1,202 @@
+"""Training end to end at test scale: the real CLI (first-use collection, loss falls, checkpoints,
+successes only), exact resume, the real task's missing dataset, the paper-scale CPU warning,
+wandb offline, a 2-process gloo DDP run and a Hydra multirun sweep."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+
+import forcediff
+from forcediff.collect import collect_demos
+from forcediff.data.dataset import SequenceDataset
+from forcediff.data.replay_buffer import ReplayBuffer
+from forcediff.workspace.checkpoint import load_checkpoint
+from forcediff.workspace.train import train
+
+ROOT = Path(__file__).resolve().parents[1]
+TESTS = Path(__file__).resolve().parent
+TRAIN = str(ROOT / "train.py")
+# fast stand-ins for the simulator and the expert (tests/_trace_env.py): even seeds succeed
+ENV = {"_target_": "_trace_env.ForceTraceEnv", "success_every": 2, "success_step": 24, "max_steps": 30}
+AGENT = {"_target_": "_trace_env.CountingAgent"}
+ENV_OVERRIDES = ["task.env._target_=_trace_env.ForceTraceEnv", "+task.env.success_every=2",
+                 "+task.env.success_step=24", "+task.env.max_steps=30",
+                 "task.agent._target_=_trace_env.CountingAgent"]
+
+
+def _env() -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", WANDB_MODE="disabled", HYDRA_FULL_ERROR="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(TESTS), str(ROOT), env.get("PYTHONPATH", "")])
+    return env
+
+
+def _run(args: list[str], cwd: Path, timeout: int = 240) -> subprocess.CompletedProcess:
+    return subprocess.run(args, cwd=cwd, env=_env(), capture_output=True, text=True, timeout=timeout)
+
+
+def _compose(overrides: list[str]):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose(config_name="config", overrides=overrides)
+
+
+@pytest.fixture(scope="session")
+def mixed_buffer(tmp_path_factory) -> Path:
+    """5 collected episodes, every outcome kept: seeds 0, 2, 4 succeed, 1 and 3 time out."""
+    path = tmp_path_factory.mktemp("data") / "mixed.zarr"
+    collect_demos(path, 5, env=ENV, agent=AGENT, workers=1, progress=False, keep="all")
+    return path
+
+
+def _summary(run_dir: Path) -> dict:
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def test_cli_run_collects_first_trains_and_checkpoints(tmp_path):
+    """`python train.py +ablation=wrench_tactile scale=test` from a fresh directory: the dataset
+    (a relative path, resolved against the start directory) is collected first, loss falls,
+    latest/best and the resolved config appear, and every episode trained on is a success."""
+    r = _run([sys.executable, TRAIN, "+ablation=wrench_tactile", "scale=test", "run_dir=run",
+              "training.num_epochs=4", "training.max_steps_per_epoch=3", "data.batch_size=8",
+              "training.lr=2e-3", *ENV_OVERRIDES], cwd=tmp_path)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    out = r.stdout + r.stderr
+    assert "collecting" in out and "demos_3.zarr" in out
+    data = tmp_path / "data" / "sim_cabinet" / "demos_3.zarr"
+    buf = ReplayBuffer.open(data)
+    assert buf.n_episodes == 3
+    run = tmp_path / "run"
+    s = _summary(run)
+    assert s["modalities"] == {"wrench": True, "tactile": True} and s["global_step"] == 12
+    assert set(s["episode_outcomes"].values()) == {"success"}
+    assert len(s["train_episodes"]) == 2 and len(s["val_episodes"]) == 1
+    hist = s["history"]
+    assert hist[-1]["train_loss"] < hist[0]["train_loss"]
+    assert hist[-1]["val_loss"] < hist[0]["val_loss"]
+    assert (run / "checkpoints" / "latest.pt").is_file() and (run / "checkpoints" / "best.pt").is_file()
+    assert (run / ".hydra" / "overrides.yaml").is_file() and not (tmp_path / "outputs").exists()
+    resolved = (run / "config.yaml").read_text()
+    assert "${" not in resolved and "wrench: true" in resolved
+    # the checkpoint is plain data and rebuilds a ready policy with EMA weights
+    raw = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)
+    assert raw["progress"]["epoch"] == 4 and raw["modalities"] == s["modalities"]
+    policy = forcediff.load_policy(run / "checkpoints" / "latest.pt")
+    ema = raw["ema_model"]
+    assert all(torch.equal(v, ema[k]) for k, v in policy.state_dict().items())
+    assert policy.modalities == {"wrench": True, "tactile": True} and not policy.training
+    batch = SequenceDataset(buf).get_batch([0, 5])
+    obs = {k: v for k, v in batch.items() if k != "action"}
+    g = torch.Generator().manual_seed(0)
+    actions = policy.predict_action(obs, generator=g)
+    assert actions.shape == (2, 8, 8) and torch.isfinite(actions).all()
+
+
+def test_cli_without_ablation_stops_naming_the_choices(tmp_path):
+    r = _run([sys.executable, TRAIN, "scale=test"], cwd=tmp_path, timeout=120)
+    assert r.returncode != 0
+    out = r.stdout + r.stderr
+    for name in ("baseline", "wrench", "tactile", "wrench_tactile", "+ablation="):
+        assert name in out
+
+
+def _flat_optimizer(state: dict) -> list[torch.Tensor]:
+    return [t for s in state["state"].values() for t in s.values() if isinstance(t, torch.Tensor)]
+
+
+def test_resume_continues_exactly(tmp_path, mixed_buffer):
+    """2 epochs straight == 1 epoch, stop, resume=true, 1 more epoch: identical model, EMA,
+    optimiser and schedule state. Only successful episodes are trained on."""
+    common = ["+ablation=tactile", "scale=test", f"task.dataset_path={mixed_buffer}", "task.n_demos=0",
+              "training.num_epochs=2"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    train(_compose(common + [f"run_dir={a}", "logging.mode=offline"]))
+    train(_compose(common + [f"run_dir={b}", "training.stop_after_epoch=1"]))
+    half = load_checkpoint(b / "checkpoints" / "latest.pt")
+    assert half["progress"]["epoch"] == 1
+    train(_compose(common + [f"run_dir={b}", "resume=true"]))
+    ca, cb = (load_checkpoint(d / "checkpoints" / "latest.pt") for d in (a, b))
+    assert ca["progress"]["global_step"] == cb["progress"]["global_step"] == 4
+    for key in ("model", "ema_model"):
+        assert ca[key].keys() == cb[key].keys()
+        for k in ca[key]:
+            assert torch.equal(ca[key][k], cb[key][k]), f"{key}.{k} differs after resume"
+    for x, y in zip(_flat_optimizer(ca["optimizer"]), _flat_optimizer(cb["optimizer"])):
+        assert torch.equal(x, y)
+    assert ca["lr_scheduler"]["last_epoch"] == cb["lr_scheduler"]["last_epoch"] == 4
+    assert ca["ema_state"] == cb["ema_state"]
+    s = _summary(b)
+    assert s["start_epoch"] == 1
+    # the mixed buffer holds timeouts (episodes 1 and 3): they are never trained on
+    assert sorted(s["train_episodes"] + s["val_episodes"]) == [0, 2, 4]
+    assert set(s["episode_outcomes"].values()) == {"success"}
+    # wandb offline wrote its run files under the run directory, without any account
+    assert list((a / "wandb").glob("offline-run-*"))
+
+
+def test_resume_refuses_another_ablations_checkpoint(tmp_path, mixed_buffer):
+    common = ["scale=test", f"task.dataset_path={mixed_buffer}", "task.n_demos=0", f"run_dir={tmp_path}",
+              "training.num_epochs=1", "training.max_steps_per_epoch=1", "data.val_fraction=0"]
+    train(_compose(["+ablation=baseline"] + common))
+    from forcediff.workspace.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match="modalities"):
+        train(_compose(["+ablation=wrench", "resume=true"] + common))
+    (tmp_path / "checkpoints" / "latest.pt").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(CheckpointError, match="latest.pt"):
+        train(_compose(["+ablation=baseline", "resume=true"] + common))
+
+
+def test_real_task_with_missing_dataset_names_the_path(tmp_path):
+    missing = tmp_path / "recorded" / "demos.zarr"
+    cfg = _compose(["+ablation=wrench", "scale=test", "task=real_cabinet", f"task.dataset_path={missing}",
+                    f"run_dir={tmp_path / 'run'}"])
+    with pytest.raises(FileNotFoundError, match=str(missing)):
+        train(cfg)
+
+
+def test_paper_scale_on_cpu_prints_duration_and_suggests_smoke(tmp_path, capsys):
+    cfg = _compose(["+ablation=wrench_tactile", "scale=paper", "task=real_cabinet",
+                    f"task.dataset_path={tmp_path / 'none.zarr'}", f"run_dir={tmp_path / 'run'}",
+                    "policy.down_dims=[16,32]", "policy.crop_size=[32,32]", "training.device=cpu"])
+    with pytest.raises(FileNotFoundError):
+        train(cfg)
+    out = capsys.readouterr().out
+    assert "paper scale on a CPU-only machine" in out and "scale=smoke" in out and " s per step" in out
+
+
+def test_two_process_gloo_ddp_ranks_end_identical(tmp_path, mixed_buffer):
+    r = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", TRAIN,
+              "+ablation=wrench", "scale=test", f"task.dataset_path={mixed_buffer}", "task.n_demos=0",
+              "run_dir=ddp"], cwd=tmp_path)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    s = _summary(tmp_path / "ddp")
+    assert s["world_size"] == 2
+    digests = s["rank_weight_digests"]
+    assert len(digests) == 2 and digests[0] == digests[1]
+    assert (tmp_path / "ddp" / "checkpoints" / "latest.pt").is_file()
+    # one run directory only: rank 1 used rank 0's
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ddp"]
+    ck = load_checkpoint(tmp_path / "ddp" / "checkpoints" / "latest.pt")
+    assert len(ck["rng"]) == 2  # every rank's RNG state, for an exact resume
+
+
+def test_multirun_sweep_over_ablations_and_seeds(tmp_path, mixed_buffer):
+    r = _run([sys.executable, TRAIN, "-m", "+ablation=baseline,wrench", "seed=0,1", "scale=test",
+              f"task.dataset_path={mixed_buffer}", "task.n_demos=0", "training.num_epochs=1",
+              "training.max_steps_per_epoch=1", "training.val_max_batches=1",
+              "hydra.sweep.dir=sweep"], cwd=tmp_path)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    summaries = [json.loads(p.read_text()) for p in sorted((tmp_path / "sweep").glob("*/summary.json"))]
+    got = sorted((s["ablation"], s["seed"]) for s in summaries)
+    assert got == [("baseline", 0), ("baseline", 1), ("wrench", 0), ("wrench", 1)]
+    for s in summaries:
+        assert s["modalities"]["wrench"] is (s["ablation"] == "wrench")

@@ -112,6 +112,11 @@ def test_streaming_epoch_yields_every_window_once_and_resumes(buffer):
     epoch0 = list(sl)
     assert len(epoch0) == n and sl.epoch == 1
     assert _window_set(epoch0) == all_windows
+    no_prefetch = list(StreamingLoader(buffer, batch_size=10, episodes_per_block=3, keys=["action", "camera"],
+                                       seed=2, prefetch=False))
+    assert len(no_prefetch) == n
+    for a, b in zip(no_prefetch, epoch0):
+        torch.testing.assert_close(a["action"], b["action"])
     # camera frames travel with their actions
     b = epoch0[0]
     assert b["camera"].shape[1:] == (2, 128, 128, 3) and b["camera"].dtype == torch.uint8
@@ -138,3 +143,16 @@ def test_streaming_ranks_get_disjoint_episodes_and_equal_batch_counts(buffer):
     assert counts[0] == counts[1] == want > 0
     windows = [set(_window_set(list(sl))) for sl in loaders]
     assert not windows[0] & windows[1]
+
+
+def test_normalizer_fits_from_a_replay_buffer_like_from_its_arrays(buffer):
+    from forcediff.data.normalizer import Normalizer
+    from forcediff.data.replay_buffer import ReplayBuffer
+
+    rb = ReplayBuffer.open(buffer)
+    a = Normalizer().fit(rb)
+    b = Normalizer().fit({k: rb[k] for k in ("tcp_pose", "wrench", "action")})
+    for k, v in a.state_dict().items():
+        torch.testing.assert_close(v, b.state_dict()[k])
+    y = a.normalize("action", SequenceDataset(rb, keys=["action"]).get_batch(np.arange(50))["action"])
+    assert y.shape == (50, 16, 8) and y.abs().max() <= 1.0 + 1e-5

@@ -57,6 +57,7 @@ def main():
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--batches", type=int, default=100)
+    ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args()
     torch.set_num_threads(1)
     B = args.batch
@@ -73,26 +74,33 @@ def main():
 
         dl = torch.utils.data.DataLoader(ds, batch_size=B, shuffle=True, num_workers=0)
         it = iter(dl)
-        base = rate(lambda: next(it), max(10, args.batches // 5), B)
-
-        loader = ds.batches(B, seed=0)
-        itb = iter(loader)
-        ram = rate(lambda: next(itb), args.batches, B)
-
+        itb = iter(ds.batches(B, seed=0))
         disk = SequenceDataset(path, in_memory=False)
         rng = np.random.default_rng(0)
-        rand_disk = rate(lambda: disk.get_batch(rng.integers(0, len(disk), B)), max(5, args.batches // 10), B)
-
         sl = StreamingLoader(path, B, episodes_per_block=8, seed=0)
         its = iter(sl)
-        n_stream = min(len(sl) - 1, 3 * args.batches)  # spans several block loads
-        stream = rate(lambda: next(its), n_stream, B)
+        per_block = int(np.ceil(8 * (args.steps - 7) / B))  # batches between block loads
+        paths = {
+            "base": (lambda: next(it), max(10, args.batches // 5)),
+            "ram": (lambda: next(itb), args.batches),
+            "disk": (lambda: disk.get_batch(rng.integers(0, len(disk), B)), 3),
+            "stream": (lambda: next(its), min(per_block * 2, (len(sl) - 2) // args.rounds)),
+        }
+        # interleave the paths in rounds and keep each one's median, so load from other
+        # processes on the machine hits every path alike
+        results = {k: [] for k in paths}
+        for _ in range(args.rounds):
+            for k, (fn, n) in paths.items():
+                results[k].append(rate(fn, n, B))
+        base, ram, rand_disk, stream = (float(np.median(results[k])) for k in paths)
 
     rows = [("per-item DataLoader (baseline)", base), ("batched, in RAM", ram),
             ("batched random windows, from disk", rand_disk), ("streaming (block shuffle), disk", stream)]
     print(f"\n| path (batch {B}) | samples/s | x baseline |\n| --- | ---: | ---: |")
     for name, r in rows:
         print(f"| {name} | {r:,.0f} | {r / base:.1f} |")
+    print(f"\n(median of {args.rounds} interleaved rounds; load average {os.getloadavg()[0]:.1f} "
+          f"on {os.cpu_count()} cores)")
 
 
 if __name__ == "__main__":

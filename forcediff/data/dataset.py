@@ -19,6 +19,7 @@ Three ways to read:
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Iterable, Mapping
 
@@ -163,15 +164,18 @@ class StreamingLoader:
     and cut into batches (a batch never spans two blocks; ``drop_last`` drops each block's
     incomplete batch). Every rank yields the same number of batches per epoch (the smallest
     rank's count), so DDP never waits on a missing batch. RAM use ≈ ``episodes_per_block``
-    episodes. ``state_dict`` (epoch, position in batches) resumes exactly.
+    episodes (twice that with ``prefetch``, which decodes the next block in a background
+    thread while this one is consumed). ``state_dict`` (epoch, position in batches) resumes
+    exactly.
     """
 
     def __init__(self, source, batch_size: int, episodes_per_block: int = 8, horizon: int = HORIZON,
                  n_obs_steps: int = N_OBS_STEPS, n_action_steps: int = N_ACTION_STEPS,
                  keys: Iterable[str] | None = None, split: str = "all", val_ratio: float = 0.0,
                  split_seed: int = 0, episode_mask=None, seed: int = 0, drop_last: bool = False,
-                 rank: int = 0, world_size: int = 1):
+                 rank: int = 0, world_size: int = 1, prefetch: bool = True):
         self.buffer = _open(source)
+        self.prefetch = bool(prefetch)
         self.keys = tuple(keys or self.buffer.keys)
         self.batch_size, self.episodes_per_block = int(batch_size), int(episodes_per_block)
         self.geometry = dict(horizon=horizon, n_obs_steps=n_obs_steps, n_action_steps=n_action_steps)
@@ -208,25 +212,30 @@ class StreamingLoader:
 
     def __iter__(self):
         total = len(self)
-        done = 0
-        for bi, (eps, n_batches) in enumerate(self._plan(self.epoch, self.rank)):
-            if done >= total:
-                break
-            if n_batches == 0:
-                continue
-            if done + n_batches <= self.position:  # already consumed before a resume
-                done += n_batches
-                continue
-            data, sampler = self._load_block(eps)
-            order = np.random.default_rng([self.seed, self.epoch, bi]).permutation(len(sampler))
-            for j in range(n_batches):
-                if done >= total:
-                    break
-                if done >= self.position:
+        plan = self._plan(self.epoch, self.rank)
+        # blocks still (partly) to yield: skip those consumed before a resume
+        todo, done = [], 0
+        for bi, (eps, n_batches) in enumerate(plan):
+            n_batches = max(0, min(n_batches, total - done))
+            if n_batches and done + n_batches > self.position:
+                todo.append((bi, eps, n_batches, done))
+            done += n_batches
+        pool = ThreadPoolExecutor(1) if self.prefetch else None
+        try:
+            nxt = None
+            for t, (bi, eps, n_batches, first) in enumerate(todo):
+                data, sampler = nxt.result() if nxt is not None else self._load_block(eps)
+                nxt = None
+                if pool is not None and t + 1 < len(todo):  # decode the next block meanwhile
+                    nxt = pool.submit(self._load_block, todo[t + 1][1])
+                order = np.random.default_rng([self.seed, self.epoch, bi]).permutation(len(sampler))
+                for j in range(max(0, self.position - first), n_batches):
                     idx = order[j * self.batch_size:(j + 1) * self.batch_size]
-                    self.position = done + 1
+                    self.position = first + j + 1
                     yield to_torch(sampler.sample_batch(idx, data, self.keys))
-                done += 1
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
         self.epoch += 1
         self.position = 0
 

@@ -140,3 +140,21 @@ class Camera:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class SyntheticCamera:
+    """Camera stand-in for dry runs: a grey 128 x 128 RGB frame with a moving bar."""
+
+    def __init__(self, size: int = CAMERA_SIZE):
+        self.size = size
+        self.n = 0
+
+    def read(self) -> np.ndarray:
+        img = np.full((self.size, self.size, 3), 80, np.uint8)
+        c = self.n % self.size
+        img[:, c:c + 4] = (200, 40, 40)
+        self.n += 1
+        return img
+
+    def close(self) -> None:
+        pass

@@ -32,23 +32,24 @@ def run(camera: bool, steps: int, seeds: int) -> dict:
     from forcediff.sim import CabinetEnv
 
     env = CabinetEnv(sensor_noise=True, camera=camera)
-    tot = {"physics": 0.0, "sensors": 0.0, "render": 0.0, "wall": 0.0, "steps": 0}
+    tot = {"physics": 0.0, "sensors": 0.0, "render": 0.0, "wall": 0.0, "cpu": 0.0, "steps": 0}
     contacts = []
     for s in range(seeds):
         env.reset(seed=s)
         env.timing.update(physics=0.0, sensors=0.0, render=0.0, steps=0)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(steps):
             _, _, term, trunc, info = env.step(sweep_action(i))
             contacts.append(info["privileged"]["n_contacts"])
             if term or trunc:
                 break
         tot["wall"] += time.perf_counter() - t0
+        tot["cpu"] += time.process_time() - c0
         for k in ("physics", "sensors", "render", "steps"):
             tot[k] += env.timing[k]
     env.close()
     n = tot["steps"]
-    return {"steps_per_s": n / tot["wall"],
+    return {"steps_per_s": n / tot["wall"], "steps_per_cpu_s": n / tot["cpu"],
             "ms_physics": 1e3 * tot["physics"] / n, "ms_sensors": 1e3 * tot["sensors"] / n,
             "ms_render": 1e3 * tot["render"] / n,
             "ms_other": 1e3 * (tot["wall"] - tot["physics"] - tot["sensors"] - tot["render"]) / n,
@@ -62,15 +63,17 @@ def main() -> None:
     args = ap.parse_args()
     from forcediff.sim import GL_BACKEND
 
-    print(f"MUJOCO_GL={GL_BACKEND}, {args.seeds} scenes x {args.steps} control steps, "
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; "
+          f"MUJOCO_GL={GL_BACKEND}, {args.seeds} scenes x {args.steps} control steps, "
           f"mean over all steps; peer = real time ({CONTROL_HZ:g} steps/s)")
-    print("| mode | control steps/s | x real time | physics ms | sensors ms | render ms | "
+    print("| mode | control steps/s (wall) | per CPU-s | x real time | physics ms | sensors ms | render ms | "
           "other ms | total ms | mean contacts |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for camera in (True, False):
         r = run(camera, args.steps, args.seeds)
         name = "with camera (128x128)" if camera else "physics only"
-        print(f"| {name} | {r['steps_per_s']:.0f} | {r['steps_per_s'] / CONTROL_HZ:.1f} | "
+        print(f"| {name} | {r['steps_per_s']:.0f} | {r['steps_per_cpu_s']:.0f} | "
+              f"{r['steps_per_s'] / CONTROL_HZ:.1f} | "
               f"{r['ms_physics']:.2f} | {r['ms_sensors']:.2f} | {r['ms_render']:.2f} | "
               f"{r['ms_other']:.2f} | {r['ms_total']:.2f} | {r['mean_contacts']:.0f} |")
 

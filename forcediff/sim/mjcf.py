@@ -151,7 +151,7 @@ def build_mjcf(scene: Scene, cfg: PhysicsConfig | None = None,
   <size memory="{cfg.memory}"/>
   <visual>
     <global offwidth="{offscreen_size[0]}" offheight="{offscreen_size[1]}"/>
-    <quality shadowsize="0" offsamples="0" numslices="16" numstacks="1" numquads="1"/>
+    <quality shadowsize="0" offsamples="0" numslices="16" numquads="1"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.45 0.45 0.45" specular="0 0 0"/>
   </visual>
   <default>

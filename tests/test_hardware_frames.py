@@ -130,3 +130,27 @@ def test_bad_transform_is_rejected_with_its_name():
         RdkFrames(T_rdktcp_tcp=np.diag([1.0, 1.0, -1.0, 1.0]))
     T = _random_T(np.random.default_rng(5))
     np.testing.assert_allclose(T @ invert(T), np.eye(4), atol=1e-12)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.4])
+def test_simulator_reads_negative_fx_when_the_tip_pushes_ahead(yaw):
+    """The simulator's wrench follows the same convention the RDK adapter is tested against
+    above (test_pushing_the_tip_into_a_wall_ahead_reads_negative_fx): drive the tip straight
+    ahead into the first row of objects and read F_x < 0 in the TCP frame."""
+    from forcediff.schema import make_action
+    from forcediff.sim.env import CabinetEnv
+
+    env = CabinetEnv(sensor_noise=False, render_size=(32, 32), camera=False)
+    try:
+        obs, _ = env.reset(seed=0)
+        start = obs["tcp_pose"][:3].astype(np.float64)
+        d = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        for k in range(1, 60):
+            obs, _, term, trunc, _ = env.step(make_action(start + 0.01 * k * d, yaw, False))
+            w = obs["wrench"]
+            if np.linalg.norm(w[:3]) > 3.0 or term or trunc:
+                break
+        assert np.linalg.norm(w[:3]) > 3.0, "no contact"
+        assert w[0] < -3.0 and abs(w[0]) > abs(w[1])
+    finally:
+        env.close()

@@ -130,6 +130,19 @@ def scene_prompt_factory(out_dir: Path | None, wait: Callable[[str], Any] | str 
     return prompt
 
 
+def window_confirm(question: str) -> bool:
+    """Ask the operator in the pygame window: press Y (yes) or N (no)."""
+    import pygame
+
+    print(f"{question} [press Y or N in the operator window]", flush=True)
+    pygame.display.set_caption(f"{question} [Y/N]")
+    while True:
+        ev = pygame.event.wait()
+        if ev.type == pygame.KEYDOWN and ev.key in (pygame.K_y, pygame.K_n):
+            pygame.display.set_caption("forcediff operator view")
+            return ev.key == pygame.K_y
+
+
 def _build_env(robot: str, cfg, confirm=None, scene_prompt=None):
     if robot == "sim":
         return build_sim_env(cfg.sim), None
@@ -276,6 +289,10 @@ def run_real_eval(cfg: RealEvalConfig, confirm: Callable[[str], bool] | None = N
         if cfg.confirm == "auto_yes":
             def confirm(q):
                 return True
+        elif cfg.confirm == "window":
+            if not cfg.view:
+                raise ValueError("confirm=window needs view=true (the operator window)")
+            confirm = window_confirm
         else:
             from forcediff.hardware.robot_env import terminal_confirm
 

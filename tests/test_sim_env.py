@@ -130,3 +130,15 @@ def test_gymnasium_make_checker_render_and_close():
     assert inner._cam_renderer is not None
     env.close()
     assert inner._cam_renderer is None and inner._ext_renderer is None
+
+
+def test_fisheye_warp_keeps_schema_and_changes_image():
+    from forcediff.sim import CabinetEnv
+
+    plain, fish = CabinetEnv(sensor_noise=False), CabinetEnv(sensor_noise=False, fisheye=True)
+    a, b = plain.reset(seed=3)[0]["camera"], fish.reset(seed=3)[0]["camera"]
+    assert b.shape == a.shape and b.dtype == np.uint8
+    assert not np.array_equal(a, b)
+    np.testing.assert_array_equal(a[64, 64], b[64, 64])  # the centre is a fixed point
+    plain.close()
+    fish.close()

@@ -43,12 +43,14 @@ def build(path, n_episodes: int, steps: int) -> ReplayBuffer:
     return buf
 
 
-def rate(fn, n_batches: int, batch: int) -> float:
+def rate(fn, n_batches: int, batch: int) -> tuple[float, float]:
+    """(samples per wall second, samples per CPU second of this process, all threads)."""
     fn()  # warm-up
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for _ in range(n_batches):
         fn()
-    return n_batches * batch / (time.perf_counter() - t)
+    return (n_batches * batch / (time.perf_counter() - t),
+            n_batches * batch / max(time.process_time() - c, 1e-9))
 
 
 def main():
@@ -92,15 +94,18 @@ def main():
         for _ in range(args.rounds):
             for k, (fn, n) in paths.items():
                 results[k].append(rate(fn, n, B))
-        base, ram, rand_disk, stream = (float(np.median(results[k])) for k in paths)
+        wall = {k: float(np.median([r[0] for r in v])) for k, v in results.items()}
+        cpu = {k: float(np.median([r[1] for r in v])) for k, v in results.items()}
 
-    rows = [("per-item DataLoader (baseline)", base), ("batched, in RAM", ram),
-            ("batched random windows, from disk", rand_disk), ("streaming (block shuffle), disk", stream)]
-    print(f"\n| path (batch {B}) | samples/s | x baseline |\n| --- | ---: | ---: |")
-    for name, r in rows:
-        print(f"| {name} | {r:,.0f} | {r / base:.1f} |")
+    names = {"base": "per-item DataLoader (baseline)", "ram": "batched, in RAM",
+             "disk": "batched random windows, from disk", "stream": "streaming (block shuffle), disk"}
+    print(f"\n| path (batch {B}) | samples/s (wall) | x baseline | samples per CPU-s | x baseline |\n"
+          "| --- | ---: | ---: | ---: | ---: |")
+    for k, name in names.items():
+        print(f"| {name} | {wall[k]:,.0f} | {wall[k] / wall['base']:.1f} | {cpu[k]:,.0f} | "
+              f"{cpu[k] / cpu['base']:.1f} |")
     print(f"\n(median of {args.rounds} interleaved rounds; load average {os.getloadavg()[0]:.1f} "
-          f"on {os.cpu_count()} cores)")
+          f"on {os.cpu_count()} cores; CPU-s counts every thread of this process)")
 
 
 if __name__ == "__main__":

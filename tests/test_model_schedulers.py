@@ -80,7 +80,9 @@ def test_ddim_whole_trajectory_matches_diffusers(prediction_type, steps):
     ref.set_timesteps(steps)
     assert ours.timesteps.tolist() == ref.timesteps.tolist()
     w = torch.randn(8, 8, generator=torch.Generator().manual_seed(2)) * 0.3
-    model = (lambda x, t: torch.tanh(x @ w) * (1 + t / 100))          # a fixed "network"
+    def model(x, t):                                   # a fixed "network"
+        return torch.tanh(x @ w) * (1 + t / 100)
+
     x_o = x_r = torch.randn(3, 16, 8, generator=torch.Generator().manual_seed(4))
     for t in ours.timesteps.tolist():
         x_o = ours.step(model(x_o, t), t, x_o).prev_sample

@@ -1,4 +1,4 @@
-"""ConditionalUnet1D: matmul convolutions equal torch's, FiLM precompute is exact, bf16 cache follows updates."""
+"""ConditionalUnet1D: matmul convs equal torch's, FiLM precompute is exact, bf16 cache follows updates."""
 
 import pytest
 import torch

@@ -1,4 +1,4 @@
-"""Policy model: ResNet-18 encoders with modality masks, ConditionalUnet1D, DDPM/DDIM, EMA, DiffusionPolicy."""
+"""Policy model: ResNet-18 encoders with modality masks, ConditionalUnet1D, DDPM/DDIM, EMA, policy."""
 
 from forcediff.model.ema import EMAModel
 from forcediff.model.obs_encoder import ObsEncoder

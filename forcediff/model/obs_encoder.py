@@ -77,7 +77,7 @@ class ObsEncoder(nn.Module):
         if use_tactile_encoder:
             self.tactile = ResNet18Encoder(TACTILE_IMAGE_SHAPE[:2], tactile_pool, num_keypoints,
                                            tactile_pretrained, tactile_pretrained_path, "symmetric",
-                                           tactile_upsample, channels_last)
+                                           tactile_upsample, channels_last, allow_autocast=False)
         layers, width = [], LOWDIM_DIM
         for hdim in (lowdim_mlp or []):
             layers += [nn.Linear(width, int(hdim)), nn.Mish()]

@@ -121,7 +121,8 @@ class DiffusionPolicy(nn.Module):
         args["modalities"] = dict(self.modalities)
         self.config = copy.deepcopy(_plain(args))
         """The constructor arguments as plain values (what a checkpoint stores)."""
-        self.n_obs_steps, self.horizon, self.n_action_steps = int(n_obs_steps), int(horizon), int(n_action_steps)
+        self.n_obs_steps, self.horizon = int(n_obs_steps), int(horizon)
+        self.n_action_steps = int(n_action_steps)
         if self.n_obs_steps < 1 or self.horizon < 1 or self.n_action_steps < 1:
             raise ValueError("n_obs_steps, horizon and n_action_steps must be >= 1, got "
                              f"{n_obs_steps}, {horizon}, {n_action_steps}")
@@ -130,9 +131,11 @@ class DiffusionPolicy(nn.Module):
                              f"{self.horizon - self.n_obs_steps + 1}")
         multiple = 2 ** (len(down_dims) - 1)
         if self.horizon % multiple:
-            raise ValueError(f"horizon={horizon} must be a multiple of {multiple} for down_dims={list(down_dims)}")
+            raise ValueError(f"horizon={horizon} must be a multiple of {multiple} for "
+                             f"down_dims={list(down_dims)}")
         if inference_dtype not in INFERENCE_DTYPES:
-            raise ValueError(f"inference_dtype must be one of {list(INFERENCE_DTYPES)}, got {inference_dtype!r}")
+            raise ValueError(f"inference_dtype must be one of {list(INFERENCE_DTYPES)}, "
+                             f"got {inference_dtype!r}")
         if not 1 <= int(num_inference_steps) <= int(num_train_timesteps):
             raise ValueError(f"num_inference_steps={num_inference_steps} must be in [1, num_train_timesteps="
                              f"{num_train_timesteps}]")
@@ -209,12 +212,13 @@ class DiffusionPolicy(nn.Module):
         """
         nobs = self.normalize_obs(batch)
         if ACTION_KEY not in batch:
-            raise SchemaError(f"compute_loss: batch has no key '{ACTION_KEY}' (B, {self.horizon}, {ACTION_DIM})")
+            raise SchemaError(f"compute_loss: batch has no key '{ACTION_KEY}' "
+                              f"(B, {self.horizon}, {ACTION_DIM})")
         action = batch[ACTION_KEY]
         b = nobs["tcp_pose"].shape[0]
         if tuple(action.shape) != (b, self.horizon, ACTION_DIM) or not action.is_floating_point():
-            raise SchemaError(f"key '{ACTION_KEY}': shape {tuple(action.shape)} {action.dtype}, expected float "
-                              f"({b}, {self.horizon}, {ACTION_DIM})")
+            raise SchemaError(f"key '{ACTION_KEY}': shape {tuple(action.shape)} {action.dtype}, "
+                              f"expected float ({b}, {self.horizon}, {ACTION_DIM})")
         naction = self.normalizer.normalize(ACTION_KEY, action.to(self.device))
         noise = torch.randn_like(naction)
         t = torch.randint(0, self.noise_scheduler.num_train_timesteps, (b,), device=naction.device)
@@ -227,7 +231,8 @@ class DiffusionPolicy(nn.Module):
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
-    def conditional_sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    def conditional_sample(self, cond: torch.Tensor,
+                           generator: torch.Generator | None = None) -> torch.Tensor:
         """Run the sampler from N(0, I) to a normalised action sequence (B, horizon, 8)."""
         b, dev = cond.shape[0], cond.device
         self.sampler.set_timesteps(self.num_inference_steps)
@@ -242,7 +247,8 @@ class DiffusionPolicy(nn.Module):
         return x
 
     @torch.no_grad()
-    def predict_action(self, obs: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+    def predict_action(self, obs: dict[str, torch.Tensor],
+                       generator: torch.Generator | None = None) -> torch.Tensor:
         """Sample an action chunk for a batch of observation histories.
 
         Args:

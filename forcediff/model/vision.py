@@ -99,14 +99,19 @@ class ResNet18Encoder(nn.Module):
             (tactile); only matters for the ImageNet normalisation of a pretrained encoder.
         upsample_to: optional (H, W) nearest-neighbour upsampling applied first.
         channels_last: run the convolutions in channels-last memory format (faster on CPU/GPU).
+        allow_autocast: False runs this encoder in fp32 even inside a bf16 autocast region (the
+            tactile encoder: its 3x1 ... 1x1 maps gain nothing from bf16, and torch 2.14's
+            oneDNN bf16 CPU path produced NaNs on them).
 
     Input (N, 3, H, W) float; output (N, feature_dim).
     """
 
     def __init__(self, input_size=(128, 128), pool: str = "avg", num_keypoints: int = 32,
                  pretrained: bool = False, pretrained_path: str | None = None,
-                 input_range: str = "unit", upsample_to=None, channels_last: bool = True):
+                 input_range: str = "unit", upsample_to=None, channels_last: bool = True,
+                 allow_autocast: bool = True):
         super().__init__()
+        self.allow_autocast = bool(allow_autocast)
         if pool not in POOLS:
             raise ValueError(f"pool must be one of {POOLS}, got {pool!r}")
         if input_range not in ("unit", "symmetric"):
@@ -146,6 +151,12 @@ class ResNet18Encoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (N, 3, H, W) float in [0, 1] ('unit') or [-1, 1] ('symmetric') -> (N, feature_dim)."""
+        if not self.allow_autocast and torch.is_autocast_enabled(x.device.type):
+            with torch.autocast(x.device.type, enabled=False):
+                return self._forward(x.float())
+        return self._forward(x)
+
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.upsample_to is not None:
             x = F.interpolate(x, size=self.upsample_to, mode="nearest")
         if self.pretrained:

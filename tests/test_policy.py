@@ -1,0 +1,199 @@
+"""DiffusionPolicy: raw-schema I/O, modality masks (all four ablations), errors, config round trip, bf16."""
+
+import numpy as np
+import pytest
+import torch
+
+from forcediff.data.normalizer import Normalizer
+from forcediff.data.synthetic import synthetic_episode
+from forcediff.model.policy import DiffusionPolicy, make_policy
+from forcediff.schema import GRASP_PRESSURE_KPA, OBS_KEYS, SchemaError
+from forcediff.tactile import tactile_image
+
+ABLATIONS = {
+    "baseline": {"wrench": False, "tactile": False},
+    "wrench": {"wrench": True, "tactile": False},
+    "tactile": {"wrench": False, "tactile": True},
+    "wrench_tactile": {"wrench": True, "tactile": True},
+}
+TINY = dict(down_dims=[16, 32], crop_size=[64, 64])
+
+
+@pytest.fixture(scope="module")
+def episode():
+    return synthetic_episode(64, seed=3)
+
+
+@pytest.fixture(scope="module")
+def normalizer(episode):
+    return Normalizer().fit(episode)
+
+
+def obs_batch(ep, b=2, start=0):
+    return {k: torch.stack([torch.from_numpy(ep[k][start + i:start + i + 2]) for i in range(b)])
+            for k in OBS_KEYS}
+
+
+def train_batch(ep, b=2, start=0):
+    out = obs_batch(ep, b, start)
+    out["action"] = torch.stack([torch.from_numpy(ep["action"][start + i:start + i + 16]) for i in range(b)])
+    return out
+
+
+@pytest.fixture(scope="module")
+def policies(normalizer):
+    """One tiny policy per ablation, all with the same weights."""
+    torch.manual_seed(0)
+    out = {}
+    for name, mods in ABLATIONS.items():
+        p = DiffusionPolicy(mods, **TINY)
+        p.set_normalizer(normalizer)
+        if out:
+            p.load_state_dict(next(iter(out.values())).state_dict())
+        out[name] = p.eval()
+    return out
+
+
+def act(policy, obs, seed=0):
+    return policy.predict_action(obs, generator=torch.Generator().manual_seed(seed))
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_hidden_modality_changes_nothing_visible_modality_changes_actions(policies, episode, name):
+    policy, mods = policies[name], ABLATIONS[name]
+    obs = obs_batch(episode)
+    base = act(policy, obs)
+    for key in ("wrench", "tactile"):
+        changed = dict(obs)
+        g = torch.Generator().manual_seed(1)
+        changed[key] = obs[key] + 3.0 * torch.randn(obs[key].shape, generator=g)
+        out = act(policy, changed)
+        if mods[key]:
+            assert not torch.equal(out, base), f"{name}: visible {key} did not change the actions"
+        else:
+            assert torch.equal(out, base), f"{name}: hidden {key} changed the actions"
+    # a visible modality the policy always sees: the camera
+    cam = dict(obs)
+    cam["camera"] = torch.flip(obs["camera"], dims=[2])
+    assert not torch.equal(act(policy, cam), base)
+
+
+@pytest.mark.parametrize("name", ["baseline", "wrench_tactile"])
+def test_masks_apply_in_training_loss_too(policies, episode, name):
+    policy, mods = policies[name], ABLATIONS[name]
+    batch = train_batch(episode)
+    changed = dict(batch)
+    changed["wrench"] = batch["wrench"] + 5.0
+    changed["tactile"] = batch["tactile"] - 2.0
+    torch.manual_seed(5)
+    a = policy.compute_loss(batch)
+    torch.manual_seed(5)
+    b = policy.compute_loss(changed)
+    assert torch.equal(a, b) != (mods["wrench"] or mods["tactile"])
+
+
+def test_predict_action_shape_quaternion_gripper_and_determinism(policies, episode):
+    policy = policies["wrench_tactile"]
+    obs = obs_batch(episode, b=3)
+    a = act(policy, obs, seed=4)
+    assert a.shape == (3, 8, 8) and a.dtype == torch.float32
+    q = a[..., 3:7]
+    torch.testing.assert_close(q.norm(dim=-1), torch.ones(3, 8), rtol=0, atol=1e-5)
+    assert (q[..., 3] >= 0).all()                          # canonical hemisphere (q · home >= 0)
+    assert set(a[..., 7].unique().tolist()) <= {0.0, 1.0}
+    assert torch.equal(a, act(policy, obs, seed=4))
+    assert not torch.equal(a, act(policy, obs, seed=5))
+
+
+def test_executed_chunk_starts_at_current_step(policies, episode, monkeypatch):
+    policy = policies["wrench_tactile"]
+    seq = torch.zeros(1, 16, 8)
+    seq[0, :, 0] = torch.linspace(-1, 1, 16)                # x encodes the horizon index
+    seq[0, :, 6] = 1.0
+    monkeypatch.setattr(policy, "conditional_sample", lambda cond, generator=None: seq.clone())
+    a = act(policy, obs_batch(episode, b=1))
+    x = policy.normalizer.unnormalize("action", seq)[0, :, 0]
+    torch.testing.assert_close(a[0, :, 0], x[1:9])          # indices n_obs_steps - 1 ... + 7
+
+
+def test_policy_derives_tactile_image_and_binary_pressure(policies, episode):
+    policy = policies["wrench_tactile"]
+    obs = obs_batch(episode, b=1)
+    obs["pressure"] = torch.tensor([[[GRASP_PRESSURE_KPA - 0.5], [GRASP_PRESSURE_KPA + 0.5]]])
+    n = policy.normalize_obs(obs)
+    img = tactile_image(obs["tactile"].numpy())                      # numpy oracle, (1, 2, 20, 5, 3)
+    expect = torch.from_numpy(img.astype(np.float32) / 127.5 - 1.0).permute(0, 1, 4, 2, 3)
+    torch.testing.assert_close(n["tactile"], expect)
+    assert n["pressure"].flatten().tolist() == [1.0, -1.0]
+    torch.testing.assert_close(n["camera"], obs["camera"].permute(0, 1, 4, 2, 3).float() / 255.0)
+
+
+def test_bad_inputs_name_the_key(policies, episode):
+    policy = policies["baseline"]
+    obs = obs_batch(episode)
+    with pytest.raises(SchemaError, match="'wrench'"):
+        policy.predict_action({k: v for k, v in obs.items() if k != "wrench"})
+    with pytest.raises(SchemaError, match="key 'tactile': shape"):
+        policy.predict_action({**obs, "tactile": obs["tactile"][:, :, :1]})
+    with pytest.raises(SchemaError, match="key 'camera': dtype"):
+        policy.predict_action({**obs, "camera": obs["camera"].float()})
+    with pytest.raises(SchemaError, match="key 'tcp_pose': shape"):
+        policy.predict_action({**obs, "tcp_pose": obs["tcp_pose"][:, :1]})
+    with pytest.raises(SchemaError, match="'action'"):
+        policy.compute_loss(obs)
+
+
+def test_config_validation_names_the_argument():
+    with pytest.raises(ValueError, match="n_action_steps"):
+        DiffusionPolicy(ABLATIONS["wrench"], n_action_steps=16, **TINY)
+    with pytest.raises(ValueError, match="modalities"):
+        DiffusionPolicy({"wrench": True}, **TINY)
+    with pytest.raises(ValueError, match="crop_size"):
+        DiffusionPolicy(ABLATIONS["wrench"], down_dims=[16, 32], crop_size=[130, 130])
+    with pytest.raises(ValueError, match="inference_dtype"):
+        DiffusionPolicy(ABLATIONS["wrench"], inference_dtype="fp8", **TINY)
+
+
+def test_state_dict_and_config_rebuild_the_same_policy_via_hydra(policies, episode):
+    from hydra.utils import instantiate
+
+    policy = policies["tactile"]
+    cfg = {"_target_": "forcediff.model.policy.DiffusionPolicy", **policy.config}
+    assert cfg["modalities"] == ABLATIONS["tactile"] and cfg["down_dims"] == [16, 32]
+    rebuilt = instantiate(cfg, _convert_="all")
+    rebuilt.load_state_dict(policy.state_dict(), strict=True)      # normaliser travels in it
+    rebuilt.eval()
+    assert bool(rebuilt.normalizer.fitted)
+    obs = obs_batch(episode)
+    assert torch.equal(act(rebuilt, obs), act(policy, obs))
+
+
+def test_bf16_inference_stays_close_to_fp32_on_the_same_noise(normalizer, episode):
+    torch.manual_seed(1)
+    policy = make_policy("small", ABLATIONS["wrench_tactile"], crop_size=[96, 96])
+    policy.set_normalizer(normalizer)
+    policy.eval()
+    obs = obs_batch(episode)
+    policy.set_inference_dtype("float32")
+    n32 = policy.normalize_obs(obs)
+    cond32 = policy.obs_encoder(n32)
+    x32 = policy.conditional_sample(cond32, torch.Generator().manual_seed(0))
+    policy.set_inference_dtype("bfloat16")
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        cond16 = policy.obs_encoder(n32).float()
+    x16 = policy.conditional_sample(cond16, torch.Generator().manual_seed(0))
+    # normalised actions live in [-1, 1]: bf16 (8-bit mantissa) drift stays within 0.05
+    assert (x16 - x32).abs().max() < 0.05
+    assert (x16 - x32).abs().mean() < 0.01
+    a16 = act(policy, obs)
+    assert a16.shape == (2, 8, 8) and torch.isfinite(a16).all()
+
+
+def test_ddpm_sampler_option(normalizer, episode):
+    torch.manual_seed(2)
+    policy = DiffusionPolicy(ABLATIONS["wrench"], scheduler="ddpm", num_inference_steps=20, **TINY)
+    policy.set_normalizer(normalizer)
+    policy.eval()
+    obs = obs_batch(episode, b=1)
+    a = act(policy, obs)
+    assert a.shape == (1, 8, 8) and torch.equal(a, act(policy, obs))

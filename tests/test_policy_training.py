@@ -1,0 +1,70 @@
+"""A small policy overfits a toy dataset (loss falls 10x); bf16 inference of it stays near fp32."""
+
+import pytest
+import torch
+
+from forcediff.data.normalizer import Normalizer
+from forcediff.data.synthetic import synthetic_episode
+from forcediff.model.policy import DiffusionPolicy
+from forcediff.schema import OBS_KEYS
+
+MODS = {"wrench": True, "tactile": True}
+
+
+def toy_batch(ep, b):
+    out = {k: torch.stack([torch.from_numpy(ep[k][i:i + 2]) for i in range(b)]) for k in OBS_KEYS}
+    out["action"] = torch.stack([torch.from_numpy(ep["action"][i:i + 16]) for i in range(b)])
+    return out
+
+
+def eval_loss(policy, batch, repeats=8):
+    """Mean loss over fixed noise/timestep draws (same seeds before and after training)."""
+    was = policy.training
+    torch.manual_seed(123)
+    with torch.no_grad():
+        loss = sum(policy.compute_loss(batch).item() for _ in range(repeats)) / repeats
+    policy.train(was)
+    return loss
+
+
+@pytest.fixture(scope="module")
+def trained():
+    torch.manual_seed(0)
+    ep = synthetic_episode(40, seed=11)
+    policy = DiffusionPolicy(MODS, down_dims=[32, 64], crop_size=[32, 32], prediction_type="sample")
+    policy.set_normalizer(Normalizer().fit(ep))
+    batch = toy_batch(ep, 2)
+    # encoder gradients flow (checked once), then the encoders are frozen to keep the test fast
+    policy.compute_loss(batch).backward()
+    for enc in (policy.obs_encoder.camera, policy.obs_encoder.tactile):
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in enc.parameters())
+        enc.requires_grad_(False)
+    policy.zero_grad(set_to_none=True)
+    before = eval_loss(policy, batch)
+    opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=2e-3)
+    for _ in range(100):
+        loss = policy.compute_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return policy, batch, before, eval_loss(policy, batch)
+
+
+def test_small_policy_overfits_toy_dataset_loss_falls_tenfold(trained):
+    _, _, before, after = trained
+    assert after < before / 10, f"loss {before:.4f} -> {after:.4f}"
+
+
+def test_bf16_actions_of_trained_policy_stay_close_to_fp32_on_same_noise(trained):
+    policy, batch, _, _ = trained
+    policy.eval()
+    obs = {k: batch[k] for k in OBS_KEYS}
+    policy.set_inference_dtype("float32")
+    a32 = policy.predict_action(obs, generator=torch.Generator().manual_seed(7))
+    policy.set_inference_dtype("bfloat16")
+    a16 = policy.predict_action(obs, generator=torch.Generator().manual_seed(7))
+    policy.set_inference_dtype("float32")
+    pos = (a16[..., :3] - a32[..., :3]).abs()
+    # positions span ±0.3 m; bf16 (8-bit mantissa) weights move them by a few mm at most
+    assert pos.max() < 0.01 and pos.mean() < 0.003, (pos.max(), pos.mean())
+    assert (a16[..., 3:7] - a32[..., 3:7]).abs().max() < 0.02

@@ -66,3 +66,23 @@ def test_eval_cli_several_checkpoints_same_scenes_and_combined_table(checkpoints
     assert "| baseline | 2 |" in table and "| wrench_tactile | 2 |" in table
     assert json.loads((out / "baseline" / "summary.json").read_text())["modalities"] == {"wrench": False,
                                                                                           "tactile": False}
+
+
+def test_modality_influence_on_real_trained_policies_respects_their_masks(checkpoints):
+    """On the real DiffusionPolicy: masked modalities change nothing (exactly), visible ones do."""
+    from forcediff import load_policy
+    from forcediff.analysis.influence import modality_influence, observation_windows
+    from forcediff.data.replay_buffer import ReplayBuffer
+
+    d, ck = checkpoints
+    buf = ReplayBuffer.open(d / "buf.zarr", mode="r")
+    obs = observation_windows(buf, 6, seed=0)
+    buf.close()
+    base = modality_influence(load_policy(ck["baseline"]), obs, name="baseline", modes=("shuffle",))
+    full = modality_influence(load_policy(ck["wrench_tactile"]), obs, name="wrench_tactile",
+                              modes=("shuffle",))
+    assert sorted(base.masked) == ["tactile", "wrench"] and full.masked == []
+    for k in ("wrench", "tactile"):
+        assert base.effects[k]["shuffle"]["pos_mm"] == 0.0
+        assert full.effects[k]["shuffle"]["pos_mm"] > 0.0
+    assert base.effects["camera"]["shuffle"]["pos_mm"] > 0.0

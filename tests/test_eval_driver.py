@@ -113,9 +113,9 @@ def test_driver_writes_records_summary_table_figures_and_videos(tmp_path):
 
 def test_worker_processes_give_the_same_records_and_resume_skips_done(tmp_path):
     one = evaluate([_job(tmp_path / "a")], 3, tmp_path / "a", env=ScriptedEnv, workers=1, max_steps=20,
-                   n_videos=0, progress=False)
+                   n_videos=0, progress=False, figures=False)
     two = evaluate([_job(tmp_path / "b")], 3, tmp_path / "b", env=ScriptedEnv, workers=2, max_steps=20,
-                   n_videos=0, progress=False)
+                   n_videos=0, progress=False, figures=False)
     ra, rb = read_records(tmp_path / "a" / "wrench_tactile"), read_records(tmp_path / "b" / "wrench_tactile")
     for x, y in zip(ra, rb):
         np.testing.assert_array_equal(x.tcp_pos, y.tcp_pos)
@@ -123,7 +123,7 @@ def test_worker_processes_give_the_same_records_and_resume_skips_done(tmp_path):
     assert json_safe(one["wrench_tactile"]) == json_safe(two["wrench_tactile"])
     seen = []
     evaluate([_job(tmp_path / "a")], 4, tmp_path / "a", env=ScriptedEnv, workers=1, max_steps=20, n_videos=0,
-             resume=True, progress=False, on_result=seen.append)
+             resume=True, progress=False, on_result=seen.append, figures=False)
     assert [r["index"] for r in seen] == [3]     # scenes 0..2 were kept
 
 

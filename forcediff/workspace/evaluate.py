@@ -219,7 +219,7 @@ def resolve_workers(workers) -> int:
 def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto",
              max_steps: int | None = None, n_videos: int = 2, latency_steps: int = 0,
              resume: bool = False, progress: bool = True, first_scene: int = 0,
-             on_result: Callable[[dict], None] | None = None) -> dict[str, dict]:
+             on_result: Callable[[dict], None] | None = None, figures: bool = True) -> dict[str, dict]:
     """Evaluate every job on scenes ``first_scene .. first_scene + n_scenes - 1``.
 
     Args:
@@ -232,6 +232,7 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
         n_videos: record videos of the first ``n_videos`` scenes of every policy.
         latency_steps: simulated inference latency (see run_episode).
         resume: keep records already written for the same checkpoint and step limit.
+        figures: draw the heatmaps and outcome figure (the table is always written).
 
     Returns:
         {policy name: summary dict} (also written to each job's ``summary.json``).
@@ -285,7 +286,7 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
                         f.cancel()
     finally:
         bar.close()
-    return write_outputs(jobs, out, scenes, max_steps=max_steps)
+    return write_outputs(jobs, out, scenes, max_steps=max_steps, figures=figures)
 
 
 def write_outputs(jobs: list[PolicyJob], out, scenes=None, max_steps: int | None = None,

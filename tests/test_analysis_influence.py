@@ -98,3 +98,16 @@ def test_action_change_units():
     assert c["pos_mm"] == pytest.approx(2.0) and c["yaw_deg"] == pytest.approx(30.0) and c["grip"] == 1.0
     with pytest.raises(ValueError):
         action_change(a, b[:, :4])
+
+
+def test_mean_replacement_keeps_dtypes_and_unit_quaternions():
+    from forcediff.analysis.influence import _replace
+
+    obs = observation_windows(_episodes(), n=10, seed=3)
+    rng = np.random.default_rng(0)
+    m = _replace(obs, "tcp_pose", "mean", rng)
+    np.testing.assert_allclose(np.linalg.norm(m["tcp_pose"][..., 3:7], axis=-1), 1.0, rtol=1e-6)
+    c = _replace(obs, "camera", "mean", rng)["camera"]
+    assert c.dtype == np.uint8 and np.all(c == c[0, 0])
+    s = _replace(obs, "wrench", "shuffle", rng)["wrench"]
+    assert not any(np.array_equal(s[i], obs["wrench"][i]) for i in range(10))   # no sample keeps its own

@@ -27,7 +27,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from forcediff.schema import ACTION_GRIPPER, ACTION_POS, ACTION_QUAT, N_OBS_STEPS, OBS_KEYS, quat_to_yaw
+from forcediff.schema import (
+    ACTION_GRIPPER,
+    ACTION_POS,
+    ACTION_QUAT,
+    N_OBS_STEPS,
+    OBS_KEYS,
+    POSE_QUAT,
+    quat_to_yaw,
+)
 
 MODALITIES: tuple[str, ...] = OBS_KEYS
 """camera, tactile, wrench, tcp_pose, pressure."""
@@ -124,6 +132,9 @@ def _replace(obs: dict, key: str, mode: str, rng: np.random.Generator) -> dict:
         m = x.astype(np.float64).mean(axis=(0, 1), keepdims=True)
         if x.dtype.kind in "ui":
             m = np.round(m)
+        if key == "tcp_pose":  # a mean of unit quaternions is not one: renormalise
+            q = m[..., POSE_QUAT]
+            m[..., POSE_QUAT] = q / max(float(np.linalg.norm(q)), 1e-12)
         out[key] = np.broadcast_to(m.astype(x.dtype), x.shape).copy()
     elif mode == "shuffle":
         n = len(x)

@@ -38,11 +38,7 @@ from forcediff.schema import make_action, quat_to_yaw
 from forcediff.sim.expert_geometry import (
     ENTRY_X,
     Path,
-    approach_path,
-    diagonal_yaw,
-    grasp_pose,
-    lane_room,
-    lane_y,
+    insertion_lines,
     wrap,
 )
 from forcediff.sim.expert_search import WINDOW, Candidate, Limits, chunk_actions, evaluate
@@ -51,6 +47,8 @@ from forcediff.task import HOME_POSE, at_home
 EXPERT_VERSION = "0.1"
 Z_TRAVEL: float = float(HOME_POSE[2])
 """TCP height during the whole episode, m (the plate's mid-height on the objects)."""
+RETRACT_X: float = -0.09
+"""The retraction ends with the tip here (m), the held target clear of the opening."""
 MAX_LEAD: float = 0.004
 """Largest distance (m) a new chunk starts from the measured TCP (caps the stored spring
 force of the compliant drive at ~12 N)."""
@@ -73,8 +71,8 @@ class ScriptedExpert:
     version = EXPERT_VERSION
     n_obs_steps = 1
 
-    def __init__(self, env=None, chunk: int = WINDOW, stall_s: float = 6.4,
-                 max_lanes: int = 4, limits: Limits | dict | None = None,
+    def __init__(self, env=None, chunk: int = WINDOW, stall_s: float = 4.8,
+                 max_lanes: int = 6, limits: Limits | dict | None = None,
                  x_merge: float = 0.30, verbose: bool = False):
         self.env = env
         if int(chunk) != WINDOW:
@@ -103,6 +101,7 @@ class ScriptedExpert:
         self.release_steps = 0
         self.last_label = ""
         self.events: list[tuple[float, str]] = []
+        self.trace: list[tuple] = []
         self.n_evals = 0
         self.t = 0.0
 
@@ -112,6 +111,7 @@ class ScriptedExpert:
                                "ScriptedExpert(env=env)")
         env = getattr(self.env, "unwrapped", self.env)
         priv = info["privileged"]
+        self._priv = priv
         tcp = np.asarray(obs_history["tcp_pose"][-1], dtype=np.float64)
         pose = np.array([tcp[0], tcp[1], float(quat_to_yaw(tcp[3:7]))])
         self.t = float(info.get("sim_time", 0.0))
@@ -122,14 +122,13 @@ class ScriptedExpert:
         if self.phase in ("push", "reenter") and priv["target_held"]:
             self._set_phase("retract")
             self._retract_path(pose)
-        if self.phase == "retract" and tcp[0] < ENTRY_X + 0.01:
+        if self.phase == "retract" and tcp[0] < RETRACT_X + 0.01:
             self._set_phase("home")
         if self.phase == "home" and at_home(tcp) and priv["target_held"]:
             self._set_phase("release")
         if self.phase in ("retract", "home") and not priv["target_held"]:
-            # lost the target: go back in on the same lane
-            self._set_phase("reenter")
-            self.path = Path([(pose[0], pose[1], pose[2]), (ENTRY_X, pose[1], 0.0)])
+            # lost the target: back out and go in again
+            self._begin_reentry(pose)
         if self.phase == "release":
             return self._hold_home(suction=False)
         if self.phase == "home":
@@ -140,7 +139,7 @@ class ScriptedExpert:
         if self.phase == "reenter" and self.path.to_go(pose) < 0.01:
             self._next_lane(priv)
         elif self.phase == "push":
-            self._track_progress(pose)
+            self._track_progress(pose, cand.label)
         return cand.actions
 
     # ------------------------------------------------------------------------ planning
@@ -150,55 +149,68 @@ class ScriptedExpert:
         if self.verbose:
             print(f"[expert] t={self.t:5.1f} s {phase}")
 
+    def _lines(self, priv, exclude=()) -> list:
+        """Straight insertions ranked by the clutter in their corridor (current poses)."""
+        from forcediff.sim.objects import OBJECT_KINDS
+
+        xyz = np.asarray(priv["xyz"], dtype=np.float64)
+        kinds = priv["kinds"]
+        r = np.array([OBJECT_KINDS[k].radius for k in kinds[1:]])
+        offs = (0.0,) if OBJECT_KINDS[kinds[0]].shape == "can" else (-0.015, 0.0, 0.015)
+        lines = insertion_lines(kinds[0], xyz[0], float(priv["yaw"][0]), xyz[1:, :2], r,
+                                self.bias, offsets=offs)
+        out = [ln for ln in lines
+               if all(abs(wrap(ln.grasp.yaw - y)) > math.radians(5.0) for y in exclude)]
+        return out or lines
+
     def _plan(self, priv) -> None:
-        ty = float(priv["xyz"][0, 1])
-        sides = [self.bias, -self.bias]
-        rooms = [lane_room(priv["cells"][1:], priv["kinds"][1:], lane_y(ty, s)) for s in sides]
-        order = sorted(range(2), key=lambda i: -rooms[i] + (0.0 if i == 0 else 0.005))
-        self.lanes = [lane_y(ty, sides[i]) for i in order]
-        self.lanes += self.lanes  # a second try of each
-        self.lane_i = 0
-        self._push_path(priv)
+        self.tried: list[float] = []
+        self._choose_line(priv)
         self._set_phase("push")
 
-    def _push_path(self, priv) -> None:
-        lane = self.lanes[min(self.lane_i, len(self.lanes) - 1)]
-        txy = priv["xyz"][0, :2]
-        th = diagonal_yaw(lane, txy, self.x_merge)
-        g = grasp_pose(priv["kinds"][0], priv["xyz"][0], float(priv["yaw"][0]), th)
-        self.grasp = g
-        self.path = approach_path(lane, g, self.x_merge)
+    def _choose_line(self, priv) -> None:
+        lines = self._lines(priv, self.tried[-2:])
+        self.line = lines[0]
+        self.tried.append(self.line.grasp.yaw)
+        self.grasp = self.line.grasp
+        self.path = self.line.path()
         self.best_to_go = math.inf
         self.stall = 0
 
     def _retract_path(self, pose) -> None:
-        lane = self.lanes[min(self.lane_i, len(self.lanes) - 1)]
-        wps = [(pose[0], pose[1], pose[2]), (self.x_merge, lane, 0.0), (ENTRY_X - 0.01, lane, 0.0)]
-        if pose[0] < self.x_merge:
-            wps = [wps[0], (ENTRY_X - 0.01, pose[1], 0.0)]
-        self.path = Path(wps)
+        u = self.grasp.axis
+        s_back = (pose[0] - (RETRACT_X - 0.005)) / max(u[0], 1e-6)
+        end = pose[:2] - s_back * u
+        self.path = Path([(pose[0], pose[1], pose[2]), (end[0], end[1], self.grasp.yaw)])
 
     def _next_lane(self, priv) -> None:
         self.lane_i += 1
-        self._push_path(priv)
         self._set_phase("push")
+        self.path = self.next_path
+        self.best_to_go = math.inf
+        self.stall = 0
 
-    def _track_progress(self, pose) -> None:
+    def _track_progress(self, pose, label: str) -> None:
         tg = self.path.to_go(pose)
         if tg < self.best_to_go - 0.01:
             self.best_to_go = tg
             self.stall = 0
         else:
-            self.stall += 1
+            self.stall += 2 if label == "relax" else 1
         if self.stall >= self.stall_chunks and self.lane_i < self.max_lanes - 1:
-            self._set_phase("reenter")
-            lane = self.lanes[min(self.lane_i, len(self.lanes) - 1)]
-            nxt = self.lanes[min(self.lane_i + 1, len(self.lanes) - 1)]
-            wps = [(pose[0], pose[1], pose[2])]
-            if pose[0] > self.x_merge:
-                wps.append((self.x_merge, lane, 0.0))
-            wps += [(ENTRY_X, lane, 0.0), (ENTRY_X, nxt, 0.0)]
-            self.path = Path(wps)
+            self._begin_reentry(pose)
+
+    def _begin_reentry(self, pose) -> None:
+        """Retract along the current line to the opening, then slide to the next line."""
+        self._set_phase("reenter")
+        u = np.array([math.cos(pose[2]), math.sin(pose[2])])
+        s_back = max(pose[0] - ENTRY_X, 0.0) / max(u[0], 1e-6)
+        out = pose[:2] - s_back * u
+        self._choose_line(self._priv)
+        self.next_path = self.path
+        entry = self.next_path.w[0]
+        self.path = Path([(pose[0], pose[1], pose[2]), (out[0], out[1], pose[2]),
+                          (entry[0], entry[1], entry[2])])
 
     def _near_grasp(self, pose) -> bool:
         s, lat = self.path.project(pose[:2])
@@ -238,13 +250,26 @@ class ScriptedExpert:
             yaw = float(np.clip(wrap(p[2] + dyaw), -math.pi / 3, math.pi / 3))
             out.append(Candidate(label, np.array([xy[0], xy[1], yaw])))
 
-        make("advance", 0.024, 0.3 * lat0)
-        make("advance_slow", 0.010, 0.5 * lat0)
-        for sgn, tag in ((1, "L"), (-1, "R")):
-            make(f"diag{tag}", 0.016, lat0 + sgn * 0.010)
-            make(f"sweep{tag}", 0.004, lat0 + sgn * 0.012)
-            make(f"yaw{tag}", 0.008, lat0, sgn * 0.15)
-            make(f"back{tag}", -0.015, lat0 + sgn * 0.008)
+        if self.phase == "reenter":
+            make("advance", 0.05, 0.3 * lat0)
+            make("advance_slow", 0.025, 0.5 * lat0)
+            for sgn, tag in ((1, "L"), (-1, "R")):
+                make(f"diag{tag}", 0.02, lat0 + sgn * 0.010)
+        elif self.phase == "retract":
+            make("advance", 0.016, 0.5 * lat0)
+            make("advance_slow", 0.008, 0.7 * lat0)
+            for sgn, tag in ((1, "L"), (-1, "R")):
+                make(f"diag{tag}", 0.012, lat0 + sgn * 0.012)
+                make(f"sweep{tag}", 0.004, lat0 + sgn * 0.02)
+                make(f"yaw{tag}", 0.008, lat0, sgn * 0.12)
+        else:
+            make("advance", 0.024, 0.3 * lat0)
+            make("advance_slow", 0.010, 0.5 * lat0)
+            for sgn, tag in ((1, "L"), (-1, "R")):
+                make(f"diag{tag}", 0.016, lat0 + sgn * 0.010)
+                make(f"sweep{tag}", 0.004, lat0 + sgn * 0.012)
+                make(f"yaw{tag}", 0.008, lat0, sgn * 0.15)
+                make(f"back{tag}", -0.015, lat0 + sgn * 0.008)
         out.append(Candidate("relax", pose.copy()))
         return out
 
@@ -257,11 +282,11 @@ class ScriptedExpert:
         for i, c in enumerate(cands):
             c.actions = chunk_actions(start, c.end, z, suction)
             evaluate(env, c, self.path, pose, self.hist_net, self.hist_peak, tilt0,
-                     self.limits, want_held)
+                     self.limits, want_held, 0.3 if self.phase == "retract" else 1.5)
             self.n_evals += 1
             if c.feasible and c.label == self.last_label:
                 c.score += 0.002  # hysteresis against left/right dithering
-            if i == 0 and c.feasible and c.progress > 0.014:
+            if i < 2 and c.feasible and c.progress > (0.014, 0.007)[i]:
                 best = c
                 break
         if best is None:
@@ -271,6 +296,9 @@ class ScriptedExpert:
             else:
                 best = min(cands, key=lambda c: c.violation)
         self._commit(best)
+        self.trace.append((round(self.t, 1), self.phase, best.label, round(best.progress, 4),
+                           round(self.path.to_go(pose), 3), round(float(best.f_net.max()), 1),
+                           round(float(best.f_peak.max()), 1), best.held))
         return best
 
     def _commit(self, c: Candidate) -> None:

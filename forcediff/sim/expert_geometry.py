@@ -171,3 +171,91 @@ def lane_room(cells, kinds, lane: float, rows=range(GRID_ROWS - 1)) -> float:
 
 def row_of(x: float) -> int:
     return int(np.clip(x // CELL_DEPTH, 0, GRID_ROWS - 1))
+
+
+PLATE_HALF: float = 0.0125
+"""Half thickness of the end-effector plate, m."""
+MOUNT_HALF_Y: float = 0.025
+"""Half width of the wrist mount, m."""
+MOUNT_FROM: float = 0.25
+"""Distance behind the tip where the wrist mount starts, m."""
+MOUNT_TO: float = 0.35
+"""... and ends, m."""
+
+
+@dataclass(frozen=True)
+class Line:
+    """A straight insertion: the end-effector slides along yaw ``grasp.yaw`` to ``grasp``."""
+
+    grasp: Grasp
+    cost: float
+
+    def path(self) -> Path:
+        """Entry in front of the opening -> pre-grasp -> grasp, at constant yaw."""
+        g = self.grasp
+        u = g.axis
+        pre = g.back(PREGRASP)
+        s_entry = (g.x - ENTRY_X) / max(u[0], 1e-6)
+        entry = np.array([g.x, g.y]) - s_entry * u
+        return Path([(entry[0], entry[1], g.yaw), (pre[0], pre[1], g.yaw), (g.x, g.y, g.yaw)])
+
+
+def corridor_cost(grasp: Grasp, obj_xy: np.ndarray, obj_r: np.ndarray) -> float:
+    """Clutter a straight insertion to ``grasp`` must push aside: for every obstacle, the
+    lateral push (m) that clears the swept corridor (the plate within MOUNT_FROM of the tip,
+    the wider mount behind it), squared and summed; inf if the end-effector would hit a wall.
+
+    Args:
+        obj_xy: (n, 2) obstacle centres, m (the target excluded).
+        obj_r: (n,) obstacle radii (half side for boxes), m.
+    """
+    u = grasp.axis
+    n = np.array([-u[1], u[0]])
+    tip = np.array([grasp.x, grasp.y])
+    half_w = CABINET_WIDTH / 2
+    # wall check along the inserted length inside the cabinet
+    for s, hw in ((0.0, PLATE_HALF), (MOUNT_FROM, MOUNT_HALF_Y), (MOUNT_TO, MOUNT_HALF_Y)):
+        p = tip - s * u
+        if p[0] > 0.0 and abs(p[1]) + hw * abs(u[0]) > half_w - 0.003:
+            return math.inf
+    # where the line crosses the opening
+    s_open = tip[0] / max(u[0], 1e-6)
+    y_open = tip[1] - s_open * u[1]
+    if abs(y_open) > half_w - PLATE_HALF - 0.003:
+        return math.inf
+    rel = obj_xy - tip
+    along = -(rel @ u)  # distance behind the tip
+    lat = np.abs(rel @ n)
+    hw = np.where(along > MOUNT_FROM, MOUNT_HALF_Y, PLATE_HALF)
+    inside = (along > -obj_r) & (obj_xy[:, 0] > -0.01) & (along < min(MOUNT_TO, s_open) + obj_r)
+    push = np.where(inside, np.maximum(obj_r + hw - lat, 0.0), 0.0)
+    return float((push ** 2).sum())
+
+
+def insertion_lines(kind: str, target_xyz, target_yaw: float, obj_xy, obj_r, bias: int,
+                    yaws=None, offsets=(0.0,)) -> list[Line]:
+    """Candidate straight insertions to the target, best (least clutter) first; ties broken
+    toward the seed's initial bias (+1: lines entering from +y, i.e. heading forward-right
+    less... the bias side is where the line's entry lies)."""
+    if yaws is None:
+        yaws = np.radians(np.arange(-40.0, 40.1, 4.0))
+    spec = OBJECT_KINDS[kind]
+    out = []
+    for th in yaws:
+        for off in offsets:
+            g = grasp_pose(kind, target_xyz, target_yaw, float(th))
+            if spec.shape != "can":
+                # box: keep the face's lateral aim offset within the seal margin
+                if abs(wrap(g.yaw - th)) > 1e-6:
+                    continue
+            if off:
+                nn = np.array([-math.sin(g.yaw), math.cos(g.yaw)])
+                g = Grasp(g.x + off * nn[0], g.y + off * nn[1], g.yaw)
+            c = corridor_cost(g, obj_xy, obj_r)
+            if math.isfinite(c):
+                # entering on the bias side: the line comes from +y when it heads -y (yaw < 0)
+                side = -math.copysign(1.0, g.yaw) if abs(g.yaw) > 1e-6 else 0.0
+                c += 1e-5 * (0.0 if side == bias else 1.0) + 1e-6 * abs(g.yaw)
+                out.append(Line(g, c))
+    out.sort(key=lambda ln: ln.cost)
+    return out

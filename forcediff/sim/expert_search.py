@@ -73,7 +73,7 @@ def chunk_actions(start: np.ndarray, end: np.ndarray, z: float, suction: bool,
 
 def evaluate(env, cand: Candidate, path: Path, pose0: np.ndarray, hist_net: np.ndarray,
              hist_peak: np.ndarray, tilt0: np.ndarray, limits: Limits,
-             want_held: int | None = None) -> Candidate:
+             want_held: int | None = None, lateral_weight: float = 1.5) -> Candidate:
     """Simulate ``cand.actions`` on a copy of the state and score it in place.
 
     Args:
@@ -108,7 +108,7 @@ def evaluate(env, cand: Candidate, path: Path, pose0: np.ndarray, hist_net: np.n
     cand.held = int(pred[-1]["held"])
     if want_held is not None and cand.held != want_held:
         violation += 1.0
-    cand.progress = path.to_go(pose0) - path.to_go(pose1)
+    cand.progress = (path.to_go(pose0, lateral_weight) - path.to_go(pose1, lateral_weight))
     soft = (np.maximum(rn - limits.soft, 0.0).mean() + np.maximum(rp - limits.soft, 0.0).mean())
     cand.violation = float(violation)
     cand.feasible = violation <= 0.0

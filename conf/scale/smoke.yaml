@@ -1,6 +1,7 @@
 # @package _global_
-# Smoke: a handful of demonstrations and a small UNet, so that the whole command, first-use
-# collection with the expert included, finishes in minutes on a 2-core CPU.
+# Smoke: a handful of demonstrations and a small UNet (the same two ResNet-18 encoders), so that
+# the whole command, first-use collection with the expert included, finishes in minutes on a
+# 2-core CPU. Training is capped at 3 x 40 steps of batch 32 under bf16 autocast.
 scale_name: smoke
 task:
   n_demos: 5
@@ -9,6 +10,8 @@ data:
   val_fraction: 0.2
 training:
   num_epochs: 3
+  max_steps_per_epoch: 40
+  val_max_batches: 8
   lr_warmup_steps: 10
   bf16: true
 policy:

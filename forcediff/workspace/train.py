@@ -48,9 +48,9 @@ LATEST = "latest.pt"
 BEST = "best.pt"
 SUMMARY = "summary.json"
 RESOLVED_CONFIG = "config.yaml"
-PAPER_CPU_STEP_S = 3.5
-"""Rough seconds per paper-scale training step (batch 64) on a 2-core CPU, for the warning
-printed before measuring; the measured figure follows after the first steps."""
+PAPER_CPU_STEP_S = 9.0
+"""Seconds per paper-scale training step (batch 64, fp32, 330 M parameters) measured on the
+2-core development CPU; quoted in the CPU warning until the run's own steps are timed."""
 
 
 def log(msg: str, rank: int = 0) -> None:
@@ -353,11 +353,12 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
         (run_dir / RESOLVED_CONFIG).write_text(resolved_yaml)
     log(f"ablation {name} {modalities}, scale {c.scale_name}, task {c.task.name}, device {dist.device}, "
         f"world size {dist.world_size}, run dir {run_dir}", dist.rank)
-    if c.scale_name == "paper" and dist.device.type == "cpu":
+    paper_on_cpu = c.scale_name == "paper" and dist.device.type == "cpu"
+    if paper_on_cpu:
         log(f"paper scale on a CPU-only machine: {c.training.num_epochs} epochs of batch "
-            f"{c.data.batch_size} take very long here (roughly {PAPER_CPU_STEP_S:.1f} s per step; "
-            "a measured estimate follows after the first steps). For a CPU run use scale=smoke: "
-            f"python train.py +ablation={name} scale=smoke", dist.rank)
+            f"{c.data.batch_size} with the paper-size UNet take days here (about {PAPER_CPU_STEP_S:.0f} s "
+            "per step on a 2-core CPU; the expected duration follows once the dataset is loaded). "
+            f"For a CPU run use scale=smoke: python train.py +ablation={name} scale=smoke", dist.rank)
 
     # ---- policy first: a wrong argument fails before any data work
     torch.manual_seed(c.seed)
@@ -384,6 +385,10 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     if c.training.max_steps_per_epoch is not None:
         steps_per_epoch = min(steps_per_epoch, c.training.max_steps_per_epoch)
     total_steps = steps_per_epoch * c.training.num_epochs
+    if paper_on_cpu:
+        log(f"expected duration on this CPU: {total_steps} steps x ~{PAPER_CPU_STEP_S:.0f} s = "
+            f"{total_steps * PAPER_CPU_STEP_S / 3600:.0f} h (a GPU needs hours); consider scale=smoke",
+            dist.rank)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=c.training.lr, betas=tuple(c.training.betas),
                                   weight_decay=c.training.weight_decay)
     scheduler = make_scheduler(optimizer, c, total_steps)
@@ -465,7 +470,7 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix(loss=f"{lv:.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
             logger.log({"train/loss": lv, "train/lr": scheduler.get_last_lr()[0]}, global_step)
-            if not measured_eta and main and i == 4 and c.scale_name == "paper" and dist.device.type == "cpu":
+            if not measured_eta and main and i == 4 and paper_on_cpu:
                 per = (time.perf_counter() - t_epoch) / 5
                 log(f"measured {per:.2f} s per step: the {total_steps} steps of this run need about "
                     f"{per * total_steps / 3600:.1f} h on this machine (scale=smoke runs in minutes)")

@@ -42,7 +42,7 @@ SCALES: dict[str, dict] = {
     "paper": {"n_scenes": 40, "max_steps": None, "n_videos": 3, "influence_windows": 256},
     "test": {"n_scenes": 1, "max_steps": 10, "n_videos": 0, "influence_windows": 4},
 }
-DEFAULTS = {"scale": "smoke", "out": None, "workers": "auto", "device": "cpu", "dataset": None,
+DEFAULTS = {"scale": "smoke", "out": None, "workers": "auto", "device": "auto", "dataset": None,
             "skip_train": False}
 
 
@@ -160,6 +160,7 @@ def influence(opts: dict, dataset: Path, checkpoints: dict[str, Path]) -> dict:
     from forcediff import load_policy
     from forcediff.analysis.influence import modality_influence, observation_windows
     from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.workspace.evaluate import resolve_device
 
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     buf = ReplayBuffer.open(dataset, mode="r")
@@ -169,8 +170,8 @@ def influence(opts: dict, dataset: Path, checkpoints: dict[str, Path]) -> dict:
         buf.close()
     reports = {}
     for name, ck in checkpoints.items():
-        reports[name] = modality_influence(load_policy(ck, device=opts["device"]), obs, name=name,
-                                           batch_size=16)
+        policy = load_policy(ck, device=resolve_device(opts["device"]))
+        reports[name] = modality_influence(policy, obs, name=name, batch_size=16)
     return reports
 
 

@@ -82,7 +82,7 @@ def checkpoint_info(path) -> dict:
             "config_yaml": str(data.get("config_yaml", ""))}
 
 
-def checkpoint_jobs(checkpoints, out, names=None, device: str = "cpu", seed: int = 0,
+def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: int = 0,
                     num_inference_steps: int | None = None) -> list[PolicyJob]:
     """One :class:`PolicyJob` per checkpoint. Names come from the stored modalities unless
     given; duplicates get ``_2``, ``_3``, ... With one checkpoint the output is ``out``
@@ -106,18 +106,27 @@ def checkpoint_jobs(checkpoints, out, names=None, device: str = "cpu", seed: int
     return jobs
 
 
-def policy_agent(checkpoint: str, device: str = "cpu", seed: int = 0, num_inference_steps: int | None = None,
+def policy_agent(checkpoint: str, device: str = "auto", seed: int = 0, num_inference_steps: int | None = None,
                  env=None):
     """The rollout agent of a checkpoint (:class:`forcediff.agents.PolicyAgent`), optionally
     with fewer denoising steps at inference (when the policy exposes ``num_inference_steps``)."""
     from forcediff.agents import load_policy_agent
 
-    agent = load_policy_agent(checkpoint, device=device, seed=seed)
+    agent = load_policy_agent(checkpoint, device=resolve_device(device), seed=seed)
     if num_inference_steps is not None:
         if not hasattr(agent.policy, "num_inference_steps"):
             raise EvaluationError(f"policy of {checkpoint} has no num_inference_steps to override")
         agent.policy.num_inference_steps = int(num_inference_steps)
     return agent
+
+
+def resolve_device(device: str) -> str:
+    """``auto`` -> ``cuda`` when a GPU is present, else ``cpu``; other names unchanged."""
+    if device == "auto":
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return str(device)
 
 
 def _build(spec, **kwargs):

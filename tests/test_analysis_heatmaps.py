@@ -62,17 +62,17 @@ def test_heatmap_figure_has_same_axes_for_every_policy_and_threshold_lines(tmp_p
     import matplotlib.pyplot as plt
 
     samples = {p: force_motion_samples(synthetic_records(p, n=3, stall_prob=sp, seed=i))
-               for i, (p, sp) in enumerate([("baseline", 0.9), ("wrench", 0.1), ("tactile", 0.4),
-                                            ("wrench_tactile", 0.1)])}
+               for i, (p, sp) in enumerate([("wrench_tactile", 0.1), ("baseline", 0.9), ("tactile", 0.4)])}
     fig = plot_force_motion(samples, tmp_path / "heatmaps")
     assert (tmp_path / "heatmaps.png").stat().st_size > 10_000 and (tmp_path / "heatmaps.pdf").exists()
     axes = [ax for ax in fig.axes if ax.get_title()]
-    assert len(axes) == 8
+    assert len(axes) == 6
     net_axes, peak_axes = axes[0::2], axes[1::2]
     assert len({ax.get_xlim() for ax in net_axes}) == 1 and len({ax.get_ylim() for ax in axes}) == 1
     assert len({ax.get_xlim() for ax in peak_axes}) == 1
     for ax, thr in [(net_axes[0], F_NET), (peak_axes[0], F_PEAK)]:
         dashed = [ln for ln in ax.get_lines() if ln.get_linestyle() == "--"]
         assert dashed and dashed[0].get_xdata()[0] == thr
-    assert "baseline" in axes[0].get_title() and "wrench_tactile" in axes[-1].get_title()
+    # the paper's order whatever the input order
+    assert [ax.get_title().split(":")[0][3:] for ax in net_axes] == ["baseline", "tactile", "wrench_tactile"]
     plt.close(fig)

@@ -40,14 +40,18 @@ class _InferenceWeightCache:
 
     inference_dtype: torch.dtype | None = None
 
+    def _as_matrix(self, w: torch.Tensor) -> torch.Tensor:
+        """The weight as the (out, in * k) matrix of the product (a view where possible)."""
+        return w.reshape(w.shape[0], -1)
+
     def _weight_matrix(self) -> torch.Tensor:
         w = self.weight
         dtype = self.inference_dtype
         if dtype is None or (torch.is_grad_enabled() and w.requires_grad):
-            return w.reshape(w.shape[0], -1)
+            return self._as_matrix(w)
         key = (w._version, w.data_ptr(), w.device, dtype)
         if getattr(self, "_cache_key", None) != key:
-            self._cache = w.detach().reshape(w.shape[0], -1).to(dtype).contiguous()
+            self._cache = self._as_matrix(w.detach()).to(dtype).contiguous()
             self._cache_key = key
         return self._cache
 
@@ -93,17 +97,9 @@ class MatmulConvTranspose1d(_InferenceWeightCache, nn.ConvTranspose1d):
         if self.dilation != (1,) or self.groups != 1 or self.output_padding != (0,):
             raise ValueError("MatmulConvTranspose1d supports dilation 1, groups 1, output_padding 0")
 
-    def _weight_matrix(self) -> torch.Tensor:
+    def _as_matrix(self, w: torch.Tensor) -> torch.Tensor:
         # weight (C_in, C_out, k) -> matrix (C_out * k, C_in)
-        w = self.weight
-        dtype = self.inference_dtype
-        if dtype is None or (torch.is_grad_enabled() and w.requires_grad):
-            return w.flatten(1).t()
-        key = (w._version, w.data_ptr(), w.device, dtype)
-        if getattr(self, "_cache_key", None) != key:
-            self._cache = w.detach().flatten(1).t().to(dtype).contiguous()
-            self._cache_key = key
-        return self._cache
+        return w.flatten(1).t()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (B, C_in, T) -> (B, C_out, (T - 1) * stride - 2 * padding + k)."""

@@ -44,7 +44,7 @@ from torch import nn
 
 from forcediff.data.normalizer import Normalizer
 from forcediff.model.obs_encoder import ObsEncoder, check_modalities
-from forcediff.model.schedulers import DDPMScheduler, make_scheduler
+from forcediff.model.schedulers import DDIMScheduler, DDPMScheduler, make_scheduler
 from forcediff.model.unet import ConditionalUnet1D
 from forcediff.schema import (
     ACTION_DIM,
@@ -240,7 +240,7 @@ class DiffusionPolicy(nn.Module):
         noise_dev = generator.device if generator is not None else dev
         x = torch.randn((b, self.horizon, ACTION_DIM), generator=generator, device=noise_dev).to(dev)
         film = self.unet.film_params(torch.tensor(steps, device=dev), cond)   # all steps at once
-        extra = {"eta": self.ddim_eta} if hasattr(self.sampler, "set_alpha_to_one") else {}
+        extra = {"eta": self.ddim_eta} if isinstance(self.sampler, DDIMScheduler) else {}
         for k, t in enumerate(steps):
             out = self.unet(x, None, None, film=[f[k] for f in film])
             x = self.sampler.step(out, t, x, generator=generator, **extra).prev_sample

@@ -30,6 +30,7 @@ training:              # Diffusion Policy's image-UNet defaults, the same for al
   grad_clip_norm: null
   bf16: false          # bf16 autocast (CPU with AMX or GPU); weights stay fp32
   device: auto         # auto = CUDA when present, else CPU
+  num_threads: null    # CPU threads (null = one per core; 1 on a machine shared with other busy jobs)
   max_steps_per_epoch: null
   val_every: 1
   val_max_batches: null

@@ -154,3 +154,14 @@ def test_objects_are_refused_at_save_time_naming_the_key(tmp_path):
     with pytest.raises(TypeError, match=r"checkpoint\.arr.*ndarray"):
         save_checkpoint({**_payload(), "arr": np.zeros(3)}, tmp_path / "x.pt")
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_best_linked_to_latest_survives_latest_being_replaced(tmp_path):
+    latest, best = tmp_path / "latest.pt", tmp_path / "best.pt"
+    save_checkpoint(_payload(0), latest)
+    ck.link_checkpoint(latest, best)
+    assert load_checkpoint(best)["progress"] == load_checkpoint(latest)["progress"]
+    first = best.read_bytes()
+    save_checkpoint(_payload(1), latest)  # a later epoch replaces latest, best keeps its bytes
+    assert best.read_bytes() == first and latest.read_bytes() != first
+    assert sorted(os.listdir(tmp_path)) == ["best.pt", "latest.pt"]

@@ -192,14 +192,19 @@ def test_two_process_gloo_ddp_ranks_end_identical(tmp_path, mixed_buffer):
     assert len(ck["rng"]) == 2  # every rank's RNG state, for an exact resume
 
 
-def test_multirun_sweep_over_ablations_and_seeds(tmp_path, mixed_buffer):
+def test_multirun_sweep_collects_once_then_runs_every_job(tmp_path):
+    """`train.py -m +ablation=baseline,wrench seed=0,1`: the missing dataset is collected once,
+    before the jobs (Hydra callback), then the 4 jobs train with their own masks and seeds."""
     r = _run([sys.executable, TRAIN, "-m", "+ablation=baseline,wrench", "seed=0,1", "scale=test",
-              f"task.dataset_path={mixed_buffer}", "task.n_demos=0", "training.num_epochs=1",
-              "training.max_steps_per_epoch=1", "training.val_max_batches=1",
-              "hydra.sweep.dir=sweep"], cwd=tmp_path)
+              "training.num_epochs=1", "training.max_steps_per_epoch=1", "training.val_max_batches=1",
+              "hydra.sweep.dir=sweep", *ENV_OVERRIDES], cwd=tmp_path)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    out = r.stdout + r.stderr
+    assert out.count("multirun: collecting the dataset") == 1
+    assert out.count("collecting the missing 3") == 1
     summaries = [json.loads(p.read_text()) for p in sorted((tmp_path / "sweep").glob("*/summary.json"))]
     got = sorted((s["ablation"], s["seed"]) for s in summaries)
     assert got == [("baseline", 0), ("baseline", 1), ("wrench", 0), ("wrench", 1)]
     for s in summaries:
-        assert s["modalities"]["wrench"] is (s["ablation"] == "wrench")
+        assert s["modalities"] == {"wrench": s["ablation"] == "wrench", "tactile": False}
+        assert s["dataset"] == str(tmp_path / "data" / "sim_cabinet" / "demos_3.zarr")

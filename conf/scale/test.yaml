@@ -12,6 +12,7 @@ training:
   lr_warmup_steps: 2
   max_steps_per_epoch: 2
   val_max_batches: 2
+  num_threads: 1
 logging:
   progress_bar: false
 policy:

@@ -139,6 +139,29 @@ def save_checkpoint(payload: Mapping[str, Any], path: str | os.PathLike) -> Path
     return path
 
 
+def link_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
+    """Make ``dst`` hold the same bytes as the finished checkpoint ``src``, atomically: a hard
+    link (no second write of a large file; safe because checkpoints are never modified in
+    place, only replaced) or, where links are not supported, a copy; then rename onto ``dst``."""
+    import shutil
+
+    src, dst = Path(src), Path(dst)
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.link")
+    try:
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(src, tmp)
+        except OSError:
+            shutil.copyfile(src, tmp)
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+        os.replace(tmp, dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+    _fsync_dir(dst.parent)
+    return dst
+
+
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Read a checkpoint with ``torch.load(weights_only=True)`` and check its format.
 

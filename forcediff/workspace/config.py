@@ -122,6 +122,9 @@ class TrainingConfig:
     """bf16 autocast for forward/backward (CPU with AMX, or GPU); weights stay fp32."""
     device: str = "auto"
     """auto (CUDA when present) | cpu | cuda | cuda:N."""
+    num_threads: Optional[int] = None
+    """CPU threads for torch (null = torch's default, one per core). On a machine shared with
+    other busy processes, 1 is much faster than oversubscribing the cores."""
     max_steps_per_epoch: Optional[int] = None
     """Cap on optimiser steps per epoch (null = one full pass over the training windows)."""
     val_every: int = 1
@@ -255,6 +258,8 @@ def validate_config(cfg: DictConfig) -> TrainConfig:
            f"must be null or >= 1, got {tr.max_steps_per_epoch}")
     _check(tr.val_every >= 1, "training.val_every", f"must be >= 1, got {tr.val_every}")
     _check(tr.checkpoint_every >= 1, "training.checkpoint_every", f"must be >= 1, got {tr.checkpoint_every}")
+    _check(tr.num_threads is None or tr.num_threads >= 1, "training.num_threads",
+           f"must be null or >= 1, got {tr.num_threads}")
     _check(tr.stop_after_epoch is None or tr.stop_after_epoch >= 1, "training.stop_after_epoch",
            f"must be null or >= 1, got {tr.stop_after_epoch}")
     e = tr.ema

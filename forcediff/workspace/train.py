@@ -36,6 +36,7 @@ from omegaconf import DictConfig, OmegaConf
 from forcediff.workspace.checkpoint import (
     CheckpointError,
     build_policy,
+    link_checkpoint,
     load_checkpoint,
     rng_state,
     save_checkpoint,
@@ -313,11 +314,14 @@ def train(cfg: DictConfig) -> float:
     """Run one training job from a composed config; returns the best validation loss (or the
     last training loss when nothing is held out). See the module docstring for the steps."""
     c = validate_config(cfg)
-    torch.set_num_threads(max(1, int(os.environ.get("OMP_NUM_THREADS", torch.get_num_threads()))))
+    threads = torch.get_num_threads()
+    if c.training.num_threads is not None:
+        torch.set_num_threads(c.training.num_threads)
     dist = init_distributed(c)
     try:
         return _train(cfg, c, dist)
     finally:
+        torch.set_num_threads(threads)
         if dist.enabled and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
 
@@ -512,7 +516,9 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
                 }
                 if want_latest:
                     save_checkpoint(payload, ckpt_dir / LATEST)
-                if improved:
+                if improved and want_latest:
+                    link_checkpoint(ckpt_dir / LATEST, ckpt_dir / BEST)  # same bytes, written once
+                elif improved:
                     save_checkpoint(payload, ckpt_dir / BEST)
         if stopping and not last_epoch:
             log(f"stopping after epoch {epoch + 1} (training.stop_after_epoch); continue with "
@@ -650,8 +656,8 @@ class EnsureDatasetCallback(_HydraCallback):
             return
         if config.task.source != "sim":
             return
-        task: TaskConfig = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(TaskConfig),
-                                                               config.task))
+        resolved = OmegaConf.to_container(config.task, resolve=True)  # interpolations see the root
+        task: TaskConfig = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(TaskConfig), resolved))
         path = resolve_path(task.dataset_path)
         if not dataset_ready(path, task.n_demos):
             log(f"multirun: collecting the dataset {path} once before the jobs start")

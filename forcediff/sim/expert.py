@@ -63,7 +63,7 @@ class ScriptedExpert:
         stall_s: seconds without 1 cm of progress before retracting and re-entering.
         max_lanes: lane attempts before giving up (then it keeps trying the last lane).
         limits: force budget of the lookahead (:class:`~forcediff.sim.expert_search.Limits`).
-        x_merge: depth (m) where a lane turns diagonally onto the target's face.
+        shove_weight: cost (m per m) of shoving obstacles forward along the tool axis.
         verbose: print phase changes.
     """
 
@@ -73,7 +73,7 @@ class ScriptedExpert:
 
     def __init__(self, env=None, chunk: int = WINDOW, stall_s: float = 4.8,
                  max_lanes: int = 6, limits: Limits | dict | None = None,
-                 x_merge: float = 0.30, verbose: bool = False):
+                 shove_weight: float = 0.0, verbose: bool = False):
         self.env = env
         if int(chunk) != WINDOW:
             raise ValueError(f"chunk must be {WINDOW} (the lookahead window), got {chunk}")
@@ -81,7 +81,7 @@ class ScriptedExpert:
         self.stall_chunks = max(2, int(round(stall_s / (0.1 * self.chunk))))
         self.max_lanes = int(max_lanes)
         self.limits = Limits(**limits) if isinstance(limits, dict) else (limits or Limits())
-        self.x_merge = float(x_merge)
+        self.shove_weight = float(shove_weight)
         self.verbose = bool(verbose)
         self.reset(None)
 
@@ -119,9 +119,11 @@ class ScriptedExpert:
             self.cmd = pose.copy()
         if self.phase == "plan":
             self._plan(priv)
-        if self.phase in ("push", "reenter") and priv["target_held"]:
+        if self.phase == "push" and priv["target_held"]:
             self._set_phase("retract")
             self._retract_path(pose)
+            self.best_to_go = math.inf
+            self.stall = 0
         if self.phase == "retract" and tcp[0] < RETRACT_X + 0.01:
             self._set_phase("home")
         if self.phase == "home" and at_home(tcp) and priv["target_held"]:
@@ -140,6 +142,8 @@ class ScriptedExpert:
             self._next_lane(priv)
         elif self.phase == "push":
             self._track_progress(pose, cand.label)
+        elif self.phase == "retract":
+            self._track_retract(pose, cand)
         return cand.actions
 
     # ------------------------------------------------------------------------ planning
@@ -200,6 +204,18 @@ class ScriptedExpert:
         if self.stall >= self.stall_chunks and self.lane_i < self.max_lanes - 1:
             self._begin_reentry(pose)
 
+    def _track_retract(self, pose, cand) -> None:
+        """A held target that cannot be pulled out without breaking the seal: let go and
+        come in again on another line."""
+        tg = self.path.to_go(pose, 0.3)
+        if tg < self.best_to_go - 0.01:
+            self.best_to_go = tg
+            self.stall = 0
+        else:
+            self.stall += 2 if cand.label == "relax" else 1
+        if self.stall >= self.stall_chunks:
+            self._begin_reentry(pose)
+
     def _begin_reentry(self, pose) -> None:
         """Retract along the current line to the opening, then slide to the next line."""
         self._set_phase("reenter")
@@ -258,6 +274,9 @@ class ScriptedExpert:
         elif self.phase == "retract":
             make("advance", 0.016, 0.5 * lat0)
             make("advance_slow", 0.008, 0.7 * lat0)
+            make("creep", 0.004, 0.8 * lat0)
+            for sgn, tag in ((1, "L"), (-1, "R")):
+                make(f"creep{tag}", 0.006, lat0 + sgn * 0.006)
             for sgn, tag in ((1, "L"), (-1, "R")):
                 make(f"diag{tag}", 0.012, lat0 + sgn * 0.012)
                 make(f"sweep{tag}", 0.004, lat0 + sgn * 0.02)
@@ -276,13 +295,15 @@ class ScriptedExpert:
     def _search(self, env, pose, priv, suction: bool, want_held) -> Candidate:
         start = self._start(pose)
         tilt0 = np.asarray(priv["tilt"], dtype=np.float64)
+        obj0 = np.asarray(priv["xyz"], dtype=np.float64)
         cands = self._candidates(pose, start)
         z = Z_TRAVEL
         best = None
         for i, c in enumerate(cands):
             c.actions = chunk_actions(start, c.end, z, suction)
             evaluate(env, c, self.path, pose, self.hist_net, self.hist_peak, tilt0,
-                     self.limits, want_held, 0.3 if self.phase == "retract" else 1.5)
+                     self.limits, want_held, 0.3 if self.phase == "retract" else 1.5,
+                     obj0=obj0, shove_weight=self.shove_weight if self.phase == "push" else 0.0)
             self.n_evals += 1
             if c.feasible and c.label == self.last_label:
                 c.score += 0.002  # hysteresis against left/right dithering

@@ -181,6 +181,9 @@ MOUNT_FROM: float = 0.25
 """Distance behind the tip where the wrist mount starts, m."""
 MOUNT_TO: float = 0.35
 """... and ends, m."""
+NEAR_TIP: float = 0.09
+"""Obstacles within this distance behind the grasp pose count NEAR_TIP_WEIGHT times, m."""
+NEAR_TIP_WEIGHT: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -229,7 +232,9 @@ def corridor_cost(grasp: Grasp, obj_xy: np.ndarray, obj_r: np.ndarray) -> float:
     hw = np.where(along > MOUNT_FROM, MOUNT_HALF_Y, PLATE_HALF)
     inside = (along > -obj_r) & (obj_xy[:, 0] > -0.01) & (along < min(MOUNT_TO, s_open) + obj_r)
     push = np.where(inside, np.maximum(obj_r + hw - lat, 0.0), 0.0)
-    return float((push ** 2).sum())
+    # blockers next to the target sit in packed rows against the back wall: hardest to move
+    weight = np.where(along < NEAR_TIP, NEAR_TIP_WEIGHT, 1.0)
+    return float((weight * push ** 2).sum())
 
 
 def insertion_lines(kind: str, target_xyz, target_yaw: float, obj_xy, obj_r, bias: int,
@@ -238,7 +243,7 @@ def insertion_lines(kind: str, target_xyz, target_yaw: float, obj_xy, obj_r, bia
     toward the seed's initial bias (+1: lines entering from +y, i.e. heading forward-right
     less... the bias side is where the line's entry lies)."""
     if yaws is None:
-        yaws = np.radians(np.arange(-40.0, 40.1, 4.0))
+        yaws = np.radians(np.arange(-48.0, 48.1, 4.0))
     spec = OBJECT_KINDS[kind]
     out = []
     for th in yaws:

@@ -57,6 +57,7 @@ class Candidate:
     f_net: np.ndarray | None = None
     f_peak: np.ndarray | None = None
     held: int = -1
+    shove: float = 0.0
 
 
 def chunk_actions(start: np.ndarray, end: np.ndarray, z: float, suction: bool,
@@ -73,7 +74,8 @@ def chunk_actions(start: np.ndarray, end: np.ndarray, z: float, suction: bool,
 
 def evaluate(env, cand: Candidate, path: Path, pose0: np.ndarray, hist_net: np.ndarray,
              hist_peak: np.ndarray, tilt0: np.ndarray, limits: Limits,
-             want_held: int | None = None, lateral_weight: float = 1.5) -> Candidate:
+             want_held: int | None = None, lateral_weight: float = 1.5,
+             obj0: np.ndarray | None = None, shove_weight: float = 1.5) -> Candidate:
     """Simulate ``cand.actions`` on a copy of the state and score it in place.
 
     Args:
@@ -109,11 +111,31 @@ def evaluate(env, cand: Candidate, path: Path, pose0: np.ndarray, hist_net: np.n
     if want_held is not None and cand.held != want_held:
         violation += 1.0
     cand.progress = (path.to_go(pose0, lateral_weight) - path.to_go(pose1, lateral_weight))
+    cand.shove = 0.0
+    if obj0 is not None and shove_weight > 0:
+        cand.shove = forward_shove(obj0, pred[-1]["object_xyz"], pose1)
+        cand.progress -= shove_weight * cand.shove
     soft = (np.maximum(rn - limits.soft, 0.0).mean() + np.maximum(rp - limits.soft, 0.0).mean())
     cand.violation = float(violation)
     cand.feasible = violation <= 0.0
     cand.score = float(cand.progress - 0.03 * soft - 0.05 * dtilt)
     return cand
+
+
+def forward_shove(obj0: np.ndarray, obj1: np.ndarray, pose1: np.ndarray) -> float:
+    """How far obstacles ahead of the tip were shoved forward along the tool axis, m
+    (summed): the bulldozing that jams objects against the packed rows behind them.
+
+    Args:
+        obj0, obj1: (n, 3) object positions before / after (index 0, the target, ignored).
+        pose1: TCP (x, y, yaw) after.
+    """
+    u = np.array([math.cos(pose1[2]), math.sin(pose1[2])])
+    n = np.array([-u[1], u[0]])
+    rel = obj1[1:, :2] - pose1[:2]
+    ahead = (rel @ u > -0.01) & (np.abs(rel @ n) < 0.05)
+    fwd = (obj1[1:, :2] - obj0[1:, :2]) @ u
+    return float(np.sum(np.maximum(fwd, 0.0) * ahead))
 
 
 def _yaw(pose7) -> float:

@@ -123,3 +123,15 @@ def test_render_schematic_writes_png(tmp_path):
     path = tmp_path / "scene.png"
     render_schematic(3, path)
     assert path.stat().st_size > 1000
+
+
+def test_sparse_obstacle_range_is_opt_in_and_keeps_the_paper_default():
+    from forcediff.sim.scene import N_OBSTACLES_RANGE, sample_scene
+
+    for seed in range(20):
+        assert sample_scene(seed) == sample_scene(seed, n_obstacles=N_OBSTACLES_RANGE)
+        sparse = sample_scene(seed, n_obstacles=(16, 20))
+        assert 16 <= len(sparse.obstacles) <= 20
+        assert sparse.target == sample_scene(seed).target  # same target draw
+    with pytest.raises(ValueError, match="n_obstacles"):
+        sample_scene(0, n_obstacles=(10, 40))

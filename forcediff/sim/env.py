@@ -132,6 +132,8 @@ class CabinetEnv(gym.Env):
         physics, skin, suction, noise: configuration dataclasses.
         max_episode_steps: truncation (default 120 s at 10 Hz).
         settle_time: physics time (s) run at reset so objects settle before the first obs.
+        n_obstacles: (low, high) obstacle-count range of the scene generator; None = the
+            paper's 25–28. Sparser scenes are for quick pipeline runs (``scale=smoke``) only.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -141,7 +143,8 @@ class CabinetEnv(gym.Env):
                  render_camera: str = "overhead", fisheye: bool = False,
                  physics: PhysicsConfig | None = None, skin: SkinConfig | None = None,
                  suction: SuctionConfig | None = None, noise: NoiseConfig | None = None,
-                 max_episode_steps: int = MAX_EPISODE_STEPS, settle_time: float = 0.2):
+                 max_episode_steps: int = MAX_EPISODE_STEPS, settle_time: float = 0.2,
+                 n_obstacles: tuple[int, int] | None = None):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.sensor_noise = bool(sensor_noise)
@@ -156,6 +159,7 @@ class CabinetEnv(gym.Env):
         self.noise_cfg = noise or NoiseConfig()
         self.max_episode_steps = int(max_episode_steps)
         self.settle_time = float(settle_time)
+        self.n_obstacles = None if n_obstacles is None else (int(n_obstacles[0]), int(n_obstacles[1]))
         self.observation_space = _obs_space()
         self.action_space = _action_space()
         self.n_substeps = int(round(CONTROL_DT / self.physics_cfg.timestep))
@@ -224,7 +228,7 @@ class CabinetEnv(gym.Env):
         else:
             if seed is None:
                 seed = int(self.np_random.integers(0, 2**31 - 1))
-            scene = sample_scene(seed)
+            scene = sample_scene(seed, n_obstacles=self.n_obstacles)
         self._noise_rng = np.random.default_rng(np.random.SeedSequence([int(scene.seed), 1]))
         self._build(scene)
         m, d = self.model, self.data

@@ -121,13 +121,24 @@ def _place(rng: np.random.Generator, kind_name: str, cell: tuple[int, int]) -> P
     return Placement(kind_name, cell, cx + dx, cy + dy, yaw)
 
 
-def sample_scene(seed: int) -> Scene:
+def sample_scene(seed: int, n_obstacles: tuple[int, int] | None = None) -> Scene:
     """The scene of ``seed`` (deterministic): target kind and cell, obstacle count, cells
-    and kinds, all uniform random; then a bounded placement jitter per object."""
+    and kinds, all uniform random; then a bounded placement jitter per object.
+
+    Args:
+        seed: scene seed.
+        n_obstacles: inclusive (low, high) range of the obstacle count; default the paper's
+            :data:`N_OBSTACLES_RANGE` (25–28). A sparser range is a documented departure for
+            quick pipeline runs (the ``smoke`` scale), never for reported results.
+    """
+    lo, hi = N_OBSTACLES_RANGE if n_obstacles is None else (int(n_obstacles[0]), int(n_obstacles[1]))
+    n_cells = GRID_COLS * GRID_ROWS - 1
+    if not 0 <= lo <= hi <= n_cells:
+        raise ValueError(f"n_obstacles must satisfy 0 <= low <= high <= {n_cells}, got {n_obstacles}")
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5CE7E]))
     target_kind = TARGET_KINDS[int(rng.integers(len(TARGET_KINDS)))]
     target_cell = TARGET_CELLS[int(rng.integers(len(TARGET_CELLS)))]
-    n_obs = int(rng.integers(N_OBSTACLES_RANGE[0], N_OBSTACLES_RANGE[1] + 1))
+    n_obs = int(rng.integers(lo, hi + 1))
     free = [(c, r) for r in range(GRID_ROWS) for c in range(GRID_COLS) if (c, r) != target_cell]
     chosen = rng.choice(len(free), size=n_obs, replace=False)
     cells = sorted((free[i] for i in chosen), key=lambda cr: (cr[1], cr[0]))

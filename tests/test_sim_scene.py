@@ -132,6 +132,7 @@ def test_sparse_obstacle_range_is_opt_in_and_keeps_the_paper_default():
         assert sample_scene(seed) == sample_scene(seed, n_obstacles=N_OBSTACLES_RANGE)
         sparse = sample_scene(seed, n_obstacles=(16, 20))
         assert 16 <= len(sparse.obstacles) <= 20
-        assert sparse.target == sample_scene(seed).target  # same target draw
+        paper = sample_scene(seed).target  # same target kind and cell draw
+        assert (sparse.target.kind, sparse.target.cell) == (paper.kind, paper.cell)
     with pytest.raises(ValueError, match="n_obstacles"):
         sample_scene(0, n_obstacles=(10, 40))

@@ -1,16 +1,16 @@
 # @package _global_
 # Smoke: a handful of demonstrations and a small UNet (the same two ResNet-18 encoders), so that
 # the whole command, first-use collection with the expert included, finishes in minutes on a
-# 2-core CPU. Training is capped at 3 x 40 steps of batch 32 under bf16 autocast.
+# 2-core CPU. Training is capped at 3 x 30 steps of batch 32 under bf16 autocast.
 scale_name: smoke
 task:
-  n_demos: 5
+  n_demos: 4
 data:
   batch_size: 32
-  val_fraction: 0.2
+  val_fraction: 0.25
 training:
   num_epochs: 3
-  max_steps_per_epoch: 40
+  max_steps_per_epoch: 30
   val_max_batches: 8
   lr_warmup_steps: 10
   bf16: true

@@ -539,7 +539,8 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
             "dataset": str(data_path), "train_episodes": train_eps, "val_episodes": val_eps,
             "episode_outcomes": {str(i): outcomes[i] for i in train_eps + val_eps},
             "rank_weight_digests": digests, "wall_time_s": time.perf_counter() - t_start,
-            "checkpoints": {"latest": str(ckpt_dir / LATEST), "best": str(ckpt_dir / BEST)},
+            "checkpoints": {k: str(ckpt_dir / f) if (ckpt_dir / f).exists() else None
+                            for k, f in (("latest", LATEST), ("best", BEST))},
         }
         (run_dir / SUMMARY).write_text(json.dumps(summary, indent=2, default=float))
         if len(set(digests)) != 1:

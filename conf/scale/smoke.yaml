@@ -5,6 +5,11 @@
 scale_name: smoke
 task:
   n_demos: 4
+  # Departure for speed only: sparser shelves (16-20 obstacles instead of the paper's 25-28), on
+  # which the scripted expert succeeds in seconds; kept apart from paper-density collections.
+  dataset_path: data/${task.name}_sparse/demos_${task.n_demos}.zarr
+  env:
+    n_obstacles: [16, 20]
 data:
   batch_size: 32
   val_fraction: 0.25

@@ -56,6 +56,7 @@ def _run(seed: int) -> dict:
         "max_i_peak": round(float(np.nanmax(r.traces["i_peak"])), 2) if r.n_steps else 0.0,
         "reentries": phases.count("reenter"), "grasped": "retract" in phases,
         "lookahead_sims": agent.n_evals,
+        "closest_to_grasp_cm": round(100 * agent.closest, 1) if np.isfinite(agent.closest) else "",
         "target": env.scene.target.kind, "target_cell": str(env.scene.target.cell),
     }
 

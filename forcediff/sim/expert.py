@@ -37,7 +37,9 @@ import numpy as np
 from forcediff.schema import make_action, quat_to_yaw
 from forcediff.sim.expert_geometry import (
     ENTRY_X,
+    Line,
     Path,
+    grasp_pose,
     insertion_lines,
     wrap,
 )
@@ -49,6 +51,8 @@ Z_TRAVEL: float = float(HOME_POSE[2])
 """TCP height during the whole episode, m (the plate's mid-height on the objects)."""
 RETRACT_X: float = -0.09
 """The retraction ends with the tip here (m), the held target clear of the opening."""
+MAX_CHUNK_MOVE: float = 0.06
+"""Largest commanded move per 0.8 s chunk out of contact, m (7.5 cm/s); 3 cm in the shelf."""
 MAX_LEAD: float = 0.004
 """Largest distance (m) a new chunk starts from the measured TCP (caps the stored spring
 force of the compliant drive at ~12 N)."""
@@ -103,6 +107,8 @@ class ScriptedExpert:
         self.events: list[tuple[float, str]] = []
         self.trace: list[tuple] = []
         self.n_evals = 0
+        self.closest = math.inf
+        """Closest the TCP came to a planned grasp pose while pushing, m."""
         self.t = 0.0
 
     def act(self, obs_history: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> np.ndarray:
@@ -135,6 +141,8 @@ class ScriptedExpert:
             return self._hold_home(suction=False)
         if self.phase == "home":
             return self._go_home(pose)
+        if self.phase == "push":
+            self._follow_target(priv)
         suction = self.phase == "retract" or (self.phase == "push" and self._near_grasp(pose))
         want = 0 if self.phase == "retract" else None
         cand = self._search(env, pose, priv, suction, want)
@@ -165,6 +173,9 @@ class ScriptedExpert:
                                 self.bias, offsets=offs)
         out = [ln for ln in lines
                if all(abs(wrap(ln.grasp.yaw - y)) > math.radians(5.0) for y in exclude)]
+        if not (out or lines):  # nothing clears the walls (a displaced target): head-on
+            g = grasp_pose(kinds[0], xyz[0], float(priv["yaw"][0]), 0.0)
+            return [Line(g, math.inf)]
         return out or lines
 
     def _plan(self, priv) -> None:
@@ -178,8 +189,19 @@ class ScriptedExpert:
         self.tried.append(self.line.grasp.yaw)
         self.grasp = self.line.grasp
         self.path = self.line.path()
+        self.aim_xy = np.asarray(priv["xyz"][0, :2], dtype=np.float64).copy()
         self.best_to_go = math.inf
         self.stall = 0
+
+    def _follow_target(self, priv) -> None:
+        """Re-aim the current line at the target where pushing has displaced it."""
+        xyz = np.asarray(priv["xyz"][0], dtype=np.float64)
+        if np.linalg.norm(xyz[:2] - self.aim_xy) < 0.003:
+            return
+        g = grasp_pose(priv["kinds"][0], xyz, float(priv["yaw"][0]), self.line.grasp.yaw)
+        self.aim_xy = xyz[:2].copy()
+        self.grasp = g
+        self.path = Line(g, self.line.cost).path()
 
     def _retract_path(self, pose) -> None:
         u = self.grasp.axis
@@ -196,6 +218,7 @@ class ScriptedExpert:
 
     def _track_progress(self, pose, label: str) -> None:
         tg = self.path.to_go(pose)
+        self.closest = min(self.closest, float(np.hypot(pose[0] - self.grasp.x, pose[1] - self.grasp.y)))
         if tg < self.best_to_go - 0.01:
             self.best_to_go = tg
             self.stall = 0
@@ -284,6 +307,10 @@ class ScriptedExpert:
         else:
             make("advance", 0.024, 0.3 * lat0)
             make("advance_slow", 0.010, 0.5 * lat0)
+            if path.length - s0 < 0.06:  # fine alignment onto the grasp pose
+                make("fine", 0.005, 0.0)
+                for sgn, tag in ((1, "L"), (-1, "R")):
+                    make(f"fine{tag}", 0.003, lat0 + sgn * 0.004)
             for sgn, tag in ((1, "L"), (-1, "R")):
                 make(f"diag{tag}", 0.016, lat0 + sgn * 0.010)
                 make(f"sweep{tag}", 0.004, lat0 + sgn * 0.012)
@@ -299,7 +326,13 @@ class ScriptedExpert:
         cands = self._candidates(pose, start)
         z = Z_TRAVEL
         best = None
+        max_step = MAX_CHUNK_MOVE if (self.phase == "reenter" or pose[0] < 0.0) else 0.03
         for i, c in enumerate(cands):
+            d = c.end[:2] - start[:2]
+            n = float(np.linalg.norm(d))
+            if n > max_step:
+                c.end[:2] = start[:2] + d * (max_step / n)
+            c.end[2] = start[2] + float(np.clip(wrap(c.end[2] - start[2]), -0.2, 0.2))
             c.actions = chunk_actions(start, c.end, z, suction)
             evaluate(env, c, self.path, pose, self.hist_net, self.hist_peak, tilt0,
                      self.limits, want_held, 0.3 if self.phase == "retract" else 1.5,

@@ -1,0 +1,187 @@
+"""Scripted expert: action interface, determinism, plan geometry against the simulator's own
+seal test, failed reactions through analysis.reactions, and (slow) success on the first
+evaluation scenes."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from forcediff.analysis.reactions import failed_reactions
+from forcediff.rollout import Agent, run_episode
+from forcediff.safety import Outcome
+from forcediff.schema import ACTION_DIM, quat_to_yaw
+from forcediff.sim.expert_geometry import Path, corridor_cost, grasp_pose, insertion_lines
+from forcediff.sim.expert_search import chunk_actions
+from forcediff.task import eval_seed
+
+SHORT_STEPS = 48
+
+
+@pytest.fixture(scope="module")
+def env():
+    from forcediff.sim.env import CabinetEnv
+
+    e = CabinetEnv(sensor_noise=True, camera=False)
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def short_runs(env):
+    """Two short episodes of the same seed (determinism) with the chunks the agent returned."""
+    from forcediff.sim.expert import ScriptedExpert
+
+    out = []
+    for _ in range(2):
+        agent = ScriptedExpert(env=env)
+        chunks = []
+        orig = agent.act
+
+        def act(obs, info, _orig=orig, _chunks=chunks):
+            c = _orig(obs, info)
+            _chunks.append(np.array(c))
+            return c
+
+        agent.act = act
+        r = run_episode(env, agent, seed=eval_seed(0), max_steps=SHORT_STEPS)
+        out.append((r, chunks, agent))
+    return out
+
+
+def test_expert_is_an_agent(env):
+    from forcediff.sim.expert import ScriptedExpert
+
+    a = ScriptedExpert(env=env)
+    assert isinstance(a, Agent)
+    assert a.n_obs_steps == 1 and a.chunk == 8 and a.name and a.version
+
+
+def test_expert_needs_env():
+    from forcediff.sim.expert import ScriptedExpert
+
+    a = ScriptedExpert()
+    with pytest.raises(RuntimeError, match="env"):
+        a.act({}, {"privileged": {}})
+
+
+def test_actions_respect_interface(short_runs, env):
+    r, chunks, _ = short_runs[0]
+    assert r.n_steps == SHORT_STEPS
+    for c in chunks:
+        assert c.shape == (8, ACTION_DIM) and c.dtype == np.float32
+    a = r.traces["action"]
+    q = a[:, 3:7]
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(q[:, 0:2], 0.0)  # level roll and pitch
+    assert set(np.unique(a[:, 7]).tolist()) <= {0.0, 1.0}  # binary suction
+    assert np.all(q[:, 3] >= 0)  # canonical hemisphere (q . q_home >= 0)
+    assert env.action_space.contains(a[0])
+    # smooth: the commanded position moves at most 6 cm per 0.8 s chunk (7.5 mm per step)
+    assert np.max(np.linalg.norm(np.diff(a[:, 0:3], axis=0), axis=1)) < 0.008
+
+
+def test_episode_deterministic_given_seed(short_runs):
+    (r1, c1, a1), (r2, c2, a2) = short_runs
+    np.testing.assert_array_equal(r1.traces["action"], r2.traces["action"])
+    np.testing.assert_array_equal(r1.traces["tcp_pos"], r2.traces["tcp_pos"])
+    assert a1.trace == a2.trace
+
+
+def test_bias_alternates_with_seed_parity():
+    from forcediff.sim.expert import ScriptedExpert
+
+    a = ScriptedExpert()
+    a.reset(10)
+    even = a.bias
+    a.reset(11)
+    assert even == 1 and a.bias == -1
+
+
+def test_failed_reactions_use_the_one_definition(short_runs):
+    """The study's per-scene count is analysis.reactions' on the rollout's traces."""
+    import experiments.expert_study as study
+
+    r, _, agent = short_runs[0]
+    rep = failed_reactions(r.traces["f_net"], r.traces["f_peak"], r.traces["tcp_pos"])
+    assert rep.judged == len(r.traces["f_net"]) - 8
+    rows = [{"outcome": "timeout", "limit": "", "success_time": None, "failed_reactions": rep.count,
+             "wall_time": 1.0, "grasped": False}]
+    assert study.summarize(rows, 1.0)["failed_reactions_total"] == rep.count
+
+
+@pytest.mark.parametrize("kind", ["red_large_can", "red_small_can", "red_tea_box"])
+@pytest.mark.parametrize("approach", [0.0, math.radians(15.0), -math.radians(30.0)])
+def test_grasp_pose_seals_by_the_simulators_test(env, kind, approach):
+    """Put the TCP at the planned grasp pose: the suction model's own seal test must accept it."""
+    from forcediff.sim.scene import Placement, Scene
+
+    target = Placement(kind, (2, 6), 0.49, 0.0, 0.3 if "can" in kind else 0.0)
+    env.reset(options={"scene": Scene(7, target, ())}, seed=7)
+    m, d = env.model, env.data
+    g = grasp_pose(kind, d.xpos[env.obj_body[0]], 0.0, approach)
+    if "box" in kind:
+        assert abs(g.yaw) <= math.radians(18.0) + 1e-9
+    d.qpos[env.ee_qadr] = [g.x, g.y, d.qpos[env.ee_qadr[2]], g.yaw]
+    mujoco.mj_forward(m, d)
+    assert env.suction.find_seal(d) == 0
+    # 2 cm further back the cup does not seal
+    d.qpos[env.ee_qadr[0:2]] = g.back(0.02)
+    mujoco.mj_forward(m, d)
+    assert env.suction.find_seal(d) == -1
+
+
+def test_path_distance_to_go():
+    p = Path([(0.0, 0.0, 0.0), (0.3, 0.0, 0.0), (0.3, 0.4, math.pi / 2)])
+    assert p.length == pytest.approx(0.7)
+    assert p.to_go((0.0, 0.0, 0.0)) == pytest.approx(0.7)
+    assert p.to_go((0.3, 0.4, math.pi / 2)) == pytest.approx(0.0, abs=1e-12)
+    s, lat = p.project((0.1, 0.05))
+    assert s == pytest.approx(0.1) and lat == pytest.approx(0.05)
+    np.testing.assert_allclose(p.at(0.5), [0.3, 0.2, math.pi / 4])
+
+
+def test_chunk_actions_interpolate_linearly():
+    a = chunk_actions(np.array([0.0, 0.0, 0.0]), np.array([0.08, -0.04, 0.4]), 0.06, True)
+    assert a.shape == (8, 8)
+    np.testing.assert_allclose(a[:, 0], 0.01 * np.arange(1, 9), atol=1e-7)
+    np.testing.assert_allclose(a[-1, 1], -0.04, atol=1e-7)
+    np.testing.assert_allclose(quat_to_yaw(a[:, 3:7]), 0.05 * np.arange(1, 9), atol=1e-6)
+    assert np.all(a[:, 2] == np.float32(0.06)) and np.all(a[:, 7] == 1.0)
+
+
+def test_corridor_cost_counts_blockers_and_walls():
+    g = grasp_pose("red_large_can", np.array([0.49, 0.0, 0.06]), 0.0, 0.0)
+    free = corridor_cost(g, np.zeros((0, 2)), np.zeros(0))
+    assert free == 0.0
+    # one can centred on the line at row 3: it must move r + plate half = 4.55 cm aside
+    c = corridor_cost(g, np.array([[0.26, 0.0]]), np.array([0.033]))
+    assert c == pytest.approx((0.033 + 0.0125) ** 2)
+    # beside the line with 1 cm of clearance: nothing to push
+    assert corridor_cost(g, np.array([[0.26, 0.056]]), np.array([0.033])) == 0.0
+    # a steep line toward a target by the wall would hit the wall
+    g_wall = grasp_pose("red_large_can", np.array([0.49, 0.15, 0.06]), 0.0, math.radians(-45))
+    assert math.isinf(corridor_cost(g_wall, np.zeros((0, 2)), np.zeros(0)))
+    lines = insertion_lines("red_large_can", np.array([0.49, 0.0, 0.06]), 0.0,
+                            np.array([[0.26, 0.0]]), np.array([0.033]), bias=1)
+    assert lines[0].cost <= lines[-1].cost and lines[0].cost < c
+
+
+@pytest.mark.slow
+def test_expert_succeeds_on_first_eval_scenes(env):
+    """The first evaluation scenes (not hand-picked): success within the limits."""
+    from forcediff.sim.expert import ScriptedExpert
+
+    agent = ScriptedExpert(env=env)
+    outcomes = []
+    for i in range(N_SLOW_SCENES):
+        r = run_episode(env, agent, seed=eval_seed(i), record=False)
+        assert r.outcome != Outcome.EXCESSIVE_FORCE, f"eval scene {i}: {r.limit}"
+        outcomes.append(r.outcome)
+    assert Outcome.SUCCESS in outcomes
+
+
+N_SLOW_SCENES = 3

@@ -4,6 +4,7 @@ source: sim
 dataset_path: data/sim_cabinet/demos_${task.n_demos}.zarr
 n_demos: 100
 collect_workers: 2
+collect_max_attempts: null   # null = 5 x missing + 10
 only_successful: true
 env:
   _target_: forcediff.sim.env.CabinetEnv

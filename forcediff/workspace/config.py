@@ -75,6 +75,8 @@ class TaskConfig:
     """Successful demonstrations to collect (sim) / at most to train on (0 = all in the buffer)."""
     collect_workers: int = 2
     """Worker processes for first-use collection."""
+    collect_max_attempts: Optional[int] = None
+    """Cap on collection attempts (null = forcediff.collect's default, 5 x missing + 10)."""
     only_successful: bool = True
     """Train only on episodes whose recorded outcome is 'success' (as the paper discards failures)."""
     env: Any = None

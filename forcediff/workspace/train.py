@@ -186,7 +186,7 @@ def _collect(path: Path, task: TaskConfig) -> None:
 
     ensure_dataset(path, task.n_demos, env=dict(task.env) if task.env else None,
                    agent=dict(task.agent) if task.agent else None, workers=task.collect_workers,
-                   progress=True)
+                   max_attempts=task.collect_max_attempts, progress=True)
 
 
 def dataset_ready(path: Path, n_demos: int) -> bool:

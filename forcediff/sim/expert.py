@@ -132,6 +132,8 @@ class ScriptedExpert:
             self.stall = 0
         if self.phase == "retract" and tcp[0] < RETRACT_X + 0.01:
             self._set_phase("home")
+            self.path = Path([(pose[0], pose[1], pose[2]),
+                              (HOME_POSE[0], HOME_POSE[1], 0.0)])
         if self.phase == "home" and at_home(tcp) and priv["target_held"]:
             self._set_phase("release")
         if self.phase in ("retract", "home") and not priv["target_held"]:
@@ -139,12 +141,11 @@ class ScriptedExpert:
             self._begin_reentry(pose)
         if self.phase == "release":
             return self._hold_home(suction=False)
-        if self.phase == "home":
-            return self._go_home(pose)
         if self.phase == "push":
             self._follow_target(priv)
-        suction = self.phase == "retract" or (self.phase == "push" and self._near_grasp(pose))
-        want = 0 if self.phase == "retract" else None
+        holding = self.phase in ("retract", "home")
+        suction = holding or (self.phase == "push" and self._near_grasp(pose))
+        want = 0 if holding else None
         cand = self._search(env, pose, priv, suction, want)
         if self.phase == "reenter" and self.path.to_go(pose) < 0.01:
             self._next_lane(priv)
@@ -294,7 +295,7 @@ class ScriptedExpert:
             make("advance_slow", 0.025, 0.5 * lat0)
             for sgn, tag in ((1, "L"), (-1, "R")):
                 make(f"diag{tag}", 0.02, lat0 + sgn * 0.010)
-        elif self.phase == "retract":
+        elif self.phase in ("retract", "home"):
             make("advance", 0.016, 0.5 * lat0)
             make("advance_slow", 0.008, 0.7 * lat0)
             make("creep", 0.004, 0.8 * lat0)
@@ -335,7 +336,7 @@ class ScriptedExpert:
             c.end[2] = start[2] + float(np.clip(wrap(c.end[2] - start[2]), -0.2, 0.2))
             c.actions = chunk_actions(start, c.end, z, suction)
             evaluate(env, c, self.path, pose, self.hist_net, self.hist_peak, tilt0,
-                     self.limits, want_held, 0.3 if self.phase == "retract" else 1.5,
+                     self.limits, want_held, 0.3 if self.phase in ("retract", "home") else 1.5,
                      obj0=obj0, shove_weight=self.shove_weight if self.phase == "push" else 0.0)
             self.n_evals += 1
             if c.feasible and c.label == self.last_label:
@@ -362,21 +363,6 @@ class ScriptedExpert:
         self.hist_peak = np.r_[self.hist_peak, c.f_peak][-WINDOW:]
 
     # ---------------------------------------------------------------- outside the shelf
-    def _go_home(self, pose) -> np.ndarray:
-        home = np.array([HOME_POSE[0], HOME_POSE[1], 0.0])
-        start = self._start(pose)
-        d = home - start
-        d[2] = wrap(d[2])
-        step = min(1.0, 0.06 / max(float(np.linalg.norm(d[:2])), 1e-9))
-        end = start + d * step
-        if np.linalg.norm(home[:2] - end[:2]) < 0.004:
-            end = home
-        acts = chunk_actions(start, end, Z_TRAVEL, True, self.chunk)
-        self.cmd = end.copy()
-        self.hist_net = np.zeros(WINDOW)
-        self.hist_peak = np.zeros(WINDOW)
-        return acts
-
     def _hold_home(self, suction: bool) -> np.ndarray:
         a = make_action(HOME_POSE[0:3], 0.0, suction)
         return np.repeat(a[None], self.chunk, axis=0)

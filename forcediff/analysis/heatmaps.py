@@ -10,10 +10,9 @@ the 0.5 cm failed-reaction displacement as a dotted horizontal one: counts in th
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
+from forcediff.analysis.figures import save_figure
 from forcediff.analysis.reactions import MIN_REACTION_DISPLACEMENT, REACTION_STEPS, displacement_next
 from forcediff.safety import F_NET, F_PEAK
 
@@ -129,9 +128,5 @@ def plot_force_motion(samples_by_policy: dict[str, dict], out_stem=None, edges: 
     if vmax < 10:  # less than a decade: label the minor ticks too
         cb.ax.yaxis.set_minor_formatter(plain)
     cb.ax.tick_params(labelsize=7, which="both")
-    if out_stem is not None:
-        out_stem = Path(out_stem)
-        out_stem.parent.mkdir(parents=True, exist_ok=True)
-        for ext in (".png", ".pdf"):
-            fig.savefig(out_stem.with_suffix(ext), dpi=150)
+    save_figure(fig, out_stem)
     return fig

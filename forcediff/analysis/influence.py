@@ -22,11 +22,11 @@ Metrics per (modality, mode), averaged over windows and the chunk's steps:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from forcediff.analysis.figures import save_figure
 from forcediff.schema import (
     ACTION_GRIPPER,
     ACTION_POS,
@@ -225,9 +225,5 @@ def plot_influence(reports: dict[str, InfluenceReport], out_stem=None, mode: str
     axes[0, 0].set_ylabel("Δ action position (mm)")
     axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
-    if out_stem is not None:
-        out_stem = Path(out_stem)
-        out_stem.parent.mkdir(parents=True, exist_ok=True)
-        for ext in (".png", ".pdf"):
-            fig.savefig(out_stem.with_suffix(ext), dpi=150)
+    save_figure(fig, out_stem)
     return fig

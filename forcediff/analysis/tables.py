@@ -16,6 +16,7 @@ import csv
 import math
 from pathlib import Path
 
+from forcediff.analysis.figures import save_figure
 from forcediff.analysis.records import OUTCOMES
 from forcediff.analysis.stats import relative_improvement, two_proportion_ztest, wilson_interval
 
@@ -176,9 +177,5 @@ def plot_outcomes(summaries: dict[str, dict], out_stem=None):
     bx.set_ylabel("success time (s)")
     bx.set_title("b) success time, mean ± s.e.", fontsize=9)
     fig.tight_layout()
-    if out_stem is not None:
-        out_stem = Path(out_stem)
-        out_stem.parent.mkdir(parents=True, exist_ok=True)
-        for ext in (".png", ".pdf"):
-            fig.savefig(out_stem.with_suffix(ext), dpi=150)
+    save_figure(fig, out_stem)
     return fig

@@ -1,0 +1,19 @@
+"""Figure output shared by every analysis plot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+FIGURE_FORMATS: tuple[str, ...] = (".png", ".pdf")
+FIGURE_DPI: int = 150
+
+
+def save_figure(fig, out_stem) -> None:
+    """Write ``fig`` as ``<out_stem>.png`` and ``<out_stem>.pdf`` (parents created);
+    ``out_stem=None`` writes nothing."""
+    if out_stem is None:
+        return
+    out_stem = Path(out_stem)
+    out_stem.parent.mkdir(parents=True, exist_ok=True)
+    for ext in FIGURE_FORMATS:
+        fig.savefig(out_stem.with_suffix(ext), dpi=FIGURE_DPI)

@@ -171,8 +171,11 @@ def test_corridor_cost_counts_blockers_and_walls():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)
 def test_expert_succeeds_on_first_eval_scenes(env):
-    """The first evaluation scenes (not hand-picked): success within the limits."""
+    """The first evaluation scenes (not hand-picked): never over a force limit, and at least
+    2 of 5 successes within 120 s (measured: scenes 1 and 3 succeed; ~60 % over 100 scenes,
+    see the README's expert section)."""
     from forcediff.sim.expert import ScriptedExpert
 
     agent = ScriptedExpert(env=env)
@@ -181,7 +184,7 @@ def test_expert_succeeds_on_first_eval_scenes(env):
         r = run_episode(env, agent, seed=eval_seed(i), record=False)
         assert r.outcome != Outcome.EXCESSIVE_FORCE, f"eval scene {i}: {r.limit}"
         outcomes.append(r.outcome)
-    assert Outcome.SUCCESS in outcomes
+    assert outcomes.count(Outcome.SUCCESS) >= 2, outcomes
 
 
-N_SLOW_SCENES = 3
+N_SLOW_SCENES = 5

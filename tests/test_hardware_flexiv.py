@@ -6,6 +6,7 @@ from __future__ import annotations
 import inspect
 import json
 import os
+import time
 import tty
 from pathlib import Path
 
@@ -211,11 +212,20 @@ class RetrieveAgent:
 
     name, version, n_obs_steps = "retrieve", "1", 1
 
+    def __init__(self, suction=None):
+        self.suction = suction
+
     def reset(self, seed):
         self.t = 0
 
     def act(self, obs, info):
         self.t += 1
+        if self.t == 28 and self.suction is not None:
+            # the env runs on a fake clock, the emulated board in real time: give the valve
+            # command (sent at step 26) real time to reach the board and the pressure to fall
+            deadline = time.monotonic() + 5.0
+            while self.suction.read_kpa() > -30 and time.monotonic() < deadline:
+                time.sleep(0.005)
         if self.t <= 30:
             return make_action([0.2, 0.0, 0.06], 0.0, self.t > 25)[None]
         if self.t <= 60:
@@ -237,7 +247,7 @@ def test_whole_episode_on_standin_records_and_operator_confirms_success(clock, s
     buf = ReplayBuffer.create(tmp_path / "real.zarr")
     questions = []
     env.confirm = lambda q: questions.append(q) or True
-    res = run_episode(env, RetrieveAgent(), seed=1_000_003, buffer=buf, max_steps=200)
+    res = run_episode(env, RetrieveAgent(sensors[1]), seed=1_000_003, buffer=buf, max_steps=200)
     assert res.outcome == Outcome.SUCCESS and res.n_steps == 61
     assert res.success_time == pytest.approx(61 * CONTROL_DT)
     assert len(questions) == 1 and "released at home" in questions[0]

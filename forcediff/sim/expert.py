@@ -8,23 +8,26 @@ through ``env.step`` via the rollout loop.
 
 Behaviour (the paper's criteria, with privileged state for deciding):
 
-1. **Lane.** The target sits in the back row; the expert heads for it along a lane on the
-   column boundary beside it (the rounded nose wedges between two columns), chosen by the
-   room its rows have (:func:`~forcediff.sim.expert_geometry.lane_room`); on a tie the
-   initial bias alternates +y (even seeds) / -y (odd seeds), as the operator alternated
-   forward-left and forward-right. The lane merges diagonally onto the target's face.
+1. **Line.** The target sits in the back row; the whole end-effector slides along one
+   straight insertion line onto the target's face (cans: the cup's approach line through
+   the axis, yaw within ±48°; boxes: within 18° of a face normal), the line with least
+   clutter in the corridor swept by the plate and the wider wrist mount
+   (:func:`~forcediff.sim.expert_geometry.corridor_cost`); on a tie the initial bias
+   alternates +y (even seeds) / -y (odd seeds), as the operator alternated forward-left and
+   forward-right.
 2. **Push (snaking).** Every 0.8 s a handful of candidate motions (advance, diagonal,
    sweep, yaw, back off while shifting, relax) are simulated ahead; the expert executes the
-   one making most progress along the lane while the predicted forces stay under the
+   one making most progress along the line while the predicted forces stay under the
    warning level — pushing obstacles aside gives the sinusoidal snaking motion.
 3. **Warning reaction.** When every forward candidate would pass the force budget, the
    best feasible one is a back-off / sideways re-orientation (moving away from the jammed
    cluster); the reaction is visible in the measured forces.
 4. **Re-entry.** When progress stalls for ``stall_s`` seconds the expert retracts to the
-   opening and re-enters on the next lane.
+   opening and re-enters on the next line, ranked with the current object poses.
 5. **Grasp, retract, drop.** Near the target the suction is switched on; the cup seals
    (the pressure confirms, the lookahead predicts which object is held); the target is
-   pulled back along the lane to HOME_POSE and released above the goal region.
+   pulled back along the line and carried to HOME_POSE with the same lookahead (no
+   candidate may break the seal), then released above the goal region.
 """
 
 from __future__ import annotations
@@ -65,7 +68,7 @@ class ScriptedExpert:
         env: the :class:`~forcediff.sim.env.CabinetEnv` it plans with (required to act).
         chunk: actions per ``act`` call (8 = the policy's n_action_steps).
         stall_s: seconds without 1 cm of progress before retracting and re-entering.
-        max_lanes: lane attempts before giving up (then it keeps trying the last lane).
+        max_lanes: insertion lines tried (the first + re-entries); then it keeps pushing.
         limits: force budget of the lookahead (:class:`~forcediff.sim.expert_search.Limits`).
         shove_weight: cost (m per m) of shoving obstacles forward along the tool axis.
         verbose: print phase changes.
@@ -94,7 +97,6 @@ class ScriptedExpert:
         self.seed = seed
         self.bias = 1 if (seed is None or int(seed) % 2 == 0) else -1
         self.phase = "plan"
-        self.lanes: list[float] = []
         self.lane_i = 0
         self.path: Path | None = None
         self.cmd: np.ndarray | None = None

@@ -81,12 +81,9 @@ class TeleopConfig:
 
 
 @dataclass
-class DeployConfig:
-    checkpoint: str = "???"
-    robot: str = "sim"
-    scene: int = 0
-    """Evaluation scene index: seed eval_seed(scene)."""
-    n_episodes: int = 1
+class PolicyRunConfig:
+    """Settings shared by every command that runs a trained policy on a robot (deploy, real eval)."""
+
     device: str = "cpu"
     seed: int = 0
     overlap: bool = True
@@ -94,36 +91,37 @@ class DeployConfig:
     lead_steps: Optional[int] = None
     num_inference_steps: Optional[int] = None
     max_steps: Optional[int] = None
+    flexiv: FlexivConfig = field(default_factory=FlexivConfig)
+    sim: SimConfig = field(default_factory=lambda: SimConfig(realtime=False))
+
+
+@dataclass
+class DeployConfig(PolicyRunConfig):
+    checkpoint: str = "???"
+    robot: str = "sim"
+    scene: int = 0
+    """Evaluation scene index: seed eval_seed(scene)."""
+    n_episodes: int = 1
     view: bool = False
     out: Optional[str] = None
     """If set, evaluation records are written there (same format as eval.py)."""
-    flexiv: FlexivConfig = field(default_factory=FlexivConfig)
-    sim: SimConfig = field(default_factory=lambda: SimConfig(realtime=False))
 
     def __post_init__(self):
         _check_choice("robot", self.robot, ("sim", "flexiv"))
 
 
 @dataclass
-class RealEvalConfig:
+class RealEvalConfig(PolicyRunConfig):
     checkpoints: list = field(default_factory=list)
     """Checkpoint paths; every policy runs on every scene."""
     robot: str = "flexiv"
     out: str = "outputs/real_eval"
     n_scenes: int = 40
     first_scene: int = 0
-    device: str = "cpu"
-    seed: int = 0
-    overlap: bool = True
-    lead_steps: Optional[int] = None
-    num_inference_steps: Optional[int] = None
-    max_steps: Optional[int] = None
     resume: bool = True
     view: bool = True
     confirm: str = "terminal"
     """How the operator confirms outcomes: 'terminal', 'window' (y/n keys) or 'auto_yes' (tests)."""
-    flexiv: FlexivConfig = field(default_factory=FlexivConfig)
-    sim: SimConfig = field(default_factory=lambda: SimConfig(realtime=False))
 
     def __post_init__(self):
         _check_choice("robot", self.robot, ("sim", "flexiv"))

@@ -121,3 +121,29 @@ def test_release_away_from_home_is_not_success(env):
     for _ in range(20):
         info = env.step(make_action([-0.02, 0.0, 0.06], 0.0, False))[4]
     assert info["outcome"] == Outcome.RUNNING.value and info["success_time"] is None
+
+
+def test_seal_break_judges_the_low_passed_pull(monkeypatch):
+    """One 5 ms weld-force spike far above hold_force (a solver impact) keeps the seal; a
+    pull above hold_force sustained for a few tens of ms breaks it."""
+    from forcediff.sim.suction import Suction
+
+    env = _env()
+    kind = "red_tea_box"
+    _approach(env, kind, _face(kind) + 0.001)
+    s, d, dt = env.suction, env.data, env.model.opt.timestep
+    hold = s.cfg.hold_force
+    assert s.state.held == 0
+    forces = iter([5 * hold] + [0.5 * hold] * 20)
+    monkeypatch.setattr(Suction, "_weld_force", lambda self, data: next(forces))
+    for _ in range(21):
+        s.step(d, True, dt)
+    assert s.state.held == 0  # the spike alone does not peel the lip
+    monkeypatch.setattr(Suction, "_weld_force", lambda self, data: 3 * hold)
+    n = 0
+    while s.state.held == 0 and n < 100:
+        s.step(d, True, dt)
+        n += 1
+    assert s.state.held == -1
+    assert 0.01 <= n * dt <= 0.04  # ≈ hold_tau * ln 1.5 = 20 ms at 3x the hold force
+    env.close()

@@ -9,9 +9,18 @@
   passing within ``axis_tol`` of the can's axis and the cup at most ``seal_gap`` from its
   surface. Any object can be held.
 * A sealed cup holds the object with a weld equality (its pose relative to the end-effector
-  at the moment of sealing) until the weld's force exceeds ``hold_force`` (the seal breaks,
-  the pressure rises back toward atmospheric; no re-seal for ``reseal_delay``) or suction is
-  switched off (the object drops).
+  at the moment of sealing) until the weld's force, low-passed over ``hold_tau`` (50 ms),
+  exceeds ``hold_force`` (the seal breaks, the pressure rises back toward atmospheric; no
+  re-seal for ``reseal_delay``) or suction is switched off (the object drops).
+
+  Why low-passed: a suction cup fails when a pull is *sustained* long enough for the lip to
+  peel and air to leak in (the lip's compliance and the evacuated volume buffer a transient),
+  not on a single 5 ms physics-step spike. The weld constraint force of one step is also a
+  solver artefact of contact impacts (an object in tow hitting a neighbour reads tens of N
+  for one step). So the break criterion is a first-order average of the weld force (time
+  constant ``hold_tau``), a jerk still breaks the seal when it lasts a few tens of ms
+  (a 3x ``hold_force`` pull breaks it after ≈ 20 ms), and a steady pull above ``hold_force``
+  always does. The force-safety limits (26 N / 6 N over 0.8 s) are unrelated and untouched.
 """
 
 from __future__ import annotations
@@ -34,7 +43,10 @@ class SuctionConfig:
     tau_vent: float = 0.08
     """Time constant of the rise after release or a broken seal, s."""
     hold_force: float = 8.0
-    """Largest force the weld transmits before the seal breaks, N (≈2 cm cup)."""
+    """Largest (low-passed) force the weld transmits before the seal breaks, N (≈2 cm cup)."""
+    hold_tau: float = 0.05
+    """Time constant (s) of the first-order low-pass on the weld force that the seal-break
+    test judges (0 = judge every physics step's force, the old behaviour)."""
     seal_gap: float = 0.006
     """Largest distance cup centre -> face that still seals, m."""
     max_penetration: float = 0.006
@@ -59,6 +71,8 @@ class SuctionState:
     """Simulation time (s) before which no new seal forms."""
     relpose: np.ndarray | None = None
     """(7,) weld relative pose (pos + quat wxyz) of the held object, for state restore."""
+    pull: float = 0.0
+    """Low-passed weld force of the held object, N (what the seal-break test judges)."""
 
     def copy(self) -> "SuctionState":
         return replace(self, relpose=None if self.relpose is None else self.relpose.copy())
@@ -164,12 +178,14 @@ class Suction:
         data.eq_active[eq] = 1
         self.state.held = int(i)
         self.state.relpose = relpose
+        self.state.pull = 0.0
 
     def _detach(self, data) -> None:
         if self.state.held >= 0:
             data.eq_active[self.eq_ids[self.state.held]] = 0
         self.state.held = -1
         self.state.relpose = None
+        self.state.pull = 0.0
 
     def step(self, data, command: bool, dt: float) -> None:
         """Advance the suction model by one physics step (call before ``mj_step``)."""
@@ -177,7 +193,10 @@ class Suction:
         if not command:
             self._detach(data)
         elif s.held >= 0:
-            if self._weld_force(data) > c.hold_force:
+            f = self._weld_force(data)
+            a = 1.0 if c.hold_tau <= 0 else 1.0 - math.exp(-dt / c.hold_tau)
+            s.pull += a * (f - s.pull)
+            if s.pull > c.hold_force:
                 self._detach(data)
                 s.reseal_after = float(data.time) + c.reseal_delay
         elif data.time >= s.reseal_after:

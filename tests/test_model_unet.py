@@ -93,3 +93,27 @@ def test_bf16_weight_cache_is_used_only_without_grad_and_follows_weight_updates(
         lin.weight.mul_(2.0)                                            # an optimiser/EMA update
         y2 = lin(x)
     torch.testing.assert_close(y2, x @ (lin.weight.t()) + lin.bias, rtol=0.03, atol=0.05)
+
+
+def test_weight_cache_survives_dtype_switches_and_is_rebuilt_only_on_weight_change():
+    torch.manual_seed(4)
+    net = ConditionalUnet1D(8, 6, down_dims=[16, 32], n_groups=4)
+    lin = net.final[1]
+    x, cond = torch.randn(1, 8, 8), torch.randn(1, 6)
+    net.set_inference_dtype(torch.bfloat16)
+    with torch.no_grad():
+        y_bf16 = net(x, torch.tensor([3]), cond)
+        first = lin._cache
+        net.set_inference_dtype(None)                       # fp32: the parameter, no copy
+        y_fp32 = net(x, torch.tensor([3]), cond)
+        assert lin._cache is None
+        net.set_inference_dtype(torch.bfloat16)             # back: the same copy, not a rebuild
+        assert lin._cache is first
+        assert torch.equal(net(x, torch.tensor([3]), cond), y_bf16)
+        lin.weight.add_(1.0)                                # an update: rebuilt from the new weight
+        net(x, torch.tensor([3]), cond)
+        assert lin._cache is not first
+        assert torch.equal(lin._cache, lin.weight.reshape(lin.weight.shape[0], -1).bfloat16())
+    assert not torch.equal(y_bf16, y_fp32)
+    net.release_inference_cache()
+    assert lin._cache is None

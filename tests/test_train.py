@@ -208,3 +208,34 @@ def test_multirun_sweep_collects_once_then_runs_every_job(tmp_path):
     for s in summaries:
         assert s["modalities"] == {"wrench": s["ablation"] == "wrench", "tactile": False}
         assert s["dataset"] == str(tmp_path / "data" / "sim_cabinet" / "demos_3.zarr")
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_make_optimizer_follows_the_config_and_fused_equals_the_reference_update(fused):
+    cfg = _compose(["+ablation=wrench_tactile", "scale=test", f"training.fused_optimizer={fused}"])
+    from forcediff.workspace.train import make_optimizer
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(12, 32), torch.nn.Mish(), torch.nn.Linear(32, 3))
+    ref = torch.nn.Sequential(torch.nn.Linear(12, 32), torch.nn.Mish(), torch.nn.Linear(32, 3))
+    ref.load_state_dict(net.state_dict())
+    start = net[0].weight.detach().clone()
+    opt = make_optimizer(net.parameters(), cfg.training)
+    t = cfg.training
+    assert opt.defaults["fused"] is (True if fused else None)
+    assert (opt.defaults["lr"], opt.defaults["betas"], opt.defaults["weight_decay"]) == (
+        t.lr, tuple(t.betas), t.weight_decay)
+    # the reference: torch's per-tensor loop with the same hyper-parameters
+    ref_opt = torch.optim.AdamW(ref.parameters(), lr=t.lr * 100, betas=tuple(t.betas),
+                                weight_decay=t.weight_decay, foreach=False)
+    for g in opt.param_groups:
+        g["lr"] = t.lr * 100          # large enough that the weights move visibly in 5 steps
+    x, y = torch.randn(16, 12), torch.randn(16, 3)
+    for _ in range(5):
+        for model, o in ((net, opt), (ref, ref_opt)):
+            o.zero_grad()
+            torch.nn.functional.mse_loss(model(x), y).backward()
+            o.step()
+    for a, b in zip(net.parameters(), ref.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert (net[0].weight - start).abs().max() > 1e-3        # the update actually moved the weights

@@ -6,8 +6,10 @@ ConditionalUnet1D with down_dims [512, 1024, 2048] (263 M parameters); the scrip
 the parameter counts and the input sizes agree. Measurements are *interleaved* (LeRobot,
 forcediff, LeRobot, ...) in one process, so a change of machine load hits both sides alike:
 
-* training step (forward + backward + AdamW step) at batch 64: median seconds and samples/s
-  (LeRobot fp32 as shipped; forcediff with bf16 autocast + channels_last, and in fp32);
+* training step (forward + backward + optimiser step) at batch 64: median seconds and samples/s
+  (LeRobot fp32 as shipped, with its own optimiser preset — torch ``Adam``, lr 1e-4, betas
+  (0.95, 0.999), weight decay 1e-6; forcediff with its recipe — ``make_optimizer``: AdamW, same
+  hyper-parameters, fused kernel — with bf16 autocast + channels_last, and in fp32);
 * chunk latency at batch 1 with DDIM 10 steps (LeRobot fp32; forcediff bf16 weights and fp32);
 * one denoising step (the U-Net alone, batch 1) against the weight-streaming floor
   (U-Net weight bytes / read bandwidth measured in the same run);
@@ -78,8 +80,17 @@ def n_params(module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-def adamw(params):
-    return torch.optim.AdamW(params, lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
+def forcediff_optimizer(params):
+    """forcediff's training recipe (``forcediff.workspace.train.make_optimizer``, default config)."""
+    from forcediff.workspace.config import TrainingConfig
+    from forcediff.workspace.train import make_optimizer
+
+    return make_optimizer(params, TrainingConfig())
+
+
+def lerobot_optimizer(policy):
+    """LeRobot's own recipe for its diffusion policy (``get_optimizer_preset``: torch Adam)."""
+    return policy.config.get_optimizer_preset().build(policy.parameters())
 
 
 # ------------------------------------------------------------------------------ LeRobot side
@@ -243,7 +254,7 @@ def compare(args, tm: Timer, res: dict) -> bool:
     # ---- training, interleaved
     lr_policy.train()
     fd_policy.train()
-    lr_opt, fd_opt = adamw(lr_policy.parameters()), adamw(fd_policy.parameters())
+    lr_opt, fd_opt = lerobot_optimizer(lr_policy), forcediff_optimizer(fd_policy.parameters())
 
     def lr_train():
         loss, _ = lr_policy.forward(lr_b)
@@ -267,7 +278,7 @@ def full_config(args, tm: Timer, res: dict) -> bool:
     full = build_forcediff(full=True)
     res["full"] = {"params": n_params(full), "unet_params": n_params(full.unet),
                    "global_cond": full.obs_encoder.output_dim}
-    full_opt = adamw(full.parameters())
+    full_opt = forcediff_optimizer(full.parameters())
     for i in range(args.train_steps + 1):
         tm("train_full_bf16", lambda: forcediff_train_step(full, full_opt, fd_b, True), i > 0)
     full_opt.state.clear()

@@ -169,6 +169,10 @@ class DiffusionPolicy(nn.Module):
         self.inference_dtype = dtype
         self.unet.set_inference_dtype(INFERENCE_DTYPES[dtype])
 
+    def release_inference_cache(self) -> None:
+        """Free the U-Net's persistent bf16 weight copies (rebuilt by the next bf16 inference)."""
+        self.unet.release_inference_cache()
+
     @property
     def device(self) -> torch.device:
         return next(self.parameters()).device

@@ -49,11 +49,22 @@ class _InferenceWeightCache:
         dtype = self.inference_dtype
         if dtype is None or (torch.is_grad_enabled() and w.requires_grad):
             return self._as_matrix(w)
-        key = (w._version, w.data_ptr(), w.device, dtype)
-        if getattr(self, "_cache_key", None) != key:
-            self._cache = self._as_matrix(w.detach()).to(dtype).contiguous()
-            self._cache_key = key
-        return self._cache
+        caches = self.__dict__.setdefault("_caches", {})     # dtype -> (key, matrix); not in state_dict
+        key = (w._version, w.data_ptr(), w.device)
+        entry = caches.get(dtype)
+        if entry is None or entry[0] != key:
+            entry = caches[dtype] = (key, self._as_matrix(w.detach()).to(dtype).contiguous())
+        return entry[1]
+
+    @property
+    def _cache(self) -> torch.Tensor | None:
+        """The cached matrix of the current ``inference_dtype`` (None before first use)."""
+        entry = self.__dict__.get("_caches", {}).get(self.inference_dtype)
+        return None if entry is None else entry[1]
+
+    def release_inference_cache(self) -> None:
+        """Free every low-precision weight copy (rebuilt on the next inference call)."""
+        self.__dict__.pop("_caches", None)
 
     def _matmul(self, x2d: torch.Tensor, w2d: torch.Tensor) -> torch.Tensor:
         """(N, K) @ (M, K)^T in the weight's dtype, returned in the input's dtype (bias not added)."""
@@ -224,12 +235,18 @@ class ConditionalUnet1D(nn.Module):
         ``torch.bfloat16`` halves the bytes streamed per denoising step (the batch-1 bottleneck);
         ``None`` (default) computes with the fp32 parameters. Activations, GroupNorm and the
         residual sums stay in the input's dtype; only the matrix products run in ``dtype``.
+        Copies are kept per dtype, so switching back and forth does not rebuild them (each is
+        rebuilt only when its weight changes); :meth:`release_inference_cache` frees them.
         """
         for m in self.modules():
             if isinstance(m, _InferenceWeightCache):
                 m.inference_dtype = dtype
-                m._cache_key = None
-                m._cache = None
+
+    def release_inference_cache(self) -> None:
+        """Free the persistent low-precision weight copies (e.g. after switching back to fp32)."""
+        for m in self.modules():
+            if isinstance(m, _InferenceWeightCache):
+                m.release_inference_cache()
 
     @property
     def temporal_multiple(self) -> int:

@@ -120,6 +120,9 @@ class TrainingConfig:
     lr_scheduler: str = "cosine"
     lr_warmup_steps: int = 500
     grad_clip_norm: Optional[float] = None
+    fused_optimizer: bool = True
+    """AdamW as one fused kernel per step (``torch.optim.AdamW(fused=True)``, CPU and CUDA): the
+    same update as the per-tensor loop, one pass over parameters and states instead of ~8."""
     bf16: bool = False
     """bf16 autocast for forward/backward (CPU with AMX, or GPU); weights stay fp32."""
     device: str = "auto"

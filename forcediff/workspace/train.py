@@ -247,6 +247,18 @@ def cosine_with_warmup(warmup: int, total: int):
     return f
 
 
+def make_optimizer(params, training) -> torch.optim.AdamW:
+    """The training recipe's AdamW (lr, betas, weight decay of ``training``, a TrainingConfig).
+
+    ``training.fused_optimizer`` selects torch's fused implementation: the same AdamW update,
+    computed in one kernel per step instead of a chain of per-tensor passes (on the paper's
+    263 M parameters on this CPU: ≈ 0.19 s instead of ≈ 1.0 s per step).
+    """
+    return torch.optim.AdamW(params, lr=training.lr, betas=tuple(training.betas),
+                             weight_decay=training.weight_decay,
+                             fused=True if training.fused_optimizer else None)
+
+
 def make_scheduler(optimizer, c: TrainConfig, total_steps: int):
     if c.training.lr_scheduler == "constant":
         warm = c.training.lr_warmup_steps
@@ -393,8 +405,7 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
         log(f"expected duration on this CPU: {total_steps} steps x ~{PAPER_CPU_STEP_S:.0f} s = "
             f"{total_steps * PAPER_CPU_STEP_S / 3600:.0f} h (a GPU needs hours); consider scale=smoke",
             dist.rank)
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=c.training.lr, betas=tuple(c.training.betas),
-                                  weight_decay=c.training.weight_decay)
+    optimizer = make_optimizer(policy.parameters(), c.training)
     scheduler = make_scheduler(optimizer, c, total_steps)
     e = c.training.ema
     ema = EMAModel(policy, power=e.power, max_value=e.max_value, min_value=e.min_value,

@@ -30,6 +30,7 @@ training:              # Diffusion Policy's image-UNet defaults, the same for al
   grad_clip_norm: null
   fused_optimizer: true   # one fused AdamW kernel per step (same update, ~5x less optimiser time on CPU)
   bf16: false          # bf16 autocast (CPU with AMX or GPU); weights stay fp32
+  compile: false       # torch.compile encoder + U-Net (first step compiles; checkpoints unchanged)
   device: auto         # auto = CUDA when present, else CPU
   num_threads: null    # CPU threads (null = one per core; 1 on a machine shared with other busy jobs)
   max_steps_per_epoch: null

@@ -197,3 +197,48 @@ def test_ddpm_sampler_option(normalizer, episode):
     obs = obs_batch(episode, b=1)
     a = act(policy, obs)
     assert a.shape == (1, 8, 8) and torch.equal(a, act(policy, obs))
+
+
+def _compiled_pair(normalizer, **compile_kwargs):
+    torch.manual_seed(5)
+    eager = DiffusionPolicy(ABLATIONS["wrench_tactile"], inference_dtype="bfloat16", **TINY)
+    eager.set_normalizer(normalizer)
+    compiled = DiffusionPolicy(ABLATIONS["wrench_tactile"], inference_dtype="bfloat16", **TINY)
+    compiled.load_state_dict(eager.state_dict())
+    keys = list(compiled.state_dict())
+    compiled.compile_networks(**compile_kwargs)
+    assert compiled.compiled and list(compiled.state_dict()) == keys    # checkpoints unchanged
+    return eager.eval(), compiled.eval()
+
+
+def test_compiled_networks_trace_without_graph_breaks_and_match_eager(normalizer, episode):
+    torch._dynamo.reset()
+    # backend="eager" traces with dynamo (fullgraph: any graph break is an error) without inductor
+    eager, compiled = _compiled_pair(normalizer, backend="eager", fullgraph=True)
+    obs = obs_batch(episode)
+    assert torch.equal(act(compiled, obs), act(eager, obs))           # bf16 inference path
+    batch = train_batch(episode)
+    for p in (eager, compiled):
+        p.train()
+    torch.manual_seed(9)
+    loss_e = eager.compute_loss(batch)
+    torch.manual_seed(9)
+    loss_c = compiled.compute_loss(batch)
+    loss_c.backward()
+    torch.testing.assert_close(loss_c, loss_e, rtol=1e-6, atol=1e-6)
+    assert compiled.unet.final[1].weight.grad is not None
+    with torch.no_grad():                       # an update is seen by the compiled sampler
+        compiled.unet.final[1].weight.add_(0.5)
+        eager.unet.final[1].weight.add_(0.5)
+    compiled.eval(), eager.eval()
+    assert torch.equal(act(compiled, obs), act(eager, obs))
+
+
+@pytest.mark.slow
+def test_inductor_compiled_policy_matches_eager(normalizer, episode):
+    torch._dynamo.reset()
+    eager, compiled = _compiled_pair(normalizer)
+    obs = obs_batch(episode)
+    a, b = act(eager, obs), act(compiled, obs)
+    # fused kernels reorder bf16 arithmetic: close, not bit-equal
+    torch.testing.assert_close(b[..., :7], a[..., :7], rtol=0.0, atol=0.05)

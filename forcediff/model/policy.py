@@ -21,7 +21,8 @@ start at the current step (horizon indices n_obs_steps − 1 … n_obs_steps + 6
 Policy executes), with unit quaternions in the canonical hemisphere and the gripper in {0, 1}.
 
 Sampling defaults to DDIM with 10 steps (``scheduler="ddpm"``, ``num_inference_steps=100`` for
-ancestral DDPM). Speed: ``inference_dtype="bfloat16"`` keeps persistent bf16 copies of the
+ancestral DDPM). :meth:`DiffusionPolicy.compile_networks` optionally compiles the
+encoder and the U-Net in place with ``torch.compile``. Speed: ``inference_dtype="bfloat16"`` keeps persistent bf16 copies of the
 U-Net weights (halving the bytes streamed per denoising step, the batch-1 bottleneck) and runs
 the ResNets under bf16 autocast; the FiLM parameters of all steps are computed before the loop,
 and the loop itself never synchronises with the device. ``train_bf16=True`` runs the networks
@@ -169,6 +170,24 @@ class DiffusionPolicy(nn.Module):
         self.inference_dtype = dtype
         self.unet.set_inference_dtype(INFERENCE_DTYPES[dtype])
 
+    def compile_networks(self, **compile_kwargs) -> "DiffusionPolicy":
+        """``torch.compile`` the observation encoder and the U-Net in place (optional speed-up).
+
+        Uses ``nn.Module.compile``, so parameter names, ``state_dict`` and checkpoints are
+        unchanged; the first call of each shape (training batch, batch-1 inference) compiles
+        (tens of seconds on a CPU, longer at the paper's scale), later calls reuse the graph.
+        Both the training path and the bf16 inference path trace without graph breaks (the
+        weight copies are validated eagerly before each denoising loop). ``compile_kwargs`` go to
+        ``torch.compile`` (e.g. ``mode="max-autotune"``, ``backend="eager"`` to only trace).
+        """
+        self.obs_encoder.compile(**compile_kwargs)
+        self.unet.compile(**compile_kwargs)
+        self.compiled = True
+        return self
+
+    compiled: bool = False
+    """Whether :meth:`compile_networks` was applied."""
+
     def release_inference_cache(self) -> None:
         """Free the U-Net's persistent bf16 weight copies (rebuilt by the next bf16 inference)."""
         self.unet.release_inference_cache()
@@ -243,6 +262,7 @@ class DiffusionPolicy(nn.Module):
         steps = self.sampler.timesteps.tolist()
         noise_dev = generator.device if generator is not None else dev
         x = torch.randn((b, self.horizon, ACTION_DIM), generator=generator, device=noise_dev).to(dev)
+        self.unet.refresh_inference_cache()                                   # eager; cheap when valid
         film = self.unet.film_params(torch.tensor(steps, device=dev), cond)   # all steps at once
         extra = {"eta": self.ddim_eta} if isinstance(self.sampler, DDIMScheduler) else {}
         for k, t in enumerate(steps):

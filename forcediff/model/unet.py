@@ -49,6 +49,11 @@ class _InferenceWeightCache:
         dtype = self.inference_dtype
         if dtype is None or (torch.is_grad_enabled() and w.requires_grad):
             return self._as_matrix(w)
+        if torch.compiler.is_compiling():
+            # inside a compiled graph: the copy validated eagerly by refresh_inference_cache()
+            # (data-pointer checks cannot be traced); without one, cast inside the graph
+            entry = self.__dict__.get("_caches", {}).get(dtype)
+            return entry[1] if entry is not None else self._as_matrix(w.detach()).to(dtype)
         caches = self.__dict__.setdefault("_caches", {})     # dtype -> (key, matrix); not in state_dict
         key = (w._version, w.data_ptr(), w.device)
         entry = caches.get(dtype)
@@ -241,6 +246,18 @@ class ConditionalUnet1D(nn.Module):
         for m in self.modules():
             if isinstance(m, _InferenceWeightCache):
                 m.inference_dtype = dtype
+
+    def refresh_inference_cache(self) -> None:
+        """Build or re-validate every low-precision weight copy now (eagerly).
+
+        Called before each denoising loop, so that a compiled U-Net (which cannot check the
+        weights' version counters inside its graph) always reads copies of the current weights.
+        """
+        if torch.is_grad_enabled():
+            return
+        for m in self.modules():
+            if isinstance(m, _InferenceWeightCache) and m.inference_dtype is not None:
+                m._weight_matrix()
 
     def release_inference_cache(self) -> None:
         """Free the persistent low-precision weight copies (e.g. after switching back to fp32)."""

@@ -125,6 +125,9 @@ class TrainingConfig:
     same update as the per-tensor loop, one pass over parameters and states instead of ~8."""
     bf16: bool = False
     """bf16 autocast for forward/backward (CPU with AMX, or GPU); weights stay fp32."""
+    compile: bool = False
+    """``torch.compile`` the encoder and U-Net of the trained policy (``compile_networks``);
+    the first step compiles (minutes at the paper's scale on a CPU), checkpoints are unchanged."""
     device: str = "auto"
     """auto (CUDA when present) | cpu | cuda | cuda:N."""
     num_threads: Optional[int] = None

@@ -410,6 +410,8 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     e = c.training.ema
     ema = EMAModel(policy, power=e.power, max_value=e.max_value, min_value=e.min_value,
                    inv_gamma=e.inv_gamma, update_after_step=e.update_after_step) if e.enabled else None
+    if c.training.compile:            # after the EMA copy (which stays eager, for validation)
+        policy.compile_networks()
     model: torch.nn.Module = LossModule(policy)
     if dist.enabled:
         model = torch.nn.parallel.DistributedDataParallel(

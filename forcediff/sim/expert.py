@@ -56,6 +56,20 @@ RETRACT_X: float = -0.09
 """The retraction ends with the tip here (m), the held target clear of the opening."""
 MAX_CHUNK_MOVE: float = 0.06
 """Largest commanded move per 0.8 s chunk out of contact, m (7.5 cm/s); 3 cm in the shelf."""
+RETRACT_STEP: float = 0.04
+"""First-choice pull per 0.8 s chunk with the target held (5 cm/s), m; slower candidates
+follow when the seal or the force budget would not hold."""
+GRAB_AFTER: int = 2
+"""Chunks without progress before the expert tries to seal the obstacle in front (1.6 s)."""
+GRAB_MIN_X: float = 0.06
+"""Only obstacles met deeper than this (tip x, m) are pulled out; nearer ones are pushed."""
+GRAB_REACH: float = 0.03
+"""An obstacle counts as in front of the cup when its face is within this distance, m."""
+GRAB_MAX_MOVE: float = 0.04
+"""Longest move (m) of a grab chunk onto an obstacle's face."""
+DROP_SLOTS: tuple[tuple[float, float], ...] = ((-0.19, 0.12), (-0.19, -0.12))
+"""Tip (x, y) where pulled-out obstacles are put down, outside the shelf, clear of the entry
+lines and of the target's drop at home (the object lies at x <= -0.11 m, |y| >= 0.08 m), m."""
 MAX_LEAD: float = 0.004
 """Largest distance (m) a new chunk starts from the measured TCP (caps the stored spring
 force of the compliant drive at ~12 N)."""
@@ -71,6 +85,11 @@ class ScriptedExpert:
         max_lanes: insertion lines tried (the first + re-entries); then it keeps pushing.
         limits: force budget of the lookahead (:class:`~forcediff.sim.expert_search.Limits`).
         shove_weight: cost (m per m) of shoving obstacles forward along the tool axis.
+        max_extract: obstacles that may be pulled out of the shelf by suction per episode.
+        grab_after: chunks without progress before trying to seal the obstacle in front.
+        give_up_s: if set, an episode whose target is neither held nor within 3 cm at this
+            sim time is abandoned (back out, idle until the timeout): collection keeps only
+            successes, so this saves wall time; studies leave it off.
         verbose: print phase changes.
     """
 
@@ -80,7 +99,8 @@ class ScriptedExpert:
 
     def __init__(self, env=None, chunk: int = WINDOW, stall_s: float = 4.8,
                  max_lanes: int = 6, limits: Limits | dict | None = None,
-                 shove_weight: float = 0.0, verbose: bool = False):
+                 shove_weight: float = 0.0, max_extract: int = 2,
+                 grab_after: int = GRAB_AFTER, give_up_s: float | None = None, verbose: bool = False):
         self.env = env
         if int(chunk) != WINDOW:
             raise ValueError(f"chunk must be {WINDOW} (the lookahead window), got {chunk}")
@@ -89,6 +109,9 @@ class ScriptedExpert:
         self.max_lanes = int(max_lanes)
         self.limits = Limits(**limits) if isinstance(limits, dict) else (limits or Limits())
         self.shove_weight = float(shove_weight)
+        self.max_extract = min(int(max_extract), len(DROP_SLOTS))
+        self.grab_after = int(grab_after)
+        self.give_up_s = None if give_up_s is None else float(give_up_s)
         self.verbose = bool(verbose)
         self.reset(None)
 
@@ -112,6 +135,10 @@ class ScriptedExpert:
         self.closest = math.inf
         """Closest the TCP came to a planned grasp pose while pushing, m."""
         self.t = 0.0
+        self.n_extract = 0
+        """Obstacles pulled out of the shelf by suction this episode."""
+        self.extract_k = -1
+        self.release_chunks = 0
 
     def act(self, obs_history: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> np.ndarray:
         if self.env is None:
@@ -132,6 +159,27 @@ class ScriptedExpert:
             self._retract_path(pose)
             self.best_to_go = math.inf
             self.stall = 0
+        held_obs = self._held_obstacle(priv)
+        if self.phase == "push" and held_obs > 0:
+            self._begin_extract(pose, held_obs)
+        if self.phase in ("extract", "drop") and held_obs != self.extract_k:
+            # lost the obstacle (or it is out): let go and go in again on the best line
+            self._begin_reentry(pose, fresh=True)
+        if self.phase == "extract" and tcp[0] < RETRACT_X + 0.01:
+            self._set_phase("drop")
+            slot = DROP_SLOTS[(self.n_extract - 1) % len(DROP_SLOTS)]
+            self.path = Path([(pose[0], pose[1], pose[2]), (slot[0], pose[1], 0.0),
+                              (slot[0], slot[1], 0.0)])
+        if self.phase == "drop" and self.path.to_go(pose) < 0.015:
+            self._set_phase("release_obstacle")
+            self.release_chunks = 0
+        if self.phase == "release_obstacle":
+            if self.release_chunks >= 1 and held_obs < 0:
+                # slide out sideways behind the put-down object, then to the next entry
+                self._begin_reentry(pose, fresh=True, via=(pose[0] - 0.005, 0.0))
+            else:
+                self.release_chunks += 1
+                return self._hold(pose, suction=False)
         if self.phase == "retract" and tcp[0] < RETRACT_X + 0.01:
             self._set_phase("home")
             self.path = Path([(pose[0], pose[1], pose[2]),
@@ -141,19 +189,30 @@ class ScriptedExpert:
         if self.phase in ("retract", "home") and not priv["target_held"]:
             # lost the target: back out and go in again
             self._begin_reentry(pose)
+        if (self.give_up_s is not None and self.t >= self.give_up_s
+                and self.phase in ("push", "reenter") and not self._near_grasp(pose, 0.03)):
+            self._give_up(pose)
+        if self.phase == "give_up" and tcp[0] < ENTRY_X:
+            return self._hold(pose, suction=False)  # out of the shelf: idle, no lookahead
         if self.phase == "release":
             return self._hold_home(suction=False)
         if self.phase == "push":
             self._follow_target(priv)
-        holding = self.phase in ("retract", "home")
+            if (self.stall >= self.grab_after and self.n_extract < self.max_extract
+                    and pose[0] > GRAB_MIN_X):
+                grab = self._try_grab(env, pose, priv)
+                if grab is not None:
+                    self._track_progress(pose, grab.label, reenter=False)
+                    return grab.actions
+        holding = self.phase in ("retract", "home", "extract", "drop")
         suction = holding or (self.phase == "push" and self._near_grasp(pose))
-        want = 0 if holding else None
+        want = (self.extract_k if self.phase in ("extract", "drop") else 0) if holding else None
         cand = self._search(env, pose, priv, suction, want)
-        if self.phase == "reenter" and self.path.to_go(pose) < 0.01:
-            self._next_lane(priv)
+        if self.phase == "reenter":
+            self._track_reenter(pose, cand)
         elif self.phase == "push":
             self._track_progress(pose, cand.label)
-        elif self.phase == "retract":
+        elif self.phase in ("retract", "extract"):
             self._track_retract(pose, cand)
         return cand.actions
 
@@ -219,7 +278,7 @@ class ScriptedExpert:
         self.best_to_go = math.inf
         self.stall = 0
 
-    def _track_progress(self, pose, label: str) -> None:
+    def _track_progress(self, pose, label: str, reenter: bool = True) -> None:
         tg = self.path.to_go(pose)
         self.closest = min(self.closest, float(np.hypot(pose[0] - self.grasp.x, pose[1] - self.grasp.y)))
         if tg < self.best_to_go - 0.01:
@@ -227,8 +286,20 @@ class ScriptedExpert:
             self.stall = 0
         else:
             self.stall += 2 if label == "relax" else 1
-        if self.stall >= self.stall_chunks and self.lane_i < self.max_lanes - 1:
+        if reenter and self.stall >= self.stall_chunks and self.lane_i < self.max_lanes - 1:
             self._begin_reentry(pose)
+
+    def _track_reenter(self, pose, cand) -> None:
+        """At the entry: push along the new line; blocked on the way (a dislodged object in
+        front of the opening): start pushing along the new line from where the TCP is."""
+        tg = self.path.to_go(pose)
+        if tg < self.best_to_go - 0.01:
+            self.best_to_go = tg
+            self.stall = 0
+        else:
+            self.stall += 2 if cand.label == "relax" else 1
+        if tg < 0.01 or self.stall >= self.stall_chunks:
+            self._next_lane(self._priv)
 
     def _track_retract(self, pose, cand) -> None:
         """A held target that cannot be pulled out without breaking the seal: let go and
@@ -242,21 +313,123 @@ class ScriptedExpert:
         if self.stall >= self.stall_chunks:
             self._begin_reentry(pose)
 
-    def _begin_reentry(self, pose) -> None:
-        """Retract along the current line to the opening, then slide to the next line."""
+    def _begin_reentry(self, pose, fresh: bool = False, via=None) -> None:
+        """Retract along the current line to the opening, then slide to the next line
+        (``fresh``: the best line for the current poses, e.g. the one just cleared by
+        pulling an obstacle out; ``via``: go through this (x, y) instead of retracting)."""
         self._set_phase("reenter")
+        self.extract_k = -1
+        self.best_to_go = math.inf
+        self.stall = 0
         u = np.array([math.cos(pose[2]), math.sin(pose[2])])
-        s_back = max(pose[0] - ENTRY_X, 0.0) / max(u[0], 1e-6)
-        out = pose[:2] - s_back * u
+        if via is not None:
+            out = np.asarray(via, dtype=np.float64)
+        else:
+            s_back = max(pose[0] - ENTRY_X, 0.0) / max(u[0], 1e-6)
+            out = pose[:2] - s_back * u
+        if fresh:
+            self.tried = []
         self._choose_line(self._priv)
         self.next_path = self.path
         entry = self.next_path.w[0]
         self.path = Path([(pose[0], pose[1], pose[2]), (out[0], out[1], pose[2]),
                           (entry[0], entry[1], entry[2])])
 
-    def _near_grasp(self, pose) -> bool:
+    # ---------------------------------------------------------- pulling obstacles out
+    def _held_obstacle(self, priv) -> int:
+        """Index (>= 1) of the obstacle the cup holds, or -1."""
+        name = priv.get("held_object")
+        if name is None or priv["target_held"]:
+            return -1
+        return int(priv["names"].index(name))
+
+    def _begin_extract(self, pose, k: int) -> None:
+        """An obstacle is sealed on the cup: pull it straight back out of the shelf."""
+        self.n_extract += 1
+        self.extract_k = int(k)
+        self._set_phase("extract")
+        self._retract_path(pose)
+        self.best_to_go = math.inf
+        self.stall = 0
+
+    def _blockers_ahead(self, pose, priv) -> list[int]:
+        """Obstacles in front of the cup (touching or nearly), nearest first."""
+        from forcediff.sim.objects import OBJECT_KINDS
+
+        xyz = np.asarray(priv["xyz"], dtype=np.float64)
+        u = np.array([math.cos(pose[2]), math.sin(pose[2])])
+        n = np.array([-u[1], u[0]])
+        out = []
+        for j in range(1, len(xyz)):
+            r = OBJECT_KINDS[priv["kinds"][j]].radius
+            rel = xyz[j, :2] - pose[:2]
+            along, lat = float(rel @ u), abs(float(rel @ n))
+            if 0.0 < along < r + GRAB_REACH and lat < r + 0.01 and xyz[j, 0] > 0.0 \
+                    and priv["tilt"][j] < 0.2:
+                out.append((along, j))
+        return [j for _, j in sorted(out)][:2]
+
+    def _try_grab(self, env, pose, priv) -> Candidate | None:
+        """Stalled in front of an obstacle: find (by lookahead) a short suction-on motion
+        onto one of its faces that seals it, to pull it out of the shelf (the paper:
+        "multiple suction attempts to move impeding obstacles aside")."""
+        start = self._start(pose)
+        tilt0 = np.asarray(priv["tilt"], dtype=np.float64)
+        xyz = np.asarray(priv["xyz"], dtype=np.float64)
+        cands = []
+        for j in self._blockers_ahead(pose, priv):
+            rel = xyz[j, :2] - pose[:2]
+            toward = math.atan2(rel[1], rel[0])
+            yaws = [pose[2]] if abs(wrap(toward - pose[2])) < 0.02 else [toward, pose[2]]
+            for ay in yaws:
+                ay = pose[2] + float(np.clip(wrap(ay - pose[2]), -0.35, 0.35))
+                g = grasp_pose(priv["kinds"][j], xyz[j], float(priv["yaw"][j]), ay)
+                if abs(wrap(g.yaw - pose[2])) > 0.35:
+                    continue
+                for deeper in (0.003, 0.008):
+                    end = np.array([g.x + deeper * g.axis[0], g.y + deeper * g.axis[1], g.yaw])
+                    if float(np.linalg.norm(end[:2] - start[:2])) > GRAB_MAX_MOVE:
+                        continue
+                    cands.append((j, deeper, end))
+        for j, deeper, end in cands:
+            c = Candidate(f"grab{j}", end)
+            c.end[2] = start[2] + float(np.clip(wrap(end[2] - start[2]), -0.2, 0.2))
+            c.actions = chunk_actions(start, c.end, Z_TRAVEL, True)
+            evaluate(env, c, self.path, pose, self.hist_net, self.hist_peak, tilt0,
+                     self.limits, j, 1.5)
+            self.n_evals += 1
+            if self.verbose:
+                print(f"[expert] t={self.t:5.1f} grab obj{j} deeper={deeper} held={c.held} "
+                      f"viol={c.violation:.3f} fmax={c.f_net.max():.1f}/{c.f_peak.max():.1f}")
+            if c.feasible:
+                self._commit(c)
+                self.trace.append((round(self.t, 1), self.phase, c.label, 0.0,
+                                   round(self.path.to_go(pose), 3),
+                                   round(float(c.f_net.max()), 1),
+                                   round(float(c.f_peak.max()), 1), c.held))
+                return c
+        return None
+
+    def _hold(self, pose, suction: bool) -> np.ndarray:
+        c = self._start(pose)
+        self.cmd = c.copy()
+        a = make_action([c[0], c[1], Z_TRAVEL], c[2], suction)
+        self.hist_net = np.r_[self.hist_net, np.zeros(WINDOW)][-WINDOW:]
+        self.hist_peak = np.r_[self.hist_peak, np.zeros(WINDOW)][-WINDOW:]
+        return np.repeat(a[None], self.chunk, axis=0)
+
+    def _near_grasp(self, pose, within: float = 0.05) -> bool:
         s, lat = self.path.project(pose[:2])
-        return self.path.length - s < 0.05 and lat < 0.03
+        return self.path.length - s < within and lat < 0.03
+
+    def _give_up(self, pose) -> None:
+        """A hopeless episode (collection only needs successes): back out of the shelf
+        along the current heading and idle there until the episode times out."""
+        self._set_phase("give_up")
+        u = np.array([math.cos(pose[2]), math.sin(pose[2])])
+        s_back = max(pose[0] - (ENTRY_X - 0.02), 0.0) / max(u[0], 1e-6)
+        out = pose[:2] - s_back * u
+        self.path = Path([(pose[0], pose[1], pose[2]), (out[0], out[1], pose[2])])
 
     # -------------------------------------------------------------------------- search
     def _start(self, pose) -> np.ndarray:
@@ -292,13 +465,14 @@ class ScriptedExpert:
             yaw = float(np.clip(wrap(p[2] + dyaw), -math.pi / 3, math.pi / 3))
             out.append(Candidate(label, np.array([xy[0], xy[1], yaw])))
 
-        if self.phase == "reenter":
+        if self.phase in ("reenter", "give_up"):
             make("advance", 0.05, 0.3 * lat0)
             make("advance_slow", 0.025, 0.5 * lat0)
             for sgn, tag in ((1, "L"), (-1, "R")):
                 make(f"diag{tag}", 0.02, lat0 + sgn * 0.010)
-        elif self.phase in ("retract", "home"):
-            make("advance", 0.016, 0.5 * lat0)
+        elif self.phase in ("retract", "home", "extract", "drop"):
+            make("advance", RETRACT_STEP, 0.5 * lat0)
+            make("advance_mid", 0.016, 0.5 * lat0)
             make("advance_slow", 0.008, 0.7 * lat0)
             make("creep", 0.004, 0.8 * lat0)
             for sgn, tag in ((1, "L"), (-1, "R")):
@@ -329,7 +503,10 @@ class ScriptedExpert:
         cands = self._candidates(pose, start)
         z = Z_TRAVEL
         best = None
-        max_step = MAX_CHUNK_MOVE if (self.phase == "reenter" or pose[0] < 0.0) else 0.03
+        max_step = MAX_CHUNK_MOVE if (self.phase in ("reenter", "give_up") or pose[0] < 0.0) else (
+            RETRACT_STEP if self.phase in ("retract", "extract") else 0.03)
+        thresholds = ((0.5 * RETRACT_STEP, 0.008) if self.phase in ("retract", "home", "extract", "drop")
+                      else (0.014, 0.007))
         for i, c in enumerate(cands):
             d = c.end[:2] - start[:2]
             n = float(np.linalg.norm(d))
@@ -338,12 +515,13 @@ class ScriptedExpert:
             c.end[2] = start[2] + float(np.clip(wrap(c.end[2] - start[2]), -0.2, 0.2))
             c.actions = chunk_actions(start, c.end, z, suction)
             evaluate(env, c, self.path, pose, self.hist_net, self.hist_peak, tilt0,
-                     self.limits, want_held, 0.3 if self.phase in ("retract", "home") else 1.5,
+                     self.limits, want_held,
+                     0.3 if self.phase in ("retract", "home", "extract", "drop") else 1.5,
                      obj0=obj0, shove_weight=self.shove_weight if self.phase == "push" else 0.0)
             self.n_evals += 1
             if c.feasible and c.label == self.last_label:
                 c.score += 0.002  # hysteresis against left/right dithering
-            if i < 2 and c.feasible and c.progress > (0.014, 0.007)[i]:
+            if i < 2 and c.feasible and c.progress > thresholds[i]:
                 best = c
                 break
         if best is None:

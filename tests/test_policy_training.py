@@ -34,19 +34,19 @@ def trained():
     policy = DiffusionPolicy(MODS, down_dims=[32, 64], crop_size=[32, 32], prediction_type="sample")
     policy.set_normalizer(Normalizer().fit(ep))
     batch = toy_batch(ep, 2)
-    # encoder gradients flow (checked once), then the encoders are frozen to keep the test fast
-    policy.compute_loss(batch).backward()
-    for enc in (policy.obs_encoder.camera, policy.obs_encoder.tactile):
-        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in enc.parameters())
-        enc.requires_grad_(False)
-    policy.zero_grad(set_to_none=True)
+    # every parameter trains, encoders included. Sample (x_0) prediction: the same network and
+    # loss form, but it memorises 2 windows in ~100 steps (measured: 0.05x); epsilon prediction
+    # needs far more steps on CPU (0.55x after 300), too slow for the default suite.
     before = eval_loss(policy, batch)
-    opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=2e-3)
+    opt = torch.optim.AdamW(policy.parameters(), lr=2e-3)
+    start = {n: p.detach().clone() for n, p in policy.obs_encoder.named_parameters()}
     for _ in range(100):
         loss = policy.compute_loss(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
+    moved = [n for n, p in policy.obs_encoder.named_parameters() if not torch.equal(p, start[n])]
+    assert any(n.startswith("camera") for n in moved) and any(n.startswith("tactile") for n in moved)
     return policy, batch, before, eval_loss(policy, batch)
 
 

@@ -13,7 +13,9 @@ forcediff, LeRobot, ...) in one process, so a change of machine load hits both s
 * chunk latency at batch 1 with DDIM 10 steps (LeRobot fp32; forcediff bf16 weights and fp32);
 * one denoising step (the U-Net alone, batch 1) against the weight-streaming floor
   (U-Net weight bytes / read bandwidth measured in the same run);
-* forcediff's own full configuration (camera + tactile ResNet-18s, 512-d pooled features).
+* forcediff's own full configuration (camera + tactile ResNet-18s, 512-d pooled features);
+* with ``--compile``: the camera-only policy's chunk with ``compile_networks()`` (inductor)
+  against the same weights eager, and the compile time.
 
 Wall-clock and process CPU seconds are both reported (on a shared machine the CPU-second ratio
 is the steadier one). LeRobot comes from a separate venv (its torch pin must not disturb the
@@ -24,7 +26,7 @@ sees the system torch and forcediff, so the script re-runs itself with its inter
 Usage::
 
     python experiments/benchmarks/bench_policy.py [--lerobot-python /opt/lerobot-venv/bin/python]
-        [--batch 64 --train-steps 3 --chunks 5 --threads 2 --no-fp32-train]
+        [--batch 64 --train-steps 3 --chunks 5 --threads 2 --no-fp32-train --compile]
 """
 
 from __future__ import annotations
@@ -199,6 +201,9 @@ def run(args) -> dict:
     finite = compare(args, tm, res)     # returns, so both 263 M models are freed before the next one
     gc.collect()
     finite &= full_config(args, tm, res)
+    if args.compile:
+        gc.collect()
+        finite &= compiled_config(args, tm, res)
     res["finite"] = finite
     res["read_bandwidth_gbs"] = read_bandwidth_gbs()
     res["wall"], res["cpu"] = tm.wall, tm.cpu
@@ -290,6 +295,22 @@ def full_config(args, tm: Timer, res: dict) -> bool:
     return finite
 
 
+def compiled_config(args, tm: Timer, res: dict) -> bool:
+    """The camera-only forcediff policy with ``compile_networks()`` against the same weights eager."""
+    eager, fd_obs, finite = build_forcediff(full=False).eval(), raw_obs(1, N_OBS), True
+    compiled = build_forcediff(full=False).eval()
+    compiled.load_state_dict(eager.state_dict())
+    compiled.compile_networks()
+    t0 = time.perf_counter()
+    forcediff_chunk(compiled, fd_obs, "bfloat16")                  # compiles the batch-1 graphs
+    res["compile_s"] = time.perf_counter() - t0
+    for i in range(args.chunks + 1):
+        tm("chunk_eager_bfloat16", lambda: forcediff_chunk(eager, fd_obs, "bfloat16"), i > 0)
+        out = tm("chunk_compiled_bfloat16", lambda: forcediff_chunk(compiled, fd_obs, "bfloat16"), i > 0)
+        finite &= bool(torch.isfinite(out).all())
+    return finite
+
+
 def report(r: dict) -> str:
     med = statistics.median
     w, c, b = r["wall"], r["cpu"], r["batch"]
@@ -342,6 +363,13 @@ def report(r: dict) -> str:
         f"| chunk latency, batch 1, DDIM 10, bf16 / fp32, wall s | {med(w['chunk_full_bfloat16']):.3f} / "
         f"{med(w['chunk_full_float32']):.3f} |",
     ]
+    if "compile_s" in r:
+        full_rows += [
+            "", "| camera-only forcediff, bf16, `compile_networks()` | eager | compiled |",
+            "| --- | --- | --- |",
+            f"| chunk latency, batch 1, DDIM 10, wall s | {med(w['chunk_eager_bfloat16']):.3f} | "
+            f"{med(w['chunk_compiled_bfloat16']):.3f} (compile {r['compile_s']:.0f} s) |",
+        ]
     return "\n".join(rows) + "\n\n" + "\n".join(full_rows)
 
 
@@ -353,6 +381,8 @@ def main() -> None:
     ap.add_argument("--chunks", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-fp32-train", action="store_true", help="skip forcediff's fp32 training steps")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time the camera-only policy's chunk with compile_networks() (inductor)")
     ap.add_argument("--json", default=None, help="also write the raw results here")
     ap.add_argument("--down-dims", type=int, nargs="+", default=DOWN_DIMS, help="U-Net widths (smoke checks)")
     args = ap.parse_args()

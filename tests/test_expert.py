@@ -170,6 +170,56 @@ def test_corridor_cost_counts_blockers_and_walls():
     assert lines[0].cost <= lines[-1].cost and lines[0].cost < c
 
 
+def test_drop_slots_lie_outside_the_shelf_clear_of_the_target_drop():
+    """Pulled-out obstacles are put down outside the opening, clear of each other and of the
+    target dropped at home (its footprint centred on HOME_POSE's x-y, ahead of the cup)."""
+    from forcediff.sim.expert import DROP_SLOTS
+    from forcediff.sim.expert_geometry import CUP_STANDOFF
+    from forcediff.sim.objects import OBJECT_KINDS
+    from forcediff.task import HOME_POSE
+
+    r_obs = max(k.radius for k in OBJECT_KINDS.values() if k.role == "obstacle")
+    r_tgt = max(k.radius for k in OBJECT_KINDS.values() if k.role == "target")
+    boxes = []
+    for x, y in DROP_SLOTS:
+        cx = x + CUP_STANDOFF + r_obs  # the held object lies ahead of the cup
+        assert cx + r_obs < 0.0  # outside the shelf (opening at x = 0)
+        boxes.append((cx, y, r_obs))
+    cx = HOME_POSE[0] + CUP_STANDOFF + r_tgt
+    for a, b in [(i, j) for i in range(len(boxes)) for j in range(i + 1, len(boxes))]:
+        (xa, ya, ra), (xb, yb, rb) = boxes[a], boxes[b]
+        assert abs(xa - xb) >= ra + rb or abs(ya - yb) >= ra + rb
+    for x, y, r in boxes:
+        assert abs(y) - r >= r_tgt + 0.02  # 2 cm beside the dropped target
+
+
+def test_grab_seals_the_obstacle_in_front(env):
+    """Stalled against a box: the expert's lookahead finds a suction motion that seals it
+    (held object = that obstacle), and the seal is what the simulator then does."""
+    from forcediff.sim.calibration import custom_scene, move_to
+    from forcediff.sim.expert import ScriptedExpert
+    from forcediff.sim.objects import OBJECT_KINDS
+
+    r = OBJECT_KINDS["yellow"].radius
+    env.reset(seed=3, options={"scene": custom_scene([("red_tea_box", 0.49, 0.0),
+                                                      ("yellow", 0.25, 0.004)])})
+    trace = move_to(env, [0.25 - r - 0.006, 0.0, 0.06], suction=False, speed=0.05)
+    obs, info = trace[-1]
+    agent = ScriptedExpert(env=env)
+    agent.reset(3)
+    agent._priv = info["privileged"]
+    agent._plan(info["privileged"])
+    tcp = np.asarray(obs["tcp_pose"], dtype=np.float64)
+    pose = np.array([tcp[0], tcp[1], quat_to_yaw(tcp[3:7])])
+    agent.cmd = pose.copy()
+    grab = agent._try_grab(env, pose, info["privileged"])
+    assert grab is not None and grab.held == 1
+    assert np.all(grab.actions[:, 7] == 1.0)
+    for a in grab.actions:
+        info = env.step(a)[4]
+    assert info["privileged"]["held_object"] == "obj1"
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_expert_succeeds_on_first_eval_scenes(env):

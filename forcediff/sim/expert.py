@@ -22,12 +22,23 @@ Behaviour (the paper's criteria, with privileged state for deciding):
 3. **Warning reaction.** When every forward candidate would pass the force budget, the
    best feasible one is a back-off / sideways re-orientation (moving away from the jammed
    cluster); the reaction is visible in the measured forces.
-4. **Re-entry.** When progress stalls for ``stall_s`` seconds the expert retracts to the
+4. **Suction on the blocker** (the paper's "multiple suction attempts to move impeding
+   obstacles aside"). Stalled for ``grab_after`` chunks with an object right in front of
+   the cup, the expert tries short suction-on motions onto its face (aimed at a can's axis
+   or a box face's centre); the lookahead predicts whether the cup seals. The target seals:
+   go to 5. An obstacle seals: pull it straight back out of the shelf (same lookahead, the
+   seal must hold), put it down outside beside the goal region (:data:`DROP_SLOTS`, at
+   most ``max_extract`` per episode) and re-enter on the best line for the new poses.
+5. **Re-entry.** When progress stalls for ``stall_s`` seconds the expert retracts to the
    opening and re-enters on the next line, ranked with the current object poses.
-5. **Grasp, retract, drop.** Near the target the suction is switched on; the cup seals
+6. **Grasp, retract, drop.** Near the target the suction is switched on; the cup seals
    (the pressure confirms, the lookahead predicts which object is held); the target is
-   pulled back along the line and carried to HOME_POSE with the same lookahead (no
-   candidate may break the seal), then released above the goal region.
+   pulled back along the line (up to 5 cm/s) and carried to HOME_POSE with the same
+   lookahead (no candidate may break the seal), then released above the goal region.
+
+Speeds: 4.5 cm/s advance while the last chunk touched nothing, 3 cm/s pushing, 5 cm/s
+pulling a held object inside the shelf, 7.5 cm/s outside it. ``give_up_s`` (100 s) abandons
+a hopeless episode: back out and idle until the timeout.
 """
 
 from __future__ import annotations
@@ -49,7 +60,7 @@ from forcediff.sim.expert_geometry import (
 from forcediff.sim.expert_search import WINDOW, Candidate, Limits, chunk_actions, evaluate
 from forcediff.task import HOME_POSE, at_home
 
-EXPERT_VERSION = "0.1"
+EXPERT_VERSION = "0.2"
 Z_TRAVEL: float = float(HOME_POSE[2])
 """TCP height during the whole episode, m (the plate's mid-height on the objects)."""
 RETRACT_X: float = -0.09
@@ -59,17 +70,25 @@ MAX_CHUNK_MOVE: float = 0.06
 RETRACT_STEP: float = 0.04
 """First-choice pull per 0.8 s chunk with the target held (5 cm/s), m; slower candidates
 follow when the seal or the force budget would not hold."""
-GRAB_AFTER: int = 2
-"""Chunks without progress before the expert tries to seal the obstacle in front (1.6 s)."""
+GIVE_UP_S: float = 100.0
+"""Sim time (s) after which an episode whose target is not held nor within 3 cm is abandoned."""
+FAST_STEP: float = 0.036
+"""Advance per chunk (4.5 cm/s) while the last chunk touched nothing much, m; else 2.4 cm."""
+FREE_FORCE: float = 4.0
+"""Net force (N) below which a chunk counts as free of contact for the fast advance."""
+GRAB_AFTER: int = 1
+"""Chunks without progress before the expert tries to seal the obstacle in front (0.8 s)."""
 GRAB_MIN_X: float = 0.06
 """Only obstacles met deeper than this (tip x, m) are pulled out; nearer ones are pushed."""
 GRAB_REACH: float = 0.03
 """An obstacle counts as in front of the cup when its face is within this distance, m."""
 GRAB_MAX_MOVE: float = 0.04
 """Longest move (m) of a grab chunk onto an obstacle's face."""
-DROP_SLOTS: tuple[tuple[float, float], ...] = ((-0.19, 0.12), (-0.19, -0.12))
+DROP_SLOTS: tuple[tuple[float, float], ...] = ((-0.19, 0.105), (-0.19, -0.105),
+                                               (-0.19, 0.19), (-0.19, -0.19))
 """Tip (x, y) where pulled-out obstacles are put down, outside the shelf, clear of the entry
-lines and of the target's drop at home (the object lies at x <= -0.11 m, |y| >= 0.08 m), m."""
+lines and of the target's drop at home (each object lies at x <= -0.11 m, |y| >= 0.065 m;
+the outer two beside the inner two), m."""
 MAX_LEAD: float = 0.004
 """Largest distance (m) a new chunk starts from the measured TCP (caps the stored spring
 force of the compliant drive at ~12 N)."""
@@ -87,9 +106,9 @@ class ScriptedExpert:
         shove_weight: cost (m per m) of shoving obstacles forward along the tool axis.
         max_extract: obstacles that may be pulled out of the shelf by suction per episode.
         grab_after: chunks without progress before trying to seal the obstacle in front.
-        give_up_s: if set, an episode whose target is neither held nor within 3 cm at this
-            sim time is abandoned (back out, idle until the timeout): collection keeps only
-            successes, so this saves wall time; studies leave it off.
+        give_up_s: an episode whose target is neither held nor within 3 cm at this sim time
+            is abandoned (back out, idle until the timeout; None: never). Too late for the
+            ~15 s retraction anyway; collection keeps only successes, so it saves wall time.
         verbose: print phase changes.
     """
 
@@ -99,8 +118,8 @@ class ScriptedExpert:
 
     def __init__(self, env=None, chunk: int = WINDOW, stall_s: float = 4.8,
                  max_lanes: int = 6, limits: Limits | dict | None = None,
-                 shove_weight: float = 0.0, max_extract: int = 2,
-                 grab_after: int = GRAB_AFTER, give_up_s: float | None = None, verbose: bool = False):
+                 shove_weight: float = 0.0, max_extract: int = 3,
+                 grab_after: int = GRAB_AFTER, give_up_s: float | None = GIVE_UP_S, verbose: bool = False):
         self.env = env
         if int(chunk) != WINDOW:
             raise ValueError(f"chunk must be {WINDOW} (the lookahead window), got {chunk}")
@@ -136,6 +155,7 @@ class ScriptedExpert:
         """Closest the TCP came to a planned grasp pose while pushing, m."""
         self.t = 0.0
         self.n_extract = 0
+        self.free_chunks = 0
         """Obstacles pulled out of the shelf by suction this episode."""
         self.extract_k = -1
         self.release_chunks = 0
@@ -167,8 +187,12 @@ class ScriptedExpert:
             self._begin_reentry(pose, fresh=True)
         if self.phase == "extract" and tcp[0] < RETRACT_X + 0.01:
             self._set_phase("drop")
-            slot = DROP_SLOTS[(self.n_extract - 1) % len(DROP_SLOTS)]
-            self.path = Path([(pose[0], pose[1], pose[2]), (slot[0], pose[1], 0.0),
+            k = (self.n_extract - 1) % len(DROP_SLOTS)
+            slot = DROP_SLOTS[k]
+            # inner slots: straight back, then sideways; outer slots: sideways in front of
+            # the inner ones, then straight back beside them
+            via = (slot[0], pose[1]) if k < 2 else (pose[0], slot[1])
+            self.path = Path([(pose[0], pose[1], pose[2]), (via[0], via[1], 0.0),
                               (slot[0], slot[1], 0.0)])
         if self.phase == "drop" and self.path.to_go(pose) < 0.015:
             self._set_phase("release_obstacle")
@@ -198,8 +222,7 @@ class ScriptedExpert:
             return self._hold_home(suction=False)
         if self.phase == "push":
             self._follow_target(priv)
-            if (self.stall >= self.grab_after and self.n_extract < self.max_extract
-                    and pose[0] > GRAB_MIN_X):
+            if self.stall >= self.grab_after and pose[0] > GRAB_MIN_X:
                 grab = self._try_grab(env, pose, priv)
                 if grab is not None:
                     self._track_progress(pose, grab.label, reenter=False)
@@ -353,20 +376,21 @@ class ScriptedExpert:
         self.stall = 0
 
     def _blockers_ahead(self, pose, priv) -> list[int]:
-        """Obstacles in front of the cup (touching or nearly), nearest first."""
+        """Objects in front of the cup (touching or nearly): the target first, then the
+        obstacles, nearest first."""
         from forcediff.sim.objects import OBJECT_KINDS
 
         xyz = np.asarray(priv["xyz"], dtype=np.float64)
         u = np.array([math.cos(pose[2]), math.sin(pose[2])])
         n = np.array([-u[1], u[0]])
         out = []
-        for j in range(1, len(xyz)):
+        for j in range(len(xyz)):
             r = OBJECT_KINDS[priv["kinds"][j]].radius
             rel = xyz[j, :2] - pose[:2]
             along, lat = float(rel @ u), abs(float(rel @ n))
             if 0.0 < along < r + GRAB_REACH and lat < r + 0.01 and xyz[j, 0] > 0.0 \
                     and priv["tilt"][j] < 0.2:
-                out.append((along, j))
+                out.append((along if j else -1.0, j))
         return [j for _, j in sorted(out)][:2]
 
     def _try_grab(self, env, pose, priv) -> Candidate | None:
@@ -378,6 +402,8 @@ class ScriptedExpert:
         xyz = np.asarray(priv["xyz"], dtype=np.float64)
         cands = []
         for j in self._blockers_ahead(pose, priv):
+            if j and self.n_extract >= self.max_extract:
+                continue
             rel = xyz[j, :2] - pose[:2]
             toward = math.atan2(rel[1], rel[0])
             yaws = [pose[2]] if abs(wrap(toward - pose[2])) < 0.02 else [toward, pose[2]]
@@ -471,6 +497,8 @@ class ScriptedExpert:
             for sgn, tag in ((1, "L"), (-1, "R")):
                 make(f"diag{tag}", 0.02, lat0 + sgn * 0.010)
         elif self.phase in ("retract", "home", "extract", "drop"):
+            if pose[0] < -0.01:  # out of the shelf: carry at up to 7.5 cm/s
+                make("advance_out", MAX_CHUNK_MOVE, 0.5 * lat0)
             make("advance", RETRACT_STEP, 0.5 * lat0)
             make("advance_mid", 0.016, 0.5 * lat0)
             make("advance_slow", 0.008, 0.7 * lat0)
@@ -482,6 +510,8 @@ class ScriptedExpert:
                 make(f"sweep{tag}", 0.004, lat0 + sgn * 0.02)
                 make(f"yaw{tag}", 0.008, lat0, sgn * 0.12)
         else:
+            if self.free_chunks >= 1 and path.length - s0 > 0.08:  # nothing touched: faster
+                make("advance_fast", FAST_STEP, 0.3 * lat0)
             make("advance", 0.024, 0.3 * lat0)
             make("advance_slow", 0.010, 0.5 * lat0)
             if path.length - s0 < 0.06:  # fine alignment onto the grasp pose
@@ -504,9 +534,13 @@ class ScriptedExpert:
         z = Z_TRAVEL
         best = None
         max_step = MAX_CHUNK_MOVE if (self.phase in ("reenter", "give_up") or pose[0] < 0.0) else (
-            RETRACT_STEP if self.phase in ("retract", "extract") else 0.03)
-        thresholds = ((0.5 * RETRACT_STEP, 0.008) if self.phase in ("retract", "home", "extract", "drop")
-                      else (0.014, 0.007))
+            RETRACT_STEP if self.phase in ("retract", "extract") else FAST_STEP)
+        if self.phase in ("retract", "home", "extract", "drop"):
+            thresholds = (0.5 * RETRACT_STEP, 0.008)
+        elif cands[0].label == "advance_fast":
+            thresholds = (0.75 * FAST_STEP, 0.014)
+        else:
+            thresholds = (0.014, 0.007)
         for i, c in enumerate(cands):
             d = c.end[:2] - start[:2]
             n = float(np.linalg.norm(d))
@@ -537,6 +571,8 @@ class ScriptedExpert:
         return best
 
     def _commit(self, c: Candidate) -> None:
+        free = float(c.f_net.max()) < FREE_FORCE and float(c.f_peak.max()) < 0.3 * FREE_FORCE
+        self.free_chunks = self.free_chunks + 1 if free else 0
         self.cmd = c.end.copy()
         self.last_label = c.label
         self.hist_net = np.r_[self.hist_net, c.f_net][-WINDOW:]

@@ -46,7 +46,8 @@ def main(cfg: DictConfig) -> None:
     if not paths:
         raise EvaluationError("no checkpoint: give checkpoint=PATH or 'checkpoints=[A,B]'")
     jobs = checkpoint_jobs(paths, cfg.out, names=list(cfg.names) if cfg.names else None, device=cfg.device,
-                           seed=cfg.seed, num_inference_steps=cfg.num_inference_steps)
+                           seed=cfg.seed, num_inference_steps=cfg.num_inference_steps,
+                           inference_dtype=cfg.inference_dtype, compile=cfg.compile)
     env = env_spec(cfg, [checkpoint_info(p) for p in paths])
     summaries = evaluate(jobs, cfg.n_scenes, cfg.out, env=env, workers=cfg.workers, max_steps=cfg.max_steps,
                          n_videos=cfg.n_videos, latency_steps=cfg.latency_steps, resume=cfg.resume,

@@ -239,3 +239,28 @@ def test_make_optimizer_follows_the_config_and_fused_equals_the_reference_update
     for a, b in zip(net.parameters(), ref.parameters()):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
     assert (net[0].weight - start).abs().max() > 1e-3        # the update actually moved the weights
+
+
+def test_policy_agent_applies_inference_overrides_to_a_saved_checkpoint(tmp_path):
+    """eval.py / deploy overrides on a checkpoint built from the composed test-scale config."""
+    from omegaconf import OmegaConf
+
+    from forcediff.workspace.checkpoint import build_policy, save_checkpoint
+    from forcediff.workspace.evaluate import policy_agent
+    from forcediff.workspace.train import shape_metadata
+
+    cfg = _compose(["+ablation=wrench", "scale=test"])
+    mods = dict(cfg.modalities)
+    policy = build_policy(cfg.policy, mods)
+    path = save_checkpoint({"config_yaml": OmegaConf.to_yaml(cfg, resolve=True), "modalities": mods,
+                            "model": policy.state_dict(), "ema_model": None,
+                            "shapes": shape_metadata(policy)}, tmp_path / "latest.pt")
+    plain = policy_agent(str(path), device="cpu")
+    assert plain.policy.inference_dtype == cfg.policy.inference_dtype and not plain.policy.compiled
+    agent = policy_agent(str(path), device="cpu", num_inference_steps=3, inference_dtype="bfloat16",
+                         compile=True)
+    p = agent.policy
+    assert (p.num_inference_steps, p.inference_dtype, p.compiled) == (3, "bfloat16", True)
+    assert p.unet.final[1].inference_dtype == torch.bfloat16
+    with pytest.raises(ValueError, match="inference_dtype must be one of"):
+        policy_agent(str(path), device="cpu", inference_dtype="int4")

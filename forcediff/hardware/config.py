@@ -90,6 +90,10 @@ class PolicyRunConfig:
     """Overlap inference with execution (AsyncChunkAgent)."""
     lead_steps: Optional[int] = None
     num_inference_steps: Optional[int] = None
+    inference_dtype: Optional[str] = None
+    """Override the checkpoint's inference dtype: 'bfloat16' (≈ 2.9x faster chunks on CPU) or 'float32'."""
+    compile: bool = False
+    """torch.compile the policy's encoder and U-Net (the first chunk compiles)."""
     max_steps: Optional[int] = None
     flexiv: FlexivConfig = field(default_factory=FlexivConfig)
     sim: SimConfig = field(default_factory=lambda: SimConfig(realtime=False))

@@ -20,6 +20,7 @@ from typing import Any, Callable
 
 from forcediff.hardware.config import (
     DeployConfig,
+    PolicyRunConfig,
     RealEvalConfig,
     TeleopConfig,
     build_flexiv_env,
@@ -219,11 +220,14 @@ def run_teleop(cfg: TeleopConfig, device=None, confirm=None) -> dict:
 # --------------------------------------------------------------------------------------
 # Policies on the robot
 # --------------------------------------------------------------------------------------
-def make_policy_agent(checkpoint: str, device: str = "cpu", seed: int = 0, overlap: bool = True,
-                      lead_steps: int | None = None, num_inference_steps: int | None = None):
+def make_policy_agent(checkpoint: str, cfg: PolicyRunConfig):
+    """The checkpoint's agent with ``cfg``'s device, seed and inference overrides, overlapped
+    with execution (:class:`AsyncChunkAgent`) when ``cfg.overlap``."""
     from forcediff.workspace.evaluate import policy_agent
 
-    agent = policy_agent(checkpoint, device=device, seed=seed, num_inference_steps=num_inference_steps)
+    agent = policy_agent(checkpoint, device=cfg.device, seed=cfg.seed, num_inference_steps=cfg.num_inference_steps,
+                         inference_dtype=cfg.inference_dtype, compile=cfg.compile)
+    overlap, lead_steps = cfg.overlap, cfg.lead_steps
     if overlap:
         from forcediff.hardware.async_agent import AsyncChunkAgent
 
@@ -235,8 +239,7 @@ def run_deploy(cfg: DeployConfig) -> list[dict]:
     """Run the policy ``cfg.n_episodes`` times on scene ``eval_seed(cfg.scene)``."""
     from forcediff.rollout import run_episode
 
-    agent = make_policy_agent(cfg.checkpoint, cfg.device, cfg.seed, cfg.overlap, cfg.lead_steps,
-                              cfg.num_inference_steps)
+    agent = make_policy_agent(cfg.checkpoint, cfg)
     view, window = _make_view(cfg.view)
     hw = None
     results = []
@@ -284,7 +287,8 @@ def run_real_eval(cfg: RealEvalConfig, confirm: Callable[[str], bool] | None = N
         raise ValueError("real_eval needs checkpoints=[PATH, ...]")
     out = Path(cfg.out)
     jobs = checkpoint_jobs(list(cfg.checkpoints), out, device=cfg.device, seed=cfg.seed,
-                           num_inference_steps=cfg.num_inference_steps)
+                           num_inference_steps=cfg.num_inference_steps, inference_dtype=cfg.inference_dtype,
+                           compile=cfg.compile)
     if confirm is None:
         if cfg.confirm == "auto_yes":
             def confirm(q):
@@ -297,8 +301,7 @@ def run_real_eval(cfg: RealEvalConfig, confirm: Callable[[str], bool] | None = N
             from forcediff.hardware.robot_env import terminal_confirm
 
             confirm = terminal_confirm
-    agents = {j.name: make_policy_agent(j.agent["checkpoint"], cfg.device, cfg.seed, cfg.overlap,
-                                        cfg.lead_steps, cfg.num_inference_steps) for j in jobs}
+    agents = {j.name: make_policy_agent(j.agent["checkpoint"], cfg) for j in jobs}
     view, window = _make_view(cfg.view)
     prompt = scene_prompt_factory(out / "scenes", wait=scene_wait)
     env, hw = _build_env(cfg.robot, cfg, confirm=confirm)

@@ -83,7 +83,8 @@ def checkpoint_info(path) -> dict:
 
 
 def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: int = 0,
-                    num_inference_steps: int | None = None) -> list[PolicyJob]:
+                    num_inference_steps: int | None = None, inference_dtype: str | None = None,
+                    compile: bool = False) -> list[PolicyJob]:
     """One :class:`PolicyJob` per checkpoint. Names come from the stored modalities unless
     given; duplicates get ``_2``, ``_3``, ... With one checkpoint the output is ``out``
     itself, with several ``out/<name>``."""
@@ -100,23 +101,36 @@ def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: in
         if seen[name] > 1:
             name = f"{name}_{seen[name]}"
         agent = {"_target_": "forcediff.workspace.evaluate.policy_agent", "checkpoint": ck,
-                 "device": device, "seed": seed, "num_inference_steps": num_inference_steps}
+                 "device": device, "seed": seed, "num_inference_steps": num_inference_steps,
+                 "inference_dtype": inference_dtype, "compile": bool(compile)}
         meta = {k: info[k] for k in ("checkpoint", "modalities", "epoch")}
         jobs.append(PolicyJob(name, Path(out) if len(checkpoints) == 1 else Path(out) / name, agent, meta))
     return jobs
 
 
 def policy_agent(checkpoint: str, device: str = "auto", seed: int = 0, num_inference_steps: int | None = None,
-                 env=None):
-    """The rollout agent of a checkpoint (:class:`forcediff.agents.PolicyAgent`), optionally
-    with fewer denoising steps at inference (when the policy exposes ``num_inference_steps``)."""
+                 inference_dtype: str | None = None, compile: bool = False, env=None):
+    """The rollout agent of a checkpoint (:class:`forcediff.agents.PolicyAgent`).
+
+    Inference overrides (``None`` / ``False`` = as trained): ``num_inference_steps`` (fewer
+    denoising steps), ``inference_dtype`` (``"bfloat16"``: persistent bf16 U-Net weights, ≈ 2.9x
+    faster chunks on this CPU; ``"float32"``), ``compile`` (``compile_networks()``).
+    """
     from forcediff.agents import load_policy_agent
 
     agent = load_policy_agent(checkpoint, device=resolve_device(device), seed=seed)
+    policy = agent.policy
+    for name, value in (("num_inference_steps", num_inference_steps), ("inference_dtype", inference_dtype)):
+        if value is not None and not hasattr(policy, name):
+            raise EvaluationError(f"policy of {checkpoint} has no {name} to override")
     if num_inference_steps is not None:
-        if not hasattr(agent.policy, "num_inference_steps"):
-            raise EvaluationError(f"policy of {checkpoint} has no num_inference_steps to override")
-        agent.policy.num_inference_steps = int(num_inference_steps)
+        policy.num_inference_steps = int(num_inference_steps)
+    if inference_dtype is not None:
+        policy.set_inference_dtype(str(inference_dtype))
+    if compile:
+        if not hasattr(policy, "compile_networks"):
+            raise EvaluationError(f"policy of {checkpoint} cannot be compiled (no compile_networks)")
+        policy.compile_networks()
     return agent
 
 

@@ -255,6 +255,8 @@ def compare(args, tm: Timer, res: dict) -> bool:
                      "forcediff_float32": [forcediff_unet_step(fd_policy, "float32") for _ in range(3)]}
     fd_policy.set_inference_dtype("float32")
     print("inference done", flush=True)
+    if args.inference_only:
+        return finite
 
     # ---- training, interleaved
     lr_policy.train()
@@ -283,10 +285,11 @@ def full_config(args, tm: Timer, res: dict) -> bool:
     full = build_forcediff(full=True)
     res["full"] = {"params": n_params(full), "unet_params": n_params(full.unet),
                    "global_cond": full.obs_encoder.output_dim}
-    full_opt = forcediff_optimizer(full.parameters())
-    for i in range(args.train_steps + 1):
-        tm("train_full_bf16", lambda: forcediff_train_step(full, full_opt, fd_b, True), i > 0)
-    full_opt.state.clear()
+    if not args.inference_only:
+        full_opt = forcediff_optimizer(full.parameters())
+        for i in range(args.train_steps + 1):
+            tm("train_full_bf16", lambda: forcediff_train_step(full, full_opt, fd_b, True), i > 0)
+        full_opt.state.clear()
     full.eval()
     for i in range(args.chunks + 1):
         for dt in ("bfloat16", "float32"):
@@ -323,6 +326,11 @@ def report(r: dict) -> str:
     def ratio(ref, key, d):
         return med(d[ref]) / med(d[key])
 
+    nan = [float("nan")]
+    trained = "train_lerobot" in w
+    for d in (w, c):     # --inference-only: no training rows measured
+        for k in ("train_lerobot", "train_forcediff_bf16", "train_full_bf16"):
+            d.setdefault(k, nan)
     t_lr, t16 = med(w["train_lerobot"]), med(w["train_forcediff_bf16"])
     t32 = med(w["train_forcediff_fp32"]) if fp32_train else float("nan")
     c_lr, c16 = med(w["chunk_lerobot"]), med(w["chunk_forcediff_bfloat16"])
@@ -370,6 +378,9 @@ def report(r: dict) -> str:
             f"| chunk latency, batch 1, DDIM 10, wall s | {med(w['chunk_eager_bfloat16']):.3f} | "
             f"{med(w['chunk_compiled_bfloat16']):.3f} (compile {r['compile_s']:.0f} s) |",
         ]
+    if not trained:
+        rows = [r for r in rows if "training" not in r]
+        full_rows = [r for r in full_rows if "training" not in r]
     return "\n".join(rows) + "\n\n" + "\n".join(full_rows)
 
 
@@ -381,6 +392,7 @@ def main() -> None:
     ap.add_argument("--chunks", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-fp32-train", action="store_true", help="skip forcediff's fp32 training steps")
+    ap.add_argument("--inference-only", action="store_true", help="skip every training measurement")
     ap.add_argument("--compile", action="store_true",
                     help="also time the camera-only policy's chunk with compile_networks() (inductor)")
     ap.add_argument("--json", default=None, help="also write the raw results here")

@@ -11,8 +11,9 @@ Order of work (each step fails early with a message naming the key or file at fa
    rank 0 only, under a file lock, while the other ranks wait at a barrier; a missing real
    dataset is an error naming its path;
 6. split episodes into train/validation, fit the normaliser on the training episodes;
-7. train: AdamW + cosine schedule with warm-up, EMA, optional bf16 autocast, a tqdm bar per
-   epoch; validation loss on the held-out episodes; ``latest`` and ``best`` checkpoints;
+7. train: AdamW (fused) + cosine schedule with warm-up, EMA, optional bf16 autocast and
+   torch.compile, a tqdm bar per epoch; validation loss on the held-out episodes; ``latest``
+   and ``best`` checkpoints;
 8. write ``summary.json`` (losses, timings, the episodes trained on, per-rank weight digests).
 """
 

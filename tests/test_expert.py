@@ -220,12 +220,21 @@ def test_grab_seals_the_obstacle_in_front(env):
     assert info["privileged"]["held_object"] == "obj1"
 
 
+def test_corridor_cost_caps_head_on_blockers_when_they_can_be_pulled_out():
+    g = grasp_pose("red_large_can", np.array([0.49, 0.0, 0.06]), 0.0, 0.0)
+    can = (np.array([[0.26, 0.0]]), np.array([0.033]))
+    assert corridor_cost(g, *can, grab_cost=0.0004) == pytest.approx(0.0004)
+    # a grazing blocker (centre 3 cm off the line) must still be pushed aside
+    graze = (np.array([[0.26, 0.03]]), np.array([0.033]))
+    assert corridor_cost(g, *graze, grab_cost=0.0004) == corridor_cost(g, *graze)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_expert_succeeds_on_first_eval_scenes(env):
     """The first evaluation scenes (not hand-picked): never over a force limit, and at least
-    2 of 5 successes within 120 s (measured: scenes 1 and 3 succeed; ~60 % over 100 scenes,
-    see the README's expert section)."""
+    5 of 10 successes within 120 s (measured with expert 0.2: scenes 0, 1, 5, 6, 7, 8 succeed;
+    75 % over 100 scenes, see the README's expert section)."""
     from forcediff.sim.expert import ScriptedExpert
 
     agent = ScriptedExpert(env=env)
@@ -234,7 +243,7 @@ def test_expert_succeeds_on_first_eval_scenes(env):
         r = run_episode(env, agent, seed=eval_seed(i), record=False)
         assert r.outcome != Outcome.EXCESSIVE_FORCE, f"eval scene {i}: {r.limit}"
         outcomes.append(r.outcome)
-    assert outcomes.count(Outcome.SUCCESS) >= 2, outcomes
+    assert outcomes.count(Outcome.SUCCESS) >= 5, outcomes
 
 
-N_SLOW_SCENES = 5
+N_SLOW_SCENES = 10

@@ -109,6 +109,8 @@ class ScriptedExpert:
         give_up_s: an episode whose target is neither held nor within 3 cm at this sim time
             is abandoned (back out, idle until the timeout; None: never). Too late for the
             ~15 s retraction anyway; collection keeps only successes, so it saves wall time.
+        grab_cost: if set, line ranking counts an obstacle met head-on at most this (m²):
+            it can be pulled out by suction (None: every obstacle is pushed aside).
         verbose: print phase changes.
     """
 
@@ -119,7 +121,8 @@ class ScriptedExpert:
     def __init__(self, env=None, chunk: int = WINDOW, stall_s: float = 4.8,
                  max_lanes: int = 6, limits: Limits | dict | None = None,
                  shove_weight: float = 0.0, max_extract: int = 3,
-                 grab_after: int = GRAB_AFTER, give_up_s: float | None = GIVE_UP_S, verbose: bool = False):
+                 grab_after: int = GRAB_AFTER, give_up_s: float | None = GIVE_UP_S,
+                 grab_cost: float | None = None, verbose: bool = False):
         self.env = env
         if int(chunk) != WINDOW:
             raise ValueError(f"chunk must be {WINDOW} (the lookahead window), got {chunk}")
@@ -131,6 +134,7 @@ class ScriptedExpert:
         self.max_extract = min(int(max_extract), len(DROP_SLOTS))
         self.grab_after = int(grab_after)
         self.give_up_s = None if give_up_s is None else float(give_up_s)
+        self.grab_cost = None if grab_cost is None else float(grab_cost)
         self.verbose = bool(verbose)
         self.reset(None)
 
@@ -254,8 +258,9 @@ class ScriptedExpert:
         kinds = priv["kinds"]
         r = np.array([OBJECT_KINDS[k].radius for k in kinds[1:]])
         offs = (0.0,) if OBJECT_KINDS[kinds[0]].shape == "can" else (-0.015, 0.0, 0.015)
+        gc = self.grab_cost if self.n_extract < self.max_extract else None
         lines = insertion_lines(kinds[0], xyz[0], float(priv["yaw"][0]), xyz[1:, :2], r,
-                                self.bias, offsets=offs)
+                                self.bias, offsets=offs, grab_cost=gc)
         out = [ln for ln in lines
                if all(abs(wrap(ln.grasp.yaw - y)) > math.radians(5.0) for y in exclude)]
         if not (out or lines):  # nothing clears the walls (a displaced target): head-on

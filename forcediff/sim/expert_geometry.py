@@ -184,6 +184,9 @@ MOUNT_TO: float = 0.35
 NEAR_TIP: float = 0.09
 """Obstacles within this distance behind the grasp pose count NEAR_TIP_WEIGHT times, m."""
 NEAR_TIP_WEIGHT: float = 3.0
+GRAB_LAT: float = 0.6
+"""An obstacle whose centre lies within this fraction of its radius of a line is met
+head-on by the cup (sealable and pulled out rather than pushed aside)."""
 
 
 @dataclass(frozen=True)
@@ -203,7 +206,8 @@ class Line:
         return Path([(entry[0], entry[1], g.yaw), (pre[0], pre[1], g.yaw), (g.x, g.y, g.yaw)])
 
 
-def corridor_cost(grasp: Grasp, obj_xy: np.ndarray, obj_r: np.ndarray) -> float:
+def corridor_cost(grasp: Grasp, obj_xy: np.ndarray, obj_r: np.ndarray,
+                  grab_cost: float | None = None) -> float:
     """Clutter a straight insertion to ``grasp`` must push aside: for every obstacle, the
     lateral push (m) that clears the swept corridor (the plate within MOUNT_FROM of the tip,
     the wider mount behind it), squared and summed; inf if the end-effector would hit a wall.
@@ -211,6 +215,9 @@ def corridor_cost(grasp: Grasp, obj_xy: np.ndarray, obj_r: np.ndarray) -> float:
     Args:
         obj_xy: (n, 2) obstacle centres, m (the target excluded).
         obj_r: (n,) obstacle radii (half side for boxes), m.
+        grab_cost: if given, an obstacle the plate meets head-on (its centre within
+            GRAB_LAT x its radius of the line, ahead of the wrist mount) costs at most this:
+            the cup can seal on it and pull it out instead of pushing it aside.
     """
     u = grasp.axis
     n = np.array([-u[1], u[0]])
@@ -232,13 +239,17 @@ def corridor_cost(grasp: Grasp, obj_xy: np.ndarray, obj_r: np.ndarray) -> float:
     hw = np.where(along > MOUNT_FROM, MOUNT_HALF_Y, PLATE_HALF)
     inside = (along > -obj_r) & (obj_xy[:, 0] > -0.01) & (along < min(MOUNT_TO, s_open) + obj_r)
     push = np.where(inside, np.maximum(obj_r + hw - lat, 0.0), 0.0)
+    cost = push ** 2
+    if grab_cost is not None:
+        head_on = inside & (lat < GRAB_LAT * obj_r) & (along < MOUNT_FROM)
+        cost = np.where(head_on, np.minimum(cost, grab_cost), cost)
     # blockers next to the target sit in packed rows against the back wall: hardest to move
     weight = np.where(along < NEAR_TIP, NEAR_TIP_WEIGHT, 1.0)
-    return float((weight * push ** 2).sum())
+    return float((weight * cost).sum())
 
 
 def insertion_lines(kind: str, target_xyz, target_yaw: float, obj_xy, obj_r, bias: int,
-                    yaws=None, offsets=(0.0,)) -> list[Line]:
+                    yaws=None, offsets=(0.0,), grab_cost: float | None = None) -> list[Line]:
     """Candidate straight insertions to the target, best (least clutter) first; ties broken
     toward the seed's initial bias (+1: lines entering from +y, i.e. heading forward-right
     less... the bias side is where the line's entry lies)."""
@@ -256,7 +267,7 @@ def insertion_lines(kind: str, target_xyz, target_yaw: float, obj_xy, obj_r, bia
             if off:
                 nn = np.array([-math.sin(g.yaw), math.cos(g.yaw)])
                 g = Grasp(g.x + off * nn[0], g.y + off * nn[1], g.yaw)
-            c = corridor_cost(g, obj_xy, obj_r)
+            c = corridor_cost(g, obj_xy, obj_r, grab_cost)
             if math.isfinite(c):
                 # entering on the bias side: the line comes from +y when it heads -y (yaw < 0)
                 side = -math.copysign(1.0, g.yaw) if abs(g.yaw) > 1e-6 else 0.0

@@ -185,12 +185,11 @@ def test_drop_slots_lie_outside_the_shelf_clear_of_the_target_drop():
         cx = x + CUP_STANDOFF + r_obs  # the held object lies ahead of the cup
         assert cx + r_obs < 0.0  # outside the shelf (opening at x = 0)
         boxes.append((cx, y, r_obs))
-    cx = HOME_POSE[0] + CUP_STANDOFF + r_tgt
     for a, b in [(i, j) for i in range(len(boxes)) for j in range(i + 1, len(boxes))]:
         (xa, ya, ra), (xb, yb, rb) = boxes[a], boxes[b]
         assert abs(xa - xb) >= ra + rb or abs(ya - yb) >= ra + rb
-    for x, y, r in boxes:
-        assert abs(y) - r >= r_tgt + 0.02  # 2 cm beside the dropped target
+    for _, y, r in boxes:   # the target drops centred on HOME_POSE's y
+        assert abs(y - HOME_POSE[1]) - r >= r_tgt + 0.02  # 2 cm beside the dropped target
 
 
 def test_grab_seals_the_obstacle_in_front(env):

@@ -269,9 +269,10 @@ def test_policy_agent_applies_inference_overrides_to_a_saved_checkpoint(tmp_path
 @pytest.mark.slow
 def test_compiled_training_runs_and_its_checkpoint_loads_eager(tmp_path, mixed_buffer):
     """training.compile=true (inductor): loss falls, checkpoint keys are those of an eager policy."""
-    r = _run([sys.executable, TRAIN, "+ablation=tactile", "scale=test", "run_dir=run", "training.compile=true",
-              "training.num_epochs=2", "training.max_steps_per_epoch=3", "data.batch_size=8",
-              "training.lr=2e-3", f"task.dataset_path={mixed_buffer}"], cwd=tmp_path, timeout=900)
+    r = _run([sys.executable, TRAIN, "+ablation=tactile", "scale=test", "run_dir=run",
+              "training.compile=true", "training.num_epochs=2", "training.max_steps_per_epoch=3",
+              "data.batch_size=8", "training.lr=2e-3", f"task.dataset_path={mixed_buffer}"],
+             cwd=tmp_path, timeout=900)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     hist = _summary(tmp_path / "run")["history"]
     assert hist[-1]["train_loss"] < hist[0]["train_loss"]

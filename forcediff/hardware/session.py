@@ -225,13 +225,13 @@ def make_policy_agent(checkpoint: str, cfg: PolicyRunConfig):
     with execution (:class:`AsyncChunkAgent`) when ``cfg.overlap``."""
     from forcediff.workspace.evaluate import policy_agent
 
-    agent = policy_agent(checkpoint, device=cfg.device, seed=cfg.seed, num_inference_steps=cfg.num_inference_steps,
+    agent = policy_agent(checkpoint, device=cfg.device, seed=cfg.seed,
+                         num_inference_steps=cfg.num_inference_steps,
                          inference_dtype=cfg.inference_dtype, compile=cfg.compile)
-    overlap, lead_steps = cfg.overlap, cfg.lead_steps
-    if overlap:
+    if cfg.overlap:
         from forcediff.hardware.async_agent import AsyncChunkAgent
 
-        return AsyncChunkAgent(agent, lead_steps=lead_steps)
+        return AsyncChunkAgent(agent, lead_steps=cfg.lead_steps)
     return agent
 
 

@@ -21,12 +21,12 @@ start at the current step (horizon indices n_obs_steps − 1 … n_obs_steps + 6
 Policy executes), with unit quaternions in the canonical hemisphere and the gripper in {0, 1}.
 
 Sampling defaults to DDIM with 10 steps (``scheduler="ddpm"``, ``num_inference_steps=100`` for
-ancestral DDPM). :meth:`DiffusionPolicy.compile_networks` optionally compiles the
-encoder and the U-Net in place with ``torch.compile``. Speed: ``inference_dtype="bfloat16"`` keeps persistent bf16 copies of the
-U-Net weights (halving the bytes streamed per denoising step, the batch-1 bottleneck) and runs
-the ResNets under bf16 autocast; the FiLM parameters of all steps are computed before the loop,
-and the loop itself never synchronises with the device. ``train_bf16=True`` runs the networks
-of ``compute_loss`` under bf16 autocast (the loss in fp32).
+ancestral DDPM). :meth:`DiffusionPolicy.compile_networks` optionally compiles the encoder and
+the U-Net in place with ``torch.compile``. Speed: ``inference_dtype="bfloat16"`` keeps
+persistent bf16 copies of the U-Net weights (halving the bytes streamed per denoising step, the
+batch-1 bottleneck) and runs the ResNets under bf16 autocast; the FiLM parameters of all steps
+are computed before the loop, and the loop itself never synchronises with the device.
+``train_bf16=True`` runs the networks of ``compute_loss`` under bf16 autocast (the loss in fp32).
 
 The constructor takes plain values only (ints, floats, bools, strings, lists, dicts) so that a
 Hydra ``_target_: forcediff.model.policy.DiffusionPolicy`` block builds it and a checkpoint can
@@ -262,7 +262,8 @@ class DiffusionPolicy(nn.Module):
         steps = self.sampler.timesteps.tolist()
         noise_dev = generator.device if generator is not None else dev
         x = torch.randn((b, self.horizon, ACTION_DIM), generator=generator, device=noise_dev).to(dev)
-        self.unet.refresh_inference_cache()                                   # eager; cheap when valid
+        if self.compiled:   # a compiled U-Net cannot validate its weight copies inside the graph
+            self.unet.refresh_inference_cache()
         film = self.unet.film_params(torch.tensor(steps, device=dev), cond)   # all steps at once
         extra = {"eta": self.ddim_eta} if isinstance(self.sampler, DDIMScheduler) else {}
         for k, t in enumerate(steps):

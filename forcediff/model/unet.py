@@ -49,14 +49,13 @@ class _InferenceWeightCache:
         dtype = self.inference_dtype
         if dtype is None or (torch.is_grad_enabled() and w.requires_grad):
             return self._as_matrix(w)
+        caches = self.__dict__.setdefault("_caches", {})     # dtype -> (key, matrix); not in state_dict
+        entry = caches.get(dtype)
         if torch.compiler.is_compiling():
             # inside a compiled graph: the copy validated eagerly by refresh_inference_cache()
             # (data-pointer checks cannot be traced); without one, cast inside the graph
-            entry = self.__dict__.get("_caches", {}).get(dtype)
             return entry[1] if entry is not None else self._as_matrix(w.detach()).to(dtype)
-        caches = self.__dict__.setdefault("_caches", {})     # dtype -> (key, matrix); not in state_dict
         key = (w._version, w.data_ptr(), w.device)
-        entry = caches.get(dtype)
         if entry is None or entry[0] != key:
             entry = caches[dtype] = (key, self._as_matrix(w.detach()).to(dtype).contiguous())
         return entry[1]
@@ -250,8 +249,9 @@ class ConditionalUnet1D(nn.Module):
     def refresh_inference_cache(self) -> None:
         """Build or re-validate every low-precision weight copy now (eagerly).
 
-        Called before each denoising loop, so that a compiled U-Net (which cannot check the
-        weights' version counters inside its graph) always reads copies of the current weights.
+        Called before each denoising loop of a compiled policy, so that the compiled U-Net
+        (which cannot check the weights' version counters inside its graph) always reads copies
+        of the current weights.
         """
         if torch.is_grad_enabled():
             return

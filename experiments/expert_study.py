@@ -40,6 +40,7 @@ def _init(params: dict, camera: bool) -> None:
 def _run(seed: int) -> dict:
     from forcediff.analysis.reactions import failed_reactions
     from forcediff.rollout import run_episode
+    from forcediff.task import EVAL_SEED_START
 
     env, agent = _W["env"], _W["agent"]
     t0 = time.perf_counter()
@@ -47,7 +48,7 @@ def _run(seed: int) -> dict:
     fr = failed_reactions(r.traces["f_net"], r.traces["f_peak"], r.traces["tcp_pos"])
     phases = [p for _, p in agent.events]
     return {
-        "seed": seed, "outcome": r.outcome.value, "limit": r.limit or "",
+        "scene": seed - EVAL_SEED_START, "seed": seed, "outcome": r.outcome.value, "limit": r.limit or "",
         "success_time": r.success_time, "sim_time": round(r.sim_time, 2),
         "wall_time": round(time.perf_counter() - t0, 2),
         "failed_reactions": fr.count, "max_f_net": round(float(r.traces["f_net"].max()), 2),
@@ -119,6 +120,9 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=20, help="scenes (eval_seed(start) ...)")
     ap.add_argument("--start", type=int, default=0, help="first evaluation-scene index")
+    ap.add_argument("--scenes", type=str, default="",
+                    help="comma-separated evaluation-scene indices instead of --start/--n "
+                    "(e.g. re-run the failures of a study)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--params", type=str, default="{}", help="ScriptedExpert kwargs (JSON)")
     ap.add_argument("--camera", action="store_true", help="render the eye-in-hand camera "
@@ -129,7 +133,16 @@ def main(argv=None) -> dict:
     params = json.loads(args.params)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    seeds = [eval_seed(args.start + i) for i in range(args.n)]
+    if args.scenes:
+        try:
+            indices = [int(x) for x in args.scenes.split(",") if x.strip()]
+        except ValueError:
+            ap.error(f"--scenes takes comma-separated integers, got {args.scenes!r}")
+        if any(i < 0 for i in indices):
+            ap.error("--scenes: indices must be >= 0")
+    else:
+        indices = list(range(args.start, args.start + args.n))
+    seeds = [eval_seed(i) for i in indices]
     rows: list[dict] = []
     t0 = time.perf_counter()
     if seeds:
@@ -155,7 +168,8 @@ def main(argv=None) -> dict:
             pool.join()
     summary = summarize(rows, time.perf_counter() - t0) if rows else {}
     summary["params"] = params
-    summary["seeds"] = f"eval_seed({args.start}) .. eval_seed({args.start + args.n - 1})"
+    summary["seeds"] = (f"eval_seed(i) for i in {indices}" if args.scenes else
+                        f"eval_seed({args.start}) .. eval_seed({args.start + args.n - 1})")
     if rows:
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         print(json.dumps(summary, indent=2))

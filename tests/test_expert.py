@@ -260,3 +260,26 @@ def test_expert_succeeds_on_first_eval_scenes(env):
 
 
 N_SLOW_SCENES = 10
+
+
+def test_empty_shelf_runs_at_the_top_of_the_speed_ladder():
+    """Nothing in the way: the free advance runs at FAST_STEP per chunk and the held target
+    is pulled back at the ladder's first rung (nothing drags, the seal holds), so the whole
+    retrieval takes about the kinematic minimum."""
+    from forcediff.sim.env import CabinetEnv
+    from forcediff.sim.expert import FAST_STEP, RETRACT_LADDER, ScriptedExpert
+
+    empty = CabinetEnv(sensor_noise=True, camera=False, n_obstacles=(0, 0))
+    try:
+        agent = ScriptedExpert(env=empty)
+        r = run_episode(empty, agent, seed=eval_seed(0), record=False)
+    finally:
+        empty.close()
+    assert r.outcome == Outcome.SUCCESS and r.success_time < 30.0, (r.outcome, r.success_time)
+    labels = [(phase, label, to_go) for _, phase, label, _, to_go, *_ in agent.trace]
+    free = [lb for ph, lb, tg in labels if ph == "push" and tg > 0.12]
+    assert free and free.count("advance_fast") >= len(free) - 1, free
+    pulls = [lb for ph, lb, _ in labels if ph == "retract"]
+    top = f"advance_{round(1000 * RETRACT_LADDER[0])}mm"
+    assert pulls and sum(lb in (top, "advance_out") for lb in pulls) >= 0.8 * len(pulls), pulls
+    assert FAST_STEP > RETRACT_LADDER[0] > RETRACT_LADDER[-1]

@@ -36,7 +36,7 @@ Behaviour (the paper's criteria, with privileged state for deciding):
    pulled back along the line (up to 5 cm/s) and carried to HOME_POSE with the same
    lookahead (no candidate may break the seal), then released above the goal region.
 
-Speeds: 4.5 cm/s advance while the last chunk touched nothing, 3 cm/s pushing, 5 cm/s
+Speeds: 6 cm/s advance while the last chunk touched nothing, 3 cm/s pushing, 5 cm/s
 pulling a held object inside the shelf, 7.5 cm/s outside it. ``give_up_s`` (100 s) abandons
 a hopeless episode: back out and idle until the timeout.
 """
@@ -57,10 +57,11 @@ from forcediff.sim.expert_geometry import (
     insertion_lines,
     wrap,
 )
+from forcediff.sim.expert_probe import probe_path
 from forcediff.sim.expert_search import WINDOW, Candidate, Limits, chunk_actions, evaluate
 from forcediff.task import HOME_POSE, at_home
 
-EXPERT_VERSION = "0.2"
+EXPERT_VERSION = "0.3"
 Z_TRAVEL: float = float(HOME_POSE[2])
 """TCP height during the whole episode, m (the plate's mid-height on the objects)."""
 RETRACT_X: float = -0.09
@@ -70,10 +71,17 @@ MAX_CHUNK_MOVE: float = 0.06
 RETRACT_STEP: float = 0.04
 """First-choice pull per 0.8 s chunk with the target held (5 cm/s), m; slower candidates
 follow when the seal or the force budget would not hold."""
+RETRACT_LADDER: tuple[float, ...] = (RETRACT_STEP, 0.03, 0.022, 0.016)
+"""Pulls per chunk (m) tried in turn with an object held (5, 3.75, 2.75, 2 cm/s): the first
+the lookahead predicts keeps the seal within the force budget (and makes at least half its
+nominal progress) is executed; the slower and sideways candidates are compared only when none
+does."""
+STALL_S: float = 4.0
+"""Seconds without 1 cm of progress (relaxing counts double) before re-entering elsewhere."""
 GIVE_UP_S: float = 100.0
 """Sim time (s) after which an episode whose target is not held nor within 3 cm is abandoned."""
-FAST_STEP: float = 0.036
-"""Advance per chunk (4.5 cm/s) while the last chunk touched nothing much, m; else 2.4 cm."""
+FAST_STEP: float = 0.048
+"""Advance per chunk (6 cm/s) while the last chunk touched nothing much, m; else 2.4 cm."""
 FREE_FORCE: float = 4.0
 """Net force (N) below which a chunk counts as free of contact for the fast advance."""
 GRAB_AFTER: int = 1
@@ -89,6 +97,12 @@ DROP_SLOTS: tuple[tuple[float, float], ...] = ((-0.19, 0.105), (-0.19, -0.105),
 """Tip (x, y) where pulled-out obstacles are put down, outside the shelf, clear of the entry
 lines and of the target's drop at home (each object lies at x <= -0.11 m, |y| >= 0.065 m;
 the outer two beside the inner two), m."""
+PROBE_LINES: int = 3
+"""Insertion lines probed before each choice of line (:mod:`~forcediff.sim.expert_probe`)."""
+PROBE_CHUNKS: int = 24
+"""Longest probe along a line, 0.8 s chunks (19.2 s of sim time, plus the way to its entry)."""
+PROBE_YAW_SEP: float = math.radians(8.0)
+"""Probed lines differ in yaw by at least this much (neighbouring lines sweep alike)."""
 MAX_LEAD: float = 0.004
 """Largest distance (m) a new chunk starts from the measured TCP (caps the stored spring
 force of the compliant drive at ~12 N)."""
@@ -111,6 +125,10 @@ class ScriptedExpert:
             ~15 s retraction anyway; collection keeps only successes, so it saves wall time.
         grab_cost: if set, line ranking counts an obstacle met head-on at most this (m²):
             it can be pulled out by suction (None: every obstacle is pushed aside).
+        fast_step: advance per 0.8 s chunk (m) while the last chunk touched nothing much.
+        probe_lines: lines probed (simulated ahead with the expert's own search) before each
+            choice of line; <= 1 turns probing off (the least cluttered line is taken).
+        probe_chunks: longest probe along a line, chunks of 0.8 s (plus the way to its entry).
         verbose: print phase changes.
     """
 
@@ -118,11 +136,13 @@ class ScriptedExpert:
     version = EXPERT_VERSION
     n_obs_steps = 1
 
-    def __init__(self, env=None, chunk: int = WINDOW, stall_s: float = 4.8,
+    def __init__(self, env=None, chunk: int = WINDOW, stall_s: float = STALL_S,
                  max_lanes: int = 6, limits: Limits | dict | None = None,
                  shove_weight: float = 0.0, max_extract: int = 3,
                  grab_after: int = GRAB_AFTER, give_up_s: float | None = GIVE_UP_S,
-                 grab_cost: float | None = None, verbose: bool = False):
+                 grab_cost: float | None = None, fast_step: float = FAST_STEP,
+                 probe_lines: int = PROBE_LINES, probe_chunks: int = PROBE_CHUNKS,
+                 verbose: bool = False):
         self.env = env
         if int(chunk) != WINDOW:
             raise ValueError(f"chunk must be {WINDOW} (the lookahead window), got {chunk}")
@@ -135,6 +155,9 @@ class ScriptedExpert:
         self.grab_after = int(grab_after)
         self.give_up_s = None if give_up_s is None else float(give_up_s)
         self.grab_cost = None if grab_cost is None else float(grab_cost)
+        self.fast_step = float(fast_step)
+        self.probe_lines = int(probe_lines)
+        self.probe_chunks = int(probe_chunks)
         self.verbose = bool(verbose)
         self.reset(None)
 
@@ -163,6 +186,11 @@ class ScriptedExpert:
         """Obstacles pulled out of the shelf by suction this episode."""
         self.extract_k = -1
         self.release_chunks = 0
+        self._pose = None
+        self.n_probes = 0
+        """Line probes run this episode (:mod:`~forcediff.sim.expert_probe`)."""
+        self.n_probe_evals = 0
+        """Lookahead chunks simulated inside probes (not counted in ``n_evals``)."""
 
     def act(self, obs_history: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> np.ndarray:
         if self.env is None:
@@ -174,6 +202,7 @@ class ScriptedExpert:
         tcp = np.asarray(obs_history["tcp_pose"][-1], dtype=np.float64)
         pose = np.array([tcp[0], tcp[1], float(quat_to_yaw(tcp[3:7]))])
         self.t = float(info.get("sim_time", 0.0))
+        self._pose = pose
         if self.cmd is None:
             self.cmd = pose.copy()
         if self.phase == "plan":
@@ -273,9 +302,34 @@ class ScriptedExpert:
         self._choose_line(priv)
         self._set_phase("push")
 
-    def _choose_line(self, priv) -> None:
+    def _choose_line(self, priv, prefix=()) -> None:
+        """The next insertion line: the least cluttered one, or with probing on, the one
+        among the ``probe_lines`` least cluttered (at least PROBE_YAW_SEP apart) whose probe
+        gets closest to the grasp (the first that reaches it wins; ties go to clutter).
+        ``prefix``: (x, y, yaw) waypoints the TCP passes through before the line's entry."""
         lines = self._lines(priv, self.tried[-2:])
         self.line = lines[0]
+        env = getattr(self.env, "unwrapped", self.env)
+        if self.probe_lines > 1 and env is not None and hasattr(env, "lookahead"):
+            picks = []
+            for ln in lines:
+                if all(abs(wrap(ln.grasp.yaw - q.grasp.yaw)) >= PROBE_YAW_SEP for q in picks):
+                    picks.append(ln)
+                if len(picks) == self.probe_lines:
+                    break
+            start = prefix[0] if prefix else self._pose
+            if len(picks) > 1 and start is not None:
+                pose = np.asarray(start, dtype=np.float64)
+                scored = []
+                for i, ln in enumerate(picks):
+                    path = Path([*prefix, *ln.path().w]) if prefix else ln.path()
+                    extra = int(math.ceil((path.length - ln.path().length) / self.fast_step))
+                    pr = probe_path(self, env, pose, priv, path, self.probe_chunks + extra)
+                    scored.append((pr.key, i, ln))
+                    self.n_probes += 1
+                    if pr.reached:
+                        break
+                self.line = min(scored)[2]
         self.tried.append(self.line.grasp.yaw)
         self.grasp = self.line.grasp
         self.path = self.line.path()
@@ -357,7 +411,8 @@ class ScriptedExpert:
             out = pose[:2] - s_back * u
         if fresh:
             self.tried = []
-        self._choose_line(self._priv)
+        self._choose_line(self._priv, prefix=((pose[0], pose[1], pose[2]),
+                                              (out[0], out[1], pose[2])))
         self.next_path = self.path
         entry = self.next_path.w[0]
         self.path = Path([(pose[0], pose[1], pose[2]), (out[0], out[1], pose[2]),
@@ -489,23 +544,26 @@ class ScriptedExpert:
         p0, u0, n0 = frame(s0)
         lat0 = float((pose[:2] - p0[:2]) @ n0)
 
-        def make(label, a, lat, dyaw=0.0):
+        def make(label, a, lat, dyaw=0.0, accept=math.inf):
+            """``accept``: progress (m) above which this candidate is executed without
+            simulating the rest (the speed ladder: fastest first)."""
             p, u, n = frame(s0 + a)
             lat = float(np.clip(lat, -0.035, 0.035))
             xy = p[:2] + lat * n
             yaw = float(np.clip(wrap(p[2] + dyaw), -math.pi / 3, math.pi / 3))
-            out.append(Candidate(label, np.array([xy[0], xy[1], yaw])))
+            out.append(Candidate(label, np.array([xy[0], xy[1], yaw]), accept=accept))
 
         if self.phase in ("reenter", "give_up"):
-            make("advance", 0.05, 0.3 * lat0)
-            make("advance_slow", 0.025, 0.5 * lat0)
+            make("advance", MAX_CHUNK_MOVE, 0.3 * lat0, accept=0.014)
+            make("advance_slow", 0.025, 0.5 * lat0, accept=0.007)
             for sgn, tag in ((1, "L"), (-1, "R")):
                 make(f"diag{tag}", 0.02, lat0 + sgn * 0.010)
         elif self.phase in ("retract", "home", "extract", "drop"):
+            # speed ladder: the fastest pull the seal and the force budget allow
             if pose[0] < -0.01:  # out of the shelf: carry at up to 7.5 cm/s
-                make("advance_out", MAX_CHUNK_MOVE, 0.5 * lat0)
-            make("advance", RETRACT_STEP, 0.5 * lat0)
-            make("advance_mid", 0.016, 0.5 * lat0)
+                make("advance_out", MAX_CHUNK_MOVE, 0.5 * lat0, accept=0.5 * RETRACT_STEP)
+            for step in RETRACT_LADDER:
+                make(f"advance_{round(1000 * step)}mm", step, 0.5 * lat0, accept=0.5 * step)
             make("advance_slow", 0.008, 0.7 * lat0)
             make("creep", 0.004, 0.8 * lat0)
             for sgn, tag in ((1, "L"), (-1, "R")):
@@ -515,10 +573,11 @@ class ScriptedExpert:
                 make(f"sweep{tag}", 0.004, lat0 + sgn * 0.02)
                 make(f"yaw{tag}", 0.008, lat0, sgn * 0.12)
         else:
-            if self.free_chunks >= 1 and path.length - s0 > 0.08:  # nothing touched: faster
-                make("advance_fast", FAST_STEP, 0.3 * lat0)
-            make("advance", 0.024, 0.3 * lat0)
-            make("advance_slow", 0.010, 0.5 * lat0)
+            fast = self.free_chunks >= 1 and path.length - s0 > 0.08
+            if fast:  # nothing touched: faster
+                make("advance_fast", self.fast_step, 0.3 * lat0, accept=0.75 * self.fast_step)
+            make("advance", 0.024, 0.3 * lat0, accept=0.014)
+            make("advance_slow", 0.010, 0.5 * lat0, accept=math.inf if fast else 0.007)
             if path.length - s0 < 0.06:  # fine alignment onto the grasp pose
                 make("fine", 0.005, 0.0)
                 for sgn, tag in ((1, "L"), (-1, "R")):
@@ -539,14 +598,8 @@ class ScriptedExpert:
         z = Z_TRAVEL
         best = None
         max_step = MAX_CHUNK_MOVE if (self.phase in ("reenter", "give_up") or pose[0] < 0.0) else (
-            RETRACT_STEP if self.phase in ("retract", "extract") else FAST_STEP)
-        if self.phase in ("retract", "home", "extract", "drop"):
-            thresholds = (0.5 * RETRACT_STEP, 0.008)
-        elif cands[0].label == "advance_fast":
-            thresholds = (0.75 * FAST_STEP, 0.014)
-        else:
-            thresholds = (0.014, 0.007)
-        for i, c in enumerate(cands):
+            RETRACT_STEP if self.phase in ("retract", "extract") else self.fast_step)
+        for c in cands:
             d = c.end[:2] - start[:2]
             n = float(np.linalg.norm(d))
             if n > max_step:
@@ -560,7 +613,7 @@ class ScriptedExpert:
             self.n_evals += 1
             if c.feasible and c.label == self.last_label:
                 c.score += 0.002  # hysteresis against left/right dithering
-            if i < 2 and c.feasible and c.progress > thresholds[i]:
+            if c.feasible and c.progress > c.accept:
                 best = c
                 break
         if best is None:

@@ -58,6 +58,8 @@ class Candidate:
     f_peak: np.ndarray | None = None
     held: int = -1
     shove: float = 0.0
+    accept: float = math.inf
+    """Progress (m) above which the search executes this candidate without trying the rest."""
 
 
 def chunk_actions(start: np.ndarray, end: np.ndarray, z: float, suction: bool,

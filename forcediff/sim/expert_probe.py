@@ -1,0 +1,88 @@
+"""Line probes: how far would the expert get along an insertion line? Simulated ahead.
+
+The static corridor cost (:func:`~forcediff.sim.expert_geometry.corridor_cost`) ranks lines
+by the clutter they sweep, but cannot see which pushes jam: packed rows against a wall, a
+neighbour squeezing the wrist mount. A *probe* runs the expert's own push search (the same
+candidates, force budget and scoring, :meth:`ScriptedExpert._search`) chunk after chunk on a
+copy of the state, for at most ``max_chunks`` chunks of 0.8 s, and reports the distance it
+still had to go when it stopped (reached, stalled or out of time). The physics is
+deterministic, so a probe that reaches the target is what executing that line does, up to the
+measurement noise the expert sees. Nothing here moves the real episode: the state is restored
+and so is every attribute of the expert the search touches.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from forcediff.sim.expert_geometry import Path
+
+PROBE_STALL: int = 3
+"""A probe stops after this many chunks without 1 cm of progress (2.4 s)."""
+PROBE_REACHED: float = 0.03
+"""A probe that comes within this distance to go (m) counts as reaching the grasp."""
+_SEARCH_STATE = ("cmd", "free_chunks", "last_label", "hist_net", "hist_peak", "path", "phase")
+
+
+@dataclass(frozen=True)
+class Probe:
+    """Outcome of one probe."""
+
+    to_go: float
+    """Least distance to go along the probed path (m, :meth:`Path.to_go`)."""
+    chunks: int
+    """Chunks simulated."""
+    reached: bool
+
+    @property
+    def key(self) -> tuple[float, int]:
+        """Sort key, best first: closest approach, then fewest chunks."""
+        return (round(self.to_go, 2), self.chunks)
+
+
+def probe_path(expert, env, pose: np.ndarray, priv, path: Path, max_chunks: int) -> Probe:
+    """Run ``expert``'s push search along ``path`` from the current state, on a copy.
+
+    Args:
+        expert: the :class:`~forcediff.sim.expert.ScriptedExpert` whose search is used.
+        env: the unwrapped CabinetEnv (its state is restored afterwards).
+        pose: TCP (x, y, yaw) now, m / rad.
+        priv: the privileged observation now (object poses and tilts are read).
+        path: the path to push along (e.g. retract, entry, insertion line).
+        max_chunks: longest probe, chunks of 0.8 s.
+    """
+    saved = {k: _copy(getattr(expert, k)) for k in _SEARCH_STATE}
+    n_trace, n_evals = len(expert.trace), expert.n_evals
+    expert.phase, expert.path = "push", path
+    best, stall, k = path.to_go(pose), 0, 0
+    p = np.asarray(pose, dtype=np.float64).copy()
+    state = {"xyz": np.asarray(priv["xyz"]), "tilt": np.asarray(priv["tilt"])}
+    try:
+        with env.lookahead():
+            while k < max_chunks and best > PROBE_REACHED and stall < PROBE_STALL:
+                cand = expert._search(env, p, state, False, None)
+                last = env.simulate_ahead(cand.actions)[-1]
+                k += 1
+                tcp = last["tcp_pose"]
+                p = np.array([tcp[0], tcp[1], 2.0 * math.atan2(tcp[5], tcp[6])])
+                state = {"xyz": last["object_xyz"], "tilt": last["object_tilt"]}
+                tg = path.to_go(p)
+                if tg < best - 0.01:
+                    best, stall = tg, 0
+                else:
+                    best = min(best, tg)
+                    stall += 2 if cand.label == "relax" else 1
+    finally:
+        for key, v in saved.items():
+            setattr(expert, key, v)
+        del expert.trace[n_trace:]
+        expert.n_probe_evals += expert.n_evals - n_evals
+        expert.n_evals = n_evals
+    return Probe(float(best), k, bool(best <= PROBE_REACHED))
+
+
+def _copy(v):
+    return v.copy() if isinstance(v, np.ndarray) else v

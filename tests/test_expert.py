@@ -246,8 +246,8 @@ def test_expert_retrieves_the_target_on_the_first_two_eval_scenes(env):
 @pytest.mark.timeout(1200)
 def test_expert_succeeds_on_first_eval_scenes(env):
     """The first evaluation scenes (not hand-picked): never over a force limit, and at least
-    5 of 10 successes within 120 s (measured with expert 0.2: scenes 0, 1, 5, 6, 7, 8 succeed;
-    75 % over 100 scenes, see the README's expert section)."""
+    7 of 10 successes within 120 s (measured with expert 0.3: all but scene 7 succeed;
+    87 % over 100 scenes, see the README's expert section)."""
     from forcediff.sim.expert import ScriptedExpert
 
     agent = ScriptedExpert(env=env)
@@ -256,7 +256,7 @@ def test_expert_succeeds_on_first_eval_scenes(env):
         r = run_episode(env, agent, seed=eval_seed(i), record=False)
         assert r.outcome != Outcome.EXCESSIVE_FORCE, f"eval scene {i}: {r.limit}"
         outcomes.append(r.outcome)
-    assert outcomes.count(Outcome.SUCCESS) >= 5, outcomes
+    assert outcomes.count(Outcome.SUCCESS) >= 7, outcomes
 
 
 N_SLOW_SCENES = 10

@@ -14,7 +14,10 @@ Behaviour (the paper's criteria, with privileged state for deciding):
    clutter in the corridor swept by the plate and the wider wrist mount
    (:func:`~forcediff.sim.expert_geometry.corridor_cost`); on a tie the initial bias
    alternates +y (even seeds) / -y (odd seeds), as the operator alternated forward-left and
-   forward-right.
+   forward-right. Before each choice the three least cluttered lines (8° apart) are
+   *probed*: the expert's own push search is simulated ahead along each on a copy of the
+   state (:mod:`~forcediff.sim.expert_probe`), and the line whose probe gets closest to the
+   grasp is taken (the first that reaches it wins).
 2. **Push (snaking).** Every 0.8 s a handful of candidate motions (advance, diagonal,
    sweep, yaw, back off while shifting, relax) are simulated ahead; the expert executes the
    one making most progress along the line while the predicted forces stay under the
@@ -30,7 +33,7 @@ Behaviour (the paper's criteria, with privileged state for deciding):
    seal must hold), put it down outside beside the goal region (:data:`DROP_SLOTS`, at
    most ``max_extract`` per episode) and re-enter on the best line for the new poses.
 5. **Re-entry.** When progress stalls for ``stall_s`` seconds the expert retracts to the
-   opening and re-enters on the next line, ranked with the current object poses.
+   opening and re-enters on the next line, ranked (and probed) with the current object poses.
 6. **Grasp, retract, drop.** Near the target the suction is switched on; the cup seals
    (the pressure confirms, the lookahead predicts which object is held); the target is
    pulled back along the line (up to 5 cm/s) and carried to HOME_POSE with the same

@@ -283,3 +283,40 @@ def test_empty_shelf_runs_at_the_top_of_the_speed_ladder():
     top = f"advance_{round(1000 * RETRACT_LADDER[0])}mm"
     assert pulls and sum(lb in (top, "advance_out") for lb in pulls) >= 0.8 * len(pulls), pulls
     assert FAST_STEP > RETRACT_LADDER[0] > RETRACT_LADDER[-1]
+
+
+def test_line_probe_restores_the_state_and_tells_reachable_from_walled_off(env):
+    """A probe runs the expert's own search ahead on a copy: afterwards the physics, the
+    expert's search state and its trace are exactly as before; on a free line it reaches
+    the grasp; behind two rows of boxes packed wall to wall (they can only be shoved back
+    onto the target) it stalls well short."""
+    from forcediff.sim.calibration import custom_scene
+    from forcediff.sim.expert import ScriptedExpert
+    from forcediff.sim.expert_probe import PROBE_REACHED, probe_path
+
+    free = custom_scene([("red_large_can", 0.49, 0.0)])
+    obs, info = env.reset(seed=4, options={"scene": free})
+    agent = ScriptedExpert(env=env)
+    agent.reset(4)
+    agent.act({k: np.asarray(v)[None] for k, v in obs.items()}, info)  # plans, one chunk
+    tcp = np.asarray(obs["tcp_pose"], dtype=np.float64)
+    pose = np.array([tcp[0], tcp[1], quat_to_yaw(tcp[3:7])])
+    before = (env.data.qpos.copy(), env.data.qvel.copy(), agent.cmd.copy(), agent.phase,
+              len(agent.trace), agent.n_evals, agent.hist_net.copy())
+    pr = probe_path(agent, env, pose, info["privileged"], agent.line.path(), 30)
+    after = (env.data.qpos, env.data.qvel, agent.cmd, agent.phase, len(agent.trace),
+             agent.n_evals, agent.hist_net)
+    for b, a in zip(before, after):
+        assert np.array_equal(b, a)
+    assert pr.reached and pr.to_go <= PROBE_REACHED and pr.chunks > 5
+    assert agent.n_probe_evals >= pr.chunks
+
+    # two rows of five yellow boxes (7.6 cm each: wall to wall across the 38 cm shelf)
+    wall = [("yellow", 0.30, y) for y in (-0.152, -0.076, 0.0, 0.076, 0.152)]
+    wall += [("yellow", 0.38, y) for y in (-0.152, -0.076, 0.0, 0.076, 0.152)]
+    obs, info = env.reset(seed=4, options={"scene": custom_scene([("red_large_can", 0.49, 0.0),
+                                                                  *wall])})
+    agent.reset(4)
+    agent.act({k: np.asarray(v)[None] for k, v in obs.items()}, info)
+    blocked = probe_path(agent, env, pose, info["privileged"], agent.line.path(), 30)
+    assert not blocked.reached and blocked.to_go > 0.1

@@ -60,8 +60,8 @@ def _run(seed: int) -> dict:
         "extractions": phases.count("extract"),
         "gave_up": next((t for t, p in agent.events if p == "give_up"), ""),
         "lookahead_sims": agent.n_evals,
-        "line_probes": getattr(agent, "n_probes", 0),
-        "probe_sims": getattr(agent, "n_probe_evals", 0),
+        "line_probes": agent.n_probes,
+        "probe_sims": agent.n_probe_evals,
         "closest_to_grasp_cm": round(100 * agent.closest, 1) if np.isfinite(agent.closest) else "",
         "target": env.scene.target.kind, "target_cell": str(env.scene.target.cell),
     }

@@ -276,13 +276,16 @@ def test_empty_shelf_runs_at_the_top_of_the_speed_ladder():
     finally:
         empty.close()
     assert r.outcome == Outcome.SUCCESS and r.success_time < 30.0, (r.outcome, r.success_time)
-    labels = [(phase, label, to_go) for _, phase, label, _, to_go, *_ in agent.trace]
-    free = [lb for ph, lb, tg in labels if ph == "push" and tg > 0.12]
+    labels = [(phase, label, prog, to_go) for _, phase, label, prog, to_go, *_ in agent.trace]
+    free = [lb for ph, lb, _, tg in labels if ph == "push" and tg > 0.12]
     assert free and free.count("advance_fast") >= len(free) - 1, free
-    pulls = [lb for ph, lb, _ in labels if ph == "retract"]
+    fast = [pg for _, lb, pg, _ in labels if lb == "advance_fast"]
+    assert np.median(fast) == pytest.approx(FAST_STEP, rel=0.05), fast  # 4.74 cm measured
+    pulls = [lb for ph, lb, _, _ in labels if ph == "retract"]
     top = f"advance_{round(1000 * RETRACT_LADDER[0])}mm"
     assert pulls and sum(lb in (top, "advance_out") for lb in pulls) >= 0.8 * len(pulls), pulls
-    assert FAST_STEP > RETRACT_LADDER[0] > RETRACT_LADDER[-1]
+    top_prog = [pg for _, lb, pg, _ in labels if lb == top]
+    assert np.median(top_prog) == pytest.approx(RETRACT_LADDER[0], rel=0.05), top_prog
 
 
 def test_line_probe_restores_the_state_and_tells_reachable_from_walled_off(env):

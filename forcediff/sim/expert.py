@@ -325,8 +325,9 @@ class ScriptedExpert:
                 pose = np.asarray(start, dtype=np.float64)
                 scored = []
                 for i, ln in enumerate(picks):
-                    path = Path([*prefix, *ln.path().w]) if prefix else ln.path()
-                    extra = int(math.ceil((path.length - ln.path().length) / self.fast_step))
+                    line_path = ln.path()
+                    path = Path([*prefix, *line_path.w]) if prefix else line_path
+                    extra = int(math.ceil((path.length - line_path.length) / self.fast_step))
                     pr = probe_path(self, env, pose, priv, path, self.probe_chunks + extra)
                     scored.append((pr.key, i, ln))
                     self.n_probes += 1

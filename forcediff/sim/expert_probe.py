@@ -13,11 +13,11 @@ and so is every attribute of the expert the search touches.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from forcediff.schema import quat_to_yaw
 from forcediff.sim.expert_geometry import Path
 
 PROBE_STALL: int = 3
@@ -67,7 +67,7 @@ def probe_path(expert, env, pose: np.ndarray, priv, path: Path, max_chunks: int)
                 last = env.simulate_ahead(cand.actions)[-1]
                 k += 1
                 tcp = last["tcp_pose"]
-                p = np.array([tcp[0], tcp[1], 2.0 * math.atan2(tcp[5], tcp[6])])
+                p = np.array([tcp[0], tcp[1], float(quat_to_yaw(tcp[3:7]))])
                 state = {"xyz": last["object_xyz"], "tilt": last["object_tilt"]}
                 tg = path.to_go(p)
                 if tg < best - 0.01:

@@ -31,7 +31,7 @@ def test_the_four_ablations_are_the_papers_masks():
 
 
 @pytest.mark.parametrize("name", list(ABLATIONS))
-@pytest.mark.parametrize("scale", ["paper", "smoke", "test"])
+@pytest.mark.parametrize("scale", ["paper", "smoke", "test", "desk"])
 def test_every_ablation_composes_and_sets_its_masks(name, scale):
     cfg = _compose([f"+ablation={name}", f"scale={scale}"])
     c = validate_config(cfg)

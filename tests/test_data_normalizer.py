@@ -131,3 +131,22 @@ def test_unfitted_use_and_unknown_key_raise():
     bad["wrench"][0, 0] = np.nan
     with pytest.raises(ValueError, match="wrench"):
         Normalizer().fit(bad)
+
+
+def test_constant_components_unnormalize_to_their_constant_whatever_the_network_gives():
+    """z held at 6 cm by every demonstration: with scale 1 a sampler error of 0.3 would come back
+    as 30 cm; the fitted constant comes back instead. Varying components are untouched."""
+    data = _lowdim()
+    data["action"][:, 2] = 0.06
+    norm = Normalizer().fit(data)
+    y = norm.normalize("action", torch.as_tensor(data["action"][:4]))
+    y_off = y + 0.3   # a sampler that is off by 0.3 everywhere
+    back = norm.unnormalize("action", y_off)
+    np.testing.assert_allclose(back[:, 2].numpy(), 0.06, rtol=0, atol=1e-7)   # z pinned
+    np.testing.assert_array_equal(back[:, 3:5].numpy(), 0.0)                  # qx, qy pinned
+    lo, hi = data["action"][:, 0].min(), data["action"][:, 0].max()
+    want_x = data["action"][:4, 0] + 0.3 * (hi - lo) / 2.0                    # x moves by 0.3 half-ranges
+    np.testing.assert_allclose(back[:, 0].numpy(), want_x, rtol=0, atol=1e-5)
+    mask, value = norm.constant_components("action")
+    assert mask.tolist() == [False, False, True, True, True, False, False, False]
+    assert value[2].item() == pytest.approx(0.06)

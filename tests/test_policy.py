@@ -242,3 +242,43 @@ def test_inductor_compiled_policy_matches_eager(normalizer, episode):
     a, b = act(eager, obs), act(compiled, obs)
     # fused kernels reorder bf16 arithmetic: close, not bit-equal
     torch.testing.assert_close(b[..., :7], a[..., :7], rtol=0.0, atol=0.05)
+
+
+def test_relative_action_position_adds_back_the_current_tcp_position(episode):
+    """action_position=relative: the target is the commanded position minus the TCP position at
+    the current (last observed) step; predict_action adds exactly that position back, and the
+    loss sees the relative target."""
+    from forcediff.workspace.train import normalizer_source
+
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(ABLATIONS["wrench_tactile"], action_position="relative", **TINY).eval()
+    batch = train_batch(episode, b=2, start=5)
+    target = policy.action_target(batch["action"], batch["tcp_pose"])
+    cur = batch["tcp_pose"][:, 1, :3]                       # n_obs_steps - 1 = the current step
+    torch.testing.assert_close(target[..., :3], batch["action"][..., :3] - cur[:, None])
+    assert torch.equal(target[..., 3:], batch["action"][..., 3:])
+    torch.testing.assert_close(policy.action_from_target(target, batch["tcp_pose"]), batch["action"])
+
+    # the normaliser is fitted on the relative targets of every window (brute-force oracle)
+    class Buf(dict):
+        def get_episode(self, i, keys):
+            return {k: self[k] for k in keys}
+    src = normalizer_source(Buf({k: episode[k] for k in ("tcp_pose", "wrench", "action")}), [0], policy)
+    n, rel = len(episode["action"]), []
+    for t0 in range(-1, n - 16 + 7 + 1):                    # the sampler's padded windows
+        idx = np.clip(np.arange(t0, t0 + 16), 0, n - 1)
+        rel.append(episode["action"][idx, :3] - episode["tcp_pose"][idx[1], :3])
+    rel = np.concatenate(rel)
+    np.testing.assert_allclose(src["action"][:, :3].min(0), rel.min(0), atol=1e-6)
+    np.testing.assert_allclose(src["action"][:, :3].max(0), rel.max(0), atol=1e-6)
+    policy.set_normalizer(Normalizer().fit(src))
+
+    seq = torch.zeros(1, 16, 8)
+    seq[0, :, 6] = 1.0
+    obs = obs_batch(episode, b=1, start=7)
+    policy.conditional_sample = lambda cond, generator=None: seq.clone()
+    a = policy.predict_action(obs)
+    want = policy.normalizer.unnormalize("action", seq)[0, 1:9, :3] + obs["tcp_pose"][0, 1, :3]
+    torch.testing.assert_close(a[0, :, :3], want)
+    with pytest.raises(ValueError, match="action_position"):
+        DiffusionPolicy(ABLATIONS["baseline"], action_position="delta", **TINY)

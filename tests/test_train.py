@@ -278,3 +278,26 @@ def test_compiled_training_runs_and_its_checkpoint_loads_eager(tmp_path, mixed_b
     assert hist[-1]["train_loss"] < hist[0]["train_loss"]
     policy = forcediff.load_policy(tmp_path / "run" / "checkpoints" / "latest.pt")   # strict load
     assert not policy.compiled and policy.modalities == {"wrench": False, "tactile": True}
+
+
+def test_desk_scale_trains_two_steps_with_validation_demos_after_the_training_ones(tmp_path, mixed_buffer):
+    """scale=desk on a tiny buffer: the n_demos successful episodes train, the next n_val_demos
+    validate (not a share of the n_demos), and the relative-position normaliser is fitted."""
+    run = tmp_path / "desk"
+    train(_compose(["+ablation=wrench_tactile", "scale=desk", f"task.dataset_path={mixed_buffer}",
+                    "task.n_demos=2", "task.n_val_demos=1", "data.batch_size=4", "training.num_epochs=1",
+                    "training.max_steps_per_epoch=2", "training.val_max_batches=1",
+                    "training.num_threads=1", "logging.progress_bar=false", f"run_dir={run}"]))
+    s = _summary(run)
+    assert s["scale"] == "desk" and s["global_step"] == 2
+    assert (s["train_episodes"], s["val_episodes"]) == ([0, 2], [4])   # successes only, val after train
+    ck = load_checkpoint(run / "checkpoints" / "latest.pt")
+    assert ck["dataset"]["val_episodes"] == [4]
+    # relative targets: the trace env's x advances 1 mm per step and its command leads the TCP by
+    # one step, so over a window the command runs 0-15 mm ahead of the current position: the
+    # fitted range is that, not the range of the absolute commands
+    buf = ReplayBuffer.open(mixed_buffer, mode="r")
+    x_abs = buf["action"][:, 0]
+    assert float(x_abs.max() - x_abs.min()) > 0.02
+    lo, hi = float(ck["normalizer"]["action_min"][0]), float(ck["normalizer"]["action_max"][0])
+    assert (lo, hi) == pytest.approx((0.0, 0.015), abs=1e-6)

@@ -34,5 +34,7 @@ scheduler: ddim
 num_inference_steps: 10
 ddim_eta: 0.0
 inference_dtype: float32
+# action representation: absolute (the paper) | relative (position minus the current TCP position)
+action_position: absolute
 train_bf16: ${training.bf16}        # the training.bf16 switch
 channels_last: true

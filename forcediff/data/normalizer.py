@@ -21,8 +21,11 @@ key             input (what ``normalize`` gets)  mapping
 
 'limits' follows Diffusion Policy's normaliser: ``y = scale * x + offset`` with
 ``scale = 2 / (max - min)``; a component whose range is below ``range_eps`` (qx, qy under
-level roll and pitch, a gripper that never closes) gets ``scale = 1`` and an offset that maps
-its constant value to 0, so nothing divides by zero.
+level roll and pitch, the expert's fixed height z, a gripper that never closes) gets
+``scale = 1`` and an offset that maps its constant value to 0, so nothing divides by zero.
+:meth:`Normalizer.unnormalize` returns such a *constant component* as its fitted constant,
+whatever the network produced: with ``scale = 1`` the sampler's residual error would come back
+in raw units (metres for z), and the demonstrations carry nothing that could vary it.
 """
 
 from __future__ import annotations
@@ -163,7 +166,9 @@ class Normalizer(nn.Module):
             if not bool(self.fitted):
                 raise RuntimeError("Normalizer is not fitted: call fit(buffer) or load_state_dict")
             scale, offset = self._affine(key)
-            return (y.to(scale.device, torch.float32) - offset.float()) / scale.float()
+            x = (y.to(scale.device, torch.float32) - offset.float()) / scale.float()
+            const, value = self.constant_components(key)
+            return torch.where(const, value, x)
         if key == "pressure":
             return (y.float() + 1.0) / 2.0
         if key == "camera":
@@ -172,6 +177,13 @@ class Normalizer(nn.Module):
             return (y.float() + 1.0) * 127.5
         raise KeyError(f"Normalizer has no map for key '{key}'; known: "
                        f"{list(FITTED_KEYS) + list(FIXED_KEYS)}")
+
+    def constant_components(self, key: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mask, value) of ``key``'s components whose fitted range is below ``range_eps``: a
+        bool (D,) mask and their fitted constant (D,) float32 (the midpoint of min and max)."""
+        lo = getattr(self, f"{key}_min").float()
+        hi = getattr(self, f"{key}_max").float()
+        return (hi - lo) < self.range_eps, (hi + lo) / 2.0
 
     def forward(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Normalise every known key of a dict (unknown keys pass through unchanged)."""

@@ -51,6 +51,7 @@ from forcediff.schema import (
     ACTION_DIM,
     ACTION_GRIPPER,
     ACTION_KEY,
+    ACTION_POS,
     ACTION_QUAT,
     HORIZON,
     N_ACTION_STEPS,
@@ -64,6 +65,11 @@ from forcediff.schema import (
 from forcediff.tactile import tactile_image_torch
 
 INFERENCE_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
+ACTION_POSITIONS: tuple[str, ...] = ("absolute", "relative")
+"""How the network's target holds the commanded TCP position: ``absolute`` (the paper: the
+cabinet-frame position) or ``relative`` (minus the current measured TCP position, i.e. the
+position part of ``tcp_pose`` at the last observation step; added back in ``predict_action``).
+Orientation and gripper stay absolute either way; ``predict_action`` returns absolute poses."""
 
 PRESETS: dict[str, dict] = {
     # tests and smoke runs: full ResNet-18 encoders (same structure), a narrow U-Net
@@ -98,6 +104,8 @@ class DiffusionPolicy(nn.Module):
         scheduler: ``"ddim"`` (default) or ``"ddpm"`` sampler for ``predict_action``.
         num_inference_steps: sampler steps (10).
         ddim_eta: DDIM stochasticity (0 = deterministic).
+        action_position: see :data:`ACTION_POSITIONS` (the normaliser is fitted on the targets
+            :meth:`action_target` makes, so its range is that of the chosen representation).
         inference_dtype: ``"float32"`` or ``"bfloat16"`` (persistent bf16 U-Net weights + autocast
             encoders in ``predict_action``).
         train_bf16: bf16 autocast for the networks in ``compute_loss``.
@@ -115,7 +123,7 @@ class DiffusionPolicy(nn.Module):
                  beta_schedule: str = "squaredcos_cap_v2", clip_sample: bool = True,
                  prediction_type: str = "epsilon", scheduler: str = "ddim", num_inference_steps: int = 10,
                  ddim_eta: float = 0.0, inference_dtype: str = "float32", train_bf16: bool = False,
-                 channels_last: bool = True):
+                 channels_last: bool = True, action_position: str = "absolute"):
         super().__init__()
         args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         self.modalities = check_modalities(modalities)
@@ -134,6 +142,10 @@ class DiffusionPolicy(nn.Module):
         if self.horizon % multiple:
             raise ValueError(f"horizon={horizon} must be a multiple of {multiple} for "
                              f"down_dims={list(down_dims)}")
+        if action_position not in ACTION_POSITIONS:
+            raise ValueError(f"action_position must be one of {list(ACTION_POSITIONS)}, "
+                             f"got {action_position!r}")
+        self.action_position = action_position
         if inference_dtype not in INFERENCE_DTYPES:
             raise ValueError(f"inference_dtype must be one of {list(INFERENCE_DTYPES)}, "
                              f"got {inference_dtype!r}")
@@ -224,6 +236,26 @@ class DiffusionPolicy(nn.Module):
             "pressure": n.normalize("pressure", binary_pressure(x["pressure"].float())),
         }
 
+    # ------------------------------------------------------------------ action targets
+    def action_target(self, action: torch.Tensor, tcp_pose: torch.Tensor) -> torch.Tensor:
+        """Raw actions (B, T, 8) -> the network's un-normalised target (B, T, 8).
+
+        ``tcp_pose`` is the raw observation history (B, n_obs_steps, 7); with
+        ``action_position="relative"`` its position at the last observation step (the current
+        step) is subtracted from the commanded positions. Identity for ``"absolute"``.
+        """
+        if self.action_position == "absolute":
+            return action
+        current = tcp_pose[:, self.n_obs_steps - 1, ACTION_POS].to(action.device, action.dtype)
+        return torch.cat([action[..., ACTION_POS] - current[:, None], action[..., ACTION_POS.stop:]], -1)
+
+    def action_from_target(self, target: torch.Tensor, tcp_pose: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`action_target`: (B, T, 8) targets -> raw actions."""
+        if self.action_position == "absolute":
+            return target
+        current = tcp_pose[:, self.n_obs_steps - 1, ACTION_POS].to(target.device, target.dtype)
+        return torch.cat([target[..., ACTION_POS] + current[:, None], target[..., ACTION_POS.stop:]], -1)
+
     # ------------------------------------------------------------------ training
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Denoising loss of one batch: MSE between the U-Net output and ε (or x_0).
@@ -242,7 +274,8 @@ class DiffusionPolicy(nn.Module):
         if tuple(action.shape) != (b, self.horizon, ACTION_DIM) or not action.is_floating_point():
             raise SchemaError(f"key '{ACTION_KEY}': shape {tuple(action.shape)} {action.dtype}, "
                               f"expected float ({b}, {self.horizon}, {ACTION_DIM})")
-        naction = self.normalizer.normalize(ACTION_KEY, action.to(self.device))
+        naction = self.normalizer.normalize(
+            ACTION_KEY, self.action_target(action.to(self.device), batch["tcp_pose"]))
         noise = torch.randn_like(naction)
         t = torch.randint(0, self.noise_scheduler.num_train_timesteps, (b,), device=naction.device)
         noisy = self.noise_scheduler.add_noise(naction, noise, t)
@@ -287,7 +320,7 @@ class DiffusionPolicy(nn.Module):
         with self._autocast(self.inference_dtype == "bfloat16"):
             cond = self.obs_encoder(nobs).float()
         naction = self.conditional_sample(cond, generator)
-        action = self.normalizer.unnormalize(ACTION_KEY, naction)
+        action = self.action_from_target(self.normalizer.unnormalize(ACTION_KEY, naction), obs["tcp_pose"])
         start = self.n_obs_steps - 1
         action = action[:, start:start + self.n_action_steps]
         quat = action[..., ACTION_QUAT]

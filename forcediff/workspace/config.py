@@ -73,6 +73,9 @@ class TaskConfig:
     """zarr replay buffer; relative paths are resolved against the directory train.py was run from."""
     n_demos: int = 100
     """Successful demonstrations to collect (sim) / at most to train on (0 = all in the buffer)."""
+    n_val_demos: int = 0
+    """Validation demonstrations collected in addition, after the ``n_demos`` training ones (the
+    next seeds); > 0 replaces ``data.val_fraction``'s held-out share of the ``n_demos``."""
     collect_workers: int = 2
     """Worker processes for first-use collection."""
     collect_max_attempts: Optional[int] = None
@@ -246,6 +249,9 @@ def validate_config(cfg: DictConfig) -> TrainConfig:
     t, tr, d = c.task, c.training, c.data
     _check(t.source in TASK_SOURCES, "task.source", f"{t.source!r} not in {TASK_SOURCES}")
     _check(t.n_demos >= 0, "task.n_demos", f"must be >= 0, got {t.n_demos}")
+    _check(t.n_val_demos >= 0, "task.n_val_demos", f"must be >= 0, got {t.n_val_demos}")
+    _check(t.n_val_demos == 0 or t.n_demos > 0, "task.n_val_demos",
+           "needs task.n_demos > 0 (the validation demos follow the n_demos training ones)")
     _check(t.collect_workers >= 1, "task.collect_workers", f"must be >= 1, got {t.collect_workers}")
     _check(bool(t.dataset_path), "task.dataset_path", "must be a path")
     _check(d.batch_size >= 1, "data.batch_size", f"must be >= 1, got {d.batch_size}")

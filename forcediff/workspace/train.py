@@ -185,9 +185,15 @@ def _collect(path: Path, task: TaskConfig) -> None:
     holds a file lock so concurrent callers collect only once)."""
     from forcediff.collect import ensure_dataset
 
-    ensure_dataset(path, task.n_demos, env=dict(task.env) if task.env else None,
+    ensure_dataset(path, demos_wanted(task), env=dict(task.env) if task.env else None,
                    agent=dict(task.agent) if task.agent else None, workers=task.collect_workers,
                    max_attempts=task.collect_max_attempts, progress=True)
+
+
+def demos_wanted(task: TaskConfig) -> int:
+    """Demonstrations the task's buffer must hold: ``n_demos`` for training plus
+    ``n_val_demos`` validation episodes (the next seeds of the same collection)."""
+    return int(task.n_demos) + int(task.n_val_demos)
 
 
 def dataset_ready(path: Path, n_demos: int) -> bool:
@@ -213,8 +219,8 @@ def ensure_task_dataset(c: TrainConfig, dist: Dist) -> Path:
                 "Record demonstrations on the robot first (experiments/teleop.py robot=flexiv "
                 f"out={path}) or point task.dataset_path at an existing buffer.")
         return path
-    if dist.is_main and not dataset_ready(path, c.task.n_demos):
-        log(f"dataset {path} is missing or has fewer than {c.task.n_demos} demonstrations: "
+    if dist.is_main and not dataset_ready(path, demos_wanted(c.task)):
+        log(f"dataset {path} is missing or has fewer than {demos_wanted(c.task)} demonstrations: "
             f"collecting them with the expert first ({c.task.collect_workers} workers)")
         _collect(path, c.task)
     dist.barrier()  # other ranks wait here while rank 0 collects
@@ -222,16 +228,32 @@ def ensure_task_dataset(c: TrainConfig, dist: Dist) -> Path:
 
 
 def select_episodes(buffer, c: TrainConfig) -> list[int]:
-    """Episodes to use: successful ones only (``task.only_successful``), at most ``n_demos``."""
+    """Episodes to use: successful ones only (``task.only_successful``), at most ``n_demos``
+    (plus ``n_val_demos`` when set; :func:`split_train_val` puts those last in validation)."""
     outcomes = buffer.meta_values("outcome")
     eps = [i for i in range(buffer.n_episodes)
            if not c.task.only_successful or outcomes[i] in (None, "success")]
     if c.task.n_demos > 0:
-        eps = eps[: c.task.n_demos]
+        eps = eps[: c.task.n_demos + c.task.n_val_demos]
     if not eps:
         raise ValueError(f"dataset {buffer.path}: no usable episodes (only_successful="
                          f"{c.task.only_successful}, outcomes {sorted(set(map(str, outcomes)))})")
+    if c.task.n_val_demos > 0 and len(eps) < c.task.n_demos + c.task.n_val_demos:
+        raise ValueError(f"dataset {buffer.path}: {len(eps)} usable episodes, task.n_demos + "
+                         f"task.n_val_demos = {c.task.n_demos} + {c.task.n_val_demos} wanted")
     return eps
+
+
+def split_train_val(episodes: list[int], c: TrainConfig) -> tuple[list[int], list[int]]:
+    """Training and validation episodes. With ``task.n_val_demos`` > 0 the first ``n_demos``
+    train and the next ``n_val_demos`` validate (``data.val_fraction`` is not used); otherwise
+    a seeded ``data.val_fraction`` of the episodes is held out."""
+    if c.task.n_val_demos > 0:
+        return episodes[: c.task.n_demos], episodes[c.task.n_demos: c.task.n_demos + c.task.n_val_demos]
+    from forcediff.data.sampler import split_episodes
+
+    train_mask, val_mask = split_episodes(len(episodes), c.data.val_fraction, c.data.split_seed)
+    return ([e for e, m in zip(episodes, train_mask) if m], [e for e, m in zip(episodes, val_mask) if m])
 
 
 # ----------------------------------------------------------------------------- schedule
@@ -356,7 +378,6 @@ def _run_dir(c: TrainConfig, dist: Dist) -> Path:
 def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     from forcediff.data.normalizer import Normalizer
     from forcediff.data.replay_buffer import ReplayBuffer
-    from forcediff.data.sampler import split_episodes
     from forcediff.model.ema import EMAModel
 
     t_start = time.perf_counter()
@@ -385,13 +406,11 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     data_path = ensure_task_dataset(c, dist)
     buffer = ReplayBuffer.open(data_path, mode="r")
     episodes = select_episodes(buffer, c)
-    train_mask, val_mask = split_episodes(len(episodes), c.data.val_fraction, c.data.split_seed)
-    train_eps = [e for e, m in zip(episodes, train_mask) if m]
-    val_eps = [e for e, m in zip(episodes, val_mask) if m]
+    train_eps, val_eps = split_train_val(episodes, c)
     log(f"dataset {data_path}: {len(episodes)} episodes used of {buffer.n_episodes} "
         f"({len(train_eps)} train, {len(val_eps)} validation)", dist.rank)
     train_data, val_data = make_datasets(buffer, train_eps, val_eps, policy, c.data.in_memory)
-    normalizer = Normalizer().fit(normalizer_source(buffer, train_eps))
+    normalizer = Normalizer().fit(normalizer_source(buffer, train_eps, policy))
     policy.set_normalizer(normalizer)
     policy.to(dist.device)
 
@@ -633,13 +652,31 @@ def make_datasets(buffer, train_eps: list[int], val_eps: list[int], policy, in_m
     return train, val
 
 
-def normalizer_source(buffer, episodes: list[int]) -> dict[str, np.ndarray]:
+def normalizer_source(buffer, episodes: list[int], policy=None) -> dict[str, np.ndarray]:
     """Every step of ``episodes`` for the fitted (low-dim) keys, key -> (N, ...), for
-    ``Normalizer.fit``: the normaliser sees the training episodes only."""
+    ``Normalizer.fit``: the normaliser sees the training episodes only.
+
+    When ``policy`` predicts positions relative to the current TCP
+    (``action_position="relative"``), ``action`` holds instead the targets of every training
+    window, (n_windows * horizon, 8), made by ``policy.action_target`` from the same padded
+    windows the sampler yields, so the fitted range is the range the network is trained on.
+    """
     from forcediff.data.normalizer import FITTED_KEYS
+    from forcediff.data.sampler import SequenceSampler
+    from forcediff.schema import ACTION_KEY
 
     parts = [buffer.get_episode(i, keys=FITTED_KEYS) for i in episodes]
-    return {k: np.concatenate([p[k] for p in parts]) for k in FITTED_KEYS}
+    src = {k: np.concatenate([p[k] for p in parts]) for k in FITTED_KEYS}
+    if policy is None or getattr(policy, "action_position", "absolute") == "absolute":
+        return src
+    ends = np.cumsum([len(p[ACTION_KEY]) for p in parts])
+    sampler = SequenceSampler(ends, horizon=policy.horizon, n_obs_steps=policy.n_obs_steps,
+                              n_action_steps=policy.n_action_steps)
+    windows = sampler.sample_batch(np.arange(len(sampler)), src, keys=(ACTION_KEY, "tcp_pose"))
+    target = policy.action_target(torch.from_numpy(windows[ACTION_KEY]).double(),
+                                  torch.from_numpy(windows["tcp_pose"]).double())
+    src[ACTION_KEY] = target.reshape(-1, target.shape[-1]).numpy()
+    return src
 
 
 def iter_limited(loader, max_batches: int | None):
@@ -674,6 +711,6 @@ class EnsureDatasetCallback(_HydraCallback):
         resolved = OmegaConf.to_container(config.task, resolve=True)  # interpolations see the root
         task: TaskConfig = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(TaskConfig), resolved))
         path = resolve_path(task.dataset_path)
-        if not dataset_ready(path, task.n_demos):
+        if not dataset_ready(path, demos_wanted(task)):
             log(f"multirun: collecting the dataset {path} once before the jobs start")
             _collect(path, task)

@@ -80,3 +80,24 @@ def test_centre_and_random_crops_are_exact_windows():
         assert torch.equal(out[i], x[i, :, top:top + 6, left:left + 8])
     with pytest.raises(ValueError, match="larger than the image"):
         crop_images(x, (11, 8), random=False)
+
+
+def test_camera_resize_feeds_the_encoder_the_2x2_block_means_before_the_centre_crop():
+    """camera_resize=[64, 64]: the encoder sees the 128x128 image averaged over 2x2 blocks, then
+    the crop; an encoder without resize fed those block means by hand gives identical features."""
+    from forcediff.model.obs_encoder import ObsEncoder
+
+    mods = {"wrench": True, "tactile": True}
+    torch.manual_seed(0)
+    resized = ObsEncoder(mods, crop_size=(58, 58), camera_resize=(64, 64), use_tactile_encoder=False).eval()
+    plain = ObsEncoder(mods, crop_size=(58, 58), use_tactile_encoder=False).eval()
+    plain.load_state_dict(resized.state_dict())
+    g = torch.Generator().manual_seed(1)
+    nobs = {"camera": torch.rand(2, 2, 3, 128, 128, generator=g), "tactile": torch.zeros(2, 2, 3, 20, 5),
+            "tcp_pose": torch.rand(2, 2, 7, generator=g), "wrench": torch.rand(2, 2, 6, generator=g),
+            "pressure": torch.ones(2, 2, 1)}
+    blocks = nobs["camera"].reshape(2, 2, 3, 64, 2, 64, 2).mean(dim=(4, 6))    # the oracle: 2x2 means
+    with torch.no_grad():
+        torch.testing.assert_close(resized(nobs), plain({**nobs, "camera": blocks}), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="after camera_resize"):
+        ObsEncoder(mods, crop_size=(116, 116), camera_resize=(64, 64))

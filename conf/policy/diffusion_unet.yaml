@@ -13,6 +13,7 @@ n_groups: 8
 step_embed_dim: 128
 # camera ResNet-18 (random init + GroupNorm: no download at run time; the paper used ImageNet weights)
 crop_size: [116, 116]
+camera_resize: null                # or [H, W]: resize the 128x128 image (area) before the crop
 camera_pool: avg
 num_keypoints: 32
 camera_pretrained: false

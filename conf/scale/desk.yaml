@@ -16,18 +16,26 @@ data:
   batch_size: 64               # the paper's batch
 training:
   # Departure 2, the training budget: a fixed step count, the same for every policy:
-  # num_epochs x max_steps_per_epoch optimiser steps (an "epoch" here is one eighth of the
-  # budget, so checkpoints and the learning curve fall at fixed steps).
+  # num_epochs x max_steps_per_epoch = 1600 optimiser steps of batch 64 (~3 passes over the
+  # ~34k training windows; the paper trains 200 epochs). An "epoch" here is one eighth of the
+  # budget, so checkpoints and the learning curve fall at fixed steps.
   num_epochs: 8
-  max_steps_per_epoch: 400
-  lr_warmup_steps: 200
+  max_steps_per_epoch: 200
+  lr_warmup_steps: 100
   val_max_batches: 16
-  bf16: true                   # bf16 autocast (AMX); weights stay fp32
+  # fp32: bf16 autocast only pays on CPUs with native bf16 (AVX-512 BF16 / AMX); on an AVX2-only
+  # CPU the bf16 convolutions fall back to a reference kernel that is ~25x slower.
+  bf16: false
 policy:
-  # Departure 3, U-Net width: [128, 256, 512] instead of [512, 1024, 2048] (a quarter of the
-  # width: the camera encoder, not the U-Net, dominates the step time on a CPU).
+  # Departure 3, camera resolution: the 128x128 image is area-resized to 64x64 and cropped to
+  # 58x58 (the paper's ~0.9 crop ratio) instead of cropped to 116x116: the camera ResNet-18 is
+  # ~60 % of a training step on a CPU, and its cost scales with the pixels.
+  camera_resize: [64, 64]
+  crop_size: [58, 58]
+  # Departure 4, U-Net width: [128, 256, 512] instead of [512, 1024, 2048] (a quarter of the
+  # width; ~16x fewer U-Net weights).
   down_dims: [128, 256, 512]
-  # Departure 4, action representation: the network's target is the commanded position minus
+  # Departure 5, action representation: the network's target is the commanded position minus
   # the current TCP position (orientation and suction stay absolute; the policy still outputs
   # absolute TCP poses). Its normalised unit is centimetres instead of tens of centimetres,
   # so the sampler's residual error costs millimetres, which the 3000 N/m TCP stiffness turns

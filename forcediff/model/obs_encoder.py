@@ -14,6 +14,7 @@ ablations, so they differ only in what they see.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from forcediff.model.vision import ResNet18Encoder, crop_images
@@ -63,14 +64,20 @@ class ObsEncoder(nn.Module):
                  camera_pretrained_path: str | None = None, use_tactile_encoder: bool = True,
                  tactile_pool: str = "avg", tactile_pretrained: bool = False,
                  tactile_pretrained_path: str | None = None, tactile_upsample=None, lowdim_mlp=None,
-                 channels_last: bool = True):
+                 channels_last: bool = True, camera_resize=None):
         super().__init__()
         self.modalities = check_modalities(modalities)
         self.n_obs_steps = int(n_obs_steps)
+        self.camera_resize = None if camera_resize is None else tuple(int(v) for v in camera_resize)
+        if self.camera_resize is not None and (
+                len(self.camera_resize) != 2 or not all(0 < v <= CAMERA_SIZE for v in self.camera_resize)):
+            raise ValueError(f"camera_resize must be null or (H, W) within the {CAMERA_SIZE}x{CAMERA_SIZE} "
+                             f"camera image, got {list(camera_resize)}")
+        image = self.camera_resize or (CAMERA_SIZE, CAMERA_SIZE)
         self.crop_size = tuple(int(v) for v in crop_size)
-        if len(self.crop_size) != 2 or not all(0 < v <= CAMERA_SIZE for v in self.crop_size):
-            raise ValueError(f"crop_size must be (H, W) within the {CAMERA_SIZE}x{CAMERA_SIZE} camera image, "
-                             f"got {list(crop_size)}")
+        if len(self.crop_size) != 2 or not all(0 < v <= m for v, m in zip(self.crop_size, image)):
+            raise ValueError(f"crop_size must be (H, W) within the {image[0]}x{image[1]} camera image "
+                             f"(after camera_resize), got {list(crop_size)}")
         self.camera = ResNet18Encoder(self.crop_size, camera_pool, num_keypoints, camera_pretrained,
                                       camera_pretrained_path, "unit", None, channels_last)
         self.tactile = None
@@ -106,6 +113,8 @@ class ObsEncoder(nn.Module):
         nobs = self.apply_masks(nobs)
         b, t = nobs["tcp_pose"].shape[:2]
         cam = nobs["camera"].flatten(0, 1)
+        if self.camera_resize is not None:   # area = exact block means for integer factors
+            cam = F.interpolate(cam, size=self.camera_resize, mode="area")
         cam = crop_images(cam, self.crop_size, random=self.training)
         feats = [self.camera(cam)]
         if self.tactile is not None:

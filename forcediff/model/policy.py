@@ -94,7 +94,9 @@ class DiffusionPolicy(nn.Module):
         modalities: ``{"wrench": bool, "tactile": bool}``, true = visible (hidden -> zeros).
         n_obs_steps, horizon, n_action_steps: 2, 16, 8 (n_action_steps ≤ horizon − n_obs_steps + 1).
         down_dims, kernel_size, n_groups, step_embed_dim: the ConditionalUnet1D.
-        crop_size: [H, W] camera crop (default ≈ 0.9 x 128).
+        crop_size: [H, W] camera crop (default ≈ 0.9 x 128; of the resized image with camera_resize).
+        camera_resize: null, or [H, W] the 128 x 128 camera image is resized to (area
+            averaging) before the crop: a cheaper camera encoder for CPU-only training.
         camera_pool, num_keypoints, camera_pretrained, camera_pretrained_path: camera ResNet-18.
         use_tactile_encoder, tactile_pool, tactile_pretrained, tactile_pretrained_path: tactile ResNet-18.
         use_tactile_upsample, tactile_upsample_size: upsample the 20x5 image (nearest) first
@@ -123,7 +125,7 @@ class DiffusionPolicy(nn.Module):
                  beta_schedule: str = "squaredcos_cap_v2", clip_sample: bool = True,
                  prediction_type: str = "epsilon", scheduler: str = "ddim", num_inference_steps: int = 10,
                  ddim_eta: float = 0.0, inference_dtype: str = "float32", train_bf16: bool = False,
-                 channels_last: bool = True, action_position: str = "absolute"):
+                 channels_last: bool = True, action_position: str = "absolute", camera_resize=None):
         super().__init__()
         args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         self.modalities = check_modalities(modalities)
@@ -157,7 +159,7 @@ class DiffusionPolicy(nn.Module):
             self.modalities, self.n_obs_steps, crop_size, camera_pool, num_keypoints, camera_pretrained,
             camera_pretrained_path, use_tactile_encoder, tactile_pool, tactile_pretrained,
             tactile_pretrained_path, tactile_upsample_size if use_tactile_upsample else None, lowdim_mlp,
-            channels_last)
+            channels_last, camera_resize)
         self.unet = ConditionalUnet1D(ACTION_DIM, self.obs_encoder.output_dim, down_dims, kernel_size,
                                       n_groups, step_embed_dim)
         process = dict(num_train_timesteps=num_train_timesteps, beta_schedule=beta_schedule,

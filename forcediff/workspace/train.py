@@ -256,6 +256,15 @@ def split_train_val(episodes: list[int], c: TrainConfig) -> tuple[list[int], lis
     return ([e for e, m in zip(episodes, train_mask) if m], [e for e, m in zip(episodes, val_mask) if m])
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether oneDNN has native bf16 kernels on this CPU (AVX-512 BF16 or AMX); without them
+    bf16 autocast is a slowdown, not a speed-up."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 # ----------------------------------------------------------------------------- schedule
 def cosine_with_warmup(warmup: int, total: int):
     """LR multiplier: linear warm-up over ``warmup`` steps, then half a cosine to 0 at ``total``
@@ -392,6 +401,10 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     log(f"ablation {name} {modalities}, scale {c.scale_name}, task {c.task.name}, device {dist.device}, "
         f"world size {dist.world_size}, run dir {run_dir}", dist.rank)
     paper_on_cpu = c.scale_name == "paper" and dist.device.type == "cpu"
+    if c.training.bf16 and dist.device.type == "cpu" and not cpu_has_native_bf16():
+        log("training.bf16=true on a CPU without native bf16 (no AVX-512 BF16 / AMX): its bf16 "
+            "convolutions run a reference kernel tens of times slower than fp32; set "
+            "training.bf16=false on this machine", dist.rank)
     if paper_on_cpu:
         log(f"paper scale on a CPU-only machine: {c.training.num_epochs} epochs of batch "
             f"{c.data.batch_size} with the paper-size UNet take days here (about {PAPER_CPU_STEP_S:.0f} s "

@@ -1,24 +1,36 @@
-"""The paper's force ablation study in one command.
+"""The paper's force ablation study in one resumable command.
 
+    python experiments/ablation_study.py scale=desk             # 2-core desktop, hours, resumable
     python experiments/ablation_study.py scale=smoke            # 2-core CPU, <= 30 min
     python experiments/ablation_study.py scale=paper            # 100 demos, 200 epochs, 40 scenes (GPU)
-    python experiments/ablation_study.py scale=smoke n_scenes=4 out=outputs/study train.seed=1
+    python experiments/ablation_study.py scale=desk only=train:wrench_tactile \
+        train.training.stop_after_epoch=2
+    python experiments/ablation_study.py scale=desk stop_after=train
 
-Stages (each logged with its exact command and wall time in the report):
+Stages (docs/study.md has the details); every one keeps what is finished and continues what
+is half done, so the same command, run again after a kill or in the next session, goes on:
 
-1. collect the demonstrations once (the training task's expert and env; skipped when the
-   dataset already holds enough, or given with ``dataset=PATH``);
-2. train the four policies with one Hydra multirun launched as a subprocess:
-   ``python train.py -m +ablation=baseline,wrench,tactile,wrench_tactile scale=S ...``;
-3. evaluate all four on the same unseen scenes: ``python eval.py 'checkpoints=[...]' ...``;
-4. modality influence of every policy on real observations from the demonstrations;
-5. write ``OUT/report.md`` with the outcome table, failed reactions against the paper's, the
-   figures (heatmaps, outcomes, influence; PNG + PDF), the commands and the versions.
+1. ``collect``: the demonstrations (``task.n_demos`` + ``task.n_val_demos``) with the task's
+   expert and env, once (``dataset=PATH`` gives a buffer instead);
+2. ``train``: the four policies one after the other, each in its fixed run dir
+   ``OUT/train/<ablation>/`` (a finished one is skipped, a partial one continues from its
+   ``latest.pt`` with ``resume=true``); the learning-curve policy (``wrench_tactile``) trains
+   in pieces ending at each quarter of its budget, and after each piece its checkpoint is
+   evaluated on the learning-curve scenes (``OUT/curve/epoch_NNNN/``);
+3. ``evaluate``: the four policies and the scripted expert on the same scenes
+   ``eval_seed(first_scene ..)`` (``OUT/eval/<name>/``; recorded episodes are kept);
+4. ``influence``: modality influence of every policy on real observations (cached per policy);
+5. ``report``: ``RESULTS/`` (report.md, summaries.json, table.csv, episodes.csv,
+   learning_curve.csv, figures/), built from whatever is finished so far.
 
-Arguments are ``key=value``: ``scale`` (smoke | paper | test), ``out``, ``n_scenes``,
-``max_steps``, ``workers``, ``n_videos``, ``device``, ``dataset``, ``influence_windows``,
-``skip_train`` (reuse checkpoints already in OUT/train); ``train.<key>=v`` and ``eval.<key>=v``
-are passed on to train.py / eval.py.
+Arguments are ``key=value``: ``scale`` (desk | smoke | paper | test), ``out`` (working folder,
+default ``outputs/ablation_<scale>``), ``results`` (default ``results/desk`` for desk, else
+``OUT``), ``only`` (``stage`` or ``stage:name``, comma-separated), ``stop_after`` (a stage),
+``n_scenes``, ``first_scene``, ``max_steps``, ``workers``, ``n_videos``, ``device``, ``dataset``,
+``influence_windows``, ``curve`` (true/false), ``curve_first_scene``, ``curve_n_scenes``,
+``curve_points``, ``expert`` (true/false); ``train.<key>=v`` and ``eval.<key>=v`` are passed on
+to train.py / the evaluation (``train.training.stop_after_epoch=N`` ends every training call of
+this run after epoch N: a time limit for one session).
 """
 
 from __future__ import annotations
@@ -33,23 +45,75 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-ABLATIONS = ("baseline", "wrench", "tactile", "wrench_tactile")
-PAPER_FAILED_REACTIONS = {"baseline": 412, "wrench": 17, "tactile": 72, "wrench_tactile": 22}
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from forcediff.analysis.study_report import EXPERT, PAPER_FAILED_REACTIONS, POLICIES  # noqa: E402
+from forcediff.workspace.study import (  # noqa: E402
+    CURVE_DIR,
+    EVAL_DIR,
+    TRAIN_DIR,
+    Selection,
+    StudyError,
+    curve_epochs,
+    next_stop,
+    run_facts,
+    train_command,
+    train_status,
+)
+
+ABLATIONS = POLICIES
+CURVE_POLICY = "wrench_tactile"
+__all__ = ["ABLATIONS", "PAPER_FAILED_REACTIONS", "main", "parse_args"]
 
 SCALES: dict[str, dict] = {
-    # evaluation side of each training scale (conf/scale/<name>.yaml sets demos and epochs)
-    "smoke": {"n_scenes": 2, "max_steps": None, "n_videos": 1, "influence_windows": 8},
-    "paper": {"n_scenes": 40, "max_steps": None, "n_videos": 3, "influence_windows": 256},
-    "test": {"n_scenes": 1, "max_steps": 10, "n_videos": 0, "influence_windows": 4},
+    # evaluation side of each training scale (conf/scale/<name>.yaml sets demos and the budget)
+    "desk": {"n_scenes": 40, "max_steps": None, "n_videos": 2, "influence_windows": 64, "curve": True},
+    "smoke": {"n_scenes": 2, "max_steps": None, "n_videos": 1, "influence_windows": 8, "curve": False},
+    "paper": {"n_scenes": 40, "max_steps": None, "n_videos": 3, "influence_windows": 256, "curve": True},
+    "test": {"n_scenes": 1, "max_steps": 10, "n_videos": 0, "influence_windows": 4, "curve": False},
 }
-DEFAULTS = {"scale": "smoke", "out": None, "workers": "auto", "device": "auto", "dataset": None,
-            "skip_train": False}
+DEFAULTS = {
+    "scale": "smoke",
+    "out": None,
+    "results": None,
+    "workers": "auto",
+    "device": "auto",
+    "dataset": None,
+    "only": None,
+    "stop_after": None,
+    "first_scene": 0,
+    "expert": True,
+    "curve_first_scene": 40,
+    "curve_n_scenes": 10,
+    "curve_points": 4,
+}
+"""Study options; the learning curve's scenes are eval_seed 40-49 (issue: tune on 40-99 only)."""
+INT_KEYS = (
+    "n_scenes",
+    "n_videos",
+    "influence_windows",
+    "first_scene",
+    "curve_first_scene",
+    "curve_n_scenes",
+    "curve_points",
+)
+BOOL_KEYS = ("expert", "curve")
+STOP_AFTER_EPOCH = "training.stop_after_epoch"
+
+
+def _bool(v) -> bool:
+    return str(v).lower() in ("1", "true", "yes", "on")
 
 
 def parse_args(argv: list[str]) -> tuple[dict, list[str], list[str]]:
-    """``key=value`` arguments -> (settings, train.py overrides, eval.py overrides)."""
+    """``key=value`` arguments -> (settings, train.py overrides, evaluation overrides).
+
+    ``train.training.stop_after_epoch=N`` is taken out of the train overrides into
+    ``opts["stop_after_epoch"]`` (the study combines it with the learning-curve pieces)."""
     opts: dict = dict(DEFAULTS)
     train_o, eval_o = [], []
+    known = sorted({*DEFAULTS, *SCALES["desk"]})
     for a in argv:
         if "=" not in a:
             raise SystemExit(f"argument {a!r} is not key=value (see the docstring: {__file__})")
@@ -58,31 +122,61 @@ def parse_args(argv: list[str]) -> tuple[dict, list[str], list[str]]:
             train_o.append(f"{k[6:]}={v}")
         elif k.startswith("eval."):
             eval_o.append(f"{k[5:]}={v}")
-        elif k in DEFAULTS or k in SCALES["smoke"]:
+        elif k in known:
             opts[k] = v
         else:
-            raise SystemExit(f"unknown key {k!r}; known: {sorted({*DEFAULTS, *SCALES['smoke']})}, "
-                             "train.<key>, eval.<key>")
+            raise SystemExit(f"unknown key {k!r}; known: {known}, train.<key>, eval.<key>")
     if opts["scale"] not in SCALES:
         raise SystemExit(f"scale={opts['scale']!r}: choose one of {list(SCALES)}")
     for k, v in SCALES[opts["scale"]].items():
         opts.setdefault(k, v)
-    for k in ("n_scenes", "n_videos", "influence_windows"):
-        opts[k] = int(opts[k])
+    try:
+        for k in INT_KEYS:
+            opts[k] = int(opts[k])
+    except ValueError as e:
+        raise SystemExit(f"{k}={opts[k]!r} is not an integer") from e
+    for k in BOOL_KEYS:
+        opts[k] = _bool(opts[k])
     if opts["max_steps"] in ("null", "None", ""):
         opts["max_steps"] = None
     elif opts["max_steps"] is not None:
         opts["max_steps"] = int(opts["max_steps"])
-    opts["skip_train"] = str(opts["skip_train"]).lower() in ("1", "true", "yes")
+    opts["stop_after_epoch"] = None
+    for o in list(train_o):
+        if o.startswith(STOP_AFTER_EPOCH + "="):
+            train_o.remove(o)
+            v = o.split("=", 1)[1]
+            opts["stop_after_epoch"] = None if v in ("null", "None", "") else int(v)
     opts["out"] = Path(opts["out"] or f"outputs/ablation_{opts['scale']}").resolve()
+    default_results = ROOT / "results" / "desk" if opts["scale"] == "desk" else opts["out"]
+    opts["results"] = Path(opts["results"]).resolve() if opts["results"] else default_results
+    try:
+        opts["selection"] = Selection.parse(opts["only"], opts["stop_after"])
+    except StudyError as e:
+        raise SystemExit(str(e)) from None
     return opts, train_o, eval_o
 
 
 class Log:
-    """Stage timings and the exact commands, kept for the report."""
+    """Stage timings and the exact commands of every session, kept in ``OUT/timings.json`` and
+    ``OUT/commands.txt`` (appended to, so the report shows all the study's work)."""
 
     def __init__(self, out: Path):
-        self.out, self.stages, self.commands = out, [], []
+        self.out = out
+        t, c = out / "timings.json", out / "commands.txt"
+        self.stages = json.loads(t.read_text()) if t.is_file() else []
+        self.commands = c.read_text().splitlines() if c.is_file() else []
+
+    def _stage(self, name: str, t0: float, rc: int) -> None:
+        self.stages.append(
+            {
+                "stage": name,
+                "wall_s": round(time.perf_counter() - t0, 1),
+                "rc": rc,
+                "when": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
+            }
+        )
+        self.save()
 
     def run(self, name: str, cmd: list[str]) -> None:
         self.commands.append(shlex.join(cmd))
@@ -90,17 +184,19 @@ class Log:
         t0 = time.perf_counter()
         env = dict(os.environ, WANDB_MODE=os.environ.get("WANDB_MODE", "disabled"))
         r = subprocess.run(cmd, cwd=ROOT, env=env)
-        self.stages.append({"stage": name, "wall_s": round(time.perf_counter() - t0, 1), "rc": r.returncode})
+        self._stage(name, t0, r.returncode)
         if r.returncode != 0:
-            self.save()
-            raise SystemExit(f"[ablation] stage '{name}' failed (exit {r.returncode}); see the output above")
+            raise SystemExit(
+                f"[ablation] stage '{name}' failed (exit {r.returncode}); see the output above. "
+                "Run the same command again to continue."
+            )
 
     def timed(self, name: str, description: str, fn):
         self.commands.append(f"# in-process: {description}")
         print(f"\n[ablation] {name}: {description}", flush=True)
         t0 = time.perf_counter()
         res = fn()
-        self.stages.append({"stage": name, "wall_s": round(time.perf_counter() - t0, 1), "rc": 0})
+        self._stage(name, t0, 0)
         return res
 
     def save(self) -> None:
@@ -109,52 +205,258 @@ class Log:
         (self.out / "timings.json").write_text(json.dumps(self.stages, indent=2) + "\n")
 
 
-def training_task(scale: str, train_o: list[str]):
-    """The training config's task block (dataset path, demos, env, expert) for this scale."""
+def say(msg: str) -> None:
+    print(f"[ablation] {msg}", flush=True)
+
+
+# ----------------------------------------------------------------------------- config
+def training_config(scale: str, train_o: list[str]):
+    """The composed training config (``+ablation=baseline``; the four differ only in masks)."""
     from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
 
     import forcediff.workspace.config  # noqa: F401  (registers the training schema)
 
     with initialize_config_dir(version_base="1.3", config_dir=str(ROOT / "conf")):
-        cfg = compose("config", overrides=["+ablation=baseline", f"scale={scale}", *train_o])
-    return OmegaConf.to_container(cfg.task, resolve=True)
+        return compose("config", overrides=["+ablation=baseline", f"scale={scale}", *train_o])
 
 
-def collect(opts: dict, train_o: list[str], log: Log) -> Path:
-    from forcediff.collect import ensure_dataset
-
+def dataset_path(opts: dict, task: dict) -> Path:
     if opts["dataset"]:
-        path = Path(opts["dataset"]).resolve()
+        return Path(opts["dataset"]).resolve()
+    p = Path(task["dataset_path"])
+    return p if p.is_absolute() else (Path.cwd() / p).resolve()
+
+
+# ----------------------------------------------------------------------------- 1. collect
+def collect(opts: dict, task: dict, log: Log) -> Path:
+    from forcediff.collect import ensure_dataset
+    from forcediff.workspace.train import dataset_ready
+
+    path = dataset_path(opts, task)
+    wanted = int(task["n_demos"]) + int(task.get("n_val_demos") or 0)
+    if opts["dataset"]:
         if not path.exists():
             raise SystemExit(f"dataset={path} does not exist")
-        log.commands.append(f"# dataset given: {path}")
         return path
-    task = training_task(opts["scale"], train_o)
-    path = Path(task["dataset_path"])
-    path = path if path.is_absolute() else (Path.cwd() / path).resolve()
-    desc = (f"forcediff.collect.ensure_dataset({str(path)!r}, n_demos={task['n_demos']}, env={task['env']}, "
-            f"agent={task['agent']}, workers={task['collect_workers']})")
-    log.timed("collect", desc, lambda: ensure_dataset(path, task["n_demos"], env=task["env"],
-                                                      agent=task["agent"], workers=task["collect_workers"],
-                                                      progress=True))
+    if dataset_ready(path, wanted):
+        say(f"collect: {path} already holds >= {wanted} demonstrations, skipped")
+        return path
+    if not opts["selection"].stage("collect"):
+        raise SystemExit(f"[ablation] the dataset {path} is not collected yet; run the collect stage")
+    desc = (
+        f"forcediff.collect.ensure_dataset({str(path)!r}, n_demos={wanted}, env={task['env']}, "
+        f"agent={task['agent']}, workers={task['collect_workers']})"
+    )
+    log.timed(
+        "collect",
+        desc,
+        lambda: ensure_dataset(
+            path,
+            wanted,
+            env=task["env"],
+            agent=task["agent"],
+            workers=task["collect_workers"],
+            max_attempts=task.get("collect_max_attempts"),
+            progress=True,
+        ),
+    )
     return path
 
 
-def find_checkpoints(train_dir: Path) -> dict[str, Path]:
-    """{ablation name: latest.pt} from the multirun's job folders (names from the stored masks)."""
-    from forcediff.workspace.evaluate import checkpoint_info
-
-    found = {}
-    for ck in sorted(train_dir.glob("*/checkpoints/latest.pt")):
-        found[checkpoint_info(ck)["policy"]] = ck
-    missing = [a for a in ABLATIONS if a not in found]
-    if missing:
-        raise SystemExit(f"[ablation] no checkpoint for {missing} under {train_dir}")
-    return found
+# ----------------------------------------------------------------------------- 2. train (+ curve)
+def run_dir(opts: dict, ablation: str) -> Path:
+    return opts["out"] / TRAIN_DIR / ablation
 
 
-def influence(opts: dict, dataset: Path, checkpoints: dict[str, Path]) -> dict:
+def curve_dir(opts: dict, epoch: int) -> Path:
+    return opts["out"] / CURVE_DIR / f"epoch_{epoch:04d}"
+
+
+def curve_scenes(opts: dict) -> range:
+    return range(opts["curve_first_scene"], opts["curve_first_scene"] + opts["curve_n_scenes"])
+
+
+def evaluate_curve_point(opts: dict, env: dict, rd: Path, epoch: int, step: int, log: Log, eval_o) -> None:
+    """Evaluate the run's ``latest.pt`` (after ``epoch`` epochs) on the learning-curve scenes."""
+    from forcediff.workspace.evaluate import checkpoint_jobs, evaluate, recorded_scenes
+
+    out = curve_dir(opts, epoch)
+    ck = str(rd / "checkpoints" / "latest.pt")
+    scenes = curve_scenes(opts)
+    jobs = checkpoint_jobs([ck], out, names=[CURVE_POLICY], device=opts["device"], **eval_kwargs(eval_o)[0])
+    if len(recorded_scenes(jobs[0], scenes, opts["max_steps"])) == len(scenes):
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "point.json").write_text(json.dumps({"epoch": epoch, "step": step}) + "\n")
+    log.timed(
+        f"curve:epoch_{epoch}",
+        f"forcediff.workspace.evaluate.evaluate({ck} after epoch {epoch}, "
+        f"first_scene={scenes.start}, n_scenes={len(scenes)}, out={out}, resume=True)",
+        lambda: evaluate(
+            jobs,
+            len(scenes),
+            out,
+            env=env,
+            workers=opts["workers"],
+            max_steps=opts["max_steps"],
+            n_videos=0,
+            resume=True,
+            first_scene=scenes.start,
+            figures=False,
+            **eval_kwargs(eval_o)[1],
+        ),
+    )
+
+
+def train_policy(
+    opts: dict,
+    ablation: str,
+    dataset: Path,
+    num_epochs: int,
+    env: dict,
+    log: Log,
+    train_o: list[str],
+    eval_o: list[str],
+) -> bool:
+    """Train (or continue) one policy until done or the session's epoch limit; returns done."""
+    rd = run_dir(opts, ablation)
+    with_curve = opts["curve"] and ablation == CURVE_POLICY
+    points = curve_epochs(num_epochs, opts["curve_points"]) if with_curve else []
+    while True:
+        st = train_status(rd, num_epochs)
+        if st.state == "new" and with_curve and (opts["out"] / CURVE_DIR).exists():
+            import shutil
+
+            say(f"train: {ablation} starts afresh; removing its stale curve {opts['out'] / CURVE_DIR}")
+            shutil.rmtree(opts["out"] / CURVE_DIR)
+        if with_curve and st.epoch in points:
+            evaluate_curve_point(opts, env, rd, st.epoch, st.global_step, log, eval_o)
+        if st.done:
+            say(f"train: {ablation} is finished ({st.epoch} epochs, {st.global_step} steps), skipped")
+            return True
+        if st.epoch >= num_epochs:  # the final checkpoint without its summary: resume writes it
+            target = num_epochs
+        else:
+            target = next_stop(st.epoch, num_epochs, points, opts["stop_after_epoch"])
+            if target is None:
+                say(
+                    f"train: {ablation} stopped after epoch {st.epoch} of {num_epochs} "
+                    f"({STOP_AFTER_EPOCH}={opts['stop_after_epoch']}); run again to continue"
+                )
+                return False
+        log.run(
+            f"train:{ablation}",
+            train_command(sys.executable, ablation, opts["scale"], dataset, rd, st, target, train_o),
+        )
+        after = train_status(rd, num_epochs)
+        if (after.epoch, after.state) == (st.epoch, st.state):
+            raise SystemExit(f"[ablation] train: {ablation} did not advance past epoch {st.epoch} ({rd})")
+
+
+# ----------------------------------------------------------------------------- 3. evaluate
+def eval_kwargs(eval_o: list[str]) -> tuple[dict, dict]:
+    """``eval.<key>=v`` -> (checkpoint_jobs kwargs, evaluate kwargs)."""
+    import yaml
+
+    job_keys = ("seed", "num_inference_steps", "inference_dtype", "compile")
+    run_keys = ("latency_steps",)
+    jk, rk = {}, {}
+    for o in eval_o:
+        k, v = o.split("=", 1)
+        v = yaml.safe_load(v)
+        if k in job_keys:
+            jk[k] = v
+        elif k in run_keys:
+            rk[k] = v
+        else:
+            raise SystemExit(f"eval.{k}: unknown; known: {[*job_keys, *run_keys]}")
+    return jk, rk
+
+
+def check_env(rd: Path, env: dict) -> None:
+    """The policy was trained on the study's task env (so every row sees the same scenes)."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(rd / "config.yaml")
+    trained = OmegaConf.to_container(cfg.task.env, resolve=True) if "env" in cfg.task else None
+    if trained != env:
+        raise SystemExit(
+            f"[ablation] {rd}: trained on task.env {trained}, the study evaluates on {env}; "
+            "retrain it (remove the run dir) or fix the scale"
+        )
+
+
+def evaluation_jobs(opts: dict, task: dict, num_epochs: int, eval_o: list[str]):
+    """PolicyJobs of every finished policy selected, and the expert."""
+    from forcediff.workspace.evaluate import PolicyJob, checkpoint_jobs
+
+    jobs = []
+    for a in ABLATIONS:
+        if not opts["selection"].wants("evaluate", a):
+            continue
+        rd = run_dir(opts, a)
+        st = train_status(rd, num_epochs)
+        if not st.done:
+            say(f"evaluate: {a} is not trained yet ({st.state}, epoch {st.epoch}/{num_epochs}), skipped")
+            continue
+        check_env(rd, task["env"])
+        job = checkpoint_jobs(
+            [str(rd / "checkpoints" / "latest.pt")],
+            opts["out"] / EVAL_DIR / a,
+            names=[a],
+            device=opts["device"],
+            **eval_kwargs(eval_o)[0],
+        )[0]
+        digest = run_facts(rd, st).get("weights_digest")
+        jobs.append(PolicyJob(job.name, job.out, job.agent, {**job.meta, "weights_digest": digest}))
+    if opts["expert"] and opts["selection"].wants("evaluate", EXPERT):
+        spec = dict(task["agent"])
+        jobs.append(
+            PolicyJob(
+                EXPERT,
+                opts["out"] / EVAL_DIR / EXPERT,
+                spec,
+                {"checkpoint": spec["_target_"], "modalities": {}, "epoch": -1},
+            )
+        )
+    return jobs
+
+
+def evaluate_all(opts: dict, task: dict, num_epochs: int, log: Log, eval_o: list[str]) -> None:
+    from forcediff.workspace.evaluate import evaluate, recorded_scenes
+
+    jobs = evaluation_jobs(opts, task, num_epochs, eval_o)
+    scenes = range(opts["first_scene"], opts["first_scene"] + opts["n_scenes"])
+    todo = [j for j in jobs if len(recorded_scenes(j, scenes, opts["max_steps"])) < len(scenes)]
+    for j in jobs:
+        if j not in todo:
+            say(f"evaluate: {j.name} has all {len(scenes)} scenes recorded, skipped")
+    if not todo:
+        return
+    log.timed(
+        "evaluate:" + ",".join(j.name for j in todo),
+        f"forcediff.workspace.evaluate.evaluate({[j.name for j in todo]}, first_scene={scenes.start}, "
+        f"n_scenes={len(scenes)}, out={opts['out'] / EVAL_DIR}, env={task['env']}, resume=True) — "
+        f"for the policies the same as python eval.py 'checkpoints=[...]' n_scenes={len(scenes)} "
+        f"first_scene={scenes.start} resume=true",
+        lambda: evaluate(
+            todo,
+            len(scenes),
+            opts["out"] / EVAL_DIR,
+            env=task["env"],
+            workers=opts["workers"],
+            max_steps=opts["max_steps"],
+            n_videos=opts["n_videos"],
+            resume=True,
+            first_scene=scenes.start,
+            **eval_kwargs(eval_o)[1],
+        ),
+    )
+
+
+# ----------------------------------------------------------------------------- 4. influence
+def influence(opts: dict, dataset: Path, num_epochs: int, log: Log) -> None:
+    """Modality influence of every finished policy, cached in OUT/influence/<name>.json."""
     import torch
 
     from forcediff import load_policy
@@ -162,19 +464,56 @@ def influence(opts: dict, dataset: Path, checkpoints: dict[str, Path]) -> dict:
     from forcediff.data.replay_buffer import ReplayBuffer
     from forcediff.workspace.evaluate import resolve_device
 
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
-    buf = ReplayBuffer.open(dataset, mode="r")
-    try:
-        obs = observation_windows(buf, opts["influence_windows"], seed=0)
-    finally:
-        buf.close()
-    reports = {}
-    for name, ck in checkpoints.items():
-        policy = load_policy(ck, device=resolve_device(opts["device"]))
-        reports[name] = modality_influence(policy, obs, name=name, batch_size=16)
-    return reports
+    todo = []
+    for a in ABLATIONS:
+        rd = run_dir(opts, a)
+        st = train_status(rd, num_epochs)
+        cache = opts["out"] / "influence" / f"{a}.json"
+        digest = run_facts(rd, st).get("weights_digest") if st.done else None
+        if not st.done or not opts["selection"].wants("influence", a):
+            continue
+        if cache.is_file() and json.loads(cache.read_text()).get("weights_digest") == digest:
+            continue
+        todo.append((a, rd / "checkpoints" / "latest.pt", cache, digest))
+    if not todo:
+        return
+
+    def run():
+        torch.set_num_threads(max(1, os.cpu_count() or 1))
+        buf = ReplayBuffer.open(dataset, mode="r")
+        try:
+            obs = observation_windows(buf, opts["influence_windows"], seed=0)
+        finally:
+            buf.close()
+        for a, ck, cache, digest in todo:
+            rep = modality_influence(
+                load_policy(ck, device=resolve_device(opts["device"])), obs, name=a, batch_size=16
+            )
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            cache.write_text(json.dumps({**rep.to_dict(), "weights_digest": digest}, indent=2) + "\n")
+
+    log.timed(
+        "influence",
+        f"forcediff.analysis.influence.modality_influence on {opts['influence_windows']} "
+        f"windows of {dataset} for {[t[0] for t in todo]}",
+        run,
+    )
 
 
+def read_influence(opts: dict) -> dict:
+    from forcediff.analysis.influence import InfluenceReport
+
+    out = {}
+    for a in ABLATIONS:
+        p = opts["out"] / "influence" / f"{a}.json"
+        if p.is_file():
+            d = json.loads(p.read_text())
+            d.pop("weights_digest", None)
+            out[a] = InfluenceReport(**d)
+    return out
+
+
+# ----------------------------------------------------------------------------- 5. report
 def versions() -> dict:
     import mujoco
     import numpy
@@ -189,111 +528,141 @@ def versions() -> dict:
         except Exception:  # noqa: BLE001
             return ""
 
-    return {"forcediff": forcediff.__version__, "git_commit": git("rev-parse", "HEAD"),
-            "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
-            "python": platform.python_version(), "torch": torch.__version__, "mujoco": mujoco.__version__,
-            "numpy": numpy.__version__, "platform": platform.platform(), "cpus": os.cpu_count(),
-            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
+    return {
+        "forcediff": forcediff.__version__,
+        "git_commit": git("rev-parse", "HEAD"),
+        "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "mujoco": mujoco.__version__,
+        "numpy": numpy.__version__,
+        "platform": platform.platform(),
+        "cpus": os.cpu_count(),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
 
 
-def write_report(opts: dict, log: Log, eval_dir: Path, checkpoints: dict, reports: dict) -> Path:
-    import matplotlib
+def demonstrations(cfg, dataset: Path):
+    """Traces and statistics of the training demonstrations (the episodes train.py trains on)."""
+    from forcediff.analysis.demonstrations import demonstration_stats, demonstration_traces
+    from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.workspace.config import validate_config
+    from forcediff.workspace.train import select_episodes, split_train_val
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from forcediff.analysis.influence import influence_markdown, plot_influence
-    from forcediff.analysis.records import read_summary
-
-    out = opts["out"]
-    fig_dir = out / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
-    for stem in ("heatmaps", "outcomes"):
-        for ext in (".png", ".pdf"):
-            src = eval_dir / f"{stem}{ext}"
-            if src.exists():
-                (fig_dir / src.name).write_bytes(src.read_bytes())
-    plt.close(plot_influence(reports, fig_dir / "influence"))
-    (out / "influence.json").write_text(json.dumps({k: r.to_dict() for k, r in reports.items()}, indent=2))
-    summaries = {a: read_summary(eval_dir / a) for a in ABLATIONS}
-    vers = versions()
-    (out / "versions.json").write_text(json.dumps(vers, indent=2) + "\n")
-    log.save()
-    fr = "\n".join(f"| {a} | {summaries[a]['failed_reactions']} | {summaries[a]['n']} | "
-                   f"{PAPER_FAILED_REACTIONS[a]} (40) |" for a in ABLATIONS)
-    stages = "\n".join(f"| {s['stage']} | {s['wall_s']:.0f} |" for s in log.stages)
-    cut = (f"Episodes were cut at max_steps = {opts['max_steps']} (cut timeouts are not 120 s timeouts)."
-           if opts["max_steps"] else "Episodes ran to the task's 120 s timeout.")
-    md = f"""# Force ablation study — scale `{opts['scale']}`
-
-{opts['n_scenes']} unseen evaluation scenes per policy (the same scenes for every policy);
-{cut} Policies, checkpoints: {", ".join(f"`{a}`: `{checkpoints[a]}`" for a in ABLATIONS)}.
-
-## Outcomes (paper Fig. 6)
-
-{(eval_dir / "table.md").read_text()}
-![outcomes](figures/outcomes.png)
-
-## Force–motion heatmaps (paper Fig. 7)
-
-![heatmaps](figures/heatmaps.png)
-
-| policy | failed reactions | episodes | paper |
-|---|---|---|---|
-{fr}
-
-## Modality influence (beyond the paper)
-
-{influence_markdown(reports)}
-![influence](figures/influence.png)
-
-## Exact commands
-
-```bash
-{chr(10).join(log.commands)}
-```
-
-| stage | wall time (s) |
-|---|---|
-{stages}
-
-## Versions
-
-```json
-{json.dumps(vers, indent=2)}
-```
-"""
-    path = out / "report.md"
-    path.write_text(md)
-    return path
+    if not dataset.exists():
+        return None, None
+    c = validate_config(cfg)
+    buf = ReplayBuffer.open(dataset, mode="r")
+    try:
+        train_eps, _ = split_train_val(select_episodes(buf, c), c)
+        traces = demonstration_traces(buf, train_eps)
+    finally:
+        buf.close()
+    return traces, demonstration_stats(traces)
 
 
-def main(argv: list[str]) -> Path:
+def curve_rows(opts: dict, num_epochs: int) -> tuple[list[dict], list[int]]:
+    """Rows of the evaluated learning-curve points; the planned epochs without records."""
+    from forcediff.analysis.learning_curve import curve_row
+    from forcediff.analysis.records import read_records, summarize
+
+    rows, missing = [], []
+    scenes = curve_scenes(opts)
+    for e in curve_epochs(num_epochs, opts["curve_points"]):
+        d = curve_dir(opts, e)
+        recs = [r for r in read_records(d) if r.index in scenes] if (d / "episodes").is_dir() else []
+        if not recs:
+            missing.append(e)
+            continue
+        step = json.loads((d / "point.json").read_text())["step"]
+        rows.append(
+            curve_row(e, step, summarize(recs, CURVE_POLICY), scenes=f"{scenes.start}..{scenes.stop - 1}")
+        )
+    return rows, missing
+
+
+def report(opts: dict, cfg, dataset: Path, num_epochs: int, log: Log, argv: list[str]) -> Path:
+    from forcediff.analysis.records import read_records
+    from forcediff.analysis.study_report import StudyResults, write_study_report
+
+    scenes = list(range(opts["first_scene"], opts["first_scene"] + opts["n_scenes"]))
+    records = {}
+    for name in (*ABLATIONS, EXPERT):
+        d = opts["out"] / EVAL_DIR / name
+        if (d / "episodes").is_dir():
+            records[name] = [r for r in read_records(d) if r.index in set(scenes)]
+    training = {}
+    for a in ABLATIONS:
+        rd = run_dir(opts, a)
+        st = train_status(rd, num_epochs)
+        if st.state != "new":
+            training[a] = run_facts(rd, st)
+            training[a]["wall_time_s"] = sum(s["wall_s"] for s in log.stages if s["stage"] == f"train:{a}")
+    rows, missing = curve_rows(opts, num_epochs) if opts["curve"] else ([], [])
+    traces, stats = demonstrations(cfg, dataset)
+    res = StudyResults(
+        scale=opts["scale"],
+        command=f"python experiments/ablation_study.py scale={opts['scale']}",
+        scenes=scenes,
+        records=records,
+        max_steps=opts["max_steps"],
+        curve_policy=CURVE_POLICY,
+        curve_rows=rows,
+        curve_missing=missing if rows else [],
+        demo_traces=traces,
+        demo_stats=stats,
+        training=training,
+        influence=read_influence(opts),
+        stages=log.stages,
+        commands=log.commands,
+        versions=versions(),
+        notes=[
+            f"Learning curve: `{CURVE_POLICY}` after each of {opts['curve_points']} parts of its "
+            f"{num_epochs}-epoch budget, on `eval_seed` indices {curve_scenes(opts).start}–"
+            f"{curve_scenes(opts).stop - 1}."
+        ]
+        if opts["curve"]
+        else [],
+    )
+    return write_study_report(opts["results"], res)
+
+
+# ----------------------------------------------------------------------------- main
+def main(argv: list[str]) -> Path | None:
+    from omegaconf import OmegaConf
+
     opts, train_o, eval_o = parse_args(argv)
+    sel: Selection = opts["selection"]
     out: Path = opts["out"]
     out.mkdir(parents=True, exist_ok=True)
     log = Log(out)
-    t0 = time.perf_counter()
     log.commands.append(f"# study: {shlex.join([sys.executable, __file__, *argv])}")
-    dataset = collect(opts, train_o, log)
-    train_dir = out / "train"
-    if not opts["skip_train"]:
-        log.run("train", [sys.executable, "train.py", "-m", f"+ablation={','.join(ABLATIONS)}",
-                          f"scale={opts['scale']}", f"task.dataset_path={dataset}",
-                          f"hydra.sweep.dir={train_dir}", *train_o])
-    checkpoints = find_checkpoints(train_dir)
-    eval_dir = out / "eval"
-    cks = ",".join(str(checkpoints[a]) for a in ABLATIONS)
-    log.run("evaluate", [sys.executable, "eval.py", f"checkpoints=[{cks}]", f"n_scenes={opts['n_scenes']}",
-                         f"out={eval_dir}", f"workers={opts['workers']}", f"n_videos={opts['n_videos']}",
-                         f"device={opts['device']}",
-                         f"max_steps={'null' if opts['max_steps'] is None else opts['max_steps']}", *eval_o])
-    reports = log.timed("influence", f"forcediff.analysis.influence.modality_influence on "
-                        f"{opts['influence_windows']} windows of {dataset}",
-                        lambda: influence(opts, dataset, checkpoints))
-    log.stages.append({"stage": "total", "wall_s": round(time.perf_counter() - t0, 1), "rc": 0})
-    path = write_report(opts, log, eval_dir, checkpoints, reports)
-    print(f"\n[ablation] report: {path}  (total {time.perf_counter() - t0:.0f} s)", flush=True)
+    t0 = time.perf_counter()
+    cfg = training_config(opts["scale"], train_o)
+    task = OmegaConf.to_container(cfg.task, resolve=True)
+    num_epochs = int(cfg.training.num_epochs)
+    dataset = (
+        collect(opts, task, log) if sel.stage("collect") or sel.stage("train") else dataset_path(opts, task)
+    )
+    if sel.stage("train"):
+        done = [
+            train_policy(opts, a, dataset, num_epochs, task["env"], log, train_o, eval_o)
+            for a in ABLATIONS
+            if sel.wants("train", a)
+        ]
+        if not all(done) and not sel.only:
+            say("training is not finished (epoch limit of this call); evaluation waits for it")
+            log.save()
+            return None
+    if sel.stage("evaluate"):
+        evaluate_all(opts, task, num_epochs, log, eval_o)
+    if sel.stage("influence"):
+        influence(opts, dataset, num_epochs, log)
+    path = None
+    if sel.stage("report"):
+        path = report(opts, cfg, dataset, num_epochs, log, argv)
+        say(f"report: {path}  (this call {time.perf_counter() - t0:.0f} s)")
+    log.save()
     return path
 
 

@@ -1,63 +1,301 @@
-"""experiments/ablation_study.py: argument handling and the report, on constructed evaluation
-records (the full study needs the whole stack and minutes; it is run by hand, see README)."""
+"""experiments/ablation_study.py: arguments, stage selection and per-stage resume on constructed
+working folders (real checkpoint files, real records on disk; nothing is trained or rolled out
+here: the full study needs hours, docs/study.md), and the results folder built from
+synthetic records."""
 
+import csv
 import importlib.util
+import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from forcediff.analysis.influence import InfluenceReport
-from forcediff.analysis.records import write_record
+from forcediff.analysis.demonstrations import demonstration_stats, demonstration_traces
+from forcediff.analysis.learning_curve import curve_row, read_curve
+from forcediff.analysis.records import summarize, write_record
+from forcediff.analysis.study_report import StudyResults, write_study_report
 from forcediff.analysis.synthetic import synthetic_records
-from forcediff.workspace.evaluate import PolicyJob, write_outputs
+from forcediff.data.synthetic import make_synthetic_buffer
+from forcediff.workspace.checkpoint import save_checkpoint
+from forcediff.workspace.study import (
+    Selection,
+    StudyError,
+    TrainStatus,
+    curve_epochs,
+    next_stop,
+    train_command,
+    train_status,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
+ENV = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True, "n_obstacles": [16, 20]}
+SUMMARY_FIELDS = (
+    "n",
+    "success",
+    "timeout",
+    "excessive_force",
+    "success_rate",
+    "success_ci95",
+    "success_time_mean",
+    "success_time_sem",
+    "failed_reactions",
+    "seeds",
+    "truncated",
+)
 
 
 @pytest.fixture(scope="module")
 def study():
-    spec = importlib.util.spec_from_file_location("ablation_study",
-                                                  ROOT / "experiments" / "ablation_study.py")
+    spec = importlib.util.spec_from_file_location(
+        "ablation_study", ROOT / "experiments" / "ablation_study.py"
+    )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
 
 
+def fake_run(
+    run_dir: Path, epoch: int, steps_per_epoch: int = 5, summary: bool = True, digest: str = "d0"
+) -> Path:
+    """A run dir as train.py leaves it after ``epoch`` epochs: a real (tiny) checkpoint file with
+    its progress, the resolved config and, when ``summary``, the run's summary.json."""
+    ck = run_dir / "checkpoints" / "latest.pt"
+    save_checkpoint(
+        {
+            "config_yaml": "",
+            "modalities": {"wrench": True, "tactile": True},
+            "model": {},
+            "shapes": {},
+            "progress": {"epoch": epoch, "global_step": epoch * steps_per_epoch, "best_val_loss": 0.1},
+        },
+        ck,
+    )
+    (run_dir / "config.yaml").write_text(json.dumps({"task": {"env": ENV}}))
+    if summary:
+        (run_dir / "summary.json").write_text(
+            json.dumps(
+                {
+                    "global_step": epoch * steps_per_epoch,
+                    "steps_per_epoch": steps_per_epoch,
+                    "epochs": epoch,
+                    "history": [{"epoch": epoch, "epoch_time_s": 10.0}],
+                    "best_val_loss": 0.1,
+                    "rank_weight_digests": [digest],
+                }
+            )
+        )
+    return ck
+
+
 def test_arguments_scales_and_passthrough(study, tmp_path):
-    opts, tr, ev = study.parse_args(["scale=paper", f"out={tmp_path}", "train.seed=3",
-                                     "eval.latency_steps=2"])
-    assert (opts["n_scenes"], opts["max_steps"], opts["out"]) == (40, None, tmp_path.resolve())
+    opts, tr, ev = study.parse_args(
+        ["scale=paper", f"out={tmp_path}", "train.seed=3", "eval.latency_steps=2"]
+    )
+    assert (opts["n_scenes"], opts["max_steps"], opts["out"], opts["results"]) == (
+        40,
+        None,
+        tmp_path.resolve(),
+        tmp_path.resolve(),
+    )
     assert tr == ["seed=3"] and ev == ["latency_steps=2"]
-    opts, _, _ = study.parse_args(["scale=smoke", "n_scenes=3", "max_steps=50"])
-    assert (opts["n_scenes"], opts["max_steps"]) == (3, 50)
-    with pytest.raises(SystemExit, match="unknown key"):
-        study.parse_args(["n_scene=3"])
-    with pytest.raises(SystemExit, match="scale"):
-        study.parse_args(["scale=huge"])
+    opts, tr, _ = study.parse_args(
+        ["scale=desk", "train.training.stop_after_epoch=2", "train.seed=1", "only=train:wrench_tactile"]
+    )
+    assert opts["stop_after_epoch"] == 2 and tr == ["seed=1"]  # taken out of the overrides
+    assert opts["results"] == ROOT / "results" / "desk" and opts["curve"] and opts["n_scenes"] == 40
+    assert opts["selection"].wants("train", "wrench_tactile") and not opts["selection"].wants(
+        "train", "wrench"
+    )
+    opts, _, _ = study.parse_args(["scale=smoke", "n_scenes=3", "max_steps=50", "expert=false"])
+    assert (opts["n_scenes"], opts["max_steps"], opts["expert"]) == (3, 50, False)
+    for bad, msg in (
+        (["n_scene=3"], "unknown key"),
+        (["scale=huge"], "scale"),
+        (["only=trian"], "unknown stage"),
+        (["stop_after=eval"], "stop_after"),
+    ):
+        with pytest.raises(SystemExit, match=msg):
+            study.parse_args(bad)
 
 
-def test_report_holds_table_failed_reactions_commands_and_figures(study, tmp_path):
-    eval_dir = tmp_path / "eval"
-    jobs = []
-    for i, name in enumerate(study.ABLATIONS):
-        for r in synthetic_records(name, n=3, stall_prob=0.2 * i, n_steps=40, seed=i):
-            write_record(eval_dir / name, r)
-        jobs.append(PolicyJob(name, eval_dir / name, None, {"checkpoint": f"{name}.pt"}))
-    summaries = write_outputs(jobs, eval_dir, figures=False)   # figures: tested in test_analysis_*
-    noise = {"pos_mm": 1.0, "yaw_deg": 0.0, "grip": 0.0}
-    reports = {j.name: InfluenceReport(j.name, 4, noise, {"camera": {"shuffle": dict(noise, ratio=1.0)}})
-               for j in jobs}
-    opts, _, _ = study.parse_args(["scale=test", f"out={tmp_path}"])
-    log = study.Log(tmp_path)
-    log.commands.append("python train.py -m +ablation=baseline,wrench,tactile,wrench_tactile scale=test")
-    log.stages.append({"stage": "train", "wall_s": 1.0, "rc": 0})
-    path = study.write_report(opts, log, eval_dir, {j.name: j.meta["checkpoint"] for j in jobs}, reports)
-    md = path.read_text()
-    assert "| wrench_tactile | 3 |" in md                               # the outcome table
-    for name in study.ABLATIONS:                                       # failed reactions vs the paper
-        paper = study.PAPER_FAILED_REACTIONS[name]
-        assert f"| {name} | {summaries[name]['failed_reactions']} | 3 | {paper} (40) |" in md
-    assert "python train.py -m +ablation=baseline,wrench,tactile,wrench_tactile" in md
-    assert '"torch"' in md and (tmp_path / "versions.json").exists() and (tmp_path / "commands.txt").exists()
-    for f in ("influence.png", "influence.pdf"):
-        assert (tmp_path / "figures" / f).stat().st_size > 0
+def test_selection_runs_named_pieces_and_stops_after_a_stage():
+    sel = Selection.parse("train:wrench_tactile,evaluate", None)
+    assert sel.wants("train", "wrench_tactile") and not sel.wants("train", "baseline")
+    assert sel.wants("evaluate", "expert") and not sel.stage("report") and not sel.stage("collect")
+    sel = Selection.parse(None, "train")
+    assert sel.stage("collect") and sel.stage("train") and not sel.stage("evaluate")
+    assert Selection.parse("train", None).wants("train", "wrench")  # a bare stage: every policy
+    with pytest.raises(StudyError, match="unknown stage 'curve'"):
+        Selection.parse("curve", None)
+
+
+def test_learning_curve_points_are_quarters_and_pieces_stop_at_them():
+    assert curve_epochs(8) == [2, 4, 6, 8] and curve_epochs(2) == [1, 2] and curve_epochs(3) == [1, 2, 3]
+    pts = curve_epochs(8)
+    assert [next_stop(e, 8, pts) for e in (0, 2, 5, 7)] == [2, 4, 6, 8]
+    assert next_stop(0, 8) == 8  # no curve: one piece
+    assert next_stop(2, 8, pts, limit=3) == 3  # the session's epoch limit comes first
+    assert next_stop(3, 8, pts, limit=3) is None  # nothing left within the limit
+    assert next_stop(8, 8, pts) is None
+
+
+def test_train_status_reads_new_partial_and_done_runs(tmp_path):
+    assert train_status(tmp_path / "none", 8) == TrainStatus("new", 0, 8)
+    fake_run(tmp_path / "half", epoch=3)
+    assert train_status(tmp_path / "half", 8) == TrainStatus("partial", 3, 8, 15)
+    fake_run(tmp_path / "nosummary", epoch=8, summary=False)  # killed before summary.json
+    assert train_status(tmp_path / "nosummary", 8).state == "partial"
+    fake_run(tmp_path / "done", epoch=8)
+    assert train_status(tmp_path / "done", 8).done
+
+
+def test_partial_run_continues_with_resume_and_its_run_dir(tmp_path):
+    rd = tmp_path / "train" / "wrench"
+    fake_run(rd, epoch=3)
+    st = train_status(rd, 8)
+    cmd = train_command("python", "wrench", "desk", tmp_path / "d.zarr", rd, st, 4, ["seed=1"])
+    assert cmd == [
+        "python",
+        "train.py",
+        "+ablation=wrench",
+        "scale=desk",
+        f"task.dataset_path={tmp_path / 'd.zarr'}",
+        f"run_dir={rd}",
+        "resume=true",
+        "training.stop_after_epoch=4",
+        "seed=1",
+    ]
+    fresh = train_command(
+        "python", "wrench", "desk", tmp_path / "d.zarr", rd, TrainStatus("new", 0, 8), 8, []
+    )
+    assert "resume=true" not in fresh and not any("stop_after_epoch" in a for a in fresh)
+
+
+def _study_folder(study, tmp_path, digest="d0"):
+    """A desk working folder: every policy trained, every scene of every policy (and the expert)
+    recorded for the run's checkpoint and weights."""
+    opts, _, _ = study.parse_args(
+        ["scale=desk", f"out={tmp_path / 'out'}", f"results={tmp_path / 'res'}", "n_scenes=3"]
+    )
+    for i, a in enumerate(study.ABLATIONS):
+        ck = fake_run(study.run_dir(opts, a), epoch=8, digest=digest)
+        for r in synthetic_records(a, n=3, n_steps=30, seed=i):
+            r.meta.update({"checkpoint": str(ck), "max_steps": None, "weights_digest": digest})
+            write_record(opts["out"] / "eval" / a, r)
+    ck = study.run_dir(opts, "wrench_tactile") / "checkpoints" / "latest.pt"
+    for r in synthetic_records("wrench_tactile", n=10, n_steps=20, seed=8):  # learning curve, final point
+        r.index += 40
+        r.meta.update({"checkpoint": str(ck), "max_steps": None})
+        write_record(study.curve_dir(opts, 8), r)
+    for r in synthetic_records("expert", n=3, n_steps=30, seed=9):
+        r.meta.update({"checkpoint": "forcediff.sim.expert.ScriptedExpert", "max_steps": None})
+        write_record(opts["out"] / "eval" / "expert", r)
+    return opts
+
+
+def test_study_skips_finished_training_and_recorded_episodes(study, tmp_path):
+    opts = _study_folder(study, tmp_path)
+    log = study.Log(opts["out"])
+    for a in study.ABLATIONS:  # finished: no train.py call
+        assert study.train_policy(opts, a, tmp_path / "d.zarr", 8, ENV, log, [], []) is True
+    task = {"env": ENV, "agent": {"_target_": "forcediff.sim.expert.ScriptedExpert"}}
+    study.evaluate_all(opts, task, 8, log, [])  # all recorded: nothing evaluated
+    assert log.stages == [] and not [c for c in log.commands if not c.startswith("#")]
+
+
+def test_retrained_weights_or_missing_scenes_are_evaluated_again(study, tmp_path):
+    from forcediff.workspace.evaluate import recorded_scenes
+
+    opts = _study_folder(study, tmp_path, digest="old")
+    fake_run(study.run_dir(opts, "wrench"), epoch=8, digest="new")  # retrained: other weights
+    task = {"env": ENV, "agent": {"_target_": "forcediff.sim.expert.ScriptedExpert"}}
+    jobs = {j.name: j for j in study.evaluation_jobs(opts, task, 8, [])}
+    assert set(jobs) == {*study.ABLATIONS, "expert"}
+    assert recorded_scenes(jobs["wrench"], range(3)) == []
+    assert recorded_scenes(jobs["baseline"], range(3)) == [0, 1, 2]
+    assert recorded_scenes(jobs["baseline"], range(4)) == [0, 1, 2]  # scene 3 still to do
+    fake_run(study.run_dir(opts, "tactile"), epoch=5)  # half-trained: not evaluated
+    assert "tactile" not in {j.name for j in study.evaluation_jobs(opts, task, 8, [])}
+
+
+def test_study_refuses_policies_trained_on_another_env(study, tmp_path):
+    opts = _study_folder(study, tmp_path)
+    task = {
+        "env": {**ENV, "n_obstacles": [25, 28]},
+        "agent": {"_target_": "forcediff.sim.expert.ScriptedExpert"},
+    }
+    with pytest.raises(SystemExit, match="trained on task.env"):
+        study.evaluation_jobs(opts, task, 8, [])
+
+
+def test_report_writes_every_file_from_synthetic_records(tmp_path):
+    records = {
+        a: synthetic_records(a, n=6, p_success=0.2 * i, n_steps=40, seed=i)
+        for i, a in enumerate(("baseline", "wrench", "tactile", "wrench_tactile", "expert"))
+    }
+    buf = make_synthetic_buffer(tmp_path / "demos.zarr", 4, (20, 30))
+    traces = demonstration_traces(buf, range(4))
+    buf.close()
+    curve = [
+        curve_row(e, 100 * e, summarize(synthetic_records("wrench_tactile", n=4, seed=e)), "40..43")
+        for e in (2, 4, 6, 8)
+    ]
+    res = StudyResults(
+        scale="desk",
+        command="python experiments/ablation_study.py scale=desk",
+        scenes=list(range(6)),
+        records=records,
+        curve_rows=curve,
+        demo_traces=traces,
+        demo_stats=demonstration_stats(traces),
+        training={
+            "wrench": {"epoch": 8, "num_epochs": 8, "global_step": 3200, "step_time_s": 1.1, "state": "done"}
+        },
+        stages=[{"stage": "train:wrench", "wall_s": 12.0, "rc": 0}],
+        commands=["python train.py x"],
+    )
+    md = write_study_report(tmp_path / "res", res).read_text()
+    out = tmp_path / "res"
+    summaries = json.loads((out / "summaries.json").read_text())
+    assert list(summaries) == ["baseline", "wrench", "tactile", "wrench_tactile", "expert"]
+    for name, s in summaries.items():  # the fields of eval.py's summary.json, same numbers
+        assert all(k in s for k in SUMMARY_FIELDS)
+        assert s["success"] == sum(r.outcome == "success" for r in records[name]) and s["n"] == 6
+    with (out / "table.csv").open() as f:
+        assert [r["policy"] for r in csv.DictReader(f)] == list(summaries)
+    with (out / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 30 and {r["policy"] for r in rows} == set(summaries)
+    assert [r["step"] for r in read_curve(out / "learning_curve.csv")] == [200, 400, 600, 800]
+    assert json.loads((out / "demonstrations.json").read_text())["n_episodes"] == 4
+    for fig in ("outcomes", "heatmaps", "demonstrations_heatmap", "learning_curve"):
+        assert (out / "figures" / f"{fig}.png").stat().st_size > 0
+    for paper in ("412", "17 (0.4 per episode)", "72", "22"):
+        assert paper in md
+    assert "| wrench_tactile | 6 |" in md and "What it implies" in md and "eval_seed` indices 0–99" in md
+    assert "| wrench | 8 / 8 | 3200 | 1.10 |" in md and "python train.py x" in md
+
+
+def test_report_names_what_is_missing(tmp_path):
+    recs = {"baseline": synthetic_records("baseline", n=2, n_steps=30)}
+    md = write_study_report(tmp_path, StudyResults("desk", "cmd", [0, 1], records=recs)).read_text()
+    assert "**Not evaluated yet:** `wrench`, `tactile`, `wrench_tactile`, `expert`." in md
+    assert "No point of the learning curve" in md and "not been analysed" in md
+    assert list(json.loads((tmp_path / "summaries.json").read_text())) == ["baseline"]
+
+
+def test_curve_rows_read_the_evaluated_points(study, tmp_path):
+    opts, _, _ = study.parse_args(["scale=desk", f"out={tmp_path}"])
+    for e in (2, 4):
+        d = study.curve_dir(opts, e)
+        for r in synthetic_records("wrench_tactile", n=10, n_steps=20, seed=e):
+            r.index += 40
+            write_record(d, r)
+        (d / "point.json").write_text(json.dumps({"epoch": e, "step": 400 * e}))
+    rows, missing = study.curve_rows(opts, 8)
+    assert [(r["epoch"], r["step"], r["n"]) for r in rows] == [(2, 800, 10), (4, 1600, 10)] and missing == [
+        6,
+        8,
+    ]
+    assert rows[0]["scenes"] == "40..49" and np.isfinite(rows[0]["success_ci_hi"])

@@ -220,7 +220,8 @@ def _run_task(job: PolicyJob, index: int, max_steps: int | None, video: bool, la
 
 
 def _done(job: PolicyJob, index: int, max_steps) -> bool:
-    """A finished record of this scene, same checkpoint and step limit, already exists."""
+    """A finished record of this scene, same checkpoint and step limit (and the same weights when
+    the job's meta names their ``weights_digest``), already exists."""
     p = episode_path(job.out, index)
     if not p.exists():
         return False
@@ -228,7 +229,16 @@ def _done(job: PolicyJob, index: int, max_steps) -> bool:
         r = read_record(p)
     except Exception:  # noqa: BLE001 - unreadable: redo it
         return False
-    return r.meta.get("checkpoint") == job.meta.get("checkpoint") and r.meta.get("max_steps") == max_steps
+    want = job.meta.get("weights_digest")
+    same_weights = want is None or r.meta.get("weights_digest") == want
+    return (r.meta.get("checkpoint") == job.meta.get("checkpoint") and r.meta.get("max_steps") == max_steps
+            and same_weights)
+
+
+def recorded_scenes(job: PolicyJob, scenes, max_steps: int | None = None) -> list[int]:
+    """The scene indices of ``scenes`` that ``evaluate(..., resume=True)`` keeps for ``job``
+    (a readable record of the same checkpoint, weights and step limit)."""
+    return [i for i in scenes if _done(job, i, max_steps)]
 
 
 def resolve_workers(workers) -> int:

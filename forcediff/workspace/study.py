@@ -1,0 +1,196 @@
+"""Resume logic of the ablation study (``experiments/ablation_study.py``): what is finished,
+what is half done and the command line that continues it. Pure functions of the files on
+disk, so a killed study picks up where it stopped, in this session or the next.
+
+Working folder layout (``OUT`` = ``outputs/ablation_<scale>``)::
+
+    OUT/train/<ablation>/           one fixed run dir per policy (checkpoints/latest.pt, summary.json)
+    OUT/curve/epoch_<NNNN>/         the learning-curve policy evaluated after epoch NNNN
+    OUT/eval/<policy or expert>/    the evaluation records (episodes/*.npz, videos/)
+    OUT/timings.json, commands.txt  every stage run so far (all sessions)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from forcediff.workspace.train import CHECKPOINT_DIR, LATEST, SUMMARY
+
+STAGES: tuple[str, ...] = ("collect", "train", "evaluate", "influence", "report")
+"""The study's stages in order; ``train`` includes the learning curve's evaluations."""
+TRAIN_DIR, CURVE_DIR, EVAL_DIR = "train", "curve", "eval"
+
+
+class StudyError(RuntimeError):
+    """The study cannot go on (bad option, stale or inconsistent working folder)."""
+
+
+# ----------------------------------------------------------------------------- stage selection
+@dataclass(frozen=True)
+class Selection:
+    """Which stages (and which policies within a stage) this call runs.
+
+    ``only``: {stage: None (every policy) or a set of names}; empty = every stage.
+    ``stop_after``: the last stage to run (None = through ``report``).
+    """
+
+    only: dict
+    stop_after: str | None = None
+
+    @classmethod
+    def parse(cls, only: str | None, stop_after: str | None) -> "Selection":
+        """``only="train:wrench_tactile,evaluate"`` -> train of that policy, then every evaluation."""
+        sel: dict = {}
+        for part in [p.strip() for p in (only or "").split(",") if p.strip()]:
+            stage, _, name = part.partition(":")
+            if stage not in STAGES:
+                raise StudyError(f"only={only!r}: unknown stage {stage!r}; stages: {list(STAGES)}")
+            if name:
+                if sel.get(stage, set()) is not None:
+                    sel.setdefault(stage, set()).add(name)
+            else:
+                sel[stage] = None
+        if stop_after is not None and stop_after not in STAGES:
+            raise StudyError(f"stop_after={stop_after!r}: choose one of {list(STAGES)}")
+        return cls(sel, stop_after)
+
+    def stage(self, stage: str) -> bool:
+        """Whether ``stage`` runs in this call."""
+        if self.stop_after is not None and STAGES.index(stage) > STAGES.index(self.stop_after):
+            return False
+        return not self.only or stage in self.only
+
+    def wants(self, stage: str, name: str) -> bool:
+        """Whether ``stage`` runs for policy (or ``expert``) ``name``."""
+        if not self.stage(stage):
+            return False
+        names = self.only.get(stage) if self.only else None
+        return names is None or name in names
+
+
+# ----------------------------------------------------------------------------- training
+@dataclass(frozen=True)
+class TrainStatus:
+    """State of one policy's run dir: ``new`` (no checkpoint), ``partial`` (a ``latest.pt``
+    after ``epoch`` < ``num_epochs`` epochs, or the final one without its ``summary.json``) or
+    ``done``. ``global_step`` is the checkpoint's optimiser step."""
+
+    state: str
+    epoch: int
+    num_epochs: int
+    global_step: int = 0
+
+    @property
+    def done(self) -> bool:
+        return self.state == "done"
+
+
+def checkpoint_progress(path: Path) -> dict:
+    """``progress`` of a training checkpoint (epoch, global_step, ...), memory-mapped: the
+    weights are not read."""
+    import torch
+
+    from forcediff.workspace.checkpoint import FORMAT, CheckpointError
+
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as e:  # noqa: BLE001 - truncated or foreign file
+        raise CheckpointError(f"checkpoint {path} cannot be read: {type(e).__name__}: {e}") from e
+    if not isinstance(data, dict) or data.get("format") != FORMAT or "progress" not in data:
+        raise CheckpointError(f"{path} is not a forcediff training checkpoint with progress")
+    return dict(data["progress"])
+
+
+def train_status(run_dir: Path, num_epochs: int) -> TrainStatus:
+    """Where the run in ``run_dir`` stands, from its ``checkpoints/latest.pt`` and ``summary.json``."""
+    latest = Path(run_dir) / CHECKPOINT_DIR / LATEST
+    if not latest.is_file():
+        return TrainStatus("new", 0, num_epochs)
+    prog = checkpoint_progress(latest)
+    epoch, step = int(prog["epoch"]), int(prog["global_step"])
+    summary = Path(run_dir) / SUMMARY
+    finished = False
+    if epoch >= num_epochs and summary.is_file():
+        s = json.loads(summary.read_text())
+        finished = int(s.get("global_step", -1)) == step
+    return TrainStatus("done" if finished else "partial", epoch, num_epochs, step)
+
+
+def curve_epochs(num_epochs: int, points: int = 4) -> list[int]:
+    """Epochs after which the learning curve is evaluated: every ``1/points`` of the budget
+    (rounded up, duplicates dropped), the last one the final epoch. 8 epochs -> [2, 4, 6, 8]."""
+    if points < 1 or num_epochs < 1:
+        raise StudyError(f"learning curve: need points >= 1 and num_epochs >= 1, got {points}, {num_epochs}")
+    return sorted({math.ceil(num_epochs * k / points) for k in range(1, points + 1)})
+
+
+def next_stop(
+    epoch: int, num_epochs: int, curve: list[int] | None = None, limit: int | None = None
+) -> int | None:
+    """The epoch the next training piece should end after: the next learning-curve point after
+    ``epoch``, else ``num_epochs``, never past ``limit`` (the caller's ``stop_after_epoch``).
+    None when there is nothing to train within the limit."""
+    ends = [e for e in (curve or []) if e > epoch] + [num_epochs]
+    target = min(ends)
+    if limit is not None:
+        target = min(target, int(limit))
+    return target if target > epoch else None
+
+
+def train_command(
+    python: str,
+    ablation: str,
+    scale: str,
+    dataset: Path,
+    run_dir: Path,
+    status: TrainStatus,
+    stop_after_epoch: int | None,
+    overrides: list[str],
+) -> list[str]:
+    """The ``train.py`` command line that starts (``new``) or continues (``partial``) the run,
+    ending after epoch ``stop_after_epoch`` when that is before the last."""
+    cmd = [
+        python,
+        "train.py",
+        f"+ablation={ablation}",
+        f"scale={scale}",
+        f"task.dataset_path={dataset}",
+        f"run_dir={run_dir}",
+    ]
+    if status.state == "partial":
+        cmd.append("resume=true")
+    if stop_after_epoch is not None and stop_after_epoch < status.num_epochs:
+        cmd.append(f"training.stop_after_epoch={stop_after_epoch}")
+    return cmd + list(overrides)
+
+
+def run_facts(run_dir: Path, status: TrainStatus) -> dict:
+    """Facts of a run for the report: epochs, steps, the measured seconds per step (mean epoch
+    time of the last training piece over its steps per epoch), losses."""
+    facts = {
+        "state": status.state,
+        "epoch": status.epoch,
+        "num_epochs": status.num_epochs,
+        "global_step": status.global_step,
+        "run_dir": str(run_dir),
+    }
+    summary = Path(run_dir) / SUMMARY
+    if summary.is_file():
+        s = json.loads(summary.read_text())
+        hist = [h for h in s.get("history", []) if "epoch_time_s" in h]
+        spe = int(s.get("steps_per_epoch") or 0)
+        if hist and spe:
+            facts["step_time_s"] = sum(h["epoch_time_s"] for h in hist) / (len(hist) * spe)
+        facts.update(
+            {
+                "steps_per_epoch": spe,
+                "best_val_loss": s.get("best_val_loss"),
+                "final_val_loss": s.get("final_val_loss"),
+                "final_train_loss": s.get("final_train_loss"),
+                "weights_digest": (s.get("rank_weight_digests") or [None])[0],
+            }
+        )
+    return facts

@@ -241,8 +241,6 @@ def collect(opts: dict, task: dict, log: Log) -> Path:
     if dataset_ready(path, wanted):
         say(f"collect: {path} already holds >= {wanted} demonstrations, skipped")
         return path
-    if not opts["selection"].stage("collect"):
-        raise SystemExit(f"[ablation] the dataset {path} is not collected yet; run the collect stage")
     desc = (
         f"forcediff.collect.ensure_dataset({str(path)!r}, n_demos={wanted}, env={task['env']}, "
         f"agent={task['agent']}, workers={task['collect_workers']})"
@@ -308,6 +306,27 @@ def evaluate_curve_point(opts: dict, env: dict, rd: Path, epoch: int, step: int,
     )
 
 
+def training_evaluation():
+    """``forcediff.workspace.train_eval`` (evaluation during training) when this forcediff has it."""
+    try:
+        from forcediff.workspace import train_eval
+    except ImportError:
+        return None
+    return train_eval
+
+
+def curve_overrides(opts: dict, num_epochs: int) -> list[str]:
+    """train.py overrides that make the trainer evaluate the learning-curve scenes every
+    ``num_epochs / curve_points`` epochs (and after the last)."""
+    scenes = curve_scenes(opts)
+    o = [f"training.eval_every={max(1, num_epochs // opts['curve_points'])}",
+         f"training.eval_scenes.first_scene={scenes.start}", f"training.eval_scenes.n_scenes={len(scenes)}",
+         "training.eval_scenes.video=false"]
+    if opts["max_steps"] is not None:
+        o.append(f"training.eval_scenes.max_steps={opts['max_steps']}")
+    return o
+
+
 def train_policy(
     opts: dict,
     ablation: str,
@@ -318,10 +337,16 @@ def train_policy(
     train_o: list[str],
     eval_o: list[str],
 ) -> bool:
-    """Train (or continue) one policy until done or the session's epoch limit; returns done."""
+    """Train (or continue) one policy until done or the session's epoch limit; returns done.
+
+    The learning-curve policy is evaluated at each curve point either by the trainer itself
+    (``training.eval_every``, when this forcediff has it) or, without it, by training in pieces
+    that end at the points and evaluating each piece's checkpoint."""
     rd = run_dir(opts, ablation)
     with_curve = opts["curve"] and ablation == CURVE_POLICY
-    points = curve_epochs(num_epochs, opts["curve_points"]) if with_curve else []
+    by_trainer = with_curve and training_evaluation() is not None
+    extra = curve_overrides(opts, num_epochs) if by_trainer else []
+    points = curve_epochs(num_epochs, opts["curve_points"]) if with_curve and not by_trainer else []
     while True:
         st = train_status(rd, num_epochs)
         if st.state == "new" and with_curve and (opts["out"] / CURVE_DIR).exists():
@@ -329,7 +354,7 @@ def train_policy(
 
             say(f"train: {ablation} starts afresh; removing its stale curve {opts['out'] / CURVE_DIR}")
             shutil.rmtree(opts["out"] / CURVE_DIR)
-        if with_curve and st.epoch in points:
+        if st.epoch in points:
             evaluate_curve_point(opts, env, rd, st.epoch, st.global_step, log, eval_o)
         if st.done:
             say(f"train: {ablation} is finished ({st.epoch} epochs, {st.global_step} steps), skipped")
@@ -346,7 +371,7 @@ def train_policy(
                 return False
         log.run(
             f"train:{ablation}",
-            train_command(sys.executable, ablation, opts["scale"], dataset, rd, st, target, train_o),
+            train_command(sys.executable, ablation, opts["scale"], dataset, rd, st, target, train_o + extra),
         )
         after = train_status(rd, num_epochs)
         if (after.epoch, after.state) == (st.epoch, st.state):
@@ -400,15 +425,9 @@ def evaluation_jobs(opts: dict, task: dict, num_epochs: int, eval_o: list[str]):
             say(f"evaluate: {a} is not trained yet ({st.state}, epoch {st.epoch}/{num_epochs}), skipped")
             continue
         check_env(rd, task["env"])
-        job = checkpoint_jobs(
-            [str(rd / "checkpoints" / "latest.pt")],
-            opts["out"] / EVAL_DIR / a,
-            names=[a],
-            device=opts["device"],
-            **eval_kwargs(eval_o)[0],
-        )[0]
-        digest = run_facts(rd, st).get("weights_digest")
-        jobs.append(PolicyJob(job.name, job.out, job.agent, {**job.meta, "weights_digest": digest}))
+        ck = str(rd / "checkpoints" / "latest.pt")
+        jobs += checkpoint_jobs([ck], opts["out"] / EVAL_DIR / a, names=[a], device=opts["device"],
+                                **eval_kwargs(eval_o)[0])
     if opts["expert"] and opts["selection"].wants("evaluate", EXPERT):
         spec = dict(task["agent"])
         jobs.append(
@@ -562,23 +581,32 @@ def demonstrations(cfg, dataset: Path):
 
 
 def curve_rows(opts: dict, num_epochs: int) -> tuple[list[dict], list[int]]:
-    """Rows of the evaluated learning-curve points; the planned epochs without records."""
+    """Rows of the evaluated learning-curve points, from the pieces' evaluations
+    (``OUT/curve/epoch_NNNN/``) and the trainer's own (``<run>/eval_during_training.csv`` and
+    ``<run>/eval/epoch_NNNN/``), and the planned epochs without any."""
     from forcediff.analysis.learning_curve import curve_row
     from forcediff.analysis.records import read_records, summarize
 
-    rows, missing = [], []
     scenes = curve_scenes(opts)
+
+    def records(d: Path) -> list:
+        return [r for r in read_records(d) if r.index in scenes] if (d / "episodes").is_dir() else []
+
+    found: dict[int, tuple[int, list]] = {}
     for e in curve_epochs(num_epochs, opts["curve_points"]):
         d = curve_dir(opts, e)
-        recs = [r for r in read_records(d) if r.index in scenes] if (d / "episodes").is_dir() else []
-        if not recs:
-            missing.append(e)
-            continue
-        step = json.loads((d / "point.json").read_text())["step"]
-        rows.append(
-            curve_row(e, step, summarize(recs, CURVE_POLICY), scenes=f"{scenes.start}..{scenes.stop - 1}")
-        )
-    return rows, missing
+        if records(d):
+            found[e] = (json.loads((d / "point.json").read_text())["step"], records(d))
+    te = training_evaluation()
+    if te is not None:
+        rd = run_dir(opts, CURVE_POLICY)
+        for row in te.read_rows(rd / te.EVAL_CSV):
+            e = int(row["epoch"])
+            if e not in found and records(te.epoch_dir(rd, e)):
+                found[e] = (int(row["step"]), records(te.epoch_dir(rd, e)))
+    rows = [curve_row(e, step, summarize(recs, CURVE_POLICY), scenes=f"{scenes.start}..{scenes.stop - 1}")
+            for e, (step, recs) in sorted(found.items())]
+    return rows, [e for e in curve_epochs(num_epochs, opts["curve_points"]) if e not in found]
 
 
 def report(opts: dict, cfg, dataset: Path, num_epochs: int, log: Log, argv: list[str]) -> Path:
@@ -641,22 +669,19 @@ def main(argv: list[str]) -> Path | None:
     cfg = training_config(opts["scale"], train_o)
     task = OmegaConf.to_container(cfg.task, resolve=True)
     num_epochs = int(cfg.training.num_epochs)
-    dataset = (
-        collect(opts, task, log) if sel.stage("collect") or sel.stage("train") else dataset_path(opts, task)
-    )
+    needs_data = sel.stage("collect") or sel.stage("train")
+    dataset = collect(opts, task, log) if needs_data else dataset_path(opts, task)
+    waiting = False
     if sel.stage("train"):
-        done = [
-            train_policy(opts, a, dataset, num_epochs, task["env"], log, train_o, eval_o)
-            for a in ABLATIONS
-            if sel.wants("train", a)
-        ]
-        if not all(done) and not sel.only:
-            say("training is not finished (epoch limit of this call); evaluation waits for it")
-            log.save()
-            return None
-    if sel.stage("evaluate"):
+        done = [train_policy(opts, a, dataset, num_epochs, task["env"], log, train_o, eval_o)
+                for a in ABLATIONS if sel.wants("train", a)]
+        waiting = not all(done) and not sel.only
+        if waiting:
+            say("training is not finished (epoch limit of this call): evaluation waits for it; "
+                "the report shows what is finished")
+    if sel.stage("evaluate") and not waiting:
         evaluate_all(opts, task, num_epochs, log, eval_o)
-    if sel.stage("influence"):
+    if sel.stage("influence") and not waiting:
         influence(opts, dataset, num_epochs, log)
     path = None
     if sel.stage("report"):

@@ -172,59 +172,64 @@ def test_partial_run_continues_with_resume_and_its_run_dir(tmp_path):
     assert "resume=true" not in fresh and not any("stop_after_epoch" in a for a in fresh)
 
 
-def _study_folder(study, tmp_path, digest="d0"):
+TASK = {"env": ENV, "agent": {"_target_": "forcediff.sim.expert.ScriptedExpert"}}
+
+
+def _write(recs, job, out, offset=0):
+    """Write records as the evaluation driver does for ``job`` (its meta and step limit)."""
+    for r in recs:
+        r.index += offset
+        r.meta.update({**job.meta, "max_steps": None})
+        write_record(out, r)
+
+
+def _study_folder(study, tmp_path):
     """A desk working folder: every policy trained, every scene of every policy (and the expert)
-    recorded for the run's checkpoint and weights."""
+    recorded by the evaluation of its final checkpoint, and the learning curve's final point."""
+    from forcediff.workspace.evaluate import checkpoint_jobs
+
     opts, _, _ = study.parse_args(
         ["scale=desk", f"out={tmp_path / 'out'}", f"results={tmp_path / 'res'}", "n_scenes=3"]
     )
-    for i, a in enumerate(study.ABLATIONS):
-        ck = fake_run(study.run_dir(opts, a), epoch=8, digest=digest)
-        for r in synthetic_records(a, n=3, n_steps=30, seed=i):
-            r.meta.update({"checkpoint": str(ck), "max_steps": None, "weights_digest": digest})
-            write_record(opts["out"] / "eval" / a, r)
+    for a in study.ABLATIONS:
+        fake_run(study.run_dir(opts, a), epoch=8)
+    for i, job in enumerate(study.evaluation_jobs(opts, TASK, 8, [])):
+        _write(synthetic_records(job.name, n=3, n_steps=30, seed=i), job, job.out)
     ck = study.run_dir(opts, "wrench_tactile") / "checkpoints" / "latest.pt"
-    for r in synthetic_records("wrench_tactile", n=10, n_steps=20, seed=8):  # learning curve, final point
-        r.index += 40
-        r.meta.update({"checkpoint": str(ck), "max_steps": None})
-        write_record(study.curve_dir(opts, 8), r)
-    for r in synthetic_records("expert", n=3, n_steps=30, seed=9):
-        r.meta.update({"checkpoint": "forcediff.sim.expert.ScriptedExpert", "max_steps": None})
-        write_record(opts["out"] / "eval" / "expert", r)
+    curve = study.curve_dir(opts, 8)
+    job = checkpoint_jobs([str(ck)], curve, names=["wrench_tactile"])[0]
+    _write(synthetic_records("wrench_tactile", n=10, n_steps=20, seed=8), job, curve, offset=40)
     return opts
 
 
 def test_study_skips_finished_training_and_recorded_episodes(study, tmp_path):
     opts = _study_folder(study, tmp_path)
     log = study.Log(opts["out"])
-    for a in study.ABLATIONS:  # finished: no train.py call
+    for a in study.ABLATIONS:  # finished (and its curve point recorded): no train.py, no evaluation
         assert study.train_policy(opts, a, tmp_path / "d.zarr", 8, ENV, log, [], []) is True
-    task = {"env": ENV, "agent": {"_target_": "forcediff.sim.expert.ScriptedExpert"}}
-    study.evaluate_all(opts, task, 8, log, [])  # all recorded: nothing evaluated
+    study.evaluate_all(opts, TASK, 8, log, [])  # every scene recorded: nothing evaluated
     assert log.stages == [] and not [c for c in log.commands if not c.startswith("#")]
 
 
-def test_retrained_weights_or_missing_scenes_are_evaluated_again(study, tmp_path):
+def test_missing_scenes_are_evaluated_and_half_trained_policies_wait(study, tmp_path):
     from forcediff.workspace.evaluate import recorded_scenes
 
-    opts = _study_folder(study, tmp_path, digest="old")
-    fake_run(study.run_dir(opts, "wrench"), epoch=8, digest="new")  # retrained: other weights
-    task = {"env": ENV, "agent": {"_target_": "forcediff.sim.expert.ScriptedExpert"}}
-    jobs = {j.name: j for j in study.evaluation_jobs(opts, task, 8, [])}
+    opts = _study_folder(study, tmp_path)
+    jobs = {j.name: j for j in study.evaluation_jobs(opts, TASK, 8, [])}
     assert set(jobs) == {*study.ABLATIONS, "expert"}
-    assert recorded_scenes(jobs["wrench"], range(3)) == []
     assert recorded_scenes(jobs["baseline"], range(3)) == [0, 1, 2]
     assert recorded_scenes(jobs["baseline"], range(4)) == [0, 1, 2]  # scene 3 still to do
+    (jobs["wrench"].out / "episodes" / "episode_0001.npz").unlink()  # a killed evaluation
+    assert recorded_scenes(jobs["wrench"], range(3)) == [0, 2]
     fake_run(study.run_dir(opts, "tactile"), epoch=5)  # half-trained: not evaluated
-    assert "tactile" not in {j.name for j in study.evaluation_jobs(opts, task, 8, [])}
+    assert "tactile" not in {j.name for j in study.evaluation_jobs(opts, TASK, 8, [])}
+    sel = study.parse_args(["scale=desk", "only=evaluate:expert"])[0]["selection"]
+    assert [j.name for j in study.evaluation_jobs({**opts, "selection": sel}, TASK, 8, [])] == ["expert"]
 
 
 def test_study_refuses_policies_trained_on_another_env(study, tmp_path):
     opts = _study_folder(study, tmp_path)
-    task = {
-        "env": {**ENV, "n_obstacles": [25, 28]},
-        "agent": {"_target_": "forcediff.sim.expert.ScriptedExpert"},
-    }
+    task = {**TASK, "env": {**ENV, "n_obstacles": [25, 28]}}
     with pytest.raises(SystemExit, match="trained on task.env"):
         study.evaluation_jobs(opts, task, 8, [])
 
@@ -299,3 +304,25 @@ def test_curve_rows_read_the_evaluated_points(study, tmp_path):
         8,
     ]
     assert rows[0]["scenes"] == "40..49" and np.isfinite(rows[0]["success_ci_hi"])
+
+
+def test_curve_rows_join_the_pieces_and_the_trainers_own_evaluations(study, tmp_path):
+    te = pytest.importorskip("forcediff.workspace.train_eval")  # evaluation during training
+    opts, _, _ = study.parse_args(["scale=desk", f"out={tmp_path}"])
+    d = study.curve_dir(opts, 2)  # epoch 2 evaluated after a training piece
+    for r in synthetic_records("wrench_tactile", n=10, n_steps=20, seed=2):
+        r.index += 40
+        write_record(d, r)
+    (d / "point.json").write_text(json.dumps({"epoch": 2, "step": 800}))
+    rd = study.run_dir(opts, "wrench_tactile")  # epoch 4 by the trainer (training.eval_every)
+    for r in synthetic_records("wrench_tactile", n=10, n_steps=20, seed=4):
+        r.index += 40
+        write_record(te.epoch_dir(rd, 4), r)
+    with (rd / te.EVAL_CSV).open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(te.CSV_COLUMNS))
+        w.writeheader()
+        w.writerow({"epoch": 4, "step": 1600, "n": 10})
+    rows, missing = study.curve_rows(opts, 8)
+    assert [(r["epoch"], r["step"]) for r in rows] == [(2, 800), (4, 1600)] and missing == [6, 8]
+    assert study.curve_overrides(opts, 8)[:3] == [
+        "training.eval_every=2", "training.eval_scenes.first_scene=40", "training.eval_scenes.n_scenes=10"]

@@ -13,7 +13,7 @@ written from constructed data as well as from a finished study. Layout of ``RESU
     learning_curve.csv   one row per evaluated training point
     demonstrations.json  the demonstrations' force statistics
     training.json, timings.json, commands.txt, versions.json
-    figures/             outcomes, heatmaps, demonstrations_heatmap, learning_curve, influence (.png/.pdf)
+    figures/             outcomes, heatmaps, demonstrations_heatmap, learning_curve, influence (.png)
 
 Missing parts (a stage not run yet) are named in the report instead of failing it.
 """
@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from forcediff.analysis.demonstrations import DEMONSTRATIONS, DemonstrationStats, implication
+from forcediff.analysis.figures import save_figure
 from forcediff.analysis.heatmaps import common_edges, force_motion_samples, plot_force_motion
 from forcediff.analysis.learning_curve import plot_curve, write_curve
 from forcediff.analysis.records import EpisodeRecord, json_safe, summarize
@@ -224,12 +225,22 @@ each one's largest: {s.median_episode_max_f_net:.1f} N), largest peak taxel forc
 {EXPERT_NOTE}"""
 
 
+FIGURE_FORMATS: tuple[str, ...] = (".png",)
+"""The results folder keeps PNGs only (small files in git)."""
+
+
+def _save(fig, out_stem) -> None:
+    import matplotlib.pyplot as plt
+
+    save_figure(fig, out_stem, formats=FIGURE_FORMATS)
+    plt.close(fig)
+
+
 def write_study_report(results_dir, res: StudyResults) -> Path:
     """Write every file of the results folder (see the module docstring); returns report.md."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
 
     out = Path(results_dir)
     figs = out / "figures"
@@ -246,7 +257,7 @@ def write_study_report(results_dir, res: StudyResults) -> Path:
         rows = outcome_rows(summaries)
         (out / "table.md").write_text(to_markdown(rows))
         write_csv(rows, out / "table.csv")
-        plt.close(plot_outcomes(summaries, figs / "outcomes"))
+        _save(plot_outcomes(summaries), figs / "outcomes")
         table = to_markdown(rows) + "\n![outcomes](figures/outcomes.png)\n"
     else:
         table = "_No policy has been evaluated yet._\n"
@@ -258,14 +269,14 @@ def write_study_report(results_dir, res: StudyResults) -> Path:
     if samples or demo_samples:
         edges = common_edges({**samples, **demo_samples})
         if samples:
-            plt.close(plot_force_motion(samples, figs / "heatmaps", edges=edges))
+            _save(plot_force_motion(samples, edges=edges), figs / "heatmaps")
         if demo_samples:
-            plt.close(plot_force_motion(demo_samples, figs / "demonstrations_heatmap", edges=edges))
+            _save(plot_force_motion(demo_samples, edges=edges), figs / "demonstrations_heatmap")
     if res.demo_stats is not None:
         (out / "demonstrations.json").write_text(json.dumps(res.demo_stats.to_dict(), indent=2) + "\n")
     if res.curve_rows:
         write_curve(res.curve_rows, out / "learning_curve.csv")
-        plt.close(plot_curve(res.curve_rows, res.curve_policy, figs / "learning_curve"))
+        _save(plot_curve(res.curve_rows, res.curve_policy), figs / "learning_curve")
         curve = _curve_table(res.curve_rows) + "\n\n![learning curve](figures/learning_curve.png)"
     else:
         curve = "_No point of the learning curve has been evaluated yet._"
@@ -278,7 +289,7 @@ def write_study_report(results_dir, res: StudyResults) -> Path:
     if res.influence:
         from forcediff.analysis.influence import influence_markdown, plot_influence
 
-        plt.close(plot_influence(res.influence, figs / "influence"))
+        _save(plot_influence(res.influence), figs / "influence")
         (out / "influence.json").write_text(
             json.dumps({k: r.to_dict() for k, r in res.influence.items()}, indent=2) + "\n"
         )

@@ -220,8 +220,7 @@ def _run_task(job: PolicyJob, index: int, max_steps: int | None, video: bool, la
 
 
 def _done(job: PolicyJob, index: int, max_steps) -> bool:
-    """A finished record of this scene, same checkpoint and step limit (and the same weights when
-    the job's meta names their ``weights_digest``), already exists."""
+    """A finished record of this scene, same checkpoint and step limit, already exists."""
     p = episode_path(job.out, index)
     if not p.exists():
         return False
@@ -229,15 +228,12 @@ def _done(job: PolicyJob, index: int, max_steps) -> bool:
         r = read_record(p)
     except Exception:  # noqa: BLE001 - unreadable: redo it
         return False
-    want = job.meta.get("weights_digest")
-    same_weights = want is None or r.meta.get("weights_digest") == want
-    return (r.meta.get("checkpoint") == job.meta.get("checkpoint") and r.meta.get("max_steps") == max_steps
-            and same_weights)
+    return r.meta.get("checkpoint") == job.meta.get("checkpoint") and r.meta.get("max_steps") == max_steps
 
 
 def recorded_scenes(job: PolicyJob, scenes, max_steps: int | None = None) -> list[int]:
-    """The scene indices of ``scenes`` that ``evaluate(..., resume=True)`` keeps for ``job``
-    (a readable record of the same checkpoint, weights and step limit)."""
+    """The scene indices of ``scenes`` whose records ``evaluate(..., resume=True)`` keeps for
+    ``job`` (see :func:`_done`)."""
     return [i for i in scenes if _done(job, i, max_steps)]
 
 

@@ -231,6 +231,12 @@ def _done(job: PolicyJob, index: int, max_steps) -> bool:
     return r.meta.get("checkpoint") == job.meta.get("checkpoint") and r.meta.get("max_steps") == max_steps
 
 
+def recorded_scenes(job: PolicyJob, scenes, max_steps: int | None = None) -> list[int]:
+    """The scene indices of ``scenes`` whose records ``evaluate(..., resume=True)`` keeps for
+    ``job`` (see :func:`_done`)."""
+    return [i for i in scenes if _done(job, i, max_steps)]
+
+
 def resolve_workers(workers) -> int:
     if workers in (None, "auto"):
         return max(1, os.cpu_count() or 1)

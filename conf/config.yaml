@@ -39,6 +39,12 @@ training:              # Diffusion Policy's image-UNet defaults, the same for al
   checkpoint_every: 1
   stop_after_epoch: null   # end this process after N epochs (time-limited jobs); resume=true continues
   ema: {enabled: true, power: 0.75, max_value: 0.9999, min_value: 0.0, inv_gamma: 1.0, update_after_step: 0}
+  eval_every: null     # closed-loop rollouts of the (EMA) policy every N epochs (and after the last); null = off
+  eval_scenes:         # held-out scenes eval_seed(first_scene ..); results in <run_dir>/eval_during_training.csv
+    first_scene: 0
+    n_scenes: 10
+    max_steps: null    # per episode; null = the task's 120 s
+    video: true        # one mp4 (first scene) per evaluation, also logged to wandb as eval/video
 
 logging:
   mode: disabled       # disabled | offline | online (wandb; only `online` needs an account)

@@ -113,6 +113,18 @@ class EMAConfig:
 
 
 @dataclass
+class EvalScenesConfig:
+    """Held-out scenes of the evaluation during training: ``eval_seed(first_scene ..
+    first_scene + n_scenes - 1)`` (the scene indices ``eval.py`` uses), each cut after
+    ``max_steps`` control steps (null = the task's 120 s); ``video`` records the first scene."""
+
+    first_scene: int = 0
+    n_scenes: int = 10
+    max_steps: Optional[int] = None
+    video: bool = True
+
+
+@dataclass
 class TrainingConfig:
     """Optimiser, schedule and loop settings (Diffusion Policy's image-UNet defaults)."""
 
@@ -147,6 +159,10 @@ class TrainingConfig:
     """End this process (after checkpointing) once this many epochs are done, e.g. for a
     time-limited cluster job; ``resume=true`` continues the same schedule."""
     ema: EMAConfig = field(default_factory=EMAConfig)
+    eval_every: Optional[int] = None
+    """Closed-loop rollouts of the (EMA) policy every N epochs and after the last, in the
+    task's simulator (:mod:`forcediff.workspace.train_eval`); null = off."""
+    eval_scenes: EvalScenesConfig = field(default_factory=EvalScenesConfig)
 
 
 @dataclass
@@ -276,6 +292,17 @@ def validate_config(cfg: DictConfig) -> TrainConfig:
            f"must be null or >= 1, got {tr.num_threads}")
     _check(tr.stop_after_epoch is None or tr.stop_after_epoch >= 1, "training.stop_after_epoch",
            f"must be null or >= 1, got {tr.stop_after_epoch}")
+    _check(tr.eval_every is None or tr.eval_every >= 1, "training.eval_every",
+           f"must be null or >= 1, got {tr.eval_every}")
+    if tr.eval_every is not None:
+        _check(t.source == "sim" or t.env is not None, "training.eval_every",
+               f"task {t.name} is recorded on the robot (task.source={t.source}) and has no simulator "
+               "(task.env) to evaluate in; set training.eval_every=null")
+    es = tr.eval_scenes
+    _check(es.first_scene >= 0, "training.eval_scenes.first_scene", f"must be >= 0, got {es.first_scene}")
+    _check(es.n_scenes >= 1, "training.eval_scenes.n_scenes", f"must be >= 1, got {es.n_scenes}")
+    _check(es.max_steps is None or es.max_steps >= 1, "training.eval_scenes.max_steps",
+           f"must be null or >= 1, got {es.max_steps}")
     e = tr.ema
     _check(0.0 <= e.min_value <= e.max_value <= 1.0, "training.ema.max_value",
            f"need 0 <= min_value <= max_value <= 1, got {e.min_value}, {e.max_value}")

@@ -14,6 +14,8 @@ Order of work (each step fails early with a message naming the key or file at fa
 7. train: AdamW (fused) + cosine schedule with warm-up, EMA, optional bf16 autocast and
    torch.compile, a tqdm bar per epoch; validation loss on the held-out episodes; ``latest``
    and ``best`` checkpoints;
+   optional closed-loop rollouts on held-out scenes every ``training.eval_every`` epochs
+   (:mod:`forcediff.workspace.train_eval`);
 8. write ``summary.json`` (losses, timings, the episodes trained on, per-rank weight digests).
 """
 
@@ -265,6 +267,20 @@ def cpu_has_native_bf16() -> bool:
         return False
 
 
+def check_zero_filled(buffer, episodes: list[int], modalities: dict[str, bool]) -> None:
+    """Refuse to train a policy that sees a modality some episode only has as zeros (an
+    import's ``zero_filled`` keys, :mod:`forcediff.data.diffusion_policy`), naming it."""
+    from forcediff.data.diffusion_policy import ZERO_FILLED
+
+    for i in episodes:
+        seen = [k for k in buffer.episode_meta(i).get(ZERO_FILLED) or [] if modalities.get(k)]
+        if seen:
+            raise ValueError(
+                f"dataset {buffer.path}: episode {i} has no real {seen[0]} data (zero-filled on import), "
+                f"so only a policy that masks {seen[0]} can train on it; this run's modalities are "
+                f"{modalities} (pick an ablation with {seen[0]}: false)")
+
+
 # ----------------------------------------------------------------------------- schedule
 def cosine_with_warmup(warmup: int, total: int):
     """LR multiplier: linear warm-up over ``warmup`` steps, then half a cosine to 0 at ``total``
@@ -419,6 +435,7 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     data_path = ensure_task_dataset(c, dist)
     buffer = ReplayBuffer.open(data_path, mode="r")
     episodes = select_episodes(buffer, c)
+    check_zero_filled(buffer, episodes, modalities)
     train_eps, val_eps = split_train_val(episodes, c)
     log(f"dataset {data_path}: {len(episodes)} episodes used of {buffer.n_episodes} "
         f"({len(train_eps)} train, {len(val_eps)} validation)", dist.rank)
@@ -490,6 +507,9 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     else:
         seed_everything(c.seed + 7919 * (dist.rank + 1))
     logger = WandbLogger(c, cfg, run_dir, main, wandb_id)
+    evaluator = make_evaluator(c, run_dir)
+    if main:
+        evaluator.start(epoch0)
 
     # ---- loop
     history: list[dict[str, float]] = []
@@ -534,6 +554,13 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
             val_policy = ema.averaged_model if ema is not None else policy
             val_loss = validate(val_policy, val_data, c, dist)
             metrics["val_loss"] = val_loss
+        if evaluator.due(epoch + 1, last_epoch):
+            if main:
+                eval_policy = ema.averaged_model if ema is not None else policy
+                row = evaluator.run(eval_policy, epoch + 1, global_step, dist.device)
+                metrics.update({f"eval_{k}": float(row[k]) for k in ("success_rate", "excessive_force_rate")})
+                logger.log(evaluator.wandb_payload(row), global_step)
+            dist.barrier()  # the other ranks wait while rank 0 evaluates
         history.append(metrics)
         logger.log({f"epoch/{k}": v for k, v in metrics.items()}, global_step)
         log(" ".join(f"{k}={v:.5g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items()),
@@ -596,6 +623,18 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     logger.finish()
     buffer.close()
     return float(result)
+
+
+def make_evaluator(c: TrainConfig, run_dir: Path):
+    """The run's :class:`~forcediff.workspace.train_eval.TrainingEvaluator` (inactive unless
+    ``training.eval_every`` is set; only rank 0 runs it)."""
+    from forcediff.workspace.evaluate import DEFAULT_ENV
+    from forcediff.workspace.train_eval import TrainingEvaluator
+
+    s = c.training.eval_scenes
+    return TrainingEvaluator(run_dir, env=dict(c.task.env) if c.task.env else dict(DEFAULT_ENV),
+                             every=c.training.eval_every, first_scene=s.first_scene,
+                             n_scenes=s.n_scenes, max_steps=s.max_steps, video=s.video, seed=c.seed)
 
 
 def seed_everything(seed: int) -> None:

@@ -1,0 +1,146 @@
+"""Evaluation during training (training.eval_every): closed-loop rollouts of the EMA policy on
+held-out scenes through the evaluation driver, a CSV row per evaluation, wandb offline
+scalars and video, resume without duplicate rows, and training weights left untouched."""
+
+from __future__ import annotations
+
+import csv
+import json
+import struct
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+
+from forcediff.collect import collect_demos
+from forcediff.task import eval_seed
+from forcediff.workspace.checkpoint import load_checkpoint
+from forcediff.workspace.config import ConfigError, validate_config
+from forcediff.workspace.train import train
+from forcediff.workspace.train_eval import CSV_COLUMNS, EVAL_CSV, epoch_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+# the trace environment (tests/_trace_env.py): even seeds succeed at step 8; from step 13 the
+# wrench reads 60 N, so odd seeds end with excessive force a few steps later
+NET_TRACE = [0.0] * 12 + [60.0] * 20
+ENV = {"_target_": "_trace_env.ForceTraceEnv", "success_every": 2, "success_step": 8, "max_steps": 30,
+       "net_trace": NET_TRACE}
+ENV_OVERRIDES = ["task.env._target_=_trace_env.ForceTraceEnv", "+task.env.success_every=2",
+                 "+task.env.success_step=8", "+task.env.max_steps=30",
+                 "+task.env.net_trace=[" + ",".join(map(str, NET_TRACE)) + "]"]
+
+
+def _compose(overrides: list[str]):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose(config_name="config", overrides=overrides)
+
+
+@pytest.fixture(scope="module")
+def buffer(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("data") / "demos.zarr"
+    collect_demos(path, 3, env=ENV, agent={"_target_": "_trace_env.CountingAgent"}, workers=1,
+                  progress=False, keep="all")
+    return path
+
+
+def _common(buffer: Path) -> list[str]:
+    return ["+ablation=wrench", "scale=test", f"task.dataset_path={buffer}", "task.n_demos=0",
+            "training.num_epochs=2", *ENV_OVERRIDES]
+
+
+EVAL = ["training.eval_every=1", "training.eval_scenes.first_scene=0", "training.eval_scenes.n_scenes=3"]
+
+
+def _rows(run: Path) -> list[dict[str, str]]:
+    with (run / EVAL_CSV).open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def wandb_history(run_file: Path) -> list[dict]:
+    """The history rows of an offline wandb run file (``run-ID.wandb``): wandb's record log
+    (LevelDB log framing, 32 KiB blocks) of ``wandb_internal_pb2.Record`` messages."""
+    from wandb.proto import wandb_internal_pb2 as pb
+
+    data, block, pos = run_file.read_bytes(), 32768, 7
+    assert data[:4] == b":W&B"
+    chunks, partial = [], b""
+    while pos + 7 <= len(data):
+        if block - pos % block < 7:
+            pos += block - pos % block
+            continue
+        _, n, kind = struct.unpack("<IHB", data[pos:pos + 7])
+        payload, pos = data[pos + 7:pos + 7 + n], pos + 7 + n
+        if kind == 0 and n == 0:
+            break
+        partial = payload if kind in (1, 2) else partial + payload
+        if kind in (1, 4):
+            chunks.append(partial)
+    rows = []
+    for chunk in chunks:
+        rec = pb.Record()
+        rec.ParseFromString(chunk)
+        if rec.WhichOneof("record_type") == "history":
+            rows.append({i.key or "/".join(i.nested_key): json.loads(i.value_json) for i in rec.history.item})
+    return rows
+
+
+def test_eval_during_training_logs_csv_wandb_scalars_and_video(tmp_path, buffer):
+    run = tmp_path / "run"
+    train(_compose(_common(buffer) + EVAL + [f"run_dir={run}", "logging.mode=offline"]))
+    rows = _rows(run)
+    assert list(rows[0].keys()) == list(CSV_COLUMNS)
+    assert [(r["epoch"], r["step"]) for r in rows] == [("1", "2"), ("2", "4")]
+    for r in rows:
+        # scenes 0 and 2 have even seeds (success), scene 1 an odd one (excessive force)
+        assert (int(r["n"]), int(r["success"]), int(r["excessive_force"]), int(r["timeout"])) == (3, 2, 1, 0)
+        assert float(r["success_rate"]) == pytest.approx(2 / 3)
+        assert float(r["excessive_force_rate"]) == pytest.approx(1 / 3)
+        assert float(r["max_net_force_n"]) == pytest.approx(60.0)
+        assert float(r["success_time_mean_s"]) == pytest.approx(0.8)
+        assert (run / r["video"]).is_file() and r["video"].endswith("episode_0000.mp4")
+    # the evaluation folders are eval.py's: records of the held-out seeds, summary
+    s = json.loads((epoch_dir(run, 2) / "summary.json").read_text())
+    assert s["seeds"] == [eval_seed(i) for i in range(3)] and s["epoch"] == 2
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["history"][-1]["eval_success_rate"] == pytest.approx(2 / 3)
+    # wandb offline: the eval scalars at the evaluation steps and one video per evaluation
+    (offline,) = (run / "wandb").glob("offline-run-*")
+    history = wandb_history(next(offline.glob("run-*.wandb")))
+    evals = [h for h in history if "eval/success_rate" in h]
+    assert [h["_step"] for h in evals] == [2, 4]
+    assert all(h["eval/success_rate"] == pytest.approx(2 / 3) for h in evals)
+    assert all(h["eval/excessive_force_rate"] == pytest.approx(1 / 3) for h in evals)
+    videos = [h["eval/video/path"] for h in evals]
+    assert all(h["eval/video/_type"] == "video-file" for h in evals)
+    assert len(set(videos)) == 2 and all((offline / "files" / v).stat().st_size > 0 for v in videos)
+
+
+def test_eval_does_not_change_training_and_resume_writes_no_duplicate_rows(tmp_path, buffer):
+    plain, evald = tmp_path / "plain", tmp_path / "eval"
+    train(_compose(_common(buffer) + [f"run_dir={plain}"]))
+    train(_compose(_common(buffer) + EVAL + [f"run_dir={evald}", "training.stop_after_epoch=1"]))
+    assert [r["epoch"] for r in _rows(evald)] == ["1"]
+    # a process that evaluated epoch 2 and died before its checkpoint left a row behind
+    with (evald / EVAL_CSV).open("a", newline="") as f:
+        csv.DictWriter(f, fieldnames=list(CSV_COLUMNS)).writerow({"epoch": 2, "step": 4, "n": 3})
+    train(_compose(_common(buffer) + EVAL + [f"run_dir={evald}", "resume=true"]))
+    rows = _rows(evald)
+    assert [r["epoch"] for r in rows] == ["1", "2"] and rows[1]["success"] == "2"
+    a, b = (load_checkpoint(d / "checkpoints" / "latest.pt") for d in (plain, evald))
+    for key in ("model", "ema_model"):
+        for k in a[key]:
+            assert torch.equal(a[key][k], b[key][k]), f"{key}.{k}: evaluation changed training"
+
+
+def test_eval_settings_are_checked_naming_the_key(tmp_path):
+    for override, key in (("training.eval_every=0", "training.eval_every"),
+                          ("training.eval_scenes.n_scenes=0", "training.eval_scenes.n_scenes"),
+                          ("training.eval_scenes.max_steps=0", "training.eval_scenes.max_steps")):
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+            validate_config(_compose(["+ablation=wrench", "scale=test", override]))
+    with pytest.raises(ConfigError, match="no simulator"):
+        validate_config(_compose(["+ablation=wrench", "scale=test", "task=real_cabinet",
+                                  "training.eval_every=1"]))

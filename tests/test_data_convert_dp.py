@@ -18,7 +18,10 @@ from forcediff.workspace.train import check_zero_filled
 LENGTHS = (5, 7)
 
 
-def _dp_buffer(path: Path, keys=("camera_0", "robot_eef_pose", "action", "pressure")) -> dict[str, np.ndarray]:
+DP_KEYS = ("camera_0", "robot_eef_pose", "action", "pressure")
+
+
+def _dp_buffer(path: Path, keys=DP_KEYS) -> dict[str, np.ndarray]:
     """Diffusion Policy's layout: data/<key> concatenated over episodes, meta/episode_ends."""
     rng = np.random.default_rng(0)
     T = sum(LENGTHS)
@@ -30,7 +33,8 @@ def _dp_buffer(path: Path, keys=("camera_0", "robot_eef_pose", "action", "pressu
     root = zarr.open_group(str(path), mode="w", zarr_format=2)
     data, meta = root.create_group("data"), root.create_group("meta")
     for k in keys:
-        a = data.create_array(k, shape=arrays[k].shape, dtype=arrays[k].dtype, chunks=(4, *arrays[k].shape[1:]))
+        a = data.create_array(k, shape=arrays[k].shape, dtype=arrays[k].dtype,
+                              chunks=(4, *arrays[k].shape[1:]))
         a[:] = arrays[k]
     ends = meta.create_array("episode_ends", shape=(len(LENGTHS),), dtype=np.int64)
     ends[:] = np.cumsum(LENGTHS)
@@ -75,7 +79,8 @@ def test_missing_key_is_refused_naming_it_unless_zero_filled(tmp_path, capsys):
         import_diffusion_policy(src, tmp_path / "o2.zarr", {"tcp_pose": "robot_eef_pose"},
                                 zero_fill=["camera", "wrench", "tactile"])
     with pytest.raises(ConversionError, match="'tcp_pose'"):
-        import_diffusion_policy(src, tmp_path / "o3.zarr", {"camera": "camera_0"}, zero_fill=["wrench", "tactile"])
+        import_diffusion_policy(src, tmp_path / "o3.zarr", {"camera": "camera_0"},
+                                zero_fill=["wrench", "tactile"])
 
 
 def test_incompatible_shape_and_foreign_store_are_refused(tmp_path):

@@ -29,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     to = sub.add_parser("to-lerobot", help="forcediff buffer -> LeRobotDataset v3.0 folder")
     to.add_argument("src", help="forcediff replay buffer")
     to.add_argument("dst", help="new LeRobotDataset folder")
-    to.add_argument("--crf", type=int, default=None, help="H.264 quality of the camera video (lower = better)")
+    to.add_argument("--crf", type=int, default=None, help="H.264 quality of the video (lower = better)")
     to.add_argument("--overwrite", action="store_true", help="replace an existing DST")
     fr = sub.add_parser("from-lerobot", help="LeRobotDataset v3.0 folder -> forcediff buffer")
     fr.add_argument("src", help="LeRobotDataset folder (meta/info.json, data/, videos/)")

@@ -61,7 +61,8 @@ def _convert(key: str, a: np.ndarray, src_key: str) -> np.ndarray:
     f = ALL_FIELDS[key]
     a = np.asarray(a)
     if f.dtype == np.uint8 and a.dtype != np.uint8:
-        raise ConversionError(f"source key {src_key!r} (for {key!r}): dtype {a.dtype}, {key} needs uint8 images")
+        raise ConversionError(f"source key {src_key!r} (for {key!r}): dtype {a.dtype}, "
+                              f"{key} needs uint8 images")
     if f.dtype.kind == "f" and a.dtype.kind not in "fiu":
         raise ConversionError(f"source key {src_key!r} (for {key!r}): dtype {a.dtype} is not numeric")
     if key == "camera" and a.ndim == 4 and a.shape[-1] == 3 and a.shape[1:] != f.shape:

@@ -219,11 +219,13 @@ def export_lerobot(src, dst, overwrite: bool = False, crf: int = VIDEO_CRF) -> d
         pd.DataFrame({"task_index": [0]}, index=[TASK]).to_parquet(dst / "meta" / "tasks.parquet")
         stats = {name: feature_stats(a, video=name == VIDEO_FEATURE) for name, a in data.items()}
         for name, a in (("timestamp", frame_index / fps), ("frame_index", frame_index),
-                        ("episode_index", episode_index), ("index", np.arange(n)), ("task_index", np.zeros(n))):
+                        ("episode_index", episode_index), ("index", np.arange(n)),
+                        ("task_index", np.zeros(n))):
             stats[name] = feature_stats(np.asarray(a)[:, None])
         (dst / "meta" / "stats.json").write_text(json.dumps(stats, indent=2))
-        info = {"codebase_version": CODEBASE_VERSION, "robot_type": "forcediff_cabinet", "total_episodes": n_ep,
-                "total_frames": n, "total_tasks": 1, "chunks_size": 1000, "data_files_size_in_mb": 100,
+        info = {"codebase_version": CODEBASE_VERSION, "robot_type": "forcediff_cabinet",
+                "total_episodes": n_ep, "total_frames": n, "total_tasks": 1, "chunks_size": 1000,
+                "data_files_size_in_mb": 100,
                 "video_files_size_in_mb": 200, "fps": int(fps), "splits": {"train": f"0:{n_ep}"},
                 "data_path": DATA_PATH, "video_path": VIDEO_PATH, "features": feature_info(fps)}
         (dst / "meta" / "info.json").write_text(json.dumps(info, indent=4))
@@ -268,8 +270,8 @@ def import_lerobot(src, dst, overwrite: bool = False) -> ReplayBuffer:
             raise ConversionError(f"{info_path}: feature {name!r} has shape {features[name]['shape']}, "
                                   f"forcediff's {ft.key!r} needs {list(ALL_FIELDS[ft.key].shape)}")
     if features[VIDEO_FEATURE]["dtype"] != "video":
-        raise ConversionError(f"{info_path}: {VIDEO_FEATURE!r} is stored as {features[VIDEO_FEATURE]['dtype']}, "
-                              "only video features are read")
+        raise ConversionError(f"{info_path}: {VIDEO_FEATURE!r} is stored as "
+                              f"{features[VIDEO_FEATURE]['dtype']}, only video features are read")
     if abs(fps - CONTROL_HZ) > 1e-9:
         raise ConversionError(f"{info_path}: fps {fps:g}, forcediff's control rate is {CONTROL_HZ:g} Hz")
     episodes = pq.read_table(sorted((src / "meta" / "episodes").glob("*/*.parquet"))).to_pylist()
@@ -300,7 +302,8 @@ def import_lerobot(src, dst, overwrite: bool = False) -> ReplayBuffer:
             raise ConversionError(f"{src}: episode {ep['episode_index']}: no video frame {e} in "
                                   f"{VIDEO_FEATURE} file {v}") from e
         meta = json.loads(ep[EPISODE_META]) if ep.get(EPISODE_META) else {
-            "source": "lerobot", "source_path": str(src.resolve()), "source_episode": int(ep["episode_index"]),
+            "source": "lerobot", "source_path": str(src.resolve()),
+            "source_episode": int(ep["episode_index"]),
             "tasks": list(ep.get("tasks") or [])}
         meta.pop("length", None)
         out.add_episode(arrays, meta=meta)

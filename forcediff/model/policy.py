@@ -43,6 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from forcediff.adapters import LeRobotActionQueue
 from forcediff.data.normalizer import Normalizer
 from forcediff.model.obs_encoder import ObsEncoder, check_modalities
 from forcediff.model.schedulers import DDIMScheduler, DDPMScheduler, make_scheduler
@@ -87,7 +88,7 @@ def make_policy(preset: str, modalities, **overrides) -> "DiffusionPolicy":
     return DiffusionPolicy(modalities=modalities, **{**PRESETS[preset], **overrides})
 
 
-class DiffusionPolicy(nn.Module):
+class DiffusionPolicy(LeRobotActionQueue, nn.Module):
     """Observation-conditioned DDPM over 16-step action chunks.
 
     Args:
@@ -318,13 +319,20 @@ class DiffusionPolicy(nn.Module):
             (B, n_action_steps, 8) float32 actions [x, y, z, qx, qy, qz, qw, g] from the current
             step on: unit quaternions in the canonical hemisphere, gripper in {0, 1}.
         """
+        start = self.n_obs_steps - 1
+        return self.predict_action_sequence(obs, generator)[:, start:start + self.n_action_steps]
+
+    @torch.no_grad()
+    def predict_action_sequence(self, obs: dict[str, torch.Tensor],
+                                generator: torch.Generator | None = None) -> torch.Tensor:
+        """The whole sampled horizon behind :meth:`predict_action`: (B, horizon, 8) actions
+        from the first observation step on (Diffusion Policy's ``action_pred``), post-processed
+        the same way; ``predict_action`` is its slice from step ``n_obs_steps - 1``."""
         nobs = self.normalize_obs(obs)
         with self._autocast(self.inference_dtype == "bfloat16"):
             cond = self.obs_encoder(nobs).float()
         naction = self.conditional_sample(cond, generator)
         action = self.action_from_target(self.normalizer.unnormalize(ACTION_KEY, naction), obs["tcp_pose"])
-        start = self.n_obs_steps - 1
-        action = action[:, start:start + self.n_action_steps]
         quat = action[..., ACTION_QUAT]
         quat = canonicalize_quat(quat / quat.norm(dim=-1, keepdim=True).clamp_min(1e-8))
         grip = (action[..., ACTION_GRIPPER:ACTION_GRIPPER + 1] > 0.5).to(action.dtype)

@@ -1,0 +1,132 @@
+"""forcediff's policy in other projects' control loops.
+
+LeRobot (``policy.reset()`` at an episode start, then ``policy.select_action(batch)`` once per
+control step): :class:`LeRobotActionQueue`, a mixin of
+:class:`~forcediff.model.policy.DiffusionPolicy`. Each call takes *one* observation per key,
+in LeRobot's feature names and conventions (:data:`forcediff.data.lerobot.FEATURES`: images
+(B, 3, H, W) float in [0, 1], ``observation.pressure`` (B,) or (B, 1)); the policy keeps its
+own history of the last ``n_obs_steps`` observations (filled with copies of the first one
+after a reset) and a queue of actions: when the queue is empty it samples a chunk of
+``n_action_steps`` actions from the history and then returns them one per call, as LeRobot's
+own Diffusion Policy does.
+
+Diffusion Policy (``real-stanford/diffusion_policy``'s env runners call
+``policy.predict_action(obs_dict)`` and read ``["action"]``): :class:`DiffusionPolicyAdapter`
+wraps a policy and returns ``{"action": (B, n_action_steps, 8), "action_pred": (B, horizon, 8)}``;
+its ``obs_dict`` has forcediff's keys with (B, n_obs_steps) leading axes and images in
+Diffusion Policy's layout, (B, To, 3, H, W) float in [0, 1]. The native
+``DiffusionPolicy.predict_action`` keeps its tensor return.
+
+Both convert at the boundary only, then call the native sampler: with the same noise
+(``generator``) they return the native actions exactly.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Mapping
+
+import numpy as np
+import torch
+
+from forcediff.schema import OBS_FIELDS, OBS_KEYS, SchemaError
+
+IMAGE_KEYS: tuple[str, ...] = tuple(k for k, f in OBS_FIELDS.items() if f.dtype == np.uint8)
+"""Schema keys holding uint8 images (H, W, 3), passed as float (3, H, W) in [0, 1] by LeRobot and
+Diffusion Policy."""
+
+
+def image_from_float(x: torch.Tensor, key: str) -> torch.Tensor:
+    """(..., 3, H, W) float in [0, 1] -> the schema's (..., H, W, 3) uint8 (round(x * 255))."""
+    if x.dtype == torch.uint8:
+        raise SchemaError(f"key '{key}': expected a float image in [0, 1] (..., 3, H, W), got uint8")
+    return (x.float().clamp(0.0, 1.0) * 255.0).round().to(torch.uint8).movedim(-3, -1)
+
+
+def lerobot_observation(batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """One LeRobot observation batch (feature names, (B, ...)) -> schema observations (B, ...)."""
+    from forcediff.data.lerobot import FEATURES
+
+    out = {}
+    for name, ft in FEATURES.items():
+        if ft.key not in OBS_FIELDS:
+            continue
+        if name not in batch:
+            raise SchemaError(f"select_action: batch has no {name!r} (forcediff's {ft.key!r}); "
+                              f"expected {[n for n, f in FEATURES.items() if f.key in OBS_FIELDS]}")
+        x = torch.as_tensor(batch[name])
+        if ft.key in IMAGE_KEYS:
+            x = image_from_float(x, name)
+        elif x.ndim == 1 and OBS_FIELDS[ft.key].shape == (1,):
+            x = x[:, None]                        # LeRobot gives shape-(1,) features as (B,)
+        out[ft.key] = x
+    return out
+
+
+class LeRobotActionQueue:
+    """``reset()`` / ``select_action(batch)`` with LeRobot's action-queue semantics, for a
+    module with ``n_obs_steps``, ``n_action_steps`` and ``predict_action(obs, generator)``."""
+
+    def reset(self) -> None:
+        """Forget the observation history and the queued actions (call at an episode start)."""
+        self._lerobot_obs: dict[str, deque] | None = None
+        self._lerobot_actions: deque = deque()
+
+    @torch.no_grad()
+    def select_action(self, batch: Mapping[str, torch.Tensor],
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+        """The next action (B, 8) for one observation per key (LeRobot feature names).
+
+        Args:
+            batch: LeRobot observation features, each (B, ...) (see the module docstring).
+            generator: noise of the chunk sampled on this call, if one is (same seed -> same chunk).
+        """
+        if not hasattr(self, "_lerobot_actions"):
+            self.reset()
+        obs = lerobot_observation(batch)
+        if self._lerobot_obs is None:             # first call: the history is this observation
+            self._lerobot_obs = {k: deque([v] * self.n_obs_steps, maxlen=self.n_obs_steps)
+                                 for k, v in obs.items()}
+        else:
+            for k, v in obs.items():
+                self._lerobot_obs[k].append(v)
+        if not self._lerobot_actions:
+            history = {k: torch.stack(list(q), dim=1) for k, q in self._lerobot_obs.items()}
+            chunk = self.predict_action(history, generator=generator)       # (B, n_action_steps, 8)
+            self._lerobot_actions.extend(chunk.unbind(dim=1))
+        return self._lerobot_actions.popleft()
+
+
+class DiffusionPolicyAdapter:
+    """A forcediff policy behind Diffusion Policy's ``predict_action(obs_dict) -> dict``.
+
+    Args:
+        policy: a :class:`~forcediff.model.policy.DiffusionPolicy`.
+    """
+
+    def __init__(self, policy):
+        self.policy = policy
+        self.n_obs_steps = int(policy.n_obs_steps)
+        self.n_action_steps = int(policy.n_action_steps)
+        self.horizon = int(policy.horizon)
+
+    @property
+    def device(self) -> torch.device:
+        return self.policy.device
+
+    def reset(self) -> None:
+        """Nothing to forget: Diffusion Policy's runners pass the whole history every call."""
+
+    @torch.no_grad()
+    def predict_action(self, obs_dict: Mapping[str, torch.Tensor],
+                       generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """``{"action": (B, n_action_steps, 8), "action_pred": (B, horizon, 8)}`` for observation
+        histories (B, n_obs_steps, ...) with forcediff's keys, images (B, To, 3, H, W) in [0, 1]."""
+        missing = [k for k in OBS_KEYS if k not in obs_dict]
+        if missing:
+            raise SchemaError(f"predict_action: obs_dict has no {missing}; expected {list(OBS_KEYS)}")
+        obs = {k: image_from_float(torch.as_tensor(obs_dict[k]), k) if k in IMAGE_KEYS else
+               torch.as_tensor(obs_dict[k]) for k in OBS_KEYS}
+        pred = self.policy.predict_action_sequence(obs, generator=generator)
+        start = self.n_obs_steps - 1
+        return {"action": pred[:, start:start + self.n_action_steps], "action_pred": pred}

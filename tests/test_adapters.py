@@ -1,0 +1,77 @@
+"""Policy adapters: LeRobot's select_action / reset (action queue, own observation history) and
+Diffusion Policy's predict_action(obs_dict) -> {"action", "action_pred"} give the native
+DiffusionPolicy.predict_action actions for the same noise."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from forcediff.adapters import DiffusionPolicyAdapter
+from forcediff.data.normalizer import Normalizer
+from forcediff.data.synthetic import synthetic_episode
+from forcediff.model.policy import DiffusionPolicy
+from forcediff.schema import OBS_KEYS, SchemaError
+
+TINY = dict(down_dims=[16, 32], crop_size=[64, 64], num_inference_steps=3)
+STEPS = 18
+
+
+@pytest.fixture(scope="module")
+def episode():
+    return {k: torch.from_numpy(v) for k, v in synthetic_episode(STEPS, seed=5).items()}
+
+
+@pytest.fixture(scope="module")
+def policy(episode):
+    torch.manual_seed(0)
+    p = DiffusionPolicy({"wrench": True, "tactile": True}, **TINY)
+    p.set_normalizer(Normalizer().fit({k: v.numpy() for k, v in episode.items()}))
+    return p.eval()
+
+
+def lerobot_batch(ep, t: int) -> dict[str, torch.Tensor]:
+    """Step t as LeRobot hands it over: feature names, batch of 1, image (3, H, W) in [0, 1]."""
+    return {"observation.images.camera": ep["camera"][t:t + 1].permute(0, 3, 1, 2).float() / 255.0,
+            "observation.state": ep["tcp_pose"][t:t + 1], "observation.wrench": ep["wrench"][t:t + 1],
+            "observation.tactile": ep["tactile"][t:t + 1],
+            "observation.pressure": ep["pressure"][t:t + 1, 0]}
+
+
+def history(ep, steps: list[int]) -> dict[str, torch.Tensor]:
+    return {k: ep[k][steps][None] for k in OBS_KEYS}
+
+
+def test_select_action_queues_chunks_and_keeps_its_own_history(policy, episode):
+    g = torch.Generator().manual_seed(7)
+    policy.reset()
+    got = torch.stack([policy.select_action(lerobot_batch(episode, t), generator=g)[0] for t in range(STEPS)])
+    # native: a chunk at step 0 from (obs0, obs0), at step 8 from (obs7, obs8), at 16 from (obs15, obs16)
+    ref_g = torch.Generator().manual_seed(7)
+    ref = torch.cat([policy.predict_action(history(episode, h), generator=ref_g)[0]
+                     for h in ([0, 0], [7, 8], [15, 16])])[:STEPS]
+    assert got.shape == (STEPS, 8)
+    assert torch.equal(got, ref)
+    # reset: the queue is dropped and the history restarts from the next observation
+    policy.reset()
+    g = torch.Generator().manual_seed(3)
+    first = policy.select_action(lerobot_batch(episode, 12), generator=g)
+    ref = policy.predict_action(history(episode, [12, 12]), generator=torch.Generator().manual_seed(3))
+    assert torch.equal(first, ref[:, 0])
+    with pytest.raises(SchemaError, match="observation.wrench"):
+        batch = lerobot_batch(episode, 0)
+        policy.select_action({k: v for k, v in batch.items() if k != "observation.wrench"})
+
+
+def test_diffusion_policy_adapter_returns_native_actions_and_the_whole_horizon(policy, episode):
+    adapter = DiffusionPolicyAdapter(policy)
+    obs = {k: torch.stack([episode[k][[3, 4]], episode[k][[9, 10]]]) for k in OBS_KEYS}   # B = 2
+    dp_obs = dict(obs, camera=obs["camera"].permute(0, 1, 4, 2, 3).float() / 255.0)  # (B, To, 3, H, W)
+    out = adapter.predict_action(dp_obs, generator=torch.Generator().manual_seed(11))
+    native = policy.predict_action(obs, generator=torch.Generator().manual_seed(11))
+    assert set(out) == {"action", "action_pred"}
+    assert out["action_pred"].shape == (2, 16, 8) and out["action"].shape == (2, 8, 8)
+    assert torch.equal(out["action"], native)
+    assert torch.equal(out["action_pred"][:, 1:9], native)      # action = action_pred[To - 1 : To - 1 + 8]
+    with pytest.raises(SchemaError, match="expected a float image"):
+        adapter.predict_action(obs)                               # uint8 HWC is forcediff's, not DP's

@@ -89,6 +89,7 @@ def test_incompatible_shape_and_foreign_store_are_refused(tmp_path):
     with pytest.raises(ConversionError, match=r"'robot_eef_pose' \(for 'wrench'\).*\(7,\).*\(6,\)"):
         import_diffusion_policy(src, tmp_path / "o.zarr", {"camera": "camera_0", "tcp_pose": "robot_eef_pose",
                                                           "wrench": "robot_eef_pose"})
+    assert not (tmp_path / "o.zarr").exists()                        # no half-written buffer left
     fd = tmp_path / "fd.zarr"
     ReplayBuffer.create(fd).close()                                  # zarr v3: not Diffusion Policy's
     with pytest.raises(ConversionError, match="not a Diffusion Policy replay buffer"):

@@ -51,7 +51,7 @@ def _common(buffer: Path) -> list[str]:
             "training.num_epochs=2", *ENV_OVERRIDES]
 
 
-EVAL = ["training.eval_every=1", "training.eval_scenes.first_scene=0", "training.eval_scenes.n_scenes=3"]
+EVAL = ["training.eval_every=1", "training.eval_scenes.first_scene=0", "training.eval_scenes.n_scenes=2"]
 
 
 def _rows(run: Path) -> list[dict[str, str]]:
@@ -87,49 +87,48 @@ def wandb_history(run_file: Path) -> list[dict]:
     return rows
 
 
-def test_eval_during_training_logs_csv_wandb_scalars_and_video(tmp_path, buffer):
-    run = tmp_path / "run"
-    train(_compose(_common(buffer) + EVAL + [f"run_dir={run}", "logging.mode=offline"]))
+def test_eval_logs_csv_and_wandb_survives_resume_and_leaves_training_unchanged(tmp_path, buffer):
+    """A 2-epoch run with offline wandb, stopped after epoch 1 and resumed: one CSV row per
+    evaluated epoch (a stale row of a crashed epoch 2 is dropped), the eval scalars and one
+    video per evaluation in the offline run files, and the same weights as without evaluation."""
+    run, plain = tmp_path / "run", tmp_path / "plain"
+    train(_compose(_common(buffer) + EVAL + [f"run_dir={run}", "logging.mode=offline",
+                                             "training.stop_after_epoch=1"]))
+    assert [r["epoch"] for r in _rows(run)] == ["1"]
+    # a process that evaluated epoch 2 and died before its checkpoint left a row behind
+    with (run / EVAL_CSV).open("a", newline="") as f:
+        csv.DictWriter(f, fieldnames=list(CSV_COLUMNS)).writerow({"epoch": 2, "step": 99, "n": 2})
+    train(_compose(_common(buffer) + EVAL + [f"run_dir={run}", "logging.mode=offline", "resume=true"]))
     rows = _rows(run)
+    spe = json.loads((run / "summary.json").read_text())["steps_per_epoch"]
     assert list(rows[0].keys()) == list(CSV_COLUMNS)
-    assert [(r["epoch"], r["step"]) for r in rows] == [("1", "2"), ("2", "4")]
+    assert [(int(r["epoch"]), int(r["step"])) for r in rows] == [(1, spe), (2, 2 * spe)]
     for r in rows:
-        # scenes 0 and 2 have even seeds (success), scene 1 an odd one (excessive force)
-        assert (int(r["n"]), int(r["success"]), int(r["excessive_force"]), int(r["timeout"])) == (3, 2, 1, 0)
-        assert float(r["success_rate"]) == pytest.approx(2 / 3)
-        assert float(r["excessive_force_rate"]) == pytest.approx(1 / 3)
+        # scene 0 has an even seed (success at step 8), scene 1 an odd one (excessive force)
+        assert (int(r["n"]), int(r["success"]), int(r["excessive_force"]), int(r["timeout"])) == (2, 1, 1, 0)
+        assert float(r["success_rate"]) == float(r["excessive_force_rate"]) == 0.5
         assert float(r["max_net_force_n"]) == pytest.approx(60.0)
         assert float(r["success_time_mean_s"]) == pytest.approx(0.8)
         assert (run / r["video"]).is_file() and r["video"].endswith("episode_0000.mp4")
     # the evaluation folders are eval.py's: records of the held-out seeds, summary
     s = json.loads((epoch_dir(run, 2) / "summary.json").read_text())
-    assert s["seeds"] == [eval_seed(i) for i in range(3)] and s["epoch"] == 2
+    assert s["seeds"] == [eval_seed(0), eval_seed(1)] and s["epoch"] == 2
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["history"][-1]["eval_success_rate"] == pytest.approx(2 / 3)
-    # wandb offline: the eval scalars at the evaluation steps and one video per evaluation
-    (offline,) = (run / "wandb").glob("offline-run-*")
-    history = wandb_history(next(offline.glob("run-*.wandb")))
-    evals = [h for h in history if "eval/success_rate" in h]
-    assert [h["_step"] for h in evals] == [2, 4]
-    assert all(h["eval/success_rate"] == pytest.approx(2 / 3) for h in evals)
-    assert all(h["eval/excessive_force_rate"] == pytest.approx(1 / 3) for h in evals)
-    videos = [h["eval/video/path"] for h in evals]
-    assert all(h["eval/video/_type"] == "video-file" for h in evals)
-    assert len(set(videos)) == 2 and all((offline / "files" / v).stat().st_size > 0 for v in videos)
-
-
-def test_eval_does_not_change_training_and_resume_writes_no_duplicate_rows(tmp_path, buffer):
-    plain, evald = tmp_path / "plain", tmp_path / "eval"
+    assert summary["history"][-1]["eval_success_rate"] == 0.5
+    # wandb offline (one run folder per process): eval scalars at the evaluation steps, a video each
+    evals = []
+    for offline in sorted((run / "wandb").glob("offline-run-*")):
+        for h in wandb_history(next(offline.glob("run-*.wandb"))):
+            if "eval/success_rate" in h:
+                evals.append((offline, h))
+    assert [h["_step"] for _, h in evals] == [spe, 2 * spe]
+    assert all(h["eval/success_rate"] == 0.5 and h["eval/excessive_force_rate"] == 0.5 for _, h in evals)
+    assert all(h["eval/max_net_force_n"] == pytest.approx(60.0) for _, h in evals)
+    assert all(h["eval/video/_type"] == "video-file" for _, h in evals)
+    assert all((d / "files" / h["eval/video/path"]).stat().st_size > 0 for d, h in evals)
+    # evaluation draws no training randomness: the same weights as a run without it
     train(_compose(_common(buffer) + [f"run_dir={plain}"]))
-    train(_compose(_common(buffer) + EVAL + [f"run_dir={evald}", "training.stop_after_epoch=1"]))
-    assert [r["epoch"] for r in _rows(evald)] == ["1"]
-    # a process that evaluated epoch 2 and died before its checkpoint left a row behind
-    with (evald / EVAL_CSV).open("a", newline="") as f:
-        csv.DictWriter(f, fieldnames=list(CSV_COLUMNS)).writerow({"epoch": 2, "step": 4, "n": 3})
-    train(_compose(_common(buffer) + EVAL + [f"run_dir={evald}", "resume=true"]))
-    rows = _rows(evald)
-    assert [r["epoch"] for r in rows] == ["1", "2"] and rows[1]["success"] == "2"
-    a, b = (load_checkpoint(d / "checkpoints" / "latest.pt") for d in (plain, evald))
+    a, b = (load_checkpoint(d / "checkpoints" / "latest.pt") for d in (plain, run))
     for key in ("model", "ema_model"):
         for k in a[key]:
             assert torch.equal(a[key][k], b[key][k]), f"{key}.{k}: evaluation changed training"

@@ -13,14 +13,31 @@ The key and unit mapping of every format is tabulated in ``docs/interop.md``.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import shutil
 import sys
+from pathlib import Path
 
-from forcediff.data.replay_buffer import ReplayBufferError
+from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError
+from forcediff.schema import SchemaError
 
 
 class ConversionError(ReplayBufferError):
     """A source cannot be converted (missing key, incompatible shape or dtype); the message
     names the key or file at fault."""
+
+
+@contextlib.contextmanager
+def new_buffer(dst, overwrite: bool = False):
+    """A new replay buffer at ``dst`` for the block to fill; deleted again if the block fails,
+    so a refused conversion leaves no half-written dataset."""
+    out = ReplayBuffer.create(dst, overwrite=overwrite)
+    try:
+        yield out
+    except BaseException:
+        out.close()
+        shutil.rmtree(Path(dst), ignore_errors=True)
+        raise
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -69,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                                           overwrite=args.overwrite)
             print(f"{args.dst}: {buf.n_episodes} episodes, {buf.n_steps} steps imported from {args.src}")
             buf.close()
-    except ReplayBufferError as e:
+    except (ReplayBufferError, SchemaError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -26,7 +26,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from forcediff.data.convert import ConversionError
+from forcediff.data.convert import ConversionError, new_buffer
 from forcediff.data.replay_buffer import ReplayBuffer
 from forcediff.schema import ALL_FIELDS, OBS_FIELDS
 
@@ -120,15 +120,15 @@ def import_diffusion_policy(src, dst, mapping: Mapping[str, str] | None = None,
             raise ConversionError(f"{src}: data/{name} has {data[name].shape[0]} steps, meta/episode_ends "
                                f"ends at {ends[-1] if len(ends) else 0}")
         sources[key] = name
-    out = ReplayBuffer.create(dst, overwrite=overwrite)
-    start = 0
-    for i, end in enumerate(ends):
-        arrays = {k: _convert(k, data[n][start:end], n) for k, n in sources.items()}
-        T = int(end - start)
-        for k in zero_fill:
-            arrays[k] = np.zeros((T, *OBS_FIELDS[k].shape), OBS_FIELDS[k].dtype)
-        out.add_episode(arrays, meta={"source": SOURCE_NAME, "source_path": str(src.resolve()),
-                                      "source_episode": i, ZERO_FILLED: list(zero_fill),
-                                      "mapping": {k: sources[k] for k in sources}})
-        start = int(end)
+    with new_buffer(dst, overwrite) as out:
+        start = 0
+        for i, end in enumerate(ends):
+            arrays = {k: _convert(k, data[n][start:end], n) for k, n in sources.items()}
+            T = int(end - start)
+            for k in zero_fill:
+                arrays[k] = np.zeros((T, *OBS_FIELDS[k].shape), OBS_FIELDS[k].dtype)
+            out.add_episode(arrays, meta={"source": SOURCE_NAME, "source_path": str(src.resolve()),
+                                          "source_episode": i, ZERO_FILLED: list(zero_fill),
+                                          "mapping": {k: sources[k] for k in sources}})
+            start = int(end)
     return out

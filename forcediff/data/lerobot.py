@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from forcediff.data.convert import ConversionError
+from forcediff.data.convert import ConversionError, new_buffer
 from forcediff.data.replay_buffer import ReplayBuffer
 from forcediff.schema import ALL_FIELDS, CONTROL_HZ
 
@@ -278,33 +278,34 @@ def import_lerobot(src, dst, overwrite: bool = False) -> ReplayBuffer:
     episodes.sort(key=lambda e: e["episode_index"])
     tables = {}
     videos: dict[tuple[int, int], dict[int, np.ndarray]] = {}
-    out = ReplayBuffer.create(dst, overwrite=overwrite)
-    for ep in episodes:
-        d = (int(ep["data/chunk_index"]), int(ep["data/file_index"]))
-        if d not in tables:
-            t = pq.read_table(src / info["data_path"].format(chunk_index=d[0], file_index=d[1]))
-            idx = t.column("index").to_numpy()
-            tables[d] = (t, {int(v): i for i, v in enumerate(idx)})
-        t, row_of = tables[d]
-        rows = [row_of[i] for i in range(int(ep["dataset_from_index"]), int(ep["dataset_to_index"]))]
-        part = t.take(rows)
-        arrays = {ft.key: _numpy(part.column(name), ALL_FIELDS[ft.key].shape, ALL_FIELDS[ft.key].dtype)
-                  for name, ft in FEATURES.items() if name != VIDEO_FEATURE}
-        v = (int(ep[f"videos/{VIDEO_FEATURE}/chunk_index"]), int(ep[f"videos/{VIDEO_FEATURE}/file_index"]))
-        if v not in videos:
-            videos[v] = read_video(src / info["video_path"].format(video_key=VIDEO_FEATURE, chunk_index=v[0],
-                                                                  file_index=v[1]), fps)
-        first = int(round(float(ep[f"videos/{VIDEO_FEATURE}/from_timestamp"]) * fps))
-        ts = _numpy(part.column("timestamp"), (), np.float64)
-        try:
-            arrays["camera"] = np.stack([videos[v][first + int(round(s * fps))] for s in ts])
-        except KeyError as e:
-            raise ConversionError(f"{src}: episode {ep['episode_index']}: no video frame {e} in "
-                                  f"{VIDEO_FEATURE} file {v}") from e
-        meta = json.loads(ep[EPISODE_META]) if ep.get(EPISODE_META) else {
-            "source": "lerobot", "source_path": str(src.resolve()),
-            "source_episode": int(ep["episode_index"]),
-            "tasks": list(ep.get("tasks") or [])}
-        meta.pop("length", None)
-        out.add_episode(arrays, meta=meta)
+    with new_buffer(dst, overwrite) as out:
+        for ep in episodes:
+            d = (int(ep["data/chunk_index"]), int(ep["data/file_index"]))
+            if d not in tables:
+                t = pq.read_table(src / info["data_path"].format(chunk_index=d[0], file_index=d[1]))
+                idx = t.column("index").to_numpy()
+                tables[d] = (t, {int(v): i for i, v in enumerate(idx)})
+            t, row_of = tables[d]
+            rows = [row_of[i] for i in range(int(ep["dataset_from_index"]), int(ep["dataset_to_index"]))]
+            part = t.take(rows)
+            arrays = {ft.key: _numpy(part.column(name), ALL_FIELDS[ft.key].shape, ALL_FIELDS[ft.key].dtype)
+                      for name, ft in FEATURES.items() if name != VIDEO_FEATURE}
+            vid = f"videos/{VIDEO_FEATURE}/"
+            v = (int(ep[vid + "chunk_index"]), int(ep[vid + "file_index"]))
+            if v not in videos:
+                path = info["video_path"].format(video_key=VIDEO_FEATURE, chunk_index=v[0], file_index=v[1])
+                videos[v] = read_video(src / path, fps)
+            first = int(round(float(ep[vid + "from_timestamp"]) * fps))
+            ts = _numpy(part.column("timestamp"), (), np.float64)
+            try:
+                arrays["camera"] = np.stack([videos[v][first + int(round(s * fps))] for s in ts])
+            except KeyError as e:
+                raise ConversionError(f"{src}: episode {ep['episode_index']}: no video frame {e} in "
+                                      f"{VIDEO_FEATURE} file {v}") from e
+            meta = json.loads(ep[EPISODE_META]) if ep.get(EPISODE_META) else {
+                "source": "lerobot", "source_path": str(src.resolve()),
+                "source_episode": int(ep["episode_index"]),
+                "tasks": list(ep.get("tasks") or [])}
+            meta.pop("length", None)
+            out.add_episode(arrays, meta=meta)
     return out

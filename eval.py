@@ -49,7 +49,8 @@ def main(cfg: DictConfig) -> None:
                            seed=cfg.seed, num_inference_steps=cfg.num_inference_steps,
                            inference_dtype=cfg.inference_dtype, compile=cfg.compile)
     env = env_spec(cfg, [checkpoint_info(p) for p in paths])
-    summaries = evaluate(jobs, cfg.n_scenes, cfg.out, env=env, workers=cfg.workers, max_steps=cfg.max_steps,
+    summaries = evaluate(jobs, cfg.n_scenes, cfg.out, env=env, workers=cfg.workers,
+                         envs_per_worker=cfg.envs_per_worker, max_steps=cfg.max_steps,
                          n_videos=cfg.n_videos, latency_steps=cfg.latency_steps, resume=cfg.resume,
                          progress=cfg.progress, first_scene=cfg.first_scene)
     for name, s in summaries.items():

@@ -9,6 +9,7 @@ n_scenes: 40            # the paper's 40 evaluations per policy
 first_scene: 0          # scene indices first_scene .. first_scene + n_scenes - 1
 out: outputs/eval       # DIR: summary.json, episodes/, videos/, table.md/.csv, heatmaps.png/.pdf
 workers: auto           # worker processes (auto = one per core; 1 = in this process)
+envs_per_worker: 1      # episodes each worker steps in lockstep, one batched inference per chunk (docs/evaluation.md)
 device: auto            # policy inference device in the workers (auto = cuda when present)
 seed: 0                 # base seed of the diffusion sampling noise (+ scene seed per episode)
 max_steps: null         # cut episodes after this many steps (counted as timeout); null = 120 s

@@ -6,6 +6,11 @@ gymnasium-style ``reset`` / ``step``. The environment owns the one
 :class:`~forcediff.safety.ImpulseMonitor` and reports the outcome in ``info["outcome"]``;
 this loop runs no second monitor.
 
+The loop of one episode is :func:`episode_loop`, a generator that asks for its action chunks:
+:func:`run_episode` answers with ``agent.act``, :func:`run_lockstep` steps several episodes
+(one env each) side by side and answers all their requests with one batched call
+(:class:`BatchAgent`), so batched evaluation runs the same episode logic.
+
 Time alignment of a recorded episode of T steps: ``obs[t]`` is what the agent saw before
 ``action[t]`` was executed. Traces for analysis hold the T + 1 observations (the last one is
 the observation after the final action, which can carry the force that ended the episode).
@@ -16,7 +21,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Protocol, runtime_checkable
+from typing import Any, Callable, Generator, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -160,12 +165,49 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
     Returns:
         An :class:`EpisodeResult`.
     """
+    if buffer is not None and not record:
+        raise ValueError("buffer given but record=False: nothing to append")
+    loop = episode_loop(env, agent, seed, record=record, meta=meta, max_steps=max_steps,
+                        latency_steps=latency_steps, on_step=on_step)
+    try:
+        request = next(loop)
+        while True:
+            request = loop.send(agent.act(*request))
+    except StopIteration as stop:
+        result: EpisodeResult = stop.value
+    if buffer is not None and result.n_steps > 0 and (record_if is None or record_if(result)):
+        buffer.add_episode(result.episode, meta=result.meta)
+    return result
+
+
+ChunkRequest = tuple[dict[str, np.ndarray], Mapping[str, Any]]
+"""What an episode needs to go on: (observation history key -> (n_obs_steps, ...), latest info)."""
+
+
+def episode_loop(env, agent: Agent, seed: int | None = None, *,
+                 reset: Callable[[int | None], None] | None = None, record: bool = True,
+                 meta: Mapping[str, Any] | None = None, max_steps: int | None = None,
+                 latency_steps: int = 0, on_step: Callable[[dict, dict], None] | None = None,
+                 ) -> Generator[ChunkRequest, np.ndarray, EpisodeResult]:
+    """The rollout loop of one episode, as a generator that asks for its action chunks.
+
+    It yields a :data:`ChunkRequest` ``(obs_history, info)`` whenever the episode needs a new
+    chunk and must be sent the chunk (k, 8); it returns the :class:`EpisodeResult`
+    (``StopIteration.value``). :func:`run_episode` answers every request with ``agent.act``;
+    :func:`run_lockstep` answers the requests of several episodes with one batched call.
+
+    Args:
+        env, seed, record, meta, max_steps, latency_steps, on_step: as :func:`run_episode`.
+        agent: supplies ``n_obs_steps``, ``name`` and ``version`` (metadata); it does not act here.
+        reset: called with ``seed`` right after ``env.reset`` (default ``agent.reset``); a
+            batched agent passes its per-episode reset.
+    """
     max_steps = MAX_EPISODE_STEPS if max_steps is None else int(max_steps)
     if latency_steps < 0:
         raise ValueError(f"latency_steps must be >= 0, got {latency_steps}")
     wall0 = time.perf_counter()
     obs, info = env.reset(seed=seed)
-    agent.reset(seed)
+    (agent.reset if reset is None else reset)(seed)
     history = ObsHistory(int(getattr(agent, "n_obs_steps", 1)))
     history.reset(obs)
 
@@ -202,7 +244,7 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
         return terminated or truncated or t >= max_steps
 
     while not done():
-        chunk = _check_chunk(agent.act(history.stacked(), info), agent.name)
+        chunk = _check_chunk((yield history.stacked(), info), agent.name)
         if latency_steps and held_action is not None:
             for _ in range(latency_steps):
                 if done():
@@ -240,7 +282,7 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
         "rollout_version": ROLLOUT_FORMAT_VERSION,
     }
     full_meta.update(dict(meta or {}))
-    result = EpisodeResult(
+    return EpisodeResult(
         seed=seed, outcome=outcome,
         success_time=None if success_time is None else float(success_time),
         n_steps=t, sim_time=sim_time, wall_time=time.perf_counter() - wall0,
@@ -249,9 +291,98 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
                 "action": (np.stack(actions) if t else np.zeros((0, ACTION_DIM), np.float32)),
                 "i_net": np.asarray(i_net), "i_peak": np.asarray(i_peak)},
         episode=episode, meta=full_meta, limit=limit)
-    if buffer is not None:
-        if not record:
-            raise ValueError("buffer given but record=False: nothing to append")
-        if t > 0 and (record_if is None or record_if(result)):
-            buffer.add_episode(episode, meta=full_meta)
-    return result
+
+
+@runtime_checkable
+class BatchAgent(Protocol):
+    """An agent that acts for several episodes at once: one batched inference per chunk boundary.
+
+    Each episode runs in a *slot* (0 .. n_slots − 1); the agent keeps per-slot state (e.g. the
+    sampling-noise generator) so that an episode's actions do not depend on its batch.
+    """
+
+    name: str
+    version: str
+    n_obs_steps: int
+
+    def reset_slot(self, slot: int, seed: int | None) -> None:
+        """Start a new episode in ``slot`` (scene seed, when known)."""
+
+    def act_batch(self, slots: list[int], histories: list[Mapping[str, np.ndarray]],
+                  infos: list[Mapping[str, Any]]) -> list[np.ndarray]:
+        """One chunk (k, 8) per slot, in the order of ``slots`` (arguments as :meth:`Agent.act`)."""
+
+
+@dataclass
+class LockstepEpisode:
+    """One episode for :func:`run_lockstep`.
+
+    Attributes:
+        agent: a :class:`BatchAgent` (may serve several slots) or an :class:`Agent` (one slot).
+        seed: scene seed.
+        on_done: called with the :class:`EpisodeResult` when the episode ends.
+        options: keyword arguments of :func:`episode_loop` (record, meta, max_steps,
+            latency_steps, on_step).
+    """
+
+    agent: Any
+    seed: int | None
+    on_done: Callable[[EpisodeResult], None]
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+def run_lockstep(envs, next_episode: Callable[[int], LockstepEpisode | None]) -> int:
+    """Run episodes on ``len(envs)`` environments in lockstep, batching the agents' inference.
+
+    Every slot (one env each) runs :func:`episode_loop`; at each round all running episodes
+    ask for their next chunk, and the requests of episodes that share a :class:`BatchAgent` are
+    answered by one ``act_batch`` call. A slot whose episode ends asks ``next_episode(slot)``
+    for its next one (``None``: no more work); the run ends when every slot is idle.
+
+    Returns:
+        The number of episodes run.
+    """
+    active: dict[int, tuple[LockstepEpisode, Generator, ChunkRequest]] = {}
+    n_done = 0
+
+    def start(slot: int) -> None:
+        nonlocal n_done
+        while (ep := next_episode(slot)) is not None:
+            reset = getattr(ep.agent, "reset_slot", None)
+            loop = episode_loop(envs[slot], ep.agent, ep.seed, **ep.options,
+                                reset=None if reset is None else (lambda s, r=reset: r(slot, s)))
+            try:
+                active[slot] = (ep, loop, next(loop))
+                return
+            except StopIteration as stop:   # ended before its first chunk (max_steps=0)
+                n_done += 1
+                ep.on_done(stop.value)
+
+    for slot in range(len(envs)):
+        start(slot)
+    while active:
+        groups: dict[int, list[int]] = {}
+        for slot, (ep, _, _) in active.items():
+            groups.setdefault(id(ep.agent), []).append(slot)
+        for slots in groups.values():
+            agent = active[slots[0]][0].agent
+            requests = [active[s][2] for s in slots]
+            if hasattr(agent, "act_batch"):
+                chunks = agent.act_batch(slots, [r[0] for r in requests], [r[1] for r in requests])
+            elif len(slots) == 1:
+                chunks = [agent.act(*requests[0])]
+            else:
+                raise ValueError(f"agent '{agent.name}' serves slots {slots} at once but has no "
+                                 "act_batch; give each slot its own agent")
+            if len(chunks) != len(slots):
+                raise ValueError(f"agent '{agent.name}' returned {len(chunks)} chunks for {len(slots)} slots")
+            for slot, chunk in zip(slots, chunks):
+                ep, loop, _ = active[slot]
+                try:
+                    active[slot] = (ep, loop, loop.send(chunk))
+                except StopIteration as stop:
+                    del active[slot]
+                    n_done += 1
+                    ep.on_done(stop.value)
+                    start(slot)
+    return n_done

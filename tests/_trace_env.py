@@ -90,3 +90,30 @@ class CountingAgent:
             out[i, 0] = 0.001 * self.k
             out[i, 6] = 1.0
         return out
+
+
+class BatchCountingAgent:
+    """CountingAgent for several episodes at once (a :class:`forcediff.rollout.BatchAgent`): one
+    counter per slot; logs the slots of every ``act_batch`` call."""
+
+    name, version, n_obs_steps = "batch_counting", "1", 2
+
+    def __init__(self, chunk=8, env=None):
+        self.chunk = chunk
+        self.k: dict[int, int] = {}
+        self.batches: list[list[int]] = []
+
+    def reset_slot(self, slot, seed):
+        self.k[slot] = 0
+
+    def act_batch(self, slots, histories, infos):
+        self.batches.append(list(slots))
+        out = []
+        for slot in slots:
+            chunk = np.zeros((self.chunk, 8), np.float32)
+            for i in range(self.chunk):
+                self.k[slot] += 1
+                chunk[i, 0] = 0.001 * self.k[slot]
+                chunk[i, 6] = 1.0
+            out.append(chunk)
+        return out

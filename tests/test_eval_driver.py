@@ -133,3 +133,36 @@ def test_bad_settings_are_named(tmp_path):
     from forcediff.workspace.evaluate import checkpoint_jobs
     with pytest.raises(EvaluationError, match="no checkpoint"):
         checkpoint_jobs([], tmp_path)
+
+
+def _no_wall(meta):
+    return {k: v for k, v in meta.items() if k != "wall_time"}
+
+
+def test_lockstep_slots_give_the_same_records_and_resume_keeps_done_scenes(tmp_path):
+    def run(root, n, slots, **kw):
+        jobs = [_job(root, "baseline"), _job(root, "wrench_tactile")]
+        return evaluate(jobs, n, root, env=ScriptedEnv, workers=1, envs_per_worker=slots, max_steps=20,
+                        n_videos=1, progress=False, figures=False, **kw)
+
+    one, three = run(tmp_path / "a", 5, 1), run(tmp_path / "b", 5, 3)
+    assert json_safe(one) == json_safe(three)
+    for name in ("baseline", "wrench_tactile"):
+        ra, rb = read_records(tmp_path / "a" / name), read_records(tmp_path / "b" / name)
+        assert [r.index for r in rb] == list(range(5))
+        for x, y in zip(ra, rb):
+            assert (x.seed, x.outcome, x.n_steps, x.success_time) == (y.seed, y.outcome, y.n_steps, y.success_time)
+            assert _no_wall(x.meta) == _no_wall(y.meta) and set(x.meta) == set(y.meta)
+            for k in ("f_net", "f_peak", "tcp_pos", "action"):
+                np.testing.assert_array_equal(getattr(x, k), getattr(y, k))
+        assert [p.name for p in (tmp_path / "b" / name / "videos").iterdir()] == ["episode_0000.mp4"]
+    seen = []
+    run(tmp_path / "b", 7, 3, resume=True, on_result=seen.append)
+    assert sorted((r["policy"], r["index"]) for r in seen) == [(p, i) for p in ("baseline", "wrench_tactile")
+                                                               for i in (5, 6)]
+    assert len(read_records(tmp_path / "b" / "baseline")) == 7
+
+
+def test_envs_per_worker_must_be_positive(tmp_path):
+    with pytest.raises(EvaluationError, match="envs_per_worker"):
+        evaluate([_job(tmp_path)], 2, tmp_path, env=ScriptedEnv, workers=1, envs_per_worker=0)

@@ -3,9 +3,9 @@ recording into a replay buffer."""
 
 import numpy as np
 import pytest
-from _trace_env import CountingAgent, ForceTraceEnv
+from _trace_env import BatchCountingAgent, CountingAgent, ForceTraceEnv
 
-from forcediff.rollout import ObsHistory, run_episode
+from forcediff.rollout import LockstepEpisode, ObsHistory, run_episode, run_lockstep
 from forcediff.safety import Outcome
 from forcediff.schema import N_ACTION_STEPS, validate_step_arrays
 
@@ -98,3 +98,59 @@ def test_rollout_is_deterministic_given_seed_and_agent():
     b = run_episode(ForceTraceEnv(max_steps=12), CountingAgent(), seed=4)
     for k in a.episode:
         np.testing.assert_array_equal(a.episode[k], b.episode[k])
+
+
+def _lockstep(envs, agents, seeds, **options):
+    """Run ``seeds`` through run_lockstep; slot s uses agents[s]. Returns {seed: result}, slot order."""
+    queue, got, order = list(seeds), {}, []
+
+    def next_episode(slot):
+        if not queue:
+            return None
+        seed = queue.pop(0)
+        order.append((slot, seed))
+        return LockstepEpisode(agents[slot], seed, lambda r, s=seed: got.__setitem__(s, r), dict(options))
+
+    assert run_lockstep(envs, next_episode) == len(seeds)
+    return got, order
+
+
+def _env_for_lockstep():
+    # seeds 0, 3, 6: success at step 13; others: 30 N from step 10 -> excessive force at 17; cut at 40
+    return ForceTraceEnv(net_trace=[0.0] * 10 + [30.0] * 100, success_every=3, success_step=13, max_steps=40)
+
+
+def test_lockstep_gives_every_episode_what_run_episode_gives_it_and_refills_slots():
+    seeds = list(range(7))
+    ref = {s: run_episode(_env_for_lockstep(), CountingAgent(), seed=s, record=True) for s in seeds}
+    got, order = _lockstep([_env_for_lockstep() for _ in range(3)], [CountingAgent() for _ in range(3)],
+                           seeds, record=True)
+    assert sorted(got) == seeds
+    assert [slot for slot, _ in order[:3]] == [0, 1, 2] and len(order) == 7   # 4 refills
+    assert {r.outcome for r in ref.values()} == {Outcome.SUCCESS, Outcome.EXCESSIVE_FORCE}
+    for s in seeds:
+        a, b = ref[s], got[s]
+        assert (a.outcome, a.n_steps, a.limit, a.success_time) == (b.outcome, b.n_steps, b.limit, b.success_time)
+        assert a.meta == b.meta
+        for k in a.traces:
+            np.testing.assert_array_equal(a.traces[k], b.traces[k])
+        for k in a.episode:
+            np.testing.assert_array_equal(a.episode[k], b.episode[k])
+
+
+def test_lockstep_batches_a_shared_batch_agent_once_per_round():
+    agent = BatchCountingAgent()
+    seeds = list(range(5))
+    got, _ = _lockstep([_env_for_lockstep() for _ in range(2)], [agent, agent], seeds)
+    ref = {s: run_episode(_env_for_lockstep(), CountingAgent(), seed=s) for s in seeds}
+    for s in seeds:
+        assert (got[s].outcome, got[s].n_steps) == (ref[s].outcome, ref[s].n_steps)
+        np.testing.assert_array_equal(got[s].traces["action"], ref[s].traces["action"])
+    assert max(len(b) for b in agent.batches) == 2          # both slots in one call
+    assert sum(len(b) for b in agent.batches) == sum(-(-ref[s].n_steps // 8) for s in seeds)
+
+
+def test_lockstep_refuses_a_plain_agent_shared_by_two_slots():
+    agent = CountingAgent()
+    with pytest.raises(ValueError, match="counting.*act_batch"):
+        _lockstep([_env_for_lockstep() for _ in range(2)], [agent, agent], [0, 1])

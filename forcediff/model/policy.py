@@ -46,7 +46,7 @@ from torch import nn
 from forcediff.adapters import LeRobotActionQueue
 from forcediff.data.normalizer import Normalizer
 from forcediff.model.obs_encoder import ObsEncoder, check_modalities
-from forcediff.model.schedulers import DDIMScheduler, DDPMScheduler, make_scheduler
+from forcediff.model.schedulers import DDIMScheduler, DDPMScheduler, Generators, make_scheduler, randn
 from forcediff.model.unet import ConditionalUnet1D
 from forcediff.schema import (
     ACTION_DIM,
@@ -290,14 +290,15 @@ class DiffusionPolicy(LeRobotActionQueue, nn.Module):
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
-    def conditional_sample(self, cond: torch.Tensor,
-                           generator: torch.Generator | None = None) -> torch.Tensor:
-        """Run the sampler from N(0, I) to a normalised action sequence (B, horizon, 8)."""
+    def conditional_sample(self, cond: torch.Tensor, generator: Generators = None) -> torch.Tensor:
+        """Run the sampler from N(0, I) to a normalised action sequence (B, horizon, 8).
+
+        ``generator``: one for the batch or one per row (:func:`forcediff.model.schedulers.randn`).
+        """
         b, dev = cond.shape[0], cond.device
         self.sampler.set_timesteps(self.num_inference_steps)
         steps = self.sampler.timesteps.tolist()
-        noise_dev = generator.device if generator is not None else dev
-        x = torch.randn((b, self.horizon, ACTION_DIM), generator=generator, device=noise_dev).to(dev)
+        x = randn((b, self.horizon, ACTION_DIM), generator, dev)
         if self.compiled:   # a compiled U-Net cannot validate its weight copies inside the graph
             self.unet.refresh_inference_cache()
         film = self.unet.film_params(torch.tensor(steps, device=dev), cond)   # all steps at once
@@ -308,13 +309,13 @@ class DiffusionPolicy(LeRobotActionQueue, nn.Module):
         return x
 
     @torch.no_grad()
-    def predict_action(self, obs: dict[str, torch.Tensor],
-                       generator: torch.Generator | None = None) -> torch.Tensor:
+    def predict_action(self, obs: dict[str, torch.Tensor], generator: Generators = None) -> torch.Tensor:
         """Sample an action chunk for a batch of observation histories.
 
         Args:
             obs: raw schema observations, each (B, n_obs_steps, ...) (see the module docstring).
-            generator: torch.Generator for the sampling noise (same seed -> same actions).
+            generator: torch.Generator for the sampling noise (same seed -> same actions), or
+                one per batch row (row b's noise then depends only on generator b).
         Returns:
             (B, n_action_steps, 8) float32 actions [x, y, z, qx, qy, qz, qw, g] from the current
             step on: unit quaternions in the canonical hemisphere, gripper in {0, 1}.

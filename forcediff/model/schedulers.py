@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Sequence, Union
 
 import numpy as np
 import torch
@@ -58,6 +59,26 @@ def make_betas(num_train_timesteps: int, beta_schedule: str = "squaredcos_cap_v2
     if beta_schedule == "linear":
         return torch.linspace(beta_start, beta_end, num_train_timesteps, dtype=torch.float32)
     raise ValueError(f"beta_schedule must be one of {BETA_SCHEDULES}, got {beta_schedule!r}")
+
+
+Generators = Union[torch.Generator, Sequence[torch.Generator], None]
+"""One generator for the whole batch, one per batch row (each row's noise then depends only on
+its own generator, not on the batch it is in), or None (the global generator)."""
+
+
+def randn(shape, generator: Generators, device, dtype=torch.float32) -> torch.Tensor:
+    """Standard normal noise of ``shape`` (B, ...) on ``device``, drawn on the generator's device
+    (as diffusers does). With a sequence of B generators, row b is drawn from generator b with
+    shape (1, ...), exactly what a batch of one with that generator draws."""
+    shape = tuple(shape)
+    if generator is None or isinstance(generator, torch.Generator):
+        gen_device = generator.device if generator is not None else device
+        return torch.randn(shape, generator=generator, device=gen_device, dtype=dtype).to(device)
+    gens = list(generator)
+    if len(gens) != shape[0]:
+        raise ValueError(f"{len(gens)} generators for a batch of {shape[0]}: give one per row")
+    return torch.cat([torch.randn((1, *shape[1:]), generator=g, device=g.device, dtype=dtype).to(device)
+                      for g in gens])
 
 
 class _NoiseSchedule:
@@ -145,10 +166,9 @@ class _NoiseSchedule:
         return x0
 
     @staticmethod
-    def _randn_like(x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
-        """Standard normal noise like ``x``, drawn on the generator's device (as diffusers does)."""
-        device = generator.device if generator is not None else x.device
-        return torch.randn(x.shape, generator=generator, device=device, dtype=x.dtype).to(x.device)
+    def _randn_like(x: torch.Tensor, generator: Generators) -> torch.Tensor:
+        """Standard normal noise like ``x`` (see :func:`randn`)."""
+        return randn(x.shape, generator, x.device, x.dtype)
 
 
 class DDPMScheduler(_NoiseSchedule):
@@ -176,7 +196,7 @@ class DDPMScheduler(_NoiseSchedule):
         return mean, variance, x0
 
     def step(self, model_output: torch.Tensor, timestep, sample: torch.Tensor,
-             generator: torch.Generator | None = None) -> SchedulerOutput:
+             generator: Generators = None) -> SchedulerOutput:
         """One ancestral step x_t -> x_{t-1}; noise drawn from ``generator`` (none at t = 0)."""
         mean, variance, x0 = self.posterior(model_output, timestep, sample)
         if int(timestep) > 0:
@@ -201,7 +221,7 @@ class DDIMScheduler(_NoiseSchedule):
         return 1.0 if self.set_alpha_to_one else self._acp[0]
 
     def step(self, model_output: torch.Tensor, timestep, sample: torch.Tensor, eta: float = 0.0,
-             generator: torch.Generator | None = None) -> SchedulerOutput:
+             generator: Generators = None) -> SchedulerOutput:
         """x_{t-1} = sqrt(ᾱ_prev) x̂_0 + sqrt(1 − ᾱ_prev − σ²) ε̂ (+ σ z when eta > 0)."""
         t = int(timestep)
         prev_t = t - self._step_ratio()

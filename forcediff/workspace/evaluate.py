@@ -5,7 +5,11 @@ Every checkpoint is evaluated on the same scenes, seeds ``eval_seed(0 .. n_scene
 (:func:`forcediff.rollout.run_episode`) with the environment's impulse monitor and the
 task's 120 s timeout; the policy applies the modality masks stored in its checkpoint.
 Episodes run in worker processes (one per core by default); each worker writes its
-episodes' records itself, the parent shows a progress bar and writes the summaries.
+episodes' records itself, the parent shows a progress bar and writes the summaries. With
+``envs_per_worker=N`` a worker steps N episodes in lockstep (:func:`forcediff.rollout.run_lockstep`,
+the same loop) with one batched ``predict_action`` per chunk boundary; a slot whose episode
+ends takes the next scene of the list all workers share. An episode's ``wall_time`` then
+covers the whole batch while it ran.
 
 Output (one checkpoint)::
 
@@ -172,51 +176,90 @@ def _frame(env, obs: Mapping[str, np.ndarray], height: int = 256) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- workers
 _WORKER: dict[str, Any] = {}
+Task = tuple  # (job, scene index, max_steps, video, latency_steps)
 
 
-def _init_worker(env_spec, threads: int = 1) -> None:
+def _init_worker(env_spec, threads: int = 1, tasks: list | None = None, counter=None, results=None) -> None:
+    """Set up a worker: its env spec, thread count and (with several workers) the shared task
+    list, the shared next-task counter and the queue its results go to."""
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     import torch
 
     torch.set_num_threads(threads)
     _WORKER.clear()
-    _WORKER["env_spec"] = env_spec
-    _WORKER["agents"] = {}
+    _WORKER.update(env_spec=env_spec, agents={}, envs=[], tasks=tasks, counter=counter, results=results)
 
 
-def _env():
-    if "env" not in _WORKER:
-        _WORKER["env"] = _build(_WORKER["env_spec"])
-    return _WORKER["env"]
+def _env(slot: int = 0):
+    envs = _WORKER["envs"]
+    while len(envs) <= slot:
+        envs.append(_build(_WORKER["env_spec"]))
+    return envs[slot]
 
 
-def _run_task(job: PolicyJob, index: int, max_steps: int | None, video: bool, latency_steps: int) -> dict:
-    """Run scene ``index`` for ``job`` in this worker; writes the record (and video)."""
-    from forcediff.rollout import run_episode
+def _agent(job: PolicyJob, slot: int):
+    """The job's agent for ``slot``: one shared by all slots when it acts in batches
+    (:class:`~forcediff.rollout.BatchAgent`), else one per slot."""
+    agents = _WORKER["agents"]
+    if (job.name, 0) not in agents:
+        agents[(job.name, 0)] = _build(job.agent, env=_env(0))
+    first = agents[(job.name, 0)]
+    if slot == 0 or hasattr(first, "act_batch"):
+        return first
+    if (job.name, slot) not in agents:
+        agents[(job.name, slot)] = _build(job.agent, env=_env(slot))
+    return agents[(job.name, slot)]
+
+
+def _episode(task: Task, slot: int, report: Callable[[dict], None]):
+    """The :class:`~forcediff.rollout.LockstepEpisode` of ``task`` in ``slot``: when it ends,
+    its record (and video) is written and its summary line reported."""
+    from forcediff.rollout import LockstepEpisode
     from forcediff.schema import CONTROL_HZ
 
-    env = _env()
-    agents = _WORKER["agents"]
-    if job.name not in agents:
-        agents[job.name] = _build(job.agent, env=env)
+    job, index, max_steps, video, latency_steps = task
+    env = _env(slot)
     frames: list[np.ndarray] = []
     on_step = None
     if video:
         def on_step(obs, info):  # noqa: ARG001
             frames.append(_frame(env, obs))
-    seed = eval_seed(index)
     t0 = time.perf_counter()
-    res = run_episode(env, agents[job.name], seed=seed, record=False, max_steps=max_steps,
-                      latency_steps=latency_steps, on_step=on_step)
-    rec = EpisodeRecord.from_result(res, job.name, index,
-                                    meta={**job.meta, "max_steps": max_steps, "latency_steps": latency_steps})
-    write_record(job.out, rec)
-    if video and frames:
-        from forcediff.sim.video import write_mp4
 
-        write_mp4(Path(job.out) / VIDEO_DIR / f"episode_{index:04d}.mp4", frames, fps=CONTROL_HZ)
-    return {"policy": job.name, "index": index, "outcome": rec.outcome, "success_time": rec.success_time,
-            "n_steps": rec.n_steps, "wall_time": time.perf_counter() - t0}
+    def on_done(res) -> None:
+        rec = EpisodeRecord.from_result(res, job.name, index,
+                                        meta={**job.meta, "max_steps": max_steps, "latency_steps": latency_steps})
+        write_record(job.out, rec)
+        if video and frames:
+            from forcediff.sim.video import write_mp4
+
+            write_mp4(Path(job.out) / VIDEO_DIR / f"episode_{index:04d}.mp4", frames, fps=CONTROL_HZ)
+        report({"policy": job.name, "index": index, "outcome": rec.outcome, "success_time": rec.success_time,
+                "n_steps": rec.n_steps, "wall_time": time.perf_counter() - t0})
+
+    return LockstepEpisode(_agent(job, slot), eval_seed(index), on_done,
+                           {"record": False, "max_steps": max_steps, "latency_steps": latency_steps,
+                            "on_step": on_step})
+
+
+def _run_slots(envs_per_worker: int, report: Callable[[dict], None] | None = None) -> int:
+    """Run this worker's share of the tasks on ``envs_per_worker`` envs in lockstep (one batched
+    inference per chunk boundary); a slot whose episode ends takes the next task of the shared
+    list. Returns the number of episodes run."""
+    from forcediff.rollout import run_lockstep
+
+    tasks, counter = _WORKER["tasks"], _WORKER["counter"]
+    if not tasks:
+        return 0
+    report = report if report is not None else _WORKER["results"].put
+
+    def next_episode(slot: int):
+        with counter.get_lock():
+            i = counter.value
+            counter.value += 1
+        return None if i >= len(tasks) else _episode(tasks[i], slot, report)
+
+    return run_lockstep([_env(s) for s in range(envs_per_worker)], next_episode)
 
 
 def _done(job: PolicyJob, index: int, max_steps) -> bool:
@@ -237,6 +280,39 @@ def recorded_scenes(job: PolicyJob, scenes, max_steps: int | None = None) -> lis
     return [i for i in scenes if _done(job, i, max_steps)]
 
 
+def _collect(futs, results, done: Callable[[dict], None], poll_s: float = 0.2) -> None:
+    """Hand every result the workers put on ``results`` to ``done`` until all futures finish;
+    a failed worker's exception is raised here."""
+    import queue
+
+    while True:
+        try:
+            done(results.get(timeout=poll_s))
+            continue
+        except queue.Empty:
+            pass
+        for f in futs:
+            if f.done() and f.exception() is not None:
+                raise f.exception()
+        if all(f.done() for f in futs):
+            break
+    while True:   # results put just before the last worker finished
+        try:
+            done(results.get(timeout=poll_s))
+        except queue.Empty:
+            return
+
+
+def resolve_envs_per_worker(envs_per_worker, n_tasks: int, n_workers: int) -> int:
+    """Episodes each worker steps in lockstep: an int >= 1 (never more than its share of the
+    tasks), or 'auto' = 1."""
+    if envs_per_worker in (None, "auto"):
+        return 1
+    if int(envs_per_worker) < 1:
+        raise EvaluationError(f"envs_per_worker must be >= 1 or 'auto', got {envs_per_worker}")
+    return max(1, min(int(envs_per_worker), -(-n_tasks // max(1, n_workers))))
+
+
 def resolve_workers(workers) -> int:
     if workers in (None, "auto"):
         return max(1, os.cpu_count() or 1)
@@ -248,7 +324,8 @@ def resolve_workers(workers) -> int:
 def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto",
              max_steps: int | None = None, n_videos: int = 2, latency_steps: int = 0,
              resume: bool = False, progress: bool = True, first_scene: int = 0,
-             on_result: Callable[[dict], None] | None = None, figures: bool = True) -> dict[str, dict]:
+             on_result: Callable[[dict], None] | None = None, figures: bool = True,
+             envs_per_worker=1) -> dict[str, dict]:
     """Evaluate every job on scenes ``first_scene .. first_scene + n_scenes - 1``.
 
     Args:
@@ -257,6 +334,9 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
         out: output root (combined table and figures).
         env: environment spec or callable (default: the simulator with sensor noise).
         workers: processes ('auto' = one per core; 1 = in this process).
+        envs_per_worker: episodes each worker steps in lockstep through the one rollout loop,
+            with one batched ``predict_action`` per chunk boundary (a slot whose episode ends
+            takes the next scene); each episode keeps its own noise generator. 1 = one at a time.
         max_steps: stop episodes after this many steps (counted as timeout); default 120 s.
         n_videos: record videos of the first ``n_videos`` scenes of every policy.
         latency_steps: simulated inference latency (see run_episode).
@@ -286,6 +366,7 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
     # interleave policies scene by scene, so a partial run has every policy on the same scenes
     tasks.sort(key=lambda t: (t[1], [j.name for j in jobs].index(t[0].name)))
     n_workers = min(resolve_workers(workers), max(1, len(tasks)))
+    n_slots = resolve_envs_per_worker(envs_per_worker, len(tasks), n_workers)
     bar = tqdm(total=len(tasks), desc=f"evaluating {len(jobs)} policy(ies) x {n_scenes} scenes", unit="ep",
                disable=not progress, dynamic_ncols=True)
     counts: dict[str, int] = {}
@@ -299,20 +380,20 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
 
     try:
         if n_workers <= 1:
-            _init_worker(env, threads=max(1, os.cpu_count() or 1))
-            for t in tasks:
-                done(_run_task(*t))
-        else:
+            _init_worker(env, max(1, os.cpu_count() or 1), tasks, mp.Value("q", 0))
+            _run_slots(n_slots, report=done)
+        elif tasks:
             ctx = mp.get_context("spawn")
+            results, counter = ctx.Queue(), ctx.Value("q", 0)
             with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker,
-                                     initargs=(env, 1)) as pool:
-                futs = [pool.submit(_run_task, *t) for t in tasks]
+                                     initargs=(env, 1, tasks, counter, results)) as pool:
+                futs = [pool.submit(_run_slots, n_slots) for _ in range(n_workers)]
                 try:
-                    for f in as_completed(futs):
-                        done(f.result())
-                finally:
-                    for f in futs:
-                        f.cancel()
+                    _collect(futs, results, done)
+                except BaseException:
+                    with counter.get_lock():   # the other workers take no further scene
+                        counter.value = len(tasks)
+                    raise
     finally:
         bar.close()
     return write_outputs(jobs, out, scenes, max_steps=max_steps, figures=figures)

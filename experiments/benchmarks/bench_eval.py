@@ -1,0 +1,149 @@
+"""Evaluation throughput: lockstep batches (``envs_per_worker=N``) against one episode at a time.
+
+Both runs evaluate the same policy on the same scenes (``eval_seed(0 .. n-1)``) through
+:func:`forcediff.workspace.evaluate.evaluate` in the same process tree, one after the other:
+
+* **today**: ``workers=auto`` (one process per core, one thread each), one episode at a time;
+* **batched**: ``workers=auto``, each worker steps ``N`` episodes in lockstep with one batched
+  ``predict_action`` per chunk boundary.
+
+Reported: episodes per hour and control steps per second of each run and their ratio, the
+outcome agreement per scene, and — before both — the first chunk of every scene from the real
+environment, one episode at a time against all scenes in one batch (max |Δ| in normalised
+action units). The policy is the pinned desk-like configuration (two ResNet-18s at the 116²
+crop, U-Net [32, 64, 128], DDIM 10) with seeded random weights and a normaliser fitted on a
+synthetic episode, unless ``--checkpoint`` gives a trained one. The machine's load average is
+printed beside every figure.
+
+    python experiments/benchmarks/bench_eval.py [--scenes 20 --envs-per-worker 8 --max-steps 240]
+        [--checkpoint PATH] [--workers auto]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("LP_NUM_THREADS", "1")  # llvmpipe (software GL): one core per worker
+
+import numpy as np  # noqa: E402
+
+BENCH_SEED = 0
+"""Seed of the random benchmark policy's weights."""
+
+
+def bench_policy():
+    """The pinned desk-like configuration with seeded random weights, normaliser fitted on a
+    synthetic episode (an untrained policy: its outcomes test agreement, not skill)."""
+    import torch
+
+    from forcediff.data.normalizer import Normalizer
+    from forcediff.data.synthetic import synthetic_episode
+    from forcediff.model.policy import make_policy
+
+    torch.manual_seed(BENCH_SEED)
+    policy = make_policy("small", {"wrench": True, "tactile": True})
+    policy.set_normalizer(Normalizer().fit(synthetic_episode(256, seed=BENCH_SEED)))
+    return policy.eval()
+
+
+def bench_agent(checkpoint: str | None = None, env=None):
+    """The benchmark's :class:`~forcediff.agents.PolicyAgent` (built in every worker)."""
+    from forcediff.agents import PolicyAgent, load_policy_agent
+
+    if checkpoint:
+        return load_policy_agent(checkpoint, seed=0)
+    return PolicyAgent(bench_policy(), seed=0)
+
+
+def first_chunk_agreement(agent_factory, n_scenes: int) -> float:
+    """max |Δ| (normalised action units) between each scene's first chunk alone and in one batch."""
+    import torch
+
+    from forcediff.rollout import ObsHistory
+    from forcediff.schema import ACTION_KEY
+    from forcediff.sim import CabinetEnv
+    from forcediff.task import eval_seed
+
+    env = CabinetEnv(sensor_noise=True)
+    single, batched = agent_factory(), agent_factory()
+    hists, ref = [], []
+    for i in range(n_scenes):
+        seed = eval_seed(i)
+        obs, info = env.reset(seed=seed)
+        h = ObsHistory(single.n_obs_steps)
+        h.reset(obs)
+        hists.append(h.stacked())
+        single.reset(seed)
+        ref.append(single.act(hists[-1], info))
+        batched.reset_slot(i, seed)
+    got = batched.act_batch(list(range(n_scenes)), hists, [{}] * n_scenes)
+    norm = single.policy.normalizer
+    return max(float((norm.normalize(ACTION_KEY, torch.from_numpy(a))
+                      - norm.normalize(ACTION_KEY, torch.from_numpy(b))).abs().max()) for a, b in zip(ref, got))
+
+
+def run(label: str, agent, n_scenes: int, out: Path, workers, envs_per_worker: int, max_steps: int) -> dict:
+    from forcediff.analysis.records import read_records
+    from forcediff.workspace.evaluate import PolicyJob, evaluate
+
+    job = PolicyJob("bench", out, agent, {"checkpoint": "bench", "modalities": {"wrench": True, "tactile": True}})
+    load0 = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    evaluate([job], n_scenes, out, workers=workers, envs_per_worker=envs_per_worker, max_steps=max_steps,
+             n_videos=0, progress=False, figures=False)
+    wall = time.perf_counter() - t0
+    recs = read_records(out)
+    steps = sum(r.n_steps for r in recs)
+    res = {"label": label, "wall_s": wall, "episodes_per_hour": 3600 * len(recs) / wall,
+           "steps_per_s": steps / wall, "outcomes": {r.index: (r.outcome, r.n_steps) for r in recs},
+           "load_before": load0, "load_after": os.getloadavg()[0]}
+    print(f"{label}: {len(recs)} episodes, {steps} steps in {wall:.1f} s -> {res['episodes_per_hour']:.0f} "
+          f"episodes/h, {res['steps_per_s']:.1f} steps/s (load average {load0:.1f} -> {res['load_after']:.1f})",
+          flush=True)
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenes", type=int, default=20)
+    ap.add_argument("--envs-per-worker", type=int, default=8)
+    ap.add_argument("--workers", default="auto")
+    ap.add_argument("--max-steps", type=int, default=240, help="cut episodes here (24 s of task time)")
+    ap.add_argument("--checkpoint", default=None, help="a trained checkpoint instead of the random policy")
+    ap.add_argument("--json", default=None, help="write the results here")
+    args = ap.parse_args()
+
+    import torch
+
+    torch.set_num_threads(1)
+    agent = functools.partial(bench_agent, args.checkpoint)
+    print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}; policy: "
+          f"{args.checkpoint or 'pinned desk-like configuration, random weights'}", flush=True)
+    dmax = first_chunk_agreement(agent, min(args.scenes, 10 if args.scenes >= 10 else args.scenes))
+    print(f"first chunk, one episode vs one batch of the scenes: max |delta| = {dmax:.2e} (normalised units)",
+          flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        base = run("today (one episode at a time)", agent, args.scenes, Path(tmp) / "one", args.workers, 1,
+                   args.max_steps)
+        bat = run(f"batched (envs_per_worker={args.envs_per_worker})", agent, args.scenes, Path(tmp) / "batched",
+                  args.workers, args.envs_per_worker, args.max_steps)
+    same = sum(base["outcomes"][i][0] == bat["outcomes"][i][0] for i in base["outcomes"])
+    same_len = sum(base["outcomes"][i] == bat["outcomes"][i] for i in base["outcomes"])
+    ratio = bat["episodes_per_hour"] / base["episodes_per_hour"]
+    print(f"\nepisodes/h ratio batched / today: {ratio:.2f}x; outcome agreement {same}/{len(base['outcomes'])} "
+          f"scenes (same outcome and length: {same_len})")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"first_chunk_max_delta": dmax, "today": base, "batched": bat,
+                                               "ratio": ratio, "agree": same, "agree_len": same_len,
+                                               "n": len(base["outcomes"])}, indent=2, default=str) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -89,7 +89,8 @@ def test_noise_of_one_scene_does_not_depend_on_its_batch(episode):
 
 
 def test_eval_driver_lockstep_on_the_real_env_matches_one_episode_at_a_time(tmp_path, episode):
-    """10 scenes of the real CabinetEnv, cut after the first chunk: records of envs_per_worker=4
+    """10 scenes of the real CabinetEnv (physics and force sensors; no renderer, so the camera
+    reads zeros), cut after the first chunk: records of envs_per_worker=4
     have the fields of the one-episode run and first chunks within 1e-3 (normalised units)."""
     from forcediff.analysis.records import read_records
     from forcediff.sim.env import CabinetEnv
@@ -100,7 +101,8 @@ def test_eval_driver_lockstep_on_the_real_env_matches_one_episode_at_a_time(tmp_
     for slots in (1, 4):
         job = PolicyJob("wrench_tactile", tmp_path / str(slots), lambda env=None: PolicyAgent(policy, seed=3),
                         {"checkpoint": "tiny.pt", "modalities": {"wrench": True, "tactile": True}})
-        s = evaluate([job], 10, tmp_path / str(slots), env=CabinetEnv, workers=1, envs_per_worker=slots,
+        s = evaluate([job], 10, tmp_path / str(slots), env=lambda: CabinetEnv(camera=False), workers=1,
+                     envs_per_worker=slots,
                      max_steps=policy.n_action_steps, n_videos=0, progress=False, figures=False)
         out[slots] = (s["wrench_tactile"], read_records(tmp_path / str(slots)))
     (s1, r1), (s4, r4) = out[1], out[4]

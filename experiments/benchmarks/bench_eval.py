@@ -10,9 +10,9 @@ Both runs evaluate the same policy on the same scenes (``eval_seed(0 .. n-1)``) 
 Reported: episodes per hour and control steps per second of each run and their ratio, the
 outcome agreement per scene, and — before both — the first chunk of every scene from the real
 environment, one episode at a time against all scenes in one batch (max |Δ| in normalised
-action units). The policy is the pinned desk-like configuration (two ResNet-18s at the 116²
-crop, U-Net [32, 64, 128], DDIM 10) with seeded random weights and a normaliser fitted on a
-synthetic episode, unless ``--checkpoint`` gives a trained one. The machine's load average is
+action units). The policy is the network of ``scale=desk`` (two ResNet-18s, the camera at
+64² cropped to 58², U-Net [128, 256, 512], DDIM 10, fp32) with seeded random weights and a
+normaliser fitted on a synthetic episode, unless ``--checkpoint`` gives a trained one. The machine's load average is
 printed beside every figure.
 
     python experiments/benchmarks/bench_eval.py [--scenes 20 --envs-per-worker 8 --max-steps 240]
@@ -36,11 +36,13 @@ import numpy as np  # noqa: E402
 
 BENCH_SEED = 0
 """Seed of the random benchmark policy's weights."""
+DESK_POLICY = {"down_dims": [128, 256, 512], "camera_resize": [64, 64], "crop_size": [58, 58]}
+"""The network of ``conf/scale/desk.yaml`` (its action_position only changes the target's units)."""
 
 
 def bench_policy():
-    """The pinned desk-like configuration with seeded random weights, normaliser fitted on a
-    synthetic episode (an untrained policy: its outcomes test agreement, not skill)."""
+    """The desk network with seeded random weights, normaliser fitted on a synthetic episode (an
+    untrained policy: its outcomes test agreement, not skill)."""
     import torch
 
     from forcediff.data.normalizer import Normalizer
@@ -48,7 +50,7 @@ def bench_policy():
     from forcediff.model.policy import make_policy
 
     torch.manual_seed(BENCH_SEED)
-    policy = make_policy("small", {"wrench": True, "tactile": True})
+    policy = make_policy("small", {"wrench": True, "tactile": True}, **DESK_POLICY)
     policy.set_normalizer(Normalizer().fit(synthetic_episode(256, seed=BENCH_SEED)))
     return policy.eval()
 
@@ -125,7 +127,7 @@ def main() -> None:
     torch.set_num_threads(1)
     agent = functools.partial(bench_agent, args.checkpoint)
     print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}; policy: "
-          f"{args.checkpoint or 'pinned desk-like configuration, random weights'}", flush=True)
+          f"{args.checkpoint or 'desk network, random weights'}", flush=True)
     dmax = first_chunk_agreement(agent, min(args.scenes, 10 if args.scenes >= 10 else args.scenes))
     print(f"first chunk, one episode vs one batch of the scenes: max |delta| = {dmax:.2e} (normalised units)",
           flush=True)

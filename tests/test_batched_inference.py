@@ -88,6 +88,7 @@ def test_noise_of_one_scene_does_not_depend_on_its_batch(episode):
     assert np.abs(other.act_batch([0], [hist[0]], [{}])[0] - outs[0]).max() > 1e-3
 
 
+@pytest.mark.slow   # 20 CabinetEnv resets and 5 envs: seconds quiet, minutes on a loaded machine
 def test_eval_driver_lockstep_on_the_real_env_matches_one_episode_at_a_time(tmp_path, episode):
     """10 scenes of the real CabinetEnv (physics and force sensors; no renderer, so the camera
     reads zeros), cut after the first chunk: records of envs_per_worker=4

@@ -628,6 +628,12 @@ def report(opts: dict, cfg, dataset: Path, num_epochs: int, log: Log, argv: list
             training[a]["wall_time_s"] = sum(s["wall_s"] for s in log.stages if s["stage"] == f"train:{a}")
     rows, missing = curve_rows(opts, num_epochs) if opts["curve"] else ([], [])
     traces, stats = demonstrations(cfg, dataset)
+    notes = [f"Settings: `conf/scale/{opts['scale']}.yaml` (its comments name every departure from the "
+             f"paper); training budget {num_epochs} epochs, the same for all four policies."]
+    if opts["curve"]:
+        cs = curve_scenes(opts)
+        notes.append(f"Learning curve: `{CURVE_POLICY}` after each of {opts['curve_points']} parts of its "
+                     f"budget, on `eval_seed` indices {cs.start}–{cs.stop - 1}.")
     res = StudyResults(
         scale=opts["scale"],
         command=f"python experiments/ablation_study.py scale={opts['scale']}",
@@ -644,13 +650,7 @@ def report(opts: dict, cfg, dataset: Path, num_epochs: int, log: Log, argv: list
         stages=log.stages,
         commands=log.commands,
         versions=versions(),
-        notes=[
-            f"Learning curve: `{CURVE_POLICY}` after each of {opts['curve_points']} parts of its "
-            f"{num_epochs}-epoch budget, on `eval_seed` indices {curve_scenes(opts).start}–"
-            f"{curve_scenes(opts).stop - 1}."
-        ]
-        if opts["curve"]
-        else [],
+        notes=notes,
     )
     return write_study_report(opts["results"], res)
 

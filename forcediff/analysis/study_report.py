@@ -312,7 +312,8 @@ def write_study_report(results_dir, res: StudyResults) -> Path:
         for s in res.stages
     )
     times = "; ".join(
-        f"`{k}` {_fmt(s['success_time_mean'])} ± {_fmt(s['success_time_sem'])} s"
+        f"`{k}` {_fmt(s['success_time_mean'])} ± {_fmt(s['success_time_sem'])} s ({s['success']} successes)"
+        if s["success"] else f"`{k}` – (no success)"
         for k, s in summaries.items()
     )
     md = f"""# Force ablation study — scale `{res.scale}`

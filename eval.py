@@ -4,7 +4,7 @@ Several at once (same scenes, one summary each, a combined table)::
 
     python eval.py 'checkpoints=[runs/a/checkpoints/latest.pt,runs/b/checkpoints/latest.pt]' out=DIR
 
-Writes DIR/summary.json (n, success, timeout, excessive_force, success_time_mean,
+Writes DIR/summary.json (n, success, timeout, excessive_force, fault, success_time_mean,
 success_time_sem, failed_reactions, ...), per-episode records in DIR/episodes/, videos of the
 first episodes, the outcome table (table.md / table.csv) and force–motion heatmaps. Settings:
 conf/eval.yaml; the driver is forcediff/workspace/evaluate.py.
@@ -57,7 +57,8 @@ def main(cfg: DictConfig) -> None:
         t = "–" if s["success_time_mean"] != s["success_time_mean"] else \
             f"{s['success_time_mean']:.1f} ± {s['success_time_sem']:.1f} s"
         print(f"{name}: {s['success']}/{s['n']} success, {s['timeout']} timeout, {s['excessive_force']} "
-              f"excessive force; success time {t}; {s['failed_reactions']} failed reactions")
+              f"excessive force, {s.get('fault', 0)} sensor fault; success time {t}; "
+              f"{s['failed_reactions']} failed reactions")
     print(f"table: {cfg.out}/table.md")
 
 

@@ -82,6 +82,7 @@ def summarize(rows: list[dict], wall: float) -> dict:
         "excessive_force_by_limit": {k: sum(r["limit"] == k for r in exc)
                                      for k in sorted({r["limit"] for r in exc})},
         "timeout_rate": len(tout) / n if n else 0.0,
+        "fault_rate": sum(r["outcome"] == "fault" for r in rows) / n if n else 0.0,
         "median_success_time_s": float(np.median(st)) if st else None,
         "failed_reactions_total": int(sum(r["failed_reactions"] for r in rows)),
         "grasped_rate": sum(bool(r["grasped"]) for r in rows) / n if n else 0.0,

@@ -25,7 +25,7 @@ def main(cfg) -> None:
 
     summaries = run_real_eval(to_dataclass(cfg, RealEvalConfig))
     for name, s in summaries.items():
-        print(name, {k: s[k] for k in s if k in ("n", "success", "timeout", "excessive_force")})
+        print(name, {k: s[k] for k in s if k in ("n", "success", "timeout", "excessive_force", "fault")})
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
+from forcediff.arguments import checked_int
 from forcediff.safety import Outcome
 from forcediff.task import train_seed
 
@@ -40,7 +41,7 @@ class CollectionError(RuntimeError):
 def default_dataset_path(task: str, n_demos: int, root: str | os.PathLike = DATA_ROOT) -> Path:
     """Where a collection of ``n_demos`` for ``task`` lives by default: keyed by task and
     size, so a small and a paper-size collection never top each other up."""
-    return Path(root) / task / f"demos_{int(n_demos)}.zarr"
+    return Path(root) / task / f"demos_{checked_int('n_demos', n_demos, 0, error=CollectionError)}.zarr"
 
 
 @dataclass
@@ -148,8 +149,8 @@ def collect_demos(out: str | os.PathLike, n_demos: int, env: Mapping[str, Any] |
         env, agent: Hydra-style specs (defaults: the simulator with sensor noise and the
             scripted expert).
         workers: processes running episodes ('auto' = one per core; 0 or 1 = in this process).
-        max_attempts: cap on new attempts in this run (default 5 x missing + 10); reaching it
-            raises :class:`CollectionError`.
+        max_attempts: cap on new attempts in this run (>= 1; default 5 x missing + 10);
+            reaching it raises :class:`CollectionError`.
         progress: show a tqdm bar with successes, discards and ETA.
         keep: 'success' (the paper's rule) or 'all' (keep every episode; for debugging).
 
@@ -158,8 +159,9 @@ def collect_demos(out: str | os.PathLike, n_demos: int, env: Mapping[str, Any] |
     """
     from forcediff.data.replay_buffer import ReplayBuffer
 
-    if n_demos < 0:
-        raise CollectionError(f"n_demos must be >= 0, got {n_demos}")
+    n_demos = checked_int("n_demos", n_demos, 0, error=CollectionError)
+    max_attempts = checked_int("max_attempts", max_attempts, 1, optional=True, error=CollectionError,
+                               hint="null = 5 x missing + 10; 0 would stop before the first attempt")
     if keep not in ("success", "all"):
         raise CollectionError(f"keep must be 'success' or 'all', got {keep!r}")
     env = dict(env or DEFAULT_ENV)

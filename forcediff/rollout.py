@@ -25,6 +25,7 @@ from typing import Any, Callable, Generator, Mapping, Protocol, runtime_checkabl
 
 import numpy as np
 
+from forcediff.arguments import checked_int
 from forcediff.safety import Outcome, net_force, peak_taxel_force
 from forcediff.schema import ACTION_DIM, ACTION_KEY, CONTROL_HZ, MAX_EPISODE_STEPS, OBS_KEYS, POSE_POS
 
@@ -64,7 +65,8 @@ class EpisodeResult:
 
     Attributes:
         seed: scene seed passed to ``env.reset``.
-        outcome: success, timeout or excessive_force.
+        outcome: success, timeout, excessive_force or fault (a sensor reported an impossible
+            value; the environment stopped the episode).
         success_time: s of episode time at success (release of the target), else None.
         n_steps: actions executed (T).
         sim_time: episode time at the end, s.
@@ -149,14 +151,15 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
 
     Args:
         env: gymnasium-style environment producing schema observations; ``info`` carries
-            ``outcome``, and may carry ``success_time``, ``sim_time`` and ``impulse``.
+            ``outcome`` (a terminal outcome already in ``reset``'s info ends the episode with
+            no step), and may carry ``success_time``, ``sim_time`` and ``impulse``.
         agent: see :class:`Agent`.
         seed: scene seed for ``env.reset(seed=seed)``.
         buffer: a :class:`~forcediff.data.replay_buffer.ReplayBuffer` to append the episode
             to (atomically), subject to ``record_if`` (default: always).
         record: keep the episode's arrays in the result (needed for ``buffer``).
         meta: extra metadata stored with the episode.
-        max_steps: stop (as timeout) after this many actions; default the task's 120 s.
+        max_steps: stop (as timeout) after this many actions (>= 1); default the task's 120 s.
         latency_steps: simulated inference latency in control steps. While a chunk is being
             computed the previous command is held; the chunk's first ``latency_steps``
             actions, already in the past when it arrives, are skipped. 0 = synchronous.
@@ -202,9 +205,8 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
         reset: called with ``seed`` right after ``env.reset`` (default ``agent.reset``); a
             batched agent passes its per-episode reset.
     """
-    max_steps = MAX_EPISODE_STEPS if max_steps is None else int(max_steps)
-    if latency_steps < 0:
-        raise ValueError(f"latency_steps must be >= 0, got {latency_steps}")
+    max_steps = MAX_EPISODE_STEPS if max_steps is None else checked_int("max_steps", max_steps, 1)
+    latency_steps = checked_int("latency_steps", latency_steps, 0)
     wall0 = time.perf_counter()
     obs, info = env.reset(seed=seed)
     (agent.reset if reset is None else reset)(seed)
@@ -218,7 +220,9 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     tcp_pos = [np.asarray(obs["tcp_pose"][POSE_POS], dtype=np.float64)]
     i_net: list[float] = []
     i_peak: list[float] = []
-    terminated = truncated = False
+    # an environment may end the episode at reset (a sensor fault on the first reading)
+    terminated = _outcome_of(info, False, False) != Outcome.RUNNING
+    truncated = False
     held_action: np.ndarray | None = None
     t = 0
 

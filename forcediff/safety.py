@@ -5,6 +5,14 @@ F_peak = max over all taxels of the triaxial force norm, averaged over the previ
          (max over taxels first, then the time average).
 I = F · δt_react; an episode fails with excessive force when I_net ≥ 20.8 N·s or
 I_peak ≥ 4.8 N·s. Samples before the first count as zero force.
+
+Sensor faults: a wrench, tactile or pressure reading that is NaN/inf or outside the schema's
+possible range (:data:`forcediff.schema.VALUE_RANGES`) is a *fault*, reported in
+:attr:`ImpulseStatus.fault`; the environments end the episode with :attr:`Outcome.FAULT`
+and stop the arm. The faulty sample enters the windows as its possible part (non-finite
+components as 0, the rest clipped to the range), so the windowed forces stay finite and a
+real push that follows is still caught as fast as ever (a NaN must never blind the monitor
+for a whole window: ``NaN >= limit`` is false).
 """
 
 from __future__ import annotations
@@ -15,7 +23,7 @@ from enum import Enum
 
 import numpy as np
 
-from forcediff.schema import CONTROL_HZ, N_ACTION_STEPS
+from forcediff.schema import CONTROL_HZ, N_ACTION_STEPS, VALUE_RANGES, value_problem
 
 F_NET: float = 26.0
 """Net force threshold on ‖F_wrench‖, N."""
@@ -41,6 +49,8 @@ class Outcome(str, Enum):
     SUCCESS = "success"
     TIMEOUT = "timeout"
     EXCESSIVE_FORCE = "excessive_force"
+    FAULT = "fault"
+    """A sensor reported an impossible value (NaN/inf or beyond its range); a failure."""
     RUNNING = "running"
 
 
@@ -72,6 +82,27 @@ class ImpulseStatus:
     """Instantaneous (this sample's) net force, N."""
     f_peak_now: float
     """Instantaneous peak taxel force, N."""
+    fault: str | None = None
+    """Why this sample's wrench, tactile or pressure reading is impossible, else None."""
+
+
+def possible_part(key: str, values) -> np.ndarray:
+    """``values`` of ``key`` with non-finite components replaced by 0 and the rest clipped to
+    the key's possible range (what a faulty sample contributes to the monitor's windows)."""
+    x = np.asarray(values, dtype=np.float64)
+    lo, hi = VALUE_RANGES[key]
+    return np.clip(np.where(np.isfinite(x), x, 0.0), lo, hi)
+
+
+def sensor_fault(wrench, tactile, pressure=None) -> str | None:
+    """The first impossible reading among wrench (6,), tactile (2, 49, 3) and pressure (1,)
+    (pressure optional), described with its key; None when all are possible."""
+    for key, v in (("wrench", wrench), ("tactile", tactile), ("pressure", pressure)):
+        if v is not None:
+            problem = value_problem(key, v)
+            if problem:
+                return problem
+    return None
 
 
 class ImpulseMonitor:
@@ -102,8 +133,13 @@ class ImpulseMonitor:
         self._peak = deque([0.0] * self.window, maxlen=self.window)
         self.last: ImpulseStatus | None = None
 
-    def update(self, wrench, tactile) -> ImpulseStatus:
-        """Add one measured sample: wrench (6,) N/N·m, tactile (2, 49, 3) N."""
+    def update(self, wrench, tactile, pressure=None) -> ImpulseStatus:
+        """Add one measured sample: wrench (6,) N/N·m, tactile (2, 49, 3) N and, when given,
+        pressure (1,) kPa (checked for faults only). An impossible reading sets
+        ``fault`` and enters the windows as its :func:`possible_part`."""
+        fault = sensor_fault(wrench, tactile, pressure)
+        if fault is not None:
+            wrench, tactile = possible_part("wrench", wrench), possible_part("tactile", tactile)
         fn = float(net_force(wrench))
         fp = float(peak_taxel_force(tactile))
         self._net.append(fn)
@@ -117,17 +153,26 @@ class ImpulseMonitor:
         warning = (f_net >= self.warning_fraction * self.f_net_threshold
                    or f_peak >= self.warning_fraction * self.f_peak_threshold)
         self.last = ImpulseStatus(f_net, f_peak, i_net, i_peak, bool(over_net or over_peak),
-                                  limit, bool(warning), fn, fp)
+                                  limit, bool(warning), fn, fp, fault)
         return self.last
 
 
+FAILED_OUTCOMES: tuple[Outcome, ...] = (Outcome.TIMEOUT, Outcome.EXCESSIVE_FORCE, Outcome.FAULT)
+"""Final outcomes that count as failures in success rates."""
+TERMINAL_OUTCOMES: tuple[Outcome, ...] = (Outcome.SUCCESS, Outcome.EXCESSIVE_FORCE, Outcome.FAULT)
+"""Outcomes that end an episode at once (``terminated``; a timeout is ``truncated``)."""
+
+
 def classify_outcome(succeeded: bool, exceeded: bool, elapsed_s: float,
-                     timeout_s: float | None = None) -> Outcome:
-    """Outcome of an episode at one step: excessive force wins over success (the limit is
-    judged first), success over timeout; otherwise still running."""
+                     timeout_s: float | None = None, fault: bool = False) -> Outcome:
+    """Outcome of an episode at one step: a sensor fault wins (the forces that would judge the
+    step cannot be trusted), then excessive force (the limit is judged before success), then
+    success, then timeout; otherwise still running."""
     from forcediff.schema import EPISODE_TIMEOUT_S
 
     timeout_s = EPISODE_TIMEOUT_S if timeout_s is None else timeout_s
+    if fault:
+        return Outcome.FAULT
     if exceeded:
         return Outcome.EXCESSIVE_FORCE
     if succeeded:

@@ -32,6 +32,7 @@ Quaternions
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -118,6 +119,82 @@ ACTION_QUAT = slice(3, 7)
 ACTION_GRIPPER = 7
 POSE_POS = slice(0, 3)
 POSE_QUAT = slice(3, 7)
+
+# --------------------------------------------------------------------------------------
+# Possible values: a reading outside these is a sensor fault, never a measurement
+# --------------------------------------------------------------------------------------
+WRENCH_FORCE_RANGE_N: float = 200.0
+"""|F| per axis of a possible wrench reading, N: no contact of this task comes near it (the
+simulated drive saturates at 50 N per axis and the 26 N net threshold ends an episode long
+before); a larger reading is a fault of the joint-torque estimate."""
+WRENCH_TORQUE_RANGE_NM: float = 40.0
+"""|τ| per axis of a possible wrench reading, N·m (the simulated yaw drive saturates at 8 N·m)."""
+TACTILE_RANGE_N: float = 30.0
+"""|f| per axis of a possible taxel reading, N: five times F_peak, and below the serial link's
+±32.8 N full scale at the default calibration, so a saturated taxel reads as a fault."""
+PRESSURE_RANGE_KPA: tuple[float, float] = (-101.325, 100.0)
+"""Possible suction line gauge pressures, kPa: nothing is below vacuum (−101.325 kPa gauge),
+and the line has no source of overpressure."""
+TCP_POSITION_RANGE_M: float = 2.0
+"""|x|, |y|, |z| of a possible TCP position in the cabinet frame, m (the arm reaches < 1 m)."""
+
+VALUE_RANGES: dict[str, tuple[np.ndarray, np.ndarray]] = {
+    "wrench": (-np.r_[[WRENCH_FORCE_RANGE_N] * 3, [WRENCH_TORQUE_RANGE_NM] * 3],
+               np.r_[[WRENCH_FORCE_RANGE_N] * 3, [WRENCH_TORQUE_RANGE_NM] * 3]),
+    "tactile": (np.full(3, -TACTILE_RANGE_N), np.full(3, TACTILE_RANGE_N)),
+    "pressure": (np.array([PRESSURE_RANGE_KPA[0]]), np.array([PRESSURE_RANGE_KPA[1]])),
+    "tcp_pose": (np.r_[[-TCP_POSITION_RANGE_M] * 3, [-1.0 - 1e-3] * 4],
+                 np.r_[[TCP_POSITION_RANGE_M] * 3, [1.0 + 1e-3] * 4]),
+}
+"""key -> (low, high) per component of the last axis: the physically possible readings.
+Camera bytes are always possible; actions are checked by the environments."""
+SENSOR_KEYS: tuple[str, ...] = ("wrench", "tactile", "pressure")
+"""The measured signals whose readings the safety monitor checks every step."""
+
+
+def value_problem(key: str, values) -> str | None:
+    """Why ``values`` (..., *field shape) of ``key`` are not a possible reading, or None.
+
+    Non-finite values and values outside :data:`VALUE_RANGES` are problems; the message names
+    the key, the first offending component and its value (with the unit).
+    """
+    if key not in VALUE_RANGES:
+        return None
+    x = np.asarray(values, dtype=np.float64)
+    lo, hi = VALUE_RANGES[key]
+    bad = ~np.isfinite(x) | (x < lo) | (x > hi)
+    if not bad.any():
+        return None
+    idx = tuple(int(i) for i in np.argwhere(bad)[0])
+    v, c = x[idx], idx[-1]
+    where = f"'{key}'[{', '.join(map(str, idx))}]"
+    if not np.isfinite(v):
+        return f"{where} is {v} (non-finite)"
+    return (f"{where} = {v:.6g} {ALL_FIELDS[key].unit} is outside the possible range "
+            f"[{lo[c]:.6g}, {hi[c]:.6g}]")
+
+
+def check_values(arrays: Mapping[str, np.ndarray], keys=None) -> None:
+    """Raise :class:`SchemaError` naming the first key of ``keys`` (default: every key with a
+    range that ``arrays`` holds) whose values are non-finite or impossible."""
+    for k in (keys if keys is not None else [k for k in VALUE_RANGES if k in arrays]):
+        problem = value_problem(k, arrays[k])
+        if problem:
+            raise SchemaError(problem)
+
+
+def suction_command(g) -> bool:
+    """The suction valve state an action's gripper value ``g`` commands (g > 0.5 = on).
+
+    Raises:
+        ValueError: ``g`` is NaN or inf (``NaN > 0.5`` is false and would switch the valve off
+            silently; ``bool(NaN)`` is true and would switch it on).
+    """
+    v = float(g)
+    if not math.isfinite(v):
+        raise ValueError(f"suction command (action[{ACTION_GRIPPER}]) is {v}; refused (must be finite)")
+    return v > 0.5
+
 
 ALL_FIELDS: dict[str, Field] = {**OBS_FIELDS, ACTION_KEY: ACTION_FIELD}
 """Every array a replay buffer episode holds, per time step."""

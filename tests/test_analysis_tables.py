@@ -3,6 +3,7 @@
 import csv
 import math
 
+import numpy as np
 import pytest
 from statsmodels.stats.proportion import proportion_confint, proportions_ztest
 
@@ -83,3 +84,20 @@ def test_outcome_figure_is_written(tmp_path):
     assert (tmp_path / "outcomes.pdf").stat().st_size > 1000
     import matplotlib.pyplot as plt
     plt.close(fig)
+
+
+def test_fault_is_its_own_column_and_a_failure_and_old_summaries_count_none():
+    from forcediff.analysis.records import EpisodeRecord, summarize
+
+    T = 5
+    recs = [EpisodeRecord("wrench", 10 + i, i, o, 3.0 if o == "success" else None, T - 1,
+                          np.zeros(T), np.zeros(T), np.zeros((T, 3)), np.zeros((T - 1, 8)))
+            for i, o in enumerate(["success", "fault", "fault", "timeout"])]
+    s = summarize(recs)
+    assert (s["success"], s["fault"], s["timeout"], s["success_rate"]) == (1, 2, 1, 0.25)
+    old = {"n": 4, "success": 1, "timeout": 3, "excessive_force": 0}  # written before faults existed
+    rows = outcome_rows({"wrench": s, "baseline": old})
+    by = {r["policy"]: r for r in rows}
+    assert by["wrench"]["fault_rate"] == 0.5 and by["baseline"]["fault"] == 0
+    header = to_markdown(rows).splitlines()[0]
+    assert header.split(" | ")[2:6] == ["success", "timeout", "excessive force", "sensor fault"]

@@ -293,3 +293,78 @@ def test_excessive_force_ends_episode_and_stops_the_arm(clock, sensors):
     assert arm.stopped and "excessive force" in arm.stop_reason
     assert res.traces["f_net"][-1] == pytest.approx(30.0, abs=0.01)
     assert ("Stop", ()) in rdk.SIM.sim_log
+
+
+# ---------------------------------------------------------------------------------- sensor faults
+class Hold:
+    name, version, n_obs_steps = "hold", "1", 1
+
+    def reset(self, seed):
+        pass
+
+    def act(self, obs, info):
+        return make_action([0.1, 0.0, 0.06], 0.0, False)[None]
+
+
+def test_nan_wrench_is_a_fault_that_stops_the_arm_and_never_blinds_the_monitor(clock, sensors):
+    """The issue's example on the emulated arm: a NaN wrench sample, then a 100 N push."""
+    from forcediff.safety import ImpulseMonitor
+
+    env, arm = _env(clock, sensors)
+    n = {"reads": 0, "start": None}
+
+    def wrench(pose_rdk):  # steps 1-2 clean, step 3 NaN, then the environment pushes with 100 N
+        n["reads"] += 1
+        k = n["reads"] - n["start"] if n["start"] is not None else 0
+        fx = 0.0 if k <= 2 else (np.nan if k == 3 else -100.0)
+        return FRAMES.schema_to_rdk_wrench(np.array([fx, 0, 0, 0, 0, 0]))
+
+    class HoldFromNow(Hold):
+        def act(self, obs, info):
+            if n["start"] is None:
+                n["start"] = n["reads"]  # reads after the reset observation are steps 1, 2, ...
+            return super().act(obs, info)
+
+    rdk.SIM.sim_wrench_fn = wrench
+    res = run_episode(env, HoldFromNow(), seed=0, max_steps=50, record=False)
+    assert res.outcome == Outcome.FAULT and res.n_steps == 3
+    assert arm.stopped and arm.stop_reason.startswith("sensor fault: 'wrench'[0] is nan")
+    assert ("Stop", ()) in rdk.SIM.sim_log
+    # the same monitor fed on past the NaN catches the push on its 3rd sample, as without it
+    m, tactile = ImpulseMonitor(), sensors[0]
+    statuses = [m.update(arm.read()[1], tactile.read()) for _ in range(8)]
+    assert [s.exceeded for s in statuses[:3]] == [False, False, True]
+    assert statuses[0].fault is None and statuses[0].f_net_now == pytest.approx(100.0, abs=0.01)
+
+
+def test_nan_suction_command_is_refused_and_the_valve_is_untouched(clock, sensors):
+    env, arm = _env(clock, sensors)
+    env.reset(seed=0)
+    env.step(make_action([0.1, 0.0, 0.06], 0.0, True))  # valve on
+    n_log = len(rdk.SIM.sim_log)
+    bad = make_action([0.1, 0.0, 0.06], 0.0, True)
+    bad[7] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(bad)
+    assert arm.stopped and rdk.SIM.sim_digital_outputs[3] is True
+    assert not [c for c in rdk.SIM.sim_log[n_log:] if c[0] == "SetDigitalOutputs"]
+    with pytest.raises(ValueError, match="suction command"):
+        arm.set_valve(float("nan"))  # bool(NaN) is True: refused at the device too
+    with pytest.raises(ValueError, match="suction command"):
+        sensors[1].set_valve(float("nan"))
+
+
+def test_dead_taxel_on_the_serial_board_is_a_fault(clock, sensors):
+    """The emulated board sends a dead (NaN) taxel as the full-scale count, -32.768 N."""
+    tactile, _, emu = sensors
+    env, arm = _env(clock, sensors)
+    env.reset(seed=0)
+    dead = np.zeros((2, 49, 3))
+    dead[1, 10, 2] = np.nan
+    emu.forces_fn = lambda t: dead
+    deadline = time.monotonic() + 5.0
+    while tactile.read()[1, 10, 2] > -32 and time.monotonic() < deadline:
+        time.sleep(0.005)
+    _, _, terminated, _, info = env.step(make_action([0.1, 0.0, 0.06], 0.0, False))
+    assert terminated and info["outcome"] == "fault"
+    assert "'tactile'[1, 10, 2] = -32.768 N is outside the possible range" in arm.stop_reason

@@ -282,3 +282,31 @@ def test_relative_action_position_adds_back_the_current_tcp_position(episode):
     torch.testing.assert_close(a[0, :, :3], want)
     with pytest.raises(ValueError, match="action_position"):
         DiffusionPolicy(ABLATIONS["baseline"], action_position="delta", **TINY)
+
+
+@pytest.mark.parametrize("key, index, value", [
+    ("wrench", (0, 1, 0), float("nan")),
+    ("wrench", (0, 1, 2), 1e6),            # a huge force: no sensor reads that
+    ("tcp_pose", (1, 0, 3), float("nan")),
+    ("pressure", (0, 0, 0), float("inf")),
+    ("tactile", (1, 1, 0, 5, 2), float("nan")),
+])
+def test_impossible_visible_input_is_refused_naming_the_key(policies, episode, key, index, value):
+    obs = obs_batch(episode)
+    obs[key] = obs[key].clone()
+    obs[key][index] = value
+    with pytest.raises(SchemaError, match=f"visible input '{key}'"):
+        act(policies["wrench_tactile"], obs)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), 1e30])
+def test_hidden_inputs_may_hold_anything_and_never_reach_the_actions(policies, episode, bad):
+    """Hidden modalities are replaced, not multiplied by zero (0 x NaN is NaN)."""
+    obs = obs_batch(episode)
+    want = act(policies["baseline"], obs)
+    junk = {**obs, **{k: torch.full_like(obs[k], bad) for k in ("wrench", "tactile")}}
+    got = act(policies["baseline"], junk)
+    assert torch.isfinite(got).all()
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    with pytest.raises(SchemaError, match="visible input 'wrench'"):
+        act(policies["wrench"], junk)  # the same wrench where it is visible

@@ -5,6 +5,7 @@ import pytest
 
 from forcediff import safety
 from forcediff.safety import ImpulseMonitor, Outcome, classify_outcome, net_force, peak_taxel_force
+from forcediff.schema import WRENCH_FORCE_RANGE_N
 
 
 def _wrench(fx=0.0, fy=0.0, fz=0.0, tx=0.0, ty=0.0, tz=0.0):
@@ -22,7 +23,7 @@ def test_paper_constants():
     assert safety.DT_REACT == pytest.approx(0.8)
     assert safety.I_NET_LIMIT == pytest.approx(20.8) and safety.I_PEAK_LIMIT == pytest.approx(4.8)
     assert safety.WARNING_FRACTION == 0.8
-    assert [o.value for o in Outcome] == ["success", "timeout", "excessive_force", "running"]
+    assert [o.value for o in Outcome] == ["success", "timeout", "excessive_force", "fault", "running"]
 
 
 @pytest.mark.parametrize("fs, window", [(10.0, 8), (20.0, 16), (5.0, 4)])
@@ -130,3 +131,40 @@ def test_classify_outcome_precedence():
     assert classify_outcome(False, False, 120.0) is Outcome.TIMEOUT
     assert classify_outcome(False, False, 119.9) is Outcome.RUNNING
     assert classify_outcome(False, False, 10.0, timeout_s=10.0) is Outcome.TIMEOUT
+    assert classify_outcome(True, True, 130.0, fault=True) is Outcome.FAULT  # a fault wins
+
+
+def _samples_until_exceeded(monitor, wrenches) -> int:
+    for i, w in enumerate(wrenches, 1):
+        if monitor.update(w, _tactile()).exceeded:
+            return i
+    return -1
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, 1e9])
+def test_impossible_wrench_is_a_fault_and_never_blinds_the_monitor(bad):
+    """The issue's example: one non-finite sample made the window mean NaN for 0.8 s."""
+    clean = ImpulseMonitor()
+    assert _samples_until_exceeded(clean, [_wrench(fx=100.0)] * 8) == 3  # 300/8 N >= 26 N
+    m = ImpulseMonitor()
+    s = m.update(_wrench(fx=bad), _tactile())
+    assert s.fault is not None and "'wrench'[0]" in s.fault
+    assert np.isfinite([s.f_net, s.f_peak, s.i_net, s.i_peak]).all()
+    if not np.isfinite(bad):  # counts as no force; the push after it is caught as fast as ever
+        assert not s.exceeded and _samples_until_exceeded(m, [_wrench(fx=100.0)] * 8) == 3
+    else:  # a finite impossible reading counts as the largest possible one
+        assert s.f_net_now == pytest.approx(WRENCH_FORCE_RANGE_N)
+
+
+@pytest.mark.parametrize("key, wrench, tactile, pressure", [
+    ("tactile", _wrench(), np.full((2, 49, 3), np.nan, np.float32), None),
+    ("tactile", _wrench(), _tactile(40.0), None),            # beyond the skins' range
+    ("wrench", _wrench(tz=np.nan), _tactile(), None),         # a torque counts too
+    ("pressure", _wrench(), _tactile(), np.array([-150.0])),  # below vacuum
+    ("pressure", _wrench(), _tactile(), np.array([np.nan])),
+])
+def test_every_sensor_reports_impossible_values_as_faults(key, wrench, tactile, pressure):
+    s = ImpulseMonitor().update(wrench, tactile, pressure)
+    assert s.fault is not None and s.fault.startswith(f"'{key}'")
+    ok = ImpulseMonitor().update(_wrench(fx=150.0, tz=30.0), _tactile(29.0), np.array([-100.0]))
+    assert ok.fault is None and ok.f_net_now == pytest.approx(150.0)  # large but possible

@@ -142,3 +142,39 @@ def test_fisheye_warp_keeps_schema_and_changes_image():
     np.testing.assert_array_equal(a[64, 64], b[64, 64])  # the centre is a fixed point
     plain.close()
     fish.close()
+
+
+class _HoldAgent:
+    name, version, n_obs_steps = "hold", "1", 1
+
+    def reset(self, seed):
+        pass
+
+    def act(self, obs, info):
+        return make_action([-0.10, 0.0, 0.06], 0.0, False)[None]
+
+
+@pytest.mark.parametrize("broken_period, steps", [(1, 0), (4, 3)])
+def test_impossible_sensor_reading_ends_the_sim_episode_as_fault(broken_period, steps):
+    """A MuJoCo period whose wrench comes out NaN (a solver blow-up, a broken estimate) ends
+    the episode as ``fault`` at that step, even at reset, through the rollout loop."""
+    from forcediff.rollout import run_episode
+    from forcediff.sim import CabinetEnv
+
+    env = CabinetEnv(sensor_noise=False, camera=False)
+    real, calls = env.sensors.period_means, []
+
+    def breaking_period_means():  # period 1 is reset's, period k + 1 is step k's
+        wrench, tactile = real()
+        calls.append(1)
+        if len(calls) == broken_period:
+            wrench = wrench.copy()
+            wrench[1] = np.nan
+        return wrench, tactile
+
+    env.sensors.period_means = breaking_period_means
+    res = run_episode(env, _HoldAgent(), seed=2, record=False)
+    assert res.outcome == Outcome.FAULT and res.n_steps == steps and res.meta["outcome"] == "fault"
+    with pytest.raises(RuntimeError, match="already ended with outcome 'fault'"):
+        env.step(make_action([-0.10, 0.0, 0.06], 0.0, False))
+    env.close()

@@ -30,8 +30,12 @@ from forcediff.schema import MAX_EPISODE_STEPS
 TRACE_KEYS: tuple[str, ...] = ("f_net", "f_peak", "tcp_pos", "action")
 EPISODES_DIR = "episodes"
 SUMMARY_FILE = "summary.json"
-OUTCOMES: tuple[str, ...] = (Outcome.SUCCESS.value, Outcome.TIMEOUT.value, Outcome.EXCESSIVE_FORCE.value)
-"""The three final outcomes the table reports."""
+OUTCOMES: tuple[str, ...] = (Outcome.SUCCESS.value, Outcome.TIMEOUT.value, Outcome.EXCESSIVE_FORCE.value,
+                             Outcome.FAULT.value)
+"""The final outcomes the table reports; every one but success is a failure."""
+ADDED_OUTCOMES: tuple[str, ...] = (Outcome.FAULT.value,)
+"""Outcomes newer than some stored summaries: a summary without the key counts 0 of them
+(no episode could end that way when it was written)."""
 
 
 @dataclass

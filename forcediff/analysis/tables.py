@@ -1,13 +1,14 @@
 """The outcome table across policies (paper Fig. 6) as Markdown and CSV, and its bar chart.
 
-For every policy and outcome (success, timeout, excessive force): count, proportion, Wilson
+For every policy and outcome (success, timeout, excessive force, sensor fault): count, proportion, Wilson
 95 % interval and two-sided two-proportion z-tests against ``baseline`` (marker ``*`` when
 p < 0.05) and against ``wrench_tactile`` (marker ``†``); the relative improvement of the
 success rate over baseline; success time mean ± standard error; failed reactions.
 
 Input: ``{policy name: summary dict}`` with the keys of
 :func:`forcediff.analysis.records.summarize` (``n``, ``success``, ``timeout``,
-``excessive_force``, ``success_time_mean``, ``success_time_sem``, ``failed_reactions``).
+``excessive_force``, ``fault``, ``success_time_mean``, ``success_time_sem``,
+``failed_reactions``; a summary written before the ``fault`` outcome existed counts 0 faults).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import math
 from pathlib import Path
 
 from forcediff.analysis.figures import save_figure
-from forcediff.analysis.records import OUTCOMES
+from forcediff.analysis.records import ADDED_OUTCOMES, OUTCOMES
 from forcediff.analysis.stats import relative_improvement, two_proportion_ztest, wilson_interval
 
 POLICY_ORDER: tuple[str, ...] = ("baseline", "wrench", "tactile", "wrench_tactile")
@@ -26,7 +27,10 @@ REFERENCE: str = "baseline"
 SECOND_REFERENCE: str = "wrench_tactile"
 """``†`` marks p < 0.05 against this policy."""
 MARK_REFERENCE, MARK_SECOND = "*", "†"
-OUTCOME_LABELS = {"success": "success", "timeout": "timeout", "excessive_force": "excessive force"}
+OUTCOME_LABELS = {"success": "success", "timeout": "timeout", "excessive_force": "excessive force",
+                  "fault": "sensor fault"}
+OUTCOME_COLOURS = {"success": "tab:green", "timeout": "tab:orange", "excessive_force": "tab:red",
+                   "fault": "tab:purple"}
 
 
 def ordered_policies(names) -> list[str]:
@@ -44,6 +48,7 @@ def outcome_rows(summaries: dict[str, dict], reference: str = REFERENCE,
     the reference is absent); plus ``policy``, ``n``, ``success_rel_improvement``,
     ``success_time_mean``, ``success_time_sem``, ``failed_reactions``.
     """
+    summaries = {name: {**{o: 0 for o in ADDED_OUTCOMES}, **s} for name, s in summaries.items()}
     for name, s in summaries.items():
         missing = [k for k in ("n", *OUTCOMES) if k not in s]
         if missing:
@@ -153,13 +158,12 @@ def plot_outcomes(summaries: dict[str, dict], out_stem=None):
     names = [r["policy"] for r in rows]
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3.8), gridspec_kw={"width_ratios": [2, 1]})
     width = 0.8 / len(OUTCOMES)
-    colours = {"success": "tab:green", "timeout": "tab:orange", "excessive_force": "tab:red"}
     for j, o in enumerate(OUTCOMES):
-        xs = [i + (j - 1) * width for i in range(len(rows))]
+        xs = [i + (j - (len(OUTCOMES) - 1) / 2) * width for i in range(len(rows))]
         ys = [r[f"{o}_rate"] for r in rows]
         err = [[r[f"{o}_rate"] - r[f"{o}_ci_lo"] for r in rows],
                [r[f"{o}_ci_hi"] - r[f"{o}_rate"] for r in rows]]
-        ax.bar(xs, ys, width, yerr=err, capsize=2, label=OUTCOME_LABELS[o], color=colours[o])
+        ax.bar(xs, ys, width, yerr=err, capsize=2, label=OUTCOME_LABELS[o], color=OUTCOME_COLOURS[o])
         for x, r in zip(xs, rows):
             m = _markers(r, o, REFERENCE, SECOND_REFERENCE)
             if m:

@@ -5,7 +5,8 @@ Layout (one zarr group per buffer)::
     <path>/                     root attrs: format, version, keys
       data/<key>                (n_steps_total, *field_shape) per schema key, concatenated over time
       meta/episode_ends         (n_episodes,) int64, exclusive end step of each episode
-      meta  (group attrs)       "episodes": [ {per-episode record, JSON}, ... ]
+      meta  (group attrs)       "episodes": [ {per-episode record, JSON}, ... ],
+                                "episodes_sha256": hash of the records (version 2)
 
 A per-episode record holds what the caller passed as ``meta`` (scene ``seed``, ``outcome``,
 ``source`` sim/real, ``agent`` ...) plus ``length`` (steps), filled in by the buffer.
@@ -36,11 +37,33 @@ Chunking: chunks span :data:`CHUNK_BYTES` of raw data per key (camera: 64 steps,
 tactile 2048 steps; low-dim signals 8192 steps), compressed with Blosc and byte shuffle —
 lz4 for camera frames (about 3x faster to decode than zstd on this machine), zstd level 3
 for the float signals — so a window read decodes one or two small chunks per key.
+
+Integrity (format version 2)
+----------------------------
+Untrusted or damaged bytes never become data:
+
+* every chunk carries a CRC-32C checksum (zarr v3's ``crc32c`` codec), so a flipped byte is
+  a read error, not a wrong value;
+* every chunk is written, even an all-zero one (``write_empty_chunks``), so a chunk file
+  missing inside the committed steps is damage, never "zeros": reads check that the chunks
+  they touch exist before decoding;
+* every read error is a :class:`ReplayBufferError` naming the key, the chunk file and the
+  buffer's path;
+* opening checks the metadata: the committed prefix must be followed by at most one torn
+  episode (data, then its record, then its end: the order ``add_episode`` writes them).
+  Deleted, zeroed, non-monotone or over-long ``episode_ends``, records that disagree with
+  them, or data shorter than the committed steps raise :class:`ReplayBufferError` in both
+  modes; ``mode="a"`` truncates nothing but a torn tail.
+
+Buffers of version 1 (written before checksums) still open and append (as version 1); for
+them a missing chunk cannot be told from an all-zero one, so only the metadata checks and the
+named read errors apply.
 """
 
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import math
 import os
@@ -50,12 +73,18 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec
+from zarr.codecs import BloscCodec, Crc32cCodec
 
 from forcediff.schema import ALL_FIELDS, SchemaError, validate_step_arrays
 
 FORMAT_NAME = "forcediff.replay_buffer"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""Written by :meth:`ReplayBuffer.create`: checksummed chunks, every chunk written."""
+READABLE_VERSIONS = (1, 2)
+"""1: no checksums, all-zero chunks not written (still opened and appended to)."""
+CHECKED_VERSION = 2
+"""First version whose chunks carry checksums and always exist."""
+ENDS_KEY = "meta/episode_ends"
 CHUNK_BYTES: int = 3 << 20
 """Target raw bytes per chunk (per key); the step count is rounded to a power of two."""
 MAX_CHUNK_STEPS: int = 8192
@@ -73,11 +102,87 @@ def default_chunk_steps(key: str) -> int:
     return int(min(MAX_CHUNK_STEPS, 2 ** int(math.floor(math.log2(max(1, CHUNK_BYTES // step_bytes))))))
 
 
-def _codec(key: str) -> BloscCodec:
-    """Blosc-lz4 (fast decode) for camera frames, Blosc-zstd level 3 for the other signals."""
+def _codecs(key: str) -> tuple:
+    """Blosc-lz4 (fast decode) for camera frames, Blosc-zstd level 3 for the other signals;
+    then a CRC-32C checksum of the compressed chunk."""
     if ALL_FIELDS[key].dtype == np.uint8:
-        return BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
-    return BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
+        return BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()
+    return BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"), Crc32cCodec()
+
+
+_WRITE_ALL_CHUNKS = {"write_empty_chunks": True}
+
+
+def records_digest(records: list) -> str:
+    """SHA-256 of the episode records' canonical JSON (stored beside them, version 2)."""
+    return hashlib.sha256(json.dumps(records, sort_keys=True, allow_nan=False).encode()).hexdigest()
+
+
+class CheckedArray:
+    """Read access to one on-disk array of a buffer that turns damage into named errors.
+
+    ``a[start:stop]`` and ``a.get_orthogonal_selection((steps,))`` read along the time axis
+    like the zarr array; before decoding, the chunk files they touch must exist (format
+    version 2), and any failure (missing chunk, checksum mismatch, undecodable bytes) raises
+    :class:`ReplayBufferError` naming the key, the chunk file and the buffer. Every other
+    attribute (``shape``, ``dtype``, ``chunks``, ``compressors``, ...) is the zarr array's.
+    """
+
+    def __init__(self, buffer_path: Path, key: str, array: zarr.Array, check_presence: bool):
+        self._path = Path(buffer_path)
+        self.key = key
+        self.raw = array
+        self._check_presence = check_presence
+        self._dir = self._path / (key if key == ENDS_KEY else f"data/{key}")
+
+    def __getattr__(self, name):
+        if name.startswith("__") or name == "raw":  # not yet set (unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.raw, name)
+
+    def __len__(self) -> int:
+        return int(self.raw.shape[0])
+
+    def chunk_file(self, i: int) -> Path:
+        """File of chunk ``i`` along the time axis."""
+        idx = (int(i),) + (0,) * (self.raw.ndim - 1)
+        return self._dir / self.raw.metadata.encode_chunk_key(idx)
+
+    def _fail(self, chunk: int, what: str, cause: BaseException | None = None):
+        raise ReplayBufferError(f"{self._path}: cannot read '{self.key}' chunk {chunk} "
+                                f"({self.chunk_file(chunk)}): {what}") from cause
+
+    def _read(self, chunk_ids: np.ndarray, read):
+        if self._check_presence:
+            for c in chunk_ids:
+                if not self.chunk_file(c).is_file():
+                    self._fail(int(c), "chunk file missing (damaged buffer)")
+        try:
+            return read()
+        except Exception as e:  # noqa: BLE001 - zarr/numcodecs raise many types; find the chunk
+            step = self.raw.chunks[0]
+            for c in chunk_ids:
+                try:
+                    self.raw[int(c) * step:min((int(c) + 1) * step, self.raw.shape[0])]
+                except Exception as e_chunk:  # noqa: BLE001
+                    self._fail(int(c), f"{type(e_chunk).__name__}: {e_chunk}", e_chunk)
+            raise ReplayBufferError(f"{self._path}: cannot read '{self.key}': "
+                                    f"{type(e).__name__}: {e}") from e
+
+    def __getitem__(self, sel):
+        if not isinstance(sel, slice) or sel.step not in (None, 1):
+            raise TypeError(f"'{self.key}': read contiguous steps a[start:stop] "
+                            f"(or get_orthogonal_selection), got {sel!r}")
+        start, stop, _ = sel.indices(len(self))
+        c = self.raw.chunks[0]
+        ids = np.arange(start // c, -(-stop // c)) if stop > start else np.zeros(0, np.int64)
+        return self._read(ids, lambda: self.raw[start:stop])
+
+    def get_orthogonal_selection(self, selection):
+        """``selection = (steps,)``: (n,) int steps, read in one call (each chunk once)."""
+        steps = np.asarray(selection[0], dtype=np.int64)
+        ids = np.unique(steps // self.raw.chunks[0])
+        return self._read(ids, lambda: self.raw.get_orthogonal_selection(selection))
 
 
 def _jsonable(name: str, value: Any) -> Any:
@@ -114,9 +219,16 @@ class ReplayBuffer:
         self.mode = mode
         self._lock_fd = lock_fd
         self.keys: tuple[str, ...] = tuple(group.attrs["keys"])
-        self._data = {k: group[f"data/{k}"] for k in self.keys}
+        self.version = int(group.attrs["version"])
+        checked = self.version >= CHECKED_VERSION
+
+        def array(name: str) -> zarr.Array:
+            a = group[name]
+            return a.with_config(_WRITE_ALL_CHUNKS) if mode == "a" and checked else a
+
+        self._data = {k: CheckedArray(self.path, k, array(f"data/{k}"), checked) for k in self.keys}
         self._meta = group["meta"]
-        self._ends_arr = group["meta/episode_ends"]
+        self._ends_arr = CheckedArray(self.path, ENDS_KEY, array(ENDS_KEY), checked)
         self._load_committed()
 
     # ------------------------------------------------------------------ open/create
@@ -144,10 +256,10 @@ class ReplayBuffer:
             f = ALL_FIELDS[k]
             c = int((chunk_steps or {}).get(k, default_chunk_steps(k)))
             data.create_array(k, shape=(0, *f.shape), chunks=(c, *f.shape), dtype=f.dtype,
-                              fill_value=0,
-                              compressors=_codec(k))
-        meta.create_array("episode_ends", shape=(0,), chunks=(4096,), dtype=np.int64, fill_value=0)
-        meta.attrs.update({"episodes": []})
+                              fill_value=0, compressors=_codecs(k), config=_WRITE_ALL_CHUNKS)
+        meta.create_array("episode_ends", shape=(0,), chunks=(4096,), dtype=np.int64, fill_value=0,
+                          compressors=(Crc32cCodec(),), config=_WRITE_ALL_CHUNKS)
+        meta.attrs.update({"episodes": [], "episodes_sha256": records_digest([])})
         root.attrs.update({"format": FORMAT_NAME, "version": FORMAT_VERSION, "keys": list(keys)})
         return cls.open(path, mode="a")
 
@@ -168,12 +280,35 @@ class ReplayBuffer:
         if attrs.get("format") != FORMAT_NAME:
             raise ReplayBufferError(f"{path} is a zarr group but not a forcediff replay buffer "
                                     f"(root attribute format={attrs.get('format')!r})")
-        if attrs.get("version") != FORMAT_VERSION:
+        if attrs.get("version") not in READABLE_VERSIONS:
             raise ReplayBufferError(f"{path}: replay buffer version {attrs.get('version')} "
-                                    f"unsupported (this code reads {FORMAT_VERSION})")
-        for name in [f"data/{k}" for k in attrs["keys"]] + ["meta/episode_ends"]:
-            if name not in root:
-                raise ReplayBufferError(f"{path}: replay buffer is missing array '{name}'")
+                                    f"unsupported (this code reads {list(READABLE_VERSIONS)})")
+        keys = attrs.get("keys")
+        if (not isinstance(keys, list) or not keys or any(k not in ALL_FIELDS for k in keys)
+                or len(set(keys)) != len(keys)):
+            raise ReplayBufferError(f"{path}: root attribute 'keys' must list distinct schema keys "
+                                    f"{list(ALL_FIELDS)}, got {keys!r}")
+        try:
+            meta = root["meta"]
+            dict(meta.attrs)
+        except Exception as e:  # noqa: BLE001 - missing or unreadable meta/zarr.json
+            raise ReplayBufferError(f"{path}: replay buffer group 'meta' is missing or its "
+                                    f"zarr.json is unreadable: {e}") from e
+        if not isinstance(meta, zarr.Group):
+            raise ReplayBufferError(f"{path}: 'meta' is not a zarr group")
+        for name in [f"data/{k}" for k in keys] + [ENDS_KEY]:
+            try:
+                node = root[name]
+            except Exception as e:  # noqa: BLE001 - missing or unreadable zarr.json
+                raise ReplayBufferError(f"{path}: replay buffer is missing array '{name}' "
+                                        f"(or its zarr.json is unreadable: {e})") from e
+            field = ALL_FIELDS[name.removeprefix("data/")] if name != ENDS_KEY else None
+            want = ((np.dtype(np.int64), 1) if field is None
+                    else (field.dtype, 1 + len(field.shape)))
+            if (not isinstance(node, zarr.Array) or node.dtype != want[0] or node.ndim != want[1]
+                    or (field is not None and tuple(node.shape[1:]) != field.shape)):
+                raise ReplayBufferError(f"{path}: array '{name}' has the wrong type, dtype or shape "
+                                        f"({getattr(node, 'dtype', '?')} {getattr(node, 'shape', '?')})")
         lock_fd = None
         if mode == "a":
             lock_fd = os.open(path / LOCK_NAME, os.O_CREAT | os.O_RDWR, 0o644)
@@ -207,20 +342,66 @@ class ReplayBuffer:
             pass
 
     # ------------------------------------------------------------------ commit logic
+    def _inconsistent(self, what: str) -> ReplayBufferError:
+        return ReplayBufferError(f"{self.path}: inconsistent replay buffer metadata ({what}); "
+                                 f"nothing was changed. Only a torn last episode is ever dropped: "
+                                 f"restore '{ENDS_KEY}' and meta/zarr.json from a copy")
+
     def _load_committed(self) -> None:
-        """Find the committed prefix: episode_ends matching the records' cumulative lengths."""
-        records = list(self._meta.attrs.get("episodes", []))
-        ends = np.asarray(self._ends_arr[:], dtype=np.int64)
-        lengths = np.array([int(r.get("length", 0)) for r in records], dtype=np.int64)
+        """Find the committed prefix and check that everything beyond it is a torn tail.
+
+        Committed: episode k whose ``episode_ends[k]`` equals the cumulative sum of the records'
+        lengths (all > 0) and lies within every data array. ``add_episode`` writes data, then
+        the record, then the end, so a killed writer leaves at most one record and one end
+        beyond the committed prefix (an end only after its record, and still holding the fill
+        value 0 while unwritten), and data arrays at least
+        as long as the committed steps (the new record's steps too once it is written). Any
+        other state is damage and raises :class:`ReplayBufferError`, whatever the mode.
+        """
+        attrs = dict(self._meta.attrs)
+        records = attrs.get("episodes", None)
+        if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
+            raise self._inconsistent("meta attribute 'episodes' is missing or not a list of records")
+        if self.version >= CHECKED_VERSION and attrs.get("episodes_sha256") != records_digest(records):
+            raise self._inconsistent("the episode records in meta/zarr.json do not match their "
+                                     "stored hash 'episodes_sha256' (edited or damaged)")
+        lengths = []
+        for i, r in enumerate(records):
+            v = r.get("length")
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise self._inconsistent(f"episode {i} record has length {v!r}; must be an int >= 1")
+            lengths.append(v)
+        try:  # chunk presence is checked below, once the committed prefix is known
+            ends = np.asarray(self._ends_arr.raw[:], dtype=np.int64)
+        except Exception:  # noqa: BLE001 - name the damaged chunk
+            self._ends_arr[0:len(self._ends_arr)]
+            raise
+        cum = np.cumsum(np.asarray(lengths, dtype=np.int64))
+        data_len = {k: int(a.shape[0]) for k, a in self._data.items()}
+        shortest = min(data_len.values())
         m = min(len(records), len(ends))
-        data_len = min((int(a.shape[0]) for a in self._data.values()), default=0)
-        ok = (ends[:m] == np.cumsum(lengths[:m])) & (lengths[:m] > 0) & (ends[:m] <= data_len)
+        ok = (ends[:m] == cum[:m]) & (ends[:m] <= shortest)
         n = int(np.argmin(ok)) if not ok.all() else m
+        if n:  # the committed ends must be real, checksummed bytes
+            self._ends_arr[0:n]
+        steps = int(cum[n - 1]) if n else 0
+        extra_records, extra_ends = len(records) - n, len(ends) - n
+        torn_end_ok = extra_ends == 0 or int(ends[n]) == 0  # resized, value not yet written
+        if (extra_records not in (0, 1) or extra_ends not in (0, 1) or extra_ends > extra_records
+                or not torn_end_ok):
+            where = (f"episode_ends[{n}] = {int(ends[n])}, records say {int(cum[n])}"
+                     if n < m else f"{len(records)} records, {len(ends)} episode_ends")
+            raise self._inconsistent(f"{n} episodes agree, then {extra_records} more record(s) and "
+                                     f"{extra_ends} more end(s): {where}")
+        need = steps + (lengths[n] if extra_records else 0)
+        short = {k: v for k, v in data_len.items() if v < need}
+        if short:
+            raise self._inconsistent(f"data arrays {short} are shorter than the {need} steps "
+                                     f"the records describe")
         self._records = records[:n]
         self._ends = ends[:n].copy()
         self._ends.setflags(write=False)
-        self._torn = (len(records) != n or len(ends) != n
-                      or any(int(a.shape[0]) != self.n_steps for a in self._data.values()))
+        self._torn = (extra_records or extra_ends or any(v != steps for v in data_len.values()))
 
     def _truncate_tail(self) -> None:
         """Drop everything a killed writer left beyond the committed prefix (mode 'a')."""
@@ -230,15 +411,22 @@ class ReplayBuffer:
             return
         n, steps = self.n_episodes, self.n_steps
         if self._ends_arr.shape[0] != n:
-            self._ends_arr.resize((n,))
+            self._ends_arr.raw.resize((n,))
         if len(self._meta.attrs.get("episodes", [])) != n:
-            self._meta.attrs.update({"episodes": self._records})
+            self._write_records(self._records)
         for a in self._data.values():
             if a.shape[0] != steps:
-                a.resize((steps, *a.shape[1:]))
+                a.raw.resize((steps, *a.shape[1:]))
         self._torn = False
 
     # ------------------------------------------------------------------ writing
+    def _write_records(self, records: list) -> None:
+        """Replace the record list (one atomic zarr.json write, with its hash in version 2)."""
+        attrs = {"episodes": records}
+        if self.version >= CHECKED_VERSION:
+            attrs["episodes_sha256"] = records_digest(records)
+        self._meta.attrs.update(attrs)
+
     def add_episode(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any] | None = None) -> int:
         """Append one episode atomically; returns its index.
 
@@ -265,16 +453,16 @@ class ReplayBuffer:
         start, end = self.n_steps, self.n_steps + T
         # (1) data
         for k in self.keys:
-            a = self._data[k]
+            a = self._data[k].raw
             a.resize((end, *a.shape[1:]))
             a[start:end] = np.asarray(arrays[k])
         # (2) records (written after all data: a record proves its data is complete)
         records = self._records + [record]
-        self._meta.attrs.update({"episodes": records})
+        self._write_records(records)
         # (3) commit
         n = len(self._ends)
-        self._ends_arr.resize((n + 1,))
-        self._ends_arr[n] = end
+        self._ends_arr.raw.resize((n + 1,))
+        self._ends_arr.raw[n] = end
         self._records = records
         ends = np.append(self._ends, end)
         ends.setflags(write=False)
@@ -322,9 +510,10 @@ class ReplayBuffer:
         """``[record.get(name, default) for every committed episode]``."""
         return [r.get(name, default) for r in self._records]
 
-    def zarr_array(self, key: str) -> zarr.Array:
-        """The on-disk array of ``key`` (may extend past :attr:`n_steps` in read mode after a
-        crash; slice within ``[0, n_steps)``)."""
+    def zarr_array(self, key: str) -> CheckedArray:
+        """The on-disk array of ``key`` behind a :class:`CheckedArray` (reads raise named
+        :class:`ReplayBufferError` on damage; ``.raw`` is the zarr array). May extend past
+        :attr:`n_steps` in read mode after a crash; slice within ``[0, n_steps)``."""
         if key not in self._data:
             raise KeyError(f"replay buffer {self.path} has no key '{key}'; keys: {list(self.keys)}")
         return self._data[key]

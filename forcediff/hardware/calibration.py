@@ -51,16 +51,22 @@ class SensorCalibration:
         return ((c - self.tactile_offset[sensor_id]) * self.tactile_gain[sensor_id]).astype(np.float32)
 
     def tactile_counts(self, sensor_id: int, forces) -> np.ndarray:
-        """Inverse of :meth:`tactile_newton` (rounded, saturated to int16), for emulators."""
+        """Inverse of :meth:`tactile_newton` (rounded, saturated to int16), for emulators. A
+        NaN force (a dead taxel) is sent as the full-scale count -32768, as a broken channel
+        of the board reads."""
         f = np.asarray(forces, dtype=np.float64)
         c = f / self.tactile_gain[sensor_id] + self.tactile_offset[sensor_id]
+        c = np.where(np.isnan(c), -32768.0, c)
         return np.clip(np.round(c), -32768, 32767).astype(np.int16)
 
     def pressure_kpa(self, counts: int) -> float:
         return float((counts - self.pressure_offset) * self.pressure_gain)
 
     def pressure_counts(self, kpa: float) -> int:
-        return int(round(kpa / self.pressure_gain + self.pressure_offset))
+        """Inverse of :meth:`pressure_kpa` (rounded, saturated to int32; NaN, a broken sensor,
+        as the full-scale count -2**31), for emulators."""
+        c = kpa / self.pressure_gain + self.pressure_offset
+        return int(np.clip(round(c), -2**31, 2**31 - 1)) if np.isfinite(c) else -2**31
 
     # ---------------------------------------------------------------- file io
     def to_dict(self) -> dict:

@@ -61,7 +61,7 @@ class TeleopConfig:
     """Demonstration i uses scene seed train_seed(first_scene + i)."""
     keep: str = "success"
     """Which episodes are recorded: 'success' (paper) or 'no_excessive_force'; an episode that
-    exceeds a force limit is always ended and discarded."""
+    exceeds a force limit or ends on a sensor fault is always ended and discarded."""
     max_steps: Optional[int] = None
     max_attempts: int = 0
     """Give up after this many attempts (0 = 3 x n_demos)."""

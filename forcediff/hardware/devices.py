@@ -20,7 +20,7 @@ from forcediff.hardware.protocol import (
     unpack_tactile,
 )
 from forcediff.hardware.serial_reader import SerialReader
-from forcediff.schema import LEFT, N_TACTILE_SENSORS, N_TAXELS, RIGHT
+from forcediff.schema import LEFT, N_TACTILE_SENSORS, N_TAXELS, RIGHT, suction_command
 
 
 class TactileArrays:
@@ -67,7 +67,7 @@ class SuctionUnit:
         return unpack_pressure(self.reader.latest((MSG_PRESSURE, 0)).frame.payload)[1]
 
     def set_valve(self, on: bool) -> None:
-        on = bool(on)
+        on = suction_command(on)  # NaN refused: bool(NaN) is True
         if self.valve_on_serial and on != self.valve_on:
             self.reader.send(MSG_VALVE, pack_valve(on))
         self.valve_on = on

@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from forcediff.hardware.frames import RdkFrames
-from forcediff.schema import POSE_POS, POSE_QUAT, canonicalize_quat
+from forcediff.schema import POSE_POS, POSE_QUAT, canonicalize_quat, suction_command
 
 RDK_API_USED: dict[str, list[str]] = {
     "Robot": ["__init__", "fault", "ClearFault", "Enable", "operational", "SwitchMode",
@@ -194,7 +194,7 @@ class FlexivArm:
 
     def set_valve(self, on: bool) -> None:
         """Drive the suction solenoid (no-op when unchanged; the RDK has no getter)."""
-        on = bool(on)
+        on = suction_command(on)  # NaN refused: bool(NaN) is True
         if self.valve_port is None or on == self.valve_on:
             return
         self._robot().SetDigitalOutputs({int(self.valve_port): on})

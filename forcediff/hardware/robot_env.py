@@ -12,7 +12,11 @@ sensor, so ``obs[t+1]`` is what the world looks like one control period after ``
 was sent. Missed ticks are counted in ``info["late_ticks"]``.
 
 Outcomes: excessive force (the monitor's I_net or I_peak limit, the arm stopped at once),
-timeout (120 s), or success. Success cannot be sensed on hardware (the target must rest in
+fault (a wrench, tactile or pressure reading that is NaN/inf or physically impossible, the
+arm stopped at once), timeout (120 s), or success. An action with a NaN/inf component (the
+suction command included) is refused: the arm is stopped and ``ValueError`` raised.
+
+Success cannot be sensed on hardware (the target must rest in
 the goal region); when the suction releases with the TCP at home the ``confirm`` callback
 asks the operator (operator window keys or the terminal) and the release time is the
 success time, as in simulation. An operator can also end an episode via :meth:`request_end`.
@@ -26,7 +30,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from forcediff.safety import ImpulseMonitor, Outcome, classify_outcome
+from forcediff.safety import TERMINAL_OUTCOMES, ImpulseMonitor, Outcome, classify_outcome
 from forcediff.schema import (
     ACTION_GRIPPER,
     ACTION_POS,
@@ -36,6 +40,7 @@ from forcediff.schema import (
     EPISODE_TIMEOUT_S,
     GRASP_PRESSURE_KPA,
     OBS_FIELDS,
+    suction_command,
 )
 from forcediff.task import HOME_POSE, at_home
 
@@ -91,7 +96,8 @@ class RealCabinetEnv:
 
     # ------------------------------------------------------------------ helpers
     def _set_valve(self, on: bool) -> None:
-        self._suction_cmd = bool(on)
+        on = suction_command(on)
+        self._suction_cmd = on
         self.arm.set_valve(on)
         self.suction.set_valve(on)
 
@@ -137,7 +143,10 @@ class RealCabinetEnv:
         self._t, self._success_time, self._outcome = 0, None, Outcome.RUNNING
         self._end_request, self.late_ticks = None, 0
         obs = self._observe()
-        status = self.monitor.update(obs["wrench"], obs["tactile"])
+        status = self.monitor.update(obs["wrench"], obs["tactile"], obs["pressure"])
+        if status.fault is not None:  # never start an episode on an impossible reading
+            self._outcome = Outcome.FAULT
+            self.arm.stop(f"sensor fault: {status.fault}")
         self._next_tick = self.clock() + CONTROL_DT
         return obs, self._info(status)
 
@@ -151,10 +160,13 @@ class RealCabinetEnv:
     def _step(self, action: np.ndarray):
         if action.shape != (8,):
             raise ValueError(f"action must have shape (8,), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action contains NaN/inf: {action}; refused (the arm is stopped)")
         was_holding = self._suction_cmd
+        suction_on = suction_command(action[ACTION_GRIPPER])
         pose_cmd = np.concatenate([action[ACTION_POS], action[ACTION_QUAT]])
         self.arm.command(pose_cmd)
-        self._set_valve(action[ACTION_GRIPPER] > 0.5)
+        self._set_valve(suction_on)
         now = self.clock()
         if now > self._next_tick:
             self.late_ticks += 1
@@ -164,14 +176,17 @@ class RealCabinetEnv:
         self._next_tick += CONTROL_DT
         self._t += 1
         obs = self._observe()
-        status = self.monitor.update(obs["wrench"], obs["tactile"])
-        if status.exceeded:
+        status = self.monitor.update(obs["wrench"], obs["tactile"], obs["pressure"])
+        fault = status.fault is not None
+        if fault:
+            self.arm.stop(f"sensor fault: {status.fault}")
+        elif status.exceeded:
             self.arm.stop(f"excessive force ({status.limit})")
         released_at_home = was_holding and not self._suction_cmd and at_home(obs["tcp_pose"])
         succeeded = False
         if self._end_request == Outcome.SUCCESS.value:
             succeeded = True
-        elif released_at_home and self.confirm is not None and not status.exceeded:
+        elif released_at_home and self.confirm is not None and not status.exceeded and not fault:
             held = float(obs["pressure"][0]) < GRASP_PRESSURE_KPA
             succeeded = self.confirm("target released at home" + (" (pressure still low)" if held else "")
                                      + ": is it resting in the goal region?")
@@ -179,8 +194,8 @@ class RealCabinetEnv:
             self._success_time = self._t * CONTROL_DT
         elapsed = self._t * CONTROL_DT
         timeout = self.timeout_s if self._end_request != Outcome.TIMEOUT.value else 0.0
-        self._outcome = classify_outcome(succeeded, status.exceeded, elapsed, timeout)
-        terminated = self._outcome in (Outcome.SUCCESS, Outcome.EXCESSIVE_FORCE)
+        self._outcome = classify_outcome(succeeded, status.exceeded, elapsed, timeout, fault=fault)
+        terminated = self._outcome in TERMINAL_OUTCOMES
         truncated = self._outcome == Outcome.TIMEOUT
         return obs, 0.0, terminated, truncated, self._info(status)
 

@@ -192,7 +192,7 @@ def run_teleop(cfg: TeleopConfig, device=None, confirm=None) -> dict:
             attempts += 1
 
             def keep(res) -> bool:
-                if senv.discarded or res.outcome == Outcome.EXCESSIVE_FORCE:
+                if senv.discarded or res.outcome in (Outcome.EXCESSIVE_FORCE, Outcome.FAULT):
                     return False
                 return res.outcome == Outcome.SUCCESS or cfg.keep == "no_excessive_force"
 

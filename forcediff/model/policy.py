@@ -59,9 +59,11 @@ from forcediff.schema import (
     N_OBS_STEPS,
     OBS_FIELDS,
     OBS_KEYS,
+    VALUE_RANGES,
     SchemaError,
     binary_pressure,
     canonicalize_quat,
+    value_problem,
 )
 from forcediff.tactile import tactile_image_torch
 
@@ -208,6 +210,11 @@ class DiffusionPolicy(LeRobotActionQueue, nn.Module):
         self.unet.release_inference_cache()
 
     @property
+    def visible_keys(self) -> tuple[str, ...]:
+        """Observation keys the policy sees: every key but the hidden force modalities."""
+        return tuple(k for k in OBS_KEYS if self.modalities.get(k, True))
+
+    @property
     def device(self) -> torch.device:
         return next(self.parameters()).device
 
@@ -319,6 +326,11 @@ class DiffusionPolicy(LeRobotActionQueue, nn.Module):
         Returns:
             (B, n_action_steps, 8) float32 actions [x, y, z, qx, qy, qz, qw, g] from the current
             step on: unit quaternions in the canonical hemisphere, gripper in {0, 1}.
+        Raises:
+            SchemaError: a key is missing or misshapen, or a *visible* input is NaN/inf or
+                outside its possible range (:data:`forcediff.schema.VALUE_RANGES`), naming the
+                key. Hidden (masked) modalities may hold anything: their normalised input is
+                replaced, not multiplied, so it never reaches the networks.
         """
         start = self.n_obs_steps - 1
         return self.predict_action_sequence(obs, generator)[:, start:start + self.n_action_steps]
@@ -329,6 +341,8 @@ class DiffusionPolicy(LeRobotActionQueue, nn.Module):
         """The whole sampled horizon behind :meth:`predict_action`: (B, horizon, 8) actions
         from the first observation step on (Diffusion Policy's ``action_pred``), post-processed
         the same way; ``predict_action`` is its slice from step ``n_obs_steps - 1``."""
+        check_obs(obs, self.n_obs_steps)
+        check_visible_values(obs, self.visible_keys)
         nobs = self.normalize_obs(obs)
         with self._autocast(self.inference_dtype == "bfloat16"):
             cond = self.obs_encoder(nobs).float()
@@ -338,6 +352,18 @@ class DiffusionPolicy(LeRobotActionQueue, nn.Module):
         quat = canonicalize_quat(quat / quat.norm(dim=-1, keepdim=True).clamp_min(1e-8))
         grip = (action[..., ACTION_GRIPPER:ACTION_GRIPPER + 1] > 0.5).to(action.dtype)
         return torch.cat([action[..., :ACTION_QUAT.start], quat, grip], dim=-1)
+
+
+def check_visible_values(obs: dict[str, torch.Tensor], keys) -> None:
+    """Raise :class:`SchemaError` naming the first of ``keys`` whose values in ``obs`` are
+    NaN/inf or outside :data:`forcediff.schema.VALUE_RANGES` (one device sync per key)."""
+    for k in keys:
+        if k not in VALUE_RANGES:
+            continue
+        x = obs[k].detach().to(torch.float64)
+        lo, hi = (torch.as_tensor(v, dtype=torch.float64, device=x.device) for v in VALUE_RANGES[k])
+        if bool((~torch.isfinite(x) | (x < lo) | (x > hi)).any()):
+            raise SchemaError(f"predict_action: visible input {value_problem(k, x.cpu().numpy())}")
 
 
 def check_obs(obs, n_obs_steps: int) -> int:

@@ -17,7 +17,9 @@ Observation (schema ``OBS_FIELDS``): ``camera`` eye-in-hand RGB at the end of th
 ``sensor_noise=False``); ``tcp_pose`` (xyz + quat xyzw, canonical hemisphere) and
 ``pressure`` (kPa) at the end of the period.
 
-``info`` per step: ``outcome`` (an :class:`~forcediff.safety.Outcome` value), ``impulse``
+``info`` per step: ``outcome`` (an :class:`~forcediff.safety.Outcome` value; ``fault`` when
+a measured wrench, tactile or pressure value is NaN/inf or impossible, which ends the episode
+like excessive force does), ``impulse``
 (the env's one :class:`~forcediff.safety.ImpulseMonitor`, fed the measured noisy signals),
 ``success_time`` (s at release, or None), ``sim_time`` (s), ``privileged`` (object names,
 kinds, cells, xyz, yaw, tilt, target pose, held state, true wrench and tactile, contacts on
@@ -42,7 +44,14 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from forcediff.safety import ImpulseMonitor, Outcome, classify_outcome, net_force, peak_taxel_force
+from forcediff.safety import (
+    TERMINAL_OUTCOMES,
+    ImpulseMonitor,
+    Outcome,
+    classify_outcome,
+    net_force,
+    peak_taxel_force,
+)
 from forcediff.schema import (
     ACTION_DIM,
     ACTION_GRIPPER,
@@ -57,6 +66,7 @@ from forcediff.schema import (
     canonicalize_quat,
     quat_to_yaw,
     quat_wxyz_to_xyzw,
+    suction_command,
     yaw_to_quat,
 )
 from forcediff.sim import gl
@@ -253,7 +263,9 @@ class CabinetEnv(gym.Env):
             mujoco.mj_step(m, d)
             self.sensors.accumulate(d, self._held_body())
         obs, true = self._observe()
-        status = self.monitor.update(obs["wrench"], obs["tactile"])
+        status = self.monitor.update(obs["wrench"], obs["tactile"], obs["pressure"])
+        if status.fault is not None:  # the episode cannot start on an impossible reading
+            self._outcome = Outcome.FAULT
         return obs, self._info(status, true)
 
     def step(self, action):
@@ -272,12 +284,13 @@ class CabinetEnv(gym.Env):
         self._run_period(record=True)
         self._step_count += 1
         obs, true = self._observe()
-        status = self.monitor.update(obs["wrench"], obs["tactile"])
+        status = self.monitor.update(obs["wrench"], obs["tactile"], obs["pressure"])
         succeeded = self._check_success()
         sim_time = self._step_count * CONTROL_DT
         self._outcome = classify_outcome(succeeded, status.exceeded, sim_time,
-                                         timeout_s=self.max_episode_steps * CONTROL_DT)
-        terminated = self._outcome in (Outcome.SUCCESS, Outcome.EXCESSIVE_FORCE)
+                                         timeout_s=self.max_episode_steps * CONTROL_DT,
+                                         fault=status.fault is not None)
+        terminated = self._outcome in TERMINAL_OUTCOMES
         truncated = self._outcome == Outcome.TIMEOUT
         reward = 1.0 if self._outcome == Outcome.SUCCESS else 0.0
         return obs, reward, terminated, truncated, self._info(status, true)
@@ -375,7 +388,7 @@ class CabinetEnv(gym.Env):
         raw = np.array([*a[ACTION_POS], quat_to_yaw(q / np.linalg.norm(q))])
         target = np.clip(raw, WORKSPACE_LOW, WORKSPACE_HIGH)
         self._last_clipped = bool(np.any(np.abs(target - raw) > 1e-9))
-        return target, bool(a[ACTION_GRIPPER] > 0.5)
+        return target, suction_command(a[ACTION_GRIPPER])
 
     def _held_body(self) -> int:
         h = self.suction.state.held

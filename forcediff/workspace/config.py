@@ -268,6 +268,8 @@ def validate_config(cfg: DictConfig) -> TrainConfig:
     _check(t.n_val_demos >= 0, "task.n_val_demos", f"must be >= 0, got {t.n_val_demos}")
     _check(t.n_val_demos == 0 or t.n_demos > 0, "task.n_val_demos",
            "needs task.n_demos > 0 (the validation demos follow the n_demos training ones)")
+    _check(t.collect_max_attempts is None or t.collect_max_attempts >= 1, "task.collect_max_attempts",
+           f"must be null or >= 1, got {t.collect_max_attempts}")
     _check(t.collect_workers >= 1, "task.collect_workers", f"must be >= 1, got {t.collect_workers}")
     _check(bool(t.dataset_path), "task.dataset_path", "must be a path")
     _check(d.batch_size >= 1, "data.batch_size", f"must be >= 1, got {d.batch_size}")

@@ -43,6 +43,7 @@ from forcediff.analysis.records import (
     write_record,
     write_summary,
 )
+from forcediff.arguments import checked_int
 from forcediff.task import eval_seed
 
 DEFAULT_ENV: dict[str, Any] = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True}
@@ -348,8 +349,12 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
     """
     from tqdm.auto import tqdm
 
-    if n_scenes < 1:
-        raise EvaluationError(f"n_scenes must be >= 1, got {n_scenes}")
+    n_scenes = checked_int("n_scenes", n_scenes, 1, error=EvaluationError)
+    first_scene = checked_int("first_scene", first_scene, 0, error=EvaluationError)
+    max_steps = checked_int("max_steps", max_steps, 1, optional=True, error=EvaluationError,
+                            hint="null = the task's 120 s")
+    n_videos = checked_int("n_videos", n_videos, 0, error=EvaluationError)
+    latency_steps = checked_int("latency_steps", latency_steps, 0, error=EvaluationError)
     env = env if env is not None else dict(DEFAULT_ENV)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

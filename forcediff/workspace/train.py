@@ -45,7 +45,14 @@ from forcediff.workspace.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from forcediff.workspace.config import ABLATIONS, TaskConfig, TrainConfig, ablation_name, validate_config
+from forcediff.workspace.config import (
+    ABLATIONS,
+    ConfigError,
+    TaskConfig,
+    TrainConfig,
+    ablation_name,
+    validate_config,
+)
 
 CHECKPOINT_DIR = "checkpoints"
 LATEST = "latest.pt"
@@ -187,6 +194,8 @@ def _collect(path: Path, task: TaskConfig) -> None:
     holds a file lock so concurrent callers collect only once)."""
     from forcediff.collect import ensure_dataset
 
+    check_sim_demo_count(task, path)
+
     ensure_dataset(path, demos_wanted(task), env=dict(task.env) if task.env else None,
                    agent=dict(task.agent) if task.agent else None, workers=task.collect_workers,
                    max_attempts=task.collect_max_attempts, progress=True)
@@ -196,6 +205,16 @@ def demos_wanted(task: TaskConfig) -> int:
     """Demonstrations the task's buffer must hold: ``n_demos`` for training plus
     ``n_val_demos`` validation episodes (the next seeds of the same collection)."""
     return int(task.n_demos) + int(task.n_val_demos)
+
+
+def check_sim_demo_count(task: TaskConfig, path: Path) -> None:
+    """``task.n_demos = 0`` means every episode of an existing buffer: on a sim task whose
+    buffer at ``path`` is missing or empty there is nothing to use and nothing to collect, so
+    it is refused at once (on a real task 0 stays valid; its buffer must exist anyway)."""
+    if task.source == "sim" and task.n_demos < 1 and not dataset_ready(path, 1):
+        raise ConfigError(f"config key `task.n_demos`: 0 means every episode of task.dataset_path, "
+                          f"but {path} holds none; on a sim task set task.n_demos to the number of "
+                          "demonstrations to collect")
 
 
 def dataset_ready(path: Path, n_demos: int) -> bool:
@@ -374,6 +393,7 @@ def train(cfg: DictConfig) -> float:
     """Run one training job from a composed config; returns the best validation loss (or the
     last training loss when nothing is held out). See the module docstring for the steps."""
     c = validate_config(cfg)
+    check_sim_demo_count(c.task, resolve_path(c.task.dataset_path))
     threads = torch.get_num_threads()
     if c.training.num_threads is not None:
         torch.set_num_threads(c.training.num_threads)

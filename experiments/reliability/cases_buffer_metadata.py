@@ -1,0 +1,118 @@
+"""The replay buffer's metadata (``meta/episode_ends``, the episode records in
+``meta/zarr.json``, the arrays' lengths) damaged by a crash, a bad copy or a hand edit.
+
+*Refused cleanly*: ``ReplayBuffer.open(path, "r")`` and ``open(path, "a")`` both raise
+``ReplayBufferError`` naming the buffer and what disagrees, and nothing on disk changes (an
+append-mode open once resized every array to 0 steps when the episode ends were zeroed).
+The one state that is repaired is the torn tail a killed writer leaves after its last
+committed episode; it must read back as exactly the committed episodes. The records carry a
+SHA-256 beside them, so an edited seed or outcome is caught too. Not covered: an edit that
+removes the last record *and* the last end together is indistinguishable from a buffer that
+never had that episode.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from pathlib import Path
+
+import zarr
+
+from forcediff.data.replay_buffer import ENDS_KEY, ReplayBuffer, ReplayBufferError
+from forcediff.data.synthetic import synthetic_episode
+
+CLASS_NAME = "buffer metadata"
+KEYS = ("tactile", "wrench", "tcp_pose", "pressure", "action")
+LENGTHS = (21, 13, 30, 17, 25)
+
+
+def build(path: Path) -> Path:
+    """A small real buffer: 5 episodes starting mid-chunk (16-step chunks)."""
+    buf = ReplayBuffer.create(path, keys=KEYS, chunk_steps={k: 16 for k in KEYS})
+    for i, n in enumerate(LENGTHS):
+        buf.add_episode(synthetic_episode(n, seed=i, keys=KEYS), {"seed": i, "outcome": "success"})
+    buf.close()
+    return path
+
+
+def snapshot(path: Path) -> tuple:
+    buf = ReplayBuffer.open(path)
+    return (buf.n_episodes, [buf.episode_meta(i) for i in range(buf.n_episodes)],
+            [{k: v.tobytes() for k, v in buf.get_episode(i).items()} for i in range(buf.n_episodes)])
+
+
+def files(path: Path) -> dict:
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*"))
+            if p.is_file() and p.name != ".writer.lock"}
+
+
+def _ends(fn):
+    return lambda p: fn(zarr.open_array(str(p / ENDS_KEY), mode="r+"))
+
+
+def _records(fn):
+    def edit(p):
+        meta = p / "meta" / "zarr.json"
+        doc = json.loads(meta.read_text())
+        fn(doc["attributes"])
+        meta.write_text(json.dumps(doc))
+    return edit
+
+
+DAMAGE = {
+    "ends chunk deleted": lambda p: (p / ENDS_KEY / "c" / "0").unlink(),
+    "ends zeroed": _ends(lambda a: a.__setitem__(slice(None), 0)),
+    "one end zeroed": _ends(lambda a: a.__setitem__(2, 0)),
+    "ends non-monotone": _ends(lambda a: a.__setitem__(slice(1, 3), a[1:3][::-1].copy())),
+    "end beyond the data": _ends(lambda a: a.__setitem__(-1, a[-1] + 500)),
+    "ends longer than records": _ends(lambda a: a.resize((len(LENGTHS) + 3,))),
+    "ends array deleted": lambda p: shutil.rmtree(p / ENDS_KEY),
+    "ends zarr.json garbled": lambda p: (p / ENDS_KEY / "zarr.json").write_text("{not json"),
+    "records deleted": _records(lambda at: at.pop("episodes")),
+    "record dropped from the middle": _records(lambda at: at["episodes"].pop(1)),
+    "record length edited": _records(lambda at: at["episodes"][2].update(length=3)),
+    "record seed edited": _records(lambda at: at["episodes"][0].update(seed=7)),
+    "record length negative": _records(lambda at: at["episodes"][0].update(length=-21)),
+    "data array shortened": lambda p: zarr.open_array(str(p / "data" / "wrench"), mode="r+").resize((40, 6)),
+    "root keys edited": lambda p: zarr.open_group(str(p), mode="r+").attrs.update({"keys": ["joints"]}),
+    "meta zarr.json deleted": lambda p: (p / "meta" / "zarr.json").unlink(),
+}
+
+
+def _refused_case(name):
+    def run() -> str:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = build(Path(tmp) / "buf.zarr")
+            DAMAGE[name](path)
+            before = files(path)
+            for mode in ("r", "a"):
+                try:
+                    ReplayBuffer.open(path, mode=mode).close()
+                except ReplayBufferError as e:
+                    if str(path) not in str(e):
+                        raise AssertionError(f"error does not name the buffer: {e}") from e
+                else:
+                    return "lost"  # opened damaged metadata as if it were data
+            return "fine" if files(path) == before else "lost"
+    return run
+
+
+def _torn_tail() -> str:
+    with tempfile.TemporaryDirectory() as tmp:
+        path = build(Path(tmp) / "buf.zarr")
+        want = snapshot(path)
+        for k in KEYS[:3]:  # a writer killed while extending a sixth episode's data
+            a = zarr.open_array(str(path / "data" / k), mode="r+")
+            a.resize((a.shape[0] + 9, *a.shape[1:]))
+        ReplayBuffer.open(path, mode="a").close()
+        ok = snapshot(path) == want and all(
+            zarr.open_array(str(path / "data" / k), mode="r").shape[0] == sum(LENGTHS) for k in KEYS)
+        return "fine" if ok else "lost"
+
+
+def cases():
+    return [(name, _refused_case(name)) for name in DAMAGE] + [
+        ("torn tail after the last episode", _torn_tail)]
+

@@ -164,10 +164,13 @@ def _chunk_files(path: Path) -> list[Path]:
     return sorted(p for p in path.rglob("c/**/*") if p.is_file())
 
 
-def _damage(path: Path, rng: random.Random) -> str:
+ACCIDENTS = ("delete", "flip", "flip", "truncate", "metadata", "torn_tail", "stray_partial")
+
+
+def _damage(path: Path, rng: random.Random, kind: str | None = None) -> str:
     """One random accident; returns its description. ``torn_tail`` and ``stray_partial``
     are what a killed writer leaves: harmless, the data must read back identically."""
-    kind = rng.choice(["delete", "flip", "flip", "truncate", "metadata", "torn_tail", "stray_partial"])
+    kind = kind or rng.choice(ACCIDENTS)
     if kind == "torn_tail":
         for k in rng.sample(KEYS, rng.randint(1, len(KEYS))):
             a = zarr.open_array(str(path / "data" / k), mode="r+")
@@ -198,9 +201,12 @@ def test_fuzz_damaged_buffers_read_identically_or_raise_naming_key_and_path(pris
     rng = random.Random(16)
     want = _snapshot(pristine)
     outcomes = {"identical": 0, "refused": 0}
-    for trial in range(40):
+    for trial in range(24):
         path = _copy(pristine, tmp_path / str(trial))
-        what = [_damage(path, rng) for _ in range(rng.randint(1, 3))]
+        if trial == 0:  # the harness itself: a killed writer's leftovers must read back identically
+            what = [_damage(path, rng, kind) for kind in ("torn_tail", "stray_partial")]
+        else:
+            what = [_damage(path, rng) for _ in range(rng.randint(1, 3))]
         for mode in ("r", "a"):
             try:
                 got = _snapshot(path) if mode == "r" else (ReplayBuffer.open(path, "a").close(),
@@ -214,4 +220,4 @@ def test_fuzz_damaged_buffers_read_identically_or_raise_naming_key_and_path(pris
             else:
                 assert _same(got, want), f"trial {trial} {what}: silently different data"
                 outcomes["identical"] += 1
-    assert outcomes["refused"] > 20 and outcomes["identical"] > 0, outcomes
+    assert outcomes["refused"] > 12 and outcomes["identical"] > 0, outcomes

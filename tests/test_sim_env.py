@@ -156,23 +156,23 @@ class _HoldAgent:
 
 @pytest.mark.parametrize("broken_period, steps", [(1, 0), (4, 3)])
 def test_impossible_sensor_reading_ends_the_sim_episode_as_fault(broken_period, steps):
-    """A MuJoCo period whose wrench comes out NaN (a solver blow-up, a broken estimate) ends
+    """A measured wrench that comes out NaN (a solver blow-up, a broken estimate) ends
     the episode as ``fault`` at that step, even at reset, through the rollout loop."""
     from forcediff.rollout import run_episode
     from forcediff.sim import CabinetEnv
 
     env = CabinetEnv(sensor_noise=False, camera=False)
-    real, calls = env.sensors.period_means, []
+    real, calls = env._observe, []
 
-    def breaking_period_means():  # period 1 is reset's, period k + 1 is step k's
-        wrench, tactile = real()
+    def observe_with_broken_wrench():  # reading 1 is reset's, reading k + 1 is step k's
+        obs, true = real()
         calls.append(1)
         if len(calls) == broken_period:
-            wrench = wrench.copy()
-            wrench[1] = np.nan
-        return wrench, tactile
+            obs = {**obs, "wrench": obs["wrench"].copy()}
+            obs["wrench"][1] = np.nan
+        return obs, true
 
-    env.sensors.period_means = breaking_period_means
+    env._observe = observe_with_broken_wrench
     res = run_episode(env, _HoldAgent(), seed=2, record=False)
     assert res.outcome == Outcome.FAULT and res.n_steps == steps and res.meta["outcome"] == "fault"
     with pytest.raises(RuntimeError, match="already ended with outcome 'fault'"):

@@ -33,7 +33,8 @@ def _wrench(fx=0.0, tz=0.0):
 
 
 def _monitor_case(wrench=None, tactile=None, pressure=None):
-    """One impossible sample, then a 100 N push: fault reported, push caught at sample 3."""
+    """One impossible sample, then a 100 N push: fault reported, push caught within the 3
+    samples it takes from rest (sooner when the bad sample counted as the range's maximum)."""
     def run() -> str:
         m = ImpulseMonitor()
         s = m.update(_wrench() if wrench is None else wrench, _tactile() if tactile is None else tactile,
@@ -42,27 +43,27 @@ def _monitor_case(wrench=None, tactile=None, pressure=None):
             return "lost"
         hits = [m.update(_wrench(fx=-100.0), _tactile(), np.array([0.0], np.float32)).exceeded
                 for _ in range(3)]
-        return "fine" if hits == [False, False, True] else "lost"
+        return "fine" if hits[-1] else "lost"
     return run
 
 
 def _sim_nan_wrench() -> str:
-    """Real MuJoCo: the 4th control period's wrench estimate comes out NaN."""
+    """Real MuJoCo: the 4th reading's wrench estimate (step 3) comes out NaN."""
     from forcediff.rollout import run_episode
     from forcediff.sim import CabinetEnv
 
     env = CabinetEnv(sensor_noise=False, camera=False)
-    real, calls = env.sensors.period_means, []
+    real, calls = env._observe, []
 
-    def broken():
-        w, t = real()
+    def broken():  # the env's own measurement, with the 4th reading's wrench broken
+        obs, true = real()
         calls.append(1)
         if len(calls) == 4:
-            w = w.copy()
-            w[2] = np.nan
-        return w, t
+            obs = {**obs, "wrench": obs["wrench"].copy()}
+            obs["wrench"][2] = np.nan
+        return obs, true
 
-    env.sensors.period_means = broken
+    env._observe = broken
 
     class Hold:
         name, version, n_obs_steps = "hold", "1", 1

@@ -135,7 +135,7 @@ def render(results: list[ClassResult]) -> str:
     ]
     for r in results:
         parts += [f"## {r.name}", "", r.doc or "(no description)", "",
-                  f"Cases (`experiments/reliability/{r.module}.py`, {r.seconds:.1f} s): "
+                  f"Cases (`experiments/reliability/{r.module}.py`): "
                   + ", ".join(f"`{n}`" + ("" if v == FINE else f" (**{v}**)")
                               for n, v in r.verdicts.items()) + ".", ""]
     return "\n".join(parts)
@@ -152,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     for path in case_modules(only=args.only):
         print(f"{path.name} ...", flush=True)
         results.append(run_module(path, args.verbose))
+        print(f"  {results[-1].seconds:.1f} s", flush=True)
     text = render(results)
     print(table(results))
     out = args.out if args.out is not None else (None if args.only else DOC)

@@ -1,5 +1,8 @@
 """Evaluate trained policies on unseen scenes: ``python eval.py checkpoint=PATH n_scenes=40 out=DIR``.
 
+PATH is a ``.pt`` training checkpoint or an exported policy folder (``config.json`` +
+``model.safetensors``, written by ``forcediff.save_policy`` or as ``checkpoints/best/``).
+
 Several at once (same scenes, one summary each, a combined table)::
 
     python eval.py 'checkpoints=[runs/a/checkpoints/latest.pt,runs/b/checkpoints/latest.pt]' out=DIR
@@ -14,41 +17,25 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 
-def env_spec(cfg: DictConfig, infos: list[dict]) -> dict:
-    """The environment every policy is evaluated in: ``env`` from the command line, else the
-    training task's env stored in the checkpoints (which must agree), else the simulator."""
-    from forcediff.workspace.config import check_targets
-    from forcediff.workspace.evaluate import DEFAULT_ENV, EvaluationError
-
-    if cfg.env is not None:
-        spec = OmegaConf.to_container(cfg.env, resolve=True)
-    else:
-        specs = []
-        for info in infos:
-            tcfg = OmegaConf.create(info["config_yaml"] or "{}")
-            env = OmegaConf.select(tcfg, "task.env")
-            specs.append(OmegaConf.to_container(env, resolve=True) if env is not None else dict(DEFAULT_ENV))
-        if any(s != specs[0] for s in specs):
-            raise EvaluationError("the checkpoints were trained on different task envs "
-                                  f"({specs}); give one with env=... to evaluate them on the same scenes")
-        spec = specs[0]
-    if not isinstance(spec, dict) or "_target_" not in spec:
-        raise EvaluationError(f"env must be a _target_ block, got {spec!r}")
-    check_targets(spec, "env")
-    return spec
-
-
 @hydra.main(version_base="1.3", config_path="conf", config_name="eval")
 def main(cfg: DictConfig) -> None:
-    from forcediff.workspace.evaluate import EvaluationError, checkpoint_info, checkpoint_jobs, evaluate
+    from forcediff.workspace.evaluate import (
+        EvaluationError,
+        checkpoint_info,
+        checkpoint_jobs,
+        evaluate,
+        evaluation_env,
+    )
 
     paths = list(cfg.checkpoints or []) + ([cfg.checkpoint] if cfg.checkpoint else [])
     if not paths:
         raise EvaluationError("no checkpoint: give checkpoint=PATH or 'checkpoints=[A,B]'")
+    infos = [checkpoint_info(p) for p in paths]   # each file read and verified once here
     jobs = checkpoint_jobs(paths, cfg.out, names=list(cfg.names) if cfg.names else None, device=cfg.device,
                            seed=cfg.seed, num_inference_steps=cfg.num_inference_steps,
-                           inference_dtype=cfg.inference_dtype, compile=cfg.compile)
-    env = env_spec(cfg, [checkpoint_info(p) for p in paths])
+                           inference_dtype=cfg.inference_dtype, compile=cfg.compile, infos=infos)
+    user_env = OmegaConf.to_container(cfg.env, resolve=True) if cfg.env is not None else None
+    env = evaluation_env(user_env, infos)
     summaries = evaluate(jobs, cfg.n_scenes, cfg.out, env=env, workers=cfg.workers,
                          envs_per_worker=cfg.envs_per_worker, max_steps=cfg.max_steps,
                          n_videos=cfg.n_videos, latency_steps=cfg.latency_steps, resume=cfg.resume,

@@ -4,8 +4,27 @@ __version__ = "0.1.0"
 
 
 def load_policy(path, device="cpu"):
-    """Load a trained :class:`~forcediff.model.policy.DiffusionPolicy` (EMA weights) from a
-    checkpoint written by ``train.py``. See :mod:`forcediff.workspace.checkpoint`."""
-    from forcediff.workspace.checkpoint import load_policy as _load
+    """Load a trained :class:`~forcediff.model.policy.DiffusionPolicy` (EMA weights): from an
+    export folder (``config.json`` + ``model.safetensors``, see :func:`save_policy`) or a
+    ``.pt`` checkpoint written by ``train.py``. Nothing in either is unpickled or imported by
+    name; unreadable or changed files raise ``CheckpointError`` naming the path."""
+    from forcediff.workspace.export import load_policy as _load
 
     return _load(path, device=device)
+
+
+def save_policy(policy, path, dtype="float32", env=None, source=None):
+    """Export ``policy`` pickle-free to the folder ``path``: ``config.json`` +
+    ``model.safetensors`` (``dtype="bfloat16"`` halves it). See :mod:`forcediff.workspace.export`."""
+    from forcediff.workspace.export import save_policy as _save
+
+    return _save(policy, path, dtype=dtype, env=env, source=source)
+
+
+def register_target(obj=None, *, name=None):
+    """Allow configs read from checkpoints and exports to build ``obj`` (your own policy, env or
+    agent class, or a factory function); usable as a decorator. Configs you type are not
+    restricted. See :mod:`forcediff.workspace.targets`."""
+    from forcediff.workspace.targets import register_target as _register
+
+    return _register(obj, name=name)

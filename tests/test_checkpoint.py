@@ -1,5 +1,6 @@
-"""Checkpoint files: atomic writes, weights_only loading, clear errors for truncated/corrupt/unsafe
-files, RNG states that restore exactly, and no `_target_` outside forcediff."""
+"""Checkpoint files: atomic writes, weights_only loading, an integrity digest, clear errors for every
+unreadable file (never torch's advice to drop weights_only), a seeded fuzz of the loader, RNG states
+that restore exactly, stale temp files cleaned, and only registered `_target_`s."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import torch
 
 from forcediff.workspace import checkpoint as ck
 from forcediff.workspace.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from forcediff.workspace.config import ConfigError
+from forcediff.workspace.targets import TargetError
 
 
 def _payload(seed: int = 0) -> dict:
@@ -140,10 +141,10 @@ def test_rng_state_survives_weights_only_roundtrip(tmp_path):
     assert np.array_equal(x[0], y[0]) and torch.equal(x[1], y[1])
 
 
-def test_build_policy_refuses_targets_outside_forcediff():
-    with pytest.raises(ConfigError, match="forcediff"):
+def test_build_policy_refuses_unregistered_targets():
+    with pytest.raises(TargetError, match="not a registered target"):
         ck.build_policy({"_target_": "os.system", "command": "echo hi"}, {"wrench": 1, "tactile": 0})
-    with pytest.raises(ConfigError, match=r"policy\.encoder\._target_"):
+    with pytest.raises(TargetError, match=r"policy\.encoder\._target_"):
         ck.build_policy({"_target_": "forcediff.model.policy.DiffusionPolicy",
                          "encoder": {"_target_": "builtins.eval"}}, {"wrench": 1, "tactile": 0})
 
@@ -165,3 +166,127 @@ def test_best_linked_to_latest_survives_latest_being_replaced(tmp_path):
     save_checkpoint(_payload(1), latest)  # a later epoch replaces latest, best keeps its bytes
     assert best.read_bytes() == first and latest.read_bytes() != first
     assert sorted(os.listdir(tmp_path)) == ["best.pt", "latest.pt"]
+
+
+# ----------------------------------------------------------------------------- integrity
+def _tensor_offset(path) -> int:
+    """Byte offset of the first tensor's data inside a torch zip checkpoint."""
+    import struct
+    import zipfile
+
+    raw = path.read_bytes()
+    with zipfile.ZipFile(path) as z:
+        info = next(i for i in z.infolist() if "/data/" in i.filename)
+    n, m = struct.unpack("<HH", raw[info.header_offset + 26:info.header_offset + 30])
+    return info.header_offset + 30 + n + m
+
+
+def test_changed_bytes_inside_a_tensor_are_refused(tmp_path):
+    p = save_checkpoint(_payload(), tmp_path / "latest.pt")
+    raw = bytearray(p.read_bytes())
+    off = _tensor_offset(p)
+    raw[off:off + 8] = bytes(b ^ 0x5A for b in raw[off:off + 8])
+    p.write_bytes(bytes(raw))
+    assert not torch.equal(torch.load(p, weights_only=True)["model"]["weight"], _payload()["model"]["weight"])
+    with pytest.raises(CheckpointError, match=r"latest\.pt is corrupt: its content digest"):
+        load_checkpoint(p)
+
+
+def test_every_unreadable_file_is_a_checkpoint_error_naming_the_path(tmp_path):
+    """Empty, text, another zip, truncated, pickled code, a plain pickle, another dict, missing
+    and mistyped keys: one error type, the path named, never torch's weights_only advice."""
+    import zipfile
+
+    good = save_checkpoint(_payload(), tmp_path / "good.pt").read_bytes()
+    cases = {"empty": b"", "text": b"hello world\n", "truncated": good[: len(good) // 3],
+             "zip header only": b"PK\x03\x04 truncated", "pickle": pickle.dumps(_Evil(tmp_path / "pwned"))}
+    for name, data in cases.items():
+        (tmp_path / f"{name}.pt").write_bytes(data)
+    with zipfile.ZipFile(tmp_path / "other zip.pt", "w") as z:
+        z.writestr("a.txt", "hi")
+    torch.save({**_payload(), "format": ck.FORMAT, "format_version": ck.FORMAT_VERSION,
+                "extra": _Evil(tmp_path / "pwned")}, tmp_path / "evil.pt")
+    for name, bad in (("no model", {"model": None}), ("text modalities", {"modalities": "all"}),
+                      ("model of strings", {"model": {"w": "x"}})):
+        payload = _payload()
+        payload.update(bad)
+        if bad[next(iter(bad))] is None:
+            del payload["model"]
+        torch.save({**payload, "format": ck.FORMAT, "format_version": ck.FORMAT_VERSION,
+                    "integrity": {"algorithm": "sha256", "digest": ck.payload_digest(
+                        {**payload, "format": ck.FORMAT, "format_version": ck.FORMAT_VERSION})}},
+                   tmp_path / f"{name}.pt")
+    files = sorted(p for p in tmp_path.glob("*.pt") if p.name != "good.pt")
+    assert len(files) == 10
+    for f in files:
+        with pytest.raises(CheckpointError) as e:
+            load_checkpoint(f)
+        msg = str(e.value)
+        assert str(f) in msg and "weights_only" not in msg and "Re-running" not in msg, msg
+        assert e.value.__cause__ is None
+    assert not (tmp_path / "pwned").exists()
+
+
+def test_version_1_checkpoints_still_load_unverified(tmp_path):
+    p = tmp_path / "old.pt"
+    torch.save({**_payload(), "format": ck.FORMAT, "format_version": 1}, p)
+    with pytest.warns(UserWarning, match="loaded unverified"):
+        data = load_checkpoint(p)
+    assert data["progress"]["epoch"] == 1
+
+
+def _mutate(data: bytes, rng: np.random.Generator) -> tuple[str, bytes]:
+    kind = ["flip", "flip bytes", "truncate", "insert", "delete"][rng.integers(5)]
+    i = int(rng.integers(len(data)))
+    if kind == "flip":
+        return kind, data[:i] + bytes([data[i] ^ (1 << int(rng.integers(8)))]) + data[i + 1:]
+    if kind == "flip bytes":
+        n = int(rng.integers(1, 65))
+        return kind, data[:i] + bytes(b ^ 0xFF for b in data[i:i + n]) + data[i + n:]
+    if kind == "truncate":
+        return kind, data[:i]
+    if kind == "insert":
+        return kind, data[:i] + rng.bytes(int(rng.integers(1, 17))) + data[i:]
+    return kind, data[:i] + data[i + int(rng.integers(1, 17)):]
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return type(a) is type(b) and (a == b or a != a and b != b)
+
+
+def test_fuzz_the_loader_every_outcome_is_identical_or_a_checkpoint_error(tmp_path):
+    """Seeded random flips, truncations, insertions and deletions anywhere in the file: the
+    loader returns exactly what was written or raises CheckpointError; nothing else."""
+    p = save_checkpoint(_payload(), tmp_path / "latest.pt")
+    good, ref = p.read_bytes(), load_checkpoint(p)
+    rng = np.random.default_rng(16)
+    outcomes: dict[str, int] = {}
+    for trial in range(150):
+        kind, data = _mutate(good, rng)
+        bad = tmp_path / "fuzz.pt"
+        bad.write_bytes(data)
+        try:
+            got = load_checkpoint(bad)
+        except CheckpointError as e:
+            assert "weights_only" not in str(e)
+            outcomes["refused"] = outcomes.get("refused", 0) + 1
+            continue
+        assert _same(got, ref), f"trial {trial} ({kind}) loaded different content"
+        outcomes["identical"] = outcomes.get("identical", 0) + 1
+    assert outcomes.get("refused", 0) > 100
+
+
+def test_temp_files_of_an_interrupted_save_are_removed_by_the_next(tmp_path):
+    torn = [tmp_path / ".latest.pt.abc123.tmp", tmp_path / ".latest.pt.4242.link"]
+    for t in torn:
+        t.write_bytes(b"half")
+    keep = tmp_path / ".other.pt.x.tmp"
+    keep.write_bytes(b"another file's")
+    save_checkpoint(_payload(), tmp_path / "latest.pt")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.pt.x.tmp", "latest.pt"]

@@ -166,3 +166,29 @@ def test_lockstep_slots_give_the_same_records_and_resume_keeps_done_scenes(tmp_p
 def test_envs_per_worker_must_be_positive(tmp_path):
     with pytest.raises(EvaluationError, match="envs_per_worker"):
         evaluate([_job(tmp_path)], 2, tmp_path, env=ScriptedEnv, workers=1, envs_per_worker=0)
+
+
+def test_resume_refuses_another_checkpoint_or_other_settings_naming_both(tmp_path):
+    def job(ck, cid):
+        meta = {"checkpoint": ck, "checkpoint_id": cid, "modalities": {"wrench": True, "tactile": True}}
+        return PolicyJob("wt", tmp_path / "wt", StallingAgent, meta)
+
+    run = dict(out=tmp_path, env=ScriptedEnv, workers=1, max_steps=20, n_videos=0, progress=False,
+               figures=False)
+    evaluate([job("a.pt", "sha256:aaa")], 2, **run)
+    with pytest.raises(EvaluationError, match=r"checkpoint a\.pt \(sha256:aaa\), not of b\.pt \(sha256:bbb"):
+        evaluate([job("b.pt", "sha256:bbb")], 3, resume=True, **run)
+    with pytest.raises(EvaluationError, match="other settings.*max_steps.*20.*25"):
+        evaluate([job("a.pt", "sha256:aaa")], 3, resume=True, **{**run, "max_steps": 25})
+    # the same content under another path (a copied or exported file) resumes; 3 records, not 6
+    seen = []
+    s = evaluate([job("copy/a.pt", "sha256:aaa")], 3, resume=True, on_result=seen.append, **run)
+    assert [r["index"] for r in seen] == [2] and s["wt"]["n"] == 3
+    assert len(read_records(tmp_path / "wt")) == 3
+    # episodes of an older forcediff, without evaluation.json, are not silently mixed in
+    (tmp_path / "wt" / "evaluation.json").unlink()
+    with pytest.raises(EvaluationError, match="no evaluation.json"):
+        evaluate([job("a.pt", "sha256:aaa")], 3, resume=True, **run)
+    # without resume the folder is started over for the new checkpoint
+    s = evaluate([job("b.pt", "sha256:bbb")], 1, **run)
+    assert s["wt"]["n"] == 1 and s["wt"]["checkpoint_id"] == "sha256:bbb"

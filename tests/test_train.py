@@ -98,6 +98,18 @@ def test_cli_run_collects_first_trains_and_checkpoints(tmp_path):
     g = torch.Generator().manual_seed(0)
     actions = policy.predict_action(obs, generator=g)
     assert actions.shape == (2, 8, 8) and torch.isfinite(actions).all()
+    # the best policy is also exported pickle-free (checkpoints/best/): the same EMA weights as
+    # best.pt, the same actions for the same noise, the training task's env block recorded
+    best = forcediff.load_policy(run / "checkpoints" / "best")
+    best_pt = torch.load(run / "checkpoints" / "best.pt", weights_only=True)
+    assert all(torch.equal(v, best_pt["ema_model"][k]) for k, v in best.state_dict().items())
+    same = forcediff.load_policy(run / "checkpoints" / "best.pt")
+    a1 = best.predict_action(obs, generator=torch.Generator().manual_seed(3))
+    a2 = same.predict_action(obs, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(a1, a2)
+    cfg = json.loads((run / "checkpoints" / "best" / "config.json").read_text())
+    assert cfg["env"]["_target_"] == "_trace_env.ForceTraceEnv" and cfg["weights"] == "ema"
+    assert cfg["source"]["epoch"] == best_pt["progress"]["epoch"]
 
 
 def test_cli_without_ablation_stops_naming_the_choices(tmp_path):
@@ -122,7 +134,10 @@ def test_resume_continues_exactly(tmp_path, mixed_buffer):
     train(_compose(common + [f"run_dir={b}", "training.stop_after_epoch=1"]))
     half = load_checkpoint(b / "checkpoints" / "latest.pt")
     assert half["progress"]["epoch"] == 1
+    torn = b / "checkpoints" / ".latest.pt.k1ll3d.tmp"      # what a kill during a save leaves
+    torn.write_bytes(b"PK\x03\x04 half a checkpoint")
     train(_compose(common + [f"run_dir={b}", "resume=true"]))
+    assert not torn.exists()
     ca, cb = (load_checkpoint(d / "checkpoints" / "latest.pt") for d in (a, b))
     assert ca["progress"]["global_step"] == cb["progress"]["global_step"] == 4
     for key in ("model", "ema_model"):

@@ -281,7 +281,13 @@ def run_real_eval(cfg: RealEvalConfig, confirm: Callable[[str], bool] | None = N
     """Every policy on every scene, scene by scene; records + summaries like ``eval.py``."""
     from forcediff.analysis.records import EpisodeRecord, write_record
     from forcediff.rollout import run_episode
-    from forcediff.workspace.evaluate import _done, checkpoint_jobs, write_outputs
+    from forcediff.workspace.evaluate import (
+        _done,
+        checkpoint_jobs,
+        prepare_output,
+        run_identity,
+        write_outputs,
+    )
 
     if not cfg.checkpoints:
         raise ValueError("real_eval needs checkpoints=[PATH, ...]")
@@ -289,6 +295,8 @@ def run_real_eval(cfg: RealEvalConfig, confirm: Callable[[str], bool] | None = N
     jobs = checkpoint_jobs(list(cfg.checkpoints), out, device=cfg.device, seed=cfg.seed,
                            num_inference_steps=cfg.num_inference_steps, inference_dtype=cfg.inference_dtype,
                            compile=cfg.compile)
+    for job in jobs:   # resume refuses a folder of another checkpoint or other settings
+        prepare_output(job, run_identity(job, cfg.robot, cfg.max_steps, 0), cfg.resume)
     if confirm is None:
         if cfg.confirm == "auto_yes":
             def confirm(q):

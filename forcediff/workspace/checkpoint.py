@@ -21,17 +21,28 @@ key                    value
 ``rng``                torch / cuda states as uint8 tensors, numpy and python states as ints
 ``progress``           ``{"epoch": int (epochs done), "global_step": int, "best_val_loss": float}``
 ``metrics``            plain floats of the last epoch (train_loss, val_loss, lr)
+``integrity``          ``{"algorithm": "sha256", "digest": hex}`` of every other entry
+                       (:func:`payload_digest`), checked on load (format version 2)
 =====================  ============================================================
 
-Objects are rebuilt from ``config_yaml`` with Hydra's ``instantiate``; only ``_target_``s
-inside the ``forcediff`` package are accepted (:func:`forcediff.workspace.config.check_targets`).
+Loading never runs code and never accepts silently changed bytes: any file that cannot be read
+(empty, truncated, text, another zip, pickled objects, flipped bytes, missing or mistyped keys)
+raises :class:`CheckpointError` naming the path. Version-1 files (written before the digest
+existed) still load, unverified, with a warning.
+
+The policy is rebuilt from the stored ``policy`` block through the target registry
+(:mod:`forcediff.workspace.targets`), never by importing what the file names.
 """
 
 from __future__ import annotations
 
+import glob
+import hashlib
 import os
 import random
+import re
 import tempfile
+import warnings
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Mapping
@@ -40,8 +51,12 @@ import numpy as np
 import torch
 
 FORMAT = "forcediff-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: with the ``integrity`` digest. Version 1 (no digest) is still read, unverified."""
+LEGACY_VERSIONS = (1,)
 REQUIRED_KEYS = ("format", "format_version", "config_yaml", "modalities", "model", "shapes")
+INTEGRITY_KEY = "integrity"
+DIGEST_ALGORITHM = "sha256"
 
 
 class CheckpointError(RuntimeError):
@@ -111,17 +126,63 @@ def check_plain(obj: Any, key: str = "checkpoint") -> None:
                     "value; checkpoints hold tensors and plain values only")
 
 
+def _digest_update(h, obj: Any) -> None:
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous().reshape(-1)
+        h.update(f"T{t.dtype}{tuple(obj.shape)}:".encode())
+        h.update(t.view(torch.uint8).numpy())
+    elif isinstance(obj, dict):
+        h.update(f"D{len(obj)}{{".encode())
+        for k, v in sorted(obj.items(), key=lambda kv: (type(kv[0]).__name__, str(kv[0]))):
+            h.update(f"{type(k).__name__}:{k!r}=".encode())
+            _digest_update(h, v)
+        h.update(b"}")
+    elif isinstance(obj, (list, tuple)):
+        h.update(f"{type(obj).__name__}{len(obj)}[".encode())
+        for v in obj:
+            _digest_update(h, v)
+        h.update(b"]")
+    else:
+        h.update(f"{type(obj).__name__}:{obj!r};".encode())
+
+
+def payload_digest(payload: Mapping[str, Any]) -> str:
+    """SHA-256 (hex) of a checkpoint payload: every tensor's dtype, shape and bytes and every
+    plain value, with the key paths, excluding the ``integrity`` entry itself. Dict order does
+    not matter; a single changed bit anywhere does."""
+    h = hashlib.new(DIGEST_ALGORITHM)
+    _digest_update(h, {k: v for k, v in payload.items() if k != INTEGRITY_KEY})
+    return h.hexdigest()
+
+
+def remove_stale_temp(path: str | os.PathLike) -> list[Path]:
+    """Delete the temp files an interrupted :func:`save_checkpoint` / :func:`link_checkpoint`
+    of ``path`` left beside it (``.latest.pt.*.tmp``, ``.latest.pt.*.link``); returns them."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    gone = []
+    for p in path.parent.glob(f".{glob.escape(path.name)}.*"):
+        if p.suffix in (".tmp", ".link") and p.is_file():
+            p.unlink(missing_ok=True)
+            gone.append(p)
+    return gone
+
+
 def save_checkpoint(payload: Mapping[str, Any], path: str | os.PathLike) -> Path:
     """Write ``payload`` to ``path`` atomically: temp file in the same directory, fsync, rename.
 
-    A crash at any point leaves either the previous file or the new one, never a torn file.
-    The format and version keys are added here; the payload is checked with
-    :func:`check_plain` first.
+    A crash at any point leaves either the previous file or the new one, never a torn file;
+    temp files of an earlier interrupted save are deleted first. The format, version and
+    ``integrity`` keys are added here; the payload is checked with :func:`check_plain` first.
     """
     check_plain(dict(payload))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = {"format": FORMAT, "format_version": FORMAT_VERSION, **payload}
+    remove_stale_temp(path)
+    data = {**payload, "format": FORMAT, "format_version": FORMAT_VERSION}
+    data.pop(INTEGRITY_KEY, None)
+    data[INTEGRITY_KEY] = {"algorithm": DIGEST_ALGORITHM, "digest": payload_digest(data)}
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
@@ -162,67 +223,181 @@ def link_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
     return dst
 
 
+_MINIZ = re.compile(r"failed reading zip archive: ([^.]*)")
+_GLOBAL = re.compile(r"GLOBAL ([\w.]+)")
+
+
+def _read_error(path: Path, e: BaseException) -> str:
+    """Why torch could not read ``path``, in our words (never torch's advice to retry with
+    ``weights_only=False``)."""
+    text = str(e)
+    if "Weights only load failed" in text:
+        g = _GLOBAL.search(text)
+        what = f" (it names {g.group(1)})" if g else ""
+        return (f"checkpoint {path} holds pickled objects other than tensors and plain values{what}; "
+                "they are refused and never run. A forcediff checkpoint never holds them: the file is "
+                "corrupt or not from forcediff")
+    m = _MINIZ.search(text)
+    if m:
+        return f"checkpoint {path} is not a readable torch archive (truncated or corrupt: {m.group(1)})"
+    if isinstance(e, EOFError):
+        return f"checkpoint {path} is truncated (unexpected end of file)"
+    detail = text.splitlines()[0][:200] if text else ""
+    if "weights_only" in detail:
+        detail = ""
+    return (f"checkpoint {path} cannot be read (truncated or corrupt: {type(e).__name__}"
+            + (f": {detail}" if detail else "") + ")")
+
+
+def _check_types(path: Path, data: Mapping[str, Any]) -> None:
+    def need(ok: bool, key: str, what: str) -> None:
+        if not ok:
+            raise CheckpointError(f"checkpoint {path}: key {key!r} must be {what}")
+
+    need(isinstance(data["config_yaml"], str), "config_yaml", "a YAML string")
+    mods = data["modalities"]
+    need(isinstance(mods, dict) and set(mods) == {"wrench", "tactile"}
+         and all(isinstance(v, bool) for v in mods.values()), "modalities",
+         "{'wrench': bool, 'tactile': bool}")
+    for key in ("model", "ema_model"):
+        sd = data.get(key)
+        if key == "ema_model" and sd is None:
+            continue
+        need(isinstance(sd, dict) and all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                          for k, v in sd.items()), key, "a state dict of tensors")
+
+
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read a checkpoint with ``torch.load(weights_only=True)`` and check its format.
+    """Read a checkpoint with ``torch.load(weights_only=True)``, check its format and verify
+    its ``integrity`` digest.
 
     Raises:
-        CheckpointError: the file is missing, truncated or corrupt, holds anything but tensors
-        and plain values (e.g. pickled code, which is never run), or is not a forcediff
-        checkpoint of a known version. The message names the file.
+        CheckpointError: the file is missing, empty, truncated or corrupt, holds anything but
+        tensors and plain values (e.g. pickled code, which is never run), its bytes differ
+        from those written (digest mismatch), a required key is missing or of the wrong type,
+        or it is not a forcediff checkpoint of a known version. The message names the file.
     """
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
+        raise CheckpointError(f"checkpoint {path} does not exist" if not path.exists() else
+                              f"checkpoint {path} is not a file")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"checkpoint {path} is empty (0 bytes)")
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # truncated zip, bad pickle, forbidden global, ...
-        raise CheckpointError(
-            f"checkpoint {path} cannot be read safely (truncated, corrupt, or holding objects "
-            f"other than tensors and plain values): {type(e).__name__}: {str(e).splitlines()[0][:300]}"
-        ) from e
+    except Exception as e:  # noqa: BLE001 - truncated zip, bad pickle, forbidden global, ...
+        raise CheckpointError(_read_error(path, e)) from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} is not a forcediff checkpoint (no format={FORMAT!r})")
     version = data.get("format_version")
-    if version != FORMAT_VERSION:
+    if version != FORMAT_VERSION and version not in LEGACY_VERSIONS:
         raise CheckpointError(f"checkpoint {path} has format_version {version!r}; this forcediff "
-                              f"reads version {FORMAT_VERSION}")
+                              f"reads versions {sorted({FORMAT_VERSION, *LEGACY_VERSIONS})}")
+    if version == FORMAT_VERSION:
+        stored = data.get(INTEGRITY_KEY)
+        if not (isinstance(stored, dict) and stored.get("algorithm") == DIGEST_ALGORITHM
+                and isinstance(stored.get("digest"), str)):
+            raise CheckpointError(f"checkpoint {path} has no valid {INTEGRITY_KEY!r} digest")
+        got = payload_digest(data)
+        if got != stored["digest"]:
+            raise CheckpointError(f"checkpoint {path} is corrupt: its content digest {got[:16]}... differs "
+                                  f"from the one stored when it was written ({stored['digest'][:16]}...)")
+    else:
+        warnings.warn(f"checkpoint {path} has format_version {version} (no integrity digest): "
+                      "loaded unverified", stacklevel=2)
     missing = [k for k in REQUIRED_KEYS if k not in data]
     if missing:
         raise CheckpointError(f"checkpoint {path} lacks keys {missing}")
+    _check_types(path, data)
     return data
 
 
+def content_id(data: Mapping[str, Any]) -> str:
+    """An identifier of a loaded checkpoint's content: its stored digest (version 2) or the
+    digest computed now (version 1). Equal ids = equal checkpoints, wherever the file lives."""
+    stored = data.get(INTEGRITY_KEY)
+    if isinstance(stored, dict) and isinstance(stored.get("digest"), str):
+        return f"{DIGEST_ALGORITHM}:{stored['digest']}"
+    return f"{DIGEST_ALGORITHM}:{payload_digest(data)}"
+
+
 # ----------------------------------------------------------------------------- policy rebuild
-def config_from_checkpoint(data: Mapping[str, Any]):
-    """The stored resolved training config as an OmegaConf DictConfig."""
+def stored_config(data: Mapping[str, Any], path: str | os.PathLike = "checkpoint") -> dict[str, Any]:
+    """The stored training config as plain containers, *unresolved*: it is untrusted input, so
+    an interpolation stays a string (and is refused if it reaches a block that is built).
+
+    Raises:
+        CheckpointError: ``config_yaml`` is not a YAML mapping, naming ``path``.
+    """
     from omegaconf import OmegaConf
 
-    return OmegaConf.create(data["config_yaml"])
+    try:
+        plain = OmegaConf.to_container(OmegaConf.create(data["config_yaml"]), resolve=False)
+    except Exception as e:  # noqa: BLE001 - YAML syntax, duplicate keys, ...
+        first = str(e).splitlines()[0][:200] if str(e) else ""
+        raise CheckpointError(f"checkpoint {path}: config_yaml is not valid YAML: "
+                              f"{type(e).__name__}: {first}") from None
+    if not isinstance(plain, dict):
+        raise CheckpointError(f"checkpoint {path}: config_yaml is not a mapping")
+    return plain
 
 
-def build_policy(policy_cfg, modalities: Mapping[str, bool]):
-    """Instantiate the policy from its ``_target_`` block, refusing targets outside forcediff.
+def build_policy(policy_cfg, modalities: Mapping[str, bool], source: str = "policy"):
+    """Build the policy from its ``_target_`` block through the target registry
+    (:func:`forcediff.workspace.targets.build_stored`): the same path for a typed training
+    config and for a block read from a checkpoint or export.
 
     Args:
-        policy_cfg: the ``policy`` node of a training config (DictConfig or dict).
+        policy_cfg: the ``policy`` node: a DictConfig (a composed training config; resolved
+            here) or plain containers (read from a file; never resolved).
         modalities: ``{"wrench": bool, "tactile": bool}`` (overrides the block's own value).
+        source: names the block in errors (e.g. ``"runs/a/latest.pt: policy"``).
+
+    Raises:
+        TargetError: an unregistered ``_target_``, a Hydra special key, an interpolation in a
+        plain block, or a value that is not plain data, naming the key.
     """
-    from hydra.utils import instantiate
     from omegaconf import DictConfig, OmegaConf
 
-    from forcediff.workspace.config import check_targets
+    from forcediff.workspace.targets import TargetError, build_stored
 
-    if not isinstance(policy_cfg, DictConfig):
-        policy_cfg = OmegaConf.create(policy_cfg)
-    check_targets(policy_cfg, "policy")
-    cfg = OmegaConf.to_container(policy_cfg, resolve=True)
+    if isinstance(policy_cfg, DictConfig):
+        policy_cfg = OmegaConf.to_container(policy_cfg, resolve=True)
+    if not isinstance(policy_cfg, Mapping):
+        raise TargetError(source, f"expected a _target_ block, got {type(policy_cfg).__name__}")
+    cfg = dict(policy_cfg)
     if "modalities" in cfg:
         cfg["modalities"] = {"wrench": bool(modalities["wrench"]), "tactile": bool(modalities["tactile"])}
-    return instantiate(cfg, _convert_="all")
+    return build_stored(cfg, source)
+
+
+def rebuild_policy(block: Any, modalities: Mapping[str, bool], state: Mapping[str, torch.Tensor],
+                   path: str | os.PathLike):
+    """Build a stored policy block and load ``state`` into it strictly; every failure is a
+    :class:`CheckpointError` naming ``path`` (the checkpoint or export it came from)."""
+    from forcediff.workspace.targets import TargetError
+
+    try:
+        policy = build_policy(block, modalities, source=f"{path}: policy")
+    except TargetError as e:
+        raise CheckpointError(f"checkpoint {e}") from None
+    except Exception as e:  # noqa: BLE001 - a stored argument the constructor rejects
+        raise CheckpointError(f"checkpoint {path}: its policy block does not build: {type(e).__name__}: "
+                              f"{str(e).splitlines()[0][:300] if str(e) else ''}") from None
+    try:
+        policy.load_state_dict(state, strict=True)
+    except Exception as e:  # noqa: BLE001 - missing/unexpected keys, shape mismatch
+        raise CheckpointError(f"checkpoint {path}: weights do not fit the policy its config builds: "
+                              f"{str(e).splitlines()[0][:300]}") from None
+    got = getattr(policy, "modalities", None)
+    if got is not None and dict(got) != dict(modalities):
+        raise CheckpointError(f"checkpoint {path}: policy modalities {dict(got)} != stored "
+                              f"{dict(modalities)}")
+    return policy
 
 
 def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu", use_ema: bool = True):
-    """Rebuild a ready :class:`~forcediff.model.policy.DiffusionPolicy` from a checkpoint.
+    """Rebuild a ready :class:`~forcediff.model.policy.DiffusionPolicy` from a ``.pt`` checkpoint.
 
     Args:
         path: a ``.pt`` file written by ``train.py`` (e.g. ``<run_dir>/checkpoints/latest.pt``).
@@ -232,18 +407,12 @@ def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu", use
     Returns:
         The policy in eval mode, normaliser and ``modalities`` restored from the checkpoint;
         its ``predict_action`` takes raw schema observations.
+
+    Raises:
+        CheckpointError: unreadable, corrupt or unsafe file, or a policy block that names an
+        unregistered target or does not fit the stored weights; the message names ``path``.
     """
     data = load_checkpoint(path)
-    cfg = config_from_checkpoint(data)
-    policy = build_policy(cfg.policy, data["modalities"])
+    block = stored_config(data, path).get("policy")
     state = data["ema_model"] if use_ema and data.get("ema_model") is not None else data["model"]
-    try:
-        policy.load_state_dict(state, strict=True)
-    except RuntimeError as e:
-        raise CheckpointError(f"checkpoint {path}: weights do not fit the policy its config builds: "
-                              f"{str(e).splitlines()[0][:300]}") from e
-    got = getattr(policy, "modalities", None)
-    if got is not None and dict(got) != dict(data["modalities"]):
-        raise CheckpointError(f"checkpoint {path}: policy modalities {dict(got)} != stored "
-                              f"{dict(data['modalities'])}")
-    return policy.to(device).eval()
+    return rebuild_policy(block, data["modalities"], state, path).to(device).eval()

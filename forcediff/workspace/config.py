@@ -33,8 +33,6 @@ TASK_SOURCES = ("sim", "real")
 DEVICES = ("auto", "cpu", "cuda")
 LOGGING_MODES = ("disabled", "offline", "online")
 LR_SCHEDULERS = ("cosine", "constant")
-ALLOWED_TARGET_PREFIX = "forcediff."
-"""Objects are only ever built from ``_target_``s inside the forcediff package."""
 
 
 class ConfigError(ValueError):
@@ -232,19 +230,17 @@ def _check(ok: bool, key: str, msg: str) -> None:
 
 
 def check_targets(node: Any, key: str = "policy") -> None:
-    """Refuse any ``_target_`` outside the forcediff package (recursively), naming its key."""
-    if isinstance(node, DictConfig) or isinstance(node, dict):
-        items = node.items() if isinstance(node, dict) else node.items_ex(resolve=False)
-        for k, v in items:
-            if k == "_target_":
-                _check(isinstance(v, str) and v.startswith(ALLOWED_TARGET_PREFIX), f"{key}._target_",
-                       f"{v!r} is not inside the forcediff package; only `forcediff.*` "
-                       "targets are instantiated")
-            else:
-                check_targets(v, f"{key}.{k}")
-    elif isinstance(node, (list, tuple)) or OmegaConf.is_list(node):
-        for i, v in enumerate(node):
-            check_targets(v, f"{key}[{i}]")
+    """Refuse a block that a checkpoint could not rebuild: every ``_target_`` (recursively) must
+    be registered (:mod:`forcediff.workspace.targets`) and no Hydra special key (``_partial_``,
+    ``_args_``, ...) may appear; the error names the key. Interpolations are resolved first."""
+    from forcediff.workspace.targets import TargetError, check_stored
+
+    if isinstance(node, DictConfig) or OmegaConf.is_list(node):
+        node = OmegaConf.to_container(node, resolve=True)
+    try:
+        check_stored(node, key)
+    except TargetError as e:
+        raise ConfigError(f"config key `{e.key}`: {e.reason}") from None
 
 
 def validate_config(cfg: DictConfig) -> TrainConfig:
@@ -260,7 +256,7 @@ def validate_config(cfg: DictConfig) -> TrainConfig:
         raise SystemExit(missing_ablation_message())
     missing = sorted(OmegaConf.missing_keys(cfg))
     _check(not missing, missing[0] if missing else "", "is mandatory (???) but was not set")
-    check_targets(cfg.policy, "policy")  # the policy is rebuilt from checkpoints: forcediff only
+    check_targets(cfg.policy, "policy")  # the policy is rebuilt from checkpoints: registered targets only
     c: TrainConfig = OmegaConf.to_object(cfg)  # type: ignore[assignment]
     t, tr, d = c.task, c.training, c.data
     _check(t.source in TASK_SOURCES, "task.source", f"{t.source!r} not in {TASK_SOURCES}")

@@ -17,7 +17,8 @@ Output (one checkpoint)::
     OUT/table.md, table.csv, heatmaps.png/.pdf, outcomes.png/.pdf
 
 Several checkpoints: one such folder per policy, ``OUT/<policy name>/``, and the combined
-table and figures in ``OUT/``. Re-running with ``resume=True`` keeps finished episodes.
+table and figures in ``OUT/``. Re-running with ``resume=True`` keeps finished episodes of the
+same checkpoint and settings (``OUT/evaluation.json`` records them) and refuses any other.
 """
 
 from __future__ import annotations
@@ -76,23 +77,22 @@ def policy_name(modalities: Mapping[str, bool]) -> str:
 
 
 def checkpoint_info(path) -> dict:
-    """Name, modalities and provenance of a checkpoint (reads it safely, builds nothing)."""
-    from forcediff.workspace.checkpoint import load_checkpoint
+    """Name, modalities, content id and stored env of a ``.pt`` checkpoint or an export folder
+    (read and verified safely, builds nothing; see :func:`forcediff.workspace.export.policy_source`)."""
+    from forcediff.workspace.export import policy_source
 
-    data = load_checkpoint(path)
-    mods = {k: bool(v) for k, v in dict(data["modalities"]).items()}
-    return {"checkpoint": str(path), "modalities": mods, "policy": policy_name(mods),
-            "epoch": int(data.get("progress", {}).get("epoch", -1)),
-            "forcediff_version": str(data.get("forcediff_version", "")),
-            "config_yaml": str(data.get("config_yaml", ""))}
+    src = policy_source(path)
+    return {"checkpoint": str(path), "modalities": src.modalities, "policy": policy_name(src.modalities),
+            "epoch": src.epoch, "checkpoint_id": src.content_id, "kind": src.kind, "env": src.env}
 
 
 def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: int = 0,
                     num_inference_steps: int | None = None, inference_dtype: str | None = None,
-                    compile: bool = False) -> list[PolicyJob]:
-    """One :class:`PolicyJob` per checkpoint. Names come from the stored modalities unless
-    given; duplicates get ``_2``, ``_3``, ... With one checkpoint the output is ``out``
-    itself, with several ``out/<name>``."""
+                    compile: bool = False, infos: list[dict] | None = None) -> list[PolicyJob]:
+    """One :class:`PolicyJob` per checkpoint (``.pt`` file or export folder). Names come from
+    the stored modalities unless given; duplicates get ``_2``, ``_3``, ... With one checkpoint
+    the output is ``out`` itself, with several ``out/<name>``. ``infos``: the checkpoints'
+    :func:`checkpoint_info`, when already read."""
     checkpoints = [str(c) for c in checkpoints]
     if not checkpoints:
         raise EvaluationError("no checkpoint given: pass checkpoint=PATH or checkpoints=[A,B]")
@@ -100,7 +100,7 @@ def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: in
         raise EvaluationError(f"{len(names)} names for {len(checkpoints)} checkpoints")
     jobs, seen = [], {}
     for i, ck in enumerate(checkpoints):
-        info = checkpoint_info(ck)
+        info = infos[i] if infos is not None else checkpoint_info(ck)
         name = names[i] if names is not None else info["policy"]
         seen[name] = seen.get(name, 0) + 1
         if seen[name] > 1:
@@ -108,14 +108,48 @@ def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: in
         agent = {"_target_": "forcediff.workspace.evaluate.policy_agent", "checkpoint": ck,
                  "device": device, "seed": seed, "num_inference_steps": num_inference_steps,
                  "inference_dtype": inference_dtype, "compile": bool(compile)}
-        meta = {k: info[k] for k in ("checkpoint", "modalities", "epoch")}
+        meta = {k: info[k] for k in ("checkpoint", "modalities", "epoch", "checkpoint_id") if k in info}
         jobs.append(PolicyJob(name, Path(out) if len(checkpoints) == 1 else Path(out) / name, agent, meta))
     return jobs
 
 
+def evaluation_env(user_env: Mapping[str, Any] | None, infos: list[dict]):
+    """The environment every policy is evaluated in.
+
+    ``user_env`` (typed by the user, e.g. ``env=...`` on the command line) is used as given and
+    built with Hydra. Otherwise the training task's env stored in the checkpoints (which must
+    agree) is used as a :class:`~forcediff.workspace.targets.StoredSpec`: untrusted, so only
+    registered targets are built. Without a stored env: the simulator (:data:`DEFAULT_ENV`).
+
+    Raises:
+        EvaluationError: no ``_target_`` block, or checkpoints trained on different envs.
+        CheckpointError: a stored env names an unregistered target or holds Hydra keys,
+            interpolations or non-plain values, naming the checkpoint and key.
+    """
+    from forcediff.workspace.checkpoint import CheckpointError
+    from forcediff.workspace.targets import StoredSpec, TargetError
+
+    if user_env is not None:
+        if not isinstance(user_env, Mapping) or "_target_" not in user_env:
+            raise EvaluationError(f"env must be a _target_ block, got {user_env!r}")
+        return dict(user_env)
+    stored = [(info["checkpoint"], info.get("env")) for info in infos]
+    if any(env != stored[0][1] for _, env in stored):
+        raise EvaluationError("the checkpoints were trained on different task envs "
+                              f"({[e for _, e in stored]}); give one with env=... to evaluate them on the "
+                              "same scenes")
+    path, env = stored[0] if stored else (None, None)
+    if env is None:
+        return dict(DEFAULT_ENV)
+    try:
+        return StoredSpec(env, f"{path}: task.env")
+    except TargetError as e:
+        raise CheckpointError(f"checkpoint {e}") from None
+
+
 def policy_agent(checkpoint: str, device: str = "auto", seed: int = 0, num_inference_steps: int | None = None,
                  inference_dtype: str | None = None, compile: bool = False, env=None):
-    """The rollout agent of a checkpoint (:class:`forcediff.agents.PolicyAgent`).
+    """The rollout agent of a checkpoint or export folder (:class:`forcediff.agents.PolicyAgent`).
 
     Inference overrides (``None`` / ``False`` = as trained): ``num_inference_steps`` (fewer
     denoising steps), ``inference_dtype`` (``"bfloat16"``: persistent bf16 U-Net weights, ≈ 2.9x
@@ -264,7 +298,8 @@ def _run_slots(envs_per_worker: int, report: Callable[[dict], None] | None = Non
 
 
 def _done(job: PolicyJob, index: int, max_steps) -> bool:
-    """A finished record of this scene, same checkpoint and step limit, already exists."""
+    """A finished record of this scene, same checkpoint (content id where known) and step
+    limit, already exists."""
     p = episode_path(job.out, index)
     if not p.exists():
         return False
@@ -272,7 +307,80 @@ def _done(job: PolicyJob, index: int, max_steps) -> bool:
         r = read_record(p)
     except Exception:  # noqa: BLE001 - unreadable: redo it
         return False
-    return r.meta.get("checkpoint") == job.meta.get("checkpoint") and r.meta.get("max_steps") == max_steps
+    same = r.meta.get("checkpoint") == job.meta.get("checkpoint")
+    if job.meta.get("checkpoint_id") is not None:
+        same = r.meta.get("checkpoint_id") == job.meta["checkpoint_id"]
+    return same and r.meta.get("max_steps") == max_steps
+
+
+def _spec_identity(spec: Any) -> Any:
+    """A JSON-comparable description of an env or agent spec (dict, stored block or callable)."""
+    from forcediff.workspace.targets import StoredSpec
+
+    if isinstance(spec, StoredSpec):
+        return json_safe(dict(spec.block))
+    if isinstance(spec, Mapping):
+        return json_safe({k: v for k, v in spec.items() if k not in RUN_FREE_KEYS})
+    if isinstance(spec, str):
+        return spec
+    return f"{getattr(spec, '__module__', '?')}.{getattr(spec, '__qualname__', type(spec).__name__)}"
+
+
+RUN_FREE_KEYS = ("checkpoint", "device", "compile")
+"""Agent-spec keys that may change between a run and its resume (where and how fast the
+policy runs, or where its file lives: the checkpoint itself is compared by content id)."""
+RUN_FILE = "evaluation.json"
+"""Per-policy record of what an output folder was evaluated with (checked by ``resume``)."""
+
+
+def run_identity(job: PolicyJob, env: Any, max_steps: int | None, latency_steps: int) -> dict:
+    """What must not change when ``resume`` continues a folder: the checkpoint (by content id)
+    and the settings the episodes depend on."""
+    return {"checkpoint": job.meta.get("checkpoint"), "checkpoint_id": job.meta.get("checkpoint_id"),
+            "config": json_safe({"agent": _spec_identity(job.agent), "env": _spec_identity(env),
+                                 "max_steps": max_steps, "latency_steps": latency_steps})}
+
+
+def prepare_output(job: PolicyJob, identity: dict, resume: bool) -> None:
+    """Record ``identity`` in ``job.out``; with ``resume``, first refuse a folder written by
+    another checkpoint or with other settings.
+
+    Raises:
+        EvaluationError: naming both checkpoints (path and content id) or the settings that
+        differ; or, on resume, episodes without a record of what wrote them.
+    """
+    out = Path(job.out)
+    run_file = out / RUN_FILE
+    if resume and run_file.exists():
+        try:
+            old = json.loads(run_file.read_text())
+        except (OSError, ValueError) as e:
+            raise EvaluationError(f"resume: {run_file} is unreadable ({e}); rerun without resume=true") \
+                from None
+        new_id, old_id = identity.get("checkpoint_id"), old.get("checkpoint_id")
+        if new_id or old_id:
+            other = new_id != old_id
+        else:
+            other = old.get("checkpoint") != identity.get("checkpoint")
+        if other:
+            raise EvaluationError(
+                f"resume: {out} holds episodes of checkpoint {old.get('checkpoint')} ({old_id}), not of "
+                f"{identity.get('checkpoint')} ({new_id}); use another out=DIR or resume=false")
+        if old.get("config") != identity["config"]:
+            diff = sorted(k for k in set(old.get("config") or {}) | set(identity["config"])
+                          if (old.get("config") or {}).get(k) != identity["config"].get(k))
+            raise EvaluationError(
+                f"resume: {out} was evaluated with other settings ({', '.join(diff)}): "
+                f"{ {k: (old.get('config') or {}).get(k) for k in diff} } then, "
+                f"{ {k: identity['config'].get(k) for k in diff} } now; use another out=DIR or resume=false")
+    elif resume and any((out / "episodes").glob("episode_*.npz")):
+        raise EvaluationError(f"resume: {out}/episodes has episodes but no {RUN_FILE} saying which "
+                              "checkpoint and settings wrote them (an older forcediff); rerun without "
+                              "resume=true")
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = run_file.with_name(f".{RUN_FILE}.tmp")
+    tmp.write_text(json.dumps(identity, indent=2) + "\n")
+    os.replace(tmp, run_file)
 
 
 def recorded_scenes(job: PolicyJob, scenes, max_steps: int | None = None) -> list[int]:
@@ -341,7 +449,9 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
         max_steps: stop episodes after this many steps (counted as timeout); default 120 s.
         n_videos: record videos of the first ``n_videos`` scenes of every policy.
         latency_steps: simulated inference latency (see run_episode).
-        resume: keep records already written for the same checkpoint and step limit.
+        resume: keep records already written; refuses (EvaluationError, naming both) an output
+            folder of another checkpoint (by content id) or other settings
+            (:func:`prepare_output`).
         figures: draw the heatmaps and outcome figure (the table is always written).
 
     Returns:
@@ -361,6 +471,7 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
     scenes = range(first_scene, first_scene + n_scenes)
     tasks = []
     for job in jobs:
+        prepare_output(job, run_identity(job, env, max_steps, latency_steps), resume)
         stale = Path(job.out) / "episodes"
         if not resume and stale.is_dir():
             for p in stale.glob("episode_*.npz"):
@@ -417,7 +528,8 @@ def write_outputs(jobs: list[PolicyJob], out, scenes=None, max_steps: int | None
         if scenes is not None:
             recs = [r for r in recs if r.index in set(scenes)]
         s = summarize(recs, policy=job.name)
-        s.update({k: v for k, v in job.meta.items() if k in ("checkpoint", "modalities", "epoch")})
+        s.update({k: v for k, v in job.meta.items() if k in ("checkpoint", "checkpoint_id", "modalities",
+                                                             "epoch")})
         s["max_steps"] = max_steps
         write_summary(job.out, s)
         summaries[job.name], records[job.name] = s, recs

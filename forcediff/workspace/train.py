@@ -41,6 +41,7 @@ from forcediff.workspace.checkpoint import (
     build_policy,
     link_checkpoint,
     load_checkpoint,
+    remove_stale_temp,
     rng_state,
     save_checkpoint,
     set_rng_state,
@@ -57,6 +58,9 @@ from forcediff.workspace.config import (
 CHECKPOINT_DIR = "checkpoints"
 LATEST = "latest.pt"
 BEST = "best.pt"
+BEST_EXPORT = "best"
+"""The lowest-validation-loss policy (EMA weights), pickle-free: ``checkpoints/best/``
+(config.json + model.safetensors, :func:`forcediff.save_policy`)."""
 SUMMARY = "summary.json"
 RESOLVED_CONFIG = "config.yaml"
 PAPER_CPU_STEP_S = 9.0
@@ -493,6 +497,9 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     wandb_id = None
     if c.resume:
         latest = ckpt_dir / LATEST
+        if main:
+            for p in remove_stale_temp(latest) + remove_stale_temp(ckpt_dir / BEST):
+                log(f"resume: removed {p.name}, left by a save that was interrupted")
         if not latest.exists():
             raise CheckpointError(f"resume=true but {latest} does not exist; give the run to continue "
                                   "with run_dir=PATH (its checkpoints/latest.pt is read)")
@@ -613,6 +620,9 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
                     link_checkpoint(ckpt_dir / LATEST, ckpt_dir / BEST)  # same bytes, written once
                 elif improved:
                     save_checkpoint(payload, ckpt_dir / BEST)
+                if improved:
+                    export_best(ema.averaged_model if ema is not None else policy, ckpt_dir / BEST_EXPORT,
+                                cfg, payload)
         if stopping and not last_epoch:
             log(f"stopping after epoch {epoch + 1} (training.stop_after_epoch); continue with "
                 f"run_dir={run_dir} resume=true", dist.rank)
@@ -633,7 +643,7 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
             "episode_outcomes": {str(i): outcomes[i] for i in train_eps + val_eps},
             "rank_weight_digests": digests, "wall_time_s": time.perf_counter() - t_start,
             "checkpoints": {k: str(ckpt_dir / f) if (ckpt_dir / f).exists() else None
-                            for k, f in (("latest", LATEST), ("best", BEST))},
+                            for k, f in (("latest", LATEST), ("best", BEST), ("best_export", BEST_EXPORT))},
         }
         (run_dir / SUMMARY).write_text(json.dumps(summary, indent=2, default=float))
         if len(set(digests)) != 1:
@@ -655,6 +665,20 @@ def make_evaluator(c: TrainConfig, run_dir: Path):
     return TrainingEvaluator(run_dir, env=dict(c.task.env) if c.task.env else dict(DEFAULT_ENV),
                              every=c.training.eval_every, first_scene=s.first_scene,
                              n_scenes=s.n_scenes, max_steps=s.max_steps, video=s.video, seed=c.seed)
+
+
+def export_best(policy, path: Path, cfg: DictConfig, payload: dict) -> Path:
+    """Write the best policy as an export folder (float32, the training task's env block and
+    the epoch / step / validation loss as provenance)."""
+    from forcediff.workspace.export import save_policy
+
+    env = OmegaConf.select(cfg, "task.env")
+    env = OmegaConf.to_container(env, resolve=True) if env is not None else None
+    prog = payload["progress"]
+    weights = "ema" if payload.get("ema_model") is not None else "model"
+    return save_policy(policy, path, env=env, weights=weights,
+                       source={"epoch": prog["epoch"], "global_step": prog["global_step"],
+                               "val_loss": float(prog["best_val_loss"]), "run_dir": str(path.parent.parent)})
 
 
 def seed_everything(seed: int) -> None:

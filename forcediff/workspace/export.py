@@ -1,0 +1,349 @@
+"""Pickle-free policy export: the one format for shipped and "best" policies.
+
+``save_policy(policy, DIR)`` writes a folder in the Hugging Face Hub layout::
+
+    DIR/config.json         what to build: the policy's _target_ block, its modalities, the
+                            training task's env block, provenance (see below)
+    DIR/model.safetensors   the weights (EMA when trained with EMA) and normaliser buffers
+
+Nothing in it is pickled: ``config.json`` is JSON, ``model.safetensors`` raw tensors with a
+JSON header, so loading runs no code; the policy block is built through the target registry
+(:mod:`forcediff.workspace.targets`). The safetensors header metadata holds two SHA-256
+digests, of the exact ``config.json`` bytes and of the tensors (:func:`payload_digest` of the
+state dict), and both are checked on load: a changed byte in either file is a
+:class:`CheckpointError`, never a silently different policy. Other files in ``DIR`` (a README,
+a model card) are left alone.
+
+``config.json`` keys: ``format`` (``"forcediff-policy"``), ``format_version``,
+``forcediff_version``, ``torch_version``, ``policy`` (the ``_target_`` block), ``modalities``,
+``env`` (the training task's env block or null), ``weights`` (``"ema"`` | ``"model"``),
+``dtype`` (storage dtype of the parameters: ``"float32"`` or ``"bfloat16"``; buffers such as
+the normaliser always stay float32) and ``source`` (plain provenance, e.g. the checkpoint,
+epoch and validation loss).
+
+``.pt`` training checkpoints (:mod:`forcediff.workspace.checkpoint`) stay for exact resume;
+``python -m forcediff.workspace.export CKPT DIR [--dtype bfloat16]`` converts one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+
+from forcediff.workspace.checkpoint import (
+    CheckpointError,
+    content_id,
+    load_checkpoint,
+    payload_digest,
+    rebuild_policy,
+    stored_config,
+)
+
+EXPORT_FORMAT = "forcediff-policy"
+EXPORT_FORMAT_VERSION = 1
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+STORAGE_DTYPES: dict[str, torch.dtype] = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+"""Allowed storage dtypes of an export's floating parameters."""
+
+
+# ----------------------------------------------------------------------------- helpers
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temp file in the same folder, fsync, rename."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def target_name(policy: torch.nn.Module) -> str:
+    """The registered ``_target_`` string that rebuilds ``policy``'s class.
+
+    Raises:
+        CheckpointError: the class is not registered (see ``forcediff.register_target``).
+    """
+    from forcediff.workspace.targets import TargetError, registered_targets, resolve_target
+
+    cls = type(policy)
+    name = f"{cls.__module__}.{cls.__qualname__}"
+    for cand in [name, *registered_targets()]:
+        try:
+            if resolve_target(cand) is cls:
+                return cand
+        except TargetError:
+            continue
+    raise CheckpointError(f"save_policy: {name} is not a registered target, so the export could not be "
+                          "loaded; register it first with forcediff.register_target")
+
+
+def export_state(policy: torch.nn.Module, dtype: str = "float32") -> dict[str, torch.Tensor]:
+    """``policy``'s state dict on the CPU, contiguous and unshared; floating *parameters* in
+    ``dtype``, buffers (normaliser statistics, flags) as they are."""
+    if dtype not in STORAGE_DTYPES:
+        raise ValueError(f"save_policy: dtype must be one of {list(STORAGE_DTYPES)}, got {dtype!r}")
+    params = {k for k, _ in policy.named_parameters()}
+    out = {}
+    for k, v in policy.state_dict().items():
+        t = v.detach().to("cpu")
+        if k in params and t.is_floating_point():
+            t = t.to(STORAGE_DTYPES[dtype])
+        out[k] = t.contiguous().clone()
+    return out
+
+
+# ----------------------------------------------------------------------------- write
+def save_policy(policy: torch.nn.Module, path: str | os.PathLike, dtype: str = "float32",
+                env: Mapping[str, Any] | None = None, source: Mapping[str, Any] | None = None,
+                weights: str = "ema") -> Path:
+    """Export ``policy`` to the folder ``path`` (created; other files in it are kept).
+
+    Args:
+        policy: a policy with ``config`` (its constructor arguments as plain values) and
+            ``modalities``, of a registered class (e.g. :class:`~forcediff.model.policy.DiffusionPolicy`);
+            pass the EMA copy to export EMA weights.
+        path: the export folder.
+        dtype: storage dtype of the floating parameters, ``"float32"`` or ``"bfloat16"``
+            (half the size; loading casts back to the policy's float32).
+        env: the environment block to evaluate it in (the training task's ``env``), or None.
+        source: plain provenance values (checkpoint path, epoch, val_loss, ...).
+        weights: ``"ema"`` or ``"model"``, recorded in ``config.json``.
+
+    Returns:
+        ``path``. ``model.safetensors`` is written first and ``config.json`` last, each
+        atomically: an interrupted export is refused on load (digest mismatch), never mixed.
+    """
+    from safetensors.torch import save as st_save
+
+    from forcediff import __version__
+
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    for stale in path.glob(".*.tmp"):
+        stale.unlink(missing_ok=True)
+    block = {"_target_": target_name(policy), **dict(policy.config)}
+    mods = {k: bool(v) for k, v in dict(policy.modalities).items()}
+    config = {"format": EXPORT_FORMAT, "format_version": EXPORT_FORMAT_VERSION,
+              "forcediff_version": __version__, "torch_version": str(torch.__version__),
+              "policy": block, "modalities": mods, "env": None if env is None else dict(env),
+              "weights": str(weights), "dtype": dtype, "source": dict(source or {})}
+    try:
+        config_bytes = (json.dumps(config, indent=2, allow_nan=False) + "\n").encode()
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"save_policy {path}: the config is not plain JSON data: {e}") from None
+    state = export_state(policy, dtype)
+    meta = {"format": "pt", "forcediff_format": EXPORT_FORMAT,
+            "format_version": str(EXPORT_FORMAT_VERSION),
+            "config_sha256": _sha256(config_bytes), "tensors_sha256": payload_digest(state)}
+    _atomic_write(path / WEIGHTS_FILE, st_save(state, metadata=meta))
+    _atomic_write(path / CONFIG_FILE, config_bytes)
+    return path
+
+
+def export_checkpoint(checkpoint: str | os.PathLike, path: str | os.PathLike, dtype: str = "float32",
+                      use_ema: bool = True) -> Path:
+    """Convert a ``.pt`` training checkpoint into an export folder (EMA weights by default)."""
+    data = load_checkpoint(checkpoint)
+    cfg = stored_config(data, checkpoint)
+    ema = use_ema and data.get("ema_model") is not None
+    policy = rebuild_policy(cfg.get("policy"), data["modalities"], data["ema_model" if ema else "model"],
+                            checkpoint)
+    env = (cfg.get("task") or {}).get("env") if isinstance(cfg.get("task"), dict) else None
+    prog = data.get("progress") or {}
+    source = {"checkpoint": str(checkpoint), "checkpoint_id": content_id(data),
+              "epoch": int(prog.get("epoch", -1)), "global_step": int(prog.get("global_step", -1)),
+              "val_loss": _finite_or_none((data.get("metrics") or {}).get("val_loss"))}
+    return save_policy(policy, path, dtype=dtype, env=env, source=source, weights="ema" if ema else "model")
+
+
+def _finite_or_none(x):
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if x == x and abs(x) != float("inf") else None
+
+
+# ----------------------------------------------------------------------------- read
+@dataclass(frozen=True)
+class Export:
+    """A verified export: its parsed ``config.json``, tensors and content id."""
+
+    path: Path
+    config: dict[str, Any]
+    state: dict[str, torch.Tensor]
+    content_id: str
+
+
+def _fail(path: Path, what: str) -> CheckpointError:
+    return CheckpointError(f"exported policy {path}: {what}")
+
+
+def read_export(path: str | os.PathLike) -> Export:
+    """Read and verify an export folder (no code runs; nothing is unpickled).
+
+    Raises:
+        CheckpointError: naming the folder and file — a missing file, a header or JSON that
+        does not parse, a digest that differs (changed or torn bytes, a hand-edited
+        ``config.json``), an unknown format, or mistyped keys.
+    """
+    from safetensors.torch import load as st_load
+
+    path = Path(path)
+    if not path.is_dir():
+        raise _fail(path, "is not a folder" if path.exists() else "does not exist")
+    files = {}
+    for name in (CONFIG_FILE, WEIGHTS_FILE):
+        f = path / name
+        if not f.is_file():
+            raise _fail(path, f"{name} is missing")
+        files[name] = f.read_bytes()
+    raw = files[WEIGHTS_FILE]
+    meta = _safetensors_metadata(path, raw)
+    if meta.get("forcediff_format") != EXPORT_FORMAT:
+        raise _fail(path, f"{WEIGHTS_FILE} is not a forcediff export (no forcediff_format={EXPORT_FORMAT!r})")
+    if meta.get("format_version") != str(EXPORT_FORMAT_VERSION):
+        raise _fail(path, f"{WEIGHTS_FILE} has format_version {meta.get('format_version')!r}; this forcediff "
+                          f"reads {EXPORT_FORMAT_VERSION}")
+    if meta.get("config_sha256") != _sha256(files[CONFIG_FILE]):
+        raise _fail(path, f"{CONFIG_FILE} differs from the one exported with {WEIGHTS_FILE} (sha256 "
+                          "mismatch: edited, corrupt or from another export)")
+    try:
+        state = st_load(raw)
+    except Exception as e:  # noqa: BLE001 - safetensors raises its own error types
+        raise _fail(path, f"{WEIGHTS_FILE} cannot be read (truncated or corrupt: {type(e).__name__}: "
+                          f"{str(e).splitlines()[0][:200] if str(e) else ''})") from None
+    digest = payload_digest(state)
+    if meta.get("tensors_sha256") != digest:
+        raise _fail(path, f"{WEIGHTS_FILE} is corrupt: its tensor digest differs from the one stored when "
+                          "it was written")
+    try:
+        config = json.loads(files[CONFIG_FILE].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise _fail(path, f"{CONFIG_FILE} is not valid JSON: {e}") from None
+    _check_config(path, config)
+    return Export(path, config, state, f"sha256:{_sha256((meta['config_sha256'] + digest).encode())}")
+
+
+def _safetensors_metadata(path: Path, raw: bytes) -> dict[str, str]:
+    """The ``__metadata__`` of a safetensors file's header (8-byte little-endian length, JSON)."""
+    if len(raw) < 8:
+        raise _fail(path, f"{WEIGHTS_FILE} is truncated ({len(raw)} bytes)")
+    n = int.from_bytes(raw[:8], "little")
+    if n > len(raw) - 8:
+        raise _fail(path, f"{WEIGHTS_FILE} is truncated or corrupt (a header of {n} bytes in a file of "
+                          f"{len(raw)})")
+    try:
+        header = json.loads(raw[8:8 + n].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise _fail(path, f"{WEIGHTS_FILE} has a corrupt header (not JSON)") from None
+    meta = header.get("__metadata__") if isinstance(header, dict) else None
+    if not isinstance(meta, dict) or not all(isinstance(v, str) for v in meta.values()):
+        raise _fail(path, f"{WEIGHTS_FILE} has no forcediff metadata in its header")
+    return meta
+
+
+def _check_config(path: Path, config: Any) -> None:
+    def need(ok: bool, key: str, what: str) -> None:
+        if not ok:
+            raise _fail(path, f"{CONFIG_FILE} key {key!r} must be {what}")
+
+    need(isinstance(config, dict), "(top level)", "a JSON object")
+    need(config.get("format") == EXPORT_FORMAT, "format", repr(EXPORT_FORMAT))
+    need(config.get("format_version") == EXPORT_FORMAT_VERSION, "format_version", str(EXPORT_FORMAT_VERSION))
+    need(isinstance(config.get("policy"), dict), "policy", "a _target_ block")
+    mods = config.get("modalities")
+    need(isinstance(mods, dict) and set(mods) == {"wrench", "tactile"}
+         and all(isinstance(v, bool) for v in mods.values()), "modalities",
+         "{'wrench': bool, 'tactile': bool}")
+    need(config.get("env") is None or isinstance(config.get("env"), dict), "env", "null or a _target_ block")
+    need(config.get("dtype") in STORAGE_DTYPES, "dtype", f"one of {list(STORAGE_DTYPES)}")
+
+
+def load_exported_policy(path: str | os.PathLike, device: str | torch.device = "cpu"):
+    """Rebuild the policy of an export folder (verified by :func:`read_export`), in eval mode.
+    Weights stored in bfloat16 are cast to the policy's own dtype by ``load_state_dict``."""
+    ex = read_export(path)
+    policy = rebuild_policy(ex.config["policy"], ex.config["modalities"], ex.state, ex.path)
+    return policy.to(device).eval()
+
+
+def is_export(path: str | os.PathLike) -> bool:
+    """True when ``path`` is a folder (an export), False for a file (a ``.pt`` checkpoint)."""
+    return Path(path).is_dir()
+
+
+def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu"):
+    """A ready policy from an export folder or a ``.pt`` checkpoint (EMA weights)."""
+    from forcediff.workspace.checkpoint import load_policy as load_pt
+
+    return load_exported_policy(path, device) if is_export(path) else load_pt(path, device=device)
+
+
+# ----------------------------------------------------------------------------- what eval reads
+@dataclass(frozen=True)
+class PolicySource:
+    """What evaluation needs from a checkpoint or an export, read and verified once."""
+
+    path: str
+    kind: str                       # "checkpoint" | "export"
+    modalities: dict[str, bool]
+    epoch: int
+    content_id: str                 # equal ids = equal policies, wherever the files live
+    env: dict[str, Any] | None      # the training task's env block (untrusted: build with StoredSpec)
+
+
+def policy_source(path: str | os.PathLike) -> PolicySource:
+    """Read a ``.pt`` checkpoint or an export folder (safely; builds nothing)."""
+    if is_export(path):
+        ex = read_export(path)
+        c = ex.config
+        epoch = c.get("source", {}).get("epoch", -1) if isinstance(c.get("source"), dict) else -1
+        return PolicySource(str(path), "export", dict(c["modalities"]),
+                            int(epoch) if isinstance(epoch, int) else -1, ex.content_id, c.get("env"))
+    data = load_checkpoint(path)
+    cfg = stored_config(data, path)
+    task = cfg.get("task")
+    env = task.get("env") if isinstance(task, dict) else None
+    if env is not None and not isinstance(env, dict):
+        raise CheckpointError(f"checkpoint {path}: task.env must be null or a _target_ block")
+    prog = data.get("progress")
+    epoch = prog.get("epoch", -1) if isinstance(prog, dict) else -1
+    return PolicySource(str(path), "checkpoint", dict(data["modalities"]),
+                        int(epoch) if isinstance(epoch, int) else -1, content_id(data), env)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m forcediff.workspace.export CKPT DIR [--dtype bfloat16] [--no-ema]``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description="Export a .pt training checkpoint as config.json + "
+                                             "model.safetensors (pickle-free).")
+    ap.add_argument("checkpoint")
+    ap.add_argument("out")
+    ap.add_argument("--dtype", default="float32", choices=list(STORAGE_DTYPES))
+    ap.add_argument("--no-ema", action="store_true", help="export the raw weights, not the EMA copy")
+    a = ap.parse_args(argv)
+    out = export_checkpoint(a.checkpoint, a.out, dtype=a.dtype, use_ema=not a.no_ema)
+    size = sum(f.stat().st_size for f in out.iterdir() if f.is_file())
+    print(f"exported {a.checkpoint} -> {out} ({size / 1e6:.1f} MB, {a.dtype})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,159 @@
+"""The pickle-free export (config.json + model.safetensors): exact round trip, bf16 storage with
+float32 buffers, other files kept, every changed or missing byte refused naming the folder, a
+seeded fuzz of both files, and conversion of a .pt checkpoint."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+import forcediff
+from forcediff.workspace.checkpoint import CheckpointError, save_checkpoint
+from forcediff.workspace.export import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    export_checkpoint,
+    policy_source,
+    read_export,
+    save_policy,
+)
+from forcediff.workspace.targets import register_target
+
+MODS = {"wrench": False, "tactile": True}
+
+
+@register_target
+class Net(nn.Module):
+    """A small registered policy: parameters, a float buffer and a bool buffer (like the
+    normaliser's ``fitted``)."""
+
+    def __init__(self, modalities, width: int = 6):
+        super().__init__()
+        self.modalities = dict(modalities)
+        self.config = {"modalities": dict(modalities), "width": width}
+        torch.manual_seed(width)
+        self.a = nn.Linear(5, width)
+        self.b = nn.Conv1d(width, 3, 3)
+        self.register_buffer("scale", torch.linspace(0.1, 1.0, 7) / 3.0)
+        self.register_buffer("fitted", torch.tensor(True))
+
+
+def test_round_trip_is_exact_and_leaves_other_files(tmp_path):
+    d = tmp_path / "exp"
+    d.mkdir()
+    (d / "README.md").write_text("model card")
+    p = Net(MODS)
+    save_policy(p, d, env={"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True},
+                source={"epoch": 7})
+    assert sorted(f.name for f in d.iterdir()) == ["README.md", CONFIG_FILE, WEIGHTS_FILE]
+    q = forcediff.load_policy(d)
+    assert isinstance(q, Net) and not q.training and q.modalities == MODS
+    for k, v in p.state_dict().items():
+        assert q.state_dict()[k].dtype == v.dtype and torch.equal(q.state_dict()[k], v), k
+    cfg = json.loads((d / CONFIG_FILE).read_text())
+    assert cfg["policy"] == {"_target_": f"{__name__}.Net", "modalities": MODS, "width": 6}
+    assert cfg["dtype"] == "float32" and cfg["source"] == {"epoch": 7}
+    src = policy_source(d)
+    assert (src.kind, src.epoch, src.modalities) == ("export", 7, MODS)
+    assert src.env == {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True}
+    assert src.content_id == policy_source(save_policy(p, tmp_path / "copy")).content_id
+    assert src.content_id != policy_source(save_policy(Net(MODS, width=7), tmp_path / "other")).content_id
+
+
+def test_bf16_storage_halves_parameters_keeps_buffers_float32(tmp_path):
+    p = Net(MODS, width=64)
+    full, half = save_policy(p, tmp_path / "f32"), save_policy(p, tmp_path / "bf16", dtype="bfloat16")
+    st = read_export(half).state
+    assert st["a.weight"].dtype == torch.bfloat16 and st["scale"].dtype == torch.float32
+    assert st["fitted"].dtype == torch.bool
+    assert (half / WEIGHTS_FILE).stat().st_size < 0.6 * (full / WEIGHTS_FILE).stat().st_size
+    q = forcediff.load_policy(half)
+    assert q.a.weight.dtype == torch.float32
+    assert torch.equal(q.a.weight, p.a.weight.to(torch.bfloat16).float())
+    assert torch.equal(q.scale, p.scale)            # normaliser-like buffers are not rounded
+    with pytest.raises(ValueError, match="dtype"):
+        save_policy(p, tmp_path / "x", dtype="float16")
+
+
+def test_every_changed_or_missing_byte_is_refused_naming_the_folder(tmp_path):
+    d = save_policy(Net(MODS), tmp_path / "exp")
+    good = {f: (d / f).read_bytes() for f in (CONFIG_FILE, WEIGHTS_FILE)}
+    other = save_policy(Net(MODS, width=7), tmp_path / "other")
+
+    def edit_config(raw):
+        cfg = json.loads(raw)
+        cfg["policy"]["width"] = 6            # a hand edit that still builds
+        cfg["source"] = {"epoch": 99}
+        return json.dumps(cfg).encode()
+
+    cases = {
+        "config edited": (CONFIG_FILE, edit_config),
+        "config not JSON": (CONFIG_FILE, lambda raw: raw[:-20]),
+        "config empty": (CONFIG_FILE, lambda raw: b""),
+        "weights flipped in a tensor": (WEIGHTS_FILE, lambda raw: raw[:-9] + bytes([raw[-9] ^ 1]) + raw[-8:]),
+        "weights truncated": (WEIGHTS_FILE, lambda raw: raw[: len(raw) // 2]),
+        "weights empty": (WEIGHTS_FILE, lambda raw: b""),
+        "weights header flipped": (WEIGHTS_FILE, lambda raw: raw[:20] + bytes([raw[20] ^ 0x20]) + raw[21:]),
+        "weights of another export": (WEIGHTS_FILE, lambda raw: (other / WEIGHTS_FILE).read_bytes()),
+        "torn (new config, old weights)": (CONFIG_FILE, lambda raw: (other / CONFIG_FILE).read_bytes()),
+    }
+    for _name, (file, edit) in cases.items():
+        (d / file).write_bytes(edit(good[file]))
+        with pytest.raises(CheckpointError, match=f"exported policy {d}"):
+            forcediff.load_policy(d)
+        (d / file).write_bytes(good[file])
+    for file in (CONFIG_FILE, WEIGHTS_FILE):
+        (d / file).unlink()
+        with pytest.raises(CheckpointError, match=f"{file} is missing"):
+            read_export(d)
+        (d / file).write_bytes(good[file])
+    with pytest.raises(CheckpointError, match="does not exist"):
+        read_export(tmp_path / "nowhere")
+    assert forcediff.load_policy(d).config["width"] == 6
+
+
+def test_fuzz_both_files_every_outcome_is_identical_or_a_checkpoint_error(tmp_path):
+    from test_checkpoint import _mutate
+
+    d = save_policy(Net(MODS), tmp_path / "exp", dtype="bfloat16")
+    ref = read_export(d)
+    good = {f: (d / f).read_bytes() for f in (CONFIG_FILE, WEIGHTS_FILE)}
+    rng = np.random.default_rng(17)
+    refused = 0
+    for trial in range(150):
+        file = (CONFIG_FILE, WEIGHTS_FILE)[trial % 2]
+        kind, data = _mutate(good[file], rng)
+        (d / file).write_bytes(data)
+        try:
+            got = read_export(d)
+        except CheckpointError:
+            refused += 1
+        else:
+            assert got.config == ref.config and got.state.keys() == ref.state.keys(), (trial, kind)
+            assert all(torch.equal(got.state[k], v) and got.state[k].dtype == v.dtype
+                       for k, v in ref.state.items()), (trial, kind)
+        (d / file).write_bytes(good[file])
+    assert refused > 100
+
+
+def test_a_training_checkpoint_converts_to_an_export(tmp_path):
+    p, ema = Net(MODS), Net(MODS, width=6)
+    with torch.no_grad():
+        ema.a.weight.add_(1.0)
+    ck = save_checkpoint({"config_yaml": f"policy:\n  _target_: {__name__}.Net\n  width: 6\n"
+                                         "  modalities: {wrench: false, tactile: true}\n"
+                                         "task:\n  env: {_target_: forcediff.sim.env.CabinetEnv}\n",
+                          "modalities": MODS, "model": p.state_dict(), "ema_model": ema.state_dict(),
+                          "shapes": {}, "progress": {"epoch": 3, "global_step": 30, "best_val_loss": 0.5},
+                          "metrics": {"val_loss": 0.5}}, tmp_path / "latest.pt")
+    d = export_checkpoint(ck, tmp_path / "exp")
+    q = forcediff.load_policy(d)
+    assert torch.equal(q.a.weight, ema.a.weight)             # the EMA weights, as eval uses them
+    src = policy_source(d)
+    assert src.epoch == 3 and src.env == {"_target_": "forcediff.sim.env.CabinetEnv"}
+    stored = json.loads((d / CONFIG_FILE).read_text())["source"]["checkpoint_id"]
+    assert stored == policy_source(ck).content_id

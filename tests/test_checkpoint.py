@@ -105,7 +105,7 @@ def test_loading_runs_no_pickled_code(tmp_path):
     payload = {**_payload(), "format": ck.FORMAT, "format_version": ck.FORMAT_VERSION,
                "extra": _Evil(marker)}
     torch.save(payload, p)
-    with pytest.raises(CheckpointError, match="cannot be read safely"):
+    with pytest.raises(CheckpointError, match="refused and never run"):
         load_checkpoint(p)
     assert not marker.exists()
     # a plain pickle file (not a torch zip) is refused too, without running it
@@ -192,6 +192,7 @@ def test_changed_bytes_inside_a_tensor_are_refused(tmp_path):
         load_checkpoint(p)
 
 
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
 def test_every_unreadable_file_is_a_checkpoint_error_naming_the_path(tmp_path):
     """Empty, text, another zip, truncated, pickled code, a plain pickle, another dict, missing
     and mistyped keys: one error type, the path named, never torch's weights_only advice."""

@@ -86,3 +86,22 @@ def test_modality_influence_on_real_trained_policies_respects_their_masks(checkp
         assert base.effects[k]["shuffle"]["pos_mm"] == 0.0
         assert full.effects[k]["shuffle"]["pos_mm"] > 0.0
     assert base.effects["camera"]["shuffle"]["pos_mm"] > 0.0
+
+
+def test_eval_cli_reads_an_export_folder_and_resume_refuses_another_checkpoint(checkpoints):
+    """`checkpoint=DIR` with the trainer's pickle-free checkpoints/best/; then resume=true into
+    the same out with another checkpoint stops naming both."""
+    d, ck = checkpoints
+    best = ck["wrench_tactile"].parent / "best"
+    out = d / "eval_export"
+    _run([str(ROOT / "eval.py"), f"checkpoint={best}", "n_scenes=1", "max_steps=8", "workers=1",
+          "n_videos=0", f"out={out}"], cwd=d)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["n"] == 1 and s["policy"] == "wrench_tactile" and s["checkpoint_id"].startswith("sha256:")
+    env = dict(os.environ, OMP_NUM_THREADS="1", WANDB_MODE="disabled", HYDRA_FULL_ERROR="1")
+    r = subprocess.run([sys.executable, str(ROOT / "eval.py"), f"checkpoint={ck['baseline']}",
+                        "n_scenes=2", "max_steps=8", "workers=1", "n_videos=0", f"out={out}", "resume=true"],
+                       cwd=d, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode != 0 and "resume:" in r.stderr
+    assert str(best) in r.stderr and str(ck["baseline"]) in r.stderr
+    assert json.loads((out / "summary.json").read_text())["n"] == 1      # the folder was left as it was

@@ -47,8 +47,8 @@ def test_round_trip_is_exact_and_leaves_other_files(tmp_path):
     d.mkdir()
     (d / "README.md").write_text("model card")
     p = Net(MODS)
-    save_policy(p, d, env={"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True},
-                source={"epoch": 7})
+    env = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True}
+    save_policy(p, d, env=env, source={"epoch": 7})
     assert sorted(f.name for f in d.iterdir()) == ["README.md", CONFIG_FILE, WEIGHTS_FILE]
     q = forcediff.load_policy(d)
     assert isinstance(q, Net) and not q.training and q.modalities == MODS
@@ -60,8 +60,20 @@ def test_round_trip_is_exact_and_leaves_other_files(tmp_path):
     src = policy_source(d)
     assert (src.kind, src.epoch, src.modalities) == ("export", 7, MODS)
     assert src.env == {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True}
-    assert src.content_id == policy_source(save_policy(p, tmp_path / "copy")).content_id
-    assert src.content_id != policy_source(save_policy(Net(MODS, width=7), tmp_path / "other")).content_id
+    # the content id: equal for the same policy saved elsewhere, different for other weights
+    assert src.content_id == policy_source(save_policy(p, tmp_path / "copy", env=env,
+                                                       source={"epoch": 7})).content_id
+    other = save_policy(Net(MODS, width=7), tmp_path / "other", env=env, source={"epoch": 7})
+    assert src.content_id != policy_source(other).content_id
+    # eval.py reads an export folder like a .pt: name from the masks, content id, its env
+    from forcediff.workspace.evaluate import checkpoint_info, checkpoint_jobs, evaluation_env
+    from forcediff.workspace.targets import StoredSpec
+
+    infos = [checkpoint_info(d)]
+    (job,) = checkpoint_jobs([d], tmp_path / "eval", infos=infos)
+    assert job.name == "tactile" and job.meta["checkpoint_id"] == src.content_id
+    spec = evaluation_env(None, infos)
+    assert isinstance(spec, StoredSpec) and spec.block == env
 
 
 def test_bf16_storage_halves_parameters_keeps_buffers_float32(tmp_path):

@@ -51,8 +51,8 @@ def write_checkpoint(path: Path, policy_block: dict | None = None, env: dict | N
                             "progress": {"epoch": 1, "global_step": 1, "best_val_loss": 0.1}}, path)
 
 
-def write_export(path: Path) -> Path:
-    return save_policy(CasePolicy(MODS), path, env={"_target_": "forcediff.sim.env.CabinetEnv"})
+def write_export(path: Path, width: int = 8) -> Path:
+    return save_policy(CasePolicy(MODS, width=width), path, env={"_target_": "forcediff.sim.env.CabinetEnv"})
 
 
 def forge_export(path: Path, policy_block: dict | None = None, env: dict | None = None) -> Path:
@@ -73,11 +73,41 @@ def forge_export(path: Path, policy_block: dict | None = None, env: dict | None 
     return path
 
 
+def same_export(a, b) -> bool:
+    """Two read exports hold the same config and the same tensors (dtype and values)."""
+    import torch
+
+    return a.config == b.config and a.state.keys() == b.state.keys() and all(
+        a.state[k].dtype == b.state[k].dtype and torch.equal(a.state[k], b.state[k]) for k in a.state)
+
+
+def same_payload(a, b) -> bool:
+    """Two loaded checkpoint payloads are identical (tensors by dtype and value)."""
+    import torch
+
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same_payload(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(same_payload(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def pickle_offset(path: Path) -> int:
+    """Byte offset of the pickled payload (``data.pkl``) inside a torch zip checkpoint."""
+    return _member_offset(path, "data.pkl")
+
+
 def tensor_offset(path: Path) -> int:
     """Byte offset of the first tensor's data inside a torch zip checkpoint."""
+    return _member_offset(path, "/data/")
+
+
+def _member_offset(path: Path, part: str) -> int:
     raw = path.read_bytes()
     with zipfile.ZipFile(path) as z:
-        info = next(i for i in z.infolist() if "/data/" in i.filename)
+        info = next(i for i in z.infolist() if part in i.filename)
     n, m = struct.unpack("<HH", raw[info.header_offset + 26:info.header_offset + 30])
     return info.header_offset + 30 + n + m
 

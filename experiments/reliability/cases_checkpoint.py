@@ -15,7 +15,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _policy_files import tensor_offset, workdir, write_checkpoint, xor  # noqa: E402
+from _policy_files import (  # noqa: E402
+    pickle_offset,
+    same_payload,
+    tensor_offset,
+    workdir,
+    write_checkpoint,
+    xor,
+)
 
 CLASS_NAME = "checkpoint integrity"
 
@@ -37,12 +44,12 @@ def _load_case(make):
         bad = d / "bad.pt"
         make(good, bad, d)
         try:
-            load_checkpoint(bad)
+            got = load_checkpoint(bad)
         except CheckpointError as e:
             msg = str(e)
             ok = str(bad) in msg and "weights_only" not in msg and not (d / "pwned").exists()
             return "fine" if ok else "lost"
-        return "lost"
+        return "fine" if same_payload(got, load_checkpoint(good)) else "lost"   # a byte nothing reads
     return run
 
 
@@ -114,8 +121,10 @@ def cases():
          _load_case(_write(lambda raw, good, d: xor(raw, tensor_offset(good), 64)))),
         ("one flipped bit inside a tensor",
          _load_case(_write(lambda raw, good, d: xor(raw, tensor_offset(good) + 3, 1, 0x01)))),
-        ("flipped bytes in the pickled metadata",
-         _load_case(_write(lambda raw, good, d: xor(raw, 60, 4)))),
+        ("flipped bytes in the pickled values",
+         _load_case(_write(lambda raw, good, d: xor(raw, pickle_offset(good) + 40, 4)))),
+        ("one flipped bit in the pickled values",
+         _load_case(_write(lambda raw, good, d: xor(raw, pickle_offset(good) + 120, 1, 0x01)))),
         ("empty file", _load_case(_write(lambda raw, good, d: b""))),
         ("truncated to half", _load_case(_write(lambda raw, good, d: raw[: len(raw) // 2]))),
         ("truncated by 1 byte", _load_case(_write(lambda raw, good, d: raw[:-1]))),

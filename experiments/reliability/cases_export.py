@@ -13,7 +13,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _policy_files import MODS, CasePolicy, workdir, write_export, xor  # noqa: E402
+from _policy_files import MODS, CasePolicy, same_export, workdir, write_export, xor  # noqa: E402
 
 CLASS_NAME = "policy export"
 
@@ -26,13 +26,14 @@ def _edit_case(file: str, edit, other: bool = False):
 
         d = workdir()
         ex = write_export(d / "exp")
+        ref = read_export(ex)
         raw = (ex / file).read_bytes()
-        (ex / file).write_bytes(edit(raw, write_export(d / "other")) if other else edit(raw))
+        (ex / file).write_bytes(edit(raw, write_export(d / "other", width=9)) if other else edit(raw))
         try:
-            read_export(ex)
+            got = read_export(ex)
         except CheckpointError as e:
             return "fine" if str(ex) in str(e) else "lost"
-        return "lost"
+        return "fine" if same_export(got, ref) else "lost"    # a byte nothing depends on
     return run
 
 
@@ -98,7 +99,10 @@ def cases():
          _edit_case(W, lambda raw: xor(raw, len(raw) - 100, 64))),
         ("model.safetensors: 1 bit flipped in a tensor",
          _edit_case(W, lambda raw: xor(raw, len(raw) - 5, 1, 0x01))),
-        ("model.safetensors: header flipped", _edit_case(W, lambda raw: xor(raw, 30, 2))),
+        ("model.safetensors: a tensor name flipped in the header",
+         _edit_case(W, lambda raw: xor(raw, raw.index(b'"net.weight"') + 2, 1, 0x01))),
+        ("model.safetensors: a digest flipped in the header",
+         _edit_case(W, lambda raw: xor(raw, raw.index(b'"tensors_sha256":"') + 20, 1, 0x01))),
         ("model.safetensors: header length flipped", _edit_case(W, lambda raw: xor(raw, 0, 1, 0x10))),
         ("model.safetensors truncated", _edit_case(W, lambda raw: raw[: len(raw) // 2])),
         ("model.safetensors empty", _edit_case(W, lambda raw: b"")),

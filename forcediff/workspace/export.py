@@ -135,8 +135,9 @@ def save_policy(policy: torch.nn.Module, path: str | os.PathLike, dtype: str = "
 
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    for stale in path.glob(".*.tmp"):
-        stale.unlink(missing_ok=True)
+    for name in (CONFIG_FILE, WEIGHTS_FILE):      # temp files of an interrupted export
+        for stale in path.glob(f".{name}.*.tmp"):
+            stale.unlink(missing_ok=True)
     block = {"_target_": target_name(policy), **dict(policy.config)}
     mods = {k: bool(v) for k, v in dict(policy.modalities).items()}
     config = {"format": EXPORT_FORMAT, "format_version": EXPORT_FORMAT_VERSION,

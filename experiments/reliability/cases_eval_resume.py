@@ -137,17 +137,18 @@ def _copied_file_resumes() -> str:
 
 
 def _legacy_folder() -> str:
+    """A folder written before evaluation.json existed: its records name their checkpoint."""
     d = workdir()
-    a = write_checkpoint(d / "a.pt")
+    a, b = write_checkpoint(d / "a.pt"), write_checkpoint(d / "b.pt")
     out = d / "out"
     _run(_jobs([a], out), out, 2)
     (out / "evaluation.json").unlink()
-    return _refused(lambda: _run(_jobs([a], out), out, 3, resume=True), "evaluation.json")
+    return _refused(lambda: _run(_jobs([b], out), out, 3, resume=True), str(a), str(b))
 
 
 def cases():
     return [("another checkpoint into the same out", _other_checkpoint),
             ("the same path, rewritten with other weights", _same_path_rewritten),
             ("other max_steps", _other_settings),
-            ("an older folder without evaluation.json", _legacy_folder),
+            ("another checkpoint into an older folder (no evaluation.json)", _legacy_folder),
             ("the same checkpoint copied elsewhere resumes (n = 3, 3 records)", _copied_file_resumes)]

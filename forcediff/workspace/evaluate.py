@@ -307,9 +307,10 @@ def _done(job: PolicyJob, index: int, max_steps) -> bool:
         r = read_record(p)
     except Exception:  # noqa: BLE001 - unreadable: redo it
         return False
-    same = r.meta.get("checkpoint") == job.meta.get("checkpoint")
-    if job.meta.get("checkpoint_id") is not None:
-        same = r.meta.get("checkpoint_id") == job.meta["checkpoint_id"]
+    if job.meta.get("checkpoint_id") is not None and r.meta.get("checkpoint_id") is not None:
+        same = r.meta["checkpoint_id"] == job.meta["checkpoint_id"]
+    else:  # a record of an older forcediff (no content id): prepare_output checked its path
+        same = r.meta.get("checkpoint") == job.meta.get("checkpoint")
     return same and r.meta.get("max_steps") == max_steps
 
 
@@ -374,9 +375,20 @@ def prepare_output(job: PolicyJob, identity: dict, resume: bool) -> None:
                 f"{ {k: (old.get('config') or {}).get(k) for k in diff} } then, "
                 f"{ {k: identity['config'].get(k) for k in diff} } now; use another out=DIR or resume=false")
     elif resume and any((out / "episodes").glob("episode_*.npz")):
-        raise EvaluationError(f"resume: {out}/episodes has episodes but no {RUN_FILE} saying which "
-                              "checkpoint and settings wrote them (an older forcediff); rerun without "
-                              "resume=true")
+        # a folder of an older forcediff: only its records say what wrote them (no content id)
+        wrote = set()
+        for p in sorted((out / "episodes").glob("episode_*.npz")):
+            try:
+                meta = read_record(p).meta
+            except Exception:  # noqa: BLE001 - an unreadable record is redone by _done
+                continue
+            wrote.add((str(meta.get("checkpoint")), str(meta.get("max_steps"))))
+        want = (str(identity.get("checkpoint")), str(identity["config"].get("max_steps")))
+        if wrote - {want}:
+            raise EvaluationError(
+                f"resume: {out}/episodes (written before {RUN_FILE} existed) holds episodes of "
+                f"(checkpoint, max_steps) {sorted(wrote)}, not only of {want}; use another out=DIR or "
+                "resume=false")
     out.mkdir(parents=True, exist_ok=True)
     tmp = run_file.with_name(f".{RUN_FILE}.tmp")
     tmp.write_text(json.dumps(identity, indent=2) + "\n")

@@ -185,12 +185,13 @@ def test_resume_refuses_another_checkpoint_or_other_settings_naming_both(tmp_pat
     s = evaluate([job("copy/a.pt", "sha256:aaa")], 3, resume=True, on_result=seen.append, **run)
     assert [r["index"] for r in seen] == [2] and s["wt"]["n"] == 3
     assert len(read_records(tmp_path / "wt")) == 3
-    # a folder of an older forcediff (no evaluation.json): judged by its records' paths
-    (tmp_path / "wt" / "evaluation.json").unlink()
-    with pytest.raises(EvaluationError, match=r"before evaluation\.json existed.*a\.pt.*b\.pt"):
-        evaluate([job("b.pt", "sha256:bbb")], 3, resume=True, **run)
-    (tmp_path / "wt" / "evaluation.json").unlink(missing_ok=True)
-    evaluate([job("a.pt", "sha256:aaa")], 3, resume=True, **run)
     # without resume the folder is started over for the new checkpoint
     s = evaluate([job("b.pt", "sha256:bbb")], 1, **run)
     assert s["wt"]["n"] == 1 and s["wt"]["checkpoint_id"] == "sha256:bbb"
+    # a folder of an older forcediff (no evaluation.json) is judged by its records' paths
+    (tmp_path / "wt" / "evaluation.json").unlink()
+    with pytest.raises(EvaluationError, match=r"before evaluation\.json existed.*b\.pt.*a\.pt"):
+        evaluate([job("a.pt", "sha256:aaa")], 2, resume=True, **run)
+    seen.clear()
+    evaluate([job("b.pt", "sha256:bbb")], 2, resume=True, on_result=seen.append, **run)
+    assert [r["index"] for r in seen] == [1]

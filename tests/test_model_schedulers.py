@@ -87,7 +87,9 @@ def test_ddim_whole_trajectory_matches_diffusers(prediction_type, steps):
     for t in ours.timesteps.tolist():
         x_o = ours.step(model(x_o, t), t, x_o).prev_sample
         x_r = ref.step(model(x_r, t), t, x_r).prev_sample
-    torch.testing.assert_close(x_o, x_r, rtol=1e-5, atol=1e-5)
+    # 100 chained steps amplify float32 rounding of the two libraries' op orders: 1.3e-5 measured
+    # on an AVX2 CPU, while one wrong coefficient moves the result by > 1e-2
+    torch.testing.assert_close(x_o, x_r, rtol=1e-5, atol=5e-5)
 
 
 def test_ddim_timesteps_for_ten_steps_are_leading_spaced():

@@ -1,7 +1,7 @@
 # @package _global_
 # Smoke: a handful of demonstrations and a small UNet (the same two ResNet-18 encoders), so that
 # the whole command, first-use collection with the expert included, finishes in minutes on a
-# 2-core CPU. Training is capped at 3 x 30 steps of batch 32 under bf16 autocast.
+# 2-core CPU. Training is capped at 3 x 30 steps of batch 32 in fp32.
 scale_name: smoke
 task:
   n_demos: 4
@@ -18,6 +18,6 @@ training:
   max_steps_per_epoch: 30
   val_max_batches: 8
   lr_warmup_steps: 10
-  bf16: true
+  bf16: false  # fp32: bf16 autocast is tens of times slower on CPUs without native bf16 (AVX2-only)
 policy:
   down_dims: [32, 64, 128]

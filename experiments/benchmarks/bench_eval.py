@@ -32,7 +32,6 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("LP_NUM_THREADS", "1")  # llvmpipe (software GL): one core per worker
 
-import numpy as np  # noqa: E402
 
 BENCH_SEED = 0
 """Seed of the random benchmark policy's weights."""

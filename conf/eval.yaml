@@ -16,6 +16,7 @@ max_steps: null         # cut episodes after this many steps (counted as timeout
 n_videos: 2             # videos (external | eye-in-hand | tactile) of the first scenes per policy
 latency_steps: 0        # simulated inference latency, control steps
 num_inference_steps: null  # override the policy's denoising steps (null = as trained)
+n_action_steps: null    # override the execution horizon: actions run per sampled chunk (null = as trained, 8)
 inference_dtype: null   # override: bfloat16 (persistent bf16 U-Net weights, ~2.9x faster on CPU) | float32
 compile: false          # torch.compile the policy's encoder + U-Net in each worker (first chunk compiles)
 resume: false           # keep episodes already recorded for the same checkpoint and max_steps

@@ -383,7 +383,7 @@ def eval_kwargs(eval_o: list[str]) -> tuple[dict, dict]:
     """``eval.<key>=v`` -> (checkpoint_jobs kwargs, evaluate kwargs)."""
     import yaml
 
-    job_keys = ("seed", "num_inference_steps", "inference_dtype", "compile")
+    job_keys = ("seed", "num_inference_steps", "inference_dtype", "compile", "n_action_steps")
     run_keys = ("latency_steps",)
     jk, rk = {}, {}
     for o in eval_o:

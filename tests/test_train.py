@@ -261,7 +261,7 @@ def test_policy_agent_applies_inference_overrides_to_a_saved_checkpoint(tmp_path
     from omegaconf import OmegaConf
 
     from forcediff.workspace.checkpoint import build_policy, save_checkpoint
-    from forcediff.workspace.evaluate import policy_agent
+    from forcediff.workspace.evaluate import EvaluationError, policy_agent
     from forcediff.workspace.train import shape_metadata
 
     cfg = _compose(["+ablation=wrench", "scale=test"])
@@ -279,6 +279,11 @@ def test_policy_agent_applies_inference_overrides_to_a_saved_checkpoint(tmp_path
     assert p.unet.final[1].inference_dtype == torch.bfloat16
     with pytest.raises(ValueError, match="inference_dtype must be one of"):
         policy_agent(str(path), device="cpu", inference_dtype="int4")
+    assert policy_agent(str(path), device="cpu", n_action_steps=3).policy.n_action_steps == 3
+    most = policy.horizon - policy.n_obs_steps + 1
+    for bad in (0, most + 1):
+        with pytest.raises(EvaluationError, match=f"n_action_steps={bad} must be in 1 .. {most}"):
+            policy_agent(str(path), device="cpu", n_action_steps=bad)
 
 
 @pytest.mark.slow

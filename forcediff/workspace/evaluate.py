@@ -88,7 +88,8 @@ def checkpoint_info(path) -> dict:
 
 def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: int = 0,
                     num_inference_steps: int | None = None, inference_dtype: str | None = None,
-                    compile: bool = False, infos: list[dict] | None = None) -> list[PolicyJob]:
+                    compile: bool = False, infos: list[dict] | None = None,
+                    n_action_steps: int | None = None) -> list[PolicyJob]:
     """One :class:`PolicyJob` per checkpoint (``.pt`` file or export folder). Names come from
     the stored modalities unless given; duplicates get ``_2``, ``_3``, ... With one checkpoint
     the output is ``out`` itself, with several ``out/<name>``. ``infos``: the checkpoints'
@@ -108,6 +109,8 @@ def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: in
         agent = {"_target_": "forcediff.workspace.evaluate.policy_agent", "checkpoint": ck,
                  "device": device, "seed": seed, "num_inference_steps": num_inference_steps,
                  "inference_dtype": inference_dtype, "compile": bool(compile)}
+        if n_action_steps is not None:
+            agent["n_action_steps"] = int(n_action_steps)
         meta = {k: info[k] for k in ("checkpoint", "modalities", "epoch", "checkpoint_id") if k in info}
         jobs.append(PolicyJob(name, Path(out) if len(checkpoints) == 1 else Path(out) / name, agent, meta))
     return jobs
@@ -148,24 +151,34 @@ def evaluation_env(user_env: Mapping[str, Any] | None, infos: list[dict]):
 
 
 def policy_agent(checkpoint: str, device: str = "auto", seed: int = 0, num_inference_steps: int | None = None,
-                 inference_dtype: str | None = None, compile: bool = False, env=None):
+                 inference_dtype: str | None = None, compile: bool = False, env=None,
+                 n_action_steps: int | None = None):
     """The rollout agent of a checkpoint or export folder (:class:`forcediff.agents.PolicyAgent`).
 
     Inference overrides (``None`` / ``False`` = as trained): ``num_inference_steps`` (fewer
     denoising steps), ``inference_dtype`` (``"bfloat16"``: persistent bf16 U-Net weights, ≈ 2.9x
-    faster chunks on this CPU; ``"float32"``), ``compile`` (``compile_networks()``).
+    faster chunks on this CPU; ``"float32"``), ``compile`` (``compile_networks()``),
+    ``n_action_steps`` (the execution horizon: actions run from each sampled chunk before the
+    policy replans, 1 .. horizon - n_obs_steps + 1).
     """
     from forcediff.agents import load_policy_agent
 
     agent = load_policy_agent(checkpoint, device=resolve_device(device), seed=seed)
     policy = agent.policy
-    for name, value in (("num_inference_steps", num_inference_steps), ("inference_dtype", inference_dtype)):
+    for name, value in (("num_inference_steps", num_inference_steps), ("inference_dtype", inference_dtype),
+                        ("n_action_steps", n_action_steps)):
         if value is not None and not hasattr(policy, name):
             raise EvaluationError(f"policy of {checkpoint} has no {name} to override")
     if num_inference_steps is not None:
         policy.num_inference_steps = int(num_inference_steps)
     if inference_dtype is not None:
         policy.set_inference_dtype(str(inference_dtype))
+    if n_action_steps is not None:
+        most = policy.horizon - policy.n_obs_steps + 1
+        if not 1 <= int(n_action_steps) <= most:
+            raise EvaluationError(f"n_action_steps={n_action_steps} must be in 1 .. {most} "
+                                  f"(horizon {policy.horizon} - n_obs_steps {policy.n_obs_steps} + 1)")
+        policy.n_action_steps = int(n_action_steps)
     if compile:
         if not hasattr(policy, "compile_networks"):
             raise EvaluationError(f"policy of {checkpoint} cannot be compiled (no compile_networks)")

@@ -59,7 +59,10 @@ def measure(policy, buffer: ReplayBuffer, episodes, every: int = 8, contact_n: f
     """Per-step errors of ``policy``'s chunks against the recorded expert chunks.
 
     Returns a dict of arrays over all compared actions: ``pos_err`` (N, 3) m, ``yaw_err`` (N,)
-    rad, ``grip_diff`` (N,) bool, ``contact`` (N,) bool, ``lead_expert`` / ``lead_policy`` (N,) m.
+    rad, ``grip_diff`` (N,) bool, ``contact`` (N,) bool, ``lead_expert`` / ``lead_policy`` (N,) m
+    (commanded position minus the TCP at the chunk's observation), ``step_expert`` /
+    ``step_policy`` (N,) m (distance from the previous command of the chunk, the first from
+    the TCP: how smooth the commanded path is).
     """
     gen = torch.Generator().manual_seed(seed)
     rows = []
@@ -78,7 +81,9 @@ def measure(policy, buffer: ReplayBuffer, episodes, every: int = 8, contact_n: f
                     grip_diff=(p[:, ACTION_GRIPPER] > 0.5) != (act[:, ACTION_GRIPPER] > 0.5),
                     contact=np.full(len(act), net_force(o["wrench"][-1]) > contact_n),
                     lead_expert=np.linalg.norm(act[:, ACTION_POS] - cur, axis=-1),
-                    lead_policy=np.linalg.norm(p[:, ACTION_POS] - cur, axis=-1)))
+                    lead_policy=np.linalg.norm(p[:, ACTION_POS] - cur, axis=-1),
+                    step_expert=np.linalg.norm(np.diff(act[:, ACTION_POS], axis=0, prepend=cur[None]), axis=-1),
+                    step_policy=np.linalg.norm(np.diff(p[:, ACTION_POS], axis=0, prepend=cur[None]), axis=-1)))
     return {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
 
 
@@ -99,6 +104,8 @@ def summarise(m: dict) -> dict:
             "grip_disagree_pct": float(100.0 * m["grip_diff"][sel].mean()),
             "lead_expert_mm_median": float(1000.0 * np.median(m["lead_expert"][sel])),
             "lead_policy_mm_median": float(1000.0 * np.median(m["lead_policy"][sel])),
+            "step_expert_mm_p90": float(1000.0 * np.percentile(m["step_expert"][sel], 90)),
+            "step_policy_mm_p90": float(1000.0 * np.percentile(m["step_policy"][sel], 90)),
         }
     return out
 
@@ -106,7 +113,7 @@ def summarise(m: dict) -> dict:
 def format_table(summary: dict) -> str:
     cols = ["n_actions", "pos_err_mm_median", "pos_err_mm_p90", "x_err_mm_median", "y_err_mm_median",
             "z_err_mm_median", "yaw_err_deg_median", "grip_disagree_pct", "lead_expert_mm_median",
-            "lead_policy_mm_median"]
+            "lead_policy_mm_median", "step_expert_mm_p90", "step_policy_mm_p90"]
     lines = ["| group | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for g, row in summary.items():
         lines.append(f"| {g} | " + " | ".join(f"{row[c]:.3g}" for c in cols) + " |")

@@ -48,3 +48,10 @@ def test_errors_are_the_policys_offset_and_contact_splits_by_measured_force(tmp_
     f = np.linalg.norm(ep["wrench"][[0, 8, 16, 24, 32], :3], axis=-1)
     assert m["contact"].reshape(5, 8)[:, 0].tolist() == (f > 5.0).tolist()
     assert "| all |" in command_error.format_table(s)
+    # a constant offset leaves the path's smoothness alone: the step sizes after the first are
+    # the expert's own (the first includes the offset from the current TCP)
+    steps = m["step_policy"].reshape(5, 8)[:, 1:]
+    np.testing.assert_allclose(steps, m["step_expert"].reshape(5, 8)[:, 1:], atol=1e-6)
+    np.testing.assert_allclose(m["step_expert"].reshape(5, 8)[:, 1:],
+                               np.linalg.norm(np.diff(ep["action"][:40, :3].reshape(5, 8, 3), axis=1), axis=-1),
+                               atol=1e-6)

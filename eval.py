@@ -34,7 +34,8 @@ def main(cfg: DictConfig) -> None:
     jobs = checkpoint_jobs(paths, cfg.out, names=list(cfg.names) if cfg.names else None, device=cfg.device,
                            seed=cfg.seed, num_inference_steps=cfg.num_inference_steps,
                            inference_dtype=cfg.inference_dtype, compile=cfg.compile, infos=infos,
-                           n_action_steps=cfg.n_action_steps)
+                           n_action_steps=cfg.n_action_steps,
+                           modalities=OmegaConf.to_container(cfg.modalities) if cfg.modalities else None)
     user_env = OmegaConf.to_container(cfg.env, resolve=True) if cfg.env is not None else None
     env = evaluation_env(user_env, infos)
     summaries = evaluate(jobs, cfg.n_scenes, cfg.out, env=env, workers=cfg.workers,

@@ -10,7 +10,8 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 
-from forcediff.workspace.config import ABLATIONS, ConfigError, ablation_name, validate_config
+from forcediff.modalities import ABLATIONS, ablation_name
+from forcediff.workspace.config import ConfigError, validate_config
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
@@ -44,14 +45,16 @@ def test_every_ablation_composes_and_sets_its_masks(name, scale):
     assert cfg.policy._target_.startswith("forcediff.")
 
 
-def test_ablation_files_differ_only_in_modalities():
-    bodies = {}
-    for name in ABLATIONS:
-        y = OmegaConf.load(CONF / "ablation" / f"{name}.yaml")
-        assert set(y.keys()) == {"modalities"}, name
-        assert (CONF / "ablation" / f"{name}.yaml").read_text().startswith("# @package _global_")
-        bodies[name] = OmegaConf.to_container(y.modalities)
-    assert bodies == ABLATIONS
+def test_ablation_group_is_the_one_table():
+    """``+ablation=NAME`` comes from forcediff.modalities.ABLATIONS (no second copy in conf/)
+    and sets nothing but the top-level ``modalities``."""
+    assert not (CONF / "ablation").exists()
+    base = OmegaConf.to_container(_compose([]), resolve=False)
+    for name, mask in ABLATIONS.items():
+        cfg = OmegaConf.to_container(_compose([f"+ablation={name}"]), resolve=False)
+        assert cfg["modalities"] == mask
+        assert {k: v for k, v in cfg.items() if k != "modalities"} == \
+            {k: v for k, v in base.items() if k != "modalities"}
 
 
 def test_missing_ablation_stops_naming_the_four_choices():

@@ -8,10 +8,11 @@ import pytest
 
 from forcediff.analysis.reactions import count_failed_reactions
 from forcediff.analysis.records import json_safe, read_records
+from forcediff.modalities import ablation_name
 from forcediff.safety import F_NET, Outcome
 from forcediff.schema import OBS_FIELDS
 from forcediff.task import eval_seed
-from forcediff.workspace.evaluate import EvaluationError, PolicyJob, evaluate, policy_name
+from forcediff.workspace.evaluate import EvaluationError, PolicyJob, evaluate
 
 
 class ScriptedEnv:
@@ -76,10 +77,11 @@ def _job(tmp_path, name="wrench_tactile"):
 
 
 def test_policy_names_from_masks():
-    assert policy_name({"wrench": False, "tactile": False}) == "baseline"
-    assert policy_name({"wrench": True, "tactile": False}) == "wrench"
-    assert policy_name({"wrench": False, "tactile": True}) == "tactile"
-    assert policy_name({"wrench": True, "tactile": True}) == "wrench_tactile"
+    assert ablation_name({"wrench": False, "tactile": False}) == "baseline"
+    assert ablation_name({"wrench": True, "tactile": False}) == "wrench"
+    assert ablation_name({"wrench": False, "tactile": True}) == "tactile"
+    assert ablation_name({"wrench": True, "tactile": True}) == "wrench_tactile"
+    assert ablation_name({"tactile": True}) == "tactile"   # a missing key counts as hidden
 
 
 def test_driver_writes_records_summary_table_figures_and_videos(tmp_path):

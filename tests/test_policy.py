@@ -6,16 +6,11 @@ import torch
 
 from forcediff.data.normalizer import Normalizer
 from forcediff.data.synthetic import synthetic_episode
+from forcediff.modalities import ABLATIONS, combine
 from forcediff.model.policy import DiffusionPolicy, make_policy
 from forcediff.schema import GRASP_PRESSURE_KPA, OBS_KEYS, SchemaError
 from forcediff.tactile import tactile_image
 
-ABLATIONS = {
-    "baseline": {"wrench": False, "tactile": False},
-    "wrench": {"wrench": True, "tactile": False},
-    "tactile": {"wrench": False, "tactile": True},
-    "wrench_tactile": {"wrench": True, "tactile": True},
-}
 TINY = dict(down_dims=[16, 32], crop_size=[64, 64])
 
 
@@ -310,3 +305,22 @@ def test_hidden_inputs_may_hold_anything_and_never_reach_the_actions(policies, e
     torch.testing.assert_close(got, want, rtol=0, atol=0)
     with pytest.raises(SchemaError, match="visible input 'wrench'"):
         act(policies["wrench"], junk)  # the same wrench where it is visible
+
+
+def test_a_mask_chosen_at_evaluation_time_hides_more_never_less(policies, episode):
+    """The full policy with tactile hidden at evaluation acts exactly as the policy built
+    without tactile (same weights); an evaluation mask cannot show what training hid."""
+    full, wrench_only = policies["wrench_tactile"], policies["wrench"]
+    obs = obs_batch(episode)
+    try:
+        full.set_eval_modalities(ABLATIONS["wrench"])
+        assert full.visible_keys == wrench_only.visible_keys
+        torch.testing.assert_close(act(full, obs), act(wrench_only, obs), rtol=0, atol=0)
+        full.set_eval_modalities(None)
+        assert not torch.equal(act(full, obs), act(wrench_only, obs))
+    finally:
+        full.set_eval_modalities(None)
+    assert combine(ABLATIONS["wrench"], ABLATIONS["wrench_tactile"]) == ABLATIONS["wrench"]
+    assert combine(ABLATIONS["tactile"], ABLATIONS["wrench"]) == ABLATIONS["baseline"]
+    with pytest.raises(ValueError, match="modalities.tactile must be a bool"):
+        combine(ABLATIONS["tactile"], {"wrench": True, "tactile": 1})

@@ -34,8 +34,10 @@ from forcediff.analysis.heatmaps import common_edges, force_motion_samples, plot
 from forcediff.analysis.learning_curve import plot_curve, write_curve
 from forcediff.analysis.records import EpisodeRecord, json_safe, summarize
 from forcediff.analysis.tables import ordered_policies, outcome_rows, plot_outcomes, to_markdown, write_csv
+from forcediff.modalities import ABLATIONS
 
-POLICIES: tuple[str, ...] = ("baseline", "wrench", "tactile", "wrench_tactile")
+POLICIES: tuple[str, ...] = tuple(ABLATIONS)
+"""The study's four trained policies, by ablation name (:data:`forcediff.modalities.ABLATIONS`)."""
 EXPERT: str = "expert"
 PAPER_FAILED_REACTIONS: dict[str, int] = {"baseline": 412, "wrench": 17, "tactile": 72, "wrench_tactile": 22}
 """The paper's failed reactions over its 40 evaluations per policy."""

@@ -9,7 +9,7 @@ Source layout (zarr v2, as Diffusion Policy's ``ReplayBuffer`` writes it)::
 A key mapping names, for each forcediff schema key (:data:`forcediff.schema.ALL_FIELDS`),
 the source key it comes from; keys absent from the mapping are looked up under their own
 name. A schema key the source lacks is refused, naming it, unless the mapping zero-fills it:
-only the maskable modalities (:data:`forcediff.model.obs_encoder.MASKABLE`: wrench,
+only the maskable modalities (:data:`forcediff.modalities.MASKABLE`: wrench,
 tactile) can be zero-filled, and every imported episode records them in its
 ``zero_filled`` meta entry, so training refuses a policy that would see them
 (:func:`forcediff.workspace.train.check_zero_filled`).
@@ -28,18 +28,13 @@ import numpy as np
 
 from forcediff.data.convert import ConversionError, new_buffer
 from forcediff.data.replay_buffer import ReplayBuffer
+from forcediff.modalities import MASKABLE
 from forcediff.schema import ALL_FIELDS, OBS_FIELDS
 
 SOURCE_NAME = "diffusion_policy"
 """The ``source`` entry of imported episodes' meta."""
 ZERO_FILLED = "zero_filled"
 """Episode meta entry listing the schema keys that were zero-filled on import."""
-
-
-def _maskable() -> tuple[str, ...]:
-    from forcediff.model.obs_encoder import MASKABLE
-
-    return tuple(MASKABLE)
 
 
 def parse_mapping(items: Iterable[str]) -> dict[str, str]:
@@ -94,9 +89,9 @@ def import_diffusion_policy(src, dst, mapping: Mapping[str, str] | None = None,
     src = Path(src)
     mapping = dict(mapping or {})
     zero_fill = tuple(zero_fill)
-    bad = [k for k in zero_fill if k not in _maskable()]
+    bad = [k for k in zero_fill if k not in MASKABLE]
     if bad:
-        raise ConversionError(f"cannot zero-fill {bad}: only the maskable modalities {list(_maskable())} "
+        raise ConversionError(f"cannot zero-fill {bad}: only the maskable modalities {list(MASKABLE)} "
                            "can be zero-filled (a policy that masks them can still be trained)")
     try:
         root = zarr.open_group(str(src), mode="r", zarr_format=2)
@@ -112,7 +107,7 @@ def import_diffusion_policy(src, dst, mapping: Mapping[str, str] | None = None,
                 raise ConversionError(f"schema key {key!r} is both mapped (to {name!r}) and zero-filled")
             continue
         if name not in data:
-            hint = f" or zero-fill it (--zero-fill {key})" if key in _maskable() else ""
+            hint = f" or zero-fill it (--zero-fill {key})" if key in MASKABLE else ""
             raise ConversionError(f"{src}: source has no key {name!r} for schema key {key!r} "
                                f"({ALL_FIELDS[key].doc}); map it (--map {key}=SOURCE_KEY){hint}. "
                                f"Source keys: {sorted(data.keys())}")

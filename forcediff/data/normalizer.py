@@ -95,11 +95,6 @@ class Normalizer(nn.Module):
         self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
 
     # ---------------------------------------------------------------- fitting
-    @classmethod
-    def from_data(cls, source, range_eps: float = RANGE_EPS) -> "Normalizer":
-        """Shortcut for ``Normalizer(range_eps).fit(source)``."""
-        return cls(range_eps).fit(source)
-
     @torch.no_grad()
     def fit(self, source) -> "Normalizer":
         """Fit the 'limits' maps of :data:`FITTED_KEYS`.

@@ -35,7 +35,7 @@ zarr does not do.
 
 Chunking: chunks span :data:`CHUNK_BYTES` of raw data per key (camera: 64 steps, 3 MiB raw;
 tactile 2048 steps; low-dim signals 8192 steps), compressed with Blosc and byte shuffle —
-lz4 for camera frames (about 3x faster to decode than zstd on this machine), zstd level 3
+lz4 for camera frames (faster to decode than zstd), zstd level 3
 for the float signals — so a window read decodes one or two small chunks per key.
 
 Integrity (format version 2)

@@ -62,10 +62,6 @@ class SuctionUnit:
         raw, _ = unpack_pressure(self.reader.latest((MSG_PRESSURE, 0)).frame.payload)
         return self.cal.pressure_kpa(raw)
 
-    def device_valve_state(self) -> bool:
-        """The valve state the board reports driving."""
-        return unpack_pressure(self.reader.latest((MSG_PRESSURE, 0)).frame.payload)[1]
-
     def set_valve(self, on: bool) -> None:
         on = suction_command(on)  # NaN refused: bool(NaN) is True
         if self.valve_on_serial and on != self.valve_on:

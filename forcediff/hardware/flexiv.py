@@ -214,9 +214,6 @@ class FlexivArm:
         except Exception:  # the arm may be faulted already; nothing more to do
             pass
 
-    def has_fault(self) -> bool:
-        return bool(self._robot().fault())
-
     def _robot(self):
         if self.robot is None:
             raise RobotConnectionError(f"Flexiv robot {self.serial_number!r}: not connected (call connect())")

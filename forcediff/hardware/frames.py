@@ -38,7 +38,7 @@ The origin is the midpoint of P_left and P_right (the centre of the opening on t
 +y points from P_right to P_left, +x is the component of P_back - P_left orthogonal to y
 (into the cabinet), +z = x × y (up). Because the TCP touched the points, the positions must
 be those of forcediff's TCP origin (the cup), i.e. RDK TCP positions corrected by
-``T_rdktcp_tcp``'s translation (:meth:`RdkFrames.tcp_origin_in_base`).
+``T_rdktcp_tcp``'s translation (``RdkPose @ T_rdktcp_tcp``).
 """
 
 from __future__ import annotations
@@ -175,10 +175,6 @@ class RdkFrames:
         """Schema TCP pose target (7,) cabinet frame -> RDK pose command (7,) w-first, base frame."""
         T = self.T_base_cabinet @ pose_xyzw_to_matrix(pose_xyzw) @ invert(self.T_rdktcp_tcp)
         return matrix_to_rdk_pose(T)
-
-    def tcp_origin_in_base(self, pose_rdk) -> np.ndarray:
-        """Position (3,) of forcediff's TCP origin (the cup) in the base frame, m."""
-        return (rdk_pose_to_matrix(pose_rdk) @ self.T_rdktcp_tcp)[:3, 3]
 
     # ------------------------------------------------------------ wrench
     def rdk_to_schema_wrench(self, wrench_rdk) -> np.ndarray:

@@ -4,11 +4,11 @@ Per observation frame the feature is ``[camera (512), tactile (512), low-dim (14
 the features of the ``n_obs_steps`` frames are concatenated into the diffusion head's global
 condition, (B, n_obs_steps * frame_dim).
 
-Modality masks (the paper's ablations): ``modalities = {"wrench": bool, "tactile": bool}``,
-true = the policy sees it. A hidden modality's *normalised* input (the wrench vector, the
-tactile image) is replaced by zeros in :meth:`ObsEncoder.apply_masks` — the one place, used by
-training and inference alike — before its encoder; the architecture is the same in all four
-ablations, so they differ only in what they see.
+Modality masks (:mod:`forcediff.modalities`, the paper's ablations): a hidden modality's
+*normalised* input (the wrench vector, the tactile image) is replaced by zeros in
+:meth:`ObsEncoder.apply_masks` — the one place, used by training and inference alike — before
+its encoder; the architecture is the same in all four ablations, so they differ only in what
+they see.
 """
 
 from __future__ import annotations
@@ -17,28 +17,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from forcediff.modalities import MASKABLE, check_modalities
 from forcediff.model.vision import ResNet18Encoder, crop_images
 from forcediff.schema import CAMERA_SIZE, OBS_FIELDS
 from forcediff.tactile import TACTILE_IMAGE_SHAPE
 
-MASKABLE = ("wrench", "tactile")
-"""Modalities that can be hidden; the keys of ``modalities``."""
 LOWDIM_DIM = OBS_FIELDS["tcp_pose"].shape[0] + OBS_FIELDS["wrench"].shape[0] + OBS_FIELDS["pressure"].shape[0]
 """7 (tcp_pose) + 6 (wrench) + 1 (binary pressure) = 14."""
-
-
-def check_modalities(modalities) -> dict[str, bool]:
-    """Validate ``{"wrench": bool, "tactile": bool}`` and return it as a plain dict."""
-    if modalities is None or set(dict(modalities)) != set(MASKABLE):
-        raise ValueError(f"modalities must have exactly the keys {list(MASKABLE)} (true = visible), "
-                         f"got {None if modalities is None else dict(modalities)}")
-    out = {}
-    for k in MASKABLE:
-        v = dict(modalities)[k]
-        if not isinstance(v, bool):
-            raise ValueError(f"modalities.{k} must be a bool, got {v!r}")
-        out[k] = v
-    return out
 
 
 class ObsEncoder(nn.Module):
@@ -93,24 +78,30 @@ class ObsEncoder(nn.Module):
         self.frame_dim = self.camera.feature_dim + (self.tactile.feature_dim if self.tactile else 0) + width
         self.output_dim = self.n_obs_steps * self.frame_dim
 
-    def apply_masks(self, nobs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Zero the normalised input of every hidden modality (the one place masks are applied)."""
+    def apply_masks(self, nobs: dict[str, torch.Tensor],
+                    modalities: dict[str, bool] | None = None) -> dict[str, torch.Tensor]:
+        """Zero the normalised input of every hidden modality (the one place masks are
+        applied): hidden in ``modalities`` when given (a validated mask,
+        :func:`forcediff.modalities.combine`), else in the mask the encoder was built with."""
+        mask = self.modalities if modalities is None else modalities
         out = dict(nobs)
         for k in MASKABLE:
-            if not self.modalities[k]:
+            if not mask[k]:
                 out[k] = torch.zeros_like(nobs[k])
         return out
 
-    def forward(self, nobs: dict[str, torch.Tensor]) -> torch.Tensor:
+    def forward(self, nobs: dict[str, torch.Tensor],
+                modalities: dict[str, bool] | None = None) -> torch.Tensor:
         """Encode normalised frames.
 
         Args:
             nobs: ``camera`` (B, T, 3, H, W) in [0, 1]; ``tactile`` (B, T, 3, 20, 5) in [-1, 1];
                 ``tcp_pose`` (B, T, 7), ``wrench`` (B, T, 6), ``pressure`` (B, T, 1) normalised.
+            modalities: the mask to apply instead of the built one (see :meth:`apply_masks`).
         Returns:
             (B, T * frame_dim) global condition, float32.
         """
-        nobs = self.apply_masks(nobs)
+        nobs = self.apply_masks(nobs, modalities)
         b, t = nobs["tcp_pose"].shape[:2]
         cam = nobs["camera"].flatten(0, 1)
         if self.camera_resize is not None:   # area = exact block means for integer factors

@@ -45,7 +45,8 @@ from torch import nn
 
 from forcediff.adapters import LeRobotActionQueue
 from forcediff.data.normalizer import Normalizer
-from forcediff.model.obs_encoder import ObsEncoder, check_modalities
+from forcediff.modalities import check_modalities, combine
+from forcediff.model.obs_encoder import ObsEncoder
 from forcediff.model.schedulers import DDIMScheduler, DDPMScheduler, Generators, make_scheduler, randn
 from forcediff.model.unet import ConditionalUnet1D
 from forcediff.schema import (
@@ -173,6 +174,8 @@ class DiffusionPolicy(LeRobotActionQueue, nn.Module):
         self.ddim_eta = float(ddim_eta)
         self.train_bf16 = bool(train_bf16)
         self.set_inference_dtype(inference_dtype)
+        self.eval_modalities: dict[str, bool] | None = None
+        """A mask chosen at evaluation time (:meth:`set_eval_modalities`); None = as trained."""
 
     # ------------------------------------------------------------------ setup
     def set_normalizer(self, normalizer: Normalizer) -> None:
@@ -186,6 +189,12 @@ class DiffusionPolicy(LeRobotActionQueue, nn.Module):
             raise ValueError(f"inference_dtype must be one of {list(INFERENCE_DTYPES)}, got {dtype!r}")
         self.inference_dtype = dtype
         self.unet.set_inference_dtype(INFERENCE_DTYPES[dtype])
+
+    def set_eval_modalities(self, modalities) -> None:
+        """Hide modalities at inference on top of the trained mask
+        (:func:`forcediff.modalities.combine`: visible only where both say visible); ``None``
+        restores the trained mask. Training (:meth:`compute_loss`) always uses the trained one."""
+        self.eval_modalities = None if modalities is None else combine(self.modalities, modalities)
 
     def compile_networks(self, **compile_kwargs) -> "DiffusionPolicy":
         """``torch.compile`` the observation encoder and the U-Net in place (optional speed-up).
@@ -211,8 +220,10 @@ class DiffusionPolicy(LeRobotActionQueue, nn.Module):
 
     @property
     def visible_keys(self) -> tuple[str, ...]:
-        """Observation keys the policy sees: every key but the hidden force modalities."""
-        return tuple(k for k in OBS_KEYS if self.modalities.get(k, True))
+        """Observation keys :meth:`predict_action` sees: every key but the hidden force
+        modalities (of the evaluation-time mask when one is set)."""
+        mask = self.eval_modalities or self.modalities
+        return tuple(k for k in OBS_KEYS if mask.get(k, True))
 
     @property
     def device(self) -> torch.device:
@@ -345,7 +356,7 @@ class DiffusionPolicy(LeRobotActionQueue, nn.Module):
         check_visible_values(obs, self.visible_keys)
         nobs = self.normalize_obs(obs)
         with self._autocast(self.inference_dtype == "bfloat16"):
-            cond = self.obs_encoder(nobs).float()
+            cond = self.obs_encoder(nobs, self.eval_modalities).float()
         naction = self.conditional_sample(cond, generator)
         action = self.action_from_target(self.normalizer.unnormalize(ACTION_KEY, naction), obs["tcp_pose"])
         quat = action[..., ACTION_QUAT]

@@ -17,11 +17,11 @@ actuator — a compliant Cartesian tracking like the arm's impedance controller 
 controller compensates its own weight).
 
 Physics choices (see the ``sim`` README section):
-  * timestep 5 ms, pyramidal friction cones, Newton solver, implicitfast integrator: a
-    scratch study found it ≈ 2.8x faster than 2 ms elliptic and stable under jam loads;
-    speed matters because the expert simulates ahead.
+  * timestep 5 ms, pyramidal friction cones, Newton solver, implicitfast integrator: faster
+    than a 2 ms step with elliptic cones and stable under jam loads; speed matters because
+    the expert simulates ahead.
   * objects at rest sleep (MuJoCo 4 sleeping islands, woken by any contact with an awake
-    body; the end-effector never sleeps): about 2x faster in a packed scene.
+    body; the end-effector never sleeps): a packed scene steps faster.
   * rendering: no shadows, no multisampling, 16-slice cylinders (software GL cost).
   * contact solimp "0.95 0.99 0.001" (stiff, least interpenetration between upright cans).
   * Coulomb friction (one coefficient: sliding pushes are governed by kinetic friction):
@@ -62,7 +62,7 @@ class PhysicsConfig:
     ls_iterations: int = 10
     tolerance: float = 1e-7
     sleep: bool = True
-    """Let objects at rest sleep (MuJoCo islands): ≈2x faster; a touch wakes them."""
+    """Let objects at rest sleep (MuJoCo islands): cheaper steps; a touch wakes them."""
     sleep_tolerance: float = 1e-3
     """Velocity (m/s, rad/s) below which a resting object may fall asleep."""
     memory: str = "8M"

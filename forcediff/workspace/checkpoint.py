@@ -350,7 +350,9 @@ def build_policy(policy_cfg, modalities: Mapping[str, bool], source: str = "poli
     Args:
         policy_cfg: the ``policy`` node: a DictConfig (a composed training config; resolved
             here) or plain containers (read from a file; never resolved).
-        modalities: ``{"wrench": bool, "tactile": bool}`` (overrides the block's own value).
+        modalities: the mask the policy is trained or stored with
+            (:func:`forcediff.modalities.check_modalities`); a block's own ``modalities`` must
+            equal it.
         source: names the block in errors (e.g. ``"runs/a/latest.pt: policy"``).
 
     Raises:
@@ -365,9 +367,14 @@ def build_policy(policy_cfg, modalities: Mapping[str, bool], source: str = "poli
         policy_cfg = OmegaConf.to_container(policy_cfg, resolve=True)
     if not isinstance(policy_cfg, Mapping):
         raise TargetError(source, f"expected a _target_ block, got {type(policy_cfg).__name__}")
+    from forcediff.modalities import MASKABLE
+
     cfg = dict(policy_cfg)
-    if "modalities" in cfg:
-        cfg["modalities"] = {"wrench": bool(modalities["wrench"]), "tactile": bool(modalities["tactile"])}
+    mask = {k: bool(modalities[k]) for k in MASKABLE}
+    block = cfg.get("modalities")
+    if block is not None and (not isinstance(block, Mapping) or dict(block) != mask):
+        raise TargetError(f"{source}.modalities", f"{block} differs from the run's modalities {mask} "
+                          "(the mask is set once, with +ablation=NAME)")
     return build_stored(cfg, source)
 
 

@@ -21,13 +21,7 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-ABLATIONS: dict[str, dict[str, bool]] = {
-    "baseline": {"wrench": False, "tactile": False},
-    "wrench": {"wrench": True, "tactile": False},
-    "tactile": {"wrench": False, "tactile": True},
-    "wrench_tactile": {"wrench": True, "tactile": True},
-}
-"""The paper's four policies: which force modalities each sees (true = visible)."""
+from forcediff.modalities import ABLATIONS, MASKABLE
 
 TASK_SOURCES = ("sim", "real")
 DEVICES = ("auto", "cpu", "cuda")
@@ -207,18 +201,14 @@ class TrainConfig:
     """Output directory (null = Hydra's run directory); set it with resume=true."""
 
 
-def ablation_name(modalities) -> str:
-    """The ablation whose masks equal ``modalities`` (a mapping with ``wrench``, ``tactile``)."""
-    want = {"wrench": bool(modalities["wrench"]), "tactile": bool(modalities["tactile"])}
-    for name, mods in ABLATIONS.items():
-        if mods == want:
-            return name
-    raise ConfigError(f"config key `modalities`: {dict(modalities)} matches no ablation")  # unreachable
-
-
 def register_configs() -> None:
-    """Register the schema in Hydra's ConfigStore (idempotent)."""
-    ConfigStore.instance().store(name="train_schema", node=TrainConfig)
+    """Register the schema and the ``ablation`` group (``+ablation=NAME``, one entry per
+    :data:`forcediff.modalities.ABLATIONS` mask, setting the top-level ``modalities``) in
+    Hydra's ConfigStore (idempotent)."""
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=TrainConfig)
+    for name, mask in ABLATIONS.items():
+        cs.store(group="ablation", name=name, node={"modalities": dict(mask)}, package="_global_")
 
 
 register_configs()
@@ -251,7 +241,7 @@ def validate_config(cfg: DictConfig) -> TrainConfig:
         ConfigError: an impossible value, naming the key.
     """
     if OmegaConf.is_missing(cfg, "modalities") or any(
-        OmegaConf.is_missing(cfg.modalities, k) for k in ("wrench", "tactile")
+        OmegaConf.is_missing(cfg.modalities, k) for k in MASKABLE
     ):
         raise SystemExit(missing_ablation_message())
     missing = sorted(OmegaConf.missing_keys(cfg))

@@ -45,6 +45,7 @@ from forcediff.analysis.records import (
     write_summary,
 )
 from forcediff.arguments import checked_int
+from forcediff.modalities import ablation_name
 from forcediff.task import eval_seed
 
 DEFAULT_ENV: dict[str, Any] = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True}
@@ -69,31 +70,26 @@ class PolicyJob:
     meta: Mapping[str, Any]
 
 
-def policy_name(modalities: Mapping[str, bool]) -> str:
-    """The ablation name of a modality mask: baseline, wrench, tactile or wrench_tactile."""
-    w, t = bool(modalities.get("wrench")), bool(modalities.get("tactile"))
-    return {(False, False): "baseline", (True, False): "wrench", (False, True): "tactile",
-            (True, True): "wrench_tactile"}[(w, t)]
-
-
 def checkpoint_info(path) -> dict:
     """Name, modalities, content id and stored env of a ``.pt`` checkpoint or an export folder
     (read and verified safely, builds nothing; see :func:`forcediff.workspace.export.policy_source`)."""
     from forcediff.workspace.export import policy_source
 
     src = policy_source(path)
-    return {"checkpoint": str(path), "modalities": src.modalities, "policy": policy_name(src.modalities),
+    return {"checkpoint": str(path), "modalities": src.modalities, "policy": ablation_name(src.modalities),
             "epoch": src.epoch, "checkpoint_id": src.content_id, "kind": src.kind, "env": src.env}
 
 
 def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: int = 0,
                     num_inference_steps: int | None = None, inference_dtype: str | None = None,
                     compile: bool = False, infos: list[dict] | None = None,
-                    n_action_steps: int | None = None) -> list[PolicyJob]:
+                    n_action_steps: int | None = None,
+                    modalities: Mapping[str, bool] | None = None) -> list[PolicyJob]:
     """One :class:`PolicyJob` per checkpoint (``.pt`` file or export folder). Names come from
     the stored modalities unless given; duplicates get ``_2``, ``_3``, ... With one checkpoint
     the output is ``out`` itself, with several ``out/<name>``. ``infos``: the checkpoints'
-    :func:`checkpoint_info`, when already read."""
+    :func:`checkpoint_info`, when already read. ``modalities``: a mask chosen at evaluation
+    time (see :func:`policy_agent`), stored in every record's meta as ``eval_modalities``."""
     checkpoints = [str(c) for c in checkpoints]
     if not checkpoints:
         raise EvaluationError("no checkpoint given: pass checkpoint=PATH or checkpoints=[A,B]")
@@ -112,6 +108,8 @@ def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: in
         if n_action_steps is not None:
             agent["n_action_steps"] = int(n_action_steps)
         meta = {k: info[k] for k in ("checkpoint", "modalities", "epoch", "checkpoint_id") if k in info}
+        if modalities is not None:
+            agent["modalities"] = meta["eval_modalities"] = dict(modalities)
         jobs.append(PolicyJob(name, Path(out) if len(checkpoints) == 1 else Path(out) / name, agent, meta))
     return jobs
 
@@ -152,21 +150,23 @@ def evaluation_env(user_env: Mapping[str, Any] | None, infos: list[dict]):
 
 def policy_agent(checkpoint: str, device: str = "auto", seed: int = 0, num_inference_steps: int | None = None,
                  inference_dtype: str | None = None, compile: bool = False, env=None,
-                 n_action_steps: int | None = None):
+                 n_action_steps: int | None = None, modalities: Mapping[str, bool] | None = None):
     """The rollout agent of a checkpoint or export folder (:class:`forcediff.agents.PolicyAgent`).
 
     Inference overrides (``None`` / ``False`` = as trained): ``num_inference_steps`` (fewer
-    denoising steps), ``inference_dtype`` (``"bfloat16"``: persistent bf16 U-Net weights, ≈ 2.9x
-    faster chunks on this CPU; ``"float32"``), ``compile`` (``compile_networks()``),
+    denoising steps), ``inference_dtype`` (``"bfloat16"``: persistent bf16 U-Net weights, faster
+    chunks where bf16 matmuls are; ``"float32"``), ``compile`` (``compile_networks()``),
     ``n_action_steps`` (the execution horizon: actions run from each sampled chunk before the
-    policy replans, 1 .. horizon - n_obs_steps + 1).
+    policy replans, 1 .. horizon - n_obs_steps + 1), ``modalities`` (a mask chosen at
+    evaluation time: hides modalities on top of the trained mask,
+    :func:`forcediff.modalities.combine`).
     """
     from forcediff.agents import load_policy_agent
 
     agent = load_policy_agent(checkpoint, device=resolve_device(device), seed=seed)
     policy = agent.policy
     for name, value in (("num_inference_steps", num_inference_steps), ("inference_dtype", inference_dtype),
-                        ("n_action_steps", n_action_steps)):
+                        ("n_action_steps", n_action_steps), ("set_eval_modalities", modalities)):
         if value is not None and not hasattr(policy, name):
             raise EvaluationError(f"policy of {checkpoint} has no {name} to override")
     if num_inference_steps is not None:
@@ -179,6 +179,11 @@ def policy_agent(checkpoint: str, device: str = "auto", seed: int = 0, num_infer
             raise EvaluationError(f"n_action_steps={n_action_steps} must be in 1 .. {most} "
                                   f"(horizon {policy.horizon} - n_obs_steps {policy.n_obs_steps} + 1)")
         policy.n_action_steps = int(n_action_steps)
+    if modalities is not None:
+        try:
+            policy.set_eval_modalities(dict(modalities))
+        except ValueError as e:
+            raise EvaluationError(f"modalities: {e}") from None
     if compile:
         if not hasattr(policy, "compile_networks"):
             raise EvaluationError(f"policy of {checkpoint} cannot be compiled (no compile_networks)")

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from forcediff.modalities import ABLATIONS, ablation_name
 from forcediff.workspace.checkpoint import (
     CheckpointError,
     build_policy,
@@ -46,14 +47,7 @@ from forcediff.workspace.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from forcediff.workspace.config import (
-    ABLATIONS,
-    ConfigError,
-    TaskConfig,
-    TrainConfig,
-    ablation_name,
-    validate_config,
-)
+from forcediff.workspace.config import ConfigError, TaskConfig, TrainConfig, validate_config
 
 CHECKPOINT_DIR = "checkpoints"
 LATEST = "latest.pt"
@@ -322,8 +316,8 @@ def make_optimizer(params, training) -> torch.optim.AdamW:
     """The training recipe's AdamW (lr, betas, weight decay of ``training``, a TrainingConfig).
 
     ``training.fused_optimizer`` selects torch's fused implementation: the same AdamW update,
-    computed in one kernel per step instead of a chain of per-tensor passes (on the paper's
-    263 M parameters on this CPU: ≈ 0.19 s instead of ≈ 1.0 s per step).
+    computed in one kernel per step instead of a chain of per-tensor passes (much less
+    optimiser time per step at the paper's scale; docs/benchmarks.md has measurements).
     """
     return torch.optim.AdamW(params, lr=training.lr, betas=tuple(training.betas),
                              weight_decay=training.weight_decay,

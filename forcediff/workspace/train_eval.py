@@ -123,12 +123,13 @@ class TrainingEvaluator:
         entry is the mp4's path relative to the run directory, or empty)."""
         from forcediff.agents import PolicyAgent
         from forcediff.analysis.records import read_records
+        from forcediff.modalities import ablation_name
         from forcediff.workspace.checkpoint import rng_state, set_rng_state
-        from forcediff.workspace.evaluate import PolicyJob, evaluate, policy_name
+        from forcediff.workspace.evaluate import PolicyJob, evaluate
 
         out = epoch_dir(self.run_dir, epoch)
         mods = dict(getattr(policy, "modalities", {}))
-        name = policy_name(mods) if mods else "policy"
+        name = ablation_name(mods) if mods else "policy"
         agent = functools.partial(PolicyAgent, policy, device=str(device), seed=self.seed)
         job = PolicyJob(name, out, agent, {"checkpoint": f"training epoch {epoch}", "modalities": mods,
                                             "epoch": epoch})

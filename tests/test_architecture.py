@@ -1,0 +1,134 @@
+"""The package's dependency rules (docs/architecture.md), read from the source: every
+``import`` and ``from ... import`` of every module, lazy ones inside functions included, and
+``importlib.import_module("forcediff....")`` with a constant name."""
+
+from __future__ import annotations
+
+import ast
+import functools
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "forcediff"
+
+FORBIDDEN: dict[str, tuple[str, ...]] = {
+    "schema": ("*",),
+    "sim": ("workspace", "hardware"),
+    "model": ("sim", "hardware", "workspace"),
+    "data": ("model", "sim", "hardware", "workspace"),
+    "analysis": ("model", "sim", "hardware", "workspace"),
+    "rollout": ("sim", "hardware", "workspace"),
+}
+"""room -> rooms it must not import (``*``: nothing of the package but itself)."""
+
+ALLOWED: dict[str, tuple[str, ...]] = {}
+"""room -> the only other rooms it may import (a backend: drivers over the shared contract)."""
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def imported_modules(source: str, module: str, is_package: bool = False) -> list[tuple[str, int]]:
+    """(absolute module name, line) of every import in ``source``, anywhere in the tree.
+
+    ``from forcediff import x`` yields ``forcediff.x`` (a submodule or a name of the root
+    package); relative imports are resolved against ``module``."""
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out += [(a.name, node.lineno) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = module.split(".") if is_package else module.split(".")[:-1]
+                base = base[: len(base) - (node.level - 1)]
+                name = ".".join(base + ([node.module] if node.module else []))
+            else:
+                name = node.module or ""
+            out += [(f"{name}.{a.name}", node.lineno) for a in node.names]
+        elif (isinstance(node, ast.Call) and isinstance(node.func, (ast.Attribute, ast.Name))
+              and getattr(node.func, "attr", getattr(node.func, "id", None)) == "import_module"
+              and node.args and isinstance(node.args[0], ast.Constant)
+              and isinstance(node.args[0].value, str)):
+            out.append((node.args[0].value, node.lineno))
+    return [(n, line) for n, line in out if n == "forcediff" or n.startswith("forcediff.")]
+
+
+def room(module: str) -> str:
+    """``forcediff.hardware.flexiv`` -> ``hardware``; ``forcediff.safety.Outcome`` ->
+    ``safety``; ``forcediff.__version__`` (a name of the root package) -> ``forcediff``."""
+    parts = module.split(".")
+    if len(parts) == 1:
+        return "forcediff"
+    top = PACKAGE / parts[1]
+    return parts[1] if top.is_dir() or top.with_suffix(".py").exists() else "forcediff"
+
+
+@functools.lru_cache(maxsize=1)
+def edges() -> list[tuple[str, str, str, int, str]]:
+    """(from room, to room, file, line, imported name) for every cross-room import."""
+    out = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        mod = module_name(path)
+        for name, line in imported_modules(path.read_text(), mod, path.name == "__init__.py"):
+            src, dst = room(mod), room(name)
+            if src != dst:
+                out.append((src, dst, str(path.relative_to(PACKAGE.parent)), line, name))
+    return out
+
+
+def test_parser_sees_lazy_relative_and_importlib_imports():
+    src = ("import forcediff.sim.env\nfrom ..workspace import train\ndef f():\n"
+           "    from forcediff import analysis\n    import importlib\n"
+           "    importlib.import_module('forcediff.hardware.flexiv')\n")
+    got = [n for n, _ in imported_modules(src, "forcediff.model.policy")]
+    assert got == ["forcediff.sim.env", "forcediff.workspace.train", "forcediff.analysis",
+                   "forcediff.hardware.flexiv"]
+    assert [room(n) for n in got] == ["sim", "workspace", "analysis", "hardware"]
+    assert room("forcediff.__version__") == "forcediff" and room("forcediff.safety.Outcome") == "safety"
+
+
+def test_rules_name_existing_rooms():
+    rooms = {room(f"forcediff.{p.stem}") for p in PACKAGE.iterdir()
+             if (p.suffix == ".py" and p.stem != "__init__") or (p / "__init__.py").exists()}
+    named = set(FORBIDDEN) | set(ALLOWED) | {r for v in ALLOWED.values() for r in v}
+    assert named <= rooms, sorted(named - rooms)
+    assert {"schema", "hardware", "sim", "model", "data", "analysis", "rollout", "workspace"} <= rooms
+
+
+@pytest.mark.parametrize("src", sorted(set(FORBIDDEN) | set(ALLOWED)))
+def test_dependency_rules(src):
+    bad = []
+    for a, b, path, line, name in edges():
+        if a != src:
+            continue
+        forbidden = FORBIDDEN.get(src, ())
+        if "*" in forbidden or b in forbidden or (src in ALLOWED and b not in ALLOWED[src]):
+            bad.append(f"{path}:{line} imports {name}")
+    assert not bad, f"{src} breaks its dependency rule:\n" + "\n".join(bad)
+
+
+def test_rooms_form_no_cycle():
+    """The room graph (the root package's lazy entry points aside) has no cycle."""
+    graph: dict[str, set[str]] = {}
+    for a, b, *_ in edges():
+        if "forcediff" not in (a, b):
+            graph.setdefault(a, set()).add(b)
+    state: dict[str, int] = {}
+
+    def visit(n, path):
+        if state.get(n) == 1:
+            raise AssertionError("import cycle: " + " -> ".join(path + [n]))
+        if state.get(n) == 2:
+            return
+        state[n] = 1
+        for m in sorted(graph.get(n, ())):
+            visit(m, path + [n])
+        state[n] = 2
+
+    for n in sorted(graph):
+        visit(n, [])

@@ -22,7 +22,7 @@ import tempfile
 import hydra
 from omegaconf import DictConfig
 
-import forcediff.workspace.config  # noqa: F401  (registers the structured schema `train_schema`)
+import forcediff.workspace.config  # noqa: F401  (registers the schema `train_schema` and the ablation group)
 
 
 def _run_dir_overrides() -> None:

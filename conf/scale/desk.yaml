@@ -1,6 +1,7 @@
 # @package _global_
 # Desk: the paper's study on one 2-core desktop CPU (no GPU). The same observations, the four
-# modality masks, both ResNet-18 encoders, DDPM training and DDIM-10 sampling as scale=paper.
+# modality masks, both ResNet-18 encoders, DDPM training (100 steps) and DDIM-10 sampling as
+# scale=paper.
 # Departures, each with its reason (docs/desk_scale.md has the measured effect of each):
 scale_name: desk
 task:
@@ -41,3 +42,9 @@ policy:
   # so the sampler's residual error costs millimetres, which the 3000 N/m TCP stiffness turns
   # into newtons.
   action_position: relative
+  # Departure 6, what the denoiser regresses: the clean action sequence x_0 ("sample") instead
+  # of the noise (the paper's epsilon). Within a desk budget an epsilon model leaves DDIM-10
+  # samples jittery (command steps of 30-100 mm, ~10x the expert's) with the suction command a
+  # coin flip; an x_0 model after 400 steps is closer to the expert than the epsilon model
+  # after 1600 (open-loop median position error 9.9 vs 22.2 mm, suction disagreement 9 vs 22 %).
+  prediction_type: sample

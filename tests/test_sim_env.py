@@ -178,3 +178,30 @@ def test_impossible_sensor_reading_ends_the_sim_episode_as_fault(broken_period, 
     with pytest.raises(RuntimeError, match="already ended with outcome 'fault'"):
         env.step(make_action([-0.10, 0.0, 0.06], 0.0, False))
     env.close()
+
+
+def test_settings_blocks_from_mappings_reach_the_compiled_model():
+    """physics/skin/suction/noise given as plain mappings (a Hydra config, a checkpoint's stored
+    env) replace only the named fields; an unknown field is refused naming the block."""
+    from forcediff.sim.env import NoiseConfig, PhysicsConfig, config_block
+
+    assert config_block(PhysicsConfig, None, "physics") == PhysicsConfig()
+    given = PhysicsConfig(kp_lin=1234.0)
+    assert config_block(PhysicsConfig, given, "physics") is given
+    soft = config_block(PhysicsConfig, {"kp_lin": 1500.0, "damping_lin": 87.0}, "physics")
+    assert (soft.kp_lin, soft.damping_lin, soft.f_max) == (1500.0, 87.0, PhysicsConfig().f_max)
+    with pytest.raises(ValueError, match=r"CabinetEnv noise: unknown field\(s\) \['wrench'\]"):
+        config_block(NoiseConfig, {"wrench": 1.0}, "noise")
+    import mujoco
+
+    from forcediff.sim import CabinetEnv
+
+    env = CabinetEnv(sensor_noise=False, camera=False, physics={"kp_lin": 1500.0, "damping_lin": 87.0})
+    env.reset(seed=0)
+    m = env.model
+    for name in ("act_x", "act_y", "act_z"):
+        i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+        assert m.actuator_gainprm[i, 0] == 1500.0 and m.actuator_biasprm[i, 1] == -1500.0
+    j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "ee_x")
+    assert m.dof_damping[m.jnt_dofadr[j]] == 87.0
+    env.close()

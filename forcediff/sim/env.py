@@ -86,6 +86,30 @@ MAX_YAW_SPEED: float = 1.5
 """Set-point yaw-rate limit, rad/s."""
 
 
+def config_block(cls, value, name: str):
+    """One of the env's settings blocks: ``None`` -> the defaults, an instance as given, a
+    mapping (e.g. ``physics: {kp_lin: 1500}`` from a Hydra config or a stored checkpoint env)
+    -> the defaults with those fields replaced.
+
+    Raises:
+        ValueError: a field the block does not have, naming the block and the valid fields.
+    """
+    import dataclasses
+    from collections.abc import Mapping
+
+    if value is None:
+        return cls()
+    if isinstance(value, cls):
+        return value
+    if not isinstance(value, Mapping):
+        raise ValueError(f"CabinetEnv {name}: expected a mapping of {cls.__name__} fields, got {value!r}")
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(value) - fields)
+    if unknown:
+        raise ValueError(f"CabinetEnv {name}: unknown field(s) {unknown}; {cls.__name__} has {sorted(fields)}")
+    return dataclasses.replace(cls(), **{k: (tuple(v) if isinstance(v, list) else v) for k, v in value.items()})
+
+
 @dataclass
 class NoiseConfig:
     """Gaussian measurement noise, per axis per observation (DESIGN.md §2)."""
@@ -163,10 +187,10 @@ class CabinetEnv(gym.Env):
         self.render_mode = render_mode
         self.render_camera = render_camera
         self.fisheye = bool(fisheye)
-        self.physics_cfg = physics or PhysicsConfig()
-        self.skin_cfg = skin or SkinConfig()
-        self.suction_cfg = suction or SuctionConfig()
-        self.noise_cfg = noise or NoiseConfig()
+        self.physics_cfg = config_block(PhysicsConfig, physics, "physics")
+        self.skin_cfg = config_block(SkinConfig, skin, "skin")
+        self.suction_cfg = config_block(SuctionConfig, suction, "suction")
+        self.noise_cfg = config_block(NoiseConfig, noise, "noise")
         self.max_episode_steps = int(max_episode_steps)
         self.settle_time = float(settle_time)
         self.n_obstacles = None if n_obstacles is None else (int(n_obstacles[0]), int(n_obstacles[1]))

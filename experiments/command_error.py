@@ -54,6 +54,11 @@ def net_force(wrench: np.ndarray) -> np.ndarray:
     return np.linalg.norm(wrench[..., :3], axis=-1)
 
 
+def path_steps(positions: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """(k,) distances between consecutive commanded positions (k, 3), the first from ``start``."""
+    return np.linalg.norm(np.diff(positions, axis=0, prepend=start[None]), axis=-1)
+
+
 def measure(policy, buffer: ReplayBuffer, episodes, every: int = 8, contact_n: float = CONTACT_N,
             seed: int = 0, batch: int = 16) -> dict:
     """Per-step errors of ``policy``'s chunks against the recorded expert chunks.
@@ -82,8 +87,8 @@ def measure(policy, buffer: ReplayBuffer, episodes, every: int = 8, contact_n: f
                     contact=np.full(len(act), net_force(o["wrench"][-1]) > contact_n),
                     lead_expert=np.linalg.norm(act[:, ACTION_POS] - cur, axis=-1),
                     lead_policy=np.linalg.norm(p[:, ACTION_POS] - cur, axis=-1),
-                    step_expert=np.linalg.norm(np.diff(act[:, ACTION_POS], axis=0, prepend=cur[None]), axis=-1),
-                    step_policy=np.linalg.norm(np.diff(p[:, ACTION_POS], axis=0, prepend=cur[None]), axis=-1)))
+                    step_expert=path_steps(act[:, ACTION_POS], cur),
+                    step_policy=path_steps(p[:, ACTION_POS], cur)))
     return {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
 
 

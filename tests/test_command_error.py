@@ -52,6 +52,6 @@ def test_errors_are_the_policys_offset_and_contact_splits_by_measured_force(tmp_
     # the expert's own (the first includes the offset from the current TCP)
     steps = m["step_policy"].reshape(5, 8)[:, 1:]
     np.testing.assert_allclose(steps, m["step_expert"].reshape(5, 8)[:, 1:], atol=1e-6)
+    chunks = ep["action"][:40, :3].reshape(5, 8, 3)
     np.testing.assert_allclose(m["step_expert"].reshape(5, 8)[:, 1:],
-                               np.linalg.norm(np.diff(ep["action"][:40, :3].reshape(5, 8, 3), axis=1), axis=-1),
-                               atol=1e-6)
+                               np.linalg.norm(np.diff(chunks, axis=1), axis=-1), atol=1e-6)

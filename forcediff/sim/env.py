@@ -106,8 +106,9 @@ def config_block(cls, value, name: str):
     fields = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(value) - fields)
     if unknown:
-        raise ValueError(f"CabinetEnv {name}: unknown field(s) {unknown}; {cls.__name__} has {sorted(fields)}")
-    return dataclasses.replace(cls(), **{k: (tuple(v) if isinstance(v, list) else v) for k, v in value.items()})
+        raise ValueError(f"CabinetEnv {name}: unknown field(s) {unknown}; "
+                         f"{cls.__name__} has {sorted(fields)}")
+    return dataclasses.replace(cls(), **{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
 
 
 @dataclass

@@ -34,7 +34,12 @@ class RenderBackendError(RuntimeError):
     """No OpenGL backend could create an offscreen context."""
 
 
-def probe(backend: str, timeout: float = 30.0) -> bool:
+PROBE_TIMEOUT_S: float = 180.0
+"""Seconds one probe may take: importing mujoco and opening a context takes ~1 s on a quiet
+machine but can take minutes on a heavily loaded one (a low-priority job beside training)."""
+
+
+def probe(backend: str, timeout: float = PROBE_TIMEOUT_S) -> bool:
     """Whether ``backend`` can render offscreen (checked in a subprocess)."""
     env = dict(os.environ, MUJOCO_GL=backend)
     if backend == "egl":

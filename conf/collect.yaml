@@ -13,6 +13,21 @@ keep: success        # the paper's rule: only successful demonstrations enter th
 progress: true
 
 hydra:
+  help:
+    app_name: forcediff-collect (python experiments/collect_sim_demos.py)
+    template: |-
+      Collect simulated demonstrations with the scripted expert into a replay buffer
+      (resumable: running it again tops the buffer up to n_demos).
+
+        python experiments/collect_sim_demos.py n_demos=100 [out=PATH] [key=value ...]  (or: forcediff-collect ...)
+
+      Config groups (group=option):
+        agent   expert (the scripted expert, conf/agent/expert.yaml)
+        env     sim (the MuJoCo cabinet, conf/env/sim.yaml)
+
+      Keys (conf/collect.yaml):
+
+      $CONFIG
   job:
     chdir: false
   run:

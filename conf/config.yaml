@@ -61,6 +61,28 @@ distributed:           # used under torchrun (WORLD_SIZE > 1)
   find_unused_parameters: false
 
 hydra:
+  help:
+    app_name: forcediff-train (python train.py)
+    template: |-
+      Train a force-informed diffusion policy on a replay buffer of demonstrations
+      (the simulator's is collected with the scripted expert on first use).
+
+        python train.py +ablation=NAME [scale=S] [task=T] [key=value ...]    (or: forcediff-train ...)
+
+      Config groups (group=option):
+        +ablation   required: baseline | wrench | tactile | wrench_tactile (the force modalities seen)
+        scale       paper (default, GPU) | desk (2-core CPU, hours) | smoke (CPU, minutes) | test
+        task        sim_cabinet (default) | real_cabinet (a recorded dataset, task.dataset_path=...)
+        policy      diffusion_unet
+
+      Common keys: seed, run_dir, resume=true, task.dataset_path, task.n_demos (0 = every
+      episode of the buffer), data.batch_size, training.num_epochs, training.device,
+      training.eval_every, logging.mode. Multirun: -m +ablation=baseline,wrench seed=0,1.
+      The full composed config: python train.py +ablation=wrench_tactile --cfg job
+
+      After a single run the command that evaluates it is printed, and (without run_dir=)
+      outputs/train/latest points at its folder: checkpoints/latest.pt resumes,
+      checkpoints/best/ is the lowest-validation-loss policy to evaluate.
   job:
     chdir: false       # paths stay relative to where train.py was started
   run:
@@ -71,3 +93,5 @@ hydra:
   callbacks:
     ensure_dataset:    # collect the (sim) dataset once before a multirun's jobs
       _target_: forcediff.workspace.train.EnsureDatasetCallback
+    sweep_summary:     # a multirun ends by printing its sweep folder
+      _target_: forcediff.cli.train.SweepSummaryCallback

@@ -2,6 +2,9 @@
 #         or  `python eval.py 'checkpoints=[A.pt,B.pt,C.pt,D.pt]' n_scenes=40 out=DIR`
 # Every policy runs on the same unseen scenes, seeds forcediff.task.eval_seed(first_scene ...),
 # with the modality masks stored in its checkpoint, the env's impulse monitor and the 120 s timeout.
+defaults:
+  - _self_
+  - env: null           # env=sim: conf/env/sim.yaml (then env.KEY=VALUE changes one setting)
 checkpoint: null        # one checkpoint (a .pt written by train.py) ...
 checkpoints: []         # ... or several (one summary each + a combined table)
 names: null             # policy names (default: from the stored modalities, e.g. wrench_tactile)
@@ -22,9 +25,24 @@ inference_dtype: null   # override: bfloat16 (persistent bf16 U-Net weights) | f
 compile: false          # torch.compile the policy's encoder + U-Net in each worker (first chunk compiles)
 resume: false           # keep episodes already recorded for the same checkpoint and max_steps
 progress: true
-env: null               # null = the checkpoint's training task env (task.env); else a _target_ block
+env: null               # null = the checkpoint's training task env (task.env); env=sim = conf/env/sim.yaml
 
 hydra:
+  help:
+    app_name: forcediff-eval (python eval.py)
+    template: |-
+      Evaluate trained policies on unseen simulated scenes (the same scenes for every policy)
+      and write summaries, per-episode records, videos, the outcome table and heatmaps to out=DIR.
+
+        python eval.py checkpoint=PATH [n_scenes=40] [out=DIR] [key=value ...]  (or: forcediff-eval ...)
+        python eval.py 'checkpoints=[A,B,...]' out=DIR
+
+      PATH: a run's checkpoints/best/ (pickle-free export) or a .pt checkpoint.
+      env: null (default: the checkpoint's training env) or sim (conf/env/sim.yaml), then
+      env.KEY=VALUE to change one of its settings (env.sensor_noise=false).
+      No other config groups apply. Keys (conf/eval.yaml):
+
+      $CONFIG
   job:
     chdir: false
   run:

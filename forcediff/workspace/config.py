@@ -33,6 +33,11 @@ class ConfigError(ValueError):
     """A configuration value is invalid; the message names the key at fault."""
 
 
+class MissingPathError(FileNotFoundError):
+    """A file or folder the user named (a dataset, a checkpoint) does not exist; the message
+    names the key or argument that gave it."""
+
+
 def missing_ablation_message() -> str:
     """The message a run without ``+ablation=...`` stops with."""
     names = ", ".join(ABLATIONS)

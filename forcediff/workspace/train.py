@@ -47,7 +47,7 @@ from forcediff.workspace.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from forcediff.workspace.config import ConfigError, TaskConfig, TrainConfig, validate_config
+from forcediff.workspace.config import ConfigError, MissingPathError, TaskConfig, TrainConfig, validate_config
 
 CHECKPOINT_DIR = "checkpoints"
 LATEST = "latest.pt"
@@ -233,7 +233,7 @@ def ensure_task_dataset(c: TrainConfig, dist: Dist) -> Path:
     path = resolve_path(c.task.dataset_path)
     if c.task.source == "real":
         if not path.exists():
-            raise FileNotFoundError(
+            raise MissingPathError(
                 f"task {c.task.name}: recorded dataset {path} does not exist (task.dataset_path). "
                 "Record demonstrations on the robot first (experiments/teleop.py robot=flexiv "
                 f"out={path}) or point task.dataset_path at an existing buffer.")

@@ -1,0 +1,73 @@
+"""Command-line entry points: ``forcediff-train``, ``forcediff-eval``, ``forcediff-collect``,
+``forcediff-study`` and ``forcediff-convert`` (``train.py``, ``eval.py`` and the experiment
+scripts of a source checkout are thin wrappers around the same functions).
+
+The Hydra configs are read from :data:`CONF_DIR`, ``forcediff/conf``: in a source checkout a
+symbolic link to the top-level ``conf/`` (the one place configs are edited), in an installed
+wheel a copy of it.
+
+User errors (a wrong key or value, an unreadable checkpoint or dataset, a path that does not
+exist) end the command with one ``error: ...`` line on stderr and exit status
+:data:`USER_ERROR_EXIT`; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+"""The Hydra config directory (``config.yaml`` for training, ``eval.yaml``, ``collect.yaml``)."""
+USER_ERROR_EXIT = 2
+"""Exit status of a command stopped by a user error (argparse's status for bad arguments)."""
+
+
+def user_error_types() -> tuple[type[BaseException], ...]:
+    """The exception classes that report a user's mistake rather than a bug in forcediff."""
+    from forcediff.collect import CollectionError
+    from forcediff.data.replay_buffer import ReplayBufferError
+    from forcediff.schema import SchemaError
+    from forcediff.workspace.checkpoint import CheckpointError
+    from forcediff.workspace.config import ConfigError, MissingPathError
+    from forcediff.workspace.evaluate import EvaluationError
+    from forcediff.workspace.study import StudyError
+    from forcediff.workspace.targets import TargetError
+
+    return (ConfigError, MissingPathError, CheckpointError, EvaluationError, SchemaError,
+            ReplayBufferError, CollectionError, StudyError, TargetError)
+
+
+def one_line(err: BaseException) -> str:
+    """``err``'s message on one line (its lines joined by ``"; "``)."""
+    lines = [s.strip() for s in str(err).splitlines() if s.strip()]
+    return "; ".join(lines) or type(err).__name__
+
+
+def exit_on_user_error(fn):
+    """Decorator for a command's main function: a user error (:func:`user_error_types`)
+    prints ``error: <message>`` to stderr and exits with :data:`USER_ERROR_EXIT`, without a
+    traceback; every other exception propagates unchanged."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except Exception as e:
+            if isinstance(e, user_error_types()):
+                print(f"error: {one_line(e)}", file=sys.stderr, flush=True)
+                raise SystemExit(USER_ERROR_EXIT) from None
+            raise
+
+    return wrapper
+
+
+def existing_path(path, what: str) -> Path:
+    """``path`` as a :class:`~pathlib.Path` when it exists; else a ``MissingPathError`` saying
+    which argument (``what``, e.g. ``"checkpoint"``) named it."""
+    from forcediff.workspace.config import MissingPathError
+
+    p = Path(str(path)).expanduser()
+    if not p.exists():
+        raise MissingPathError(f"{what}={path}: no such file or folder")
+    return p

@@ -1,0 +1,143 @@
+"""``forcediff-train`` / ``python train.py``: train one policy (or a ``-m`` sweep of them).
+
+After a single run it prints the command that evaluates the run's best policy and, when the
+run directory is Hydra's dated default (no ``run_dir=`` given), points ``outputs/train/latest``
+at it; a multirun prints its sweep folder instead.
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import shlex
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import hydra
+from omegaconf import DictConfig
+
+from forcediff.cli import CONF_DIR, exit_on_user_error
+
+LATEST_LINK = Path("outputs") / "train" / "latest"
+"""Link to the last single run's directory, relative to the directory train was started in."""
+
+try:
+    from hydra.experimental.callback import Callback as _HydraCallback
+except Exception:  # pragma: no cover
+    _HydraCallback = object
+
+
+def run_dir_overrides(argv: list[str]) -> list[str]:
+    """Extra Hydra overrides for ``argv`` (the command line after the program name).
+
+    Single runs: ``run_dir=PATH`` is also Hydra's run directory (logs and .hydra/ beside the
+    checkpoints). Under torchrun only rank 0 owns a run directory: the other ranks get a
+    throw-away one (the driver hands them rank 0's) and write no .hydra/ files."""
+    if "-m" in argv or "--multirun" in argv or any(a.startswith("hydra.run.dir=") for a in argv):
+        return []
+    if int(os.environ.get("RANK", "0")) > 0:
+        scratch = tempfile.mkdtemp(prefix=f"forcediff_rank{os.environ['RANK']}_")
+        atexit.register(shutil.rmtree, scratch, ignore_errors=True)
+        return [f"hydra.run.dir={scratch}", "hydra.output_subdir=null"]
+    run_dir = [a.split("=", 1)[1] for a in argv if a.startswith("run_dir=")]
+    if run_dir and run_dir[-1] not in ("null", "None", ""):
+        return [f"hydra.run.dir={run_dir[-1]}"]
+    return []
+
+
+def program(name: str) -> str:
+    """How the user calls the sibling command ``name`` (``"eval"``): ``python eval.py`` when
+    this process was started as a ``*.py`` script of a checkout, else ``forcediff-eval``."""
+    return f"python {name}.py" if sys.argv[0].endswith(".py") else f"forcediff-{name}"
+
+
+def shown(path: Path, cwd: Path) -> str:
+    """``path`` relative to ``cwd`` when below it (shorter to read and to copy), else absolute."""
+    try:
+        return str(path.resolve().relative_to(cwd.resolve()))
+    except ValueError:
+        return str(path.resolve())
+
+
+def update_latest(run_dir: Path, cwd: Path) -> Path | None:
+    """Point ``cwd/outputs/train/latest`` at ``run_dir`` (replaced atomically); returns the
+    link, or None where the file system has no symbolic links."""
+    link = cwd / LATEST_LINK
+    link.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        target = os.path.relpath(run_dir.resolve(), link.parent.resolve())
+        tmp = link.with_name(f".latest.{os.getpid()}")
+        if tmp.is_symlink() or tmp.exists():
+            tmp.unlink()
+        tmp.symlink_to(target, target_is_directory=True)
+        os.replace(tmp, link)
+    except OSError:
+        return None
+    return link
+
+
+def evaluation_command(run_dir: Path, cwd: Path) -> str:
+    """The command that evaluates the run's lowest-validation-loss policy (its pickle-free
+    ``checkpoints/best/``, else ``checkpoints/latest.pt``) into ``run_dir/eval``."""
+    from forcediff.workspace.train import BEST_EXPORT, CHECKPOINT_DIR, LATEST
+
+    ck = run_dir / CHECKPOINT_DIR / BEST_EXPORT
+    if not ck.is_dir():
+        ck = run_dir / CHECKPOINT_DIR / LATEST
+    return (f"{program('eval')} checkpoint={shlex.quote(shown(ck, cwd))} "
+            f"out={shlex.quote(shown(run_dir / 'eval', cwd))}")
+
+
+def announce_run(cfg: DictConfig) -> None:
+    """After a single run on rank 0: print how to evaluate it and, for a run in Hydra's dated
+    default folder, update ``outputs/train/latest``."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    from forcediff.workspace.train import hydra_run_dir, original_cwd, resolve_path
+
+    if int(os.environ.get("RANK", "0")) > 0 or HydraConfig.get().mode != RunMode.RUN:
+        return
+    run_dir = resolve_path(cfg.run_dir) if cfg.run_dir else hydra_run_dir()
+    if run_dir is None or not run_dir.is_dir():
+        return
+    cwd = original_cwd()
+    link = None if cfg.run_dir else update_latest(run_dir, cwd)
+    if link is not None:
+        print(f"[forcediff.train] {shown(link, cwd)} -> {shown(run_dir, cwd)}", flush=True)
+    print(f"[forcediff.train] evaluate it with:\n  {evaluation_command(run_dir, cwd)}", flush=True)
+
+
+class SweepSummaryCallback(_HydraCallback):
+    """Hydra callback: at the end of a multirun print the sweep folder (one run dir per job)
+    and how to evaluate all of its policies together."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        from forcediff.workspace.train import original_cwd
+
+        sweep = Path(config.hydra.sweep.dir)
+        sweep = sweep if sweep.is_absolute() else original_cwd() / sweep
+        print(f"[forcediff.train] sweep folder: {shown(sweep, original_cwd())} (one run directory per "
+              f"job); evaluate them together with {program('eval')} 'checkpoints=[A,B,...]' "
+              "with A, B the jobs' checkpoints/best", flush=True)
+
+
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
+@exit_on_user_error
+def _main(cfg: DictConfig) -> float:
+    from forcediff.workspace.train import train
+
+    result = train(cfg)
+    announce_run(cfg)
+    return result
+
+
+def main() -> None:
+    """Entry point of ``forcediff-train`` and ``python train.py``."""
+    import forcediff.workspace.config  # noqa: F401  (registers the schema `train_schema` and the ablation group)
+
+    sys.argv += run_dir_overrides(sys.argv[1:])
+    _main()

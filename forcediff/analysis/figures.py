@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 
 FIGURE_FORMATS: tuple[str, ...] = (".png", ".pdf")
@@ -17,3 +19,17 @@ def save_figure(fig, out_stem, formats: tuple[str, ...] = FIGURE_FORMATS) -> Non
     out_stem.parent.mkdir(parents=True, exist_ok=True)
     for ext in formats:
         fig.savefig(out_stem.with_suffix(ext), dpi=FIGURE_DPI)
+
+
+def pyplot():
+    """``matplotlib.pyplot`` for the analysis plots: on the file-only Agg backend in scripts
+    and worker processes, but on the backend already in use where one was chosen (a notebook's
+    inline backend, ``MPLBACKEND``, or pyplot imported by the caller), so figures show inline."""
+    import matplotlib
+
+    chosen = "matplotlib.pyplot" in sys.modules or os.environ.get("MPLBACKEND") or "ipykernel" in sys.modules
+    if not chosen:
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt

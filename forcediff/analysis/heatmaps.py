@@ -83,10 +83,9 @@ def plot_force_motion(samples_by_policy: dict[str, dict], out_stem=None, edges: 
     Colour is log-count, one scale for all panels; displacement is shown in cm. Saves
     ``<out_stem>.png`` and ``.pdf`` when given. Returns the figure.
     """
-    import matplotlib
+    from forcediff.analysis.figures import pyplot
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from matplotlib.colors import LogNorm
     from matplotlib.ticker import FuncFormatter
 

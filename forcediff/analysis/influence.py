@@ -21,6 +21,7 @@ Metrics per (modality, mode), averaged over windows and the chunk's steps:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -207,23 +208,37 @@ def influence_markdown(reports: dict[str, InfluenceReport], metric: str = "pos_m
 
 
 def plot_influence(reports: dict[str, InfluenceReport], out_stem=None, mode: str = "shuffle"):
-    """Bar chart per policy of pos_mm per modality (``mode``), noise floor dashed."""
-    import matplotlib
+    """Bar chart per policy of pos_mm per modality (``mode``), each bar labelled in mm.
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    The y axis is scaled to the bars (shared by the panels); the sampling-noise floor is a
+    dashed line where it falls inside that range, and otherwise written at the top of the
+    panel as off scale (an untrained policy's floor can be a thousand times the bars)."""
+    from forcediff.analysis.figures import pyplot
+
+    plt = pyplot()
 
     names = list(reports)
     fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3), squeeze=False, sharey=True)
+    values = {n: [reports[n].effects[k][mode]["pos_mm"] for k in reports[n].effects] for n in names}
+    finite = [v for vs in values.values() for v in vs if math.isfinite(v)]
+    top = 1.25 * max(finite) if finite and max(finite) > 0 else 1.0
     for ax, name in zip(axes[0], names):
         r = reports[name]
         mods = list(r.effects)
-        ax.bar(range(len(mods)), [r.effects[k][mode]["pos_mm"] for k in mods], color="tab:blue")
-        ax.axhline(r.noise["pos_mm"], color="k", ls="--", lw=1, label="noise floor")
+        bars = ax.bar(range(len(mods)), values[name], color="tab:blue")
+        ax.bar_label(bars, fmt="%.2f", fontsize=7, padding=1)
+        floor = r.noise["pos_mm"]
+        if floor <= top:
+            ax.axhline(floor, color="k", ls="--", lw=1, label="noise floor")
+        else:
+            ax.text(0.5, 0.97, f"noise floor {floor:.0f} mm (off scale)", transform=ax.transAxes,
+                    ha="center", va="top", fontsize=7)
+        ax.set_ylim(0, top)
         ax.set_xticks(range(len(mods)), mods, rotation=35, fontsize=8)
         ax.set_title(f"{name} ({mode})", fontsize=9)
     axes[0, 0].set_ylabel("Δ action position (mm)")
-    axes[0, 0].legend(fontsize=7)
+    if axes[0, 0].get_legend_handles_labels()[0]:
+        axes[0, 0].legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     save_figure(fig, out_stem)
     return fig

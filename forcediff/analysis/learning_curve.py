@@ -95,10 +95,9 @@ def read_curve(path) -> list[dict]:
 def plot_curve(rows: list[dict], policy: str, out_stem=None):
     """Success rate (Wilson 95 % band) and excessive-force rate against the training step.
     Saves ``<out_stem>.png`` / ``.pdf`` when given; returns the figure."""
-    import matplotlib
+    from forcediff.analysis.figures import pyplot
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     rows = sorted(rows, key=lambda r: r["step"])
     steps = [r["step"] for r in rows]

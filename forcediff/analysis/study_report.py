@@ -240,9 +240,9 @@ def _save(fig, out_stem) -> None:
 
 def write_study_report(results_dir, res: StudyResults) -> Path:
     """Write every file of the results folder (see the module docstring); returns report.md."""
-    import matplotlib
+    from forcediff.analysis.figures import pyplot
 
-    matplotlib.use("Agg", force=False)
+    pyplot()  # Agg unless a backend is in use already
 
     out = Path(results_dir)
     figs = out / "figures"

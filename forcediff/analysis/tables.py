@@ -149,10 +149,9 @@ def write_table(summaries: dict[str, dict], out_stem) -> tuple[Path, Path]:
 def plot_outcomes(summaries: dict[str, dict], out_stem=None):
     """Paper Fig. 6 as a figure: a) outcome proportions per policy with markers, b) success
     time mean ± s.e. Saves ``<out_stem>.png`` and ``.pdf`` when given; returns the figure."""
-    import matplotlib
+    from forcediff.analysis.figures import pyplot
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     rows = outcome_rows(summaries)
     names = [r["policy"] for r in rows]
@@ -177,6 +176,16 @@ def plot_outcomes(summaries: dict[str, dict], out_stem=None):
     sems = [r["success_time_sem"] if math.isfinite(r["success_time_sem"]) else 0.0 for r in rows]
     bx.bar(range(len(rows)), [m if math.isfinite(m) else 0.0 for m in means], yerr=sems, capsize=3,
            color="tab:blue")
+    for i, m in enumerate(means):
+        if not math.isfinite(m):   # no successful episode: say so instead of an empty slot
+            bx.text(i, 0.02, "no\nsuccess", transform=bx.get_xaxis_transform(), ha="center",
+                    va="bottom", fontsize=8, color="0.35")
+    if not any(math.isfinite(m) for m in means):
+        bx.set_ylim(0, 1)
+        bx.set_yticks([])
+        bx.text(0.5, 0.6, "no successful episodes:\nno success time to show", transform=bx.transAxes,
+                ha="center", va="center", fontsize=9)
+    bx.set_xlim(-0.6, len(rows) - 0.4)
     bx.set_xticks(range(len(rows)), names, rotation=20)
     bx.set_ylabel("success time (s)")
     bx.set_title("b) success time, mean ± s.e.", fontsize=9)

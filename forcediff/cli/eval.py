@@ -5,7 +5,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from forcediff.cli import CONF_DIR, exit_on_user_error, existing_path
+from forcediff.cli import CONF_DIR, existing_path, exit_on_user_error
 
 
 def summary_line(name: str, s: dict) -> str:

@@ -56,10 +56,11 @@ def program(name: str) -> str:
 
 def shown(path: Path, cwd: Path) -> str:
     """``path`` relative to ``cwd`` when below it (shorter to read and to copy), else absolute."""
+    path, cwd = Path(os.path.abspath(path)), Path(os.path.abspath(cwd))   # links stay links
     try:
-        return str(path.resolve().relative_to(cwd.resolve()))
+        return str(path.relative_to(cwd))
     except ValueError:
-        return str(path.resolve())
+        return str(path)
 
 
 def update_latest(run_dir: Path, cwd: Path) -> Path | None:

@@ -50,6 +50,8 @@ from forcediff.task import eval_seed
 
 DEFAULT_ENV: dict[str, Any] = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True}
 VIDEO_DIR = "videos"
+OUTCOME_HOLD_S = 1.5
+"""Seconds the last frame of an evaluation video is held with the outcome in its header."""
 
 
 class EvaluationError(RuntimeError):
@@ -209,10 +211,12 @@ def _build(spec, **kwargs):
 
 
 # ----------------------------------------------------------------------------- videos
-def _frame(env, obs: Mapping[str, np.ndarray], height: int = 256) -> np.ndarray:
-    """external view | eye-in-hand camera | tactile image, side by side, uint8 RGB."""
-    from forcediff.sim.video import side_by_side
-    from forcediff.tactile import tactile_image
+def _frame(env, obs: Mapping[str, np.ndarray], step: int, title: str = "", height: int = 256) -> np.ndarray:
+    """One video frame at control step ``step``: labelled external view (when the env renders) |
+    eye-in-hand camera | tactile normal forces, under a header with the episode time
+    (:func:`forcediff.analysis.episode_frames.compose_frame`), uint8 RGB."""
+    from forcediff.analysis.episode_frames import compose_frame, tactile_panel
+    from forcediff.schema import CONTROL_DT
 
     panels = []
     render = getattr(env, "render", None)
@@ -222,9 +226,10 @@ def _frame(env, obs: Mapping[str, np.ndarray], height: int = 256) -> np.ndarray:
         except Exception:  # noqa: BLE001 - a renderer-less machine still gets the other panels
             ext = None
         if isinstance(ext, np.ndarray) and ext.ndim == 3:
-            panels.append(np.ascontiguousarray(ext[..., :3], dtype=np.uint8))
-    panels += [np.asarray(obs["camera"], dtype=np.uint8), tactile_image(obs["tactile"])]
-    return side_by_side(*panels, height=height)
+            panels.append(("external view", ext))
+    panels += [("eye-in-hand camera", np.asarray(obs["camera"], dtype=np.uint8)),
+               ("tactile: normal force", tactile_panel(obs["tactile"], height))]
+    return compose_frame(panels, step * CONTROL_DT, step, title=title, height=height)
 
 
 # ----------------------------------------------------------------------------- workers
@@ -276,7 +281,7 @@ def _episode(task: Task, slot: int, report: Callable[[dict], None]):
     on_step = None
     if video:
         def on_step(obs, info):  # noqa: ARG001
-            frames.append(_frame(env, obs))
+            frames.append(_frame(env, obs, len(frames), title=job.name))
     t0 = time.perf_counter()
 
     def on_done(res) -> None:
@@ -284,8 +289,11 @@ def _episode(task: Task, slot: int, report: Callable[[dict], None]):
                                         meta={**job.meta, "max_steps": max_steps, "latency_steps": latency_steps})
         write_record(job.out, rec)
         if video and frames:
+            from forcediff.analysis.episode_frames import outcome_frame
             from forcediff.sim.video import write_mp4
 
+            end = outcome_frame(frames[-1], rec.outcome, rec.success_time)
+            frames.extend([end] * int(OUTCOME_HOLD_S * CONTROL_HZ))   # the outcome stays readable
             write_mp4(Path(job.out) / VIDEO_DIR / f"episode_{index:04d}.mp4", frames, fps=CONTROL_HZ)
         report({"policy": job.name, "index": index, "outcome": rec.outcome, "success_time": rec.success_time,
                 "n_steps": rec.n_steps, "wall_time": time.perf_counter() - t0})

@@ -263,6 +263,25 @@ def select_episodes(buffer, c: TrainConfig) -> list[int]:
     return eps
 
 
+def episodes_note(buffer, episodes: list[int], c: TrainConfig) -> str:
+    """Why :func:`select_episodes` used fewer than all of ``buffer``'s episodes (``""`` when it
+    used them all): the scale's ``task.n_demos`` cap and/or ``task.only_successful``."""
+    n = buffer.n_episodes
+    if len(episodes) == n:
+        return ""
+    reasons = []
+    if c.task.only_successful:
+        outcomes = buffer.meta_values("outcome")
+        failed = sum(o not in (None, "success") for o in outcomes)
+        if failed:
+            reasons.append(f"{failed} unsuccessful skipped (task.only_successful=true)")
+    if c.task.n_demos > 0:
+        val = f" + task.n_val_demos={c.task.n_val_demos}" if c.task.n_val_demos else ""
+        reasons.append(f"at most task.n_demos={c.task.n_demos}{val} (scale={c.scale_name}); "
+                       "task.n_demos=0 uses every episode")
+    return ": " + "; ".join(reasons)
+
+
 def split_train_val(episodes: list[int], c: TrainConfig) -> tuple[list[int], list[int]]:
     """Training and validation episodes. With ``task.n_val_demos`` > 0 the first ``n_demos``
     train and the next ``n_val_demos`` validate (``data.val_fraction`` is not used); otherwise
@@ -456,7 +475,8 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     check_zero_filled(buffer, episodes, modalities)
     train_eps, val_eps = split_train_val(episodes, c)
     log(f"dataset {data_path}: {len(episodes)} episodes used of {buffer.n_episodes} "
-        f"({len(train_eps)} train, {len(val_eps)} validation)", dist.rank)
+        f"({len(train_eps)} train, {len(val_eps)} validation){episodes_note(buffer, episodes, c)}",
+        dist.rank)
     train_data, val_data = make_datasets(buffer, train_eps, val_eps, policy, c.data.in_memory)
     normalizer = Normalizer().fit(normalizer_source(buffer, train_eps, policy))
     policy.set_normalizer(normalizer)

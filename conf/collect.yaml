@@ -3,6 +3,7 @@ defaults:
   - agent: expert
   - env: sim
   - _self_
+  - override hydra/job_logging: forcediff   # conf/hydra/job_logging/forcediff.yaml
 
 task: sim_cabinet
 n_demos: 100

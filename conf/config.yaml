@@ -7,6 +7,7 @@ defaults:
   - task: sim_cabinet
   - policy: diffusion_unet
   - scale: paper
+  - override hydra/job_logging: forcediff   # conf/hydra/job_logging/forcediff.yaml
   # - ablation: (not here: pick exactly one with +ablation=baseline|wrench|tactile|wrench_tactile)
 
 modalities: ???        # set by +ablation=...; true = the policy sees it (hidden = zero-masked)

@@ -5,6 +5,7 @@
 defaults:
   - _self_
   - env: null           # env=sim: conf/env/sim.yaml (then env.KEY=VALUE changes one setting)
+  - override hydra/job_logging: forcediff   # conf/hydra/job_logging/forcediff.yaml
 checkpoint: null        # one checkpoint (a .pt written by train.py) ...
 checkpoints: []         # ... or several (one summary each + a combined table)
 names: null             # policy names (default: from the stored modalities, e.g. wrench_tactile)

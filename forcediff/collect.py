@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import logging
 import multiprocessing as mp
 import os
 import time
@@ -33,6 +34,8 @@ DATA_ROOT = Path("data")
 DEFAULT_ENV: dict[str, Any] = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True}
 DEFAULT_AGENT: dict[str, Any] = {"_target_": "forcediff.sim.expert.ScriptedExpert"}
 
+
+_LOG = logging.getLogger("forcediff.collect")
 
 class CollectionError(RuntimeError):
     """Collection could not reach its target (the agent keeps failing, or bad settings)."""
@@ -267,10 +270,9 @@ def ensure_dataset(path: str | os.PathLike, n_demos: int, env: Mapping[str, Any]
         have = ReplayBuffer.open(path, mode="r").n_episodes if path.exists() else 0
         if have >= n_demos:
             return path
-        print(f"[forcediff] dataset {path} has {have}/{n_demos} demonstrations: collecting the "
-              f"missing {n_demos - have} with {(agent or DEFAULT_AGENT)['_target_']} first "
-              f"(this happens once).", flush=True)
+        _LOG.info(f"dataset {path} has {have}/{n_demos} demonstrations: collecting the missing "
+                  f"{n_demos - have} with {(agent or DEFAULT_AGENT)['_target_']} first (this happens once).")
         report = collect_demos(path, n_demos, env=env, agent=agent, workers=workers,
                                max_attempts=max_attempts, progress=progress)
-        print(f"[forcediff] {report.summary()}", flush=True)
+        _LOG.info(report.summary())
     return path

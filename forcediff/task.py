@@ -1,5 +1,5 @@
 """Task definition shared by the simulator and the real robot: scene seed ranges, home pose,
-goal region and the success test live here (DESIGN.md §2 "Home and goal").
+goal region and the success test live here (docs/conventions.md).
 
 Training scenes and evaluation scenes come from disjoint seed ranges, defined only here.
 """

@@ -1,4 +1,4 @@
-"""The one failed-reaction definition (DESIGN.md §2) on constructed traces with known answers."""
+"""The one failed-reaction definition on constructed traces with known answers."""
 
 import numpy as np
 import pytest

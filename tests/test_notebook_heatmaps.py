@@ -1,4 +1,5 @@
-"""notebooks/heatmaps.ipynb executes (nbclient) on small records made here and writes its outputs."""
+"""notebooks/heatmaps.ipynb executes (nbclient) on small records made here, shows its figures
+inline and writes its outputs; the committed copy holds its executed outputs with small PNGs."""
 
 from pathlib import Path
 
@@ -19,7 +20,7 @@ def test_heatmaps_notebook_executes_on_small_records(tmp_path, monkeypatch):
             write_record(root / p, r)
         write_summary(root / p, summarize(recs))
     monkeypatch.setenv("FORCEDIFF_EVAL_ROOT", str(root))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.delenv("MPLBACKEND", raising=False)   # the kernel's own inline backend
     nb = nbformat.read(NOTEBOOK, as_version=4)
     client = NotebookClient(nb, timeout=120, kernel_name="python3",
                             resources={"metadata": {"path": str(tmp_path)}})
@@ -29,3 +30,18 @@ def test_heatmaps_notebook_executes_on_small_records(tmp_path, monkeypatch):
     for f in ("heatmaps.png", "heatmaps.pdf", "outcomes.png", "outcome_table.md", "outcome_table.csv"):
         assert (root / "figures" / f).stat().st_size > 0, f
     assert "| baseline |" in (root / "figures" / "outcome_table.md").read_text()
+    assert len(_inline_pngs(nb)) == 2   # outcomes and heatmaps, shown inline
+
+
+def _inline_pngs(nb) -> list[str]:
+    return [o["data"]["image/png"] for c in nb.cells if c.cell_type == "code"
+            for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
+
+
+def test_committed_notebook_holds_small_executed_outputs():
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    pngs = _inline_pngs(nb)
+    assert len(pngs) == 2 and all(len(p) < 80_000 for p in pngs)   # base64 characters
+    assert all(c.get("execution_count") for c in nb.cells if c.cell_type == "code")
+    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+    assert "records: synthetic records" in text and "/tmp" not in text

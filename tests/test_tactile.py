@@ -1,4 +1,4 @@
-"""Tactile image (DESIGN.md §1, exact) and the operator's excessive-force image."""
+"""Tactile image (the layout of forcediff/tactile.py, exact) and the operator's excessive-force image."""
 
 import numpy as np
 import pytest

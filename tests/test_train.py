@@ -178,17 +178,18 @@ def test_real_task_with_missing_dataset_names_the_path(tmp_path):
         train(cfg)
 
 
-def test_paper_scale_on_cpu_prints_duration_and_suggests_smoke(tmp_path, capsys, mixed_buffer):
+def test_paper_scale_on_cpu_prints_duration_and_suggests_smoke(tmp_path, caplog, mixed_buffer):
     # the paper scale's schedule (200 epochs, batch 64) with a tiny network, stopped after one step
     cfg = _compose(["+ablation=wrench_tactile", "scale=paper", f"task.dataset_path={mixed_buffer}",
                     "task.n_demos=0", f"run_dir={tmp_path / 'run'}", "policy.down_dims=[16,32]",
                     "policy.crop_size=[32,32]", "training.device=cpu", "training.max_steps_per_epoch=1",
                     "training.stop_after_epoch=1", "logging.progress_bar=false"])
-    train(cfg)
-    out = capsys.readouterr().out
+    with caplog.at_level("INFO", logger="forcediff.train"):
+        train(cfg)
+    out = caplog.text
     assert "paper scale on a CPU-only machine" in out and "scale=smoke" in out
     # 1 capped step per epoch x 200 epochs x 9 s
-    assert "expected duration on this CPU: 200 steps x ~9 s = 0 h" in out
+    assert "expected duration on this machine's CPU: 200 steps x ~9 s = 0 h" in out
 
 
 def test_two_process_gloo_ddp_ranks_end_identical(tmp_path, mixed_buffer):

@@ -18,14 +18,14 @@ forcediff, LeRobot, ...) in one process, so a change of machine load hits both s
   against the same weights eager, and the compile time.
 
 Wall-clock and process CPU seconds are both reported (on a shared machine the CPU-second ratio
-is the steadier one). LeRobot comes from a separate venv (its torch pin must not disturb the
-system torch), e.g. ``python -m venv --system-site-packages /opt/lerobot-venv`` and
-``/opt/lerobot-venv/bin/pip install --no-deps lerobot==0.4.4 draccus datasets ...``; that venv
-sees the system torch and forcediff, so the script re-runs itself with its interpreter.
+is the steadier one). LeRobot comes from a separate venv (its torch pin must not replace the
+installed torch): ``bash scripts/make_lerobot_venv.sh`` makes ``.venv-lerobot/`` with
+``--system-site-packages``, so it sees the same torch and forcediff, and the script re-runs
+itself with that venv's interpreter.
 
 Usage::
 
-    python experiments/benchmarks/bench_policy.py [--lerobot-python /opt/lerobot-venv/bin/python]
+    python experiments/benchmarks/bench_policy.py [--lerobot-python .venv-lerobot/bin/python]
         [--batch 64 --train-steps 3 --chunks 5 --threads 2 --no-fp32-train --compile]
 """
 
@@ -386,7 +386,7 @@ def report(r: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--lerobot-python", default="/opt/lerobot-venv/bin/python")
+    ap.add_argument("--lerobot-python", default=".venv-lerobot/bin/python")
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--train-steps", type=int, default=3)
     ap.add_argument("--chunks", type=int, default=5)

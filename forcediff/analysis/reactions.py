@@ -1,6 +1,6 @@
 """Failed reactions and the end-effector motion that follows a force: THE one definition.
 
-DESIGN.md §2 "Failed reaction": at step t the *instantaneous measured* force exceeds F_net
+The failed reaction: at step t the *instantaneous measured* force exceeds F_net
 (net wrench force) or F_peak (peak taxel force) and the TCP position moves less than 0.5 cm
 between t and t + 8 (one reaction window, δt_react = n_act / f_s = 0.8 s); the last 8 steps
 of an episode are not judged (their future is unknown). The paper counts 412 (baseline),
@@ -78,7 +78,7 @@ class ReactionReport:
 def failed_reactions(f_net, f_peak, tcp_pos, f_net_threshold: float = F_NET,
                      f_peak_threshold: float = F_PEAK, steps: int = REACTION_STEPS,
                      min_displacement: float = MIN_REACTION_DISPLACEMENT) -> ReactionReport:
-    """Find the failed reactions of one episode (DESIGN.md §2).
+    """Find the failed reactions of one episode (the module docstring).
 
     Args:
         f_net: (T,) instantaneous measured net force ‖wrench[0:3]‖ per step, N.

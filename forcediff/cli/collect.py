@@ -3,6 +3,7 @@ demonstrations with the scripted expert into a replay buffer (resumable)."""
 
 from __future__ import annotations
 
+import logging
 import sys
 from pathlib import Path
 
@@ -28,7 +29,7 @@ def _main(cfg: DictConfig) -> None:
     except KeyboardInterrupt:
         print(f"interrupted: {out} keeps every completed demonstration", file=sys.stderr)
         sys.exit(130)
-    print(report.summary())
+    logging.getLogger("forcediff.collect").info(report.summary())
 
 
 def main() -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
@@ -45,9 +47,10 @@ def _main(cfg: DictConfig) -> None:
                          envs_per_worker=cfg.envs_per_worker, max_steps=cfg.max_steps,
                          n_videos=cfg.n_videos, latency_steps=cfg.latency_steps, resume=cfg.resume,
                          progress=cfg.progress, first_scene=cfg.first_scene)
+    log = logging.getLogger("forcediff.eval")
     for name, s in summaries.items():
-        print(summary_line(name, s))
-    print(f"table: {cfg.out}/table.md")
+        log.info(summary_line(name, s))
+    log.info(f"table: {cfg.out}/table.md")
 
 
 def main() -> None:

@@ -8,6 +8,7 @@ at it; a multirun prints its sweep folder instead.
 from __future__ import annotations
 
 import atexit
+import logging
 import os
 import shlex
 import shutil
@@ -23,6 +24,8 @@ from forcediff.cli import CONF_DIR, exit_on_user_error
 
 LATEST_LINK = Path("outputs") / "train" / "latest"
 """Link to the last single run's directory, relative to the directory train was started in."""
+
+_LOG = logging.getLogger("forcediff.train")
 
 try:
     from hydra.experimental.callback import Callback as _HydraCallback
@@ -108,8 +111,8 @@ def announce_run(cfg: DictConfig) -> None:
     cwd = original_cwd()
     link = None if cfg.run_dir else update_latest(run_dir, cwd)
     if link is not None:
-        print(f"[forcediff.train] {shown(link, cwd)} -> {shown(run_dir, cwd)}", flush=True)
-    print(f"[forcediff.train] evaluate it with:\n  {evaluation_command(run_dir, cwd)}", flush=True)
+        _LOG.info(f"{shown(link, cwd)} -> {shown(run_dir, cwd)}")
+    _LOG.info(f"evaluate it with:\n  {evaluation_command(run_dir, cwd)}")
 
 
 class SweepSummaryCallback(_HydraCallback):
@@ -121,9 +124,9 @@ class SweepSummaryCallback(_HydraCallback):
 
         sweep = Path(config.hydra.sweep.dir)
         sweep = sweep if sweep.is_absolute() else original_cwd() / sweep
-        print(f"[forcediff.train] sweep folder: {shown(sweep, original_cwd())} (one run directory per "
-              f"job); evaluate them together with {program('eval')} 'checkpoints=[A,B,...]' "
-              "with A, B the jobs' checkpoints/best", flush=True)
+        _LOG.info(f"sweep folder: {shown(sweep, original_cwd())} (one run directory per job); evaluate "
+                  f"them together with {program('eval')} 'checkpoints=[A,B,...]' with A, B the jobs' "
+                  "checkpoints/best")
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")

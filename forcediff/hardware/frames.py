@@ -3,7 +3,7 @@
 The RDK reports and commands the pose of *its* TCP (configured in Flexiv Elements) in the
 robot's *base* ("world") frame as ``[x, y, z, qw, qx, qy, qz]``, and the external wrench
 "applied on TCP" in that TCP's axes. forcediff's schema wants the pose of *its* TCP
-(DESIGN.md: at the suction cup, x out of the tip, y left, z up) in the *cabinet* frame as
+(docs/conventions.md: at the suction cup, x out of the tip, y left, z up) in the *cabinet* frame as
 ``[x, y, z, qx, qy, qz, qw]``, and the wrench the environment exerts on the end-effector in
 its TCP axes. Two rigid transforms connect them:
 

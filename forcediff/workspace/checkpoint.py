@@ -1,6 +1,6 @@
 """Training checkpoints: tensors and plain values only, written atomically, loaded safely.
 
-Format (DESIGN.md §2 "Checkpoints"), one ``torch.save`` dict, readable with
+Format (docs/checkpoints.md), one ``torch.save`` dict, readable with
 ``torch.load(path, weights_only=True)`` — no pickled code is ever executed:
 
 =====================  ============================================================

@@ -24,6 +24,7 @@ from __future__ import annotations
 import datetime
 import hashlib
 import json
+import logging
 import math
 import os
 import sys
@@ -62,10 +63,14 @@ PAPER_CPU_STEP_S = 9.0
 2-core development CPU; quoted in the CPU warning until the run's own steps are timed."""
 
 
+_LOG = logging.getLogger("forcediff.train")
+
+
 def log(msg: str, rank: int = 0) -> None:
-    """Print a line from rank 0 only (every rank when ``rank`` is None)."""
-    if rank == 0:
-        print(f"[forcediff.train] {msg}", flush=True)
+    """Log ``msg`` (INFO, logger ``forcediff.train``) from rank 0 only (every rank when ``rank``
+    is None); under train.py Hydra sends it to the console and ``<run dir>/train.log``."""
+    if rank == 0 or rank is None:
+        _LOG.info(msg)
 
 
 # ----------------------------------------------------------------------------- paths
@@ -295,7 +300,7 @@ def split_train_val(episodes: list[int], c: TrainConfig) -> tuple[list[int], lis
 
 
 def cpu_has_native_bf16() -> bool:
-    """Whether oneDNN has native bf16 kernels on this CPU (AVX-512 BF16 or AMX); without them
+    """Whether oneDNN has native bf16 kernels on the running CPU (AVX-512 BF16 or AMX); without them
     bf16 autocast is a slowdown, not a speed-up."""
     try:
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
@@ -490,7 +495,7 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
         steps_per_epoch = min(steps_per_epoch, c.training.max_steps_per_epoch)
     total_steps = steps_per_epoch * c.training.num_epochs
     if paper_on_cpu:
-        log(f"expected duration on this CPU: {total_steps} steps x ~{PAPER_CPU_STEP_S:.0f} s = "
+        log(f"expected duration on this machine's CPU: {total_steps} steps x ~{PAPER_CPU_STEP_S:.0f} s = "
             f"{total_steps * PAPER_CPU_STEP_S / 3600:.0f} h (a GPU needs hours); consider scale=smoke",
             dist.rank)
     optimizer = make_optimizer(policy.parameters(), c.training)

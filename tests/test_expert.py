@@ -247,7 +247,7 @@ def test_expert_retrieves_the_target_on_the_first_two_eval_scenes(env):
 def test_expert_succeeds_on_first_eval_scenes(env):
     """The first evaluation scenes (not hand-picked): never over a force limit, and at least
     7 of 10 successes within 120 s (measured with expert 0.3: all but scene 7 succeed;
-    87 % over 100 scenes, see the README's expert section)."""
+    87 % over 100 scenes, see docs/expert.md)."""
     from forcediff.sim.expert import ScriptedExpert
 
     agent = ScriptedExpert(env=env)

@@ -84,6 +84,10 @@ def test_cli_run_collects_first_trains_and_checkpoints(tmp_path):
     assert hist[-1]["val_loss"] < hist[0]["val_loss"]
     assert (run / "checkpoints" / "latest.pt").is_file() and (run / "checkpoints" / "best.pt").is_file()
     assert (run / ".hydra" / "overrides.yaml").is_file() and not (tmp_path / "outputs").exists()
+    # the run's messages are in its train.log too, and it ends with the evaluation command
+    log = (run / "train.log").read_text()
+    assert "[forcediff.train][INFO]" in log and "episodes used of 3" in log
+    assert "evaluate it with:\n  python eval.py checkpoint=run/checkpoints/best out=run/eval" in r.stdout
     resolved = (run / "config.yaml").read_text()
     assert "${" not in resolved and "wrench: true" in resolved
     # the checkpoint is plain data and rebuilds a ready policy with EMA weights
@@ -218,6 +222,7 @@ def test_multirun_sweep_collects_once_then_runs_every_job(tmp_path):
     out = r.stdout + r.stderr
     assert out.count("multirun: collecting the dataset") == 1
     assert out.count("collecting the missing 3") == 1
+    assert "sweep folder: sweep (one run directory per job)" in out and "evaluate it with" not in out
     summaries = [json.loads(p.read_text()) for p in sorted((tmp_path / "sweep").glob("*/summary.json"))]
     got = sorted((s["ablation"], s["seed"]) for s in summaries)
     assert got == [("baseline", 0), ("baseline", 1), ("wrench", 0), ("wrench", 1)]

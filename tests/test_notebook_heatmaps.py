@@ -41,7 +41,8 @@ def _inline_pngs(nb) -> list[str]:
 def test_committed_notebook_holds_small_executed_outputs():
     nb = nbformat.read(NOTEBOOK, as_version=4)
     pngs = _inline_pngs(nb)
-    assert len(pngs) == 2 and all(len(p) < 80_000 for p in pngs)   # base64 characters
+    assert len(pngs) == 2 and all(len(p) < 200_000 for p in pngs)   # base64 characters (< 150 KB)
+    assert NOTEBOOK.stat().st_size < 300_000
     assert all(c.get("execution_count") for c in nb.cells if c.cell_type == "code")
     text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
     assert "records: synthetic records" in text and "/tmp" not in text

@@ -113,7 +113,7 @@ def config_block(cls, value, name: str):
 
 @dataclass
 class NoiseConfig:
-    """Gaussian measurement noise, per axis per observation (DESIGN.md §2)."""
+    """Gaussian measurement noise, per axis per observation (docs/sim.md)."""
 
     tactile: float = 0.15
     """N per taxel axis."""

@@ -1,4 +1,4 @@
-"""The one table of scene objects: shapes, footprints, heights, masses, colours (DESIGN.md §2).
+"""The one table of scene objects: shapes, footprints, heights, masses, colours (docs/sim.md).
 
 Footprints are the paper's (§V.A). Everything else is a documented modelling choice:
 

@@ -9,7 +9,7 @@ about the TCP, in the TCP frame — the sum over every contact on the end-effect
 suction holds an object, the held object's contacts with the rest of the world plus its
 weight (the robot's dynamics compensation knows its own mass, not the payload's).
 
-Tactile skin (schema ``tactile``, DESIGN.md §1–2): a 6 x 6 cm patch at the distal end of each
+Tactile skin (schema ``tactile``, docs/conventions.md): a 6 x 6 cm patch at the distal end of each
 side face with 7 x 7 taxels at 0.86 cm pitch. A real soft skin spreads a contact over
 neighbouring taxels, while MuJoCo reports a box–box contact at a few points: so every
 contact force whose point lies on a patch is spread over that patch's taxels with a

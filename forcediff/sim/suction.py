@@ -3,7 +3,7 @@
 * Pressure (kPa gauge) relaxes first-order toward: 0 (atmospheric) with suction off;
   ``open_kpa`` (a small leak vacuum, above the −6.9 kPa grasp threshold) with suction on and
   no seal; ``sealed_kpa`` when sealed.
-* The cup seals only when it sits on a face of an object, aligned (DESIGN.md §1): on a box,
+* The cup seals only when it sits on a face of an object, aligned (docs/sim.md): on a box,
   the cup centre at most ``seal_gap`` from a vertical face, at least ``face_margin`` inside
   its edges, facing it within ``align_deg``; on an upright can, the cup's approach line
   passing within ``axis_tol`` of the can's axis and the cup at most ``seal_gap`` from its

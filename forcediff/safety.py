@@ -23,7 +23,7 @@ from enum import Enum
 
 import numpy as np
 
-from forcediff.schema import CONTROL_HZ, N_ACTION_STEPS, VALUE_RANGES, value_problem
+from forcediff.schema import CONTROL_HZ, N_ACTION_STEPS, SENSOR_KEYS, VALUE_RANGES, value_problem
 
 F_NET: float = 26.0
 """Net force threshold on ‖F_wrench‖, N."""
@@ -96,8 +96,9 @@ def possible_part(key: str, values) -> np.ndarray:
 
 def sensor_fault(wrench, tactile, pressure=None) -> str | None:
     """The first impossible reading among wrench (6,), tactile (2, 49, 3) and pressure (1,)
-    (pressure optional), described with its key; None when all are possible."""
-    for key, v in (("wrench", wrench), ("tactile", tactile), ("pressure", pressure)):
+    (pressure optional; the order of :data:`~forcediff.schema.SENSOR_KEYS`), described with its
+    key; None when all are possible."""
+    for key, v in zip(SENSOR_KEYS, (wrench, tactile, pressure), strict=True):
         if v is not None:
             problem = value_problem(key, v)
             if problem:

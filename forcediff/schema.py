@@ -174,13 +174,14 @@ def value_problem(key: str, values) -> str | None:
             f"[{lo[c]:.6g}, {hi[c]:.6g}]")
 
 
-def check_values(arrays: Mapping[str, np.ndarray], keys=None) -> None:
+def check_values(arrays: Mapping[str, np.ndarray], keys=None, context: str = "") -> None:
     """Raise :class:`SchemaError` naming the first key of ``keys`` (default: every key with a
-    range that ``arrays`` holds) whose values are non-finite or impossible."""
+    range that ``arrays`` holds) whose values are non-finite or impossible; the message is
+    :func:`value_problem`'s, after ``context`` (e.g. ``"predict_action: visible input "``)."""
     for k in (keys if keys is not None else [k for k in VALUE_RANGES if k in arrays]):
         problem = value_problem(k, arrays[k])
         if problem:
-            raise SchemaError(problem)
+            raise SchemaError(context + problem)
 
 
 def suction_command(g) -> bool:

@@ -1,17 +1,25 @@
-"""Policy adapters: LeRobot's select_action / reset (action queue, own observation history) and
-Diffusion Policy's predict_action(obs_dict) -> {"action", "action_pred"} give the native
+"""Policy adapters: LeRobot's select_action / reset (action queue, own observation history),
+Diffusion Policy's predict_action(obs_dict) -> {"action", "action_pred"} and a policy loaded with
+from_pretrained (the Hub layout, which is the pickle-free export) give the native
 DiffusionPolicy.predict_action actions for the same noise."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
+from torch import nn
 
+import forcediff
 from forcediff.adapters import DiffusionPolicyAdapter
 from forcediff.data.normalizer import Normalizer
 from forcediff.data.synthetic import synthetic_episode
 from forcediff.model.policy import DiffusionPolicy
 from forcediff.schema import OBS_KEYS, SchemaError
+from forcediff.workspace.checkpoint import CheckpointError
+from forcediff.workspace.export import CONFIG_FILE, WEIGHTS_FILE, read_export, write_export
+from forcediff.workspace.targets import register_target
 
 TINY = dict(down_dims=[16, 32], crop_size=[64, 64], num_inference_steps=3)
 STEPS = 18
@@ -75,3 +83,65 @@ def test_diffusion_policy_adapter_returns_native_actions_and_the_whole_horizon(p
     assert torch.equal(out["action_pred"][:, 1:9], native)      # action = action_pred[To - 1 : To - 1 + 8]
     with pytest.raises(SchemaError, match="expected a float image"):
         adapter.predict_action(obs)                               # uint8 HWC is forcediff's, not DP's
+
+
+def test_save_pretrained_is_the_export_and_from_pretrained_gives_the_native_actions(policy, episode,
+                                                                                    tmp_path):
+    hub = policy.save_pretrained(tmp_path / "hub")
+    assert sorted(f.name for f in hub.iterdir()) == [CONFIG_FILE, WEIGHTS_FILE]
+    assert read_export(hub).config["policy"]["_target_"] == "forcediff.model.policy.DiffusionPolicy"
+    # the same format as forcediff.save_policy: the same config bytes and tensors (the
+    # safetensors header's metadata order is not fixed, so the weights file is compared by content)
+    exported = forcediff.save_policy(policy, tmp_path / "export")
+    assert (hub / CONFIG_FILE).read_bytes() == (exported / CONFIG_FILE).read_bytes()
+    assert read_export(hub).content_id == read_export(exported).content_id
+    obs = history(episode, [4, 5])
+    want = policy.predict_action(obs, generator=torch.Generator().manual_seed(21))
+    for path in (hub, exported):
+        loaded = DiffusionPolicy.from_pretrained(path)
+        assert type(loaded) is DiffusionPolicy and not loaded.training
+        assert loaded.modalities == policy.modalities
+        assert torch.equal(loaded.predict_action(obs, generator=torch.Generator().manual_seed(21)), want)
+
+
+BUILT = []
+
+
+@register_target(name="tests.adapters.OtherPolicy")
+class OtherPolicy(nn.Module):
+    """A registered policy of another class: from_pretrained on DiffusionPolicy must not build it."""
+
+    def __init__(self, modalities):
+        super().__init__()
+        BUILT.append(self)
+        self.modalities, self.config = dict(modalities), {"modalities": dict(modalities)}
+        self.lin = nn.Linear(2, 2)
+
+
+def test_from_pretrained_verifies_digests_and_builds_only_registered_policies(policy, tmp_path):
+    hub = policy.save_pretrained(tmp_path / "hub")
+    raw = (hub / WEIGHTS_FILE).read_bytes()
+    (hub / WEIGHTS_FILE).write_bytes(raw[:-40] + bytes(b ^ 0xFF for b in raw[-40:]))   # weights damaged
+    with pytest.raises(CheckpointError, match=rf"{hub}: {WEIGHTS_FILE} is corrupt"):
+        DiffusionPolicy.from_pretrained(hub)
+    (hub / WEIGHTS_FILE).write_bytes(raw)
+    cfg = json.loads((hub / CONFIG_FILE).read_text())
+    (hub / CONFIG_FILE).write_text(json.dumps({**cfg, "policy": {**cfg["policy"], "num_inference_steps": 1}}))
+    with pytest.raises(CheckpointError, match=rf"{hub}: {CONFIG_FILE} differs"):
+        DiffusionPolicy.from_pretrained(hub)
+    # a forged folder with valid digests names other code: refused, nothing runs
+    marker = tmp_path / "pwned"
+    evil = {"_target_": "forcediff.schema.np.savetxt", "fname": str(marker), "X": [1.0]}
+    write_export(hub, {**cfg, "policy": evil}, read_export(policy.save_pretrained(tmp_path / "ok")).state)
+    with pytest.raises(CheckpointError, match="not a registered target"):
+        DiffusionPolicy.from_pretrained(hub)
+    assert not marker.exists()
+    # a registered policy of another class is refused before it is built
+    other = forcediff.save_policy(OtherPolicy(policy.modalities), tmp_path / "other")
+    n_built = len(BUILT)
+    with pytest.raises(CheckpointError, match="'tests.adapters.OtherPolicy', not a forcediff.model.policy"):
+        DiffusionPolicy.from_pretrained(other)
+    assert len(BUILT) == n_built
+    assert isinstance(forcediff.load_policy(other), OtherPolicy)     # the generic loader builds it
+    with pytest.raises(CheckpointError, match="'lab/forcediff-policy' is not a local folder"):
+        DiffusionPolicy.from_pretrained("lab/forcediff-policy")

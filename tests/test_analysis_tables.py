@@ -101,3 +101,23 @@ def test_fault_is_its_own_column_and_a_failure_and_old_summaries_count_none():
     assert by["wrench"]["fault_rate"] == 0.5 and by["baseline"]["fault"] == 0
     header = to_markdown(rows).splitlines()[0]
     assert header.split(" | ")[2:6] == ["success", "timeout", "excessive force", "sensor fault"]
+
+
+def test_learning_curve_and_training_evaluation_rows_count_faults(tmp_path):
+    from forcediff.analysis.learning_curve import curve_row, read_curve, write_curve
+    from forcediff.analysis.records import EpisodeRecord, summarize
+    from forcediff.analysis.study_report import _curve_table
+
+    T = 5
+    recs = [EpisodeRecord("wrench", 10 + i, i, o, 3.0 if o == "success" else None, T - 1,
+                          np.zeros(T), np.zeros(T), np.zeros((T, 3)), np.zeros((T - 1, 8)))
+            for i, o in enumerate(["success", "fault", "fault", "timeout", "excessive_force"])]
+    row = curve_row(2, 200, summarize(recs), "0..4")
+    assert (row["success"], row["timeout"], row["excessive_force"], row["fault"]) == (1, 1, 1, 2)
+    (back,) = read_curve(write_curve([row], tmp_path / "curve.csv"))
+    assert back["fault"] == 2 and isinstance(back["fault"], int)
+    table = _curve_table([back]).splitlines()
+    assert table[0].split(" | ")[4:7] == ["excessive force", "timeout", "sensor fault"]
+    assert table[2].endswith("| 1 | 1 | 2 | 0 |")
+    old = {k: v for k, v in back.items() if k != "fault"}          # a curve written before faults existed
+    assert _curve_table([old]).splitlines()[2].endswith("| 1 | 1 | 0 | 0 |")

@@ -37,7 +37,8 @@ def test_one_generator_per_row_draws_what_a_batch_of_one_draws():
     gens = [torch.Generator().manual_seed(s) for s in SEEDS[:4]]
     batch = randn((4, 16, 8), gens, "cpu")
     for s, row in zip(SEEDS[:4], batch):
-        np.testing.assert_array_equal(row[None], torch.randn((1, 16, 8), generator=torch.Generator().manual_seed(s)))
+        want = torch.randn((1, 16, 8), generator=torch.Generator().manual_seed(s))
+        np.testing.assert_array_equal(row[None], want)
     with pytest.raises(ValueError, match="3 generators for a batch of 4"):
         randn((4, 16, 8), gens[:3], "cpu")
 
@@ -60,7 +61,8 @@ def test_batched_first_chunks_match_the_one_episode_path(episode, sampler):
     norm = policy.normalizer
     for a, b in zip(ref, got):
         assert a.shape == b.shape == (policy.n_action_steps, 8)
-        diff = (norm.normalize(ACTION_KEY, torch.from_numpy(a)) - norm.normalize(ACTION_KEY, torch.from_numpy(b)))
+        diff = norm.normalize(ACTION_KEY, torch.from_numpy(a)) - norm.normalize(ACTION_KEY,
+                                                                                torch.from_numpy(b))
         assert diff.abs().max().item() <= 1e-3
     # a second chunk continues each slot's own generator: equal to the one-episode second chunk
     single.reset(SEEDS[0])
@@ -114,5 +116,6 @@ def test_eval_driver_lockstep_on_the_real_env_matches_one_episode_at_a_time(tmp_
         assert {k: v for k, v in a.meta.items() if k != "wall_time"} == {k: v for k, v in b.meta.items()
                                                                        if k != "wall_time"}
         assert a.f_net.shape == b.f_net.shape and a.action.shape == b.action.shape == (8, 8)
-        diff = norm.normalize(ACTION_KEY, torch.from_numpy(a.action)) - norm.normalize(ACTION_KEY, torch.from_numpy(b.action))
+        diff = (norm.normalize(ACTION_KEY, torch.from_numpy(a.action))
+                - norm.normalize(ACTION_KEY, torch.from_numpy(b.action)))
         assert diff.abs().max().item() <= 1e-3

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from forcediff.workspace import checkpoint as ck
-from forcediff.workspace.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from forcediff.workspace.checkpoint import CheckpointError, load_checkpoint, same_payload, save_checkpoint
 from forcediff.workspace.targets import TargetError
 
 
@@ -251,16 +251,6 @@ def _mutate(data: bytes, rng: np.random.Generator) -> tuple[str, bytes]:
     return kind, data[:i] + data[i + int(rng.integers(1, 17)):]
 
 
-def _same(a, b) -> bool:
-    if isinstance(a, torch.Tensor):
-        return isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
-    if isinstance(a, dict):
-        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-    if isinstance(a, (list, tuple)):
-        return type(a) is type(b) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
-    return type(a) is type(b) and (a == b or a != a and b != b)
-
-
 def test_fuzz_the_loader_every_outcome_is_identical_or_a_checkpoint_error(tmp_path):
     """Seeded random flips, truncations, insertions and deletions anywhere in the file: the
     loader returns exactly what was written or raises CheckpointError; nothing else."""
@@ -278,7 +268,7 @@ def test_fuzz_the_loader_every_outcome_is_identical_or_a_checkpoint_error(tmp_pa
             assert "weights_only" not in str(e)
             outcomes["refused"] = outcomes.get("refused", 0) + 1
             continue
-        assert _same(got, ref), f"trial {trial} ({kind}) loaded different content"
+        assert same_payload(got, ref), f"trial {trial} ({kind}) loaded different content"
         outcomes["identical"] = outcomes.get("identical", 0) + 1
     assert outcomes.get("refused", 0) > 100
 

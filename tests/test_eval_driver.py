@@ -153,7 +153,8 @@ def test_lockstep_slots_give_the_same_records_and_resume_keeps_done_scenes(tmp_p
         ra, rb = read_records(tmp_path / "a" / name), read_records(tmp_path / "b" / name)
         assert [r.index for r in rb] == list(range(5))
         for x, y in zip(ra, rb):
-            assert (x.seed, x.outcome, x.n_steps, x.success_time) == (y.seed, y.outcome, y.n_steps, y.success_time)
+            assert ((x.seed, x.outcome, x.n_steps, x.success_time)
+                    == (y.seed, y.outcome, y.n_steps, y.success_time))
             assert _no_wall(x.meta) == _no_wall(y.meta) and set(x.meta) == set(y.meta)
             for k in ("f_net", "f_peak", "tcp_pos", "action"):
                 np.testing.assert_array_equal(getattr(x, k), getattr(y, k))

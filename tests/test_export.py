@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 import forcediff
-from forcediff.workspace.checkpoint import CheckpointError, save_checkpoint
+from forcediff.workspace.checkpoint import CheckpointError, same_payload, save_checkpoint
 from forcediff.workspace.export import (
     CONFIG_FILE,
     WEIGHTS_FILE,
@@ -145,9 +145,7 @@ def test_fuzz_both_files_every_outcome_is_identical_or_a_checkpoint_error(tmp_pa
         except CheckpointError:
             refused += 1
         else:
-            assert got.config == ref.config and got.state.keys() == ref.state.keys(), (trial, kind)
-            assert all(torch.equal(got.state[k], v) and got.state[k].dtype == v.dtype
-                       for k, v in ref.state.items()), (trial, kind)
+            assert same_payload(got.config, ref.config) and same_payload(got.state, ref.state), (trial, kind)
         (d / file).write_bytes(good[file])
     assert refused > 100
 

@@ -55,3 +55,15 @@ def test_only_selects_modules_and_unknown_name_is_refused(runner, tmp_path):
     _write_cases(tmp_path, "cases_bad", 'CLASS_NAME = "bad"\n')
     with pytest.raises(SystemExit, match="must define cases"):
         runner.run_module(tmp_path / "cases_bad.py")
+
+
+def test_the_committed_doc_lists_every_case_module(runner):
+    """docs/reliability.md is regenerated whenever a case module is added: every module has its
+    section, and the table's total counts every case the sections list."""
+    doc = runner.DOC.read_text()
+    for path in runner.case_modules():
+        assert f"(`experiments/reliability/{path.name}`)" in doc, f"{path.name}: rerun {RUNNER.name}"
+    listed = sum(line.split("`): ", 1)[1].count("`") // 2 for line in doc.splitlines()
+                 if line.startswith("Cases (`"))
+    total = next(line for line in doc.splitlines() if line.startswith("| **all** |"))
+    assert int(total.split("|")[2]) == listed

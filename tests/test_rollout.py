@@ -130,7 +130,8 @@ def test_lockstep_gives_every_episode_what_run_episode_gives_it_and_refills_slot
     assert {r.outcome for r in ref.values()} == {Outcome.SUCCESS, Outcome.EXCESSIVE_FORCE}
     for s in seeds:
         a, b = ref[s], got[s]
-        assert (a.outcome, a.n_steps, a.limit, a.success_time) == (b.outcome, b.n_steps, b.limit, b.success_time)
+        assert ((a.outcome, a.n_steps, a.limit, a.success_time)
+                == (b.outcome, b.n_steps, b.limit, b.success_time))
         assert a.meta == b.meta
         for k in a.traces:
             np.testing.assert_array_equal(a.traces[k], b.traces[k])

@@ -3,9 +3,6 @@ way a stored config could reach other code is refused naming the key, and nothin
 
 from __future__ import annotations
 
-import hashlib
-import json
-
 import pytest
 import torch
 import yaml
@@ -15,7 +12,7 @@ import forcediff
 from forcediff.workspace.checkpoint import CheckpointError, load_policy, save_checkpoint
 from forcediff.workspace.config import ConfigError, check_targets
 from forcediff.workspace.evaluate import evaluation_env
-from forcediff.workspace.export import CONFIG_FILE, WEIGHTS_FILE, save_policy
+from forcediff.workspace.export import read_export, save_policy, write_export
 from forcediff.workspace.targets import (
     BUILTIN_TARGETS,
     StoredSpec,
@@ -119,21 +116,11 @@ def test_a_checkpoint_with_a_valid_digest_cannot_name_other_code(tmp_path):
 
 
 def test_an_export_with_valid_digests_cannot_name_other_code(tmp_path):
-    from safetensors.torch import load_file, save_file
-
-    from forcediff.workspace.checkpoint import payload_digest
-
     marker = tmp_path / "pwned"
     d = save_policy(TinyPolicy(MODS), tmp_path / "exp")
+    good = read_export(d)
     for _name, (block, key) in _attacks(str(marker)).items():
-        cfg = json.loads((d / CONFIG_FILE).read_text())
-        cfg["policy"] = block
-        raw = json.dumps(cfg).encode()
-        (d / CONFIG_FILE).write_bytes(raw)
-        state = load_file(d / WEIGHTS_FILE)
-        save_file(state, d / WEIGHTS_FILE, metadata={
-            "format": "pt", "forcediff_format": "forcediff-policy", "format_version": "1",
-            "config_sha256": hashlib.sha256(raw).hexdigest(), "tensors_sha256": payload_digest(state)})
+        write_export(d, {**good.config, "policy": block}, good.state)   # fresh, valid digests
         with pytest.raises(CheckpointError, match=rf"exp: {key.replace('[', '.').replace(']', '.')}"):
             forcediff.load_policy(d)
     assert not marker.exists()

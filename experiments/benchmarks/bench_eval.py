@@ -12,8 +12,8 @@ outcome agreement per scene, and — before both — the first chunk of every sc
 environment, one episode at a time against all scenes in one batch (max |Δ| in normalised
 action units). The policy is the network of ``scale=desk`` (two ResNet-18s, the camera at
 64² cropped to 58², U-Net [128, 256, 512], DDIM 10, fp32) with seeded random weights and a
-normaliser fitted on a synthetic episode, unless ``--checkpoint`` gives a trained one. The machine's load average is
-printed beside every figure.
+normaliser fitted on a synthetic episode, unless ``--checkpoint`` gives a trained one. The
+machine's load average is printed beside every figure.
 
     python experiments/benchmarks/bench_eval.py [--scenes 20 --envs-per-worker 8 --max-steps 240]
         [--checkpoint PATH] [--workers auto]
@@ -87,14 +87,16 @@ def first_chunk_agreement(agent_factory, n_scenes: int) -> float:
     got = batched.act_batch(list(range(n_scenes)), hists, [{}] * n_scenes)
     norm = single.policy.normalizer
     return max(float((norm.normalize(ACTION_KEY, torch.from_numpy(a))
-                      - norm.normalize(ACTION_KEY, torch.from_numpy(b))).abs().max()) for a, b in zip(ref, got))
+                      - norm.normalize(ACTION_KEY, torch.from_numpy(b))).abs().max())
+               for a, b in zip(ref, got))
 
 
 def run(label: str, agent, n_scenes: int, out: Path, workers, envs_per_worker: int, max_steps: int) -> dict:
     from forcediff.analysis.records import read_records
     from forcediff.workspace.evaluate import PolicyJob, evaluate
 
-    job = PolicyJob("bench", out, agent, {"checkpoint": "bench", "modalities": {"wrench": True, "tactile": True}})
+    job = PolicyJob("bench", out, agent,
+                    {"checkpoint": "bench", "modalities": {"wrench": True, "tactile": True}})
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
     evaluate([job], n_scenes, out, workers=workers, envs_per_worker=envs_per_worker, max_steps=max_steps,
@@ -105,9 +107,9 @@ def run(label: str, agent, n_scenes: int, out: Path, workers, envs_per_worker: i
     res = {"label": label, "wall_s": wall, "episodes_per_hour": 3600 * len(recs) / wall,
            "steps_per_s": steps / wall, "outcomes": {r.index: (r.outcome, r.n_steps) for r in recs},
            "load_before": load0, "load_after": os.getloadavg()[0]}
-    print(f"{label}: {len(recs)} episodes, {steps} steps in {wall:.1f} s -> {res['episodes_per_hour']:.0f} "
-          f"episodes/h, {res['steps_per_s']:.1f} steps/s (load average {load0:.1f} -> {res['load_after']:.1f})",
-          flush=True)
+    print(f"{label}: {len(recs)} episodes, {steps} steps in {wall:.1f} s -> "
+          f"{res['episodes_per_hour']:.0f} episodes/h, {res['steps_per_s']:.1f} steps/s "
+          f"(load average {load0:.1f} -> {res['load_after']:.1f})", flush=True)
     return res
 
 
@@ -133,13 +135,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         base = run("today (one episode at a time)", agent, args.scenes, Path(tmp) / "one", args.workers, 1,
                    args.max_steps)
-        bat = run(f"batched (envs_per_worker={args.envs_per_worker})", agent, args.scenes, Path(tmp) / "batched",
-                  args.workers, args.envs_per_worker, args.max_steps)
+        bat = run(f"batched (envs_per_worker={args.envs_per_worker})", agent, args.scenes,
+                  Path(tmp) / "batched", args.workers, args.envs_per_worker, args.max_steps)
     same = sum(base["outcomes"][i][0] == bat["outcomes"][i][0] for i in base["outcomes"])
     same_len = sum(base["outcomes"][i] == bat["outcomes"][i] for i in base["outcomes"])
     ratio = bat["episodes_per_hour"] / base["episodes_per_hour"]
-    print(f"\nepisodes/h ratio batched / today: {ratio:.2f}x; outcome agreement {same}/{len(base['outcomes'])} "
-          f"scenes (same outcome and length: {same_len})")
+    print(f"\nepisodes/h ratio batched / today: {ratio:.2f}x; outcome agreement "
+          f"{same}/{len(base['outcomes'])} scenes (same outcome and length: {same_len})")
     if args.json:
         Path(args.json).write_text(json.dumps({"first_chunk_max_delta": dmax, "today": base, "batched": bat,
                                                "ratio": ratio, "agree": same, "agree_len": same_len,

@@ -3,8 +3,6 @@ policy, real ``.pt`` checkpoints and export folders on disk, and byte-level edit
 
 from __future__ import annotations
 
-import hashlib
-import json
 import struct
 import tempfile
 import zipfile
@@ -13,8 +11,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from forcediff.workspace.checkpoint import payload_digest, save_checkpoint
-from forcediff.workspace.export import CONFIG_FILE, WEIGHTS_FILE, save_policy
+from forcediff.workspace.checkpoint import same_payload, save_checkpoint
+from forcediff.workspace.export import read_export, save_policy
+from forcediff.workspace.export import write_export as write_export_files
 from forcediff.workspace.targets import register_target
 
 MODS = {"wrench": True, "tactile": False}
@@ -57,41 +56,18 @@ def write_export(path: Path, width: int = 8) -> Path:
 
 def forge_export(path: Path, policy_block: dict | None = None, env: dict | None = None) -> Path:
     """Rewrite an export's config as an attacker would, digests recomputed (they are no signature)."""
-    from safetensors.torch import load_file, save_file
-
-    cfg = json.loads((path / CONFIG_FILE).read_text())
+    ex = read_export(path)
+    cfg = dict(ex.config)
     if policy_block is not None:
         cfg["policy"] = policy_block
     if env is not None:
         cfg["env"] = env
-    raw = json.dumps(cfg).encode()
-    (path / CONFIG_FILE).write_bytes(raw)
-    state = load_file(path / WEIGHTS_FILE)
-    save_file(state, path / WEIGHTS_FILE, metadata={
-        "format": "pt", "forcediff_format": "forcediff-policy", "format_version": "1",
-        "config_sha256": hashlib.sha256(raw).hexdigest(), "tensors_sha256": payload_digest(state)})
-    return path
+    return write_export_files(path, cfg, ex.state)
 
 
 def same_export(a, b) -> bool:
     """Two read exports hold the same config and the same tensors (dtype and values)."""
-    import torch
-
-    return a.config == b.config and a.state.keys() == b.state.keys() and all(
-        a.state[k].dtype == b.state[k].dtype and torch.equal(a.state[k], b.state[k]) for k in a.state)
-
-
-def same_payload(a, b) -> bool:
-    """Two loaded checkpoint payloads are identical (tensors by dtype and value)."""
-    import torch
-
-    if isinstance(a, torch.Tensor):
-        return isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
-    if isinstance(a, dict):
-        return isinstance(b, dict) and a.keys() == b.keys() and all(same_payload(a[k], b[k]) for k in a)
-    if isinstance(a, (list, tuple)):
-        return type(a) is type(b) and len(a) == len(b) and all(same_payload(x, y) for x, y in zip(a, b))
-    return a == b
+    return same_payload(a.config, b.config) and same_payload(a.state, b.state)
 
 
 def pickle_offset(path: Path) -> int:

@@ -15,26 +15,19 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
 import zarr
 
-from forcediff.data.replay_buffer import ENDS_KEY, ReplayBuffer, ReplayBufferError
-from forcediff.data.synthetic import synthetic_episode
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _buffers import KEYS, LENGTHS, build  # noqa: E402
+
+from forcediff.data.replay_buffer import ENDS_KEY, ReplayBuffer, ReplayBufferError  # noqa: E402
 
 CLASS_NAME = "buffer metadata"
-KEYS = ("tactile", "wrench", "tcp_pose", "pressure", "action")
-LENGTHS = (21, 13, 30, 17, 25)
-
-
-def build(path: Path) -> Path:
-    """A small real buffer: 5 episodes starting mid-chunk (16-step chunks)."""
-    buf = ReplayBuffer.create(path, keys=KEYS, chunk_steps={k: 16 for k in KEYS})
-    for i, n in enumerate(LENGTHS):
-        buf.add_episode(synthetic_episode(n, seed=i, keys=KEYS), {"seed": i, "outcome": "success"})
-    buf.close()
-    return path
 
 
 def snapshot(path: Path) -> tuple:

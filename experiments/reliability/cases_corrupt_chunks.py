@@ -14,29 +14,20 @@ covers a chunk's bytes, not its position.
 from __future__ import annotations
 
 import random
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from forcediff.data.dataset import SequenceDataset
-from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError
-from forcediff.data.synthetic import synthetic_episode
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _buffers import KEYS, build, episode  # noqa: E402
+
+from forcediff.data.dataset import SequenceDataset  # noqa: E402
+from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError  # noqa: E402
 
 CLASS_NAME = "corrupt chunks"
-KEYS = ("tactile", "wrench", "tcp_pose", "pressure", "action")
-LENGTHS = (21, 13, 30, 17, 25)
-
-
-def build(path: Path) -> Path:
-    buf = ReplayBuffer.create(path, keys=KEYS, chunk_steps={k: 16 for k in KEYS})
-    for i, n in enumerate(LENGTHS):
-        ep = synthetic_episode(n, seed=i, keys=KEYS)
-        if i == 1:
-            ep["wrench"][:] = 0.0  # zeros are data too: the chunk must exist
-        buf.add_episode(ep, {"seed": i})
-    buf.close()
-    return path
 
 
 def _leaf(path: Path, key: str, i: int) -> Path:
@@ -78,7 +69,7 @@ def _reads(path: Path, key: str):
 def _case(kind: str, key: str, chunk: int, seed: int):
     def run() -> str:
         with tempfile.TemporaryDirectory() as tmp:
-            path = build(Path(tmp) / "buf.zarr")
+            path = build(Path(tmp) / "buf.zarr", zero_wrench=(1,))
             want = ReplayBuffer.open(path)[key]
             f = _leaf(path, key, chunk)
             _damage(kind, random.Random(seed))(f)
@@ -94,7 +85,7 @@ def _case(kind: str, key: str, chunk: int, seed: int):
                     return "lost"
             ep = 0 if chunk > 1 else 4  # an episode outside the damaged chunk reads back exactly
             clean = ReplayBuffer.open(path).get_episode(ep, keys=[key])[key]
-            ref = synthetic_episode(LENGTHS[ep], seed=ep, keys=KEYS)[key]
+            ref = episode(ep)[key]
             return "fine" if np.array_equal(clean, ref) else "lost"
     return run
 

@@ -49,25 +49,22 @@ def _refused(load, marker: Path, *names: str) -> str:
     return "lost"
 
 
-def _pt_case(block_name: str):
+def _forged(d: Path, where: str, **blocks) -> Path:
+    """A ``.pt`` checkpoint (``where="checkpoint"``) or an export folder holding the given
+    ``policy_block`` / ``env``, with valid digests."""
+    if where == "checkpoint":
+        return write_checkpoint(d / "evil.pt", **blocks)
+    return forge_export(write_export(d / "exp"), **blocks)
+
+
+def _policy_case(where: str, block_name: str):
     def run() -> str:
         import forcediff
 
         d = workdir()
         marker = d / "pwned"
-        ck = write_checkpoint(d / "evil.pt", _attacks(marker)[block_name])
-        return _refused(lambda: forcediff.load_policy(ck), marker, str(ck), "policy")
-    return run
-
-
-def _export_case(block_name: str):
-    def run() -> str:
-        import forcediff
-
-        d = workdir()
-        marker = d / "pwned"
-        ex = forge_export(write_export(d / "exp"), policy_block=_attacks(marker)[block_name])
-        return _refused(lambda: forcediff.load_policy(ex), marker, str(ex), "policy")
+        path = _forged(d, where, policy_block=_attacks(marker)[block_name])
+        return _refused(lambda: forcediff.load_policy(path), marker, str(path), "policy")
     return run
 
 
@@ -77,11 +74,7 @@ def _eval_env_case(where: str):
 
         d = workdir()
         marker = d / "pwned"
-        env = _attacks(marker)["forcediff.schema.np.savetxt (attribute walk)"]
-        if where == "checkpoint":
-            path = write_checkpoint(d / "evil.pt", env=env)
-        else:
-            path = forge_export(write_export(d / "exp"), env=env)
+        path = _forged(d, where, env=_attacks(marker)["forcediff.schema.np.savetxt (attribute walk)"])
         return _refused(lambda: evaluation_env(None, [checkpoint_info(path)]), marker, str(path), "task.env")
     return run
 
@@ -95,8 +88,8 @@ def _typed_stays_free() -> str:
 
 def cases():
     names = list(_attacks(Path("x")))
-    return ([(f".pt policy: {n}", _pt_case(n)) for n in names]
-            + [(f"export policy: {n}", _export_case(n)) for n in names]
+    return ([(f".pt policy: {n}", _policy_case("checkpoint", n)) for n in names]
+            + [(f"export policy: {n}", _policy_case("export", n)) for n in names]
             + [("eval.py env stored in a .pt", _eval_env_case("checkpoint")),
                ("eval.py env stored in an export", _eval_env_case("export")),
                ("a typed env stays free", _typed_stays_free)])

@@ -22,6 +22,7 @@ CURVE_COLUMNS: tuple[str, ...] = (
     "success",
     "timeout",
     "excessive_force",
+    "fault",
     "success_rate",
     "success_ci_lo",
     "success_ci_hi",
@@ -48,6 +49,7 @@ def curve_row(epoch: int, step: int, summary: dict, scenes: str = "") -> dict:
         "success": k,
         "timeout": int(summary["timeout"]),
         "excessive_force": int(summary["excessive_force"]),
+        "fault": int(summary.get("fault", 0)),
         "success_rate": k / n if n else math.nan,
         "success_ci_lo": lo,
         "success_ci_hi": hi,
@@ -84,7 +86,8 @@ def read_curve(path) -> list[dict]:
             for k, v in r.items():
                 if k == "scenes":
                     row[k] = v
-                elif k in ("epoch", "step", "n", "success", "timeout", "excessive_force", "failed_reactions"):
+                elif k in ("epoch", "step", "n", "success", "timeout", "excessive_force", "fault",
+                           "failed_reactions"):
                     row[k] = int(v)
                 else:
                     row[k] = float(v) if v != "" else math.nan

@@ -24,15 +24,15 @@ import numpy as np
 
 from forcediff.analysis.reactions import failed_reactions
 from forcediff.analysis.stats import mean_sem, wilson_interval
-from forcediff.safety import Outcome
+from forcediff.safety import FAILED_OUTCOMES, Outcome
 from forcediff.schema import MAX_EPISODE_STEPS
 
 TRACE_KEYS: tuple[str, ...] = ("f_net", "f_peak", "tcp_pos", "action")
 EPISODES_DIR = "episodes"
 SUMMARY_FILE = "summary.json"
-OUTCOMES: tuple[str, ...] = (Outcome.SUCCESS.value, Outcome.TIMEOUT.value, Outcome.EXCESSIVE_FORCE.value,
-                             Outcome.FAULT.value)
-"""The final outcomes the table reports; every one but success is a failure."""
+OUTCOMES: tuple[str, ...] = (Outcome.SUCCESS.value, *(o.value for o in FAILED_OUTCOMES))
+"""The final outcomes the table reports: success, then the failures
+(:data:`forcediff.safety.FAILED_OUTCOMES`)."""
 ADDED_OUTCOMES: tuple[str, ...] = (Outcome.FAULT.value,)
 """Outcomes newer than some stored summaries: a summary without the key counts 0 of them
 (no episode could end that way when it was written)."""

@@ -195,14 +195,15 @@ def _training_table(training: dict[str, dict]) -> str:
 
 def _curve_table(rows: list[dict]) -> str:
     lines = [
-        "| epoch | step | n | success (Wilson 95 %) | excessive force | timeout | failed reactions |",
-        "|---|---|---|---|---|---|---|",
+        "| epoch | step | n | success (Wilson 95 %) | excessive force | timeout | sensor fault "
+        "| failed reactions |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(rows, key=lambda r: r["step"]):
         lines.append(
             f"| {r['epoch']} | {r['step']} | {r['n']} | {r['success']} ({100 * r['success_rate']:.0f} %, "
             f"[{100 * r['success_ci_lo']:.0f}, {100 * r['success_ci_hi']:.0f}]) | {r['excessive_force']} | "
-            f"{r['timeout']} | {r['failed_reactions']} |"
+            f"{r['timeout']} | {r.get('fault', 0)} | {r['failed_reactions']} |"
         )
     return "\n".join(lines)
 

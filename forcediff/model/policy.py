@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from forcediff.adapters import LeRobotActionQueue
+from forcediff.adapters import HubPretrained, LeRobotActionQueue
 from forcediff.data.normalizer import Normalizer
 from forcediff.modalities import check_modalities, combine
 from forcediff.model.obs_encoder import ObsEncoder
@@ -64,7 +64,7 @@ from forcediff.schema import (
     SchemaError,
     binary_pressure,
     canonicalize_quat,
-    value_problem,
+    check_values,
 )
 from forcediff.tactile import tactile_image_torch
 
@@ -91,7 +91,7 @@ def make_policy(preset: str, modalities, **overrides) -> "DiffusionPolicy":
     return DiffusionPolicy(modalities=modalities, **{**PRESETS[preset], **overrides})
 
 
-class DiffusionPolicy(LeRobotActionQueue, nn.Module):
+class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
     """Observation-conditioned DDPM over 16-step action chunks.
 
     Args:
@@ -367,14 +367,11 @@ class DiffusionPolicy(LeRobotActionQueue, nn.Module):
 
 def check_visible_values(obs: dict[str, torch.Tensor], keys) -> None:
     """Raise :class:`SchemaError` naming the first of ``keys`` whose values in ``obs`` are
-    NaN/inf or outside :data:`forcediff.schema.VALUE_RANGES` (one device sync per key)."""
-    for k in keys:
-        if k not in VALUE_RANGES:
-            continue
-        x = obs[k].detach().to(torch.float64)
-        lo, hi = (torch.as_tensor(v, dtype=torch.float64, device=x.device) for v in VALUE_RANGES[k])
-        if bool((~torch.isfinite(x) | (x < lo) | (x > hi)).any()):
-            raise SchemaError(f"predict_action: visible input {value_problem(k, x.cpu().numpy())}")
+    NaN/inf or outside :data:`forcediff.schema.VALUE_RANGES` (:func:`~forcediff.schema.check_values`
+    on a CPU copy of each checked key: one device transfer per key)."""
+    checked = [k for k in keys if k in VALUE_RANGES]
+    check_values({k: obs[k].detach().to("cpu", torch.float64).numpy() for k in checked}, checked,
+                 context="predict_action: visible input ")
 
 
 def check_obs(obs, n_obs_steps: int) -> int:

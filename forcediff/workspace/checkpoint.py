@@ -312,6 +312,20 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     return data
 
 
+def same_payload(a: Any, b: Any) -> bool:
+    """Whether two loaded payloads (checkpoints, state dicts, export configs) hold the same
+    values, compared structurally (not through :func:`payload_digest`): tensors by dtype and
+    value (``torch.equal``), dicts by keys, lists and tuples by type and items, other values by
+    type and ``==`` (NaN equals NaN)."""
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same_payload(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(same_payload(x, y) for x, y in zip(a, b))
+    return type(a) is type(b) and (a == b or a != a and b != b)
+
+
 def content_id(data: Mapping[str, Any]) -> str:
     """An identifier of a loaded checkpoint's content: its stored digest (version 2) or the
     digest computed now (version 1). Equal ids = equal checkpoints, wherever the file lives."""

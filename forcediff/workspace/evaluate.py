@@ -285,8 +285,8 @@ def _episode(task: Task, slot: int, report: Callable[[dict], None]):
     t0 = time.perf_counter()
 
     def on_done(res) -> None:
-        rec = EpisodeRecord.from_result(res, job.name, index,
-                                        meta={**job.meta, "max_steps": max_steps, "latency_steps": latency_steps})
+        meta = {**job.meta, "max_steps": max_steps, "latency_steps": latency_steps}
+        rec = EpisodeRecord.from_result(res, job.name, index, meta=meta)
         write_record(job.out, rec)
         if video and frames:
             from forcediff.analysis.episode_frames import outcome_frame

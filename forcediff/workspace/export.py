@@ -129,8 +129,6 @@ def save_policy(policy: torch.nn.Module, path: str | os.PathLike, dtype: str = "
         ``path``. ``model.safetensors`` is written first and ``config.json`` last, each
         atomically: an interrupted export is refused on load (digest mismatch), never mixed.
     """
-    from safetensors.torch import save as st_save
-
     from forcediff import __version__
 
     path = Path(path)
@@ -144,15 +142,29 @@ def save_policy(policy: torch.nn.Module, path: str | os.PathLike, dtype: str = "
               "forcediff_version": __version__, "torch_version": str(torch.__version__),
               "policy": block, "modalities": mods, "env": None if env is None else dict(env),
               "weights": str(weights), "dtype": dtype, "source": dict(source or {})}
+    return write_export(path, config, export_state(policy, dtype))
+
+
+def write_export(path: str | os.PathLike, config: Mapping[str, Any],
+                 state: Mapping[str, torch.Tensor]) -> Path:
+    """Write ``config`` (plain JSON data) and ``state`` (CPU tensors) as the export folder
+    ``path`` with fresh digests: the writing half of :func:`save_policy`, which builds both from
+    a policy. ``model.safetensors`` is written first and ``config.json`` last, each atomically.
+
+    The digests detect damage, not authorship: anyone can write a folder with valid digests,
+    which is why loading builds only registered targets.
+    """
+    from safetensors.torch import save as st_save
+
+    path = Path(path)
     try:
         config_bytes = (json.dumps(config, indent=2, allow_nan=False) + "\n").encode()
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"save_policy {path}: the config is not plain JSON data: {e}") from None
-    state = export_state(policy, dtype)
     meta = {"format": "pt", "forcediff_format": EXPORT_FORMAT,
             "format_version": str(EXPORT_FORMAT_VERSION),
             "config_sha256": _sha256(config_bytes), "tensors_sha256": payload_digest(state)}
-    _atomic_write(path / WEIGHTS_FILE, st_save(state, metadata=meta))
+    _atomic_write(path / WEIGHTS_FILE, st_save(dict(state), metadata=meta))
     _atomic_write(path / CONFIG_FILE, config_bytes)
     return path
 
@@ -277,10 +289,30 @@ def _check_config(path: Path, config: Any) -> None:
     need(config.get("dtype") in STORAGE_DTYPES, "dtype", f"one of {list(STORAGE_DTYPES)}")
 
 
-def load_exported_policy(path: str | os.PathLike, device: str | torch.device = "cpu"):
+def load_exported_policy(path: str | os.PathLike, device: str | torch.device = "cpu",
+                         expect: type | None = None):
     """Rebuild the policy of an export folder (verified by :func:`read_export`), in eval mode.
-    Weights stored in bfloat16 are cast to the policy's own dtype by ``load_state_dict``."""
+    Weights stored in bfloat16 are cast to the policy's own dtype by ``load_state_dict``.
+
+    Args:
+        expect: a class the policy must be (or derive from), checked on the registered
+            ``_target_`` before anything is built; None accepts any registered policy.
+
+    Raises:
+        CheckpointError: see :func:`read_export`; or the policy block names an unregistered
+        target, another class than ``expect``, or does not fit the weights.
+    """
     ex = read_export(path)
+    if expect is not None:
+        from forcediff.workspace.targets import TARGET_KEY, TargetError, resolve_target
+
+        name = ex.config["policy"].get(TARGET_KEY)
+        try:
+            built = resolve_target(name)
+        except TargetError:
+            built = None                    # rebuild_policy refuses it, naming the key
+        if built is not None and not (isinstance(built, type) and issubclass(built, expect)):
+            raise _fail(ex.path, f"holds a {name!r}, not a {expect.__module__}.{expect.__qualname__}")
     policy = rebuild_policy(ex.config["policy"], ex.config["modalities"], ex.state, ex.path)
     return policy.to(device).eval()
 

@@ -36,15 +36,15 @@ EVAL_DIR = "eval"
 EVAL_CSV = "eval_during_training.csv"
 """Run-directory file with one row per evaluation."""
 CSV_COLUMNS: tuple[str, ...] = (
-    "epoch", "step", "n", "success_rate", "excessive_force_rate", "timeout_rate", "success",
-    "timeout", "excessive_force", "truncated", "success_time_mean_s", "failed_reactions",
-    "max_net_force_n", "max_peak_force_n", "wall_time_s", "video")
+    "epoch", "step", "n", "success_rate", "excessive_force_rate", "timeout_rate", "fault_rate",
+    "success", "timeout", "excessive_force", "fault", "truncated", "success_time_mean_s",
+    "failed_reactions", "max_net_force_n", "max_peak_force_n", "wall_time_s", "video")
 """CSV columns: epoch (1-based, completed epochs), optimiser step, scenes, outcome rates
 (fractions of ``n``) and counts, mean success time (s), failed reactions, the largest net
 and peak-taxel force seen in any episode (N), evaluation wall time (s), the video's path
 relative to the run directory (empty when none)."""
 WANDB_SCALARS: tuple[str, ...] = (
-    "success_rate", "excessive_force_rate", "timeout_rate", "success_time_mean_s",
+    "success_rate", "excessive_force_rate", "timeout_rate", "fault_rate", "success_time_mean_s",
     "failed_reactions", "max_net_force_n", "max_peak_force_n", "wall_time_s")
 """Columns also logged to wandb, as ``eval/<name>``."""
 
@@ -151,8 +151,10 @@ class TrainingEvaluator:
             "success_rate": summary["success"] / n,
             "excessive_force_rate": summary["excessive_force"] / n,
             "timeout_rate": summary["timeout"] / n,
+            "fault_rate": summary["fault"] / n,
             "success": summary["success"], "timeout": summary["timeout"],
-            "excessive_force": summary["excessive_force"], "truncated": summary["truncated"],
+            "excessive_force": summary["excessive_force"], "fault": summary["fault"],
+            "truncated": summary["truncated"],
             "success_time_mean_s": _finite(summary["success_time_mean"]),
             "failed_reactions": summary["failed_reactions"],
             "max_net_force_n": float(max(np.max(r.f_net) for r in records)),

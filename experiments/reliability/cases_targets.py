@@ -4,8 +4,10 @@ function (`forcediff.schema.np.savetxt` reaches `numpy.savetxt` through Hydra's 
 Such configs may only name targets registered in `forcediff.workspace.targets` (what the
 library writes, plus `forcediff.register_target(cls)`), looked up by exact string and built
 without Hydra: no `_partial_` / `_args_` / `_recursive_` / `_convert_`, no `${...}`
-interpolations, nested blocks checked the same way. *Refused cleanly*: `CheckpointError`
-naming the file and the key, and the attack's side effect (a file written) did not happen.
+interpolations, nested blocks checked the same way; `DiffusionPolicy.from_pretrained` also
+refuses a registered target of another class before building it. *Refused cleanly*:
+`CheckpointError` naming the file and the key, and the attack's side effect (a file written)
+did not happen.
 Configs a user types (command line, `conf/`) stay free."""
 
 from __future__ import annotations
@@ -68,6 +70,22 @@ def _policy_case(where: str, block_name: str):
     return run
 
 
+def _from_pretrained_case(block_name: str | None):
+    """``DiffusionPolicy.from_pretrained`` on a forged export (``block_name``), or on an honest
+    export of another registered class (None): refused before anything is built."""
+    def run() -> str:
+        from forcediff.model.policy import DiffusionPolicy
+
+        d = workdir()
+        marker = d / "pwned"
+        path = write_export(d / "exp")
+        if block_name is not None:
+            forge_export(path, policy_block=_attacks(marker)[block_name])
+        names = (str(path), "policy") if block_name is not None else (str(path), "not a forcediff.model")
+        return _refused(lambda: DiffusionPolicy.from_pretrained(path), marker, *names)
+    return run
+
+
 def _eval_env_case(where: str):
     def run() -> str:
         from forcediff.workspace.evaluate import checkpoint_info, evaluation_env
@@ -90,6 +108,8 @@ def cases():
     names = list(_attacks(Path("x")))
     return ([(f".pt policy: {n}", _policy_case("checkpoint", n)) for n in names]
             + [(f"export policy: {n}", _policy_case("export", n)) for n in names]
+            + [(f"from_pretrained: {n}", _from_pretrained_case(n)) for n in names]
+            + [("from_pretrained: a registered policy of another class", _from_pretrained_case(None))]
             + [("eval.py env stored in a .pt", _eval_env_case("checkpoint")),
                ("eval.py env stored in an export", _eval_env_case("export")),
                ("a typed env stays free", _typed_stays_free)])

@@ -157,6 +157,7 @@ def write_export(path: str | os.PathLike, config: Mapping[str, Any],
     from safetensors.torch import save as st_save
 
     path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
     try:
         config_bytes = (json.dumps(config, indent=2, allow_nan=False) + "\n").encode()
     except (TypeError, ValueError) as e:

@@ -3,22 +3,24 @@
 __version__ = "0.1.0"
 
 
-def load_policy(path, device="cpu"):
+def load_policy(path, device="cpu", expect=None):
     """Load a trained :class:`~forcediff.model.policy.DiffusionPolicy` (EMA weights): from an
     export folder (``config.json`` + ``model.safetensors``, see :func:`save_policy`) or a
     ``.pt`` checkpoint written by ``train.py``. Nothing in either is unpickled or imported by
-    name; unreadable or changed files raise ``CheckpointError`` naming the path."""
+    name; unreadable or changed files raise ``CheckpointError`` naming the path, and so does a
+    stored policy that is not of the class ``expect`` (when given; checked before building)."""
     from forcediff.workspace.export import load_policy as _load
 
-    return _load(path, device=device)
+    return _load(path, device=device, expect=expect)
 
 
-def save_policy(policy, path, dtype="float32", env=None, source=None):
+def save_policy(policy, path, dtype="float32", env=None, source=None, weights="ema"):
     """Export ``policy`` pickle-free to the folder ``path``: ``config.json`` +
-    ``model.safetensors`` (``dtype="bfloat16"`` halves it). See :mod:`forcediff.workspace.export`."""
+    ``model.safetensors`` (``dtype="bfloat16"`` halves it); ``weights`` (``"ema"`` or
+    ``"model"``) is recorded in ``config.json``. See :mod:`forcediff.workspace.export`."""
     from forcediff.workspace.export import save_policy as _save
 
-    return _save(policy, path, dtype=dtype, env=env, source=source)
+    return _save(policy, path, dtype=dtype, env=env, source=source, weights=weights)
 
 
 def register_target(obj=None, *, name=None):

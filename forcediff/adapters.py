@@ -159,9 +159,10 @@ class HubPretrained:
             source: plain provenance values recorded in ``config.json``.
             weights: ``"ema"`` or ``"model"``: which weights these are, recorded in ``config.json``.
         """
-        from forcediff.workspace.export import save_policy
+        import forcediff
 
-        return save_policy(self, save_directory, dtype=dtype, env=env, source=source, weights=weights)
+        return forcediff.save_policy(self, save_directory, dtype=dtype, env=env, source=source,
+                                     weights=weights)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: str | os.PathLike,
@@ -174,16 +175,16 @@ class HubPretrained:
         anything is built; see :mod:`forcediff.workspace.targets`).
 
         Raises:
-            CheckpointError: not a local folder (a Hub repo id must be downloaded first, e.g.
-                with ``huggingface_hub.snapshot_download``), a missing, changed or corrupt file,
-                an unregistered target or another class than ``cls``; the message names the path.
+            NotADirectoryError: not a local folder (a Hub repo id must be downloaded first,
+                e.g. with ``huggingface_hub.snapshot_download``).
+            CheckpointError: a missing, changed or corrupt file, an unregistered target or
+                another class than ``cls``; the message names the folder.
         """
-        from forcediff.workspace.checkpoint import CheckpointError
-        from forcediff.workspace.export import load_exported_policy
+        import forcediff
 
         path = Path(pretrained_name_or_path)
         if not path.is_dir():
-            raise CheckpointError(
+            raise NotADirectoryError(
                 f"from_pretrained: {str(pretrained_name_or_path)!r} is not a local folder; forcediff "
                 "loads by path only (download a Hub repo first, e.g. huggingface_hub.snapshot_download)")
-        return load_exported_policy(path, device=device, expect=cls)
+        return forcediff.load_policy(path, device=device, expect=cls)

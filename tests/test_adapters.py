@@ -143,5 +143,5 @@ def test_from_pretrained_verifies_digests_and_builds_only_registered_policies(po
         DiffusionPolicy.from_pretrained(other)
     assert len(BUILT) == n_built
     assert isinstance(forcediff.load_policy(other), OtherPolicy)     # the generic loader builds it
-    with pytest.raises(CheckpointError, match="'lab/forcediff-policy' is not a local folder"):
+    with pytest.raises(NotADirectoryError, match="'lab/forcediff-policy' is not a local folder"):
         DiffusionPolicy.from_pretrained("lab/forcediff-policy")

@@ -393,11 +393,23 @@ def build_policy(policy_cfg, modalities: Mapping[str, bool], source: str = "poli
 
 
 def rebuild_policy(block: Any, modalities: Mapping[str, bool], state: Mapping[str, torch.Tensor],
-                   path: str | os.PathLike):
+                   path: str | os.PathLike, expect: type | None = None):
     """Build a stored policy block and load ``state`` into it strictly; every failure is a
-    :class:`CheckpointError` naming ``path`` (the checkpoint or export it came from)."""
-    from forcediff.workspace.targets import TargetError
+    :class:`CheckpointError` naming ``path`` (the checkpoint or export it came from).
 
+    ``expect``: a class the policy must be (or derive from), checked on the registered
+    ``_target_`` before anything is built; None accepts any registered policy."""
+    from forcediff.workspace.targets import TARGET_KEY, TargetError, resolve_target
+
+    if expect is not None and isinstance(block, Mapping):
+        name = block.get(TARGET_KEY)
+        try:
+            built = resolve_target(name)
+        except TargetError:
+            built = None                    # build_policy below refuses it, naming the key
+        if built is not None and not (isinstance(built, type) and issubclass(built, expect)):
+            raise CheckpointError(f"checkpoint {path}: holds a {name!r}, not a "
+                                  f"{expect.__module__}.{expect.__qualname__}")
     try:
         policy = build_policy(block, modalities, source=f"{path}: policy")
     except TargetError as e:
@@ -417,13 +429,15 @@ def rebuild_policy(block: Any, modalities: Mapping[str, bool], state: Mapping[st
     return policy
 
 
-def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu", use_ema: bool = True):
+def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu", use_ema: bool = True,
+                expect: type | None = None):
     """Rebuild a ready :class:`~forcediff.model.policy.DiffusionPolicy` from a ``.pt`` checkpoint.
 
     Args:
         path: a ``.pt`` file written by ``train.py`` (e.g. ``<run_dir>/checkpoints/latest.pt``).
         device: where the policy lives.
         use_ema: load the EMA weights (the default, as evaluation uses them) when present.
+        expect: a class the stored policy must be (see :func:`rebuild_policy`), or None.
 
     Returns:
         The policy in eval mode, normaliser and ``modalities`` restored from the checkpoint;
@@ -436,4 +450,4 @@ def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu", use
     data = load_checkpoint(path)
     block = stored_config(data, path).get("policy")
     state = data["ema_model"] if use_ema and data.get("ema_model") is not None else data["model"]
-    return rebuild_policy(block, data["modalities"], state, path).to(device).eval()
+    return rebuild_policy(block, data["modalities"], state, path, expect).to(device).eval()

@@ -294,27 +294,9 @@ def load_exported_policy(path: str | os.PathLike, device: str | torch.device = "
                          expect: type | None = None):
     """Rebuild the policy of an export folder (verified by :func:`read_export`), in eval mode.
     Weights stored in bfloat16 are cast to the policy's own dtype by ``load_state_dict``.
-
-    Args:
-        expect: a class the policy must be (or derive from), checked on the registered
-            ``_target_`` before anything is built; None accepts any registered policy.
-
-    Raises:
-        CheckpointError: see :func:`read_export`; or the policy block names an unregistered
-        target, another class than ``expect``, or does not fit the weights.
-    """
+    ``expect``: a class the stored policy must be (checked before anything is built), or None."""
     ex = read_export(path)
-    if expect is not None:
-        from forcediff.workspace.targets import TARGET_KEY, TargetError, resolve_target
-
-        name = ex.config["policy"].get(TARGET_KEY)
-        try:
-            built = resolve_target(name)
-        except TargetError:
-            built = None                    # rebuild_policy refuses it, naming the key
-        if built is not None and not (isinstance(built, type) and issubclass(built, expect)):
-            raise _fail(ex.path, f"holds a {name!r}, not a {expect.__module__}.{expect.__qualname__}")
-    policy = rebuild_policy(ex.config["policy"], ex.config["modalities"], ex.state, ex.path)
+    policy = rebuild_policy(ex.config["policy"], ex.config["modalities"], ex.state, ex.path, expect)
     return policy.to(device).eval()
 
 
@@ -323,11 +305,14 @@ def is_export(path: str | os.PathLike) -> bool:
     return Path(path).is_dir()
 
 
-def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu"):
-    """A ready policy from an export folder or a ``.pt`` checkpoint (EMA weights)."""
+def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu", expect: type | None = None):
+    """A ready policy from an export folder or a ``.pt`` checkpoint (EMA weights); ``expect``: a
+    class the stored policy must be (checked before anything is built), or None."""
     from forcediff.workspace.checkpoint import load_policy as load_pt
 
-    return load_exported_policy(path, device) if is_export(path) else load_pt(path, device=device)
+    if is_export(path):
+        return load_exported_policy(path, device, expect)
+    return load_pt(path, device=device, expect=expect)
 
 
 # ----------------------------------------------------------------------------- what eval reads

@@ -67,7 +67,8 @@ def test_distribution_matches_paper(scenes):
     for k in OBSTACLE_KINDS:
         assert abs(ok.count(k) / len(ok) - 0.25) < 0.02
     occ = np.array([s.occupancy for s in scenes])
-    assert 0.44 < occ.min() and occ.max() < 0.70 and 0.52 < occ.mean() < 0.56  # the paper's clutter: mean ≈ 54 %
+    # the paper's clutter: mean occupancy ≈ 54 %
+    assert 0.44 < occ.min() and occ.max() < 0.70 and 0.52 < occ.mean() < 0.56
 
 
 def test_occupancy_is_footprint_over_floor():

@@ -481,7 +481,7 @@ def influence(opts: dict, dataset: Path, num_epochs: int, log: Log) -> None:
     from forcediff import load_policy
     from forcediff.analysis.influence import modality_influence, observation_windows
     from forcediff.data.replay_buffer import ReplayBuffer
-    from forcediff.workspace.evaluate import resolve_device
+    from forcediff.workers import resolve_device
 
     todo = []
     for a in ABLATIONS:

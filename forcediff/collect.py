@@ -16,22 +16,21 @@ from __future__ import annotations
 import itertools
 import json
 import logging
-import multiprocessing as mp
 import os
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
 from forcediff.arguments import checked_int
 from forcediff.safety import Outcome
-from forcediff.task import train_seed
+from forcediff.task import DEFAULT_ENV, train_seed
+from forcediff.workers import process_pool, resolve_workers, set_worker_threads
 
 ATTEMPTS_LOG = "collection_attempts.jsonl"
 DATA_ROOT = Path("data")
 
-DEFAULT_ENV: dict[str, Any] = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True}
 DEFAULT_AGENT: dict[str, Any] = {"_target_": "forcediff.sim.expert.ScriptedExpert"}
 
 
@@ -85,13 +84,7 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(env_spec: dict, agent_spec: dict) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover
-        pass
+    set_worker_threads(1)
     env = build(env_spec)
     _WORKER["env"] = env
     _WORKER["agent"] = make_agent(agent_spec, env)
@@ -129,15 +122,6 @@ def _seed_stream(skip: set[int]) -> Iterator[int]:
         seed = train_seed(i)
         if seed not in skip:
             yield seed
-
-
-def resolve_workers(workers: int | str | None) -> int:
-    if workers in (None, "auto"):
-        return max(1, os.cpu_count() or 1)
-    w = int(workers)
-    if w < 0:
-        raise CollectionError(f"workers must be >= 0 or 'auto', got {workers}")
-    return w
 
 
 def collect_demos(out: str | os.PathLike, n_demos: int, env: Mapping[str, Any] | None = None,
@@ -190,7 +174,7 @@ def _top_up(buffer, report: CollectionReport, env: dict, agent: dict, workers, m
     recorded = {int(s) for s in buffer.meta_values("seed") if s is not None}
     discarded = {int(r["seed"]) for r in _read_attempts(path) if not r.get("kept", False)}
     seeds = _seed_stream(recorded | discarded)
-    n_workers = resolve_workers(workers)
+    n_workers = resolve_workers(workers, error=CollectionError)
     t0 = time.perf_counter()
     bar = tqdm(total=missing, desc=f"collecting {path.name}", unit="demo", disable=not progress,
                dynamic_ncols=True)
@@ -227,9 +211,7 @@ def _top_up(buffer, report: CollectionReport, env: dict, agent: dict, workers, m
                 report.attempts += 1
                 accept(_run_seed(next(seeds)))
         else:
-            ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker,
-                                     initargs=(env, agent)) as pool:
+            with process_pool(n_workers, _init_worker, (env, agent)) as pool:
                 in_flight: set = set()
                 try:
                     while report.added < missing:

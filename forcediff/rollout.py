@@ -215,8 +215,7 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
 
     rec_obs: dict[str, list] = {k: [] for k in OBS_KEYS if k in obs}
     actions: list[np.ndarray] = []
-    f_net = [float(net_force(obs["wrench"]))]
-    f_peak = [float(peak_taxel_force(obs["tactile"]))]
+    f_net, f_peak = [], []
     tcp_pos = [np.asarray(obs["tcp_pose"][POSE_POS], dtype=np.float64)]
     i_net: list[float] = []
     i_peak: list[float] = []
@@ -225,6 +224,19 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     truncated = False
     held_action: np.ndarray | None = None
     t = 0
+
+    def measured_forces() -> None:
+        """This step's instantaneous net and peak taxel force, N: the values the env's
+        monitor judged (``info["impulse"]``), computed here only for an env without one."""
+        status = info.get("impulse")
+        if status is not None:
+            f_net.append(float(status.f_net_now))
+            f_peak.append(float(status.f_peak_now))
+        else:
+            f_net.append(float(net_force(obs["wrench"])))
+            f_peak.append(float(peak_taxel_force(obs["tactile"])))
+
+    measured_forces()
 
     def do_step(action: np.ndarray) -> None:
         nonlocal obs, info, terminated, truncated, t
@@ -235,8 +247,7 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
         obs, _, terminated, truncated, info = env.step(action)
         t += 1
         history.push(obs)
-        f_net.append(float(net_force(obs["wrench"])))
-        f_peak.append(float(peak_taxel_force(obs["tactile"])))
+        measured_forces()
         tcp_pos.append(np.asarray(obs["tcp_pose"][POSE_POS], dtype=np.float64))
         status = info.get("impulse")
         i_net.append(float(getattr(status, "i_net", np.nan)))

@@ -181,3 +181,39 @@ def classify_outcome(succeeded: bool, exceeded: bool, elapsed_s: float,
     if elapsed_s >= timeout_s - 1e-9:
         return Outcome.TIMEOUT
     return Outcome.RUNNING
+
+
+class EpisodeJudge:
+    """The impulse-monitor -> classify -> terminate block of every environment (the simulator
+    and the robot): one :class:`ImpulseMonitor` fed each observation's measured wrench,
+    tactile and pressure, the step's :class:`Outcome` by :func:`classify_outcome`, and the
+    ``terminated`` / ``truncated`` flags of the gymnasium API.
+
+    Args:
+        fs: the monitor's sample rate (the control rate), Hz.
+    """
+
+    def __init__(self, fs: float = CONTROL_HZ):
+        self.monitor = ImpulseMonitor(fs=fs)
+        self.outcome = Outcome.RUNNING
+        """The outcome after the last :meth:`start` or :meth:`judge`."""
+
+    def start(self, obs) -> ImpulseStatus:
+        """A new episode's first observation: empty windows, then this sample; an impossible
+        reading ends the episode before it starts (``outcome`` FAULT, else RUNNING)."""
+        self.monitor.reset()
+        status = self.measure(obs)
+        self.outcome = Outcome.FAULT if status.fault is not None else Outcome.RUNNING
+        return status
+
+    def measure(self, obs) -> ImpulseStatus:
+        """Feed one step's observation (``wrench`` (6,), ``tactile`` (2, 49, 3), ``pressure`` (1,))."""
+        return self.monitor.update(obs["wrench"], obs["tactile"], obs["pressure"])
+
+    def judge(self, status: ImpulseStatus, succeeded: bool, elapsed_s: float,
+              timeout_s: float | None = None) -> tuple[bool, bool]:
+        """The step's outcome from its monitor ``status``, the task's success test and the
+        episode clock (s); returns ``(terminated, truncated)``."""
+        self.outcome = classify_outcome(succeeded, status.exceeded, elapsed_s, timeout_s,
+                                        fault=status.fault is not None)
+        return self.outcome in TERMINAL_OUTCOMES, self.outcome == Outcome.TIMEOUT

@@ -88,3 +88,8 @@ def success_test(released_at_home: bool, target_xy, target_speed: float, target_
     """
     return bool(released_at_home and not target_held and target_speed < REST_SPEED
                 and in_goal_region(target_xy))
+
+
+DEFAULT_ENV: dict = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True}
+"""The simulated task as a Hydra-style spec (built in each worker process): the environment of
+collection, evaluation and training-time evaluation when none is given."""

@@ -30,7 +30,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from forcediff.safety import TERMINAL_OUTCOMES, ImpulseMonitor, Outcome, classify_outcome
+from forcediff.safety import EpisodeJudge, Outcome
 from forcediff.schema import (
     ACTION_GRIPPER,
     ACTION_POS,
@@ -84,15 +84,19 @@ class RealCabinetEnv:
         self.home_timeout_s = float(home_timeout_s)
         self.clock, self.sleep = clock, sleep
         self.scene_prompt = scene_prompt
-        self.monitor = ImpulseMonitor(fs=CONTROL_HZ)
+        self.judge = EpisodeJudge(fs=CONTROL_HZ)
+        self.monitor = self.judge.monitor
         self.unwrapped = self
         self._end_request: str | None = None
         self._t = 0
         self._next_tick = 0.0
         self._suction_cmd = False
         self._success_time: float | None = None
-        self._outcome = Outcome.RUNNING
         self.late_ticks = 0
+
+    @property
+    def _outcome(self) -> Outcome:
+        return self.judge.outcome
 
     # ------------------------------------------------------------------ helpers
     def _set_valve(self, on: bool) -> None:
@@ -139,13 +143,11 @@ class RealCabinetEnv:
                 raise RuntimeError(f"arm did not reach HOME_POSE within {self.home_timeout_s} s "
                                    f"(at {np.round(pose, 3)})")
             self.sleep(CONTROL_DT)
-        self.monitor.reset()
-        self._t, self._success_time, self._outcome = 0, None, Outcome.RUNNING
+        self._t, self._success_time = 0, None
         self._end_request, self.late_ticks = None, 0
         obs = self._observe()
-        status = self.monitor.update(obs["wrench"], obs["tactile"], obs["pressure"])
+        status = self.judge.start(obs)
         if status.fault is not None:  # never start an episode on an impossible reading
-            self._outcome = Outcome.FAULT
             self.arm.stop(f"sensor fault: {status.fault}")
         self._next_tick = self.clock() + CONTROL_DT
         return obs, self._info(status)
@@ -176,7 +178,7 @@ class RealCabinetEnv:
         self._next_tick += CONTROL_DT
         self._t += 1
         obs = self._observe()
-        status = self.monitor.update(obs["wrench"], obs["tactile"], obs["pressure"])
+        status = self.judge.measure(obs)
         fault = status.fault is not None
         if fault:
             self.arm.stop(f"sensor fault: {status.fault}")
@@ -194,9 +196,7 @@ class RealCabinetEnv:
             self._success_time = self._t * CONTROL_DT
         elapsed = self._t * CONTROL_DT
         timeout = self.timeout_s if self._end_request != Outcome.TIMEOUT.value else 0.0
-        self._outcome = classify_outcome(succeeded, status.exceeded, elapsed, timeout, fault=fault)
-        terminated = self._outcome in TERMINAL_OUTCOMES
-        truncated = self._outcome == Outcome.TIMEOUT
+        terminated, truncated = self.judge.judge(status, succeeded, elapsed, timeout)
         return obs, 0.0, terminated, truncated, self._info(status)
 
     def close(self) -> None:

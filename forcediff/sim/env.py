@@ -44,14 +44,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from forcediff.safety import (
-    TERMINAL_OUTCOMES,
-    ImpulseMonitor,
-    Outcome,
-    classify_outcome,
-    net_force,
-    peak_taxel_force,
-)
+from forcediff.safety import EpisodeJudge, Outcome, net_force, peak_taxel_force
 from forcediff.schema import (
     ACTION_DIM,
     ACTION_GRIPPER,
@@ -204,7 +197,8 @@ class CabinetEnv(gym.Env):
         self._cam_renderer = None
         self._ext_renderer = None
         self._fisheye_maps = None
-        self.monitor = ImpulseMonitor()
+        self.judge = EpisodeJudge()
+        self.monitor = self.judge.monitor
         self.timing = {"physics": 0.0, "sensors": 0.0, "render": 0.0, "steps": 0}
 
     # ----------------------------------------------------------------------------------
@@ -277,21 +271,21 @@ class CabinetEnv(gym.Env):
         mujoco.mj_forward(m, d)
         for _ in range(int(round(self.settle_time / m.opt.timestep))):
             mujoco.mj_step(m, d)
-        self.monitor.reset()
         self._step_count = 0
         self._success_time: float | None = None
         self._release: dict | None = None
-        self._outcome = Outcome.RUNNING
         self._last_clipped = False
         self.sensors.reset_period()
         for _ in range(self.n_substeps):
             mujoco.mj_step(m, d)
             self.sensors.accumulate(d, self._held_body())
         obs, true = self._observe()
-        status = self.monitor.update(obs["wrench"], obs["tactile"], obs["pressure"])
-        if status.fault is not None:  # the episode cannot start on an impossible reading
-            self._outcome = Outcome.FAULT
+        status = self.judge.start(obs)  # the episode cannot start on an impossible reading
         return obs, self._info(status, true)
+
+    @property
+    def _outcome(self) -> Outcome:
+        return self.judge.outcome
 
     def step(self, action):
         """Execute one 0.1 s control step; returns (obs, reward, terminated, truncated, info)."""
@@ -309,14 +303,11 @@ class CabinetEnv(gym.Env):
         self._run_period(record=True)
         self._step_count += 1
         obs, true = self._observe()
-        status = self.monitor.update(obs["wrench"], obs["tactile"], obs["pressure"])
+        status = self.judge.measure(obs)
         succeeded = self._check_success()
         sim_time = self._step_count * CONTROL_DT
-        self._outcome = classify_outcome(succeeded, status.exceeded, sim_time,
-                                         timeout_s=self.max_episode_steps * CONTROL_DT,
-                                         fault=status.fault is not None)
-        terminated = self._outcome in TERMINAL_OUTCOMES
-        truncated = self._outcome == Outcome.TIMEOUT
+        terminated, truncated = self.judge.judge(status, succeeded, sim_time,
+                                                 timeout_s=self.max_episode_steps * CONTROL_DT)
         reward = 1.0 if self._outcome == Outcome.SUCCESS else 0.0
         return obs, reward, terminated, truncated, self._info(status, true)
 

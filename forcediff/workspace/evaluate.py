@@ -24,10 +24,8 @@ same checkpoint and settings (``OUT/evaluation.json`` records them) and refuses 
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -46,9 +44,9 @@ from forcediff.analysis.records import (
 )
 from forcediff.arguments import checked_int
 from forcediff.modalities import ablation_name
-from forcediff.task import eval_seed
+from forcediff.task import DEFAULT_ENV, eval_seed
+from forcediff.workers import process_pool, resolve_device, resolve_workers, set_worker_threads, spawn_context
 
-DEFAULT_ENV: dict[str, Any] = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True}
 VIDEO_DIR = "videos"
 OUTCOME_HOLD_S = 1.5
 """Seconds the last frame of an evaluation video is held with the outcome in its header."""
@@ -193,15 +191,6 @@ def policy_agent(checkpoint: str, device: str = "auto", seed: int = 0, num_infer
     return agent
 
 
-def resolve_device(device: str) -> str:
-    """``auto`` -> ``cuda`` when a GPU is present, else ``cpu``; other names unchanged."""
-    if device == "auto":
-        import torch
-
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return str(device)
-
-
 def _build(spec, **kwargs):
     if callable(spec) and not isinstance(spec, Mapping):
         return spec(**kwargs)
@@ -240,10 +229,7 @@ Task = tuple  # (job, scene index, max_steps, video, latency_steps)
 def _init_worker(env_spec, threads: int = 1, tasks: list | None = None, counter=None, results=None) -> None:
     """Set up a worker: its env spec, thread count and (with several workers) the shared task
     list, the shared next-task counter and the queue its results go to."""
-    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
-    import torch
-
-    torch.set_num_threads(threads)
+    set_worker_threads(threads)
     _WORKER.clear()
     _WORKER.update(env_spec=env_spec, agents={}, envs=[], tasks=tasks, counter=counter, results=results)
 
@@ -460,14 +446,6 @@ def resolve_envs_per_worker(envs_per_worker, n_tasks: int, n_workers: int) -> in
     return max(1, min(int(envs_per_worker), -(-n_tasks // max(1, n_workers))))
 
 
-def resolve_workers(workers) -> int:
-    if workers in (None, "auto"):
-        return max(1, os.cpu_count() or 1)
-    if int(workers) < 0:
-        raise EvaluationError(f"workers must be >= 0 or 'auto', got {workers}")
-    return max(1, int(workers))
-
-
 def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto",
              max_steps: int | None = None, n_videos: int = 2, latency_steps: int = 0,
              resume: bool = False, progress: bool = True, first_scene: int = 0,
@@ -519,7 +497,7 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
                 tasks.append((job, i, max_steps, i - first_scene < n_videos, latency_steps))
     # interleave policies scene by scene, so a partial run has every policy on the same scenes
     tasks.sort(key=lambda t: (t[1], [j.name for j in jobs].index(t[0].name)))
-    n_workers = min(resolve_workers(workers), max(1, len(tasks)))
+    n_workers = min(resolve_workers(workers, error=EvaluationError), max(1, len(tasks)))
     n_slots = resolve_envs_per_worker(envs_per_worker, len(tasks), n_workers)
     bar = tqdm(total=len(tasks), desc=f"evaluating {len(jobs)} policy(ies) x {n_scenes} scenes", unit="ep",
                disable=not progress, dynamic_ncols=True)
@@ -534,13 +512,12 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
 
     try:
         if n_workers <= 1:
-            _init_worker(env, max(1, os.cpu_count() or 1), tasks, mp.Value("q", 0))
+            _init_worker(env, max(1, os.cpu_count() or 1), tasks, spawn_context().Value("q", 0))
             _run_slots(n_slots, report=done)
         elif tasks:
-            ctx = mp.get_context("spawn")
+            ctx = spawn_context()
             results, counter = ctx.Queue(), ctx.Value("q", 0)
-            with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker,
-                                     initargs=(env, 1, tasks, counter, results)) as pool:
+            with process_pool(n_workers, _init_worker, (env, 1, tasks, counter, results)) as pool:
                 futs = [pool.submit(_run_slots, n_slots) for _ in range(n_workers)]
                 try:
                     _collect(futs, results, done)

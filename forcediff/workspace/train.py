@@ -38,6 +38,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from forcediff.modalities import ABLATIONS, ablation_name
+from forcediff.task import DEFAULT_ENV
+from forcediff.workers import resolve_device
 from forcediff.workspace.checkpoint import (
     CheckpointError,
     build_policy,
@@ -150,17 +152,6 @@ class Dist:
             torch.distributed.all_reduce(t)
             total, count = float(t[0]), float(t[1])
         return total / max(count, 1.0)
-
-
-def resolve_device(name: str, local_rank: int = 0) -> torch.device:
-    """``auto`` = CUDA (this rank's GPU) when present, else CPU."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError(f"training.device={name} but CUDA is not available; use training.device=cpu")
-    if name == "cuda":
-        return torch.device("cuda", local_rank)
-    return torch.device(name)
 
 
 def init_distributed(c: TrainConfig) -> Dist:
@@ -677,7 +668,6 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
 def make_evaluator(c: TrainConfig, run_dir: Path):
     """The run's :class:`~forcediff.workspace.train_eval.TrainingEvaluator` (inactive unless
     ``training.eval_every`` is set; only rank 0 runs it)."""
-    from forcediff.workspace.evaluate import DEFAULT_ENV
     from forcediff.workspace.train_eval import TrainingEvaluator
 
     s = c.training.eval_scenes

@@ -12,14 +12,14 @@ late chunk skipping the steps already past.
 
 import hydra
 
-from forcediff.hardware.config import DeployConfig, register, to_dataclass
+from forcediff.sessions.config import DeployConfig, register, to_dataclass
 
 register()
 
 
 @hydra.main(version_base=None, config_name="deploy")
 def main(cfg) -> None:
-    from forcediff.hardware.session import run_deploy
+    from forcediff.sessions.deploy import run_deploy
 
     run_deploy(to_dataclass(cfg, DeployConfig))
 

@@ -14,14 +14,14 @@ and notebook apply. resume=true (default) skips finished (policy, scene) pairs.
 
 import hydra
 
-from forcediff.hardware.config import RealEvalConfig, register, to_dataclass
+from forcediff.sessions.config import RealEvalConfig, register, to_dataclass
 
 register()
 
 
 @hydra.main(version_base=None, config_name="real_eval")
 def main(cfg) -> None:
-    from forcediff.hardware.session import run_real_eval
+    from forcediff.sessions.real_eval import run_real_eval
 
     summaries = run_real_eval(to_dataclass(cfg, RealEvalConfig))
     for name, s in summaries.items():

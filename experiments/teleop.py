@@ -16,14 +16,14 @@ import json
 
 import hydra
 
-from forcediff.hardware.config import TeleopConfig, register, to_dataclass
+from forcediff.sessions.config import TeleopConfig, register, to_dataclass
 
 register()
 
 
 @hydra.main(version_base=None, config_name="teleop")
 def main(cfg) -> None:
-    from forcediff.hardware.session import run_teleop
+    from forcediff.sessions.teleop import run_teleop
 
     report = run_teleop(to_dataclass(cfg, TeleopConfig))
     print(json.dumps({k: v for k, v in report.items() if k != "episodes"}))

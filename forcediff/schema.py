@@ -248,6 +248,54 @@ def validate_step_arrays(arrays: Mapping[str, np.ndarray], keys=None, leading: i
     return int(lead_shape[0]) if lead_shape else 0
 
 
+def _dtype_kind(x) -> str:
+    """numpy's dtype kind ('u', 'i', 'f', 'b', ...) of a numpy array or a torch tensor."""
+    if hasattr(x, "is_floating_point"):   # a torch tensor, without importing torch here
+        if x.is_floating_point():
+            return "f"
+        return "u" if str(x.dtype) == "torch.uint8" else ("b" if str(x.dtype) == "torch.bool" else "i")
+    return np.asarray(x).dtype.kind
+
+
+def validate_obs_batch(obs, n_obs_steps: int, array_type: type | None = None) -> int:
+    """Check a batch of observation histories, each key (B, n_obs_steps, *Field.shape), and
+    return B. Image keys must be uint8, signals any float dtype (values are not checked here;
+    see :data:`VALUE_RANGES`).
+
+    Args:
+        obs: key -> array or tensor for every key of :data:`OBS_KEYS`.
+        n_obs_steps: the second (history) axis' size.
+        array_type: when given, the type every value must be (e.g. ``torch.Tensor``).
+
+    Raises:
+        SchemaError: naming the missing key, wrong type, shape, dtype or batch size.
+    """
+    if not hasattr(obs, "keys"):
+        raise SchemaError(f"observations must be a dict of tensors, got {type(obs).__name__}")
+    missing = [k for k in OBS_KEYS if k not in obs]
+    if missing:
+        raise SchemaError(f"missing observation key(s) {missing}; expected {list(OBS_KEYS)}")
+    batch = None
+    for k in OBS_KEYS:
+        x, field = obs[k], OBS_FIELDS[k]
+        if array_type is not None and not isinstance(x, array_type):
+            raise SchemaError(f"key '{k}': expected a {array_type.__module__}.{array_type.__name__}, "
+                              f"got {type(x).__name__}")
+        want = ("B", n_obs_steps, *field.shape)
+        if x.ndim != len(want) or x.shape[1] != n_obs_steps or tuple(x.shape[2:]) != field.shape:
+            raise SchemaError(f"key '{k}': shape {tuple(x.shape)}, expected {want}")
+        kind = _dtype_kind(x)
+        if field.dtype.kind == "u" and kind != "u":
+            raise SchemaError(f"key '{k}': dtype {x.dtype}, expected uint8")
+        if field.dtype.kind == "f" and kind != "f":
+            raise SchemaError(f"key '{k}': dtype {x.dtype}, expected a float dtype ({field.unit})")
+        if batch is None:
+            batch = x.shape[0]
+        elif x.shape[0] != batch:
+            raise SchemaError(f"key '{k}': batch size {x.shape[0]} differs from {batch} of the other keys")
+    return int(batch)
+
+
 # --------------------------------------------------------------------------------------
 # Quaternion helpers (x, y, z, w everywhere in forcediff)
 # --------------------------------------------------------------------------------------

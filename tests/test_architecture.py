@@ -14,15 +14,19 @@ PACKAGE = Path(__file__).resolve().parents[1] / "forcediff"
 
 FORBIDDEN: dict[str, tuple[str, ...]] = {
     "schema": ("*",),
-    "sim": ("workspace", "hardware"),
-    "model": ("sim", "hardware", "workspace"),
-    "data": ("model", "sim", "hardware", "workspace"),
-    "analysis": ("model", "sim", "hardware", "workspace"),
-    "rollout": ("sim", "hardware", "workspace"),
+    "hardware": ("sim", "workspace", "analysis", "sessions"),
+    "sim": ("workspace", "hardware", "sessions"),
+    "model": ("sim", "hardware", "workspace", "sessions"),
+    "data": ("model", "sim", "hardware", "workspace", "sessions"),
+    "analysis": ("model", "sim", "hardware", "workspace", "sessions"),
+    "rollout": ("sim", "hardware", "workspace", "sessions"),
+    "workspace": ("hardware", "sessions"),
 }
 """room -> rooms it must not import (``*``: nothing of the package but itself)."""
 
-ALLOWED: dict[str, tuple[str, ...]] = {}
+ALLOWED: dict[str, tuple[str, ...]] = {
+    "hardware": ("schema", "tactile", "safety", "task"),
+}
 """room -> the only other rooms it may import (a backend: drivers over the shared contract)."""
 
 
@@ -97,7 +101,8 @@ def test_rules_name_existing_rooms():
              if (p.suffix == ".py" and p.stem != "__init__") or (p / "__init__.py").exists()}
     named = set(FORBIDDEN) | set(ALLOWED) | {r for v in ALLOWED.values() for r in v}
     assert named <= rooms, sorted(named - rooms)
-    assert {"schema", "hardware", "sim", "model", "data", "analysis", "rollout", "workspace"} <= rooms
+    assert {"schema", "hardware", "sim", "model", "data", "analysis", "rollout", "workspace",
+            "sessions"} <= rooms
 
 
 @pytest.mark.parametrize("src", sorted(set(FORBIDDEN) | set(ALLOWED)))

@@ -89,7 +89,10 @@ def test_fixed_maps_camera_tactile_pressure():
                                atol=1e-7)
     forces = np.random.default_rng(1).normal(0, 2, (3, 2, 49, 3)).astype(np.float32)
     want = tactile_image(forces).astype(np.float32) / 127.5 - 1.0
-    np.testing.assert_array_equal(norm.normalize("tactile", torch.as_tensor(forces)).numpy(), want)
+    img = torch.as_tensor(tactile_image(forces))
+    np.testing.assert_array_equal(norm.normalize("tactile", img).numpy(), want)
+    with pytest.raises(ValueError, match="raw taxel forces"):   # one owner of the image transform
+        norm.normalize("tactile", torch.as_tensor(forces))
     kpa = torch.tensor([[0.0], [-6.0], [-7.0], [-30.0]])
     np.testing.assert_array_equal(norm.normalize("pressure", binary_pressure(kpa)).numpy().ravel(),
                                   [-1, -1, 1, 1])

@@ -14,9 +14,9 @@ key             input (what ``normalize`` gets)  mapping
                                                :func:`forcediff.schema.binary_pressure`)
 ``camera``      (..., 128, 128, 3) uint8       x / 255 -> [0, 1] (ImageNet statistics are
                                                the encoder's job, only when pretrained)
-``tactile``     (..., 20, 5, 3) uint8 image    x / 127.5 - 1 -> [-1, 1]; raw forces
-                or (..., 2, 49, 3) N           (..., 2, 49, 3) are first encoded with
-                                               :func:`forcediff.tactile.tactile_image_torch`
+``tactile``     (..., 20, 5, 3) uint8 image    x / 127.5 - 1 -> [-1, 1] (the policy's
+                                               ``normalize_obs`` encodes raw forces with
+                                               :func:`forcediff.tactile.tactile_image_torch`)
 ==============  =============================  ======================================
 
 'limits' follows Diffusion Policy's normaliser: ``y = scale * x + offset`` with
@@ -146,9 +146,9 @@ class Normalizer(nn.Module):
             return x.float() / 255.0
         if key == "tactile":
             if tuple(x.shape[-3:]) == ALL_FIELDS["tactile"].shape:
-                from forcediff.tactile import tactile_image_torch
-
-                x = tactile_image_torch(x)
+                raise ValueError("Normalizer.normalize('tactile'): got raw taxel forces (..., 2, 49, 3); "
+                                 "it maps the tactile image (forcediff.tactile.tactile_image_torch, as "
+                                 "DiffusionPolicy.normalize_obs does)")
             return x.float() / 127.5 - 1.0
         raise KeyError(f"Normalizer has no map for key '{key}'; known: "
                        f"{list(FITTED_KEYS) + list(FIXED_KEYS)}")

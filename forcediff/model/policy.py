@@ -13,12 +13,14 @@ key                   shape, dtype                         what the policy does 
 ``action``            (B, horizon, 8) float (training)     normalised, the diffusion target
 ====================  ===================================  =====================================
 
-To = n_obs_steps = 2, horizon = 16, predicted from the first observation frame. The tactile
-image, the binary pressure and all normalisation are derived here, in :meth:`normalize_obs`
-(the normaliser is a submodule, so it travels in ``state_dict``); modality masks are applied in
-:meth:`ObsEncoder.apply_masks`. ``predict_action`` returns the n_action_steps = 8 actions that
-start at the current step (horizon indices n_obs_steps − 1 … n_obs_steps + 6, as Diffusion
-Policy executes), with unit quaternions in the canonical hemisphere and the gripper in {0, 1}.
+To = n_obs_steps = 2, horizon = 16, predicted from the first observation frame. The input
+pipeline has one place: :meth:`normalize_obs` checks the raw tensors against the schema
+(:func:`forcediff.schema.validate_obs_batch`), derives the tactile image and the binary
+pressure and normalises (the normaliser is a submodule, so it travels in ``state_dict``);
+modality masks are then applied in :meth:`ObsEncoder.apply_masks`. ``predict_action``
+returns the n_action_steps = 8 actions that start at the current step (horizon indices
+n_obs_steps − 1 … n_obs_steps + 6, as Diffusion Policy executes), with unit quaternions in the
+canonical hemisphere and the gripper in {0, 1}.
 
 Sampling defaults to DDIM with 10 steps (``scheduler="ddpm"``, ``num_inference_steps=100`` for
 ancestral DDPM). :meth:`DiffusionPolicy.compile_networks` optionally compiles the encoder and
@@ -58,13 +60,13 @@ from forcediff.schema import (
     HORIZON,
     N_ACTION_STEPS,
     N_OBS_STEPS,
-    OBS_FIELDS,
     OBS_KEYS,
     VALUE_RANGES,
     SchemaError,
     binary_pressure,
     canonicalize_quat,
     check_values,
+    validate_obs_batch,
 )
 from forcediff.tactile import tactile_image_torch
 
@@ -245,7 +247,7 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         Raises:
             SchemaError: a key is missing or has the wrong shape or dtype (the key is named).
         """
-        check_obs(obs, self.n_obs_steps)
+        validate_obs_batch(obs, self.n_obs_steps, torch.Tensor)
         dev = self.device
         x = {k: obs[k].to(dev, non_blocking=True) for k in OBS_KEYS}
         n = self.normalizer
@@ -352,7 +354,7 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         """The whole sampled horizon behind :meth:`predict_action`: (B, horizon, 8) actions
         from the first observation step on (Diffusion Policy's ``action_pred``), post-processed
         the same way; ``predict_action`` is its slice from step ``n_obs_steps - 1``."""
-        check_obs(obs, self.n_obs_steps)
+        validate_obs_batch(obs, self.n_obs_steps, torch.Tensor)
         check_visible_values(obs, self.visible_keys)
         nobs = self.normalize_obs(obs)
         with self._autocast(self.inference_dtype == "bfloat16"):
@@ -372,36 +374,6 @@ def check_visible_values(obs: dict[str, torch.Tensor], keys) -> None:
     checked = [k for k in keys if k in VALUE_RANGES]
     check_values({k: obs[k].detach().to("cpu", torch.float64).numpy() for k in checked}, checked,
                  context="predict_action: visible input ")
-
-
-def check_obs(obs, n_obs_steps: int) -> int:
-    """Check raw observations against the schema with (B, n_obs_steps) leading axes; return B.
-
-    Raises:
-        SchemaError: naming the missing key, wrong shape, dtype or batch size.
-    """
-    if not hasattr(obs, "keys"):
-        raise SchemaError(f"observations must be a dict of tensors, got {type(obs).__name__}")
-    missing = [k for k in OBS_KEYS if k not in obs]
-    if missing:
-        raise SchemaError(f"missing observation key(s) {missing}; expected {list(OBS_KEYS)}")
-    batch = None
-    for k in OBS_KEYS:
-        x, field = obs[k], OBS_FIELDS[k]
-        if not isinstance(x, torch.Tensor):
-            raise SchemaError(f"key '{k}': expected a torch.Tensor, got {type(x).__name__}")
-        want = ("B", n_obs_steps, *field.shape)
-        if x.ndim != len(want) or x.shape[1] != n_obs_steps or tuple(x.shape[2:]) != field.shape:
-            raise SchemaError(f"key '{k}': shape {tuple(x.shape)}, expected {want}")
-        if field.dtype.kind == "u" and x.dtype != torch.uint8:
-            raise SchemaError(f"key '{k}': dtype {x.dtype}, expected torch.uint8")
-        if field.dtype.kind == "f" and not x.is_floating_point():
-            raise SchemaError(f"key '{k}': dtype {x.dtype}, expected a float tensor ({field.unit})")
-        if batch is None:
-            batch = x.shape[0]
-        elif x.shape[0] != batch:
-            raise SchemaError(f"key '{k}': batch size {x.shape[0]} differs from {batch} of the other keys")
-    return int(batch)
 
 
 def _plain(v):

@@ -309,7 +309,7 @@ def _run_slots(envs_per_worker: int, report: Callable[[dict], None] | None = Non
     return run_lockstep([_env(s) for s in range(envs_per_worker)], next_episode)
 
 
-def _done(job: PolicyJob, index: int, max_steps) -> bool:
+def episode_recorded(job: PolicyJob, index: int, max_steps) -> bool:
     """A finished record of this scene, same checkpoint (content id where known) and step
     limit, already exists."""
     p = episode_path(job.out, index)
@@ -392,7 +392,7 @@ def prepare_output(job: PolicyJob, identity: dict, resume: bool) -> None:
         for p in sorted((out / "episodes").glob("episode_*.npz")):
             try:
                 meta = read_record(p).meta
-            except Exception:  # noqa: BLE001 - an unreadable record is redone by _done
+            except Exception:  # noqa: BLE001 - an unreadable record is redone (episode_recorded)
                 continue
             wrote.add((str(meta.get("checkpoint")), str(meta.get("max_steps"))))
         want = (str(identity.get("checkpoint")), str(identity["config"].get("max_steps")))
@@ -409,8 +409,8 @@ def prepare_output(job: PolicyJob, identity: dict, resume: bool) -> None:
 
 def recorded_scenes(job: PolicyJob, scenes, max_steps: int | None = None) -> list[int]:
     """The scene indices of ``scenes`` whose records ``evaluate(..., resume=True)`` keeps for
-    ``job`` (see :func:`_done`)."""
-    return [i for i in scenes if _done(job, i, max_steps)]
+    ``job`` (see :func:`episode_recorded`)."""
+    return [i for i in scenes if episode_recorded(job, i, max_steps)]
 
 
 def _collect(futs, results, done: Callable[[dict], None], poll_s: float = 0.2) -> None:
@@ -493,7 +493,7 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
             for p in stale.glob("episode_*.npz"):
                 p.unlink()
         for i in scenes:
-            if not (resume and _done(job, i, max_steps)):
+            if not (resume and episode_recorded(job, i, max_steps)):
                 tasks.append((job, i, max_steps, i - first_scene < n_videos, latency_steps))
     # interleave policies scene by scene, so a partial run has every policy on the same scenes
     tasks.sort(key=lambda t: (t[1], [j.name for j in jobs].index(t[0].name)))

@@ -12,17 +12,19 @@ import pytest
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import forcediff.hardware._flexivrdk_standin as rdk  # noqa: E402
-from forcediff.hardware.config import (  # noqa: E402
+from forcediff.hardware.config import FlexivConfig  # noqa: E402
+from forcediff.hardware.keyboard import KeyboardInput  # noqa: E402
+from forcediff.schema import CONTROL_DT  # noqa: E402
+from forcediff.sessions.config import (  # noqa: E402
     DeployConfig,
-    FlexivConfig,
     RealEvalConfig,
     SimConfig,
     TeleopConfig,
     to_dataclass,
 )
-from forcediff.hardware.keyboard import KeyboardInput  # noqa: E402
-from forcediff.hardware.session import run_deploy, run_real_eval, run_teleop  # noqa: E402
-from forcediff.schema import CONTROL_DT  # noqa: E402
+from forcediff.sessions.deploy import run_deploy  # noqa: E402
+from forcediff.sessions.real_eval import run_real_eval  # noqa: E402
+from forcediff.sessions.teleop import run_teleop  # noqa: E402
 
 
 class ScriptedKeyboard(KeyboardInput):

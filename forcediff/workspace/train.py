@@ -433,23 +433,49 @@ def _run_dir(c: TrainConfig, dist: Dist) -> Path:
     return Path(dist.broadcast_object(str(run_dir) if run_dir else None))
 
 
-def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
-    from forcediff.data.normalizer import Normalizer
-    from forcediff.data.replay_buffer import ReplayBuffer
-    from forcediff.model.ema import EMAModel
+@dataclass
+class TrainingRun:
+    """Everything one training job holds while it runs (built by :func:`_setup`)."""
 
-    t_start = time.perf_counter()
-    main = dist.is_main
-    run_dir = _run_dir(c, dist)
-    ckpt_dir = run_dir / CHECKPOINT_DIR
-    name = ablation_name(OmegaConf.to_container(cfg.modalities))
-    modalities = dict(ABLATIONS[name])
-    resolved_yaml = OmegaConf.to_yaml(cfg, resolve=True)
-    if main:
-        (run_dir / RESOLVED_CONFIG).write_text(resolved_yaml)
-    log(f"ablation {name} {modalities}, scale {c.scale_name}, task {c.task.name}, device {dist.device}, "
-        f"world size {dist.world_size}, run dir {run_dir}", dist.rank)
-    paper_on_cpu = c.scale_name == "paper" and dist.device.type == "cpu"
+    cfg: DictConfig
+    c: TrainConfig
+    dist: Dist
+    run_dir: Path
+    name: str
+    modalities: dict[str, bool]
+    resolved_yaml: str
+    policy: Any
+    data_path: Path
+    buffer: Any
+    train_eps: list[int]
+    val_eps: list[int]
+    val_data: Any
+    normalizer: Any
+    batches: Any
+    steps_per_epoch: int
+    total_steps: int
+    optimizer: Any
+    scheduler: Any
+    ema: Any
+    model: torch.nn.Module
+    paper_on_cpu: bool
+    epoch0: int = 0
+    global_step: int = 0
+    best_val: float = math.inf
+    wandb_id: str | None = None
+
+    @property
+    def ckpt_dir(self) -> Path:
+        return self.run_dir / CHECKPOINT_DIR
+
+    @property
+    def eval_policy(self):
+        """The policy validation, evaluation and the best export use (EMA weights when on)."""
+        return self.ema.averaged_model if self.ema is not None else self.policy
+
+
+def _warn_about_device(c: TrainConfig, dist: Dist, name: str, paper_on_cpu: bool) -> None:
+    """The start-up warnings: bf16 on a CPU without native bf16, paper scale on a CPU."""
     if c.training.bf16 and dist.device.type == "cpu" and not cpu_has_native_bf16():
         log("training.bf16=true on a CPU without native bf16 (no AVX-512 BF16 / AMX): its bf16 "
             "convolutions run a reference kernel tens of times slower than fp32; set "
@@ -460,11 +486,28 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
             "per step on a 2-core CPU; the expected duration follows once the dataset is loaded). "
             f"For a CPU run use scale=smoke: python train.py +ablation={name} scale=smoke", dist.rank)
 
-    # ---- policy first: a wrong argument fails before any data work
+
+def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
+    """Run directory, policy (built first: a wrong argument fails before any data work), data,
+    normaliser, optimiser, schedule, EMA and the (DDP-wrapped) loss module, in that order."""
+    from forcediff.data.normalizer import Normalizer
+    from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.model.ema import EMAModel
+
+    run_dir = _run_dir(c, dist)
+    name = ablation_name(OmegaConf.to_container(cfg.modalities))
+    modalities = dict(ABLATIONS[name])
+    resolved_yaml = OmegaConf.to_yaml(cfg, resolve=True)
+    if dist.is_main:
+        (run_dir / RESOLVED_CONFIG).write_text(resolved_yaml)
+    log(f"ablation {name} {modalities}, scale {c.scale_name}, task {c.task.name}, device {dist.device}, "
+        f"world size {dist.world_size}, run dir {run_dir}", dist.rank)
+    paper_on_cpu = c.scale_name == "paper" and dist.device.type == "cpu"
+    _warn_about_device(c, dist, name, paper_on_cpu)
+
     torch.manual_seed(c.seed)
     policy = build_policy(cfg.policy, modalities)
 
-    # ---- data
     data_path = ensure_task_dataset(c, dist)
     buffer = ReplayBuffer.open(data_path, mode="r")
     episodes = select_episodes(buffer, c)
@@ -478,7 +521,6 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     policy.set_normalizer(normalizer)
     policy.to(dist.device)
 
-    # ---- optimisation
     batches = train_data.batches(c.data.batch_size, shuffle=True, seed=c.seed, rank=dist.rank,
                                  world_size=dist.world_size)
     steps_per_epoch = len(batches)
@@ -501,167 +543,204 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
         model = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
             find_unused_parameters=c.distributed.find_unused_parameters)
+    return TrainingRun(cfg, c, dist, run_dir, name, modalities, resolved_yaml, policy, data_path, buffer,
+                       train_eps, val_eps, val_data, normalizer, batches, steps_per_epoch, total_steps,
+                       optimizer, scheduler, ema, model, paper_on_cpu)
 
-    # ---- resume
-    epoch0, global_step, best_val = 0, 0, math.inf
-    wandb_id = None
+
+def _resume(run: TrainingRun) -> None:
+    """Continue ``checkpoints/latest.pt`` exactly: weights, EMA, optimiser, schedule, progress,
+    sampler position and every rank's RNG state (or reseed when the world size changed)."""
+    dist, latest = run.dist, run.ckpt_dir / LATEST
+    if dist.is_main:
+        for p in remove_stale_temp(latest) + remove_stale_temp(run.ckpt_dir / BEST):
+            log(f"resume: removed {p.name}, left by a save that was interrupted")
+    if not latest.exists():
+        raise CheckpointError(f"resume=true but {latest} does not exist; give the run to continue "
+                              "with run_dir=PATH (its checkpoints/latest.pt is read)")
+    ck = load_checkpoint(latest, map_location=dist.device)
+    if dict(ck["modalities"]) != run.modalities:
+        raise CheckpointError(f"resume: {latest} was trained with modalities {dict(ck['modalities'])}, "
+                              f"this run asks for {run.modalities} (+ablation={run.name})")
+    try:
+        run.policy.load_state_dict(ck["model"])
+    except RuntimeError as err:
+        raise CheckpointError(f"resume: the weights in {latest} do not fit the policy this config "
+                              f"builds: {str(err).splitlines()[0][:300]}") from err
+    if run.ema is not None and ck.get("ema_model") is not None:
+        run.ema.averaged_model.load_state_dict(ck["ema_model"])
+        run.ema.load_state_dict(ck["ema_state"])
+    run.optimizer.load_state_dict(ck["optimizer"])
+    run.scheduler.load_state_dict(ck["lr_scheduler"])
+    prog = ck["progress"]
+    run.epoch0, run.global_step = int(prog["epoch"]), int(prog["global_step"])
+    run.best_val = float(prog["best_val_loss"])
+    run.wandb_id = ck.get("wandb_run_id")
+    if "sampler" in prog:
+        run.batches.load_state_dict(prog["sampler"])  # same windows, batch size and world size
+    rngs = ck["rng"]
+    if len(rngs) == dist.world_size:
+        set_rng_state(rngs[dist.rank])
+    else:
+        log(f"resume: checkpoint has RNG states of {len(rngs)} ranks, this run has "
+            f"{dist.world_size}: reseeding (not bit-exact)", dist.rank)
+        torch.manual_seed(run.c.seed + 7919 * (dist.rank + 1) + run.epoch0)
+    log(f"resumed from {latest} at epoch {run.epoch0} (step {run.global_step})", dist.rank)
+
+
+def _train_epoch(run: TrainingRun, epoch: int, logger: "WandbLogger",
+                 measured_eta: bool) -> tuple[float, bool]:
+    """One epoch of optimiser steps; returns (mean training loss over all ranks, whether the
+    paper-scale duration has been measured and logged)."""
+    c, dist = run.c, run.dist
+    run.model.train()
+    total, count = 0.0, 0
+    run.batches.set_epoch(epoch)
+    bar = _progress(iter_limited(run.batches, run.steps_per_epoch), run.steps_per_epoch,
+                    f"epoch {epoch + 1}/{c.training.num_epochs}", c.logging.progress_bar and dist.is_main)
+    t_epoch = time.perf_counter()
+    for i, batch in enumerate(bar):
+        batch = to_device(batch, dist.device)
+        loss = run.model(batch)  # bf16 autocast inside the policy when training.bf16 (train_bf16)
+        run.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if c.training.grad_clip_norm is not None:
+            torch.nn.utils.clip_grad_norm_(run.policy.parameters(), c.training.grad_clip_norm)
+        run.optimizer.step()
+        run.scheduler.step()
+        if run.ema is not None:
+            run.ema.step(run.policy)
+        run.global_step += 1
+        lv = float(loss.detach())
+        total, count = total + lv, count + 1
+        if hasattr(bar, "set_postfix"):
+            bar.set_postfix(loss=f"{lv:.4f}", lr=f"{run.scheduler.get_last_lr()[0]:.2e}")
+        logger.log({"train/loss": lv, "train/lr": run.scheduler.get_last_lr()[0]}, run.global_step)
+        if not measured_eta and dist.is_main and i == 4 and run.paper_on_cpu:
+            per = (time.perf_counter() - t_epoch) / 5
+            log(f"measured {per:.2f} s per step: the {run.total_steps} steps of this run need about "
+                f"{per * run.total_steps / 3600:.1f} h on this machine (scale=smoke runs in minutes)")
+            measured_eta = True
+    return dist.mean(total, count), measured_eta
+
+
+def checkpoint_payload(run: TrainingRun, epoch: int, metrics: dict[str, float], rngs: list,
+                       wandb_run_id: str | None) -> dict:
+    """What ``latest.pt`` / ``best.pt`` hold after ``epoch`` epochs (plain data only)."""
+    ema = run.ema
+    return {
+        "config_yaml": run.resolved_yaml, "modalities": run.modalities,
+        "model": run.policy.state_dict(),
+        "ema_model": ema.averaged_model.state_dict() if ema is not None else None,
+        "ema_state": ema.state_dict() if ema is not None else None,
+        "normalizer": run.normalizer.state_dict(),
+        "optimizer": run.optimizer.state_dict(), "lr_scheduler": run.scheduler.state_dict(),
+        "shapes": shape_metadata(run.policy), "rng": rngs,
+        "progress": {"epoch": epoch + 1, "global_step": run.global_step, "best_val_loss": run.best_val,
+                     "sampler": {**run.batches.state_dict(), "epoch": epoch + 1, "position": 0}},
+        "metrics": {k: float(v) for k, v in metrics.items()},
+        "forcediff_version": _version(), "torch_version": str(torch.__version__),
+        "wandb_run_id": wandb_run_id,
+        "dataset": {"path": str(run.data_path), "train_episodes": run.train_eps, "val_episodes": run.val_eps},
+    }
+
+
+def _save_checkpoints(run: TrainingRun, epoch: int, metrics: dict[str, float], logger: "WandbLogger",
+                      want_latest: bool, improved: bool) -> None:
+    """``latest`` (when due), ``best`` (when the validation loss improved; a link to latest
+    when both are written) and the pickle-free best export; the RNG states come from every rank."""
+    rngs = run.dist.all_gather_object(rng_state())
+    if not run.dist.is_main:
+        return
+    payload = checkpoint_payload(run, epoch, metrics, rngs, logger.run_id)
+    ckpt_dir = run.ckpt_dir
+    if want_latest:
+        save_checkpoint(payload, ckpt_dir / LATEST)
+    if improved and want_latest:
+        link_checkpoint(ckpt_dir / LATEST, ckpt_dir / BEST)  # same bytes, written once
+    elif improved:
+        save_checkpoint(payload, ckpt_dir / BEST)
+    if improved:
+        export_best(run.eval_policy, ckpt_dir / BEST_EXPORT, run.cfg, payload)
+
+
+def _write_summary(run: TrainingRun, history: list, last_train: float, val_loss: float,
+                   digests: list, t_start: float) -> None:
+    """``summary.json`` (rank 0): losses, timings, the episodes trained on, weight digests."""
+    c, ckpt_dir = run.c, run.ckpt_dir
+    outcomes = run.buffer.meta_values("outcome")
+    summary = {
+        "ablation": run.name, "modalities": run.modalities, "scale": c.scale_name, "seed": c.seed,
+        "world_size": run.dist.world_size, "device": str(run.dist.device),
+        "epochs": c.training.num_epochs, "start_epoch": run.epoch0, "global_step": run.global_step,
+        "steps_per_epoch": run.steps_per_epoch, "history": history,
+        "final_train_loss": last_train, "final_val_loss": val_loss, "best_val_loss": run.best_val,
+        "dataset": str(run.data_path), "train_episodes": run.train_eps, "val_episodes": run.val_eps,
+        "episode_outcomes": {str(i): outcomes[i] for i in run.train_eps + run.val_eps},
+        "rank_weight_digests": digests, "wall_time_s": time.perf_counter() - t_start,
+        "checkpoints": {k: str(ckpt_dir / f) if (ckpt_dir / f).exists() else None
+                        for k, f in (("latest", LATEST), ("best", BEST), ("best_export", BEST_EXPORT))},
+    }
+    (run.run_dir / SUMMARY).write_text(json.dumps(summary, indent=2, default=float))
+    if len(set(digests)) != 1:
+        raise RuntimeError(f"DDP ranks ended with different weights: {digests}")
+    log(f"done in {summary['wall_time_s']:.0f} s: final train loss {last_train:.5g}, best val loss "
+        f"{run.best_val:.5g}; checkpoints in {ckpt_dir}")
+
+
+def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
+    """Set up, resume or seed, then epochs of training, validation, evaluation and checkpoints;
+    the summary last. See the module docstring for the order of work."""
+    t_start = time.perf_counter()
+    run = _setup(cfg, c, dist)
     if c.resume:
-        latest = ckpt_dir / LATEST
-        if main:
-            for p in remove_stale_temp(latest) + remove_stale_temp(ckpt_dir / BEST):
-                log(f"resume: removed {p.name}, left by a save that was interrupted")
-        if not latest.exists():
-            raise CheckpointError(f"resume=true but {latest} does not exist; give the run to continue "
-                                  "with run_dir=PATH (its checkpoints/latest.pt is read)")
-        ck = load_checkpoint(latest, map_location=dist.device)
-        if dict(ck["modalities"]) != modalities:
-            raise CheckpointError(f"resume: {latest} was trained with modalities {dict(ck['modalities'])}, "
-                                  f"this run asks for {modalities} (+ablation={name})")
-        try:
-            policy.load_state_dict(ck["model"])
-        except RuntimeError as err:
-            raise CheckpointError(f"resume: the weights in {latest} do not fit the policy this config "
-                                  f"builds: {str(err).splitlines()[0][:300]}") from err
-        if ema is not None and ck.get("ema_model") is not None:
-            ema.averaged_model.load_state_dict(ck["ema_model"])
-            ema.load_state_dict(ck["ema_state"])
-        optimizer.load_state_dict(ck["optimizer"])
-        scheduler.load_state_dict(ck["lr_scheduler"])
-        prog = ck["progress"]
-        epoch0, global_step = int(prog["epoch"]), int(prog["global_step"])
-        best_val = float(prog["best_val_loss"])
-        wandb_id = ck.get("wandb_run_id")
-        if "sampler" in prog:
-            batches.load_state_dict(prog["sampler"])  # same windows, batch size and world size
-        rngs = ck["rng"]
-        if len(rngs) == dist.world_size:
-            set_rng_state(rngs[dist.rank])
-        else:
-            log(f"resume: checkpoint has RNG states of {len(rngs)} ranks, this run has "
-                f"{dist.world_size}: reseeding (not bit-exact)", dist.rank)
-            torch.manual_seed(c.seed + 7919 * (dist.rank + 1) + epoch0)
-        log(f"resumed from {latest} at epoch {epoch0} (step {global_step})", dist.rank)
+        _resume(run)
     else:
         seed_everything(c.seed + 7919 * (dist.rank + 1))
-    logger = WandbLogger(c, cfg, run_dir, main, wandb_id)
-    evaluator = make_evaluator(c, run_dir)
-    if main:
-        evaluator.start(epoch0)
+    logger = WandbLogger(c, cfg, run.run_dir, dist.is_main, run.wandb_id)
+    evaluator = make_evaluator(c, run.run_dir)
+    if dist.is_main:
+        evaluator.start(run.epoch0)
 
-    # ---- loop
     history: list[dict[str, float]] = []
-    last_train = math.nan
-    val_loss = math.nan
-    measured_eta = False
-    for epoch in range(epoch0, c.training.num_epochs):
-        model.train()
-        total, count = 0.0, 0
-        batches.set_epoch(epoch)
-        bar = _progress(iter_limited(batches, steps_per_epoch), steps_per_epoch,
-                        f"epoch {epoch + 1}/{c.training.num_epochs}", c.logging.progress_bar and main)
+    last_train, val_loss, measured_eta = math.nan, math.nan, False
+    for epoch in range(run.epoch0, c.training.num_epochs):
         t_epoch = time.perf_counter()
-        for i, batch in enumerate(bar):
-            batch = to_device(batch, dist.device)
-            loss = model(batch)  # bf16 autocast inside the policy when training.bf16 (train_bf16)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if c.training.grad_clip_norm is not None:
-                torch.nn.utils.clip_grad_norm_(policy.parameters(), c.training.grad_clip_norm)
-            optimizer.step()
-            scheduler.step()
-            if ema is not None:
-                ema.step(policy)
-            global_step += 1
-            lv = float(loss.detach())
-            total, count = total + lv, count + 1
-            if hasattr(bar, "set_postfix"):
-                bar.set_postfix(loss=f"{lv:.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
-            logger.log({"train/loss": lv, "train/lr": scheduler.get_last_lr()[0]}, global_step)
-            if not measured_eta and main and i == 4 and paper_on_cpu:
-                per = (time.perf_counter() - t_epoch) / 5
-                log(f"measured {per:.2f} s per step: the {total_steps} steps of this run need about "
-                    f"{per * total_steps / 3600:.1f} h on this machine (scale=smoke runs in minutes)")
-                measured_eta = True
-        last_train = dist.mean(total, count)
+        last_train, measured_eta = _train_epoch(run, epoch, logger, measured_eta)
         stopping = c.training.stop_after_epoch is not None and epoch + 1 >= c.training.stop_after_epoch
         last_epoch = epoch + 1 == c.training.num_epochs
-        metrics = {"epoch": epoch + 1, "train_loss": last_train, "lr": scheduler.get_last_lr()[0],
+        metrics = {"epoch": epoch + 1, "train_loss": last_train, "lr": run.scheduler.get_last_lr()[0],
                    "epoch_time_s": time.perf_counter() - t_epoch}
-        if val_data is not None and ((epoch + 1) % c.training.val_every == 0 or last_epoch):
-            val_policy = ema.averaged_model if ema is not None else policy
-            val_loss = validate(val_policy, val_data, c, dist)
+        if run.val_data is not None and ((epoch + 1) % c.training.val_every == 0 or last_epoch):
+            val_loss = validate(run.eval_policy, run.val_data, c, dist)
             metrics["val_loss"] = val_loss
         if evaluator.due(epoch + 1, last_epoch):
-            if main:
-                eval_policy = ema.averaged_model if ema is not None else policy
-                row = evaluator.run(eval_policy, epoch + 1, global_step, dist.device)
+            if dist.is_main:
+                row = evaluator.run(run.eval_policy, epoch + 1, run.global_step, dist.device)
                 metrics.update({f"eval_{k}": float(row[k]) for k in ("success_rate", "excessive_force_rate")})
-                logger.log(evaluator.wandb_payload(row), global_step)
+                logger.log(evaluator.wandb_payload(row), run.global_step)
             dist.barrier()  # the other ranks wait while rank 0 evaluates
         history.append(metrics)
-        logger.log({f"epoch/{k}": v for k, v in metrics.items()}, global_step)
+        logger.log({f"epoch/{k}": v for k, v in metrics.items()}, run.global_step)
         log(" ".join(f"{k}={v:.5g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items()),
             dist.rank)
-        improved = "val_loss" in metrics and metrics["val_loss"] < best_val
+        improved = "val_loss" in metrics and metrics["val_loss"] < run.best_val
         if improved:
-            best_val = metrics["val_loss"]
+            run.best_val = metrics["val_loss"]
         want_latest = (epoch + 1) % c.training.checkpoint_every == 0 or last_epoch or stopping
         if want_latest or improved:
-            rngs = dist.all_gather_object(rng_state())
-            if main:
-                payload = {
-                    "config_yaml": resolved_yaml, "modalities": modalities,
-                    "model": policy.state_dict(),
-                    "ema_model": ema.averaged_model.state_dict() if ema is not None else None,
-                    "ema_state": ema.state_dict() if ema is not None else None,
-                    "normalizer": normalizer.state_dict(),
-                    "optimizer": optimizer.state_dict(), "lr_scheduler": scheduler.state_dict(),
-                    "shapes": shape_metadata(policy), "rng": rngs,
-                    "progress": {"epoch": epoch + 1, "global_step": global_step, "best_val_loss": best_val,
-                                 "sampler": {**batches.state_dict(), "epoch": epoch + 1, "position": 0}},
-                    "metrics": {k: float(v) for k, v in metrics.items()},
-                    "forcediff_version": _version(), "torch_version": str(torch.__version__),
-                    "wandb_run_id": logger.run_id,
-                    "dataset": {"path": str(data_path), "train_episodes": train_eps, "val_episodes": val_eps},
-                }
-                if want_latest:
-                    save_checkpoint(payload, ckpt_dir / LATEST)
-                if improved and want_latest:
-                    link_checkpoint(ckpt_dir / LATEST, ckpt_dir / BEST)  # same bytes, written once
-                elif improved:
-                    save_checkpoint(payload, ckpt_dir / BEST)
-                if improved:
-                    export_best(ema.averaged_model if ema is not None else policy, ckpt_dir / BEST_EXPORT,
-                                cfg, payload)
+            _save_checkpoints(run, epoch, metrics, logger, want_latest, improved)
         if stopping and not last_epoch:
             log(f"stopping after epoch {epoch + 1} (training.stop_after_epoch); continue with "
-                f"run_dir={run_dir} resume=true", dist.rank)
+                f"run_dir={run.run_dir} resume=true", dist.rank)
             break
 
-    # ---- summary
-    digests = dist.all_gather_object(weights_digest(policy))
-    result = best_val if math.isfinite(best_val) else last_train
-    if main:
-        outcomes = buffer.meta_values("outcome")
-        summary = {
-            "ablation": name, "modalities": modalities, "scale": c.scale_name, "seed": c.seed,
-            "world_size": dist.world_size, "device": str(dist.device),
-            "epochs": c.training.num_epochs, "start_epoch": epoch0, "global_step": global_step,
-            "steps_per_epoch": steps_per_epoch, "history": history,
-            "final_train_loss": last_train, "final_val_loss": val_loss, "best_val_loss": best_val,
-            "dataset": str(data_path), "train_episodes": train_eps, "val_episodes": val_eps,
-            "episode_outcomes": {str(i): outcomes[i] for i in train_eps + val_eps},
-            "rank_weight_digests": digests, "wall_time_s": time.perf_counter() - t_start,
-            "checkpoints": {k: str(ckpt_dir / f) if (ckpt_dir / f).exists() else None
-                            for k, f in (("latest", LATEST), ("best", BEST), ("best_export", BEST_EXPORT))},
-        }
-        (run_dir / SUMMARY).write_text(json.dumps(summary, indent=2, default=float))
-        if len(set(digests)) != 1:
-            raise RuntimeError(f"DDP ranks ended with different weights: {digests}")
-        log(f"done in {summary['wall_time_s']:.0f} s: final train loss {last_train:.5g}, best val loss "
-            f"{best_val:.5g}; checkpoints in {ckpt_dir}")
+    digests = dist.all_gather_object(weights_digest(run.policy))
+    result = run.best_val if math.isfinite(run.best_val) else last_train
+    if dist.is_main:
+        _write_summary(run, history, last_train, val_loss, digests, t_start)
     logger.finish()
-    buffer.close()
+    run.buffer.close()
     return float(result)
 
 

@@ -187,6 +187,84 @@ ChunkRequest = tuple[dict[str, np.ndarray], Mapping[str, Any]]
 """What an episode needs to go on: (observation history key -> (n_obs_steps, ...), latest info)."""
 
 
+class EpisodeTrace:
+    """What one episode records while it runs: the observations before each action (when
+    ``record``), the actions, and per observation the measured forces, the TCP position and
+    the monitor's impulses (see :class:`EpisodeResult` for shapes and units)."""
+
+    def __init__(self, obs: Mapping[str, np.ndarray], info: Mapping[str, Any], record: bool):
+        self.record = record
+        self.rec_obs: dict[str, list] = {k: [] for k in OBS_KEYS if k in obs}
+        self.actions: list[np.ndarray] = []
+        self.f_net: list[float] = []
+        self.f_peak: list[float] = []
+        self.tcp_pos: list[np.ndarray] = []
+        self.i_net: list[float] = []
+        self.i_peak: list[float] = []
+        self.observed(obs, info)
+
+    def observed(self, obs: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> None:
+        """One observation's forces (the values the env's monitor judged, ``info["impulse"]``;
+        computed here only for an env without one) and TCP position."""
+        status = info.get("impulse")
+        if status is not None:
+            self.f_net.append(float(status.f_net_now))
+            self.f_peak.append(float(status.f_peak_now))
+        else:
+            self.f_net.append(float(net_force(obs["wrench"])))
+            self.f_peak.append(float(peak_taxel_force(obs["tactile"])))
+        self.tcp_pos.append(np.asarray(obs["tcp_pose"][POSE_POS], dtype=np.float64))
+
+    def acted(self, obs: Mapping[str, np.ndarray], action: np.ndarray) -> None:
+        """The action about to be executed on observation ``obs``."""
+        if self.record:
+            for k in self.rec_obs:
+                self.rec_obs[k].append(obs[k])
+        self.actions.append(action)
+
+    def stepped(self, obs: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> None:
+        """The observation and info the step returned."""
+        self.observed(obs, info)
+        status = info.get("impulse")
+        self.i_net.append(float(getattr(status, "i_net", np.nan)))
+        self.i_peak.append(float(getattr(status, "i_peak", np.nan)))
+
+    def result(self, env, agent, seed: int | None, info: Mapping[str, Any], outcome: Outcome,
+               meta: Mapping[str, Any] | None, wall0: float) -> EpisodeResult:
+        """The :class:`EpisodeResult` of the finished episode (``outcome`` final)."""
+        t = len(self.actions)
+        sim_time = float(info.get("sim_time", t / CONTROL_HZ))
+        success_time = info.get("success_time") if outcome == Outcome.SUCCESS else None
+        status = info.get("impulse")
+        limit = getattr(status, "limit", None) if outcome == Outcome.EXCESSIVE_FORCE else None
+        episode = None
+        if self.record:
+            episode = {k: np.stack(v) for k, v in self.rec_obs.items()} if t else {}
+            episode[ACTION_KEY] = (np.stack(self.actions).astype(np.float32) if t
+                                   else np.zeros((0, ACTION_DIM), np.float32))
+        full_meta: dict[str, Any] = {
+            "seed": None if seed is None else int(seed),
+            "outcome": outcome.value,
+            "length": t,
+            "duration": sim_time,
+            "success_time": None if success_time is None else float(success_time),
+            "agent": str(getattr(agent, "name", type(agent).__name__)),
+            "agent_version": str(getattr(agent, "version", "")),
+            "source": str(getattr(getattr(env, "unwrapped", env), "source", "sim")),
+            "rollout_version": ROLLOUT_FORMAT_VERSION,
+        }
+        full_meta.update(dict(meta or {}))
+        return EpisodeResult(
+            seed=seed, outcome=outcome,
+            success_time=None if success_time is None else float(success_time),
+            n_steps=t, sim_time=sim_time, wall_time=time.perf_counter() - wall0,
+            traces={"f_net": np.asarray(self.f_net), "f_peak": np.asarray(self.f_peak),
+                    "tcp_pos": np.stack(self.tcp_pos),
+                    "action": (np.stack(self.actions) if t else np.zeros((0, ACTION_DIM), np.float32)),
+                    "i_net": np.asarray(self.i_net), "i_peak": np.asarray(self.i_peak)},
+            episode=episode, meta=full_meta, limit=limit)
+
+
 def episode_loop(env, agent: Agent, seed: int | None = None, *,
                  reset: Callable[[int | None], None] | None = None, record: bool = True,
                  meta: Mapping[str, Any] | None = None, max_steps: int | None = None,
@@ -212,51 +290,23 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     (agent.reset if reset is None else reset)(seed)
     history = ObsHistory(int(getattr(agent, "n_obs_steps", 1)))
     history.reset(obs)
-
-    rec_obs: dict[str, list] = {k: [] for k in OBS_KEYS if k in obs}
-    actions: list[np.ndarray] = []
-    f_net, f_peak = [], []
-    tcp_pos = [np.asarray(obs["tcp_pose"][POSE_POS], dtype=np.float64)]
-    i_net: list[float] = []
-    i_peak: list[float] = []
+    trace = EpisodeTrace(obs, info, record)
     # an environment may end the episode at reset (a sensor fault on the first reading)
     terminated = _outcome_of(info, False, False) != Outcome.RUNNING
     truncated = False
     held_action: np.ndarray | None = None
-    t = 0
-
-    def measured_forces() -> None:
-        """This step's instantaneous net and peak taxel force, N: the values the env's
-        monitor judged (``info["impulse"]``), computed here only for an env without one."""
-        status = info.get("impulse")
-        if status is not None:
-            f_net.append(float(status.f_net_now))
-            f_peak.append(float(status.f_peak_now))
-        else:
-            f_net.append(float(net_force(obs["wrench"])))
-            f_peak.append(float(peak_taxel_force(obs["tactile"])))
-
-    measured_forces()
 
     def do_step(action: np.ndarray) -> None:
-        nonlocal obs, info, terminated, truncated, t
-        if record:
-            for k in rec_obs:
-                rec_obs[k].append(obs[k])
-        actions.append(action)
+        nonlocal obs, info, terminated, truncated
+        trace.acted(obs, action)
         obs, _, terminated, truncated, info = env.step(action)
-        t += 1
         history.push(obs)
-        measured_forces()
-        tcp_pos.append(np.asarray(obs["tcp_pose"][POSE_POS], dtype=np.float64))
-        status = info.get("impulse")
-        i_net.append(float(getattr(status, "i_net", np.nan)))
-        i_peak.append(float(getattr(status, "i_peak", np.nan)))
+        trace.stepped(obs, info)
         if on_step is not None:
             on_step(obs, info)
 
     def done() -> bool:
-        return terminated or truncated or t >= max_steps
+        return terminated or truncated or len(trace.actions) >= max_steps
 
     while not done():
         chunk = _check_chunk((yield history.stacked(), info), agent.name)
@@ -275,37 +325,7 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     outcome = _outcome_of(info, terminated, truncated)
     if outcome == Outcome.RUNNING:  # stopped by max_steps
         outcome = Outcome.TIMEOUT
-    sim_time = float(info.get("sim_time", t / CONTROL_HZ))
-    success_time = info.get("success_time") if outcome == Outcome.SUCCESS else None
-    status = info.get("impulse")
-    limit = getattr(status, "limit", None) if outcome == Outcome.EXCESSIVE_FORCE else None
-
-    episode = None
-    if record:
-        episode = {k: np.stack(v) for k, v in rec_obs.items()} if t else {}
-        episode[ACTION_KEY] = (np.stack(actions).astype(np.float32) if t
-                               else np.zeros((0, ACTION_DIM), np.float32))
-    full_meta: dict[str, Any] = {
-        "seed": None if seed is None else int(seed),
-        "outcome": outcome.value,
-        "length": t,
-        "duration": sim_time,
-        "success_time": None if success_time is None else float(success_time),
-        "agent": str(getattr(agent, "name", type(agent).__name__)),
-        "agent_version": str(getattr(agent, "version", "")),
-        "source": str(getattr(getattr(env, "unwrapped", env), "source", "sim")),
-        "rollout_version": ROLLOUT_FORMAT_VERSION,
-    }
-    full_meta.update(dict(meta or {}))
-    return EpisodeResult(
-        seed=seed, outcome=outcome,
-        success_time=None if success_time is None else float(success_time),
-        n_steps=t, sim_time=sim_time, wall_time=time.perf_counter() - wall0,
-        traces={"f_net": np.asarray(f_net), "f_peak": np.asarray(f_peak),
-                "tcp_pos": np.stack(tcp_pos),
-                "action": (np.stack(actions) if t else np.zeros((0, ACTION_DIM), np.float32)),
-                "i_net": np.asarray(i_net), "i_peak": np.asarray(i_peak)},
-        episode=episode, meta=full_meta, limit=limit)
+    return trace.result(env, agent, seed, info, outcome, meta, wall0)
 
 
 @runtime_checkable

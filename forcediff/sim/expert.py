@@ -39,6 +39,10 @@ Behaviour (the paper's criteria, with privileged state for deciding):
    pulled back along the line (up to 5 cm/s) and carried to HOME_POSE with the same
    lookahead (no candidate may break the seal), then released above the goal region.
 
+Each step above is a phase (:mod:`~forcediff.sim.expert_phases`, one small class each: plan,
+push, reenter, extract, drop, release_obstacle, retract, home, release, give_up); this class
+holds the state they share and the search they use.
+
 Speeds: 6 cm/s advance while the last chunk touched nothing, 3 cm/s pushing, 5 cm/s
 pulling a held object inside the shelf, 7.5 cm/s outside it. ``give_up_s`` (100 s) abandons
 a hopeless episode: back out and idle until the timeout.
@@ -60,15 +64,14 @@ from forcediff.sim.expert_geometry import (
     insertion_lines,
     wrap,
 )
+from forcediff.sim.expert_phases import DROP_SLOTS, PHASES, RETRACT_X, Tick
 from forcediff.sim.expert_probe import probe_path
 from forcediff.sim.expert_search import WINDOW, Candidate, Limits, chunk_actions, evaluate
-from forcediff.task import HOME_POSE, at_home
+from forcediff.task import HOME_POSE
 
 EXPERT_VERSION = "0.3"
 Z_TRAVEL: float = float(HOME_POSE[2])
 """TCP height during the whole episode, m (the plate's mid-height on the objects)."""
-RETRACT_X: float = -0.09
-"""The retraction ends with the tip here (m), the held target clear of the opening."""
 MAX_CHUNK_MOVE: float = 0.06
 """Largest commanded move per 0.8 s chunk out of contact, m (7.5 cm/s); 3 cm in the shelf."""
 RETRACT_STEP: float = 0.04
@@ -89,17 +92,10 @@ FREE_FORCE: float = 4.0
 """Net force (N) below which a chunk counts as free of contact for the fast advance."""
 GRAB_AFTER: int = 1
 """Chunks without progress before the expert tries to seal the obstacle in front (0.8 s)."""
-GRAB_MIN_X: float = 0.06
-"""Only obstacles met deeper than this (tip x, m) are pulled out; nearer ones are pushed."""
 GRAB_REACH: float = 0.03
 """An obstacle counts as in front of the cup when its face is within this distance, m."""
 GRAB_MAX_MOVE: float = 0.04
 """Longest move (m) of a grab chunk onto an obstacle's face."""
-DROP_SLOTS: tuple[tuple[float, float], ...] = ((-0.19, 0.105), (-0.19, -0.105),
-                                               (-0.19, 0.19), (-0.19, -0.19))
-"""Tip (x, y) where pulled-out obstacles are put down, outside the shelf, clear of the entry
-lines and of the target's drop at home (each object lies at x <= -0.11 m, |y| >= 0.065 m;
-the outer two beside the inner two), m."""
 PROBE_LINES: int = 3
 """Insertion lines probed before each choice of line (:mod:`~forcediff.sim.expert_probe`)."""
 PROBE_CHUNKS: int = 24
@@ -196,6 +192,8 @@ class ScriptedExpert:
         """Lookahead chunks simulated inside probes (not counted in ``n_evals``)."""
 
     def act(self, obs_history: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> np.ndarray:
+        """The next chunk (chunk, 8): the current phase's (:mod:`~forcediff.sim.expert_phases`),
+        after the phase changes this chunk's state calls for."""
         if self.env is None:
             raise RuntimeError("ScriptedExpert needs the environment it plans with: "
                                "ScriptedExpert(env=env)")
@@ -208,72 +206,12 @@ class ScriptedExpert:
         self._pose = pose
         if self.cmd is None:
             self.cmd = pose.copy()
-        if self.phase == "plan":
-            self._plan(priv)
-        if self.phase == "push" and priv["target_held"]:
-            self._set_phase("retract")
-            self._retract_path(pose)
-            self.best_to_go = math.inf
-            self.stall = 0
-        held_obs = self._held_obstacle(priv)
-        if self.phase == "push" and held_obs > 0:
-            self._begin_extract(pose, held_obs)
-        if self.phase in ("extract", "drop") and held_obs != self.extract_k:
-            # lost the obstacle (or it is out): let go and go in again on the best line
-            self._begin_reentry(pose, fresh=True)
-        if self.phase == "extract" and tcp[0] < RETRACT_X + 0.01:
-            self._set_phase("drop")
-            k = (self.n_extract - 1) % len(DROP_SLOTS)
-            slot = DROP_SLOTS[k]
-            # inner slots: straight back, then sideways; outer slots: sideways in front of
-            # the inner ones, then straight back beside them
-            via = (slot[0], pose[1]) if k < 2 else (pose[0], slot[1])
-            self.path = Path([(pose[0], pose[1], pose[2]), (via[0], via[1], 0.0),
-                              (slot[0], slot[1], 0.0)])
-        if self.phase == "drop" and self.path.to_go(pose) < 0.015:
-            self._set_phase("release_obstacle")
-            self.release_chunks = 0
-        if self.phase == "release_obstacle":
-            if self.release_chunks >= 1 and held_obs < 0:
-                # slide out sideways behind the put-down object, then to the next entry
-                self._begin_reentry(pose, fresh=True, via=(pose[0] - 0.005, 0.0))
-            else:
-                self.release_chunks += 1
-                return self._hold(pose, suction=False)
-        if self.phase == "retract" and tcp[0] < RETRACT_X + 0.01:
-            self._set_phase("home")
-            self.path = Path([(pose[0], pose[1], pose[2]),
-                              (HOME_POSE[0], HOME_POSE[1], 0.0)])
-        if self.phase == "home" and at_home(tcp) and priv["target_held"]:
-            self._set_phase("release")
-        if self.phase in ("retract", "home") and not priv["target_held"]:
-            # lost the target: back out and go in again
-            self._begin_reentry(pose)
-        if (self.give_up_s is not None and self.t >= self.give_up_s
-                and self.phase in ("push", "reenter") and not self._near_grasp(pose, 0.03)):
-            self._give_up(pose)
-        if self.phase == "give_up" and tcp[0] < ENTRY_X:
-            return self._hold(pose, suction=False)  # out of the shelf: idle, no lookahead
-        if self.phase == "release":
-            return self._hold_home(suction=False)
-        if self.phase == "push":
-            self._follow_target(priv)
-            if self.stall >= self.grab_after and pose[0] > GRAB_MIN_X:
-                grab = self._try_grab(env, pose, priv)
-                if grab is not None:
-                    self._track_progress(pose, grab.label, reenter=False)
-                    return grab.actions
-        holding = self.phase in ("retract", "home", "extract", "drop")
-        suction = holding or (self.phase == "push" and self._near_grasp(pose))
-        want = (self.extract_k if self.phase in ("extract", "drop") else 0) if holding else None
-        cand = self._search(env, pose, priv, suction, want)
-        if self.phase == "reenter":
-            self._track_reenter(pose, cand)
-        elif self.phase == "push":
-            self._track_progress(pose, cand.label)
-        elif self.phase in ("retract", "extract"):
-            self._track_retract(pose, cand)
-        return cand.actions
+        tick = Tick(env, priv, tcp, pose, self._held_obstacle(priv))
+        for _ in range(len(PHASES)):   # a phase that hands over gets the same tick
+            actions = PHASES[self.phase].step(self, tick)
+            if actions is not None:
+                return actions
+        raise RuntimeError(f"scripted expert: no phase acted at t={self.t:.1f} s (phase {self.phase})")
 
     # ------------------------------------------------------------------------ planning
     def _set_phase(self, phase: str) -> None:

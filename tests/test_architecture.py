@@ -137,3 +137,23 @@ def test_rooms_form_no_cycle():
 
     for n in sorted(graph):
         visit(n, [])
+
+
+MAX_FUNCTION_LINES = 80
+"""Longest function body (lines after its docstring) without a reason in the docstring."""
+
+
+def test_no_long_function_without_a_reason():
+    """A function whose body (after its docstring) is over MAX_FUNCTION_LINES lines says why
+    in its docstring ("Long: ...", e.g. one string template)."""
+    long = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            doc = ast.get_docstring(node) or ""
+            first = node.body[1] if doc and len(node.body) > 1 else node.body[0]
+            n = node.end_lineno - first.lineno + 1
+            if n > MAX_FUNCTION_LINES and "Long:" not in doc:
+                long.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno} {node.name} ({n} lines)")
+    assert not long, "\n".join(long)

@@ -256,15 +256,35 @@ def write_study_report(results_dir, res: StudyResults) -> Path:
         out / "episodes.csv",
     )
     missing = [n for n in (*POLICIES, EXPERT) if n not in summaries]
+    table = _write_outcomes(out, figs, summaries)
+    _write_heatmaps(figs, res, summaries)
+    if res.demo_stats is not None:
+        (out / "demonstrations.json").write_text(json.dumps(res.demo_stats.to_dict(), indent=2) + "\n")
+    curve = _write_curve(out, figs, res)
+    influence = _write_influence(out, figs, res)
+    (out / "training.json").write_text(json.dumps(json_safe(res.training), indent=2) + "\n")
+    (out / "timings.json").write_text(json.dumps(res.stages, indent=2) + "\n")
+    (out / "commands.txt").write_text("\n".join(res.commands) + "\n")
+    (out / "versions.json").write_text(json.dumps(res.versions, indent=2) + "\n")
+    path = out / "report.md"
+    path.write_text(_report_markdown(res, summaries, missing, table, curve, influence))
+    return path
+
+
+def _write_outcomes(out: Path, figs: Path, summaries: dict) -> str:
+    """table.md / table.csv and the outcome figure; returns the report's outcome section."""
     if summaries:
         rows = outcome_rows(summaries)
         (out / "table.md").write_text(to_markdown(rows))
         write_csv(rows, out / "table.csv")
         _save(plot_outcomes(summaries), figs / "outcomes")
-        table = to_markdown(rows) + "\n![outcomes](figures/outcomes.png)\n"
-    else:
-        table = "_No policy has been evaluated yet._\n"
-    # heatmaps: policies + expert, and the demonstrations, on the same bins
+        return to_markdown(rows) + "\n![outcomes](figures/outcomes.png)\n"
+    return "_No policy has been evaluated yet._\n"
+
+
+def _write_heatmaps(figs: Path, res: StudyResults, summaries: dict) -> None:
+    """Force–motion heatmaps of the policies and the expert, and of the demonstrations, on
+    the same bins."""
     samples = {
         k: force_motion_samples([r for r in res.records[k] if r.index in set(res.scenes)]) for k in summaries
     }
@@ -275,8 +295,10 @@ def write_study_report(results_dir, res: StudyResults) -> Path:
             _save(plot_force_motion(samples, edges=edges), figs / "heatmaps")
         if demo_samples:
             _save(plot_force_motion(demo_samples, edges=edges), figs / "demonstrations_heatmap")
-    if res.demo_stats is not None:
-        (out / "demonstrations.json").write_text(json.dumps(res.demo_stats.to_dict(), indent=2) + "\n")
+
+
+def _write_curve(out: Path, figs: Path, res: StudyResults) -> str:
+    """The learning curve's CSV and figure; returns the report's curve section."""
     if res.curve_rows:
         write_curve(res.curve_rows, out / "learning_curve.csv")
         _save(plot_curve(res.curve_rows, res.curve_policy), figs / "learning_curve")
@@ -288,6 +310,11 @@ def write_study_report(results_dir, res: StudyResults) -> Path:
             f"\n\nPlanned points not evaluated (training had passed them before they could be): "
             f"epochs {res.curve_missing}."
         )
+    return curve
+
+
+def _write_influence(out: Path, figs: Path, res: StudyResults) -> str:
+    """The modality-influence figure and JSON (beyond the paper); returns its section or ""."""
     influence = ""
     if res.influence:
         from forcediff.analysis.influence import influence_markdown, plot_influence
@@ -300,10 +327,12 @@ def write_study_report(results_dir, res: StudyResults) -> Path:
             f"## Modality influence (beyond the paper)\n\n{influence_markdown(res.influence)}\n"
             "![influence](figures/influence.png)\n"
         )
-    (out / "training.json").write_text(json.dumps(json_safe(res.training), indent=2) + "\n")
-    (out / "timings.json").write_text(json.dumps(res.stages, indent=2) + "\n")
-    (out / "commands.txt").write_text("\n".join(res.commands) + "\n")
-    (out / "versions.json").write_text(json.dumps(res.versions, indent=2) + "\n")
+    return influence
+
+
+def _report_markdown(res: StudyResults, summaries: dict, missing: list, table: str, curve: str,
+                     influence: str) -> str:
+    """report.md's text (a template over the sections written above)."""
     cut = (
         f"Episodes were cut at max_steps = {res.max_steps} (cut timeouts are not 120 s timeouts)."
         if res.max_steps
@@ -371,6 +400,4 @@ Success time (mean ± standard error over successful episodes): {times or "–"}
 {json.dumps(res.versions, indent=2)}
 ```
 """
-    path = out / "report.md"
-    path.write_text(md)
-    return path
+    return md

@@ -113,7 +113,8 @@ def build_mjcf(scene: Scene, cfg: PhysicsConfig | None = None,
                offscreen_size: tuple[int, int] = (640, 480),
                weld_solref: tuple[float, float] = (0.01, 1.0)) -> str:
     """MJCF text of the cabinet with ``scene``'s objects (body ``obj0`` is the target, then
-    the obstacles in scene order) and the end-effector at HOME_POSE."""
+    the obstacles in scene order) and the end-effector at HOME_POSE. (Long: one string
+    template of the whole model, read top to bottom like the XML it writes.)"""
     cfg = cfg or PhysicsConfig()
     W, D, H = CABINET_WIDTH, CABINET_DEPTH, CABINET_HEIGHT
     t = 0.01  # wall thickness

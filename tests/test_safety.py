@@ -168,3 +168,27 @@ def test_every_sensor_reports_impossible_values_as_faults(key, wrench, tactile, 
     assert s.fault is not None and s.fault.startswith(f"'{key}'")
     ok = ImpulseMonitor().update(_wrench(fx=150.0, tz=30.0), _tactile(29.0), np.array([-100.0]))
     assert ok.fault is None and ok.f_net_now == pytest.approx(150.0)  # large but possible
+
+
+def test_episode_judge_is_monitor_then_outcome_then_flags():
+    """The one monitor -> classify -> terminate block of both envs."""
+    from forcediff.safety import EpisodeJudge
+
+    calm = {"wrench": np.zeros(6), "tactile": np.zeros((2, 49, 3)), "pressure": np.zeros(1)}
+    push = {**calm, "wrench": np.array([40.0, 0, 0, 0, 0, 0])}
+    j = EpisodeJudge()
+    s = j.start(calm)
+    assert j.outcome == Outcome.RUNNING and s.f_net_now == 0.0
+    assert j.judge(j.measure(calm), succeeded=False, elapsed_s=0.1) == (False, False)
+    assert j.judge(j.measure(calm), succeeded=True, elapsed_s=0.2) == (True, False)
+    assert j.outcome == Outcome.SUCCESS
+    assert j.judge(j.measure(calm), succeeded=False, elapsed_s=120.0) == (False, True)
+    assert j.outcome == Outcome.TIMEOUT
+    j.start(calm)
+    for _ in range(8):           # 40 N for the whole 0.8 s window: I_net 32 N s > 20.8
+        s = j.measure(push)
+    assert s.f_net_now == 40.0 and j.judge(s, succeeded=True, elapsed_s=1.0) == (True, False)
+    assert j.outcome == Outcome.EXCESSIVE_FORCE           # judged before success
+    j.start({**calm, "pressure": np.array([np.nan])})
+    assert j.outcome == Outcome.FAULT                     # an impossible first reading
+    assert j.monitor.last.i_net == 0.0                    # start() emptied the windows

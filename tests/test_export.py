@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 import forcediff
+from forcediff.schema import OBS_KEYS
 from forcediff.workspace.checkpoint import CheckpointError, same_payload, save_checkpoint
 from forcediff.workspace.export import (
     CONFIG_FILE,
@@ -167,3 +168,94 @@ def test_a_training_checkpoint_converts_to_an_export(tmp_path):
     assert src.epoch == 3 and src.env == {"_target_": "forcediff.sim.env.CabinetEnv"}
     stored = json.loads((d / CONFIG_FILE).read_text())["source"]["checkpoint_id"]
     assert stored == policy_source(ck).content_id
+
+
+def _tiny_policy(**kw):
+    from forcediff.data.normalizer import Normalizer
+    from forcediff.data.synthetic import synthetic_episode
+    from forcediff.model.policy import DiffusionPolicy
+
+    torch.manual_seed(0)
+    p = DiffusionPolicy({"wrench": True, "tactile": True}, down_dims=[32, 64], crop_size=[64, 64], **kw)
+    p.set_normalizer(Normalizer().fit(synthetic_episode(64, seed=0)))
+    return p.eval()
+
+
+def _normalised_chunk(policy, obs):
+    """The sampled chunk in normalised action units (encoders and U-Net, same noise)."""
+    with torch.no_grad():
+        cond = policy.obs_encoder(policy.normalize_obs(obs))
+    return policy.conditional_sample(cond, torch.Generator().manual_seed(0))
+
+
+INT8_CHUNK_TOL = 0.05
+"""int8 storage (encoders and U-Net): largest |Δ| of a reloaded tiny policy's chunk against the
+fp32 one, normalised action units (the actions span [-1, 1])."""
+
+
+def test_int8_storage_one_byte_per_weight_close_actions_keeps_the_integers(tmp_path):
+    from forcediff.data.synthetic import synthetic_episode
+    from forcediff.model.quant import Int8Matrix, quantize_module_weight
+    from forcediff.workspace.export import SCALE_SUFFIX, int8_weights
+
+    p = _tiny_policy()
+    d = save_policy(p, tmp_path / "int8", dtype="int8")
+    cfg = json.loads((d / CONFIG_FILE).read_text())
+    layers = int8_weights(p)
+    assert cfg["dtype"] == "int8" and cfg["quantization"]["layers"] == len(layers) > 40
+    st = read_export(d).state
+    n_int8 = sum(v.numel() for v in st.values() if v.dtype == torch.int8)
+    n_params = sum(v.numel() for v in p.parameters())
+    assert n_int8 > 0.97 * n_params                                 # nearly every parameter
+    size = (d / WEIGHTS_FILE).stat().st_size
+    assert size < 1.1 * n_params                                    # ≈ 1 byte per weight
+    for k, m in layers.items():                                     # exactly the quantiser's values
+        q, s = quantize_module_weight(m)
+        assert torch.equal(st[k], q) and torch.equal(st[k + SCALE_SUFFIX], s), k
+    assert st["unet.final.0.1.weight"].dtype == torch.float32      # a GroupNorm stays float32
+    assert st["normalizer.action_scale"].dtype == torch.float32    # normaliser buffers too
+    ep = synthetic_episode(8, seed=1)
+    obs = {k: torch.from_numpy(ep[k][None, :2]) for k in OBS_KEYS}
+    q = forcediff.load_policy(d)
+    assert q.unet.final[1].weight.dtype == torch.float32
+    ref, got = _normalised_chunk(p, obs), _normalised_chunk(q, obs)
+    assert 0 < (got - ref).abs().max() < INT8_CHUNK_TOL
+    # a policy running int8 inference computes with the stored integers, not re-quantised ones
+    p8 = _tiny_policy(inference_dtype="int8")
+    d8 = save_policy(p8, tmp_path / "int8_run", dtype="int8")
+    q8 = forcediff.load_policy(d8)
+    conv = q8.unet.down[0][0].block1[0]
+    assert isinstance(conv._cache, Int8Matrix)                      # seeded at load, before any call
+    assert torch.equal(conv._cache.q[:, :conv._cache.k], st["unet.down.0.0.block1.0.weight"].flatten(1))
+    seeded = _normalised_chunk(q8, obs)
+    q8.release_inference_cache()                                    # re-quantised from the float32 weights
+    assert torch.equal(_normalised_chunk(q8, obs), seeded)
+    assert (seeded - ref).abs().max() < 2 * INT8_CHUNK_TOL
+
+
+def test_int8_storage_tampering_and_inconsistent_tensors_are_refused(tmp_path):
+    from safetensors.torch import load as st_load
+    from safetensors.torch import save as st_save
+
+    from forcediff.workspace.checkpoint import payload_digest
+    from forcediff.workspace.export import SCALE_SUFFIX
+
+    d = save_policy(Net(MODS, width=64), tmp_path / "int8", dtype="int8")
+    raw = (d / WEIGHTS_FILE).read_bytes()
+    header = json.loads(raw[8:8 + int.from_bytes(raw[:8], "little")])
+    start = 8 + int.from_bytes(raw[:8], "little")
+    for key in ("a.weight", "a.weight" + SCALE_SUFFIX):             # a flipped bit in the ints or a scale
+        off = start + header[key]["data_offsets"][0]
+        (d / WEIGHTS_FILE).write_bytes(raw[:off] + bytes([raw[off] ^ 1]) + raw[off + 1:])
+        with pytest.raises(CheckpointError, match="tensor digest differs"):
+            forcediff.load_policy(d)
+    # consistent digests but a weight without its scale: refused, never loaded as raw integers
+    st = st_load(raw)
+    del st["b.weight" + SCALE_SUFFIX]
+    meta = dict(header["__metadata__"])
+    meta["tensors_sha256"] = payload_digest(st)
+    (d / WEIGHTS_FILE).write_bytes(st_save(st, metadata=meta))
+    with pytest.raises(CheckpointError, match="has no scale"):
+        forcediff.load_policy(d)
+    (d / WEIGHTS_FILE).write_bytes(raw)
+    assert torch.allclose(forcediff.load_policy(d).a.weight, Net(MODS, width=64).a.weight, atol=0.01)

@@ -34,7 +34,7 @@ prediction_type: epsilon
 scheduler: ddim
 num_inference_steps: 10
 ddim_eta: 0.0
-inference_dtype: float32
+inference_dtype: float32   # | bfloat16 | int8 (persistent low-precision U-Net weights in predict_action)
 # action representation: absolute (the paper) | relative (position minus the current TCP position)
 action_position: absolute
 train_bf16: ${training.bf16}        # the training.bf16 switch

@@ -10,12 +10,16 @@ forcediff, LeRobot, ...) in one process, so a change of machine load hits both s
   (LeRobot fp32 as shipped, with its own optimiser preset — torch ``Adam``, lr 1e-4, betas
   (0.95, 0.999), weight decay 1e-6; forcediff with its recipe — ``make_optimizer``: AdamW, same
   hyper-parameters, fused kernel — with bf16 autocast + channels_last, and in fp32);
-* chunk latency at batch 1 with DDIM 10 steps (LeRobot fp32; forcediff bf16 weights and fp32);
+* chunk latency at batch 1 with DDIM 10 steps (LeRobot fp32; forcediff bf16 weights, int8
+  weights and fp32);
 * one denoising step (the U-Net alone, batch 1) against the weight-streaming floor
   (U-Net weight bytes / read bandwidth measured in the same run);
 * forcediff's own full configuration (camera + tactile ResNet-18s, 512-d pooled features);
 * with ``--compile``: the camera-only policy's chunk with ``compile_networks()`` (inductor)
   against the same weights eager, and the compile time.
+
+``--no-lerobot`` (implied when LeRobot is not installed and ``--lerobot-python`` does not
+exist) measures forcediff's side alone, so the bf16 / int8 / fp32 ratios still come from one run.
 
 Wall-clock and process CPU seconds are both reported (on a shared machine the CPU-second ratio
 is the steadier one). LeRobot comes from a separate venv (its torch pin must not replace the
@@ -45,6 +49,8 @@ import torch
 CAMERA, STATE_DIM, ACTION_DIM, N_OBS, HORIZON = 128, 14, 8, 2, 16
 CROP = (116, 116)
 DOWN_DIMS = [512, 1024, 2048]
+FD_DTYPES = ("bfloat16", "int8", "float32")
+"""forcediff's inference dtypes, timed interleaved."""
 
 
 class Timer:
@@ -213,15 +219,18 @@ def run(args) -> dict:
 def compare(args, tm: Timer, res: dict) -> bool:
     """LeRobot vs forcediff on the same architecture, interleaved; returns whether all actions are finite."""
     b = args.batch
-    lr_policy, fd_policy = build_lerobot(), build_forcediff(full=False)
+    lr_policy, fd_policy = (None if args.no_lerobot else build_lerobot()), build_forcediff(full=False)
     lr_b, fd_b = lerobot_batch(b), forcediff_batch(b)
-    res["params"] = {"lerobot": n_params(lr_policy), "forcediff": n_params(fd_policy),
-                     "lerobot_unet": n_params(lr_policy.diffusion.unet),
+    res["params"] = {"lerobot": n_params(lr_policy) if lr_policy else None, "forcediff": n_params(fd_policy),
+                     "lerobot_unet": n_params(lr_policy.diffusion.unet) if lr_policy else None,
                      "forcediff_unet": n_params(fd_policy.unet)}
-    res["inputs"] = {"lerobot": lerobot_sizes(lr_policy, lr_b), "forcediff": forcediff_sizes(fd_policy, b)}
+    res["inputs"] = {"lerobot": lerobot_sizes(lr_policy, lr_b) if lr_policy else None,
+                     "forcediff": forcediff_sizes(fd_policy, b)}
     print("parameters", res["params"], "\ninputs", res["inputs"], flush=True)
 
     # ---- inference, interleaved
+    if lr_policy is None:
+        return forcediff_inference(args, tm, res, fd_policy)
     lr_policy.eval()
     fd_policy.eval()
     lr_obs = {"observation.state": torch.randn(1, N_OBS, STATE_DIM),
@@ -247,12 +256,12 @@ def compare(args, tm: Timer, res: dict) -> bool:
     for i in range(args.chunks + 1):
         rec = i > 0
         finite &= bool(torch.isfinite(tm("chunk_lerobot", lr_chunk, rec)).all())
-        for dt in ("bfloat16", "float32"):
+        for dt in FD_DTYPES:
             out = tm(f"chunk_forcediff_{dt}", lambda dt=dt: forcediff_chunk(fd_policy, fd_obs, dt), rec)
             finite &= bool(torch.isfinite(out).all())
     res["step_s"] = {"lerobot": [lr_step() for _ in range(3)],
-                     "forcediff_bfloat16": [forcediff_unet_step(fd_policy, "bfloat16") for _ in range(3)],
-                     "forcediff_float32": [forcediff_unet_step(fd_policy, "float32") for _ in range(3)]}
+                     **{f"forcediff_{dt}": [forcediff_unet_step(fd_policy, dt) for _ in range(3)]
+                        for dt in FD_DTYPES}}
     fd_policy.set_inference_dtype("float32")
     print("inference done", flush=True)
     if args.inference_only:
@@ -279,6 +288,23 @@ def compare(args, tm: Timer, res: dict) -> bool:
     return finite
 
 
+def forcediff_inference(args, tm: Timer, res: dict, fd_policy) -> bool:
+    """forcediff's chunk and U-Net step in every inference dtype, interleaved (no LeRobot)."""
+    fd_policy.eval()
+    fd_obs, finite = raw_obs(1, N_OBS), True
+    for i in range(args.chunks + 1):
+        for dt in FD_DTYPES:
+            out = tm(f"chunk_forcediff_{dt}", lambda dt=dt: forcediff_chunk(fd_policy, fd_obs, dt), i > 0)
+            finite &= bool(torch.isfinite(out).all())
+    res["step_s"] = {f"forcediff_{dt}": [] for dt in FD_DTYPES}
+    for _ in range(3):
+        for dt in FD_DTYPES:
+            res["step_s"][f"forcediff_{dt}"].append(forcediff_unet_step(fd_policy, dt))
+    fd_policy.set_inference_dtype("float32")
+    print("inference done", flush=True)
+    return finite
+
+
 def full_config(args, tm: Timer, res: dict) -> bool:
     """forcediff's own configuration (camera + tactile ResNet-18s); returns whether actions are finite."""
     fd_b, fd_obs, finite = forcediff_batch(args.batch), raw_obs(1, N_OBS), True
@@ -292,7 +318,7 @@ def full_config(args, tm: Timer, res: dict) -> bool:
         full_opt.state.clear()
     full.eval()
     for i in range(args.chunks + 1):
-        for dt in ("bfloat16", "float32"):
+        for dt in FD_DTYPES:
             out = tm(f"chunk_full_{dt}", lambda dt=dt: forcediff_chunk(full, fd_obs, dt), i > 0)
             finite &= bool(torch.isfinite(out).all())
     return finite
@@ -312,6 +338,32 @@ def compiled_config(args, tm: Timer, res: dict) -> bool:
         out = tm("chunk_compiled_bfloat16", lambda: forcediff_chunk(compiled, fd_obs, "bfloat16"), i > 0)
         finite &= bool(torch.isfinite(out).all())
     return finite
+
+
+def report_forcediff(r: dict) -> str:
+    """forcediff alone (``--no-lerobot``): chunk and U-Net step per inference dtype."""
+    med = statistics.median
+    w, c, s, bw = r["wall"], r["cpu"], r["step_s"], r["read_bandwidth_gbs"]
+    n = r["params"]["forcediff_unet"]
+    bytes_per = {"float32": 4, "bfloat16": 2, "int8": 1}
+    rows = ["| forcediff, LeRobot's architecture (camera only) | " + " | ".join(FD_DTYPES)
+            + " | fp32 / int8 |", "| --- |" + " --- |" * (len(FD_DTYPES) + 1)]
+    for name, key, d, fmt in (("chunk latency, batch 1, DDIM 10, wall s", "chunk_forcediff", w, ".3f"),
+                              ("chunk latency, CPU s", "chunk_forcediff", c, ".3f")):
+        vals = {dt: med(d[f"{key}_{dt}"]) for dt in FD_DTYPES}
+        rows.append(f"| {name} | " + " | ".join(f"{vals[dt]:{fmt}}" for dt in FD_DTYPES)
+                    + f" | {vals['float32'] / vals['int8']:.2f}x |")
+    steps = {dt: 1e3 * med(s[f"forcediff_{dt}"]) for dt in FD_DTYPES}
+    rows.append("| one denoising step (U-Net alone, batch 1), wall ms | "
+                + " | ".join(f"{steps[dt]:.1f}" for dt in FD_DTYPES)
+                + f" | {steps['float32'] / steps['int8']:.2f}x |")
+    rows.append(f"| weight-streaming floor per step, ms (U-Net bytes / {bw:.1f} GB/s read) | "
+                + " | ".join(f"{1e3 * bytes_per[dt] * n / (bw * 1e9):.1f}" for dt in FD_DTYPES) + " | |")
+    f = r["full"]
+    rows += ["", f"| forcediff full configuration ({f['params']:,} parameters), chunk, batch 1, wall s | "
+             + " | ".join(FD_DTYPES) + " |", "| --- |" + " --- |" * len(FD_DTYPES),
+             "| DDIM 10 | " + " | ".join(f"{med(w[f'chunk_full_{dt}']):.3f}" for dt in FD_DTYPES) + " |"]
+    return "\n".join(rows)
 
 
 def report(r: dict) -> str:
@@ -393,6 +445,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-fp32-train", action="store_true", help="skip forcediff's fp32 training steps")
     ap.add_argument("--inference-only", action="store_true", help="skip every training measurement")
+    ap.add_argument("--no-lerobot", action="store_true",
+                    help="forcediff only (inference dtypes; implies --inference-only)")
     ap.add_argument("--compile", action="store_true",
                     help="also time the camera-only policy's chunk with compile_networks() (inductor)")
     ap.add_argument("--json", default=None, help="also write the raw results here")
@@ -401,16 +455,27 @@ def main() -> None:
     try:
         import lerobot  # noqa: F401
     except ImportError:
-        if os.environ.get("FORCEDIFF_BENCH_REEXEC") or not os.path.exists(args.lerobot_python):
-            sys.exit(f"lerobot is not importable here nor with --lerobot-python {args.lerobot_python}")
-        env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), FORCEDIFF_BENCH_REEXEC="1")
-        sys.exit(subprocess.call([args.lerobot_python, __file__, *sys.argv[1:]], env=env))
+        if not args.no_lerobot and not os.path.exists(args.lerobot_python):
+            print(f"lerobot is not importable here nor with --lerobot-python {args.lerobot_python}: "
+                  "measuring forcediff alone (--no-lerobot)", flush=True)
+            args.no_lerobot = True
+        if not args.no_lerobot:
+            if os.environ.get("FORCEDIFF_BENCH_REEXEC"):
+                sys.exit(f"lerobot is not importable with --lerobot-python {args.lerobot_python}")
+            env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), FORCEDIFF_BENCH_REEXEC="1")
+            sys.exit(subprocess.call([args.lerobot_python, __file__, *sys.argv[1:]], env=env))
+    args.inference_only |= args.no_lerobot
     torch.set_num_threads(args.threads)
     DOWN_DIMS[:] = args.down_dims
     r = run(args)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(r, fh, indent=1)
+    print(f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores, "
+          f"{args.threads} threads")
+    if args.no_lerobot:
+        print("\n" + report_forcediff(r))
+        return
     p, i = r["params"], r["inputs"]
     if p["lerobot"] != p["forcediff"] or i["lerobot"] != i["forcediff"]:
         print("WARNING: the two sides differ in parameter count or input sizes", file=sys.stderr)

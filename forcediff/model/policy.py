@@ -26,8 +26,10 @@ Sampling defaults to DDIM with 10 steps (``scheduler="ddpm"``, ``num_inference_s
 ancestral DDPM). :meth:`DiffusionPolicy.compile_networks` optionally compiles the encoder and
 the U-Net in place with ``torch.compile``. Speed: ``inference_dtype="bfloat16"`` keeps
 persistent bf16 copies of the U-Net weights (halving the bytes streamed per denoising step, the
-batch-1 bottleneck) and runs the ResNets under bf16 autocast; the FiLM parameters of all steps
-are computed before the loop, and the loop itself never synchronises with the device.
+batch-1 bottleneck) and runs the ResNets under bf16 autocast; ``inference_dtype="int8"`` keeps
+per-output-channel int8 copies instead (a quarter of the fp32 bytes; the encoders stay fp32).
+The FiLM parameters of all steps are computed before the loop, and the loop itself never
+synchronises with the device.
 ``train_bf16=True`` runs the networks of ``compute_loss`` under bf16 autocast (the loss in fp32).
 
 The constructor takes plain values only (ints, floats, bools, strings, lists, dicts) so that a
@@ -70,7 +72,8 @@ from forcediff.schema import (
 )
 from forcediff.tactile import tactile_image_torch
 
-INFERENCE_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
+INFERENCE_DTYPES = {"float32": None, "bfloat16": torch.bfloat16, "int8": torch.int8}
+"""``inference_dtype`` name -> the dtype of the U-Net's inference weight copies (None: fp32)."""
 ACTION_POSITIONS: tuple[str, ...] = ("absolute", "relative")
 """How the network's target holds the commanded TCP position: ``absolute`` (the paper: the
 cabinet-frame position) or ``relative`` (minus the current measured TCP position, i.e. the
@@ -114,8 +117,9 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         ddim_eta: DDIM stochasticity (0 = deterministic).
         action_position: see :data:`ACTION_POSITIONS` (the normaliser is fitted on the targets
             :meth:`action_target` makes, so its range is that of the chosen representation).
-        inference_dtype: ``"float32"`` or ``"bfloat16"`` (persistent bf16 U-Net weights + autocast
-            encoders in ``predict_action``).
+        inference_dtype: ``"float32"``, ``"bfloat16"`` (persistent bf16 U-Net weights + autocast
+            encoders in ``predict_action``) or ``"int8"`` (persistent int8 U-Net weights, weight
+            only: see :class:`~forcediff.model.quant.Int8Matrix`; fp32 encoders).
         train_bf16: bf16 autocast for the networks in ``compute_loss``.
         channels_last: channels-last ResNets.
     """
@@ -186,7 +190,8 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         self.normalizer.load_state_dict(normalizer.state_dict())
 
     def set_inference_dtype(self, dtype: str) -> None:
-        """``"float32"`` or ``"bfloat16"`` for :meth:`predict_action` (training is unaffected)."""
+        """``"float32"``, ``"bfloat16"`` or ``"int8"`` for :meth:`predict_action` (training is
+        unaffected)."""
         if dtype not in INFERENCE_DTYPES:
             raise ValueError(f"inference_dtype must be one of {list(INFERENCE_DTYPES)}, got {dtype!r}")
         self.inference_dtype = dtype
@@ -217,7 +222,7 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
     """Whether :meth:`compile_networks` was applied."""
 
     def release_inference_cache(self) -> None:
-        """Free the U-Net's persistent bf16 weight copies (rebuilt by the next bf16 inference)."""
+        """Free the U-Net's persistent bf16/int8 weight copies (rebuilt by the next such inference)."""
         self.unet.release_inference_cache()
 
     @property

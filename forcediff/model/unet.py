@@ -28,14 +28,18 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from forcediff.model.quant import Int8Matrix
+
 
 class _InferenceWeightCache:
     """Mixin: a persistent low-precision copy of ``weight`` as a (out, in * k) matrix for inference.
 
     ``inference_dtype`` (set through :meth:`ConditionalUnet1D.set_inference_dtype`) selects the
-    dtype of that copy; the copy is rebuilt whenever the weight changes (the parameter's version
-    counter, data pointer or device), so optimiser or EMA updates are always seen. It is used only
-    when autograd is off, so training always differentiates through the fp32 parameter.
+    dtype of that copy: ``torch.bfloat16``, or ``torch.int8`` for an :class:`Int8Matrix`
+    (per-output-row symmetric int8 with bf16 scales); the copy is rebuilt whenever the weight
+    changes (the parameter's version counter, data pointer or device), so optimiser or EMA
+    updates are always seen. It is used only when autograd is off, so training always
+    differentiates through the fp32 parameter.
     """
 
     inference_dtype: torch.dtype | None = None
@@ -43,6 +47,30 @@ class _InferenceWeightCache:
     def _as_matrix(self, w: torch.Tensor) -> torch.Tensor:
         """The weight as the (out, in * k) matrix of the product (a view where possible)."""
         return w.reshape(w.shape[0], -1)
+
+    def _build(self, w: torch.Tensor) -> torch.Tensor | Int8Matrix:
+        """The inference copy of the (detached) weight ``w`` in ``inference_dtype``."""
+        if self.inference_dtype == torch.int8:
+            return Int8Matrix.quantize(self._as_matrix(w))
+        return self._as_matrix(w).to(self.inference_dtype).contiguous()
+
+    def _key(self) -> tuple:
+        w = self.weight
+        return (w._version, w.data_ptr(), w.device)
+
+    def seed_int8(self, q: torch.Tensor, scale: torch.Tensor) -> None:
+        """Use stored int8 weights as the int8 copy of the current weight (no re-quantisation).
+
+        ``q`` int8 and ``scale`` float32 are shaped like ``weight``, one scale per output
+        channel (:func:`forcediff.model.quant.quantize_module_weight`); ``weight`` must hold
+        their dequantised values (as loading an int8 export leaves it).
+        """
+        if q.shape != self.weight.shape or q.dtype != torch.int8:
+            raise ValueError(f"int8 weights {tuple(q.shape)} {q.dtype} do not fit weight "
+                             f"{tuple(self.weight.shape)}")
+        dev = self.weight.device
+        matrix = Int8Matrix.from_quantized(self._as_matrix(q.to(dev)), self._as_matrix(scale.to(dev)))
+        self.__dict__.setdefault("_caches", {})[torch.int8] = (self._key(), matrix)
 
     def _weight_matrix(self) -> torch.Tensor:
         w = self.weight
@@ -54,14 +82,14 @@ class _InferenceWeightCache:
         if torch.compiler.is_compiling():
             # inside a compiled graph: the copy validated eagerly by refresh_inference_cache()
             # (data-pointer checks cannot be traced); without one, cast inside the graph
-            return entry[1] if entry is not None else self._as_matrix(w.detach()).to(dtype)
-        key = (w._version, w.data_ptr(), w.device)
+            return entry[1] if entry is not None else self._build(w.detach())
+        key = self._key()
         if entry is None or entry[0] != key:
-            entry = caches[dtype] = (key, self._as_matrix(w.detach()).to(dtype).contiguous())
+            entry = caches[dtype] = (key, self._build(w.detach()))
         return entry[1]
 
     @property
-    def _cache(self) -> torch.Tensor | None:
+    def _cache(self) -> torch.Tensor | Int8Matrix | None:
         """The cached matrix of the current ``inference_dtype`` (None before first use)."""
         entry = self.__dict__.get("_caches", {}).get(self.inference_dtype)
         return None if entry is None else entry[1]
@@ -70,8 +98,10 @@ class _InferenceWeightCache:
         """Free every low-precision weight copy (rebuilt on the next inference call)."""
         self.__dict__.pop("_caches", None)
 
-    def _matmul(self, x2d: torch.Tensor, w2d: torch.Tensor) -> torch.Tensor:
+    def _matmul(self, x2d: torch.Tensor, w2d: torch.Tensor | Int8Matrix) -> torch.Tensor:
         """(N, K) @ (M, K)^T in the weight's dtype, returned in the input's dtype (bias not added)."""
+        if isinstance(w2d, Int8Matrix):
+            return w2d.matmul(x2d)
         return F.linear(x2d.to(w2d.dtype), w2d).to(x2d.dtype)
 
 
@@ -236,7 +266,9 @@ class ConditionalUnet1D(nn.Module):
     def set_inference_dtype(self, dtype: torch.dtype | None) -> None:
         """Use a persistent ``dtype`` copy of the conv/linear weights when autograd is off.
 
-        ``torch.bfloat16`` halves the bytes streamed per denoising step (the batch-1 bottleneck);
+        ``torch.bfloat16`` halves the bytes streamed per denoising step (the batch-1 bottleneck),
+        ``torch.int8`` quarters them (per-output-row symmetric int8 weights, bf16 scales, the
+        activations rounded to bf16 for each product: :class:`~forcediff.model.quant.Int8Matrix`);
         ``None`` (default) computes with the fp32 parameters. Activations, GroupNorm and the
         residual sums stay in the input's dtype; only the matrix products run in ``dtype``.
         Copies are kept per dtype, so switching back and forth does not rebuild them (each is
@@ -338,3 +370,22 @@ class ConditionalUnet1D(nn.Module):
             h = res1(h, cond, films.pop())
             h = upsample(res2(h, cond, films.pop()))
         return self.final(h).transpose(1, 2)
+
+
+def seed_int8_weights(root: nn.Module, stored: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> int:
+    """Seed the int8 inference copies of ``root``'s layers from stored int8 weights.
+
+    Args:
+        root: a module (e.g. a policy) whose layers run ``inference_dtype=torch.int8``.
+        stored: ``"<layer name>.weight" -> (q, scale)`` as an int8 export holds them, the names
+            relative to ``root``; ``root``'s weights must hold their dequantised values.
+    Returns:
+        how many layers were seeded (layers not running int8 inference are left alone).
+    """
+    n = 0
+    for name, m in root.named_modules():
+        key = f"{name}.weight" if name else "weight"
+        if isinstance(m, _InferenceWeightCache) and m.inference_dtype == torch.int8 and key in stored:
+            m.seed_int8(*stored[key])
+            n += 1
+    return n

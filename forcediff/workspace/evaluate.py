@@ -155,7 +155,8 @@ def policy_agent(checkpoint: str, device: str = "auto", seed: int = 0, num_infer
 
     Inference overrides (``None`` / ``False`` = as trained): ``num_inference_steps`` (fewer
     denoising steps), ``inference_dtype`` (``"bfloat16"``: persistent bf16 U-Net weights, faster
-    chunks where bf16 matmuls are; ``"float32"``), ``compile`` (``compile_networks()``),
+    chunks where bf16 matmuls are; ``"int8"``: per-output-channel int8 U-Net weights;
+    ``"float32"``), ``compile`` (``compile_networks()``),
     ``n_action_steps`` (the execution horizon: actions run from each sampled chunk before the
     policy replans, 1 .. horizon - n_obs_steps + 1), ``modalities`` (a mask chosen at
     evaluation time: hides modalities on top of the trained mask,

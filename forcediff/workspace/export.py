@@ -17,12 +17,20 @@ a model card) are left alone.
 ``config.json`` keys: ``format`` (``"forcediff-policy"``), ``format_version``,
 ``forcediff_version``, ``torch_version``, ``policy`` (the ``_target_`` block), ``modalities``,
 ``env`` (the training task's env block or null), ``weights`` (``"ema"`` | ``"model"``),
-``dtype`` (storage dtype of the parameters: ``"float32"`` or ``"bfloat16"``; buffers such as
-the normaliser always stay float32) and ``source`` (plain provenance, e.g. the checkpoint,
+``dtype`` (storage dtype of the parameters: ``"float32"``, ``"bfloat16"`` or ``"int8"``;
+buffers such as the normaliser always stay float32), ``quantization`` (with ``"int8"`` only:
+how the weights are stored, see below) and ``source`` (plain provenance, e.g. the checkpoint,
 epoch and validation loss).
 
+``dtype="int8"`` stores the weight of every Linear and Conv layer (U-Net and ResNets: nearly
+all parameters) as symmetric int8 with one float32 scale per output channel
+(:func:`forcediff.model.quant.quantize_module_weight`), the scale under the weight's key plus
+:data:`SCALE_SUFFIX` in the same safetensors file; the other parameters (norms, biases) stay
+float32. Loading dequantises (``q * scale``) into the float32 parameters; a policy built with
+``inference_dtype="int8"`` also keeps the stored integers as its int8 inference weights.
+
 ``.pt`` training checkpoints (:mod:`forcediff.workspace.checkpoint`) stay for exact resume;
-``python -m forcediff.workspace.export CKPT DIR [--dtype bfloat16]`` converts one.
+``python -m forcediff.workspace.export CKPT DIR [--dtype bfloat16|int8]`` converts one.
 """
 
 from __future__ import annotations
@@ -50,8 +58,14 @@ EXPORT_FORMAT = "forcediff-policy"
 EXPORT_FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
-STORAGE_DTYPES: dict[str, torch.dtype] = {"float32": torch.float32, "bfloat16": torch.bfloat16}
-"""Allowed storage dtypes of an export's floating parameters."""
+STORAGE_DTYPES: dict[str, torch.dtype] = {"float32": torch.float32, "bfloat16": torch.bfloat16,
+                                          "int8": torch.int8}
+"""Allowed storage dtypes of an export's floating parameters (``int8``: Linear/Conv weights only,
+with per-output-channel scales; the other parameters stay float32)."""
+SCALE_SUFFIX = ".int8_scale"
+"""Key suffix of an int8 weight's float32 scales (``<weight key><SCALE_SUFFIX>``)."""
+INT8_METHOD = "symmetric int8, one float32 scale per output channel"
+"""``config.json`` ``quantization.method`` of an int8 export."""
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -93,19 +107,63 @@ def target_name(policy: torch.nn.Module) -> str:
                           "loaded; register it first with forcediff.register_target")
 
 
+def int8_weights(policy: torch.nn.Module) -> dict[str, torch.nn.Module]:
+    """State-dict key -> layer of every weight ``dtype="int8"`` quantises (Linear and Conv)."""
+    from forcediff.model.quant import quantizable
+
+    return {f"{name}.weight" if name else "weight": m for name, m in policy.named_modules() if quantizable(m)}
+
+
 def export_state(policy: torch.nn.Module, dtype: str = "float32") -> dict[str, torch.Tensor]:
     """``policy``'s state dict on the CPU, contiguous and unshared; floating *parameters* in
-    ``dtype``, buffers (normaliser statistics, flags) as they are."""
+    ``dtype``, buffers (normaliser statistics, flags) as they are. With ``"int8"``, the
+    Linear/Conv weights become int8 plus a ``<key>`` :data:`SCALE_SUFFIX` float32 scale tensor
+    and the other floating parameters stay float32."""
+    from forcediff.model.quant import quantize_module_weight
+
     if dtype not in STORAGE_DTYPES:
         raise ValueError(f"save_policy: dtype must be one of {list(STORAGE_DTYPES)}, got {dtype!r}")
     params = {k for k, _ in policy.named_parameters()}
+    layers = int8_weights(policy) if dtype == "int8" else {}
     out = {}
     for k, v in policy.state_dict().items():
         t = v.detach().to("cpu")
-        if k in params and t.is_floating_point():
+        if k in layers:
+            q, scale = quantize_module_weight(layers[k])
+            out[k], out[k + SCALE_SUFFIX] = q.cpu().contiguous(), scale.cpu().contiguous()
+            continue
+        if k in params and t.is_floating_point() and dtype != "int8":
             t = t.to(STORAGE_DTYPES[dtype])
         out[k] = t.contiguous().clone()
     return out
+
+
+def dequantized_state(path: Path, state: Mapping[str, torch.Tensor]) -> tuple[
+        dict[str, torch.Tensor], dict[str, tuple[torch.Tensor, torch.Tensor]]]:
+    """Split an int8 export's tensors into a loadable float32 state dict and the stored int8
+    weights ``key -> (q, scale)``; every int8 tensor must have its scale and vice versa."""
+    from forcediff.model.quant import dequantize_int8
+
+    out, quantized = {}, {}
+    for k, t in state.items():
+        if k.endswith(SCALE_SUFFIX):
+            base = k[:-len(SCALE_SUFFIX)]
+            q = state.get(base)
+            if q is None or q.dtype != torch.int8 or t.dtype != torch.float32 or t.ndim != q.ndim:
+                raise _fail(path, f"{WEIGHTS_FILE}: scale {k!r} has no int8 weight {base!r} of its rank")
+            quantized[base] = (q, t)
+        elif t.dtype == torch.int8:
+            if k + SCALE_SUFFIX not in state:
+                raise _fail(path, f"{WEIGHTS_FILE}: int8 tensor {k!r} has no scale {k + SCALE_SUFFIX!r}")
+        else:
+            out[k] = t
+    for k, (q, scale) in quantized.items():
+        try:
+            out[k] = dequantize_int8(q, scale)
+        except RuntimeError:
+            raise _fail(path, f"{WEIGHTS_FILE}: scale of {k!r} {tuple(scale.shape)} does not fit its "
+                              f"weight {tuple(q.shape)}") from None
+    return out, quantized
 
 
 # ----------------------------------------------------------------------------- write
@@ -119,8 +177,10 @@ def save_policy(policy: torch.nn.Module, path: str | os.PathLike, dtype: str = "
             ``modalities``, of a registered class (e.g. :class:`~forcediff.model.policy.DiffusionPolicy`);
             pass the EMA copy to export EMA weights.
         path: the export folder.
-        dtype: storage dtype of the floating parameters, ``"float32"`` or ``"bfloat16"``
-            (half the size; loading casts back to the policy's float32).
+        dtype: storage dtype of the floating parameters, ``"float32"``, ``"bfloat16"`` (half
+            the size; loading casts back to the policy's float32) or ``"int8"`` (Linear/Conv
+            weights as per-output-channel int8, about a quarter of the size; loading
+            dequantises; the other parameters in float32).
         env: the environment block to evaluate it in (the training task's ``env``), or None.
         source: plain provenance values (checkpoint path, epoch, val_loss, ...).
         weights: ``"ema"`` or ``"model"``, recorded in ``config.json``.
@@ -142,6 +202,9 @@ def save_policy(policy: torch.nn.Module, path: str | os.PathLike, dtype: str = "
               "forcediff_version": __version__, "torch_version": str(torch.__version__),
               "policy": block, "modalities": mods, "env": None if env is None else dict(env),
               "weights": str(weights), "dtype": dtype, "source": dict(source or {})}
+    if dtype == "int8":
+        config["quantization"] = {"method": INT8_METHOD, "scale_suffix": SCALE_SUFFIX,
+                                  "layers": len(int8_weights(policy)), "other_parameters": "float32"}
     return write_export(path, config, export_state(policy, dtype))
 
 
@@ -288,16 +351,33 @@ def _check_config(path: Path, config: Any) -> None:
          "{'wrench': bool, 'tactile': bool}")
     need(config.get("env") is None or isinstance(config.get("env"), dict), "env", "null or a _target_ block")
     need(config.get("dtype") in STORAGE_DTYPES, "dtype", f"one of {list(STORAGE_DTYPES)}")
+    if config["dtype"] == "int8":
+        quant = config.get("quantization")
+        need(isinstance(quant, dict) and quant.get("method") == INT8_METHOD
+             and quant.get("scale_suffix") == SCALE_SUFFIX, "quantization",
+             f"{{'method': {INT8_METHOD!r}, 'scale_suffix': {SCALE_SUFFIX!r}, ...}} for dtype int8")
 
 
 def load_exported_policy(path: str | os.PathLike, device: str | torch.device = "cpu",
                          expect: type | None = None):
     """Rebuild the policy of an export folder (verified by :func:`read_export`), in eval mode.
-    Weights stored in bfloat16 are cast to the policy's own dtype by ``load_state_dict``.
-    ``expect``: a class the stored policy must be (checked before anything is built), or None."""
+    Weights stored in bfloat16 are cast to the policy's own dtype by ``load_state_dict``; int8
+    weights are dequantised, and kept as the int8 inference weights of layers that run
+    ``inference_dtype="int8"``. ``expect``: a class the stored policy must be (checked before
+    anything is built), or None."""
+    from forcediff.model.unet import seed_int8_weights
+
     ex = read_export(path)
-    policy = rebuild_policy(ex.config["policy"], ex.config["modalities"], ex.state, ex.path, expect)
-    return policy.to(device).eval()
+    state, quantized = ex.state, {}
+    if ex.config["dtype"] == "int8":
+        state, quantized = dequantized_state(ex.path, ex.state)
+    if quantized and len(quantized) != ex.config["quantization"].get("layers"):
+        raise _fail(ex.path, f"{WEIGHTS_FILE} holds {len(quantized)} int8 weights, {CONFIG_FILE} says "
+                             f"{ex.config['quantization'].get('layers')}")
+    policy = rebuild_policy(ex.config["policy"], ex.config["modalities"], state, ex.path, expect)
+    policy = policy.to(device).eval()
+    seed_int8_weights(policy, quantized)
+    return policy
 
 
 def is_export(path: str | os.PathLike) -> bool:
@@ -349,7 +429,7 @@ def policy_source(path: str | os.PathLike) -> PolicySource:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m forcediff.workspace.export CKPT DIR [--dtype bfloat16] [--no-ema]``."""
+    """``python -m forcediff.workspace.export CKPT DIR [--dtype bfloat16|int8] [--no-ema]``."""
     import argparse
 
     ap = argparse.ArgumentParser(description="Export a .pt training checkpoint as config.json + "

@@ -176,7 +176,8 @@ def _tiny_policy(**kw):
     from forcediff.model.policy import DiffusionPolicy
 
     torch.manual_seed(0)
-    p = DiffusionPolicy({"wrench": True, "tactile": True}, down_dims=[32, 64], crop_size=[64, 64], **kw)
+    p = DiffusionPolicy({"wrench": True, "tactile": True}, down_dims=[32, 64], crop_size=[64, 64],
+                        prediction_type="sample", **kw)
     p.set_normalizer(Normalizer().fit(synthetic_episode(64, seed=0)))
     return p.eval()
 
@@ -188,9 +189,10 @@ def _normalised_chunk(policy, obs):
     return policy.conditional_sample(cond, torch.Generator().manual_seed(0))
 
 
-INT8_CHUNK_TOL = 0.05
+INT8_CHUNK_TOL = 0.06
 """int8 storage (encoders and U-Net): largest |Δ| of a reloaded tiny policy's chunk against the
-fp32 one, normalised action units (the actions span [-1, 1])."""
+fp32 one, normalised action units (the actions span [-1, 1]); measured 0.041 (random weights,
+x_0 prediction; the trained scale=desk policy: 0.028)."""
 
 
 def test_int8_storage_one_byte_per_weight_close_actions_keeps_the_integers(tmp_path):

@@ -16,7 +16,7 @@ def load_policy(path, device="cpu", expect=None):
 
 def save_policy(policy, path, dtype="float32", env=None, source=None, weights="ema"):
     """Export ``policy`` pickle-free to the folder ``path``: ``config.json`` +
-    ``model.safetensors`` (``dtype="bfloat16"`` halves it); ``weights`` (``"ema"`` or
+    ``model.safetensors`` (``dtype="bfloat16"`` halves it, ``"int8"`` quarters it); ``weights`` (``"ema"`` or
     ``"model"``) is recorded in ``config.json``. See :mod:`forcediff.workspace.export`."""
     from forcediff.workspace.export import save_policy as _save
 

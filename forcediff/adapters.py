@@ -153,8 +153,10 @@ class HubPretrained:
         ``README.md`` model card, are kept) and return its path.
 
         Args:
-            dtype: storage dtype of the floating parameters, ``"float32"`` or ``"bfloat16"``
-                (half the size; buffers such as the normaliser stay float32).
+            dtype: storage dtype of the floating parameters, ``"float32"``, ``"bfloat16"``
+                (half the size) or ``"int8"`` (Linear/Conv weights as per-output-channel int8,
+                a quarter; the other parameters float32); buffers such as the normaliser stay
+                float32.
             env: the environment block to evaluate it in (``eval.py`` reads it), or None.
             source: plain provenance values recorded in ``config.json``.
             weights: ``"ema"`` or ``"model"``: which weights these are, recorded in ``config.json``.

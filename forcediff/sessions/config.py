@@ -62,7 +62,8 @@ class PolicyRunConfig:
     lead_steps: Optional[int] = None
     num_inference_steps: Optional[int] = None
     inference_dtype: Optional[str] = None
-    """Override the checkpoint's inference dtype: 'bfloat16' (persistent bf16 U-Net weights) or 'float32'."""
+    """Override the checkpoint's inference dtype: 'bfloat16' (persistent bf16 U-Net weights), 'int8'
+    (int8 U-Net weights) or 'float32'."""
     compile: bool = False
     """torch.compile the policy's encoder and U-Net (the first chunk compiles)."""
     max_steps: Optional[int] = None

@@ -12,8 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from conftest import compose_train_config
 
 import forcediff
 from forcediff.collect import collect_demos
@@ -43,10 +42,7 @@ def _run(args: list[str], cwd: Path, timeout: int = 240) -> subprocess.Completed
     return subprocess.run(args, cwd=cwd, env=_env(), capture_output=True, text=True, timeout=timeout)
 
 
-def _compose(overrides: list[str]):
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return compose(config_name="config", overrides=overrides)
+_compose = compose_train_config
 
 
 @pytest.fixture(scope="session")

@@ -11,8 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from conftest import compose_train_config
 
 from forcediff.collect import collect_demos
 from forcediff.task import eval_seed
@@ -32,10 +31,7 @@ ENV_OVERRIDES = ["task.env._target_=_trace_env.ForceTraceEnv", "+task.env.succes
                  "+task.env.net_trace=[" + ",".join(map(str, NET_TRACE)) + "]"]
 
 
-def _compose(overrides: list[str]):
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return compose(config_name="config", overrides=overrides)
+_compose = compose_train_config
 
 
 @pytest.fixture(scope="module")

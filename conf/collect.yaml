@@ -11,6 +11,7 @@ out: null            # default: data/<task>/demos_<n_demos>.zarr (keyed by task 
 workers: auto        # one process per core; 1 = in this process
 max_attempts: null   # default 5 x missing + 10; reaching it stops with an error
 keep: success        # the paper's rule: only successful demonstrations enter the buffer
+perturbation: null   # e.g. '{p_chunk: 0.3, sigma: 0.006}': execute with random chunk offsets, record the expert's commands (docs/sim.md)
 progress: true
 
 hydra:

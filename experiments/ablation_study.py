@@ -243,7 +243,8 @@ def collect(opts: dict, task: dict, log: Log) -> Path:
         return path
     desc = (
         f"forcediff.collect.ensure_dataset({str(path)!r}, n_demos={wanted}, env={task['env']}, "
-        f"agent={task['agent']}, workers={task['collect_workers']})"
+        f"agent={task['agent']}, workers={task['collect_workers']}, "
+        f"perturbation={task.get('collect_perturbation')})"
     )
     log.timed(
         "collect",
@@ -256,6 +257,7 @@ def collect(opts: dict, task: dict, log: Log) -> Path:
             workers=task["collect_workers"],
             max_attempts=task.get("collect_max_attempts"),
             progress=True,
+            perturbation=task.get("collect_perturbation"),
         ),
     )
     return path

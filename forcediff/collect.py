@@ -13,6 +13,7 @@ so that every worker process builds its own; agents are called with ``env=<the e
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import logging
@@ -93,7 +94,10 @@ def _init_worker(env_spec: dict, agent_spec: dict) -> None:
 def _run_seed(seed: int):
     from forcediff.rollout import run_episode
 
-    return run_episode(_WORKER["env"], _WORKER["agent"], seed=seed, record=True)
+    env = _WORKER["env"]
+    perturbation = getattr(env, "perturbation", None)
+    meta = None if perturbation is None else {"perturbation": dataclasses.asdict(perturbation)}
+    return run_episode(env, _WORKER["agent"], seed=seed, record=True, meta=meta)
 
 
 # ----------------------------------------------------------------------------- writer side
@@ -127,7 +131,8 @@ def _seed_stream(skip: set[int]) -> Iterator[int]:
 def collect_demos(out: str | os.PathLike, n_demos: int, env: Mapping[str, Any] | None = None,
                   agent: Mapping[str, Any] | None = None, workers: int | str | None = "auto",
                   max_attempts: int | None = None, progress: bool = True,
-                  keep: str = "success") -> CollectionReport:
+                  keep: str = "success", perturbation: Mapping[str, Any] | None = None,
+                  ) -> CollectionReport:
     """Top the buffer at ``out`` up to ``n_demos`` episodes.
 
     Args:
@@ -140,6 +145,9 @@ def collect_demos(out: str | os.PathLike, n_demos: int, env: Mapping[str, Any] |
             reaching it raises :class:`CollectionError`.
         progress: show a tqdm bar with successes, discards and ETA.
         keep: 'success' (the paper's rule) or 'all' (keep every episode; for debugging).
+        perturbation: execute the demonstrations with random chunk offsets while recording the
+            expert's commands (:class:`~forcediff.sim.perturbation.Perturbation` fields, e.g.
+            ``{"p_chunk": 0.3, "sigma": 0.006}``); None = as planned.
 
     Returns:
         A :class:`CollectionReport`.
@@ -151,7 +159,9 @@ def collect_demos(out: str | os.PathLike, n_demos: int, env: Mapping[str, Any] |
                                hint="null = 5 x missing + 10; 0 would stop before the first attempt")
     if keep not in ("success", "all"):
         raise CollectionError(f"keep must be 'success' or 'all', got {keep!r}")
-    env = dict(env or DEFAULT_ENV)
+    from forcediff.sim.perturbation import perturbed_env_spec
+
+    env = perturbed_env_spec(dict(env or DEFAULT_ENV), perturbation)
     agent = dict(agent or DEFAULT_AGENT)
     path = Path(out)
     buffer = ReplayBuffer.open(path, mode="a") if path.exists() else ReplayBuffer.create(path)
@@ -238,7 +248,8 @@ def _top_up(buffer, report: CollectionReport, env: dict, agent: dict, workers, m
 
 def ensure_dataset(path: str | os.PathLike, n_demos: int, env: Mapping[str, Any] | None = None,
                    agent: Mapping[str, Any] | None = None, workers: int | str | None = "auto",
-                   max_attempts: int | None = None, progress: bool = True) -> Path:
+                   max_attempts: int | None = None, progress: bool = True,
+                   perturbation: Mapping[str, Any] | None = None) -> Path:
     """Make sure ``path`` holds at least ``n_demos`` demonstrations, collecting the missing
     ones with the agent (default: the scripted expert) under a file lock, so that concurrent
     callers (several ranks, multirun jobs) collect only once."""
@@ -255,6 +266,7 @@ def ensure_dataset(path: str | os.PathLike, n_demos: int, env: Mapping[str, Any]
         _LOG.info(f"dataset {path} has {have}/{n_demos} demonstrations: collecting the missing "
                   f"{n_demos - have} with {(agent or DEFAULT_AGENT)['_target_']} first (this happens once).")
         report = collect_demos(path, n_demos, env=env, agent=agent, workers=workers,
-                               max_attempts=max_attempts, progress=progress)
+                               max_attempts=max_attempts, progress=progress,
+                               perturbation=perturbation)
         _LOG.info(report.summary())
     return path

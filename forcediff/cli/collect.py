@@ -25,7 +25,9 @@ def _main(cfg: DictConfig) -> None:
     agent = OmegaConf.to_container(cfg.agent, resolve=True)
     try:
         report = collect_demos(out, cfg.n_demos, env=env, agent=agent, workers=cfg.workers,
-                               max_attempts=cfg.max_attempts, progress=cfg.progress, keep=cfg.keep)
+                               max_attempts=cfg.max_attempts, progress=cfg.progress, keep=cfg.keep,
+                               perturbation=OmegaConf.to_container(cfg.perturbation, resolve=True)
+                               if cfg.perturbation is not None else None)
     except KeyboardInterrupt:
         print(f"interrupted: {out} keeps every completed demonstration", file=sys.stderr)
         sys.exit(130)

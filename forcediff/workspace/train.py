@@ -192,7 +192,8 @@ def _collect(path: Path, task: TaskConfig) -> None:
 
     ensure_dataset(path, demos_wanted(task), env=dict(task.env) if task.env else None,
                    agent=dict(task.agent) if task.agent else None, workers=task.collect_workers,
-                   max_attempts=task.collect_max_attempts, progress=True)
+                   max_attempts=task.collect_max_attempts, progress=True,
+                   perturbation=dict(task.collect_perturbation) if task.collect_perturbation else None)
 
 
 def demos_wanted(task: TaskConfig) -> int:

@@ -1,0 +1,106 @@
+"""Perturbed execution of demonstrations: the executed command is the recorded one plus a
+linear ramp to the chunk's offset, the recording keeps the agent's command, offsets are
+reproducible per seed and bounded, and collection and the task config pass the settings on."""
+
+import numpy as np
+import pytest
+from conftest import compose_train_config
+from hydra.utils import instantiate
+
+from forcediff.collect import collect_demos
+from forcediff.data.replay_buffer import ReplayBuffer
+from forcediff.rollout import run_episode
+from forcediff.sim.perturbation import (
+    PERTURBATION_SALT,
+    Perturbation,
+    PerturbedExecution,
+    offset_ramp,
+    perturbed_env_spec,
+    sample_offset,
+)
+
+ENV = {"_target_": "_trace_env.ForceTraceEnv", "success_every": 1, "success_step": 40,
+       "max_steps": 60}
+AGENT = {"_target_": "_trace_env.CountingAgent"}
+
+
+def test_ramp_reaches_the_offset_at_the_chunk_end():
+    r = offset_ramp(np.array([0.008, -0.004]), 4)
+    np.testing.assert_allclose(r, [[0.002, -0.001], [0.004, -0.002], [0.006, -0.003], [0.008, -0.004]])
+
+
+def test_offsets_follow_p_chunk_and_the_clip():
+    rng = np.random.default_rng(0)
+    assert not np.any(sample_offset(rng, Perturbation(p_chunk=0.0)))
+    cfg = Perturbation(p_chunk=1.0, sigma=0.02, max_offset=0.01)
+    norms = [np.linalg.norm(sample_offset(rng, cfg)) for _ in range(500)]
+    assert max(norms) <= 0.01 + 1e-12 and min(norms) > 0
+    # the clipped share is the Rayleigh tail P(|d| > 0.01) = exp(-0.01^2 / (2 * 0.02^2))
+    assert abs(np.mean(np.isclose(norms, 0.01)) - np.exp(-0.125)) < 0.04
+    # the share of perturbed chunks matches a brute-force count on the same generator
+    cfg = Perturbation(p_chunk=0.3)
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    got = sum(bool(np.any(sample_offset(a, cfg))) for _ in range(400))
+    want = 0
+    for _ in range(400):
+        if b.random() < 0.3:
+            want += 1
+            b.normal(size=2)
+    assert got == want and 90 < got < 150
+
+
+@pytest.mark.parametrize("bad", [{"p_chunk": 1.5}, {"sigma": -0.001}, {"max_offset": float("nan")},
+                                 {"chunk": 0}])
+def test_bad_settings_are_refused(bad):
+    with pytest.raises(ValueError, match="perturbation"):
+        Perturbation(**bad)
+
+
+def test_unknown_field_is_named():
+    with pytest.raises(ValueError, match="sigmaa"):
+        perturbed_env_spec(ENV, {"sigmaa": 0.01})
+
+
+def test_executed_command_is_the_recorded_one_plus_the_ramp():
+    """ForceTraceEnv puts the TCP where it is commanded, so the recorded TCP minus the
+    recorded (agent's) command is exactly the executed offset."""
+    env = instantiate(perturbed_env_spec(ENV, {"p_chunk": 0.5, "sigma": 0.004}))
+    assert isinstance(env, PerturbedExecution) and env.unwrapped is env.env
+    from _trace_env import CountingAgent
+
+    res = run_episode(env, CountingAgent(), seed=7, record=True)
+    act, tcp = res.episode["action"], res.episode["tcp_pose"]
+    clean = 0.001 * np.arange(1, len(act) + 1)
+    np.testing.assert_allclose(act[:, 0], clean, atol=1e-7)  # the agent's commands, unperturbed
+    executed = np.concatenate([offset_ramp(o, 8) for o in env.executed_offsets])[: len(act) - 1]
+    np.testing.assert_allclose(tcp[1:, :2] - act[:-1, :2], executed, atol=1e-6)
+    assert 0 < sum(bool(np.any(o)) for o in env.executed_offsets) < len(env.executed_offsets)
+    # same seed, same offsets; the stream is salted (not the scene's own generator)
+    first = [o.copy() for o in env.executed_offsets]
+    run_episode(env, CountingAgent(), seed=7, record=False)
+    np.testing.assert_array_equal(np.array(first), np.array(env.executed_offsets))
+    ref = np.random.default_rng([7, PERTURBATION_SALT])
+    assert np.allclose(first[0], sample_offset(ref, env.perturbation))
+
+
+def test_collection_records_the_settings(tmp_path):
+    out = tmp_path / "demos.zarr"
+    collect_demos(out, 2, env=ENV, agent=AGENT, workers=1, progress=False,
+                  perturbation={"p_chunk": 1.0, "sigma": 0.003})
+    buf = ReplayBuffer.open(out, mode="r")
+    meta = buf.episode_meta(0)
+    assert meta["perturbation"] == {"p_chunk": 1.0, "sigma": 0.003, "max_offset": 0.012, "chunk": 8}
+    ep = buf.get_episode(1)
+    assert not np.allclose(ep["tcp_pose"][1:, 0], ep["action"][:-1, 0])
+    plain = tmp_path / "plain.zarr"
+    collect_demos(plain, 1, env=ENV, agent=AGENT, workers=1, progress=False)
+    assert "perturbation" not in ReplayBuffer.open(plain, mode="r").episode_meta(0)
+
+
+def test_task_config_key_composes():
+    from forcediff.workspace.config import validate_config
+
+    cfg = compose_train_config(["+ablation=baseline", "scale=smoke",
+                                "task.collect_perturbation={p_chunk: 0.2, sigma: 0.005}"])
+    c = validate_config(cfg)
+    assert dict(c.task.collect_perturbation) == {"p_chunk": 0.2, "sigma": 0.005}

@@ -10,9 +10,20 @@ task:
   # Departure 1, scene density: 16-20 obstacles per shelf instead of the paper's 25-28, so
   # that demonstrations are short enough to collect (and episodes to evaluate) on 2 cores.
   # Demonstrations, learning curve and evaluation all use this density.
-  dataset_path: data/${task.name}_desk/demos.zarr
+  dataset_path: data/${task.name}_desk_k1000_dart/demos.zarr
   env:
     n_obstacles: [16, 20]
+    # Departure 7, arm stiffness: the simulated arm's Cartesian TCP stiffness is 1000 N/m
+    # (damping 87 N s/m, the default damping ratio) instead of the simulator's default 3000 N/m
+    # (the paper does not fix it). At 3000 N/m ~9 mm of command lead against a blocked object
+    # already exceeds the 26 N limit, and a learned policy's in-contact command error is ~11 mm;
+    # at 1000 N/m the same error costs ~11 N. The expert succeeds as often (110 of 114 attempts).
+    physics: {kp_lin: 1000.0, damping_lin: 87.0}
+  # Departure 8, perturbed demonstrations: 40 % of the expert's chunks are executed with a
+  # random horizontal offset (sigma 8 mm, at most 16 mm, ramped over the chunk) while the
+  # buffer records the expert's own commands, so the demonstrations show how to recover from
+  # the few-millimetre errors a learned policy makes (docs/sim.md, "Perturbed demonstrations").
+  collect_perturbation: {p_chunk: 0.4, sigma: 0.008, max_offset: 0.016}
 data:
   batch_size: 64               # the paper's batch
 training:

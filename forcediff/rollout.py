@@ -26,6 +26,8 @@ from typing import Any, Callable, Generator, Mapping, Protocol, runtime_checkabl
 import numpy as np
 
 from forcediff.arguments import checked_int
+from forcediff.guard import GentlenessGuard, GuardConfig
+from forcediff.handoff import HandoffConfig, chunk_jumps
 from forcediff.safety import Outcome, net_force, peak_taxel_force
 from forcediff.schema import ACTION_DIM, ACTION_KEY, CONTROL_HZ, MAX_EPISODE_STEPS, OBS_KEYS, POSE_POS
 
@@ -73,11 +75,15 @@ class EpisodeResult:
         wall_time: wall-clock duration, s.
         traces: per-step signals for analysis. ``f_net`` (T+1,) measured net force, N;
             ``f_peak`` (T+1,) measured peak taxel force, N; ``tcp_pos`` (T+1, 3) m, cabinet
-            frame; ``action`` (T, 8); ``i_net``, ``i_peak`` (T,) the env monitor's impulses
-            after each step, N·s.
+            frame; ``action`` (T, 8) the executed actions (after the guard, when on);
+            ``i_net``, ``i_peak`` (T,) the env monitor's impulses after each step, N·s;
+            ``chunk_start`` (T,) bool, True where a newly arrived chunk began to act.
         episode: recorded arrays (key -> (T, ...)) per the schema, when recording.
         meta: episode metadata (as stored in a replay buffer).
         limit: which limit fired for excessive_force ('net', 'peak'), else None.
+        execution: how the actions were executed: ``handoff`` mode, ``chunks`` (agent
+            chunks used), the chunk-boundary jumps of :func:`forcediff.handoff.chunk_jumps`
+            (mm) and, with the guard on, ``guard_active_steps`` / ``guard_reverse_steps``.
     """
 
     seed: int | None
@@ -90,6 +96,7 @@ class EpisodeResult:
     episode: dict[str, np.ndarray] | None
     meta: dict[str, Any] = field(default_factory=dict)
     limit: str | None = None
+    execution: dict[str, Any] = field(default_factory=dict)
 
     @property
     def success(self) -> bool:
@@ -146,6 +153,7 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
                 record: bool = True, record_if: Callable[[EpisodeResult], bool] | None = None,
                 meta: Mapping[str, Any] | None = None, max_steps: int | None = None,
                 latency_steps: int = 0, on_step: Callable[[dict, dict], None] | None = None,
+                guard: GuardConfig | None = None, handoff: HandoffConfig | None = None,
                 ) -> EpisodeResult:
     """Run one episode of ``agent`` on ``env`` and (optionally) record it.
 
@@ -164,6 +172,11 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
             computed the previous command is held; the chunk's first ``latency_steps``
             actions, already in the past when it arrives, are skipped. 0 = synchronous.
         on_step: callback ``(obs, info)`` after every step (videos, viewers).
+        guard: the gentleness guard's settings (:class:`forcediff.guard.GuardConfig`); when
+            ``enabled`` every action passes :meth:`~forcediff.guard.GentlenessGuard.filter`
+            before ``env.step``. None = off.
+        handoff: how chunks join (:class:`forcediff.handoff.HandoffConfig`); None = ``none``,
+            whole chunks.
 
     Returns:
         An :class:`EpisodeResult`.
@@ -171,7 +184,7 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
     if buffer is not None and not record:
         raise ValueError("buffer given but record=False: nothing to append")
     loop = episode_loop(env, agent, seed, record=record, meta=meta, max_steps=max_steps,
-                        latency_steps=latency_steps, on_step=on_step)
+                        latency_steps=latency_steps, on_step=on_step, guard=guard, handoff=handoff)
     try:
         request = next(loop)
         while True:
@@ -201,6 +214,8 @@ class EpisodeTrace:
         self.tcp_pos: list[np.ndarray] = []
         self.i_net: list[float] = []
         self.i_peak: list[float] = []
+        self.chunk_start: list[bool] = []
+        self.n_chunks = 0
         self.observed(obs, info)
 
     def observed(self, obs: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> None:
@@ -215,12 +230,15 @@ class EpisodeTrace:
             self.f_peak.append(float(peak_taxel_force(obs["tactile"])))
         self.tcp_pos.append(np.asarray(obs["tcp_pose"][POSE_POS], dtype=np.float64))
 
-    def acted(self, obs: Mapping[str, np.ndarray], action: np.ndarray) -> None:
-        """The action about to be executed on observation ``obs``."""
+    def acted(self, obs: Mapping[str, np.ndarray], action: np.ndarray, chunk_start: bool = False) -> None:
+        """The action about to be executed on observation ``obs`` (``chunk_start``: the first
+        step a newly arrived chunk acts on)."""
         if self.record:
             for k in self.rec_obs:
                 self.rec_obs[k].append(obs[k])
         self.actions.append(action)
+        self.chunk_start.append(bool(chunk_start))
+        self.n_chunks += int(chunk_start)
 
     def stepped(self, obs: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> None:
         """The observation and info the step returned."""
@@ -230,7 +248,8 @@ class EpisodeTrace:
         self.i_peak.append(float(getattr(status, "i_peak", np.nan)))
 
     def result(self, env, agent, seed: int | None, info: Mapping[str, Any], outcome: Outcome,
-               meta: Mapping[str, Any] | None, wall0: float) -> EpisodeResult:
+               meta: Mapping[str, Any] | None, wall0: float,
+               execution: Mapping[str, Any] | None = None) -> EpisodeResult:
         """The :class:`EpisodeResult` of the finished episode (``outcome`` final)."""
         t = len(self.actions)
         sim_time = float(info.get("sim_time", t / CONTROL_HZ))
@@ -261,14 +280,18 @@ class EpisodeTrace:
             traces={"f_net": np.asarray(self.f_net), "f_peak": np.asarray(self.f_peak),
                     "tcp_pos": np.stack(self.tcp_pos),
                     "action": (np.stack(self.actions) if t else np.zeros((0, ACTION_DIM), np.float32)),
-                    "i_net": np.asarray(self.i_net), "i_peak": np.asarray(self.i_peak)},
-            episode=episode, meta=full_meta, limit=limit)
+                    "i_net": np.asarray(self.i_net), "i_peak": np.asarray(self.i_peak),
+                    "chunk_start": np.asarray(self.chunk_start, dtype=bool)},
+            episode=episode, meta=full_meta, limit=limit,
+            execution={**dict(execution or {}), "chunks": self.n_chunks,
+                       **chunk_jumps(np.reshape(self.actions, (-1, ACTION_DIM)), self.chunk_start)})
 
 
 def episode_loop(env, agent: Agent, seed: int | None = None, *,
                  reset: Callable[[int | None], None] | None = None, record: bool = True,
                  meta: Mapping[str, Any] | None = None, max_steps: int | None = None,
                  latency_steps: int = 0, on_step: Callable[[dict, dict], None] | None = None,
+                 guard: GuardConfig | None = None, handoff: HandoffConfig | None = None,
                  ) -> Generator[ChunkRequest, np.ndarray, EpisodeResult]:
     """The rollout loop of one episode, as a generator that asks for its action chunks.
 
@@ -278,27 +301,31 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     :func:`run_lockstep` answers the requests of several episodes with one batched call.
 
     Args:
-        env, seed, record, meta, max_steps, latency_steps, on_step: as :func:`run_episode`.
+        env, seed, record, meta, max_steps, latency_steps, on_step, guard, handoff: as
+            :func:`run_episode`.
         agent: supplies ``n_obs_steps``, ``name`` and ``version`` (metadata); it does not act here.
         reset: called with ``seed`` right after ``env.reset`` (default ``agent.reset``); a
             batched agent passes its per-episode reset.
     """
     max_steps = MAX_EPISODE_STEPS if max_steps is None else checked_int("max_steps", max_steps, 1)
     latency_steps = checked_int("latency_steps", latency_steps, 0)
+    handoff = handoff if handoff is not None else HandoffConfig()
     wall0 = time.perf_counter()
     obs, info = env.reset(seed=seed)
     (agent.reset if reset is None else reset)(seed)
     history = ObsHistory(int(getattr(agent, "n_obs_steps", 1)))
     history.reset(obs)
     trace = EpisodeTrace(obs, info, record)
+    gentle = GentlenessGuard(guard) if guard is not None and guard.enabled else None
     # an environment may end the episode at reset (a sensor fault on the first reading)
     terminated = _outcome_of(info, False, False) != Outcome.RUNNING
     truncated = False
-    held_action: np.ndarray | None = None
 
-    def do_step(action: np.ndarray) -> None:
+    def do_step(action: np.ndarray, chunk_start: bool) -> None:
         nonlocal obs, info, terminated, truncated
-        trace.acted(obs, action)
+        if gentle is not None:
+            action = gentle.filter(action, obs, info)
+        trace.acted(obs, action, chunk_start)
         obs, _, terminated, truncated, info = env.step(action)
         history.push(obs)
         trace.stepped(obs, info)
@@ -308,24 +335,63 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     def done() -> bool:
         return terminated or truncated or len(trace.actions) >= max_steps
 
+    def ask() -> ChunkRequest:
+        return history.stacked(), info
+
+    execute = _whole_chunks if handoff.mode == "none" else _planned_chunks
+    yield from execute(ask, do_step, done, lambda: len(trace.actions), agent.name, latency_steps, handoff)
+    outcome = _outcome_of(info, terminated, truncated)
+    if outcome == Outcome.RUNNING:  # stopped by max_steps
+        outcome = Outcome.TIMEOUT
+    execution = {"handoff": handoff.mode}
+    if gentle is not None:
+        execution.update(guard_active_steps=gentle.active_steps, guard_reverse_steps=gentle.reverse_steps)
+    return trace.result(env, agent, seed, info, outcome, meta, wall0, execution)
+
+
+def _whole_chunks(ask, do_step, done, steps, name: str, latency_steps: int, handoff: HandoffConfig):
+    """``handoff="none"``: each chunk executed whole, then the next requested. With a latency,
+    the previous command is held while a chunk is computed and the chunk's first
+    ``latency_steps`` actions (already past when it arrives) are skipped."""
+    held_action: np.ndarray | None = None
     while not done():
-        chunk = _check_chunk((yield history.stacked(), info), agent.name)
+        chunk = _check_chunk((yield ask()), name)
         if latency_steps and held_action is not None:
             for _ in range(latency_steps):
                 if done():
                     break
-                do_step(held_action)
+                do_step(held_action, False)
             chunk = chunk[latency_steps:]
-        for action in chunk:
+        for i, action in enumerate(chunk):
             if done():
                 break
-            do_step(action)
+            do_step(action, i == 0)
             held_action = action
 
-    outcome = _outcome_of(info, terminated, truncated)
-    if outcome == Outcome.RUNNING:  # stopped by max_steps
-        outcome = Outcome.TIMEOUT
-    return trace.result(env, agent, seed, info, outcome, meta, wall0)
+
+def _planned_chunks(ask, do_step, done, steps, name: str, latency_steps: int, handoff: HandoffConfig):
+    """``handoff`` ``ensemble`` / ``blend``: a :class:`~forcediff.handoff.ChunkPlan` says when
+    to request a chunk and what to execute. With a latency, a chunk requested at step s joins
+    the plan at step s + ``latency_steps`` (its past actions skipped); the first chunk of an
+    episode has no latency (nothing to overlap with), and a step no chunk covers holds the
+    previous command."""
+    plan = handoff.plan()
+    pending: tuple[np.ndarray, int, int] | None = None
+    held_action: np.ndarray | None = None
+    while not done():
+        t = steps()
+        lead = latency_steps if plan.n_chunks else 0
+        if pending is None and plan.wants_chunk(t, lead):
+            pending = (_check_chunk((yield ask()), name), t, t + lead)
+        arrived = pending is not None and pending[2] <= t
+        if arrived:
+            plan.add(pending[0], pending[1], t)
+            pending = None
+        action = plan.action(t)
+        if action is None:
+            action = held_action
+        do_step(action, arrived)
+        held_action = action
 
 
 @runtime_checkable
@@ -357,7 +423,7 @@ class LockstepEpisode:
         seed: scene seed.
         on_done: called with the :class:`EpisodeResult` when the episode ends.
         options: keyword arguments of :func:`episode_loop` (record, meta, max_steps,
-            latency_steps, on_step).
+            latency_steps, on_step, guard, handoff).
     """
 
     agent: Any

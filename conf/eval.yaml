@@ -5,6 +5,7 @@
 defaults:
   - _self_
   - env: null           # env=sim: conf/env/sim.yaml (then env.KEY=VALUE changes one setting)
+  - guard: "off"        # guard=on: the gentleness guard (conf/guard/on.yaml; thresholds below)
   - override hydra/job_logging: forcediff   # conf/hydra/job_logging/forcediff.yaml
 checkpoint: null        # one checkpoint (a .pt written by train.py) ...
 checkpoints: []         # ... or several (one summary each + a combined table)
@@ -25,6 +26,19 @@ modalities: null        # hide force modalities at evaluation time, e.g. '{wrenc
 inference_dtype: null   # override: bfloat16 (persistent bf16 U-Net weights) | int8 (int8 U-Net weights) | float32
 compile: false          # torch.compile the policy's encoder + U-Net in each worker (first chunk compiles)
 resume: false           # keep episodes already recorded for the same checkpoint and max_steps
+guard:                  # the gentleness guard (docs/evaluation.md#gentleness-guard); null = forcediff.guard's default
+  enabled: false        # set by guard=on / guard=off
+  start_fraction: null  # load (fraction of the impulse limit) where it starts scaling back (0.5)
+  stop_fraction: null   # load where a push into the contact is scaled to zero (0.8)
+  reverse_fraction: null  # load where it backs off (0.9)
+  backoff_m: null       # back-off per step, m (0.003)
+  max_backoff_m: null   # most back-off before the load falls below start_fraction again, m (0.03)
+  min_force_n: null     # wrench force below which the push direction is not trusted, N (3.3)
+execution:              # how action chunks join (docs/evaluation.md#chunk-hand-off)
+  handoff: none         # none (whole chunks) | ensemble (temporal ensembling) | blend (overlap + cross-fade)
+  ensemble_every: null  # ensemble: replan every this many steps (1)
+  ensemble_decay: null  # ensemble: weight exp(-m i) of the i-th oldest prediction, m (0.01)
+  blend_steps: null     # blend: cross-fade length, steps (4)
 progress: true
 env: null               # null = the checkpoint's training task env (task.env); env=sim = conf/env/sim.yaml
 
@@ -41,6 +55,7 @@ hydra:
       PATH: a run's checkpoints/best/ (pickle-free export) or a .pt checkpoint.
       env: null (default: the checkpoint's training env) or sim (conf/env/sim.yaml), then
       env.KEY=VALUE to change one of its settings (env.sensor_noise=false).
+      guard=on turns the gentleness guard on (guard.KEY=VALUE changes a threshold).
       No other config groups apply. Keys (conf/eval.yaml):
 
       $CONFIG

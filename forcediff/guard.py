@@ -43,11 +43,11 @@ import numpy as np
 from forcediff.safety import I_NET_LIMIT, I_PEAK_LIMIT, WARNING_FRACTION, WRENCH_NOISE_FLOOR
 from forcediff.schema import ACTION_POS, POSE_POS, POSE_QUAT
 
-GUARD_START_FRACTION: float = WARNING_FRACTION - 0.3
+GUARD_START_FRACTION: float = 0.5
 """Load (fraction of the impulse limit) at which the guard starts to scale back, 0.5."""
 GUARD_STOP_FRACTION: float = WARNING_FRACTION
 """Load at which a push into the contact is scaled to zero: the operator's warning, 0.8."""
-GUARD_REVERSE_FRACTION: float = WARNING_FRACTION + 0.1
+GUARD_REVERSE_FRACTION: float = 0.9
 """Load at which the guard backs off, 0.9."""
 GUARD_BACKOFF_M: float = 0.003
 """Commanded back-off per control step beyond the reverse fraction, m (3 cm/s at 10 Hz)."""
@@ -57,7 +57,7 @@ GUARD_MIN_FORCE_N: float = WRENCH_NOISE_FLOOR
 """Measured wrench force below which the push direction is not trusted, N (3.3)."""
 
 
-@dataclass(frozen=True)
+@dataclass
 class GuardConfig:
     """Thresholds of the gentleness guard (see the module docstring). Fractions are of the
     impulse limits (dimensionless), distances in m, forces in N."""

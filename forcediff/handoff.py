@@ -47,18 +47,18 @@ BLEND_STEPS: int = 4
 """Length of the cross-fade of ``blend``, control steps (half the 8-action chunk: 2x inferences)."""
 
 
-@dataclass(frozen=True)
-class HandoffConfig:
-    """``execution.handoff`` and its constants (see the module docstring)."""
+@dataclass
+class ExecutionConfig:
+    """The ``execution`` block: ``handoff`` and its constants (see the module docstring)."""
 
-    mode: str = "none"
+    handoff: str = "none"
     ensemble_every: int = ENSEMBLE_EVERY
     ensemble_decay: float = ENSEMBLE_DECAY
     blend_steps: int = BLEND_STEPS
 
     def __post_init__(self):
-        if self.mode not in HANDOFF_MODES:
-            raise ValueError(f"execution.handoff={self.mode!r} is not one of {list(HANDOFF_MODES)}")
+        if self.handoff not in HANDOFF_MODES:
+            raise ValueError(f"execution.handoff={self.handoff!r} is not one of {list(HANDOFF_MODES)}")
         if int(self.ensemble_every) < 1 or int(self.blend_steps) < 1:
             raise ValueError(f"ensemble_every and blend_steps must be >= 1, got {self.ensemble_every}, "
                              f"{self.blend_steps}")
@@ -66,25 +66,25 @@ class HandoffConfig:
             raise ValueError(f"ensemble_decay must be finite and >= 0, got {self.ensemble_decay}")
 
     @classmethod
-    def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "HandoffConfig":
+    def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "ExecutionConfig":
         """An ``execution`` block (``{handoff, ensemble_every, ensemble_decay, blend_steps}``;
-        missing or null keys take the defaults) -> a HandoffConfig."""
+        missing or null keys take the defaults) -> a ExecutionConfig."""
         d = {k: v for k, v in dict(cfg or {}).items() if v is not None}
-        mode = d.pop("handoff", "none")
-        unknown = set(d) - {"ensemble_every", "ensemble_decay", "blend_steps"}
+        unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
-            raise ValueError(f"unknown execution setting(s) {sorted(unknown)}")
-        kw = {k: (float(v) if k == "ensemble_decay" else int(v)) for k, v in d.items()}
-        return cls(mode=str(mode), **kw)
+            raise ValueError(f"unknown execution setting(s) {sorted(unknown)}; known: "
+                             f"{sorted(cls.__dataclass_fields__)}")
+        kinds = {"handoff": str, "ensemble_every": int, "ensemble_decay": float, "blend_steps": int}
+        return cls(**{k: kinds[k](v) for k, v in d.items()})
 
     def as_dict(self) -> dict:
         return asdict(self)
 
     def plan(self) -> "ChunkPlan":
         """A fresh plan of this mode (``none`` has none: the loops keep their whole-chunk path)."""
-        if self.mode == "ensemble":
+        if self.handoff == "ensemble":
             return EnsemblePlan(self.ensemble_every, self.ensemble_decay)
-        if self.mode == "blend":
+        if self.handoff == "blend":
             return BlendPlan(self.blend_steps)
         raise ValueError("handoff 'none' executes whole chunks and uses no ChunkPlan")
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from forcediff.arguments import checked_int
 from forcediff.guard import GentlenessGuard, GuardConfig
-from forcediff.handoff import HandoffConfig, chunk_jumps
+from forcediff.handoff import ExecutionConfig, chunk_jumps
 from forcediff.safety import Outcome, net_force, peak_taxel_force
 from forcediff.schema import ACTION_DIM, ACTION_KEY, CONTROL_HZ, MAX_EPISODE_STEPS, OBS_KEYS, POSE_POS
 
@@ -153,7 +153,7 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
                 record: bool = True, record_if: Callable[[EpisodeResult], bool] | None = None,
                 meta: Mapping[str, Any] | None = None, max_steps: int | None = None,
                 latency_steps: int = 0, on_step: Callable[[dict, dict], None] | None = None,
-                guard: GuardConfig | None = None, handoff: HandoffConfig | None = None,
+                guard: GuardConfig | None = None, execution: ExecutionConfig | None = None,
                 ) -> EpisodeResult:
     """Run one episode of ``agent`` on ``env`` and (optionally) record it.
 
@@ -175,8 +175,8 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
         guard: the gentleness guard's settings (:class:`forcediff.guard.GuardConfig`); when
             ``enabled`` every action passes :meth:`~forcediff.guard.GentlenessGuard.filter`
             before ``env.step``. None = off.
-        handoff: how chunks join (:class:`forcediff.handoff.HandoffConfig`); None = ``none``,
-            whole chunks.
+        execution: how chunks join (:class:`forcediff.handoff.ExecutionConfig`); None =
+            ``handoff="none"``, whole chunks.
 
     Returns:
         An :class:`EpisodeResult`.
@@ -184,7 +184,7 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
     if buffer is not None and not record:
         raise ValueError("buffer given but record=False: nothing to append")
     loop = episode_loop(env, agent, seed, record=record, meta=meta, max_steps=max_steps,
-                        latency_steps=latency_steps, on_step=on_step, guard=guard, handoff=handoff)
+                        latency_steps=latency_steps, on_step=on_step, guard=guard, execution=execution)
     try:
         request = next(loop)
         while True:
@@ -291,7 +291,7 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
                  reset: Callable[[int | None], None] | None = None, record: bool = True,
                  meta: Mapping[str, Any] | None = None, max_steps: int | None = None,
                  latency_steps: int = 0, on_step: Callable[[dict, dict], None] | None = None,
-                 guard: GuardConfig | None = None, handoff: HandoffConfig | None = None,
+                 guard: GuardConfig | None = None, execution: ExecutionConfig | None = None,
                  ) -> Generator[ChunkRequest, np.ndarray, EpisodeResult]:
     """The rollout loop of one episode, as a generator that asks for its action chunks.
 
@@ -301,7 +301,7 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     :func:`run_lockstep` answers the requests of several episodes with one batched call.
 
     Args:
-        env, seed, record, meta, max_steps, latency_steps, on_step, guard, handoff: as
+        env, seed, record, meta, max_steps, latency_steps, on_step, guard, execution: as
             :func:`run_episode`.
         agent: supplies ``n_obs_steps``, ``name`` and ``version`` (metadata); it does not act here.
         reset: called with ``seed`` right after ``env.reset`` (default ``agent.reset``); a
@@ -309,7 +309,7 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     """
     max_steps = MAX_EPISODE_STEPS if max_steps is None else checked_int("max_steps", max_steps, 1)
     latency_steps = checked_int("latency_steps", latency_steps, 0)
-    handoff = handoff if handoff is not None else HandoffConfig()
+    execution = execution if execution is not None else ExecutionConfig()
     wall0 = time.perf_counter()
     obs, info = env.reset(seed=seed)
     (agent.reset if reset is None else reset)(seed)
@@ -338,18 +338,19 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     def ask() -> ChunkRequest:
         return history.stacked(), info
 
-    execute = _whole_chunks if handoff.mode == "none" else _planned_chunks
-    yield from execute(ask, do_step, done, lambda: len(trace.actions), agent.name, latency_steps, handoff)
+    execute = _whole_chunks if execution.handoff == "none" else _planned_chunks
+    yield from execute(ask, do_step, done, lambda: len(trace.actions), agent.name, latency_steps, execution)
     outcome = _outcome_of(info, terminated, truncated)
     if outcome == Outcome.RUNNING:  # stopped by max_steps
         outcome = Outcome.TIMEOUT
-    execution = {"handoff": handoff.mode}
+    executed = {"handoff": execution.handoff}
     if gentle is not None:
-        execution.update(guard_active_steps=gentle.active_steps, guard_reverse_steps=gentle.reverse_steps)
-    return trace.result(env, agent, seed, info, outcome, meta, wall0, execution)
+        executed.update(guard_active_steps=gentle.active_steps, guard_reverse_steps=gentle.reverse_steps)
+    return trace.result(env, agent, seed, info, outcome, meta, wall0, executed)
 
 
-def _whole_chunks(ask, do_step, done, steps, name: str, latency_steps: int, handoff: HandoffConfig):
+def _whole_chunks(ask, do_step, done, steps, name: str, latency_steps: int,
+                  execution: ExecutionConfig):
     """``handoff="none"``: each chunk executed whole, then the next requested. With a latency,
     the previous command is held while a chunk is computed and the chunk's first
     ``latency_steps`` actions (already past when it arrives) are skipped."""
@@ -369,13 +370,14 @@ def _whole_chunks(ask, do_step, done, steps, name: str, latency_steps: int, hand
             held_action = action
 
 
-def _planned_chunks(ask, do_step, done, steps, name: str, latency_steps: int, handoff: HandoffConfig):
+def _planned_chunks(ask, do_step, done, steps, name: str, latency_steps: int,
+                    execution: ExecutionConfig):
     """``handoff`` ``ensemble`` / ``blend``: a :class:`~forcediff.handoff.ChunkPlan` says when
     to request a chunk and what to execute. With a latency, a chunk requested at step s joins
     the plan at step s + ``latency_steps`` (its past actions skipped); the first chunk of an
     episode has no latency (nothing to overlap with), and a step no chunk covers holds the
     previous command."""
-    plan = handoff.plan()
+    plan = execution.plan()
     pending: tuple[np.ndarray, int, int] | None = None
     held_action: np.ndarray | None = None
     while not done():
@@ -423,7 +425,7 @@ class LockstepEpisode:
         seed: scene seed.
         on_done: called with the :class:`EpisodeResult` when the episode ends.
         options: keyword arguments of :func:`episode_loop` (record, meta, max_steps,
-            latency_steps, on_step, guard, handoff).
+            latency_steps, on_step, guard, execution).
     """
 
     agent: Any

@@ -25,7 +25,7 @@ FORBIDDEN: dict[str, tuple[str, ...]] = {
 """room -> rooms it must not import (``*``: nothing of the package but itself)."""
 
 ALLOWED: dict[str, tuple[str, ...]] = {
-    "hardware": ("schema", "tactile", "safety", "task"),
+    "hardware": ("schema", "tactile", "safety", "task", "handoff"),
 }
 """room -> the only other rooms it may import (a backend: drivers over the shared contract)."""
 

@@ -90,7 +90,7 @@ class EpisodeRecord:
         """Build a record from a :class:`forcediff.rollout.EpisodeResult`."""
         tr = result.traces
         extra = {"sim_time": float(result.sim_time), "wall_time": float(result.wall_time),
-                 "limit": result.limit, **(meta or {})}
+                 "limit": result.limit, **dict(getattr(result, "execution", None) or {}), **(meta or {})}
         return cls(policy=policy, seed=int(result.seed), index=int(index),
                    outcome=getattr(result.outcome, "value", result.outcome),
                    success_time=result.success_time, n_steps=int(result.n_steps),
@@ -173,6 +173,33 @@ def summarize(records, policy: str | None = None) -> dict:
         "steps": int(sum(r.n_steps for r in records)),
         "seeds": [int(r.seed) for r in records],
     }
+    out.update(execution_summary(records))
+    return out
+
+
+JUMP_KEYS: tuple[str, ...] = ("boundary_jump_mm", "within_jump_mm", "max_jump_mm")
+"""Per-episode chunk-boundary jumps (:func:`forcediff.handoff.chunk_jumps`, mm) in a record's meta."""
+GUARD_KEYS: tuple[str, ...] = ("guard_active_steps", "guard_reverse_steps")
+"""Per-episode counts of the gentleness guard's interventions in a record's meta."""
+
+
+def execution_summary(records) -> dict:
+    """How the episodes were executed, for the summary: the mean over episodes of each chunk
+    jump (mm, over the episodes that have one; absent when no record has the key, e.g. records
+    written before it existed), the hand-off mode, the total chunks the agent supplied
+    (``chunks``) and, when the guard ran, its total interventions (steps)."""
+    out: dict = {}
+    modes = sorted({str(r.meta["handoff"]) for r in records if "handoff" in r.meta})
+    if modes:
+        out["handoff"] = modes[0] if len(modes) == 1 else modes
+    for k in JUMP_KEYS:
+        if any(k in r.meta for r in records):
+            vals = [float(r.meta[k]) for r in records
+                    if r.meta.get(k) is not None and np.isfinite(float(r.meta[k]))]
+            out[k] = float(np.mean(vals)) if vals else float("nan")
+    for k in ("chunks", *GUARD_KEYS):
+        if any(k in r.meta for r in records):
+            out[k] = int(sum(int(r.meta.get(k) or 0) for r in records))
     return out
 
 

@@ -46,7 +46,9 @@ def _main(cfg: DictConfig) -> None:
     summaries = evaluate(jobs, cfg.n_scenes, cfg.out, env=env, workers=cfg.workers,
                          envs_per_worker=cfg.envs_per_worker, max_steps=cfg.max_steps,
                          n_videos=cfg.n_videos, latency_steps=cfg.latency_steps, resume=cfg.resume,
-                         progress=cfg.progress, first_scene=cfg.first_scene)
+                         progress=cfg.progress, first_scene=cfg.first_scene,
+                         guard=OmegaConf.to_container(cfg.guard, resolve=True),
+                         execution=OmegaConf.to_container(cfg.execution, resolve=True))
     log = logging.getLogger("forcediff.eval")
     for name, s in summaries.items():
         log.info(summary_line(name, s))

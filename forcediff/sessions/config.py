@@ -12,6 +12,8 @@ from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 
+from forcediff.guard import GuardConfig
+from forcediff.handoff import ExecutionConfig
 from forcediff.hardware.config import FlexivConfig, build_flexiv_env
 
 
@@ -67,6 +69,10 @@ class PolicyRunConfig:
     compile: bool = False
     """torch.compile the policy's encoder and U-Net (the first chunk compiles)."""
     max_steps: Optional[int] = None
+    guard: GuardConfig = field(default_factory=GuardConfig)
+    """The gentleness guard (``guard.enabled=true``; thresholds as in :mod:`forcediff.guard`)."""
+    execution: ExecutionConfig = field(default_factory=ExecutionConfig)
+    """Chunk hand-off (``execution.handoff=ensemble|blend``; with ``overlap``, in the async agent)."""
     flexiv: FlexivConfig = field(default_factory=FlexivConfig)
     sim: SimConfig = field(default_factory=lambda: SimConfig(realtime=False))
 
@@ -130,6 +136,10 @@ def to_dataclass(cfg, cls):
             v = FlexivConfig(**v)
         elif f.name == "sim" and isinstance(v, dict):
             v = SimConfig(**v)
+        elif f.name == "guard" and isinstance(v, dict):
+            v = GuardConfig.from_mapping(v)
+        elif f.name == "execution" and isinstance(v, dict):
+            v = ExecutionConfig.from_mapping(v)
         kw[f.name] = v
     return cls(**kw)
 

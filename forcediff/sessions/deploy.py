@@ -10,7 +10,8 @@ from forcediff.task import eval_seed
 
 def make_policy_agent(checkpoint: str, cfg: PolicyRunConfig):
     """The checkpoint's agent with ``cfg``'s device, seed and inference overrides, overlapped
-    with execution (:class:`AsyncChunkAgent`) when ``cfg.overlap``."""
+    with execution (:class:`AsyncChunkAgent`, joining chunks by ``cfg.execution``) when
+    ``cfg.overlap``; without overlap the rollout loop joins them (:func:`rollout_options`)."""
     from forcediff.workspace.evaluate import policy_agent
 
     agent = policy_agent(checkpoint, device=cfg.device, seed=cfg.seed,
@@ -19,8 +20,14 @@ def make_policy_agent(checkpoint: str, cfg: PolicyRunConfig):
     if cfg.overlap:
         from forcediff.hardware.async_agent import AsyncChunkAgent
 
-        return AsyncChunkAgent(agent, lead_steps=cfg.lead_steps)
+        return AsyncChunkAgent(agent, lead_steps=cfg.lead_steps, execution=cfg.execution)
     return agent
+
+
+def rollout_options(cfg: PolicyRunConfig) -> dict:
+    """``run_episode`` keywords of a session: the gentleness guard, and the chunk hand-off
+    when the rollout loop (not the async agent) joins the chunks."""
+    return {"guard": cfg.guard, "execution": None if cfg.overlap else cfg.execution}
 
 
 def run_deploy(cfg: DeployConfig) -> list[dict]:
@@ -42,10 +49,13 @@ def run_deploy(cfg: DeployConfig) -> list[dict]:
         senv = SessionEnv(env, None, view, realtime=cfg.robot == "sim" and cfg.sim.realtime)
         for k in range(cfg.n_episodes):
             seed = eval_seed(cfg.scene)
-            res = run_episode(senv, agent, seed=seed, record=False, max_steps=cfg.max_steps)
+            res = run_episode(senv, agent, seed=seed, record=False, max_steps=cfg.max_steps,
+                              **rollout_options(cfg))
             row = {"episode": k, "seed": seed, "outcome": res.outcome.value, "success_time": res.success_time,
                    "n_steps": res.n_steps, "limit": res.limit,
-                   "stalls": getattr(agent, "stalls", None), "skipped": getattr(agent, "skipped", None)}
+                   "stalls": getattr(agent, "stalls", None), "skipped": getattr(agent, "skipped", None),
+                   **{k: res.execution[k] for k in ("guard_active_steps", "guard_reverse_steps")
+                      if k in res.execution}}
             results.append(row)
             print(row, flush=True)
             if cfg.out:

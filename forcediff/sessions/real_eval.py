@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from forcediff.sessions.config import RealEvalConfig, build_env
-from forcediff.sessions.deploy import make_policy_agent
+from forcediff.sessions.deploy import make_policy_agent, rollout_options
 from forcediff.sessions.operator import SessionEnv, make_view, scene_prompt_factory, window_confirm
 from forcediff.task import eval_seed
 
@@ -62,7 +62,8 @@ def run_real_eval(cfg: RealEvalConfig, confirm: Callable[[str], bool] | None = N
                 if cfg.robot == "flexiv":
                     print(f"policy {job.name} on scene {i}:", flush=True)
                     prompt(seed)  # re-populate the same scene before every policy
-                res = run_episode(senv, agents[job.name], seed=seed, record=False, max_steps=cfg.max_steps)
+                res = run_episode(senv, agents[job.name], seed=seed, record=False, max_steps=cfg.max_steps,
+                                  **rollout_options(cfg))
                 rec = EpisodeRecord.from_result(res, job.name, i, meta={
                     **job.meta, "max_steps": cfg.max_steps, "latency_steps": 0, "source": cfg.robot,
                     "stalls": getattr(agents[job.name], "stalls", None)})

@@ -224,7 +224,7 @@ def _frame(env, obs: Mapping[str, np.ndarray], step: int, title: str = "", heigh
 
 # ----------------------------------------------------------------------------- workers
 _WORKER: dict[str, Any] = {}
-Task = tuple  # (job, scene index, max_steps, video, latency_steps)
+Task = tuple  # (job, scene index, max_steps, video, latency_steps, execution options)
 
 
 def _init_worker(env_spec, threads: int = 1, tasks: list | None = None, counter=None, results=None) -> None:
@@ -262,7 +262,7 @@ def _episode(task: Task, slot: int, report: Callable[[dict], None]):
     from forcediff.rollout import LockstepEpisode
     from forcediff.schema import CONTROL_HZ
 
-    job, index, max_steps, video, latency_steps = task
+    job, index, max_steps, video, latency_steps, execution = task
     env = _env(slot)
     frames: list[np.ndarray] = []
     on_step = None
@@ -272,7 +272,8 @@ def _episode(task: Task, slot: int, report: Callable[[dict], None]):
     t0 = time.perf_counter()
 
     def on_done(res) -> None:
-        meta = {**job.meta, "max_steps": max_steps, "latency_steps": latency_steps}
+        meta = {**job.meta, "max_steps": max_steps, "latency_steps": latency_steps,
+                **execution_identity(execution)}
         rec = EpisodeRecord.from_result(res, job.name, index, meta=meta)
         write_record(job.out, rec)
         if video and frames:
@@ -287,7 +288,7 @@ def _episode(task: Task, slot: int, report: Callable[[dict], None]):
 
     return LockstepEpisode(_agent(job, slot), eval_seed(index), on_done,
                            {"record": False, "max_steps": max_steps, "latency_steps": latency_steps,
-                            "on_step": on_step})
+                            "on_step": on_step, **execution})
 
 
 def _run_slots(envs_per_worker: int, report: Callable[[dict], None] | None = None) -> int:
@@ -347,12 +348,42 @@ RUN_FILE = "evaluation.json"
 """Per-policy record of what an output folder was evaluated with (checked by ``resume``)."""
 
 
-def run_identity(job: PolicyJob, env: Any, max_steps: int | None, latency_steps: int) -> dict:
+def execution_options(guard=None, execution=None) -> dict:
+    """The rollout options (:func:`forcediff.rollout.run_episode`'s ``guard``, ``execution``) of
+    a ``guard`` block (``{enabled, start_fraction, ...}``) and an ``execution`` block
+    (``{handoff, ensemble_every, ...}``); config objects pass as they are, None = off / none."""
+    from forcediff.guard import GuardConfig
+    from forcediff.handoff import ExecutionConfig
+
+    try:
+        g = guard if isinstance(guard, GuardConfig) or guard is None else GuardConfig.from_mapping(guard)
+        h = execution if isinstance(execution, ExecutionConfig) or execution is None else \
+            ExecutionConfig.from_mapping(execution)
+    except (TypeError, ValueError) as e:
+        raise EvaluationError(str(e)) from None
+    return {"guard": g if g is not None and g.enabled else None,
+            "execution": h if h is not None and h.handoff != "none" else None}
+
+
+def execution_identity(execution: Mapping[str, Any] | None) -> dict:
+    """The settings of :func:`execution_options` that differ from the defaults (guard off,
+    hand-off none), as plain values: ``{}`` by default, so records and resume identities of
+    default runs stay as they were."""
+    out = {}
+    for key, cfg in (execution or {}).items():
+        if cfg is not None:
+            out[key] = cfg.as_dict()
+    return out
+
+
+def run_identity(job: PolicyJob, env: Any, max_steps: int | None, latency_steps: int,
+                 execution: Mapping[str, Any] | None = None) -> dict:
     """What must not change when ``resume`` continues a folder: the checkpoint (by content id)
-    and the settings the episodes depend on."""
+    and the settings the episodes depend on (the guard and hand-off only when not default)."""
     return {"checkpoint": job.meta.get("checkpoint"), "checkpoint_id": job.meta.get("checkpoint_id"),
             "config": json_safe({"agent": _spec_identity(job.agent), "env": _spec_identity(env),
-                                 "max_steps": max_steps, "latency_steps": latency_steps})}
+                                 "max_steps": max_steps, "latency_steps": latency_steps,
+                                 **execution_identity(execution)})}
 
 
 def prepare_output(job: PolicyJob, identity: dict, resume: bool) -> None:
@@ -451,7 +482,7 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
              max_steps: int | None = None, n_videos: int = 2, latency_steps: int = 0,
              resume: bool = False, progress: bool = True, first_scene: int = 0,
              on_result: Callable[[dict], None] | None = None, figures: bool = True,
-             envs_per_worker=1) -> dict[str, dict]:
+             envs_per_worker=1, guard=None, execution=None) -> dict[str, dict]:
     """Evaluate every job on scenes ``first_scene .. first_scene + n_scenes - 1``.
 
     Args:
@@ -470,6 +501,10 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
             folder of another checkpoint (by content id) or other settings
             (:func:`prepare_output`).
         figures: draw the heatmaps and outcome figure (the table is always written).
+        guard: the gentleness guard (a :class:`~forcediff.guard.GuardConfig` or a ``guard``
+            config block); None or ``enabled: false`` = off.
+        execution: chunk hand-off (a :class:`~forcediff.handoff.ExecutionConfig` or an
+            ``execution`` block ``{handoff: none|ensemble|blend, ...}``); None = ``none``.
 
     Returns:
         {policy name: summary dict} (also written to each job's ``summary.json``).
@@ -482,20 +517,21 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
                             hint="null = the task's 120 s")
     n_videos = checked_int("n_videos", n_videos, 0, error=EvaluationError)
     latency_steps = checked_int("latency_steps", latency_steps, 0, error=EvaluationError)
+    options = execution_options(guard, execution)
     env = env if env is not None else dict(DEFAULT_ENV)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scenes = range(first_scene, first_scene + n_scenes)
     tasks = []
     for job in jobs:
-        prepare_output(job, run_identity(job, env, max_steps, latency_steps), resume)
+        prepare_output(job, run_identity(job, env, max_steps, latency_steps, options), resume)
         stale = Path(job.out) / "episodes"
         if not resume and stale.is_dir():
             for p in stale.glob("episode_*.npz"):
                 p.unlink()
         for i in scenes:
             if not (resume and episode_recorded(job, i, max_steps)):
-                tasks.append((job, i, max_steps, i - first_scene < n_videos, latency_steps))
+                tasks.append((job, i, max_steps, i - first_scene < n_videos, latency_steps, options))
     # interleave policies scene by scene, so a partial run has every policy on the same scenes
     tasks.sort(key=lambda t: (t[1], [j.name for j in jobs].index(t[0].name)))
     n_workers = min(resolve_workers(workers, error=EvaluationError), max(1, len(tasks)))

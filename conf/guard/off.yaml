@@ -1,0 +1,2 @@
+# guard=off (default): actions go to the robot as the policy commands them
+enabled: false

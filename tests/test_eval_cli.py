@@ -105,3 +105,22 @@ def test_eval_cli_reads_an_export_folder_and_resume_refuses_another_checkpoint(c
     assert r.returncode != 0 and "resume:" in r.stderr
     assert str(best) in r.stderr and str(ck["baseline"]) in r.stderr
     assert json.loads((out / "summary.json").read_text())["n"] == 1      # the folder was left as it was
+
+
+def test_eval_cli_guard_on_and_blend_hand_off_on_one_scene(checkpoints):
+    """`guard=on execution.handoff=blend` reach the rollout: the records and summary say so, the
+    resume identity holds them, and a resume without them is refused."""
+    d, ck = checkpoints
+    out = d / "eval_guard"
+    args = [str(ROOT / "eval.py"), f"checkpoint={ck['baseline']}", "n_scenes=1", "max_steps=12", "workers=1",
+            "n_videos=0", f"out={out}", "guard=on", "execution.handoff=blend"]
+    _run(args, cwd=d)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["n"] == 1 and s["handoff"] == "blend" and "guard_active_steps" in s
+    assert s["chunks"] >= 3 and s["max_jump_mm"] is not None   # 12 steps, a chunk every 4
+    run = json.loads((out / "evaluation.json").read_text())["config"]
+    assert run["guard"]["enabled"] is True and run["execution"]["handoff"] == "blend"
+    env = dict(os.environ, OMP_NUM_THREADS="1", WANDB_MODE="disabled", HYDRA_FULL_ERROR="1")
+    r = subprocess.run(args[:-2] + ["resume=true"], cwd=d, env=env, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode != 0 and "other settings" in r.stderr

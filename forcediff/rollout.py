@@ -42,6 +42,12 @@ class Agent(Protocol):
         name: short identifier stored in episode metadata.
         version: version string stored in episode metadata.
         n_obs_steps: observation frames ``act`` receives (1 for reactive agents).
+
+    Optional, for an agent that joins chunks itself and returns one action per call
+    (:class:`~forcediff.hardware.async_agent.AsyncChunkAgent`): ``chunk_starts`` (steps at which
+    a newly arrived chunk began to act) and ``execution`` (its
+    :class:`~forcediff.handoff.ExecutionConfig`); the episode's ``chunk_start`` trace and
+    ``handoff`` then come from them.
     """
 
     name: str
@@ -343,7 +349,12 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     outcome = _outcome_of(info, terminated, truncated)
     if outcome == Outcome.RUNNING:  # stopped by max_steps
         outcome = Outcome.TIMEOUT
-    executed = {"handoff": execution.handoff}
+    starts = getattr(agent, "chunk_starts", None)
+    if starts is not None:   # an agent that joins chunks itself and hands out single actions
+        starts = set(starts)
+        trace.chunk_start = [t in starts for t in range(len(trace.actions))]
+        trace.n_chunks = sum(trace.chunk_start)
+    executed = {"handoff": getattr(getattr(agent, "execution", None), "handoff", execution.handoff)}
     if gentle is not None:
         executed.update(guard_active_steps=gentle.active_steps, guard_reverse_steps=gentle.reverse_steps)
     return trace.result(env, agent, seed, info, outcome, meta, wall0, executed)

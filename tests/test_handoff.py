@@ -252,3 +252,6 @@ def test_async_agent_joins_chunks_through_the_same_plans():
         agent.close()
         np.testing.assert_allclose([a for _, a in env.executed], np.arange(30), atol=1e-5)
         assert res.n_steps == 30 and len(agent.chunk_starts) >= 4 and inner.calls >= 30 / 8 + 1
+        # the episode's chunk boundaries are the agent's, not every single-action call
+        np.testing.assert_array_equal(np.flatnonzero(res.traces["chunk_start"]), agent.chunk_starts)
+        assert res.execution["handoff"] == mode and res.execution["chunks"] == len(agent.chunk_starts)

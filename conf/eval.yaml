@@ -23,6 +23,7 @@ latency_steps: 0        # simulated inference latency, control steps
 num_inference_steps: null  # override the policy's denoising steps (null = as trained)
 n_action_steps: null    # override the execution horizon: actions run per sampled chunk (null = as trained, 8)
 modalities: null        # hide force modalities at evaluation time, e.g. '{wrench: true, tactile: false}' (on top of the trained mask)
+mask: null              # or by name: baseline | wrench | tactile | wrench_tactile (not with modalities); a dropout policy is then named dropout:<mask>
 inference_dtype: null   # override: bfloat16 (persistent bf16 U-Net weights) | int8 (int8 U-Net weights) | float32
 compile: false          # torch.compile the policy's encoder + U-Net in each worker (first chunk compiles)
 resume: false           # keep episodes already recorded for the same checkpoint and max_steps

@@ -8,6 +8,11 @@ normalised input is replaced by zeros before its encoder (``ObsEncoder.apply_mas
 training and inference alike, so the four ablations share one architecture and differ only in
 what they see. At evaluation time a further mask can hide more (:func:`combine`), e.g. to ask
 a policy trained with modality dropout how it does without its tactile input.
+
+Modality dropout (``+ablation=dropout``, :data:`DROPOUT_ABLATION`): one policy that sees both
+modalities and is trained with each hidden at random (``training.modality_dropout``,
+:func:`check_dropout`), with the applied mask as a network input, so that it can be evaluated
+under any of the four masks (:func:`policy_name`).
 """
 
 from __future__ import annotations
@@ -24,6 +29,16 @@ ABLATIONS: dict[str, dict[str, bool]] = {
     "wrench_tactile": {"wrench": True, "tactile": True},
 }
 """The paper's four policies by name: which force modalities each sees (true = visible)."""
+
+DROPOUT_ABLATION = "dropout"
+"""The ``+ablation=`` name of the modality-dropout policy, and the prefix of its evaluation
+names (``dropout:<mask>``)."""
+DROPOUT_MODALITIES: dict[str, bool] = ABLATIONS["wrench_tactile"]
+"""The dropout policy's trained mask: both modalities visible (dropout hides them at random)."""
+DROPOUT_P: dict[str, float] = {"wrench": 0.5, "tactile": 0.5}
+"""The dropout ablation's default probabilities of hiding each modality, independently per
+training sample: at 0.5 each of the four masks is seen by a quarter of the samples, so no
+evaluation mask is favoured over another."""
 
 
 def check_modalities(modalities) -> dict[str, bool]:
@@ -60,3 +75,37 @@ def combine(trained: Mapping[str, bool], at_eval: Mapping[str, bool] | None) -> 
         return trained
     at_eval = check_modalities(at_eval)
     return {k: trained[k] and at_eval[k] for k in MASKABLE}
+
+
+def check_dropout(p) -> dict[str, float] | None:
+    """Validate modality-dropout probabilities ``{"wrench": p, "tactile": p}`` (a missing key =
+    0) and return them as a plain dict with every :data:`MASKABLE` key, or ``None`` when dropout
+    is off (``p`` is None or every probability is 0).
+
+    Raises:
+        ValueError: an unknown key, or a value that is not a number in [0, 1], naming it.
+    """
+    if p is None:
+        return None
+    p = dict(p)
+    extra = sorted(set(p) - set(MASKABLE))
+    if extra:
+        raise ValueError(f"modality_dropout: unknown modality {extra[0]!r} (known: {list(MASKABLE)})")
+    out = {}
+    for k in MASKABLE:
+        v = p.get(k, 0.0)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= float(v) <= 1.0:
+            raise ValueError(f"modality_dropout.{k} must be a probability in [0, 1], got {v!r}")
+        out[k] = float(v)
+    return out if any(out.values()) else None
+
+
+def policy_name(trained: Mapping[str, bool], at_eval: Mapping[str, bool] | None = None,
+                mask_input: bool = False) -> str:
+    """A policy's name in evaluation summaries. A dedicated policy keeps the name of its trained
+    mask whatever ``at_eval`` hides; a policy with a mask input (the modality-dropout policy) is
+    named ``dropout:`` + the ablation of the mask it applies (:func:`combine` of ``trained`` and
+    ``at_eval``), e.g. ``dropout:tactile``."""
+    if not mask_input:
+        return ablation_name(trained)
+    return f"{DROPOUT_ABLATION}:{ablation_name(combine(trained, at_eval))}"

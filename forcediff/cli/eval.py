@@ -26,6 +26,7 @@ def _main(cfg: DictConfig) -> None:
         EvaluationError,
         checkpoint_info,
         checkpoint_jobs,
+        eval_modalities,
         evaluate,
         evaluation_env,
     )
@@ -40,7 +41,8 @@ def _main(cfg: DictConfig) -> None:
                            seed=cfg.seed, num_inference_steps=cfg.num_inference_steps,
                            inference_dtype=cfg.inference_dtype, compile=cfg.compile, infos=infos,
                            n_action_steps=cfg.n_action_steps,
-                           modalities=OmegaConf.to_container(cfg.modalities) if cfg.modalities else None)
+                           modalities=eval_modalities(
+                               cfg.mask, OmegaConf.to_container(cfg.modalities) if cfg.modalities else None))
     user_env = OmegaConf.to_container(cfg.env, resolve=True) if cfg.env is not None else None
     env = evaluation_env(user_env, infos)
     summaries = evaluate(jobs, cfg.n_scenes, cfg.out, env=env, workers=cfg.workers,

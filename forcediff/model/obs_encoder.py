@@ -9,6 +9,12 @@ Modality masks (:mod:`forcediff.modalities`, the paper's ablations): a hidden mo
 :meth:`ObsEncoder.apply_masks` — the one place, used by training and inference alike — before
 its encoder; the architecture is the same in all four ablations, so they differ only in what
 they see.
+
+Modality dropout (``training.modality_dropout``): :func:`draw_visible` draws a per-sample mask
+that :meth:`ObsEncoder.apply_masks` applies on top of the built one; an encoder built with
+``mask_input=True`` appends each sample's applied mask (one 0/1 value per maskable modality,
+:data:`forcediff.modalities.MASKABLE` order) to every frame's feature, so the network knows
+which inputs are real.
 """
 
 from __future__ import annotations
@@ -17,13 +23,26 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from forcediff.modalities import MASKABLE, check_modalities
+from forcediff.modalities import MASKABLE, check_dropout, check_modalities
 from forcediff.model.vision import ResNet18Encoder, crop_images
 from forcediff.schema import CAMERA_SIZE, OBS_FIELDS
 from forcediff.tactile import TACTILE_IMAGE_SHAPE
 
 LOWDIM_DIM = OBS_FIELDS["tcp_pose"].shape[0] + OBS_FIELDS["wrench"].shape[0] + OBS_FIELDS["pressure"].shape[0]
 """7 (tcp_pose) + 6 (wrench) + 1 (binary pressure) = 14."""
+
+
+def draw_visible(p, batch_size: int, generator: torch.Generator | None = None) -> torch.Tensor | None:
+    """Per-sample modality dropout: (batch_size, len(MASKABLE)) bool, true = visible; sample b
+    hides modality k (column ``MASKABLE.index(k)``) when ``u[b, k] < p[k]``, u uniform from one
+    ``torch.rand((batch_size, len(MASKABLE)), generator=generator)`` draw on the CPU (the
+    global generator when None). ``p``: :func:`forcediff.modalities.check_dropout`'s input;
+    None when dropout is off (nothing is drawn, so the RNG stream is untouched)."""
+    p = check_dropout(p)
+    if p is None:
+        return None
+    u = torch.rand((int(batch_size), len(MASKABLE)), generator=generator)
+    return u >= torch.tensor([p[k] for k in MASKABLE])
 
 
 class ObsEncoder(nn.Module):
@@ -42,6 +61,8 @@ class ObsEncoder(nn.Module):
         lowdim_mlp: hidden sizes of an optional MLP (Linear + Mish) on the 14-d low-dim vector;
             empty/None = the normalised vector itself.
         channels_last: channels-last ResNets.
+        mask_input: append each sample's applied mask (len(MASKABLE) values in {0, 1}) to every
+            frame's feature (the modality-dropout policy).
     """
 
     def __init__(self, modalities, n_obs_steps: int = 2, crop_size=(116, 116), camera_pool: str = "avg",
@@ -49,8 +70,9 @@ class ObsEncoder(nn.Module):
                  camera_pretrained_path: str | None = None, use_tactile_encoder: bool = True,
                  tactile_pool: str = "avg", tactile_pretrained: bool = False,
                  tactile_pretrained_path: str | None = None, tactile_upsample=None, lowdim_mlp=None,
-                 channels_last: bool = True, camera_resize=None):
+                 channels_last: bool = True, camera_resize=None, mask_input: bool = False):
         super().__init__()
+        self.mask_input = bool(mask_input)
         self.modalities = check_modalities(modalities)
         self.n_obs_steps = int(n_obs_steps)
         self.camera_resize = None if camera_resize is None else tuple(int(v) for v in camera_resize)
@@ -75,33 +97,48 @@ class ObsEncoder(nn.Module):
             layers += [nn.Linear(width, int(hdim)), nn.Mish()]
             width = int(hdim)
         self.lowdim = nn.Sequential(*layers)
-        self.frame_dim = self.camera.feature_dim + (self.tactile.feature_dim if self.tactile else 0) + width
+        self.frame_dim = (self.camera.feature_dim + (self.tactile.feature_dim if self.tactile else 0) + width
+                          + (len(MASKABLE) if self.mask_input else 0))
         self.output_dim = self.n_obs_steps * self.frame_dim
 
-    def apply_masks(self, nobs: dict[str, torch.Tensor],
-                    modalities: dict[str, bool] | None = None) -> dict[str, torch.Tensor]:
+    def applied_mask(self, batch_size: int, modalities: dict[str, bool] | None = None,
+                     visible: torch.Tensor | None = None, device=None) -> torch.Tensor:
+        """(B, len(MASKABLE)) bool, true = visible: ``modalities`` (else the built mask) and, when
+        given, the per-sample ``visible`` of modality dropout (:func:`draw_visible`)."""
+        mask = self.modalities if modalities is None else modalities
+        out = torch.tensor([mask[k] for k in MASKABLE], device=device).expand(int(batch_size), -1)
+        return out if visible is None else out & visible.to(device=device, dtype=torch.bool)
+
+    def apply_masks(self, nobs: dict[str, torch.Tensor], modalities: dict[str, bool] | None = None,
+                    visible: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Zero the normalised input of every hidden modality (the one place masks are
         applied): hidden in ``modalities`` when given (a validated mask,
-        :func:`forcediff.modalities.combine`), else in the mask the encoder was built with."""
+        :func:`forcediff.modalities.combine`), else in the mask the encoder was built with, and,
+        when ``visible`` (B, len(MASKABLE)) bool is given, in the samples where it is false
+        (modality dropout; those samples' inputs are replaced by zeros, not multiplied)."""
         mask = self.modalities if modalities is None else modalities
         out = dict(nobs)
-        for k in MASKABLE:
+        for i, k in enumerate(MASKABLE):
             if not mask[k]:
                 out[k] = torch.zeros_like(nobs[k])
+            elif visible is not None:
+                keep = visible[:, i].to(nobs[k].device).reshape(-1, *([1] * (nobs[k].dim() - 1)))
+                out[k] = torch.where(keep, nobs[k], torch.zeros_like(nobs[k]))
         return out
 
-    def forward(self, nobs: dict[str, torch.Tensor],
-                modalities: dict[str, bool] | None = None) -> torch.Tensor:
+    def forward(self, nobs: dict[str, torch.Tensor], modalities: dict[str, bool] | None = None,
+                visible: torch.Tensor | None = None) -> torch.Tensor:
         """Encode normalised frames.
 
         Args:
             nobs: ``camera`` (B, T, 3, H, W) in [0, 1]; ``tactile`` (B, T, 3, 20, 5) in [-1, 1];
                 ``tcp_pose`` (B, T, 7), ``wrench`` (B, T, 6), ``pressure`` (B, T, 1) normalised.
             modalities: the mask to apply instead of the built one (see :meth:`apply_masks`).
+            visible: (B, len(MASKABLE)) bool per-sample dropout mask on top (training only).
         Returns:
             (B, T * frame_dim) global condition, float32.
         """
-        nobs = self.apply_masks(nobs, modalities)
+        nobs = self.apply_masks(nobs, modalities, visible)
         b, t = nobs["tcp_pose"].shape[:2]
         cam = nobs["camera"].flatten(0, 1)
         if self.camera_resize is not None:   # area = exact block means for integer factors
@@ -112,4 +149,7 @@ class ObsEncoder(nn.Module):
             feats.append(self.tactile(nobs["tactile"].flatten(0, 1)))
         low = torch.cat([nobs["tcp_pose"], nobs["wrench"], nobs["pressure"]], dim=-1).flatten(0, 1)
         feats.append(self.lowdim(low.to(feats[0].dtype)).float())
+        if self.mask_input:   # the applied mask, the same for every frame of a sample
+            applied = self.applied_mask(b, modalities, visible, device=low.device)
+            feats.append(applied.float().repeat_interleave(t, dim=0))
         return torch.cat(feats, dim=-1).reshape(b, t * self.frame_dim)

@@ -50,7 +50,7 @@ from torch import nn
 from forcediff.adapters import HubPretrained, LeRobotActionQueue
 from forcediff.data.normalizer import Normalizer
 from forcediff.modalities import check_modalities, combine
-from forcediff.model.obs_encoder import ObsEncoder
+from forcediff.model.obs_encoder import ObsEncoder, draw_visible
 from forcediff.model.schedulers import DDIMScheduler, DDPMScheduler, Generators, make_scheduler, randn
 from forcediff.model.unet import ConditionalUnet1D
 from forcediff.schema import (
@@ -122,6 +122,9 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
             only: see :class:`~forcediff.model.quant.Int8Matrix`; fp32 encoders).
         train_bf16: bf16 autocast for the networks in ``compute_loss``.
         channels_last: channels-last ResNets.
+        mask_input: the network sees the applied modality mask (two 0/1 features per
+            observation step in the global condition; see :class:`ObsEncoder`): the
+            modality-dropout policy (``+ablation=dropout``). Off for the paper's four policies.
     """
 
     def __init__(self, modalities, n_obs_steps: int = N_OBS_STEPS, horizon: int = HORIZON,
@@ -135,7 +138,8 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
                  beta_schedule: str = "squaredcos_cap_v2", clip_sample: bool = True,
                  prediction_type: str = "epsilon", scheduler: str = "ddim", num_inference_steps: int = 10,
                  ddim_eta: float = 0.0, inference_dtype: str = "float32", train_bf16: bool = False,
-                 channels_last: bool = True, action_position: str = "absolute", camera_resize=None):
+                 channels_last: bool = True, action_position: str = "absolute", camera_resize=None,
+                 mask_input: bool = False):
         super().__init__()
         args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         self.modalities = check_modalities(modalities)
@@ -169,7 +173,8 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
             self.modalities, self.n_obs_steps, crop_size, camera_pool, num_keypoints, camera_pretrained,
             camera_pretrained_path, use_tactile_encoder, tactile_pool, tactile_pretrained,
             tactile_pretrained_path, tactile_upsample_size if use_tactile_upsample else None, lowdim_mlp,
-            channels_last, camera_resize)
+            channels_last, camera_resize, mask_input)
+        self.mask_input = bool(mask_input)
         self.unet = ConditionalUnet1D(ACTION_DIM, self.obs_encoder.output_dim, down_dims, kernel_size,
                                       n_groups, step_embed_dim)
         process = dict(num_train_timesteps=num_train_timesteps, beta_schedule=beta_schedule,
@@ -285,11 +290,15 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         return torch.cat([target[..., ACTION_POS] + current[:, None], target[..., ACTION_POS.stop:]], -1)
 
     # ------------------------------------------------------------------ training
-    def compute_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def compute_loss(self, batch: dict[str, torch.Tensor], modality_dropout=None) -> torch.Tensor:
         """Denoising loss of one batch: MSE between the U-Net output and ε (or x_0).
 
         Args:
             batch: the raw observation keys (B, n_obs_steps, ...) and ``action`` (B, horizon, 8).
+            modality_dropout: ``{"wrench": p, "tactile": p}``: hide each visible modality of each
+                sample with probability p (:func:`~forcediff.model.obs_encoder.draw_visible`,
+                from the global CPU generator after the noise and timesteps); None or zeros =
+                the trained mask for every sample (nothing extra is drawn).
         Returns:
             scalar float32 loss.
         """
@@ -307,8 +316,9 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         noise = torch.randn_like(naction)
         t = torch.randint(0, self.noise_scheduler.num_train_timesteps, (b,), device=naction.device)
         noisy = self.noise_scheduler.add_noise(naction, noise, t)
+        visible = draw_visible(modality_dropout, b)
         with self._autocast(self.train_bf16):
-            cond = self.obs_encoder(nobs)
+            cond = self.obs_encoder(nobs, visible=visible)
             pred = self.unet(noisy, t, cond)
         target = self.noise_scheduler.training_target(naction, noise, t)
         return F.mse_loss(pred.float(), target)

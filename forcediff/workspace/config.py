@@ -21,7 +21,13 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from forcediff.modalities import ABLATIONS, MASKABLE
+from forcediff.modalities import (
+    ABLATIONS,
+    DROPOUT_ABLATION,
+    DROPOUT_MODALITIES,
+    DROPOUT_P,
+    MASKABLE,
+)
 
 TASK_SOURCES = ("sim", "real")
 DEVICES = ("auto", "cpu", "cuda")
@@ -127,6 +133,18 @@ class EvalScenesConfig:
 
 
 @dataclass
+class ModalityDropoutConfig:
+    """Probability of hiding each modality, independently per training sample (0 = never, the
+    default; ``+ablation=dropout`` sets 0.5 each). Validation always uses the full mask."""
+
+    wrench: float = 0.0
+    tactile: float = 0.0
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: getattr(self, k) for k in MASKABLE}
+
+
+@dataclass
 class TrainingConfig:
     """Optimiser, schedule and loop settings (Diffusion Policy's image-UNet defaults)."""
 
@@ -165,6 +183,8 @@ class TrainingConfig:
     """Closed-loop rollouts of the (EMA) policy every N epochs and after the last, in the
     task's simulator (:mod:`forcediff.workspace.train_eval`); null = off."""
     eval_scenes: EvalScenesConfig = field(default_factory=EvalScenesConfig)
+    modality_dropout: "ModalityDropoutConfig" = field(default_factory=lambda: ModalityDropoutConfig())
+    """Hide each visible modality of each training sample at random (``+ablation=dropout``)."""
 
 
 @dataclass
@@ -213,12 +233,19 @@ class TrainConfig:
 
 def register_configs() -> None:
     """Register the schema and the ``ablation`` group (``+ablation=NAME``, one entry per
-    :data:`forcediff.modalities.ABLATIONS` mask, setting the top-level ``modalities``) in
-    Hydra's ConfigStore (idempotent)."""
+    :data:`forcediff.modalities.ABLATIONS` mask, setting the top-level ``modalities``, and
+    ``+ablation=dropout``: both modalities visible, ``policy.mask_input=true`` and
+    ``training.modality_dropout`` = :data:`forcediff.modalities.DROPOUT_P`) in Hydra's
+    ConfigStore (idempotent)."""
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
     for name, mask in ABLATIONS.items():
         cs.store(group="ablation", name=name, node={"modalities": dict(mask)}, package="_global_")
+    cs.store(group="ablation", name=DROPOUT_ABLATION, package="_global_", node={
+        "modalities": dict(DROPOUT_MODALITIES),
+        "policy": {"mask_input": True},        # the network sees the applied mask
+        "training": {"modality_dropout": dict(DROPOUT_P)},
+    })
 
 
 register_configs()
@@ -301,6 +328,10 @@ def validate_config(cfg: DictConfig) -> TrainConfig:
     _check(es.n_scenes >= 1, "training.eval_scenes.n_scenes", f"must be >= 1, got {es.n_scenes}")
     _check(es.max_steps is None or es.max_steps >= 1, "training.eval_scenes.max_steps",
            f"must be null or >= 1, got {es.max_steps}")
+    for k, p in tr.modality_dropout.as_dict().items():
+        _check(0.0 <= p <= 1.0, f"training.modality_dropout.{k}", f"must be a probability in [0, 1], got {p}")
+        _check(p == 0 or getattr(c.modalities, k), f"training.modality_dropout.{k}",
+               f"is {p} but this policy never sees {k} (modalities.{k}=false)")
     e = tr.ema
     _check(0.0 <= e.min_value <= e.max_value <= 1.0, "training.ema.max_value",
            f"need 0 <= min_value <= max_value <= 1, got {e.min_value}, {e.max_value}")

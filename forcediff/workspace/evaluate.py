@@ -43,7 +43,7 @@ from forcediff.analysis.records import (
     write_summary,
 )
 from forcediff.arguments import checked_int
-from forcediff.modalities import ablation_name
+from forcediff.modalities import ABLATIONS, ablation_name, check_modalities, policy_name
 from forcediff.task import DEFAULT_ENV, eval_seed
 from forcediff.workers import process_pool, resolve_device, resolve_workers, set_worker_threads, spawn_context
 
@@ -77,7 +77,8 @@ def checkpoint_info(path) -> dict:
 
     src = policy_source(path)
     return {"checkpoint": str(path), "modalities": src.modalities, "policy": ablation_name(src.modalities),
-            "epoch": src.epoch, "checkpoint_id": src.content_id, "kind": src.kind, "env": src.env}
+            "epoch": src.epoch, "checkpoint_id": src.content_id, "kind": src.kind, "env": src.env,
+            "mask_input": src.mask_input}
 
 
 def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: int = 0,
@@ -89,7 +90,9 @@ def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: in
     the stored modalities unless given; duplicates get ``_2``, ``_3``, ... With one checkpoint
     the output is ``out`` itself, with several ``out/<name>``. ``infos``: the checkpoints'
     :func:`checkpoint_info`, when already read. ``modalities``: a mask chosen at evaluation
-    time (see :func:`policy_agent`), stored in every record's meta as ``eval_modalities``."""
+    time (see :func:`policy_agent`), stored in every record's meta as ``eval_modalities``; a
+    policy with a mask input (the modality-dropout policy) is then named ``dropout:<mask>``
+    (:func:`forcediff.modalities.policy_name`)."""
     checkpoints = [str(c) for c in checkpoints]
     if not checkpoints:
         raise EvaluationError("no checkpoint given: pass checkpoint=PATH or checkpoints=[A,B]")
@@ -98,7 +101,9 @@ def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: in
     jobs, seen = [], {}
     for i, ck in enumerate(checkpoints):
         info = infos[i] if infos is not None else checkpoint_info(ck)
-        name = names[i] if names is not None else info["policy"]
+        name = names[i] if names is not None else (
+            policy_name(info["modalities"], _checked(modalities), True) if info.get("mask_input")
+            else info["policy"])
         seen[name] = seen.get(name, 0) + 1
         if seen[name] > 1:
             name = f"{name}_{seen[name]}"
@@ -112,6 +117,30 @@ def checkpoint_jobs(checkpoints, out, names=None, device: str = "auto", seed: in
             agent["modalities"] = meta["eval_modalities"] = dict(modalities)
         jobs.append(PolicyJob(name, Path(out) if len(checkpoints) == 1 else Path(out) / name, agent, meta))
     return jobs
+
+
+def eval_modalities(mask: str | None = None, modalities: Mapping[str, bool] | None = None):
+    """The evaluation-time mask of ``eval.py``: ``mask=NAME`` (one of the four ablations'
+    masks, :data:`forcediff.modalities.ABLATIONS`) or ``modalities={wrench: .., tactile: ..}``,
+    or None (as trained).
+
+    Raises:
+        EvaluationError: an unknown mask name, or both given.
+    """
+    if mask is None:
+        return None if modalities is None else dict(modalities)
+    if modalities is not None:
+        raise EvaluationError(f"give either mask={mask} or modalities={dict(modalities)}, not both")
+    if mask not in ABLATIONS:
+        raise EvaluationError(f"mask={mask!r}: unknown; choose one of {', '.join(ABLATIONS)}")
+    return dict(ABLATIONS[mask])
+
+
+def _checked(modalities: Mapping[str, bool] | None) -> dict[str, bool] | None:
+    try:
+        return None if modalities is None else check_modalities(modalities)
+    except ValueError as e:
+        raise EvaluationError(f"modalities: {e}") from None
 
 
 def evaluation_env(user_env: Mapping[str, Any] | None, infos: list[dict]):

@@ -406,6 +406,7 @@ class PolicySource:
     epoch: int
     content_id: str                 # equal ids = equal policies, wherever the files live
     env: dict[str, Any] | None      # the training task's env block (untrusted: build with StoredSpec)
+    mask_input: bool = False        # the policy sees its applied mask (the modality-dropout policy)
 
 
 def policy_source(path: str | os.PathLike) -> PolicySource:
@@ -415,7 +416,8 @@ def policy_source(path: str | os.PathLike) -> PolicySource:
         c = ex.config
         epoch = c.get("source", {}).get("epoch", -1) if isinstance(c.get("source"), dict) else -1
         return PolicySource(str(path), "export", dict(c["modalities"]),
-                            int(epoch) if isinstance(epoch, int) else -1, ex.content_id, c.get("env"))
+                            int(epoch) if isinstance(epoch, int) else -1, ex.content_id, c.get("env"),
+                            _mask_input(c.get("policy")))
     data = load_checkpoint(path)
     cfg = stored_config(data, path)
     task = cfg.get("task")
@@ -425,7 +427,13 @@ def policy_source(path: str | os.PathLike) -> PolicySource:
     prog = data.get("progress")
     epoch = prog.get("epoch", -1) if isinstance(prog, dict) else -1
     return PolicySource(str(path), "checkpoint", dict(data["modalities"]),
-                        int(epoch) if isinstance(epoch, int) else -1, content_id(data), env)
+                        int(epoch) if isinstance(epoch, int) else -1, content_id(data), env,
+                        _mask_input(cfg.get("policy")))
+
+
+def _mask_input(block) -> bool:
+    """Whether a stored policy block builds a policy with a mask input (``mask_input: true``)."""
+    return isinstance(block, dict) and block.get("mask_input") is True
 
 
 def main(argv: list[str] | None = None) -> None:

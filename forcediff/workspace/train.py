@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from forcediff.modalities import ABLATIONS, ablation_name
+from forcediff.modalities import ABLATIONS, DROPOUT_ABLATION, ablation_name, check_dropout
 from forcediff.task import DEFAULT_ENV
 from forcediff.workers import resolve_device
 from forcediff.workspace.checkpoint import (
@@ -172,14 +172,19 @@ def init_distributed(c: TrainConfig) -> Dist:
 
 
 class LossModule(torch.nn.Module):
-    """``forward(batch) = policy.compute_loss(batch)``, so DDP can wrap the loss computation."""
+    """``forward(batch) = policy.compute_loss(batch)``, so DDP can wrap the loss computation;
+    with ``modality_dropout`` (``training.modality_dropout``) the loss hides modalities per
+    sample at random (only the training loss: validation calls ``compute_loss`` directly)."""
 
-    def __init__(self, policy: torch.nn.Module):
+    def __init__(self, policy: torch.nn.Module, modality_dropout=None):
         super().__init__()
         self.policy = policy
+        self.modality_dropout = check_dropout(modality_dropout)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        return self.policy.compute_loss(batch)
+        if self.modality_dropout is None:
+            return self.policy.compute_loss(batch)
+        return self.policy.compute_loss(batch, modality_dropout=self.modality_dropout)
 
 
 # ----------------------------------------------------------------------------- dataset
@@ -498,6 +503,8 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
     run_dir = _run_dir(c, dist)
     name = ablation_name(OmegaConf.to_container(cfg.modalities))
     modalities = dict(ABLATIONS[name])
+    if cfg.policy.get("mask_input", False):   # the modality-dropout policy
+        name = DROPOUT_ABLATION
     resolved_yaml = OmegaConf.to_yaml(cfg, resolve=True)
     if dist.is_main:
         (run_dir / RESOLVED_CONFIG).write_text(resolved_yaml)
@@ -539,7 +546,7 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
                    inv_gamma=e.inv_gamma, update_after_step=e.update_after_step) if e.enabled else None
     if c.training.compile:            # after the EMA copy (which stays eager, for validation)
         policy.compile_networks()
-    model: torch.nn.Module = LossModule(policy)
+    model: torch.nn.Module = LossModule(policy, c.training.modality_dropout.as_dict())
     if dist.enabled:
         model = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,

@@ -1,0 +1,444 @@
+"""Beyond the paper, judged on the ablation study's scenes, in one resumable command.
+
+    python experiments/beyond_study.py scale=desk          # after experiments/ablation_study.py scale=desk
+    python experiments/beyond_study.py scale=desk only=evaluate:dropout:tactile
+    python experiments/beyond_study.py scale=smoke n_scenes=2 max_steps=50
+
+Rows (:data:`ROWS`), each evaluated with ``python eval.py`` on the study's scenes
+``eval_seed(first_scene ..)`` and compared with the study's row of the same mask in
+``STUDY_RESULTS/summaries.json`` (two-proportion z-tests of success and excessive force):
+
+- ``dropout:<mask>``: one policy trained with modality dropout (``+ablation=dropout``, the
+  study's dataset and step budget) evaluated under each of the four masks (``mask=<mask>``);
+- ``baseline+guard``, ``wrench_tactile+guard``: the study's trained policies with the
+  gentleness guard (``guard=on``);
+- ``wrench_tactile+ensemble``, ``wrench_tactile+blend``: the study's ``wrench_tactile`` with
+  a smooth chunk hand-off (``execution.handoff=ensemble|blend``).
+
+Stages, each resumable like the study's (finished training and recorded episodes are kept):
+``collect`` (the study's dataset, when missing), ``train`` (the dropout policy in
+``OUT/train/dropout/``), ``evaluate`` (``OUT/eval/<row>/``), ``report`` (``RESULTS/``:
+report.md, summaries.json, comparisons.json). A row whose option eval.py does not accept
+stops the evaluate stage with a message naming it, after every other row (and the report).
+
+Arguments are ``key=value``: ``scale``, ``out`` (default ``outputs/beyond_<scale>``),
+``study_out`` (the ablation study's working folder, default ``outputs/ablation_<scale>``, whose
+``train/<policy>/`` runs are evaluated), ``results`` (default ``results/desk_beyond`` for desk,
+else ``OUT/results``), ``study_results`` (default ``results/desk`` for desk, else
+``STUDY_OUT``), ``only``, ``stop_after`` (as the study's; a row is named ``evaluate:<row>``),
+``n_scenes``, ``first_scene``, ``max_steps``, ``workers``, ``n_videos``, ``device``,
+``dataset``; ``train.<key>=v`` and ``eval.<key>=v`` are passed on to train.py / eval.py.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+for p in (ROOT, HERE):
+    if str(p) not in sys.path:
+        sys.path.insert(0, str(p))
+
+import ablation_study as study  # noqa: E402  (its stages and helpers: Log, collect, train_policy, ...)
+
+from forcediff.modalities import ABLATIONS, DROPOUT_ABLATION  # noqa: E402
+from forcediff.workspace.study import EVAL_DIR, TRAIN_DIR, Selection, StudyError, train_status  # noqa: E402
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of the results: which trained policy, evaluated with which eval.py overrides,
+    compared with which row of the study."""
+
+    policy: str  # "dropout" (trained here) or one of the study's four
+    overrides: tuple[str, ...]
+    reference: str  # the study's row it is compared with
+
+    @property
+    def trained_here(self) -> bool:
+        return self.policy == DROPOUT_ABLATION
+
+
+ROWS: dict[str, Row] = {
+    **{f"{DROPOUT_ABLATION}:{m}": Row(DROPOUT_ABLATION, (f"mask={m}",), m) for m in ABLATIONS},
+    "baseline+guard": Row("baseline", ("guard=on",), "baseline"),
+    "wrench_tactile+guard": Row("wrench_tactile", ("guard=on",), "wrench_tactile"),
+    "wrench_tactile+ensemble": Row("wrench_tactile", ("execution.handoff=ensemble",), "wrench_tactile"),
+    "wrench_tactile+blend": Row("wrench_tactile", ("execution.handoff=blend",), "wrench_tactile"),
+}
+"""The rows of ``summaries.json``, in the report's order."""
+OUTCOMES_COMPARED = ("success", "excessive_force")
+DEFAULTS = {
+    "scale": "smoke",
+    "out": None,
+    "study_out": None,
+    "results": None,
+    "study_results": None,
+    "workers": "auto",
+    "device": "auto",
+    "dataset": None,
+    "only": None,
+    "stop_after": None,
+    "first_scene": 0,
+}
+EVAL_KEYS = ("n_scenes", "max_steps", "n_videos")
+
+
+def say(msg: str) -> None:
+    print(f"[beyond] {msg}", flush=True)
+
+
+def row_dir(name: str) -> str:
+    """A row's folder name (``dropout:tactile`` -> ``dropout_tactile``)."""
+    return name.replace(":", "_").replace("+", "_")
+
+
+def parse_args(argv: list[str]) -> tuple[dict, list[str], list[str]]:
+    """``key=value`` arguments -> (settings, train.py overrides, eval.py overrides)."""
+    opts: dict = dict(DEFAULTS)
+    train_o, eval_o = [], []
+    known = sorted({*DEFAULTS, *EVAL_KEYS})
+    for a in argv:
+        k, eq, v = a.partition("=")
+        if not eq:
+            raise SystemExit(f"argument {a!r} is not key=value (see the docstring: {__file__})")
+        if k.startswith("train."):
+            train_o.append(f"{k[6:]}={v}")
+        elif k.startswith("eval."):
+            eval_o.append(f"{k[5:]}={v}")
+        elif k in known:
+            opts[k] = v
+        else:
+            raise SystemExit(f"unknown key {k!r}; known: {known}, train.<key>, eval.<key>")
+    scale = opts["scale"]
+    if scale not in study.SCALES:
+        raise SystemExit(f"scale={scale!r}: choose one of {list(study.SCALES)}")
+    for k in EVAL_KEYS:
+        opts.setdefault(k, study.SCALES[scale][k])
+    try:
+        opts["n_scenes"], opts["first_scene"], opts["n_videos"] = (
+            int(opts["n_scenes"]),
+            int(opts["first_scene"]),
+            int(opts["n_videos"]),
+        )
+        ms = opts["max_steps"]
+        opts["max_steps"] = None if ms in (None, "null", "None", "") else int(ms)
+    except ValueError as e:
+        raise SystemExit(f"not an integer: {e}") from None
+    opts["stop_after_epoch"] = None
+    for o in list(train_o):
+        if o.startswith(study.STOP_AFTER_EPOCH + "="):
+            train_o.remove(o)
+            v = o.split("=", 1)[1]
+            opts["stop_after_epoch"] = None if v in ("null", "None", "") else int(v)
+    opts["curve"] = False  # study.train_policy: no learning curve for the dropout policy
+    opts["out"] = Path(opts["out"] or f"outputs/beyond_{scale}").resolve()
+    opts["study_out"] = Path(opts["study_out"] or f"outputs/ablation_{scale}").resolve()
+    desk = scale == "desk"
+    opts["results"] = (
+        Path(opts["results"]).resolve()
+        if opts["results"]
+        else (ROOT / "results" / "desk_beyond" if desk else opts["out"] / "results")
+    )
+    opts["study_results"] = (
+        Path(opts["study_results"]).resolve()
+        if opts["study_results"]
+        else (ROOT / "results" / "desk" if desk else opts["study_out"])
+    )
+    try:
+        opts["selection"] = Selection.parse(opts["only"], opts["stop_after"])
+    except StudyError as e:
+        raise SystemExit(str(e)) from None
+    return opts, train_o, eval_o
+
+
+# ----------------------------------------------------------------------------- evaluate
+def trained_run(opts: dict, row: Row) -> Path:
+    """The run dir of a row's policy: the dropout policy's here, the others the study's."""
+    return (opts["out"] if row.trained_here else opts["study_out"]) / TRAIN_DIR / row.policy
+
+
+def scenes(opts: dict) -> range:
+    return range(opts["first_scene"], opts["first_scene"] + opts["n_scenes"])
+
+
+def eval_command(opts: dict, name: str, row: Row, checkpoint: Path, eval_o: list[str]) -> list[str]:
+    """The ``python eval.py`` call of one row (resumable: ``resume=true``)."""
+    s = scenes(opts)
+    cmd = [
+        sys.executable,
+        "eval.py",
+        f"checkpoint={checkpoint}",
+        f"out={opts['out'] / EVAL_DIR / row_dir(name)}",
+        f"n_scenes={len(s)}",
+        f"first_scene={s.start}",
+        f"workers={opts['workers']}",
+        f"device={opts['device']}",
+        f"n_videos={opts['n_videos']}",
+        "resume=true",
+        "progress=false",
+        f"max_steps={'null' if opts['max_steps'] is None else opts['max_steps']}",
+    ]
+    if not row.trained_here:  # the dropout rows are named dropout:<mask> by eval.py itself
+        cmd.append(f"names=['{name}']")
+    return cmd + list(row.overrides) + list(eval_o)
+
+
+def rejected_override(overrides: list[str]) -> str | None:
+    """None when ``conf/eval.yaml`` composes with ``overrides`` (as eval.py would), else the
+    reason it does not (e.g. an option this forcediff does not have yet)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(version_base="1.3", config_dir=str(ROOT / "conf")):
+            compose("eval", overrides=list(overrides))
+    except Exception as e:  # noqa: BLE001  (Hydra's override and composition errors)
+        return str(e).splitlines()[0]
+    finally:
+        GlobalHydra.instance().clear()
+    return None
+
+
+def recorded(opts: dict, name: str, checkpoint: Path) -> list[int]:
+    """Scene indices of the row already recorded for this checkpoint (kept by ``resume=true``)."""
+    from forcediff.workspace.evaluate import checkpoint_jobs, recorded_scenes
+
+    job = checkpoint_jobs([str(checkpoint)], opts["out"] / EVAL_DIR / row_dir(name), names=[name])[0]
+    return recorded_scenes(job, scenes(opts), opts["max_steps"])
+
+
+def evaluation_plan(opts: dict, task: dict, num_epochs: int, eval_o: list[str]) -> dict[str, list]:
+    """{"todo": [(row name, eval.py command)], "done": [...], "waiting": [...], "rejected":
+    [(row name, reason)]}: which selected rows this call evaluates, which are complete,
+    whose policy is not trained yet, and whose overrides eval.py does not accept."""
+    plan: dict[str, list] = {"todo": [], "done": [], "waiting": [], "rejected": []}
+    for name, row in ROWS.items():
+        if not opts["selection"].wants("evaluate", name):
+            continue
+        rd = trained_run(opts, row)
+        st = train_status(rd, num_epochs)
+        if not st.done:
+            plan["waiting"].append(name)
+            continue
+        study.check_env(rd, task["env"])
+        ck = rd / "checkpoints" / "latest.pt"
+        if len(recorded(opts, name, ck)) == len(scenes(opts)):
+            plan["done"].append(name)
+            continue
+        why = rejected_override([*row.overrides, *eval_o])
+        if why is not None:
+            plan["rejected"].append((name, why))
+        else:
+            plan["todo"].append((name, eval_command(opts, name, row, ck, eval_o)))
+    return plan
+
+
+def evaluate_rows(opts: dict, task: dict, num_epochs: int, log, eval_o: list[str]) -> list:
+    """Run the plan's eval.py calls; returns the rejected rows."""
+    plan = evaluation_plan(opts, task, num_epochs, eval_o)
+    for name in plan["done"]:
+        say(f"evaluate: {name} has all {len(scenes(opts))} scenes recorded, skipped")
+    for name in plan["waiting"]:
+        say(
+            f"evaluate: {name}: its policy {ROWS[name].policy} is not trained yet "
+            f"({trained_run(opts, ROWS[name])}), skipped"
+        )
+    for name, cmd in plan["todo"]:
+        log.run(f"evaluate:{name}", cmd)
+    return plan["rejected"]
+
+
+# ----------------------------------------------------------------------------- report
+def row_summaries(opts: dict) -> dict[str, dict]:
+    """{row: summary} of every row with records on the study's scenes (the study's fields)."""
+    from forcediff.analysis.records import read_records
+    from forcediff.analysis.study_report import StudyResults, study_summaries
+
+    records = {}
+    for name in ROWS:
+        d = opts["out"] / EVAL_DIR / row_dir(name)
+        if (d / "episodes").is_dir():
+            records[name] = read_records(d)
+    res = StudyResults(
+        scale=opts["scale"],
+        command="",
+        scenes=list(scenes(opts)),
+        records=records,
+        max_steps=opts["max_steps"],
+    )
+    found = study_summaries(res)
+    return {name: found[name] for name in ROWS if name in found}
+
+
+def comparisons(summaries: dict[str, dict], reference: dict[str, dict]) -> dict[str, dict]:
+    """{row: {"reference": name, outcome: {"k", "n", "k_ref", "n_ref", "z", "p"}}}: each row
+    against its study row (:func:`forcediff.analysis.stats.two_proportion_ztest`)."""
+    from forcediff.analysis.stats import two_proportion_ztest
+
+    out = {}
+    for name, s in summaries.items():
+        ref_name = ROWS[name].reference
+        ref = reference.get(ref_name)
+        if ref is None:
+            continue
+        c: dict = {"reference": ref_name}
+        for o in OUTCOMES_COMPARED:
+            t = two_proportion_ztest(int(s[o]), int(s["n"]), int(ref[o]), int(ref["n"]))
+            c[o] = {
+                "k": int(s[o]),
+                "n": int(s["n"]),
+                "k_ref": int(ref[o]),
+                "n_ref": int(ref["n"]),
+                "z": t.z,
+                "p": t.p,
+                "significant": t.significant,
+            }
+        out[name] = c
+    return out
+
+
+def _f(x, spec: str = ".2f") -> str:
+    return "–" if x is None or x != x else format(x, spec)
+
+
+def guard_verdict(name: str, s: dict, c: dict) -> str:
+    """The guard's target (issue 20): at least halve the reference's excessive-force count
+    without lowering its success; says so when the reference's count is too small for a
+    z-test to show a halving even at zero."""
+    from forcediff.analysis.stats import two_proportion_ztest
+
+    ef, su = c["excessive_force"], c["success"]
+    halved = ef["k"] * 2 <= ef["k_ref"]
+    kept = su["k"] / max(su["n"], 1) >= su["k_ref"] / max(su["n_ref"], 1)
+    line = (
+        f"- `{name}`: excessive force {ef['k']}/{ef['n']} vs {ef['k_ref']}/{ef['n_ref']} "
+        f"({'at least halved' if halved else 'not halved'}; z = {_f(ef['z'])}, p = {_f(ef['p'], '.3f')}), "
+        f"success {su['k']}/{su['n']} vs {su['k_ref']}/{su['n_ref']} ({'not lower' if kept else 'lower'})."
+    )
+    if not two_proportion_ztest(0, ef["n"], ef["k_ref"], ef["n_ref"]).significant:
+        line += (
+            f" The reference's {ef['k_ref']} excessive-force episodes are too few for a z-test to show a "
+            "halving on these scenes (not even 0 would be significant): add scenes from `eval_seed` "
+            "40–99 to a separate guard table."
+        )
+    return line
+
+
+def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str]) -> str:
+    s = scenes(opts)
+    lines = [
+        f"# Beyond the paper ({opts['scale']} scale)",
+        "",
+        f"Command: `python experiments/beyond_study.py scale={opts['scale']}`. Scenes: `eval_seed` indices "
+        f"{s.start}–{s.stop - 1} (the study's), step limit {opts['max_steps'] or '120 s'}. Each row is "
+        f"compared with the study's row of the same mask (`{opts['study_results']}/summaries.json`) by "
+        "two-proportion z-tests (p < 0.05 = significant).",
+        "",
+        "| row | eval.py options | n | success | 95 % CI | excessive force | timeout | reference | "
+        "ref. success | z (success) | p | ref. excessive force | z (exc. force) | p |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, sm in summaries.items():
+        c = comps.get(name)
+        lo, hi = sm["success_ci95"]
+        cells = [
+            f"`{name}`",
+            " ".join(f"`{o}`" for o in ROWS[name].overrides),
+            str(sm["n"]),
+            f"{sm['success']} ({_f(sm['success_rate'] * 100, '.0f')} %)",
+            f"{_f(lo * 100, '.0f')}–{_f(hi * 100, '.0f')} %",
+            str(sm["excessive_force"]),
+            str(sm["timeout"]),
+        ]
+        if c is None:
+            cells += ["(no study row)"] + ["–"] * 6
+        else:
+            su, ef = c["success"], c["excessive_force"]
+            cells += [
+                f"`{c['reference']}`",
+                f"{su['k_ref']}/{su['n_ref']}",
+                _f(su["z"]),
+                _f(su["p"], ".3f"),
+                f"{ef['k_ref']}/{ef['n_ref']}",
+                _f(ef["z"]),
+                _f(ef["p"], ".3f"),
+            ]
+        lines.append("| " + " | ".join(cells) + " |")
+    guard = [
+        guard_verdict(n, summaries[n], comps[n]) for n in summaries if n.endswith("+guard") and n in comps
+    ]
+    if guard:
+        lines += ["", "## The gentleness guard", "", *guard]
+    if missing:
+        lines += ["", "## Not evaluated yet", "", ", ".join(f"`{m}`" for m in missing) + "."]
+    lines += [
+        "",
+        "What each row is: `docs/training.md` (one model for every sensor set) and `docs/evaluation.md`.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def report(opts: dict) -> Path:
+    """Write ``RESULTS/``: summaries.json (rows of :data:`ROWS`), comparisons.json, report.md."""
+    from forcediff.analysis.records import json_safe
+
+    out = opts["results"]
+    out.mkdir(parents=True, exist_ok=True)
+    summaries = row_summaries(opts)
+    ref_path = opts["study_results"] / "summaries.json"
+    reference = json.loads(ref_path.read_text()) if ref_path.is_file() else {}
+    if not reference:
+        say(f"report: no study results at {ref_path}: the rows are not compared")
+    comps = comparisons(summaries, reference)
+    (out / "summaries.json").write_text(json.dumps(json_safe(summaries), indent=2) + "\n")
+    (out / "comparisons.json").write_text(json.dumps(json_safe(comps), indent=2) + "\n")
+    path = out / "report.md"
+    path.write_text(report_markdown(opts, summaries, comps, [n for n in ROWS if n not in summaries]))
+    return path
+
+
+# ----------------------------------------------------------------------------- main
+def main(argv: list[str]) -> Path | None:
+    from omegaconf import OmegaConf
+
+    opts, train_o, eval_o = parse_args(argv)
+    sel: Selection = opts["selection"]
+    opts["out"].mkdir(parents=True, exist_ok=True)
+    log = study.Log(opts["out"])
+    log.commands.append(f"# beyond: {shlex.join([sys.executable, __file__, *argv])}")
+    t0 = time.perf_counter()
+    cfg = study.training_config(opts["scale"], train_o)  # the study's training config (dataset, budget)
+    task = OmegaConf.to_container(cfg.task, resolve=True)
+    num_epochs = int(cfg.training.num_epochs)
+    train_it = sel.wants("train", DROPOUT_ABLATION)
+    dataset = (
+        study.collect(opts, task, log) if sel.stage("collect") or train_it else study.dataset_path(opts, task)
+    )
+    if train_it:
+        study.train_policy(opts, DROPOUT_ABLATION, dataset, num_epochs, task["env"], log, train_o, eval_o=[])
+    rejected = evaluate_rows(opts, task, num_epochs, log, eval_o) if sel.stage("evaluate") else []
+    path = None
+    if sel.stage("report"):
+        path = report(opts)
+        say(f"report: {path}  (this call {time.perf_counter() - t0:.0f} s)")
+    log.save()
+    if rejected:
+        raise SystemExit(
+            "[beyond] evaluate: eval.py does not accept the options of "
+            + "; ".join(f"{n} ({' '.join(ROWS[n].overrides)}: {why})" for n, why in rejected)
+            + ". This forcediff lacks them (the gentleness guard, guard=on, and the chunk hand-off, "
+            "execution.handoff=, are issue 20's items 2 and 3); the other rows are evaluated and reported."
+        )
+    return path
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,231 @@
+"""experiments/beyond_study.py: arguments, resume (finished training and recorded rows are kept),
+options eval.py rejects, and the report on synthetic records; end to end at smoke scale (slow)."""
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from test_eval_ablation_study import ENV, fake_run
+
+from forcediff.analysis.records import summarize, write_record
+from forcediff.analysis.stats import two_proportion_ztest
+from forcediff.analysis.synthetic import synthetic_records
+
+ROOT = Path(__file__).resolve().parents[1]
+TASK = {"env": ENV, "agent": {"_target_": "forcediff.sim.expert.ScriptedExpert"}}
+
+
+@pytest.fixture(scope="module")
+def beyond():
+    spec = importlib.util.spec_from_file_location("beyond_study", ROOT / "experiments" / "beyond_study.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _opts(beyond, tmp_path, *extra):
+    return beyond.parse_args(
+        [
+            "scale=desk",
+            f"out={tmp_path / 'out'}",
+            f"study_out={tmp_path / 'study'}",
+            f"results={tmp_path / 'res'}",
+            f"study_results={tmp_path / 'study_res'}",
+            "n_scenes=3",
+            *extra,
+        ]
+    )[0]
+
+
+def _trained(beyond, opts):
+    """The study's four policies and the dropout policy, each finished after 8 epochs."""
+    for name in ("baseline", "wrench", "tactile", "wrench_tactile", "dropout"):
+        fake_run(beyond.trained_run(opts, beyond.Row(name, (), name)), epoch=8)
+
+
+def _record(beyond, opts, name, n=3, seed=0, p_success=0.5):
+    """Records of row ``name`` as its eval.py call leaves them (the meta of its job)."""
+    from forcediff.workspace.evaluate import checkpoint_jobs
+
+    ck = beyond.trained_run(opts, beyond.ROWS[name]) / "checkpoints" / "latest.pt"
+    job = checkpoint_jobs([str(ck)], opts["out"] / "eval" / beyond.row_dir(name), names=[name])[0]
+    recs = synthetic_records(name, n=n, n_steps=30, p_success=p_success, seed=seed)
+    for r in recs:
+        r.meta.update({**job.meta, "max_steps": None})
+        write_record(job.out, r)
+    return recs
+
+
+def test_arguments_defaults_and_passthrough(beyond, tmp_path):
+    opts, tr, ev = beyond.parse_args(["scale=desk", "train.training.stop_after_epoch=2", "eval.seed=1"])
+    assert (
+        opts["results"] == ROOT / "results" / "desk_beyond"
+        and opts["study_results"] == ROOT / "results" / "desk"
+    )
+    assert opts["n_scenes"] == 40 and opts["stop_after_epoch"] == 2 and tr == [] and ev == ["seed=1"]
+    assert opts["study_out"].name == "ablation_desk" and opts["out"].name == "beyond_desk"
+    opts = beyond.parse_args(["scale=smoke", "only=evaluate:dropout:tactile"])[0]
+    assert opts["selection"].wants("evaluate", "dropout:tactile") and not opts["selection"].wants(
+        "evaluate", "baseline+guard"
+    )
+    assert opts["results"] == opts["out"] / "results" and opts["study_results"] == opts["study_out"]
+    for bad, msg in (
+        (["n_scene=3"], "unknown key"),
+        (["scale=huge"], "scale"),
+        (["only=trian"], "unknown stage"),
+    ):
+        with pytest.raises(SystemExit, match=msg):
+            beyond.parse_args(bad)
+    assert list(beyond.ROWS) == [
+        "dropout:baseline",
+        "dropout:wrench",
+        "dropout:tactile",
+        "dropout:wrench_tactile",
+        "baseline+guard",
+        "wrench_tactile+guard",
+        "wrench_tactile+ensemble",
+        "wrench_tactile+blend",
+    ]
+
+
+def test_resume_keeps_recorded_rows_and_waits_for_untrained_policies(beyond, tmp_path, monkeypatch):
+    opts = _opts(beyond, tmp_path)
+    monkeypatch.setattr(beyond, "rejected_override", lambda o: None)  # whatever eval.py has today
+    plan = beyond.evaluation_plan(opts, TASK, 8, [])
+    assert plan["waiting"] == list(beyond.ROWS) and not plan["todo"]  # nothing trained yet
+    _trained(beyond, opts)
+    _record(beyond, opts, "dropout:tactile")
+    _record(beyond, opts, "baseline+guard", n=2)  # one scene still missing
+    plan = beyond.evaluation_plan(opts, TASK, 8, ["seed=3"])
+    assert plan["done"] == ["dropout:tactile"] and not plan["waiting"]
+    todo = dict(plan["todo"])
+    assert set(todo) == set(beyond.ROWS) - {"dropout:tactile"}
+    cmd = todo["dropout:wrench"]
+    assert cmd[1] == "eval.py" and "mask=wrench" in cmd and "resume=true" in cmd and cmd[-1] == "seed=3"
+    assert f"checkpoint={opts['out'] / 'train' / 'dropout' / 'checkpoints' / 'latest.pt'}" in cmd
+    assert not any(a.startswith("names=") for a in cmd)  # eval.py names it dropout:wrench
+    cmd = todo["baseline+guard"]
+    assert "guard=on" in cmd and "names=['baseline+guard']" in cmd and "n_scenes=3" in cmd
+    assert f"checkpoint={opts['study_out'] / 'train' / 'baseline' / 'checkpoints' / 'latest.pt'}" in cmd
+    assert "execution.handoff=blend" in todo["wrench_tactile+blend"]
+    fake_run(beyond.trained_run(opts, beyond.ROWS["dropout:wrench"]), epoch=5)  # half-trained again
+    assert set(beyond.evaluation_plan(opts, TASK, 8, [])["waiting"]) == {
+        f"dropout:{m}" for m in ("baseline", "wrench", "tactile", "wrench_tactile")
+    }
+
+
+def test_options_eval_py_rejects_are_named(beyond, tmp_path):
+    assert beyond.rejected_override(["mask=tactile", "seed=2"]) is None
+    assert "no_such_option" in beyond.rejected_override(["no_such_option=on"])
+    opts = _opts(beyond, tmp_path)
+    _trained(beyond, opts)
+    plan = beyond.evaluation_plan(opts, TASK, 8, ["no_such_option=on"])
+    assert [n for n, _ in plan["rejected"]] == list(beyond.ROWS) and not plan["todo"]
+
+
+def test_report_on_synthetic_records_against_the_study(beyond, tmp_path):
+    opts = _opts(beyond, tmp_path)
+    _trained(beyond, opts)
+    recs = {
+        name: _record(beyond, opts, name, seed=i, p_success=0.2 + 0.1 * i)
+        for i, name in enumerate(beyond.ROWS)
+        if name != "wrench_tactile+blend"
+    }
+    study_rows = {
+        a: summarize(synthetic_records(a, n=3, n_steps=30, p_success=0.4, seed=20 + i), a)
+        for i, a in enumerate(("baseline", "wrench", "tactile", "wrench_tactile"))
+    }
+    opts["study_results"].mkdir(parents=True)
+    (opts["study_results"] / "summaries.json").write_text(json.dumps(study_rows))
+    path = beyond.report(opts)
+    summaries = json.loads((opts["results"] / "summaries.json").read_text())
+    assert list(summaries) == [n for n in beyond.ROWS if n != "wrench_tactile+blend"]
+    for name, s in summaries.items():
+        want = summarize(recs[name], name)
+        assert (s["n"], s["success"], s["excessive_force"], s["seeds"]) == (
+            want["n"],
+            want["success"],
+            want["excessive_force"],
+            want["seeds"],
+        )
+        assert set(study_rows["baseline"]) <= set(s)  # the study's fields
+    comps = json.loads((opts["results"] / "comparisons.json").read_text())
+    ref = study_rows["tactile"]
+    s = summaries["dropout:tactile"]
+    t = two_proportion_ztest(s["success"], s["n"], ref["success"], ref["n"])
+    assert comps["dropout:tactile"]["reference"] == "tactile"
+    assert comps["dropout:tactile"]["success"]["p"] == pytest.approx(t.p, nan_ok=True)
+    assert comps["wrench_tactile+ensemble"]["reference"] == "wrench_tactile"
+    md = path.read_text()
+    assert "| `dropout:tactile` | `mask=tactile` | 3 |" in md and "## The gentleness guard" in md
+    assert "too few for a z-test" in md  # 3 scenes can never show a halving
+    assert "## Not evaluated yet" in md and "`wrench_tactile+blend`" in md
+
+
+@pytest.mark.slow
+def test_beyond_study_end_to_end_at_smoke_scale(tmp_path):
+    """Smoke: the study's baseline and wrench_tactile (2 steps each) by ablation_study.py, then
+    the beyond study: dropout trained, every row evaluated on 1 scene (guard/hand-off rows when
+    eval.py has them, else named in the failure), the report against the study's results."""
+    from forcediff.data.synthetic import make_synthetic_buffer
+
+    make_synthetic_buffer(tmp_path / "buf.zarr", 3, 30)
+    env = dict(os.environ, OMP_NUM_THREADS="1", WANDB_MODE="disabled", HYDRA_FULL_ERROR="1")
+    common = [
+        "scale=smoke",
+        f"dataset={tmp_path / 'buf.zarr'}",
+        "n_scenes=1",
+        "max_steps=4",
+        "workers=1",
+        "n_videos=0",
+        "train.task.n_demos=0",
+        "train.training.num_epochs=1",
+        "train.training.max_steps_per_epoch=2",
+        "train.data.batch_size=4",
+        "train.policy.crop_size=[32,32]",
+        "train.policy.down_dims=[16,32]",
+    ]
+
+    def run(script, *args):
+        return subprocess.run(
+            [sys.executable, str(ROOT / "experiments" / script), *common, *args],
+            cwd=tmp_path,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=1800,
+        )
+
+    r = run(
+        "ablation_study.py",
+        f"out={tmp_path / 'study'}",
+        "only=train:baseline,train:wrench_tactile,evaluate,report",
+        "expert=false",
+    )
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    r = run(
+        "beyond_study.py",
+        f"out={tmp_path / 'out'}",
+        f"study_out={tmp_path / 'study'}",
+        f"results={tmp_path / 'res'}",
+    )
+    summaries = json.loads((tmp_path / "res" / "summaries.json").read_text())
+    for m in ("baseline", "wrench", "tactile", "wrench_tactile"):
+        assert summaries[f"dropout:{m}"]["n"] == 1 and summaries[f"dropout:{m}"]["policy"] == f"dropout:{m}"
+    for name in ("baseline+guard", "wrench_tactile+guard", "wrench_tactile+ensemble", "wrench_tactile+blend"):
+        assert name in summaries or (r.returncode != 0 and name in r.stderr + r.stdout), name
+    comps = json.loads((tmp_path / "res" / "comparisons.json").read_text())
+    assert comps["dropout:baseline"]["reference"] == "baseline"
+    assert (tmp_path / "res" / "report.md").is_file()
+    r2 = run(
+        "beyond_study.py",
+        f"out={tmp_path / 'out'}",
+        f"study_out={tmp_path / 'study'}",
+        f"results={tmp_path / 'res'}",
+        "only=train,evaluate:dropout:tactile",
+    )  # resumed: nothing redone
+    assert "has all 1 scenes recorded, skipped" in r2.stdout and "is finished" in r2.stdout

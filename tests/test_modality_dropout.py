@@ -235,6 +235,32 @@ def test_policy_names_and_eval_masks_by_name():
         eval_modalities("tactile", {"wrench": True, "tactile": False})
 
 
+def test_a_checkpoint_with_a_mask_input_is_named_by_its_evaluation_mask(tmp_path):
+    from forcediff.workspace.checkpoint import save_checkpoint
+    from forcediff.workspace.evaluate import checkpoint_jobs, eval_modalities
+
+    cks = {}
+    for name, block in (("dropout", "policy:\n  mask_input: true\n"), ("dedicated", "policy: {}\n")):
+        cks[name] = tmp_path / f"{name}.pt"
+        save_checkpoint(
+            {
+                "config_yaml": block,
+                "modalities": dict(ABLATIONS["wrench_tactile"]),
+                "model": {},
+                "shapes": {},
+                "progress": {"epoch": 1},
+            },
+            cks[name],
+        )
+    for mask in ABLATIONS:
+        job = checkpoint_jobs([str(cks["dropout"])], tmp_path / mask, modalities=eval_modalities(mask))[0]
+        assert job.name == f"dropout:{mask}" and job.meta["eval_modalities"] == ABLATIONS[mask]
+        assert job.agent["modalities"] == ABLATIONS[mask]  # what set_eval_modalities receives
+    assert checkpoint_jobs([str(cks["dropout"])], tmp_path / "x")[0].name == "dropout:wrench_tactile"
+    job = checkpoint_jobs([str(cks["dedicated"])], tmp_path / "y", modalities=eval_modalities("tactile"))[0]
+    assert job.name == "wrench_tactile"
+
+
 @pytest.fixture(scope="module")
 def dropout_run(tmp_path_factory):
     """``+ablation=dropout scale=test`` trained by train.py's code path on a synthetic buffer."""
@@ -256,6 +282,7 @@ def dropout_run(tmp_path_factory):
     return d / "run"
 
 
+@pytest.mark.slow  # train.py's code path writes ~100 MB checkpoints and exports: minutes on a loaded machine
 def test_trained_dropout_policy_rebuilds_with_its_mask_input_and_evaluates_under_a_mask(
     dropout_run, tmp_path
 ):

@@ -23,6 +23,7 @@ TASK = {"env": ENV, "agent": {"_target_": "forcediff.sim.expert.ScriptedExpert"}
 def beyond():
     spec = importlib.util.spec_from_file_location("beyond_study", ROOT / "experiments" / "beyond_study.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod   # its dataclasses look their module up
     spec.loader.exec_module(mod)
     return mod
 

@@ -121,6 +121,6 @@ def test_eval_cli_guard_on_and_blend_hand_off_on_one_scene(checkpoints):
     run = json.loads((out / "evaluation.json").read_text())["config"]
     assert run["guard"]["enabled"] is True and run["execution"]["handoff"] == "blend"
     env = dict(os.environ, OMP_NUM_THREADS="1", WANDB_MODE="disabled", HYDRA_FULL_ERROR="1")
-    r = subprocess.run(args[:-2] + ["resume=true"], cwd=d, env=env, capture_output=True, text=True,
-                       timeout=600)
+    r = subprocess.run([sys.executable, *args[:-2], "resume=true"], cwd=d, env=env, capture_output=True,
+                       text=True, timeout=600)
     assert r.returncode != 0 and "other settings" in r.stderr

@@ -117,3 +117,22 @@ class BatchCountingAgent:
                 chunk[i, 6] = 1.0
             out.append(chunk)
         return out
+
+
+def trace_target_pose(seed) -> np.ndarray:
+    """The privileged target pose of :class:`TargetTraceEnv` for ``seed``: xyz + quaternion xyzw."""
+    s = int(seed or 0)
+    return np.array([0.3 + 0.01 * s, -0.02 * s, 0.06, 0.0, 0.0, 0.0, 1.0])
+
+
+class TargetTraceEnv(ForceTraceEnv):
+    """:class:`ForceTraceEnv` whose reset info holds ``privileged["target_pose"]``
+    (:func:`trace_target_pose`); counts its resets in the class attribute ``resets``."""
+
+    resets = 0
+
+    def reset(self, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        TargetTraceEnv.resets += 1
+        info["privileged"] = {"target_pose": trace_target_pose(seed)}
+        return obs, info

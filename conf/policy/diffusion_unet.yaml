@@ -39,3 +39,11 @@ inference_dtype: float32   # | bfloat16 | int8 (persistent low-precision U-Net w
 action_position: absolute
 train_bf16: ${training.bf16}        # the training.bf16 switch
 channels_last: true
+# auxiliary target-localisation loss (training only; needs simulated demonstrations, see
+# docs/training.md): a head on the current camera feature predicts the target's position
+# relative to the TCP (privileged, from the simulator), weight x masked MSE added to the loss
+aux_target:
+  enabled: false
+  weight: 0.1      # of the auxiliary MSE in the training loss
+  scale: 0.1       # m: the label is divided by it
+  hidden: 128      # hidden width of the head's MLP (not used at inference)

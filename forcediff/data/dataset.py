@@ -59,12 +59,16 @@ class SequenceDataset(torch.utils.data.Dataset):
         split: 'train', 'val' or 'all' episodes, from :func:`split_episodes`
             (``val_ratio``, ``split_seed``); or pass ``episode_mask`` directly.
         in_memory: copy the selected keys into RAM once (fast) or read from zarr per request.
+        extra: optional per-step arrays that are not in the buffer, key -> (buffer.n_steps, ...)
+            aligned with the buffer's steps (e.g. the privileged labels of
+            :mod:`forcediff.data.aux_target`); held in RAM whatever ``in_memory`` and gathered
+            like an observation key (the window's first ``n_obs_steps`` frames).
     """
 
     def __init__(self, source, horizon: int = HORIZON, n_obs_steps: int = N_OBS_STEPS,
                  n_action_steps: int = N_ACTION_STEPS, keys: Iterable[str] | None = None,
                  split: str = "all", val_ratio: float = 0.0, split_seed: int = 0,
-                 episode_mask=None, in_memory: bool = True):
+                 episode_mask=None, in_memory: bool = True, extra: Mapping[str, np.ndarray] | None = None):
         if split not in ("train", "val", "all"):
             raise ValueError(f"split must be 'train', 'val' or 'all', got {split!r}")
         self.buffer = _open(source)
@@ -83,16 +87,27 @@ class SequenceDataset(torch.utils.data.Dataset):
             self._data = self.buffer.load(self.keys)
         else:
             self._data = {k: self.buffer.zarr_array(k) for k in self.keys}
+        self.extra = {k: np.asarray(v) for k, v in (extra or {}).items()}
+        for k, v in self.extra.items():
+            if k in self.keys or len(v) != self._n_steps:
+                raise ValueError(f"extra array {k!r}: needs a new key and {self._n_steps} steps "
+                                 f"(one per buffer step), got {len(v)}")
 
     def get_validation_dataset(self) -> "SequenceDataset":
         """The complementary 'val' split (same geometry, keys and storage mode)."""
         return SequenceDataset(self.buffer, keys=self.keys, split="val", in_memory=self.in_memory,
-                               **self._geometry, **self._split)
+                               extra=self.extra, **self._geometry, **self._split)
 
     def __len__(self) -> int:
         return len(self.sampler)
 
     def _gather(self, idx: np.ndarray) -> dict[str, np.ndarray]:
+        out = self._gather_data(idx)
+        if self.extra:
+            out.update(self.sampler.sample_batch(idx, self.extra))
+        return out
+
+    def _gather_data(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         if self.in_memory:
             return self.sampler.sample_batch(idx, self._data, self.keys)
         out = {}

@@ -48,6 +48,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from forcediff.adapters import HubPretrained, LeRobotActionQueue
+from forcediff.data.aux_target import AUX_TARGET_KEY as AUX_LABEL_KEY
+from forcediff.data.aux_target import AUX_VALID_KEY
 from forcediff.data.normalizer import Normalizer
 from forcediff.modalities import check_modalities, combine
 from forcediff.model.obs_encoder import ObsEncoder, draw_visible
@@ -72,6 +74,11 @@ from forcediff.schema import (
 )
 from forcediff.tactile import tactile_image_torch
 
+AUX_TARGET_DIM = 2
+"""The auxiliary label: the target's (x, y) relative to the TCP in its horizontal frame."""
+AUX_TARGET_DEFAULTS: dict = {"enabled": False, "weight": 0.1, "scale": 0.1, "hidden": 128}
+"""``aux_target`` defaults: off; weight of the auxiliary loss; label scale (m: labels are
+divided by it, so 0.1 m -> 1); hidden width of the head's MLP."""
 INFERENCE_DTYPES = {"float32": None, "bfloat16": torch.bfloat16, "int8": torch.int8}
 """``inference_dtype`` name -> the dtype of the U-Net's inference weight copies (None: fp32)."""
 ACTION_POSITIONS: tuple[str, ...] = ("absolute", "relative")
@@ -125,6 +132,13 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         mask_input: the network sees the applied modality mask (two 0/1 features per
             observation step in the global condition; see :class:`ObsEncoder`): the
             modality-dropout policy (``+ablation=dropout``). Off for the paper's four policies.
+        aux_target: the auxiliary target-localisation loss (training only), ``{"enabled": bool,
+            "weight": float, "scale": m, "hidden": int}`` (:data:`AUX_TARGET_DEFAULTS`; None =
+            off): an MLP head on the camera feature of the current observation step predicts
+            the target's position relative to the TCP (``batch["aux_target"]``, divided by
+            ``scale``), and ``weight`` x its masked MSE is added to the diffusion loss
+            (:meth:`compute_losses`). The head is built only when enabled, is never used by
+            ``predict_action``, and travels in ``state_dict`` (an export with it loads and runs).
     """
 
     def __init__(self, modalities, n_obs_steps: int = N_OBS_STEPS, horizon: int = HORIZON,
@@ -139,7 +153,7 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
                  prediction_type: str = "epsilon", scheduler: str = "ddim", num_inference_steps: int = 10,
                  ddim_eta: float = 0.0, inference_dtype: str = "float32", train_bf16: bool = False,
                  channels_last: bool = True, action_position: str = "absolute", camera_resize=None,
-                 mask_input: bool = False):
+                 mask_input: bool = False, aux_target=None):
         super().__init__()
         args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         self.modalities = check_modalities(modalities)
@@ -187,6 +201,12 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         self.set_inference_dtype(inference_dtype)
         self.eval_modalities: dict[str, bool] | None = None
         """A mask chosen at evaluation time (:meth:`set_eval_modalities`); None = as trained."""
+        self.aux_target = check_aux_target(aux_target)
+        self.aux_head: nn.Module | None = None
+        if self.aux_target["enabled"]:   # built last: the other modules' initialisation is unchanged
+            hidden = self.aux_target["hidden"]
+            self.aux_head = nn.Sequential(nn.Linear(self.obs_encoder.camera.feature_dim, hidden), nn.Mish(),
+                                          nn.Linear(hidden, AUX_TARGET_DIM))
 
     # ------------------------------------------------------------------ setup
     def set_normalizer(self, normalizer: Normalizer) -> None:
@@ -291,16 +311,27 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
 
     # ------------------------------------------------------------------ training
     def compute_loss(self, batch: dict[str, torch.Tensor], modality_dropout=None) -> torch.Tensor:
-        """Denoising loss of one batch: MSE between the U-Net output and ε (or x_0).
+        """Training loss of one batch (scalar float32): the denoising MSE between the U-Net
+        output and ε (or x_0), plus ``aux_target.weight`` x the auxiliary loss when that is
+        enabled (``compute_losses(...)["loss"]``; see :meth:`compute_losses` for the arguments)."""
+        return self.compute_losses(batch, modality_dropout)["loss"]
+
+    def compute_losses(self, batch: dict[str, torch.Tensor],
+                       modality_dropout=None) -> dict[str, torch.Tensor]:
+        """The training loss and its parts.
 
         Args:
-            batch: the raw observation keys (B, n_obs_steps, ...) and ``action`` (B, horizon, 8).
+            batch: the raw observation keys (B, n_obs_steps, ...) and ``action`` (B, horizon, 8);
+                with ``aux_target`` enabled also ``aux_target`` (B, n_obs_steps, 2) m and
+                ``aux_target_valid`` (B, n_obs_steps) bool (:mod:`forcediff.data.aux_target`).
             modality_dropout: ``{"wrench": p, "tactile": p}``: hide each visible modality of each
                 sample with probability p (:func:`~forcediff.model.obs_encoder.draw_visible`,
                 from the global CPU generator after the noise and timesteps); None or zeros =
                 the trained mask for every sample (nothing extra is drawn).
         Returns:
-            scalar float32 loss.
+            ``{"loss": total, "diffusion_loss": MSE}`` scalar float32 tensors, and
+            ``"aux_loss"`` (the unweighted masked MSE of :func:`aux_target_loss`) when
+            ``aux_target`` is enabled; ``loss = diffusion_loss + weight * aux_loss``.
         """
         nobs = self.normalize_obs(batch)
         if ACTION_KEY not in batch:
@@ -311,6 +342,11 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         if tuple(action.shape) != (b, self.horizon, ACTION_DIM) or not action.is_floating_point():
             raise SchemaError(f"key '{ACTION_KEY}': shape {tuple(action.shape)} {action.dtype}, "
                               f"expected float ({b}, {self.horizon}, {ACTION_DIM})")
+        if self.aux_head is not None:
+            for key in (AUX_LABEL_KEY, AUX_VALID_KEY):
+                if key not in batch:
+                    raise SchemaError(f"compute_loss: policy.aux_target is enabled but the batch has no "
+                                      f"key '{key}' (the dataset's privileged target labels)")
         naction = self.normalizer.normalize(
             ACTION_KEY, self.action_target(action.to(self.device), batch["tcp_pose"]))
         noise = torch.randn_like(naction)
@@ -320,8 +356,18 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         with self._autocast(self.train_bf16):
             cond = self.obs_encoder(nobs, visible=visible)
             pred = self.unet(noisy, t, cond)
+            if self.aux_head is not None:   # the camera feature of the current observation step
+                feat = cond.reshape(b, self.n_obs_steps, -1)[:, -1, :self.obs_encoder.camera.feature_dim]
+                aux_pred = self.aux_head(feat)
         target = self.noise_scheduler.training_target(naction, noise, t)
-        return F.mse_loss(pred.float(), target)
+        diffusion = F.mse_loss(pred.float(), target)
+        if self.aux_head is None:
+            return {"loss": diffusion, "diffusion_loss": diffusion}
+        last = self.n_obs_steps - 1
+        label = batch[AUX_LABEL_KEY][:, last].to(self.device, torch.float32) / self.aux_target["scale"]
+        aux = aux_target_loss(aux_pred.float(), label, batch[AUX_VALID_KEY][:, last].to(self.device))
+        return {"loss": diffusion + self.aux_target["weight"] * aux, "diffusion_loss": diffusion,
+                "aux_loss": aux}
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
@@ -380,6 +426,30 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         quat = canonicalize_quat(quat / quat.norm(dim=-1, keepdim=True).clamp_min(1e-8))
         grip = (action[..., ACTION_GRIPPER:ACTION_GRIPPER + 1] > 0.5).to(action.dtype)
         return torch.cat([action[..., :ACTION_QUAT.start], quat, grip], dim=-1)
+
+
+def check_aux_target(cfg) -> dict:
+    """``aux_target`` block -> ``{"enabled", "weight", "scale", "hidden"}`` (missing keys from
+    :data:`AUX_TARGET_DEFAULTS`; None = off). Raises ValueError naming a bad key or value."""
+    cfg = dict(cfg or {})
+    unknown = sorted(set(cfg) - set(AUX_TARGET_DEFAULTS))
+    if unknown:
+        raise ValueError(f"policy.aux_target: unknown key(s) {unknown}; known: {sorted(AUX_TARGET_DEFAULTS)}")
+    out = {**AUX_TARGET_DEFAULTS, **cfg}
+    out = {"enabled": bool(out["enabled"]), "weight": float(out["weight"]), "scale": float(out["scale"]),
+           "hidden": int(out["hidden"])}
+    if out["weight"] < 0 or out["scale"] <= 0 or out["hidden"] < 1:
+        raise ValueError(f"policy.aux_target: need weight >= 0, scale > 0 and hidden >= 1, got {out}")
+    return out
+
+
+def aux_target_loss(pred: torch.Tensor, label: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Masked MSE: the mean over the valid samples of the mean squared error over the label's
+    components; (B, D) ``pred`` and ``label``, (B,) bool ``valid``. 0 (still differentiable)
+    when no sample is valid."""
+    w = valid.to(pred.dtype)
+    per = ((pred - label) ** 2).mean(dim=-1)
+    return (per * w).sum() / w.sum().clamp_min(1.0)
 
 
 def check_visible_values(obs: dict[str, torch.Tensor], keys) -> None:

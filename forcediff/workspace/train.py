@@ -172,19 +172,20 @@ def init_distributed(c: TrainConfig) -> Dist:
 
 
 class LossModule(torch.nn.Module):
-    """``forward(batch) = policy.compute_loss(batch)``, so DDP can wrap the loss computation;
-    with ``modality_dropout`` (``training.modality_dropout``) the loss hides modalities per
-    sample at random (only the training loss: validation calls ``compute_loss`` directly)."""
+    """``forward(batch) = policy.compute_losses(batch)`` (the dict with ``"loss"`` and its
+    parts), so DDP can wrap the loss computation; with ``modality_dropout``
+    (``training.modality_dropout``) the loss hides modalities per sample at random (only the
+    training loss: validation calls the policy directly)."""
 
     def __init__(self, policy: torch.nn.Module, modality_dropout=None):
         super().__init__()
         self.policy = policy
         self.modality_dropout = check_dropout(modality_dropout)
 
-    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         if self.modality_dropout is None:
-            return self.policy.compute_loss(batch)
-        return self.policy.compute_loss(batch, modality_dropout=self.modality_dropout)
+            return self.policy.compute_losses(batch)
+        return self.policy.compute_losses(batch, modality_dropout=self.modality_dropout)
 
 
 # ----------------------------------------------------------------------------- dataset
@@ -524,7 +525,8 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
     log(f"dataset {data_path}: {len(episodes)} episodes used of {buffer.n_episodes} "
         f"({len(train_eps)} train, {len(val_eps)} validation){episodes_note(buffer, episodes, c)}",
         dist.rank)
-    train_data, val_data = make_datasets(buffer, train_eps, val_eps, policy, c.data.in_memory)
+    extra = aux_target_labels(buffer, c, dist) if getattr(policy, "aux_head", None) is not None else None
+    train_data, val_data = make_datasets(buffer, train_eps, val_eps, policy, c.data.in_memory, extra)
     normalizer = Normalizer().fit(normalizer_source(buffer, train_eps, policy))
     policy.set_normalizer(normalizer)
     policy.to(dist.device)
@@ -597,19 +599,22 @@ def _resume(run: TrainingRun) -> None:
 
 
 def _train_epoch(run: TrainingRun, epoch: int, logger: "WandbLogger",
-                 measured_eta: bool) -> tuple[float, bool]:
+                 measured_eta: bool) -> tuple[float, bool, dict[str, float]]:
     """One epoch of optimiser steps; returns (mean training loss over all ranks, whether the
-    paper-scale duration has been measured and logged)."""
+    paper-scale duration has been measured and logged, the means of the loss's parts when the
+    policy has more than one: ``{"train_aux_loss": ...}`` with ``policy.aux_target``)."""
     c, dist = run.c, run.dist
     run.model.train()
     total, count = 0.0, 0
+    aux_total = 0.0
     run.batches.set_epoch(epoch)
     bar = _progress(iter_limited(run.batches, run.steps_per_epoch), run.steps_per_epoch,
                     f"epoch {epoch + 1}/{c.training.num_epochs}", c.logging.progress_bar and dist.is_main)
     t_epoch = time.perf_counter()
     for i, batch in enumerate(bar):
         batch = to_device(batch, dist.device)
-        loss = run.model(batch)  # bf16 autocast inside the policy when training.bf16 (train_bf16)
+        parts = run.model(batch)  # bf16 autocast inside the policy when training.bf16 (train_bf16)
+        loss = parts["loss"]
         run.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if c.training.grad_clip_norm is not None:
@@ -623,13 +628,20 @@ def _train_epoch(run: TrainingRun, epoch: int, logger: "WandbLogger",
         total, count = total + lv, count + 1
         if hasattr(bar, "set_postfix"):
             bar.set_postfix(loss=f"{lv:.4f}", lr=f"{run.scheduler.get_last_lr()[0]:.2e}")
-        logger.log({"train/loss": lv, "train/lr": run.scheduler.get_last_lr()[0]}, run.global_step)
+        logged = {"train/loss": lv, "train/lr": run.scheduler.get_last_lr()[0]}
+        if "aux_loss" in parts:
+            av = float(parts["aux_loss"].detach())
+            aux_total += av
+            logged["train/aux_loss"] = av
+        logger.log(logged, run.global_step)
         if not measured_eta and dist.is_main and i == 4 and run.paper_on_cpu:
             per = (time.perf_counter() - t_epoch) / 5
             log(f"measured {per:.2f} s per step: the {run.total_steps} steps of this run need about "
                 f"{per * run.total_steps / 3600:.1f} h on this machine (scale=smoke runs in minutes)")
             measured_eta = True
-    return dist.mean(total, count), measured_eta
+    has_aux = getattr(run.policy, "aux_head", None) is not None
+    extra = {"train_aux_loss": dist.mean(aux_total, count)} if has_aux else {}
+    return dist.mean(total, count), measured_eta, extra
 
 
 def checkpoint_payload(run: TrainingRun, epoch: int, metrics: dict[str, float], rngs: list,
@@ -714,14 +726,16 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     last_train, val_loss, measured_eta = math.nan, math.nan, False
     for epoch in range(run.epoch0, c.training.num_epochs):
         t_epoch = time.perf_counter()
-        last_train, measured_eta = _train_epoch(run, epoch, logger, measured_eta)
+        last_train, measured_eta, train_parts = _train_epoch(run, epoch, logger, measured_eta)
         stopping = c.training.stop_after_epoch is not None and epoch + 1 >= c.training.stop_after_epoch
         last_epoch = epoch + 1 == c.training.num_epochs
         metrics = {"epoch": epoch + 1, "train_loss": last_train, "lr": run.scheduler.get_last_lr()[0],
-                   "epoch_time_s": time.perf_counter() - t_epoch}
+                   "epoch_time_s": time.perf_counter() - t_epoch, **train_parts}
         if run.val_data is not None and ((epoch + 1) % c.training.val_every == 0 or last_epoch):
-            val_loss = validate(run.eval_policy, run.val_data, c, dist)
+            val_parts = validate_parts(run.eval_policy, run.val_data, c, dist)
+            val_loss = val_parts.pop("loss")
             metrics["val_loss"] = val_loss
+            metrics.update({f"val_{k}": v for k, v in val_parts.items()})
         if evaluator.due(epoch + 1, last_epoch):
             if dist.is_main:
                 row = evaluator.run(run.eval_policy, epoch + 1, run.global_step, dist.device)
@@ -785,24 +799,35 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-@torch.no_grad()
 def validate(policy, data, c: TrainConfig, dist: Dist) -> float:
-    """Mean diffusion loss over the held-out episodes, with fixed noise (its own RNG stream, so
-    the training RNG is untouched and epochs are comparable)."""
+    """Mean training loss over the held-out episodes, with fixed noise (its own RNG stream, so
+    the training RNG is untouched and epochs are comparable): :func:`validate_parts`'s ``loss``."""
+    return validate_parts(policy, data, c, dist)["loss"]
+
+
+@torch.no_grad()
+def validate_parts(policy, data, c: TrainConfig, dist: Dist) -> dict[str, float]:
+    """Means over the held-out episodes of the policy's loss (``"loss"``, the training
+    objective) and, when it has more than one part, of ``"diffusion_loss"`` and ``"aux_loss"``
+    (``policy.aux_target``), with the fixed noise of :func:`validate`."""
     was_training = policy.training
     policy.eval()
     total, count = 0.0, 0
+    parts_total: dict[str, float] = {}
     devices = [dist.device] if dist.device.type == "cuda" else []
     with torch.random.fork_rng(devices=devices):
         torch.manual_seed(c.seed + 104_729 + dist.rank)
         loader = data.batches(c.data.batch_size, shuffle=False, rank=dist.rank, world_size=dist.world_size)
         for batch in iter_limited(loader, c.training.val_max_batches):
             batch = to_device(batch, dist.device)
-            loss = policy.compute_loss(batch)
+            losses = policy.compute_losses(batch)
             n = next(iter(batch.values())).shape[0]
-            total, count = total + float(loss) * n, count + n
+            total, count = total + float(losses["loss"]) * n, count + n
+            if "aux_loss" in losses:
+                for k in ("diffusion_loss", "aux_loss"):
+                    parts_total[k] = parts_total.get(k, 0.0) + float(losses[k]) * n
     policy.train(was_training)
-    return dist.mean(total, count)
+    return {"loss": dist.mean(total, count), **{k: dist.mean(v, count) for k, v in parts_total.items()}}
 
 
 def _progress(it, total: int, desc: str, enabled: bool):
@@ -820,11 +845,32 @@ def _version() -> str:
 
 
 # ----------------------------------------------------------------------------- datasets
-def make_datasets(buffer, train_eps: list[int], val_eps: list[int], policy, in_memory: bool):
+def aux_target_labels(buffer, c: TrainConfig, dist: Dist) -> dict[str, np.ndarray]:
+    """The privileged per-step target labels of ``policy.aux_target``
+    (:func:`forcediff.data.aux_target.load_or_compute_labels`, from the task's environment):
+    rank 0 computes them (resetting one environment per uncached episode) and writes the
+    sidecar cache; the other ranks then read it. A real-robot task is refused."""
+    from forcediff.data.aux_target import load_or_compute_labels
+
+    if c.task.source != "sim":
+        raise ConfigError(f"config key `policy.aux_target.enabled`: the auxiliary target loss needs the "
+                          f"simulator's privileged target pose, but task {c.task.name} is recorded on the "
+                          f"robot (task.source={c.task.source}); set policy.aux_target.enabled=false")
+    env = dict(c.task.env) if c.task.env else dict(DEFAULT_ENV)
+    labels = load_or_compute_labels(buffer, env) if dist.is_main else None
+    dist.barrier()
+    if labels is None:
+        labels = load_or_compute_labels(buffer, env)
+    return labels
+
+
+def make_datasets(buffer, train_eps: list[int], val_eps: list[int], policy, in_memory: bool,
+                  extra: dict[str, np.ndarray] | None = None):
     """:class:`forcediff.data.dataset.SequenceDataset` over the training and validation
     episodes, with the policy's window geometry. The training windows live in RAM when
     ``in_memory``; validation (a few episodes) reads from the zarr store, so the buffer is
-    not copied twice."""
+    not copied twice. ``extra``: per-step arrays beside the buffer's keys (the auxiliary
+    target labels), in both datasets."""
     from forcediff.data.dataset import SequenceDataset
     from forcediff.schema import ALL_FIELDS, HORIZON, N_ACTION_STEPS, N_OBS_STEPS
 
@@ -838,9 +884,10 @@ def make_datasets(buffer, train_eps: list[int], val_eps: list[int], policy, in_m
         m[list(eps)] = True
         return m
 
-    train = SequenceDataset(buffer, keys=keys, episode_mask=mask(train_eps), in_memory=in_memory, **geo)
-    val = SequenceDataset(buffer, keys=keys, episode_mask=mask(val_eps), in_memory=False, **geo) \
-        if val_eps else None
+    train = SequenceDataset(buffer, keys=keys, episode_mask=mask(train_eps), in_memory=in_memory,
+                            extra=extra, **geo)
+    val = SequenceDataset(buffer, keys=keys, episode_mask=mask(val_eps), in_memory=False, extra=extra,
+                          **geo) if val_eps else None
     return train, val
 
 

@@ -113,13 +113,14 @@ def scene_targets(seeds, env_spec: Mapping[str, Any] | None) -> np.ndarray:
     """(n, 7) target poses (xyz m + quaternion xyzw) after reset of each scene seed, from the
     environment ``env_spec`` builds (Hydra-style ``_target_`` spec; default the task's default
     env), the simulator's with its camera off (the target's pose does not depend on it)."""
-    from forcediff.collect import build
+    from hydra.utils import instantiate
+
     from forcediff.task import DEFAULT_ENV
 
     spec = dict(env_spec or DEFAULT_ENV)
     if spec.get("_target_") == DEFAULT_ENV["_target_"]:
         spec["camera"] = False
-    env = build(spec)
+    env = instantiate(spec)
     try:
         return np.stack([np.asarray(env.reset(seed=int(s))[1]["privileged"]["target_pose"], np.float64)
                          for s in seeds]) if len(seeds) else np.zeros((0, 7))

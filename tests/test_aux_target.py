@@ -29,13 +29,13 @@ from forcediff.data.synthetic import synthetic_episode
 from forcediff.modalities import ABLATIONS
 from forcediff.model.policy import DiffusionPolicy, aux_target_loss
 from forcediff.schema import OBS_KEYS, SchemaError
-from forcediff.workspace.config import ConfigError
-from forcediff.workspace.train import train
+from forcediff.workspace.config import ConfigError, validate_config
+from forcediff.workspace.train import select_episodes, split_train_val, train
 
 TINY = dict(down_dims=[16, 32], crop_size=[64, 64])
 TARGET_ENV = {"_target_": "_trace_env.TargetTraceEnv", "success_every": 1, "success_step": 24,
               "max_steps": 30}
-AUX_ON = {"enabled": True, "weight": 0.5, "scale": 0.1, "hidden": 8}
+AUX_ON = {"enabled": True, "weight": 0.5, "scale": 0.1, "standardize": False, "hidden": 8}
 
 
 def _yaw_quat(yaw):
@@ -138,6 +138,37 @@ def test_loss_is_diffusion_plus_weighted_masked_mse_of_the_camera_feature(episod
         p.compute_loss(missing)
 
 
+def test_standardize_centres_and_scales_each_component_by_the_training_labels(episode):
+    torch.manual_seed(0)
+    p = DiffusionPolicy(ABLATIONS["wrench_tactile"], aux_target={**AUX_ON, "standardize": True}, **TINY)
+    p.set_normalizer(Normalizer().fit(episode))
+    p.eval()
+    labels = np.stack([0.05 + 0.3 * np.linspace(0, 1, 50), -0.02 + 0.01 * np.cos(np.arange(50))], axis=1)
+    valid = np.arange(50) % 3 != 0
+    p.set_aux_label_stats(labels, valid)
+    kept = labels[valid]
+    np.testing.assert_allclose(p.aux_center.numpy(), kept.mean(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(p.aux_scale.numpy(), kept.std(axis=0, ddof=1), rtol=1e-6)
+    batch = _batch(episode)
+    with torch.no_grad():
+        cam = p.obs_encoder.camera(p.normalize_obs(batch)["camera"][:, 1, :, 32:96, 32:96])
+        pred = p.aux_head(cam)
+    label = (batch[AUX_TARGET_KEY][:, 1] - torch.from_numpy(kept.mean(axis=0)).float()) \
+        / torch.from_numpy(kept.std(axis=0, ddof=1)).float()
+    brute = sum(float(((pred[i] - label[i]) ** 2).mean()) for i in (0, 2)) / 2
+    assert float(p.compute_losses(batch)["aux_loss"].detach()) == pytest.approx(brute, rel=1e-5)
+    # the fitted transform travels in the state dict
+    q = DiffusionPolicy(ABLATIONS["wrench_tactile"], aux_target={**AUX_ON, "standardize": True}, **TINY)
+    q.load_state_dict(p.state_dict())
+    assert torch.equal(q.aux_center, p.aux_center) and torch.equal(q.aux_scale, p.aux_scale)
+    # standardize off (AUX_ON): the label is divided by `scale`, whatever the labels
+    off = DiffusionPolicy(ABLATIONS["wrench_tactile"], aux_target=AUX_ON, **TINY)
+    off.set_aux_label_stats(labels, valid)
+    assert off.aux_center.tolist() == [0.0, 0.0] and off.aux_scale.tolist() == pytest.approx([0.1, 0.1])
+    with pytest.raises(ValueError, match="valid labels"):
+        p.set_aux_label_stats(labels, np.zeros(50, bool))
+
+
 def test_off_trains_exactly_as_the_paper_policies(episode):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -174,6 +205,17 @@ def test_smoke_train_with_aux_target_logs_it_and_the_export_runs_without_it(tmp_
     total = hist["val_diffusion_loss"] + 0.1 * hist["val_aux_loss"]
     assert hist["val_loss"] == pytest.approx(total, rel=1e-5)
     assert cache_path(data).exists()
+    # the label transform is fitted on the training episodes' valid labels (standardize: default)
+    c = validate_config(compose_train_config(overrides))
+    with ReplayBuffer.open(data) as buf:
+        train_eps, _ = split_train_val(select_episodes(buf, c), c)
+        lab = load_or_compute_labels(buf, dict(c.task.env))
+        rows = np.concatenate([np.arange(buf.episode_starts[e], buf.episode_ends[e]) for e in train_eps])
+    kept = lab[AUX_TARGET_KEY][rows][lab[AUX_VALID_KEY][rows]]
+    fitted = forcediff.load_policy(run / "checkpoints" / "best")
+    np.testing.assert_allclose(fitted.aux_center.numpy(), kept.mean(axis=0), rtol=1e-5)
+    np.testing.assert_allclose(fitted.aux_scale.numpy(), np.maximum(kept.std(axis=0, ddof=1), 1e-3),
+                               rtol=1e-5)
     # the export and the checkpoint load with the head; inference never uses it
     policy = forcediff.load_policy(run / "checkpoints" / "best")
     assert policy.aux_head is not None

@@ -45,5 +45,6 @@ channels_last: true
 aux_target:
   enabled: false
   weight: 0.1      # of the auxiliary MSE in the training loss
-  scale: 0.1       # m: the label is divided by it
+  standardize: true  # centre and scale each label component by the training labels' mean and std
+  scale: 0.1       # m: without standardize, the label is divided by it
   hidden: 128      # hidden width of the head's MLP (not used at inference)

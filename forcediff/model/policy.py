@@ -43,6 +43,7 @@ from __future__ import annotations
 import contextlib
 import copy
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -76,9 +77,12 @@ from forcediff.tactile import tactile_image_torch
 
 AUX_TARGET_DIM = 2
 """The auxiliary label: the target's (x, y) relative to the TCP in its horizontal frame."""
-AUX_TARGET_DEFAULTS: dict = {"enabled": False, "weight": 0.1, "scale": 0.1, "hidden": 128}
-"""``aux_target`` defaults: off; weight of the auxiliary loss; label scale (m: labels are
-divided by it, so 0.1 m -> 1); hidden width of the head's MLP."""
+AUX_TARGET_DEFAULTS: dict = {"enabled": False, "weight": 0.1, "scale": 0.1, "standardize": True,
+                             "hidden": 128}
+"""``aux_target`` defaults: off; weight of the auxiliary loss; label scale (m: without
+``standardize`` labels are divided by it, so 0.1 m -> 1); ``standardize``: centre and scale each
+label component by the training labels' mean and standard deviation instead
+(:meth:`DiffusionUnetPolicy.set_aux_label_stats`); hidden width of the head's MLP."""
 INFERENCE_DTYPES = {"float32": None, "bfloat16": torch.bfloat16, "int8": torch.int8}
 """``inference_dtype`` name -> the dtype of the U-Net's inference weight copies (None: fp32)."""
 ACTION_POSITIONS: tuple[str, ...] = ("absolute", "relative")
@@ -133,10 +137,11 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
             observation step in the global condition; see :class:`ObsEncoder`): the
             modality-dropout policy (``+ablation=dropout``). Off for the paper's four policies.
         aux_target: the auxiliary target-localisation loss (training only), ``{"enabled": bool,
-            "weight": float, "scale": m, "hidden": int}`` (:data:`AUX_TARGET_DEFAULTS`; None =
-            off): an MLP head on the camera feature of the current observation step predicts
-            the target's position relative to the TCP (``batch["aux_target"]``, divided by
-            ``scale``), and ``weight`` x its masked MSE is added to the diffusion loss
+            "weight": float, "scale": m, "standardize": bool, "hidden": int}``
+            (:data:`AUX_TARGET_DEFAULTS`; None = off): an MLP head on the camera feature of the
+            current observation step predicts the target's position relative to the TCP
+            (``batch["aux_target"]``, standardised per component or divided by ``scale``), and
+            ``weight`` x its masked MSE is added to the diffusion loss
             (:meth:`compute_losses`). The head is built only when enabled, is never used by
             ``predict_action``, and travels in ``state_dict`` (an export with it loads and runs).
     """
@@ -207,8 +212,27 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
             hidden = self.aux_target["hidden"]
             self.aux_head = nn.Sequential(nn.Linear(self.obs_encoder.camera.feature_dim, hidden), nn.Mish(),
                                           nn.Linear(hidden, AUX_TARGET_DIM))
+            # the label's transform, label_net = (label - aux_center) / aux_scale (m, (2,) each);
+            # set from the training labels by set_aux_label_stats when ``standardize``
+            self.register_buffer("aux_center", torch.zeros(AUX_TARGET_DIM))
+            self.register_buffer("aux_scale", torch.full((AUX_TARGET_DIM,), self.aux_target["scale"]))
 
     # ------------------------------------------------------------------ setup
+    def set_aux_label_stats(self, labels, valid) -> None:
+        """Fit the auxiliary label's transform to the training labels (``aux_target.standardize``):
+        ``aux_center`` = the mean and ``aux_scale`` = the standard deviation (>= 1 mm) of the
+        valid ``labels`` per component, so depth (tens of cm) and lateral offset (cm) weigh
+        alike in the loss. ``labels`` (N, 2) m, ``valid`` (N,) bool. No-op when the head is off
+        or ``standardize`` is false (the label is then divided by ``aux_target.scale``)."""
+        if self.aux_head is None or not self.aux_target["standardize"]:
+            return
+        keep = torch.as_tensor(np.asarray(valid, bool))
+        lab = torch.as_tensor(np.asarray(labels), dtype=torch.float64)[keep]
+        if lab.shape[0] < 2:
+            raise ValueError(f"policy.aux_target.standardize: need >= 2 valid labels, got {lab.shape[0]}")
+        self.aux_center.copy_(lab.mean(dim=0).to(self.aux_center))
+        self.aux_scale.copy_(lab.std(dim=0).clamp_min(1e-3).to(self.aux_scale))
+
     def set_normalizer(self, normalizer: Normalizer) -> None:
         """Copy a fitted :class:`Normalizer`'s tensors into the policy's own (keeps the device)."""
         self.normalizer.range_eps = normalizer.range_eps
@@ -364,7 +388,8 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         if self.aux_head is None:
             return {"loss": diffusion, "diffusion_loss": diffusion}
         last = self.n_obs_steps - 1
-        label = batch[AUX_LABEL_KEY][:, last].to(self.device, torch.float32) / self.aux_target["scale"]
+        label = batch[AUX_LABEL_KEY][:, last].to(self.device, torch.float32)
+        label = (label - self.aux_center) / self.aux_scale
         aux = aux_target_loss(aux_pred.float(), label, batch[AUX_VALID_KEY][:, last].to(self.device))
         return {"loss": diffusion + self.aux_target["weight"] * aux, "diffusion_loss": diffusion,
                 "aux_loss": aux}
@@ -429,7 +454,7 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
 
 
 def check_aux_target(cfg) -> dict:
-    """``aux_target`` block -> ``{"enabled", "weight", "scale", "hidden"}`` (missing keys from
+    """``aux_target`` block -> ``{"enabled", "weight", "scale", "standardize", "hidden"}`` (missing keys from
     :data:`AUX_TARGET_DEFAULTS`; None = off). Raises ValueError naming a bad key or value."""
     cfg = dict(cfg or {})
     unknown = sorted(set(cfg) - set(AUX_TARGET_DEFAULTS))
@@ -437,7 +462,7 @@ def check_aux_target(cfg) -> dict:
         raise ValueError(f"policy.aux_target: unknown key(s) {unknown}; known: {sorted(AUX_TARGET_DEFAULTS)}")
     out = {**AUX_TARGET_DEFAULTS, **cfg}
     out = {"enabled": bool(out["enabled"]), "weight": float(out["weight"]), "scale": float(out["scale"]),
-           "hidden": int(out["hidden"])}
+           "standardize": bool(out["standardize"]), "hidden": int(out["hidden"])}
     if out["weight"] < 0 or out["scale"] <= 0 or out["hidden"] < 1:
         raise ValueError(f"policy.aux_target: need weight >= 0, scale > 0 and hidden >= 1, got {out}")
     return out

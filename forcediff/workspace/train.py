@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from forcediff.data.aux_target import AUX_TARGET_KEY, AUX_VALID_KEY
 from forcediff.modalities import ABLATIONS, DROPOUT_ABLATION, ablation_name, check_dropout
 from forcediff.task import DEFAULT_ENV
 from forcediff.workers import resolve_device
@@ -526,6 +527,9 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
         f"({len(train_eps)} train, {len(val_eps)} validation){episodes_note(buffer, episodes, c)}",
         dist.rank)
     extra = aux_target_labels(buffer, c, dist) if getattr(policy, "aux_head", None) is not None else None
+    if extra is not None:
+        policy.set_aux_label_stats(*training_steps(buffer, train_eps, extra[AUX_TARGET_KEY],
+                                                   extra[AUX_VALID_KEY]))
     train_data, val_data = make_datasets(buffer, train_eps, val_eps, policy, c.data.in_memory, extra)
     normalizer = Normalizer().fit(normalizer_source(buffer, train_eps, policy))
     policy.set_normalizer(normalizer)
@@ -862,6 +866,13 @@ def aux_target_labels(buffer, c: TrainConfig, dist: Dist) -> dict[str, np.ndarra
     if labels is None:
         labels = load_or_compute_labels(buffer, env)
     return labels
+
+
+def training_steps(buffer, episodes: list[int], *per_step: np.ndarray) -> list[np.ndarray]:
+    """The rows of each buffer-aligned per-step array (n_steps, ...) that belong to ``episodes``."""
+    starts, ends = buffer.episode_starts[episodes], buffer.episode_ends[episodes]
+    rows = np.concatenate([np.arange(s, e) for s, e in zip(starts, ends)] or [np.zeros(0, int)])
+    return [a[rows] for a in per_step]
 
 
 def make_datasets(buffer, train_eps: list[int], val_eps: list[int], policy, in_memory: bool,

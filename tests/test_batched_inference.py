@@ -113,8 +113,12 @@ def test_eval_driver_lockstep_on_the_real_env_matches_one_episode_at_a_time(tmp_
     norm = policy.normalizer
     for a, b in zip(r1, r4):
         assert (a.index, a.seed, a.n_steps) == (b.index, b.seed, b.n_steps) and set(a.meta) == set(b.meta)
-        assert {k: v for k, v in a.meta.items() if k != "wall_time"} == {k: v for k, v in b.meta.items()
-                                                                       if k != "wall_time"}
+        # the jump metrics are computed from the actions, so they carry the batch's kernel rounding
+        floats = {"wall_time", "max_jump_mm", "within_jump_mm", "boundary_jump_mm"}
+        assert {k: v for k, v in a.meta.items() if k not in floats} == {k: v for k, v in b.meta.items()
+                                                                        if k not in floats}
+        for k in floats - {"wall_time"}:
+            assert a.meta[k] == pytest.approx(b.meta[k], rel=1e-4, nan_ok=True), k
         assert a.f_net.shape == b.f_net.shape and a.action.shape == b.action.shape == (8, 8)
         diff = (norm.normalize(ACTION_KEY, torch.from_numpy(a.action))
                 - norm.normalize(ACTION_KEY, torch.from_numpy(b.action)))

@@ -59,3 +59,10 @@ policy:
   # coin flip; an x_0 model after 400 steps is closer to the expert than the epsilon model
   # after 1600 (open-loop median position error 9.9 vs 22.2 mm, suction disagreement 9 vs 22 %).
   prediction_type: sample
+  # Departure 9, an auxiliary training loss: a small head on the current camera feature learns
+  # the target's position relative to the TCP (privileged simulator label, training only; the
+  # policy's inputs and inference are unchanged), standardised per component, weight 0.1. The
+  # desk policies reach the target's depth 29-67 mm beside it: their camera features do not
+  # say where the target is (docs/desk_scale.md).
+  aux_target:
+    enabled: true

@@ -48,7 +48,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from forcediff.analysis.records import episode_path  # noqa: E402
 from forcediff.analysis.study_report import EXPERT, PAPER_FAILED_REACTIONS, POLICIES  # noqa: E402
+from forcediff.workspace import study_archive  # noqa: E402
 from forcediff.workspace.study import (  # noqa: E402
     CURVE_DIR,
     EVAL_DIR,
@@ -61,6 +63,7 @@ from forcediff.workspace.study import (  # noqa: E402
     train_command,
     train_status,
 )
+from forcediff.workspace.study_archive import archive_dir, check_archived_config  # noqa: E402
 
 ABLATIONS = POLICIES
 CURVE_POLICY = "wrench_tactile"
@@ -154,7 +157,32 @@ def parse_args(argv: list[str]) -> tuple[dict, list[str], list[str]]:
         opts["selection"] = Selection.parse(opts["only"], opts["stop_after"])
     except StudyError as e:
         raise SystemExit(str(e)) from None
+    opts["train_overrides"] = list(train_o)
     return opts, train_o, eval_o
+
+
+def restore_archive(opts: dict) -> int:
+    """Copy the archive of earlier sessions (``RESULTS/archive``) into ``OUT`` where it lacks it."""
+    if Path(opts["results"]).resolve() == Path(opts["out"]).resolve():
+        return 0
+    return study_archive.restore(opts["out"], opts["results"])
+
+
+def save_archive(opts: dict, num_epochs: int, log: "Log") -> None:
+    """Mirror what is final in ``OUT`` (records, finished runs' summaries, influence, the log)
+    into ``RESULTS/archive``, so that another machine goes on from it."""
+    if Path(opts["results"]).resolve() == Path(opts["out"]).resolve():
+        return
+    log.save()
+    finished = [a for a in ABLATIONS if train_status(run_dir(opts, a), num_epochs).done]
+    study_archive.save(opts["out"], opts["results"], finished)
+
+
+def study_config(opts: dict) -> dict:
+    """The study's resolved training config (``+ablation=baseline``), for comparing archived runs."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(training_config(opts["scale"], opts["train_overrides"]), resolve=True)
 
 
 class Log:
@@ -351,6 +379,14 @@ def train_policy(
     points = curve_epochs(num_epochs, opts["curve_points"]) if with_curve and not by_trainer else []
     while True:
         st = train_status(rd, num_epochs)
+        if st.archived:
+            try:
+                check_archived_config(rd, study_config(opts), opts["results"])
+            except StudyError as e:
+                raise SystemExit(f"[ablation] train: {e}") from None
+            say(f"train: {ablation} finished in an earlier session ({st.global_step} steps; its results are "
+                f"in {archive_dir(opts['results'])}, its checkpoints are not kept), skipped")
+            return True
         if st.state == "new" and with_curve and (opts["out"] / CURVE_DIR).exists():
             import shutil
 
@@ -427,6 +463,15 @@ def evaluation_jobs(opts: dict, task: dict, num_epochs: int, eval_o: list[str]):
             say(f"evaluate: {a} is not trained yet ({st.state}, epoch {st.epoch}/{num_epochs}), skipped")
             continue
         check_env(rd, task["env"])
+        if st.archived:
+            scenes = range(opts["first_scene"], opts["first_scene"] + opts["n_scenes"])
+            if not all(episode_path(opts["out"] / EVAL_DIR / a, i).is_file() for i in scenes):
+                raise SystemExit(
+                    f"[ablation] evaluate: {a} was trained in an earlier session and its checkpoint is not "
+                    f"kept, but its evaluation lacks scenes of {scenes.start}..{scenes.stop - 1}; remove "
+                    f"{archive_dir(opts['results']) / 'train' / a} and {rd} to train it again")
+            say(f"evaluate: {a} (earlier session) has all {len(scenes)} scenes recorded, skipped")
+            continue
         ck = str(rd / "checkpoints" / "latest.pt")
         jobs += checkpoint_jobs([ck], opts["out"] / EVAL_DIR / a, names=[a], device=opts["device"],
                                 **eval_kwargs(eval_o)[0])
@@ -494,6 +539,9 @@ def influence(opts: dict, dataset: Path, num_epochs: int, log: Log) -> None:
         if not st.done or not opts["selection"].wants("influence", a):
             continue
         if cache.is_file() and json.loads(cache.read_text()).get("weights_digest") == digest:
+            continue
+        if st.archived:
+            say(f"influence: {a} was trained in an earlier session without its influence; not computed")
             continue
         todo.append((a, rd / "checkpoints" / "latest.pt", cache, digest))
     if not todo:
@@ -665,7 +713,10 @@ def main(argv: list[str]) -> Path | None:
     sel: Selection = opts["selection"]
     out: Path = opts["out"]
     out.mkdir(parents=True, exist_ok=True)
+    restored = restore_archive(opts)
     log = Log(out)
+    if restored:
+        say(f"restored {restored} files of earlier sessions from {archive_dir(opts['results'])}")
     log.commands.append(f"# study: {shlex.join([sys.executable, __file__, *argv])}")
     t0 = time.perf_counter()
     cfg = training_config(opts["scale"], train_o)
@@ -681,10 +732,15 @@ def main(argv: list[str]) -> Path | None:
         if waiting:
             say("training is not finished (epoch limit of this call): evaluation waits for it; "
                 "the report shows what is finished")
+    save_archive(opts, num_epochs, log)
     if sel.stage("evaluate") and not waiting:
-        evaluate_all(opts, task, num_epochs, log, eval_o)
+        try:
+            evaluate_all(opts, task, num_epochs, log, eval_o)
+        finally:   # the recorded episodes survive a kill or a failure
+            save_archive(opts, num_epochs, log)
     if sel.stage("influence") and not waiting:
         influence(opts, dataset, num_epochs, log)
+        save_archive(opts, num_epochs, log)
     path = None
     if sel.stage("report"):
         path = report(opts, cfg, dataset, num_epochs, log, argv)

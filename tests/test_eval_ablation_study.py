@@ -326,3 +326,80 @@ def test_curve_rows_join_the_pieces_and_the_trainers_own_evaluations(study, tmp_
     assert [(r["epoch"], r["step"]) for r in rows] == [(2, 800), (4, 1600)] and missing == [6, 8]
     assert study.curve_overrides(opts, 8)[:3] == [
         "training.eval_every=2", "training.eval_scenes.first_scene=40", "training.eval_scenes.n_scenes=10"]
+
+
+def _archived_study(study, tmp_path):
+    """A finished desk working folder whose runs carry the study's own resolved config, its
+    archive saved into the results folder, and a second, empty working folder (another machine)."""
+    import yaml
+
+    opts = _study_folder(study, tmp_path)
+    (study.curve_dir(opts, 8) / "point.json").write_text(json.dumps({"epoch": 8, "step": 40}))
+    cfg = study.study_config(opts)
+    for a in study.ABLATIONS:
+        (study.run_dir(opts, a) / "config.yaml").write_text(yaml.safe_dump({**cfg, "run_dir": "elsewhere"}))
+    study.save_archive(opts, 8, study.Log(opts["out"]))
+    fresh, _, _ = study.parse_args(
+        ["scale=desk", f"out={tmp_path / 'fresh'}", f"results={tmp_path / 'res'}", "n_scenes=3"]
+    )
+    return opts, fresh
+
+
+def test_archive_keeps_records_and_finished_runs_but_no_checkpoints(study, tmp_path):
+    from forcediff.workspace import study_archive
+
+    opts, _ = _archived_study(study, tmp_path)
+    arc = tmp_path / "res" / "archive"
+    for a in study.ABLATIONS:
+        assert all((arc / "train" / a / f).is_file() for f in ("summary.json", "config.yaml"))
+        assert sorted(p.name for p in (arc / "eval" / a / "episodes").iterdir()) == [
+            f"episode_{i:04d}.npz" for i in range(3)]
+    assert len(list((arc / "curve" / "epoch_0008" / "episodes").glob("*.npz"))) == 10
+    assert not list(arc.rglob("*.pt")) and not list(arc.rglob("*.mp4"))
+    for f in arc.rglob("*.npz"):   # byte-identical copies
+        assert f.read_bytes() == (opts["out"] / f.relative_to(arc)).read_bytes()
+    assert study_archive.save(opts["out"], tmp_path / "res", list(study.ABLATIONS)) == 0  # nothing changed
+    # a half-trained run is not archived (its summary is not final), its records are
+    fake_run(study.run_dir(opts, "wrench"), epoch=5)
+    (arc / "train" / "wrench" / "summary.json").unlink()
+    study_archive.save(opts["out"], tmp_path / "res", ["baseline"])
+    assert not (arc / "train" / "wrench" / "summary.json").exists()
+
+
+def test_study_goes_on_from_the_archive_on_a_fresh_machine(study, tmp_path):
+    from forcediff.workspace.evaluate import recorded_scenes
+
+    _, fresh = _archived_study(study, tmp_path)
+    n = study.restore_archive(fresh)
+    assert n > 0 and study.restore_archive(fresh) == 0   # a second restore copies nothing
+    log = study.Log(fresh["out"])
+    stages, commands = list(log.stages), list(log.commands)   # the earlier sessions' log, restored
+    for a in study.ABLATIONS:
+        st = train_status(study.run_dir(fresh, a), 8)
+        assert st.archived and st.done and st.global_step == 40
+        assert study.train_policy(fresh, a, tmp_path / "d.zarr", 8, ENV, log, [], []) is True
+    task = {**TASK, "env": study.study_config(fresh)["task"]["env"]}
+    jobs = study.evaluation_jobs(fresh, task, 8, [])
+    assert [j.name for j in jobs] == ["expert"] and recorded_scenes(jobs[0], range(3)) == [0, 1, 2]
+    study.evaluate_all(fresh, task, 8, log, [])
+    assert (log.stages, log.commands) == (stages, commands)   # nothing trained or evaluated
+    rows, missing = study.curve_rows(fresh, 8)
+    assert [r["epoch"] for r in rows] == [8] and rows[0]["n"] == 10
+    # an archived policy whose evaluation lacks a scene cannot be evaluated without its checkpoint
+    (fresh["out"] / "eval" / "tactile" / "episodes" / "episode_0002.npz").unlink()
+    with pytest.raises(SystemExit, match="earlier session"):
+        study.evaluation_jobs(fresh, task, 8, [])
+
+
+def test_archived_runs_of_other_settings_are_refused(study, tmp_path):
+    import yaml
+
+    _, fresh = _archived_study(study, tmp_path)
+    study.restore_archive(fresh)
+    rd = study.run_dir(fresh, "baseline")
+    cfg = yaml.safe_load((rd / "config.yaml").read_text())
+    cfg["policy"]["down_dims"] = [64, 128, 256]
+    cfg["training"]["stop_after_epoch"] = 2           # a session limit: allowed to differ
+    (rd / "config.yaml").write_text(yaml.safe_dump(cfg))
+    with pytest.raises(SystemExit, match=r"policy\.down_dims"):
+        study.train_policy(fresh, "baseline", tmp_path / "d.zarr", 8, ENV, study.Log(fresh["out"]), [], [])

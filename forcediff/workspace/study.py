@@ -75,8 +75,11 @@ class Selection:
 @dataclass(frozen=True)
 class TrainStatus:
     """State of one policy's run dir: ``new`` (no checkpoint), ``partial`` (a ``latest.pt``
-    after ``epoch`` < ``num_epochs`` epochs, or the final one without its ``summary.json``) or
-    ``done``. ``global_step`` is the checkpoint's optimiser step."""
+    after ``epoch`` < ``num_epochs`` epochs, or the final one without its ``summary.json``),
+    ``done``, or ``archived``: finished in an earlier session, restored from the results'
+    archive with its ``summary.json`` but without checkpoints
+    (:mod:`forcediff.workspace.study_archive`). ``global_step`` is the checkpoint's optimiser
+    step (the summary's for an archived run)."""
 
     state: str
     epoch: int
@@ -85,7 +88,13 @@ class TrainStatus:
 
     @property
     def done(self) -> bool:
-        return self.state == "done"
+        """Training is finished (``done`` or ``archived``)."""
+        return self.state in ("done", "archived")
+
+    @property
+    def archived(self) -> bool:
+        """Finished, but its checkpoints are not on this machine."""
+        return self.state == "archived"
 
 
 def checkpoint_progress(path: Path) -> dict:
@@ -107,11 +116,16 @@ def checkpoint_progress(path: Path) -> dict:
 def train_status(run_dir: Path, num_epochs: int) -> TrainStatus:
     """Where the run in ``run_dir`` stands, from its ``checkpoints/latest.pt`` and ``summary.json``."""
     latest = Path(run_dir) / CHECKPOINT_DIR / LATEST
+    summary = Path(run_dir) / SUMMARY
     if not latest.is_file():
+        if summary.is_file():   # restored from the archive: finished when its summary says so
+            s = json.loads(summary.read_text())
+            step, per_epoch = int(s.get("global_step", -1)), int(s.get("steps_per_epoch") or 0)
+            if int(s.get("epochs", -1)) == num_epochs and per_epoch > 0 and step >= num_epochs * per_epoch:
+                return TrainStatus("archived", num_epochs, num_epochs, step)
         return TrainStatus("new", 0, num_epochs)
     prog = checkpoint_progress(latest)
     epoch, step = int(prog["epoch"]), int(prog["global_step"])
-    summary = Path(run_dir) / SUMMARY
     finished = False
     if epoch >= num_epochs and summary.is_file():
         s = json.loads(summary.read_text())

@@ -28,9 +28,11 @@ default ``outputs/ablation_<scale>``), ``results`` (default ``results/desk`` for
 ``OUT``), ``only`` (``stage`` or ``stage:name``, comma-separated), ``stop_after`` (a stage),
 ``n_scenes``, ``first_scene``, ``max_steps``, ``workers``, ``n_videos``, ``device``, ``dataset``,
 ``influence_windows``, ``curve`` (true/false), ``curve_first_scene``, ``curve_n_scenes``,
-``curve_points``, ``expert`` (true/false); ``train.<key>=v`` and ``eval.<key>=v`` are passed on
-to train.py / the evaluation (``train.training.stop_after_epoch=N`` ends every training call of
-this run after epoch N: a time limit for one session).
+``curve_points``, ``expert`` (true/false), ``ship`` (true/false: export ``wrench_tactile`` as int8
+to ``RESULTS/wrench_tactile/`` and evaluate that export; on at the desk scale);
+``train.<key>=v`` and ``eval.<key>=v`` are passed on to train.py / the evaluation
+(``train.training.stop_after_epoch=N`` ends every training call of this run after epoch N: a
+time limit for one session).
 """
 
 from __future__ import annotations
@@ -71,10 +73,14 @@ __all__ = ["ABLATIONS", "PAPER_FAILED_REACTIONS", "main", "parse_args"]
 
 SCALES: dict[str, dict] = {
     # evaluation side of each training scale (conf/scale/<name>.yaml sets demos and the budget)
-    "desk": {"n_scenes": 40, "max_steps": None, "n_videos": 2, "influence_windows": 64, "curve": True},
-    "smoke": {"n_scenes": 2, "max_steps": None, "n_videos": 1, "influence_windows": 8, "curve": False},
-    "paper": {"n_scenes": 40, "max_steps": None, "n_videos": 3, "influence_windows": 256, "curve": True},
-    "test": {"n_scenes": 1, "max_steps": 10, "n_videos": 0, "influence_windows": 4, "curve": False},
+    "desk": {"n_scenes": 40, "max_steps": None, "n_videos": 2, "influence_windows": 64, "curve": True,
+             "ship": True},
+    "smoke": {"n_scenes": 2, "max_steps": None, "n_videos": 1, "influence_windows": 8, "curve": False,
+              "ship": False},
+    "paper": {"n_scenes": 40, "max_steps": None, "n_videos": 3, "influence_windows": 256, "curve": True,
+              "ship": False},
+    "test": {"n_scenes": 1, "max_steps": 10, "n_videos": 0, "influence_windows": 4, "curve": False,
+             "ship": False},
 }
 DEFAULTS = {
     "scale": "smoke",
@@ -101,7 +107,11 @@ INT_KEYS = (
     "curve_n_scenes",
     "curve_points",
 )
-BOOL_KEYS = ("expert", "curve")
+BOOL_KEYS = ("expert", "curve", "ship")
+SHIPPED_POLICY = CURVE_POLICY
+"""The one trained policy committed with the results (``RESULTS/<name>/``), and evaluated from there."""
+SHIP_DTYPE = "int8"
+"""Storage of the shipped export: per-channel int8 weights (about a quarter of float32)."""
 STOP_AFTER_EPOCH = "training.stop_after_epoch"
 
 
@@ -449,6 +459,25 @@ def check_env(rd: Path, env: dict) -> None:
         )
 
 
+def shipped_policy(opts: dict, rd: Path, st) -> Path:
+    """``RESULTS/<SHIPPED_POLICY>/``: the pickle-free :data:`SHIP_DTYPE` export of the run's final
+    checkpoint (EMA weights, the training env), written once per checkpoint (its
+    ``source.checkpoint_id``); the study evaluates this export, so the committed file is what
+    the report measures. An archived run (no checkpoint here) uses the export in the results."""
+    from forcediff.workspace.export import export_checkpoint, policy_source
+
+    ship = Path(opts["results"]) / SHIPPED_POLICY
+    if st.archived:
+        return ship
+    latest = rd / "checkpoints" / "latest.pt"
+    if (ship / "config.json").is_file():
+        stored = json.loads((ship / "config.json").read_text()).get("source", {}).get("checkpoint_id")
+        if stored == policy_source(latest).content_id:
+            return ship
+    say(f"ship: exporting {latest} as {SHIP_DTYPE} to {ship}")
+    return export_checkpoint(latest, ship, dtype=SHIP_DTYPE)
+
+
 def evaluation_jobs(opts: dict, task: dict, num_epochs: int, eval_o: list[str]):
     """PolicyJobs of every finished policy selected, and the expert."""
     from forcediff.workspace.evaluate import PolicyJob, checkpoint_jobs
@@ -463,7 +492,8 @@ def evaluation_jobs(opts: dict, task: dict, num_epochs: int, eval_o: list[str]):
             say(f"evaluate: {a} is not trained yet ({st.state}, epoch {st.epoch}/{num_epochs}), skipped")
             continue
         check_env(rd, task["env"])
-        if st.archived:
+        shipped = Path(opts["results"]) / SHIPPED_POLICY / "config.json"
+        if st.archived and not (opts["ship"] and a == SHIPPED_POLICY and shipped.is_file()):
             scenes = range(opts["first_scene"], opts["first_scene"] + opts["n_scenes"])
             if not all(episode_path(opts["out"] / EVAL_DIR / a, i).is_file() for i in scenes):
                 raise SystemExit(
@@ -473,6 +503,8 @@ def evaluation_jobs(opts: dict, task: dict, num_epochs: int, eval_o: list[str]):
             say(f"evaluate: {a} (earlier session) has all {len(scenes)} scenes recorded, skipped")
             continue
         ck = str(rd / "checkpoints" / "latest.pt")
+        if opts["ship"] and a == SHIPPED_POLICY:
+            ck = str(shipped_policy(opts, rd, st))
         jobs += checkpoint_jobs([ck], opts["out"] / EVAL_DIR / a, names=[a], device=opts["device"],
                                 **eval_kwargs(eval_o)[0])
     if opts["expert"] and opts["selection"].wants("evaluate", EXPERT):

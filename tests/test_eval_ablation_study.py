@@ -189,7 +189,7 @@ def _study_folder(study, tmp_path):
     from forcediff.workspace.evaluate import checkpoint_jobs
 
     opts, _, _ = study.parse_args(
-        ["scale=desk", f"out={tmp_path / 'out'}", f"results={tmp_path / 'res'}", "n_scenes=3"]
+        ["scale=desk", f"out={tmp_path / 'out'}", f"results={tmp_path / 'res'}", "n_scenes=3", "ship=false"]
     )
     for a in study.ABLATIONS:
         fake_run(study.run_dir(opts, a), epoch=8)
@@ -340,7 +340,7 @@ def _archived_study(study, tmp_path):
         (study.run_dir(opts, a) / "config.yaml").write_text(yaml.safe_dump({**cfg, "run_dir": "elsewhere"}))
     study.save_archive(opts, 8, study.Log(opts["out"]))
     fresh, _, _ = study.parse_args(
-        ["scale=desk", f"out={tmp_path / 'fresh'}", f"results={tmp_path / 'res'}", "n_scenes=3"]
+        ["scale=desk", f"out={tmp_path / 'fresh'}", f"results={tmp_path / 'res'}", "n_scenes=3", "ship=false"]
     )
     return opts, fresh
 
@@ -403,3 +403,38 @@ def test_archived_runs_of_other_settings_are_refused(study, tmp_path):
     (rd / "config.yaml").write_text(yaml.safe_dump(cfg))
     with pytest.raises(SystemExit, match=r"policy\.down_dims"):
         study.train_policy(fresh, "baseline", tmp_path / "d.zarr", 8, ENV, study.Log(fresh["out"]), [], [])
+
+
+def test_desk_study_ships_wrench_tactile_as_int8_and_evaluates_that_export(study, tmp_path):
+    import torch
+    from test_export import MODS, Net
+
+    import forcediff
+    from forcediff.workspace.export import policy_source
+
+    opts, _, _ = study.parse_args(["scale=desk", f"out={tmp_path / 'out'}", f"results={tmp_path / 'res'}"])
+    assert opts["ship"] and not study.parse_args(["scale=smoke"])[0]["ship"]
+    rd = study.run_dir(opts, "wrench_tactile")
+    fake_run(rd, epoch=8)
+    p, ema = Net(MODS), Net(MODS)
+    with torch.no_grad():
+        ema.a.weight.add_(0.5)
+    ck = save_checkpoint({"config_yaml": f"policy:\n  _target_: {Net.__module__}.Net\n"
+                                         "  modalities: {wrench: false, tactile: true}\n"
+                                         f"task:\n  env: {json.dumps(ENV)}\n",
+                          "modalities": MODS, "model": p.state_dict(), "ema_model": ema.state_dict(),
+                          "shapes": {}, "progress": {"epoch": 8, "global_step": 40, "best_val_loss": 0.1}},
+                         rd / "checkpoints" / "latest.pt")
+    st = train_status(rd, 8)
+    ship = study.shipped_policy(opts, rd, st)
+    assert ship == tmp_path / "res" / "wrench_tactile"
+    cfg = json.loads((ship / "config.json").read_text())
+    assert cfg["dtype"] == "int8" and cfg["source"]["checkpoint_id"] == policy_source(ck).content_id
+    assert cfg["env"] == ENV and cfg["weights"] == "ema"
+    stamp = (ship / "model.safetensors").stat().st_mtime_ns
+    assert study.shipped_policy(opts, rd, st) == ship                    # the same checkpoint: kept
+    assert (ship / "model.safetensors").stat().st_mtime_ns == stamp
+    w = forcediff.load_policy(ship).a.weight
+    assert torch.allclose(w, ema.a.weight, atol=ema.a.weight.abs().max().item() / 127)
+    jobs = {j.name: j for j in study.evaluation_jobs(opts, TASK, 8, [])}
+    assert jobs["wrench_tactile"].agent["checkpoint"] == str(ship)     # the report measures the export

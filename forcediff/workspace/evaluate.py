@@ -551,18 +551,7 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scenes = range(first_scene, first_scene + n_scenes)
-    tasks = []
-    for job in jobs:
-        prepare_output(job, run_identity(job, env, max_steps, latency_steps, options), resume)
-        stale = Path(job.out) / "episodes"
-        if not resume and stale.is_dir():
-            for p in stale.glob("episode_*.npz"):
-                p.unlink()
-        for i in scenes:
-            if not (resume and episode_recorded(job, i, max_steps)):
-                tasks.append((job, i, max_steps, i - first_scene < n_videos, latency_steps, options))
-    # interleave policies scene by scene, so a partial run has every policy on the same scenes
-    tasks.sort(key=lambda t: (t[1], [j.name for j in jobs].index(t[0].name)))
+    tasks = pending_tasks(jobs, scenes, env, max_steps, latency_steps, options, n_videos, resume)
     n_workers = min(resolve_workers(workers, error=EvaluationError), max(1, len(tasks)))
     n_slots = resolve_envs_per_worker(envs_per_worker, len(tasks), n_workers)
     bar = tqdm(total=len(tasks), desc=f"evaluating {len(jobs)} policy(ies) x {n_scenes} scenes", unit="ep",
@@ -594,6 +583,26 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
     finally:
         bar.close()
     return write_outputs(jobs, out, scenes, max_steps=max_steps, figures=figures)
+
+
+def pending_tasks(jobs: list[PolicyJob], scenes: range, env, max_steps: int | None, latency_steps: int,
+                  options, n_videos: int, resume: bool) -> list[tuple]:
+    """Prepare every job's output folder (:func:`prepare_output`; without ``resume`` its old
+    records are removed) and list the episodes still to run, as worker tasks
+    ``(job, scene index, max_steps, record video, latency_steps, options)``, interleaved scene by
+    scene so that a partial run has every policy on the same scenes."""
+    tasks = []
+    for job in jobs:
+        prepare_output(job, run_identity(job, env, max_steps, latency_steps, options), resume)
+        stale = Path(job.out) / "episodes"
+        if not resume and stale.is_dir():
+            for p in stale.glob("episode_*.npz"):
+                p.unlink()
+        for i in scenes:
+            if not (resume and episode_recorded(job, i, max_steps)):
+                tasks.append((job, i, max_steps, i - scenes.start < n_videos, latency_steps, options))
+    tasks.sort(key=lambda t: (t[1], [j.name for j in jobs].index(t[0].name)))
+    return tasks
 
 
 def write_outputs(jobs: list[PolicyJob], out, scenes=None, max_steps: int | None = None,

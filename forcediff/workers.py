@@ -9,8 +9,10 @@ and each builds its own environment and agent in its initialiser from plain spec
 
 from __future__ import annotations
 
+import functools
 import multiprocessing as mp
 import os
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any, Callable
 
@@ -39,9 +41,36 @@ def set_worker_threads(threads: int) -> None:
 
 def process_pool(n_workers: int, initializer: Callable[..., None], initargs: tuple = ()
                  ) -> ProcessPoolExecutor:
-    """A pool of ``n_workers`` spawned processes, each set up by ``initializer(*initargs)``."""
-    return ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn"), initializer=initializer,
+    """A pool of ``n_workers`` spawned processes, each set up by ``initializer(*initargs)``.
+    On Linux every worker ends when its parent process dies, however it dies (a killed
+    ``eval.py`` leaves no worker writing records behind it)."""
+    return ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn"),
+                               initializer=functools.partial(_die_with_parent_then, os.getpid(), initializer),
                                initargs=initargs)
+
+
+def _die_with_parent_then(parent: int, initializer: Callable[..., None], *initargs) -> None:
+    die_with_parent(parent)
+    initializer(*initargs)
+
+
+def die_with_parent(parent: int) -> bool:
+    """Ask the kernel to send this process SIGTERM when its parent dies (Linux
+    ``prctl(PR_SET_PDEATHSIG)``); if the parent (pid ``parent``, the process that made the pool)
+    is already gone, end now. Returns whether the request was made (False on other systems,
+    where it is a no-op)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+    import signal
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    pr_set_pdeathsig = 1
+    if libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0) != 0:
+        return False
+    if os.getppid() != parent:   # the parent died before the request
+        os.kill(os.getpid(), signal.SIGTERM)
+    return True
 
 
 def spawn_context() -> Any:

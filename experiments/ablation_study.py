@@ -119,18 +119,18 @@ def _bool(v) -> bool:
     return str(v).lower() in ("1", "true", "yes", "on")
 
 
-def parse_args(argv: list[str]) -> tuple[dict, list[str], list[str]]:
-    """``key=value`` arguments -> (settings, train.py overrides, evaluation overrides).
-
-    ``train.training.stop_after_epoch=N`` is taken out of the train overrides into
-    ``opts["stop_after_epoch"]`` (the study combines it with the learning-curve pieces)."""
-    opts: dict = dict(DEFAULTS)
+def split_arguments(argv: list[str], defaults: dict, more_keys,
+                    script: str) -> tuple[dict, list[str], list[str]]:
+    """``key=value`` arguments -> (``defaults`` updated with the known keys, ``train.<key>=v``
+    as train.py overrides, ``eval.<key>=v`` as evaluation overrides); known keys are those of
+    ``defaults`` and ``more_keys``. Raises SystemExit naming a malformed or unknown argument."""
+    opts: dict = dict(defaults)
     train_o, eval_o = [], []
-    known = sorted({*DEFAULTS, *SCALES["desk"]})
+    known = sorted({*defaults, *more_keys})
     for a in argv:
-        if "=" not in a:
-            raise SystemExit(f"argument {a!r} is not key=value (see the docstring: {__file__})")
-        k, v = a.split("=", 1)
+        k, eq, v = a.partition("=")
+        if not eq:
+            raise SystemExit(f"argument {a!r} is not key=value (see the docstring: {script})")
         if k.startswith("train."):
             train_o.append(f"{k[6:]}={v}")
         elif k.startswith("eval."):
@@ -139,6 +139,15 @@ def parse_args(argv: list[str]) -> tuple[dict, list[str], list[str]]:
             opts[k] = v
         else:
             raise SystemExit(f"unknown key {k!r}; known: {known}, train.<key>, eval.<key>")
+    return opts, train_o, eval_o
+
+
+def parse_args(argv: list[str]) -> tuple[dict, list[str], list[str]]:
+    """``key=value`` arguments -> (settings, train.py overrides, evaluation overrides).
+
+    ``train.training.stop_after_epoch=N`` is taken out of the train overrides into
+    ``opts["stop_after_epoch"]`` (the study combines it with the learning-curve pieces)."""
+    opts, train_o, eval_o = split_arguments(argv, DEFAULTS, SCALES["desk"], __file__)
     if opts["scale"] not in SCALES:
         raise SystemExit(f"scale={opts['scale']!r}: choose one of {list(SCALES)}")
     for k, v in SCALES[opts["scale"]].items():

@@ -101,21 +101,7 @@ def row_dir(name: str) -> str:
 
 def parse_args(argv: list[str]) -> tuple[dict, list[str], list[str]]:
     """``key=value`` arguments -> (settings, train.py overrides, eval.py overrides)."""
-    opts: dict = dict(DEFAULTS)
-    train_o, eval_o = [], []
-    known = sorted({*DEFAULTS, *EVAL_KEYS})
-    for a in argv:
-        k, eq, v = a.partition("=")
-        if not eq:
-            raise SystemExit(f"argument {a!r} is not key=value (see the docstring: {__file__})")
-        if k.startswith("train."):
-            train_o.append(f"{k[6:]}={v}")
-        elif k.startswith("eval."):
-            eval_o.append(f"{k[5:]}={v}")
-        elif k in known:
-            opts[k] = v
-        else:
-            raise SystemExit(f"unknown key {k!r}; known: {known}, train.<key>, eval.<key>")
+    opts, train_o, eval_o = study.split_arguments(argv, DEFAULTS, EVAL_KEYS, __file__)
     scale = opts["scale"]
     if scale not in study.SCALES:
         raise SystemExit(f"scale={scale!r}: choose one of {list(study.SCALES)}")

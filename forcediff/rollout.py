@@ -221,7 +221,6 @@ class EpisodeTrace:
         self.i_net: list[float] = []
         self.i_peak: list[float] = []
         self.chunk_start: list[bool] = []
-        self.n_chunks = 0
         self.observed(obs, info)
 
     def observed(self, obs: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> None:
@@ -244,7 +243,11 @@ class EpisodeTrace:
                 self.rec_obs[k].append(obs[k])
         self.actions.append(action)
         self.chunk_start.append(bool(chunk_start))
-        self.n_chunks += int(chunk_start)
+
+    @property
+    def n_chunks(self) -> int:
+        """Chunks that began to act so far."""
+        return sum(self.chunk_start)
 
     def stepped(self, obs: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> None:
         """The observation and info the step returned."""
@@ -353,7 +356,6 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     if starts is not None:   # an agent that joins chunks itself and hands out single actions
         starts = set(starts)
         trace.chunk_start = [t in starts for t in range(len(trace.actions))]
-        trace.n_chunks = sum(trace.chunk_start)
     executed = {"handoff": getattr(getattr(agent, "execution", None), "handoff", execution.handoff)}
     if gentle is not None:
         executed.update(guard_active_steps=gentle.active_steps, guard_reverse_steps=gentle.reverse_steps)

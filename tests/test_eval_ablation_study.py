@@ -362,8 +362,10 @@ def test_archive_keeps_records_and_finished_runs_but_no_checkpoints(study, tmp_p
     # a half-trained run is not archived (its summary is not final), its records are
     fake_run(study.run_dir(opts, "wrench"), epoch=5)
     (arc / "train" / "wrench" / "summary.json").unlink()
-    study_archive.save(opts["out"], tmp_path / "res", ["baseline"])
+    study.save_archive(opts, 8, study.Log(opts["out"]))
     assert not (arc / "train" / "wrench" / "summary.json").exists()
+    assert (arc / "train" / "baseline" / "summary.json").is_file()
+    assert len(list((arc / "eval" / "wrench" / "episodes").glob("*.npz"))) == 3
 
 
 def test_study_goes_on_from_the_archive_on_a_fresh_machine(study, tmp_path):

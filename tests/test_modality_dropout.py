@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import compose_train_config
+from test_policy import obs_batch, train_batch
 
 from forcediff.data.normalizer import Normalizer
 from forcediff.data.synthetic import synthetic_episode
@@ -24,7 +25,6 @@ from forcediff.modalities import (
 )
 from forcediff.model.obs_encoder import draw_visible
 from forcediff.model.policy import DiffusionPolicy
-from forcediff.schema import OBS_KEYS
 from forcediff.workspace.config import ConfigError, validate_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,21 +48,6 @@ def episode():
 @pytest.fixture(scope="module")
 def normalizer(episode):
     return Normalizer().fit(episode)
-
-
-def obs_batch(ep, b=2, start=0):
-    return {
-        k: torch.stack([torch.from_numpy(ep[k][start + i : start + i + 2]) for i in range(b)])
-        for k in OBS_KEYS
-    }
-
-
-def train_batch(ep, b=2, start=0):
-    out = obs_batch(ep, b, start)
-    out["action"] = torch.stack(
-        [torch.from_numpy(ep["action"][start + i : start + i + 16]) for i in range(b)]
-    )
-    return out
 
 
 @pytest.fixture(scope="module")

@@ -29,7 +29,15 @@ from forcediff.arguments import checked_int
 from forcediff.guard import GentlenessGuard, GuardConfig
 from forcediff.handoff import ExecutionConfig, chunk_jumps
 from forcediff.safety import Outcome, net_force, peak_taxel_force
-from forcediff.schema import ACTION_DIM, ACTION_KEY, CONTROL_HZ, MAX_EPISODE_STEPS, OBS_KEYS, POSE_POS
+from forcediff.schema import (
+    ACTION_DIM,
+    ACTION_KEY,
+    CONTROL_HZ,
+    MAX_EPISODE_STEPS,
+    OBS_KEYS,
+    POSE_POS,
+    binary_pressure,
+)
 
 ROLLOUT_FORMAT_VERSION = 1
 
@@ -81,7 +89,10 @@ class EpisodeResult:
         wall_time: wall-clock duration, s.
         traces: per-step signals for analysis. ``f_net`` (T+1,) measured net force, N;
             ``f_peak`` (T+1,) measured peak taxel force, N; ``tcp_pos`` (T+1, 3) m, cabinet
-            frame; ``action`` (T, 8) the executed actions (after the guard, when on);
+            frame; ``grasp`` (T+1,) bool, the binary grasp signal (line pressure below
+            :data:`~forcediff.schema.GRASP_PRESSURE_KPA`); ``target_held`` (T+1,) bool, the
+            target held by the cup (only where the env reports privileged state: the
+            simulator); ``action`` (T, 8) the executed actions (after the guard, when on);
             ``i_net``, ``i_peak`` (T,) the env monitor's impulses after each step, N·s;
             ``chunk_start`` (T,) bool, True where a newly arrived chunk began to act.
         episode: recorded arrays (key -> (T, ...)) per the schema, when recording.
@@ -218,6 +229,8 @@ class EpisodeTrace:
         self.f_net: list[float] = []
         self.f_peak: list[float] = []
         self.tcp_pos: list[np.ndarray] = []
+        self.grasp: list[bool] = []
+        self.target_held: list[bool] | None = []
         self.i_net: list[float] = []
         self.i_peak: list[float] = []
         self.chunk_start: list[bool] = []
@@ -225,7 +238,9 @@ class EpisodeTrace:
 
     def observed(self, obs: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> None:
         """One observation's forces (the values the env's monitor judged, ``info["impulse"]``;
-        computed here only for an env without one) and TCP position."""
+        computed here only for an env without one), TCP position, binary grasp signal and,
+        where the env reports it (the simulator's ``info["privileged"]``), whether the target
+        is held."""
         status = info.get("impulse")
         if status is not None:
             self.f_net.append(float(status.f_net_now))
@@ -234,6 +249,13 @@ class EpisodeTrace:
             self.f_net.append(float(net_force(obs["wrench"])))
             self.f_peak.append(float(peak_taxel_force(obs["tactile"])))
         self.tcp_pos.append(np.asarray(obs["tcp_pose"][POSE_POS], dtype=np.float64))
+        self.grasp.append(bool(binary_pressure(np.asarray(obs["pressure"]).reshape(-1)[0]) > 0.5))
+        priv = info.get("privileged")
+        if self.target_held is not None:
+            if isinstance(priv, Mapping) and "target_held" in priv:
+                self.target_held.append(bool(priv["target_held"]))
+            else:   # a backend without privileged state (the real robot): no such trace
+                self.target_held = None
 
     def acted(self, obs: Mapping[str, np.ndarray], action: np.ndarray, chunk_start: bool = False) -> None:
         """The action about to be executed on observation ``obs`` (``chunk_start``: the first
@@ -287,7 +309,9 @@ class EpisodeTrace:
             success_time=None if success_time is None else float(success_time),
             n_steps=t, sim_time=sim_time, wall_time=time.perf_counter() - wall0,
             traces={"f_net": np.asarray(self.f_net), "f_peak": np.asarray(self.f_peak),
-                    "tcp_pos": np.stack(self.tcp_pos),
+                    "tcp_pos": np.stack(self.tcp_pos), "grasp": np.asarray(self.grasp, dtype=bool),
+                    **({} if self.target_held is None
+                       else {"target_held": np.asarray(self.target_held, dtype=bool)}),
                     "action": (np.stack(self.actions) if t else np.zeros((0, ACTION_DIM), np.float32)),
                     "i_net": np.asarray(self.i_net), "i_peak": np.asarray(self.i_peak),
                     "chunk_start": np.asarray(self.chunk_start, dtype=bool)},

@@ -13,12 +13,17 @@ from forcediff.schema import CONTROL_DT, OBS_FIELDS
 class ForceTraceEnv:
     """Replays ``net_trace[t]`` (N along -x of the wrench) and ``peak_trace[t]`` (N on one
     taxel, normal) at step t. Seeds whose value is in ``success_seeds`` succeed at
-    ``success_step``; the TCP x position follows the commanded action."""
+    ``success_step``; the TCP x position follows the commanded action. ``pressure_trace[t]``
+    (kPa) is the line pressure at step t (0 beyond it); with ``held_trace`` the info carries
+    ``privileged["target_held"] = held_trace[t]``, as the simulator's does."""
 
     source = "sim"
 
     def __init__(self, net_trace=(), peak_trace=(), success_seeds=(), success_step=10,
-                 max_steps=None, success_every=None, step_sleep=0.0, **ignored):
+                 max_steps=None, success_every=None, step_sleep=0.0, pressure_trace=(),
+                 held_trace=None, **ignored):
+        self.pressure_trace = np.asarray(pressure_trace, dtype=np.float64)
+        self.held_trace = None if held_trace is None else np.asarray(held_trace, dtype=bool)
         self.success_every = success_every
         self.step_sleep = float(step_sleep)
         self.net_trace = np.asarray(net_trace, dtype=np.float64)
@@ -37,13 +42,20 @@ class ForceTraceEnv:
         obs["tactile"][0, 24, 2] = -(self.peak_trace[t] if t < len(self.peak_trace) else 0.0)
         obs["tcp_pose"][:3] = self.pos
         obs["tcp_pose"][6] = 1.0
+        obs["pressure"][0] = self.pressure_trace[t] if t < len(self.pressure_trace) else 0.0
         return obs
+
+    def _privileged(self, info):
+        if self.held_trace is not None:
+            t = min(self.t, len(self.held_trace) - 1)
+            info["privileged"] = {"target_held": bool(self.held_trace[t])}
+        return info
 
     def reset(self, seed=None, options=None):
         self.seed, self.t = seed, 0
         self.pos = np.zeros(3, np.float32)
         self.monitor.reset()
-        return self._obs(), {"outcome": Outcome.RUNNING.value, "sim_time": 0.0}
+        return self._obs(), self._privileged({"outcome": Outcome.RUNNING.value, "sim_time": 0.0})
 
     def step(self, action):
         self.t += 1
@@ -63,7 +75,7 @@ class ForceTraceEnv:
                 "success_time": self.t * CONTROL_DT if outcome == Outcome.SUCCESS else None}
         terminated = outcome in (Outcome.SUCCESS, Outcome.EXCESSIVE_FORCE)
         truncated = outcome == Outcome.TIMEOUT
-        return obs, 0.0, terminated, truncated, info
+        return obs, 0.0, terminated, truncated, self._privileged(info)
 
     def close(self):
         pass

@@ -38,6 +38,27 @@ def test_record_round_trip_is_exact(tmp_path):
     assert not list((tmp_path / "episodes").glob("*.tmp*"))
 
 
+def test_grasp_and_target_held_traces_round_trip_and_older_records_lack_them(tmp_path):
+    old = synthetic_records("wrench", n=2, seed=4)
+    T = len(old[0].f_net)
+    grasp = np.arange(T) % 3 == 0
+    new = EpisodeRecord(**{k: getattr(old[0], k) for k in ("policy", "seed", "index", "outcome",
+                                                           "success_time", "n_steps", "f_net", "f_peak",
+                                                           "tcp_pos", "action", "meta")},
+                        grasp=grasp, target_held=grasp[::-1])
+    write_record(tmp_path, new)
+    write_record(tmp_path, old[1])            # a record without the optional traces
+    back = read_records(tmp_path)
+    np.testing.assert_array_equal(back[0].grasp, grasp)
+    np.testing.assert_array_equal(back[0].target_held, grasp[::-1])
+    assert back[0].grasp.dtype == bool
+    assert back[1].grasp is None and back[1].target_held is None
+    with pytest.raises(ValueError, match="grasp"):
+        EpisodeRecord(**{**{k: getattr(new, k) for k in ("policy", "seed", "index", "outcome", "success_time",
+                                                        "n_steps", "f_net", "f_peak", "tcp_pos", "action")},
+                         "grasp": grasp[:-1]})
+
+
 def test_summary_counts_times_and_failed_reactions(tmp_path):
     recs = synthetic_records("tactile", n=12, p_success=0.5, p_excessive=0.2, seed=3)
     s = summarize(recs)

@@ -45,6 +45,20 @@ def test_success_time_and_traces():
     np.testing.assert_allclose(res.traces["tcp_pos"][1:, 0], 0.001 * np.arange(1, 14), atol=1e-7)
 
 
+def test_grasp_and_target_held_traces_follow_pressure_and_privileged_state():
+    """grasp is the binary grasp signal of every observation (line pressure below -6.9 kPa);
+    target_held follows the env's privileged state, and is absent where the env has none."""
+    pressure = [0.0, -2.0, -6.8, -7.0, -60.0, -60.0, -3.0]
+    held = [False, False, False, True, True, True, False]
+    env = ForceTraceEnv(pressure_trace=pressure, held_trace=held)
+    res = run_episode(env, CountingAgent(), seed=1, max_steps=6)
+    assert res.traces["grasp"].tolist() == [False, False, False, True, True, True, False]
+    assert res.traces["target_held"].tolist() == held
+    plain = run_episode(ForceTraceEnv(pressure_trace=pressure), CountingAgent(), seed=1, max_steps=6)
+    assert plain.traces["grasp"].tolist() == res.traces["grasp"].tolist()
+    assert "target_held" not in plain.traces
+
+
 def test_history_is_padded_with_first_frame_and_chunks_are_executed_whole():
     agent = CountingAgent(chunk=N_ACTION_STEPS)
     env = ForceTraceEnv(max_steps=20)

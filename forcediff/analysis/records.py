@@ -8,7 +8,8 @@ Layout of an evaluation folder (one policy)::
 
 An episode file holds the per-step traces — ``f_net`` (T + 1,) and ``f_peak`` (T + 1,)
 instantaneous measured forces in N, ``tcp_pos`` (T + 1, 3) in m over the T + 1 observations,
-``action`` (T, 8) — and a JSON string
+``action`` (T, 8), and where the episode recorded them ``grasp`` (T + 1,) the binary grasp
+signal and ``target_held`` (T + 1,) whether the target was held (simulator only) — and a JSON string
 ``meta`` with the scalars (policy, seed, index, outcome, success_time in s, n_steps, ...).
 Files are written to a temporary name and renamed, so a crash never leaves half a record.
 """
@@ -28,6 +29,9 @@ from forcediff.safety import FAILED_OUTCOMES, Outcome
 from forcediff.schema import MAX_EPISODE_STEPS
 
 TRACE_KEYS: tuple[str, ...] = ("f_net", "f_peak", "tcp_pos", "action")
+OPTIONAL_TRACE_KEYS: tuple[str, ...] = ("grasp", "target_held")
+"""Traces a record may lack: records written before they existed, and ``target_held`` on a
+backend without privileged state."""
 EPISODES_DIR = "episodes"
 SUMMARY_FILE = "summary.json"
 OUTCOMES: tuple[str, ...] = (Outcome.SUCCESS.value, *(o.value for o in FAILED_OUTCOMES))
@@ -55,6 +59,8 @@ class EpisodeRecord:
         tcp_pos: (T + 1, 3) TCP position, m.
         action: (T, 8) executed actions (action[t] follows observation t); a (T + 1, 8)
             trace is accepted too.
+        grasp: (T + 1,) bool binary grasp signal of every observation, or None (not recorded).
+        target_held: (T + 1,) bool, the target held by the cup, or None (not recorded).
         meta: further plain-JSON values (checkpoint, modalities, wall time, ...).
     """
 
@@ -69,6 +75,8 @@ class EpisodeRecord:
     tcp_pos: np.ndarray
     action: np.ndarray
     meta: dict = field(default_factory=dict)
+    grasp: np.ndarray | None = None
+    target_held: np.ndarray | None = None
 
     def __post_init__(self):
         self.outcome = Outcome(self.outcome).value
@@ -78,8 +86,13 @@ class EpisodeRecord:
         self.action = np.asarray(self.action, dtype=np.float32)
         if self.tcp_pos.ndim == 2 and self.tcp_pos.shape[1] == 7:
             self.tcp_pos = self.tcp_pos[:, 0:3]
+        for k in OPTIONAL_TRACE_KEYS:
+            if getattr(self, k) is not None:
+                setattr(self, k, np.asarray(getattr(self, k), dtype=bool).reshape(-1))
         T = len(self.f_net)
-        for k, shape in (("f_peak", (T,)), ("tcp_pos", (T, 3)), ("action", (T - 1, 8))):
+        checks = [("f_peak", (T,)), ("tcp_pos", (T, 3)), ("action", (T - 1, 8))]
+        checks += [(k, (T,)) for k in OPTIONAL_TRACE_KEYS if getattr(self, k) is not None]
+        for k, shape in checks:
             got = getattr(self, k).shape
             if got != shape and not (k == "action" and got == (T, 8)):
                 raise ValueError(f"episode {self.index} (seed {self.seed}): trace '{k}' has shape "
@@ -95,7 +108,7 @@ class EpisodeRecord:
                    outcome=getattr(result.outcome, "value", result.outcome),
                    success_time=result.success_time, n_steps=int(result.n_steps),
                    f_net=tr["f_net"], f_peak=tr["f_peak"], tcp_pos=tr["tcp_pos"], action=tr["action"],
-                   meta=extra)
+                   meta=extra, **{k: tr.get(k) for k in OPTIONAL_TRACE_KEYS})
 
     @property
     def failed_reactions(self) -> int:
@@ -115,7 +128,8 @@ def write_record(out_dir, rec: EpisodeRecord) -> Path:
                 success_time=None if rec.success_time is None else float(rec.success_time))
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez_compressed(tmp, meta=np.array(json.dumps(meta)),
-                        **{k: getattr(rec, k) for k in TRACE_KEYS})
+                        **{k: getattr(rec, k) for k in TRACE_KEYS},
+                        **{k: getattr(rec, k) for k in OPTIONAL_TRACE_KEYS if getattr(rec, k) is not None})
     os.replace(tmp, path)
     return path
 
@@ -127,6 +141,7 @@ def read_record(path) -> EpisodeRecord:
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(str(z["meta"]))
             traces = {k: z[k] for k in TRACE_KEYS}
+            traces.update({k: z[k] for k in OPTIONAL_TRACE_KEYS if k in z.files})
     except KeyError as e:
         raise ValueError(f"{path}: not an evaluation record (missing {e})") from None
     scalars = {k: meta.pop(k) for k in ("policy", "seed", "index", "outcome", "success_time", "n_steps")}

@@ -221,7 +221,10 @@ def policy_agent(checkpoint: str, device: str = "auto", seed: int = 0, num_infer
     return agent
 
 
-def _build(spec, **kwargs):
+def build_spec(spec, **kwargs):
+    """Build an env or agent from its spec: a callable (a :class:`~forcediff.workspace.targets.StoredSpec`
+    of a checkpoint's stored env, or a factory) is called, a ``{"_target_": ...}`` block is
+    instantiated; ``kwargs`` are passed on (e.g. ``env=`` for an expert)."""
     if callable(spec) and not isinstance(spec, Mapping):
         return spec(**kwargs)
     from forcediff.collect import build
@@ -267,7 +270,7 @@ def _init_worker(env_spec, threads: int = 1, tasks: list | None = None, counter=
 def _env(slot: int = 0):
     envs = _WORKER["envs"]
     while len(envs) <= slot:
-        envs.append(_build(_WORKER["env_spec"]))
+        envs.append(build_spec(_WORKER["env_spec"]))
     return envs[slot]
 
 
@@ -276,12 +279,12 @@ def _agent(job: PolicyJob, slot: int):
     (:class:`~forcediff.rollout.BatchAgent`), else one per slot."""
     agents = _WORKER["agents"]
     if (job.name, 0) not in agents:
-        agents[(job.name, 0)] = _build(job.agent, env=_env(0))
+        agents[(job.name, 0)] = build_spec(job.agent, env=_env(0))
     first = agents[(job.name, 0)]
     if slot == 0 or hasattr(first, "act_batch"):
         return first
     if (job.name, slot) not in agents:
-        agents[(job.name, slot)] = _build(job.agent, env=_env(slot))
+        agents[(job.name, slot)] = build_spec(job.agent, env=_env(slot))
     return agents[(job.name, slot)]
 
 

@@ -246,6 +246,20 @@ def _top_up(buffer, report: CollectionReport, env: dict, agent: dict, workers, m
     return report
 
 
+def refuse_while_importing_main(what: str) -> None:
+    """Raise :class:`CollectionError` when called while a spawned worker process is importing
+    the user's script (its bootstrapping phase): the collection workers re-import the main
+    module, and an unguarded top-level ``ensure_dataset`` there would wait forever for the lock
+    its parent holds. (The same test as multiprocessing's own, which guards process starts.)"""
+    import multiprocessing.process as mp_process
+
+    if getattr(mp_process.current_process(), "_inheriting", False):
+        raise CollectionError(
+            f"{what} was called while a worker process was importing your script: worker processes "
+            "are spawned and re-import the main module, so put the call under "
+            "`if __name__ == \"__main__\":`")
+
+
 def ensure_dataset(path: str | os.PathLike, n_demos: int, env: Mapping[str, Any] | None = None,
                    agent: Mapping[str, Any] | None = None, workers: int | str | None = "auto",
                    max_attempts: int | None = None, progress: bool = True,
@@ -257,6 +271,7 @@ def ensure_dataset(path: str | os.PathLike, n_demos: int, env: Mapping[str, Any]
 
     from forcediff.data.replay_buffer import ReplayBuffer
 
+    refuse_while_importing_main("ensure_dataset")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(str(path) + ".lock"):

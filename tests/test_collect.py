@@ -90,3 +90,23 @@ def test_killed_collection_keeps_every_completed_demonstration(tmp_path):
     r = collect_demos(out, n + 2, env=dict(ENV, success_every=1), agent=AGENT, workers=1,
                       progress=False)
     assert r.added == 2 and ReplayBuffer.open(out, mode="r").n_episodes == n + 2
+
+
+UNGUARDED_SCRIPT = """
+import sys
+from forcediff.collect import ensure_dataset
+ensure_dataset(sys.argv[1], n_demos=1, workers=2, max_attempts=1,
+               env={"_target_": "forcediff.sim.env.CabinetEnv", "camera": False})
+"""
+
+
+def test_unguarded_script_fails_with_the_fix_instead_of_waiting_forever(tmp_path):
+    """A script calling ensure_dataset at top level (no __main__ guard) with worker processes:
+    each spawned worker re-imports it; there the call must stop with the fix, not wait for the
+    lock its parent holds."""
+    script = tmp_path / "unguarded.py"
+    script.write_text(UNGUARDED_SCRIPT)
+    proc = subprocess.run([sys.executable, str(script), str(tmp_path / "d.zarr")], capture_output=True,
+                          text=True, timeout=180, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode != 0
+    assert 'if __name__ == "__main__":' in proc.stderr and "CollectionError" in proc.stderr

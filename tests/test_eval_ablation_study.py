@@ -280,6 +280,8 @@ def test_report_writes_every_file_from_synthetic_records(tmp_path):
         assert paper in md
     assert "| wrench_tactile | 6 |" in md and "What it implies" in md and "eval_seed` indices 0–99" in md
     assert "| wrench | 8 / 8 | 3200 | 1.10 |" in md and "python train.py x" in md
+    wins = sum(r.outcome == "success" for r in records["wrench_tactile"])
+    assert f"| wrench_tactile | 6 | – | – | – | {wins} |" in md     # synthetic records: no grasp traces
 
 
 def test_report_names_what_is_missing(tmp_path):

@@ -32,6 +32,7 @@ from forcediff.analysis.demonstrations import DEMONSTRATIONS, DemonstrationStats
 from forcediff.analysis.figures import save_figure
 from forcediff.analysis.heatmaps import common_edges, force_motion_samples, plot_force_motion
 from forcediff.analysis.learning_curve import plot_curve, write_curve
+from forcediff.analysis.milestones import milestone_counts, milestone_markdown
 from forcediff.analysis.records import EpisodeRecord, json_safe, summarize
 from forcediff.analysis.tables import ordered_policies, outcome_rows, plot_outcomes, to_markdown, write_csv
 from forcediff.modalities import ABLATIONS
@@ -330,6 +331,15 @@ def _write_influence(out: Path, figs: Path, res: StudyResults) -> str:
     return influence
 
 
+def _milestone_section(res: StudyResults) -> str:
+    """How far each policy's episodes got (:mod:`forcediff.analysis.milestones`)."""
+    counts = {name: milestone_counts(recs) for name, recs in res.records.items() if recs}
+    if not counts:
+        return ""
+    return ("How far the episodes got (counts of episodes; \"–\": recorded before the grasp traces "
+            "existed):\n\n" + milestone_markdown(counts) + "\n")
+
+
 def _report_markdown(res: StudyResults, summaries: dict, missing: list, table: str, curve: str,
                      influence: str) -> str:
     """report.md's text (a template over the sections written above)."""
@@ -362,6 +372,8 @@ Every policy (and the scripted expert) ran on the same {len(res.scenes)} unseen 
 
 {table}
 Success time (mean ± standard error over successful episodes): {times or "–"}.
+
+{_milestone_section(res)}
 
 ## Failed reactions and force–motion heatmaps (paper Fig. 7)
 

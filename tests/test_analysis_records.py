@@ -1,5 +1,6 @@
 """Evaluation records round-trip; the summary's counts, times and failed reactions."""
 
+import dataclasses
 import json
 import math
 from types import SimpleNamespace
@@ -42,10 +43,7 @@ def test_grasp_and_target_held_traces_round_trip_and_older_records_lack_them(tmp
     old = synthetic_records("wrench", n=2, seed=4)
     T = len(old[0].f_net)
     grasp = np.arange(T) % 3 == 0
-    new = EpisodeRecord(**{k: getattr(old[0], k) for k in ("policy", "seed", "index", "outcome",
-                                                           "success_time", "n_steps", "f_net", "f_peak",
-                                                           "tcp_pos", "action", "meta")},
-                        grasp=grasp, target_held=grasp[::-1])
+    new = dataclasses.replace(old[0], grasp=grasp, target_held=grasp[::-1])
     write_record(tmp_path, new)
     write_record(tmp_path, old[1])            # a record without the optional traces
     back = read_records(tmp_path)
@@ -54,9 +52,7 @@ def test_grasp_and_target_held_traces_round_trip_and_older_records_lack_them(tmp
     assert back[0].grasp.dtype == bool
     assert back[1].grasp is None and back[1].target_held is None
     with pytest.raises(ValueError, match="grasp"):
-        EpisodeRecord(**{**{k: getattr(new, k) for k in ("policy", "seed", "index", "outcome", "success_time",
-                                                        "n_steps", "f_net", "f_peak", "tcp_pos", "action")},
-                         "grasp": grasp[:-1]})
+        dataclasses.replace(new, grasp=grasp[:-1])
 
 
 def test_summary_counts_times_and_failed_reactions(tmp_path):

@@ -323,3 +323,99 @@ def test_line_probe_restores_the_state_and_tells_reachable_from_walled_off(env):
     agent.act({k: np.asarray(v)[None] for k, v in obs.items()}, info)
     blocked = probe_path(agent, env, pose, info["privileged"], agent.line.path(), 30)
     assert not blocked.reached and blocked.to_go > 2 * PROBE_REACHED  # 7.8 cm measured
+
+
+def test_home_dwell_holds_the_target_still_at_home_before_the_release():
+    """``home_dwell_s``: at home the held target is kept still (suction on, HOME_POSE
+    commanded) for whole chunks, then released; the episode still succeeds."""
+    from forcediff.sim.env import CabinetEnv
+    from forcediff.sim.expert import ScriptedExpert
+    from forcediff.task import HOME_POSE, at_home
+
+    empty = CabinetEnv(sensor_noise=True, camera=False, n_obstacles=(0, 0))
+    try:
+        agent = ScriptedExpert(env=empty, home_dwell_s=1.6)
+        assert agent.home_dwell_chunks == 2
+        r = run_episode(empty, agent, seed=eval_seed(0))
+    finally:
+        empty.close()
+    assert r.outcome == Outcome.SUCCESS, r.outcome
+    times = {phase: t for t, phase in agent.events}
+    assert [p for _, p in agent.events][-3:] == ["home", "settle", "release"]
+    assert times["release"] - times["settle"] == pytest.approx(1.6, abs=1e-6)
+    assert r.success_time == pytest.approx(times["release"], abs=0.11)
+    step = round(times["settle"] / 0.1)
+    dwell = r.episode["action"][step:step + 16]
+    np.testing.assert_allclose(dwell[:, 0:3], np.repeat(HOME_POSE[None, 0:3], 16, axis=0))
+    assert np.all(dwell[:, 7] == 1.0)                        # suction on while it dwells
+    assert r.episode["action"][step + 16, 7] == 0.0          # ... then off
+    assert all(at_home(p) for p in r.episode["tcp_pose"][step + 8:step + 16])
+    with pytest.raises(ValueError, match="home_dwell_s"):
+        ScriptedExpert(home_dwell_s=-1.0)
+
+
+def _let_go_tick(held_obs: int):
+    from forcediff.sim.expert_phases import Tick
+
+    tcp = np.array([0.3, 0.0, 0.06, 0.0, 0.0, 0.0, 1.0])
+    return Tick(env=None, priv={"target_held": False}, tcp=tcp, pose=np.array([0.3, 0.0, 0.0]),
+                held_obs=held_obs)
+
+
+@pytest.mark.parametrize("max_extract, release, expected", [(0, True, "let_go"), (0, False, "extract"),
+                                                           (1, True, "extract")])
+def test_sealed_obstacle_is_let_go_in_place_only_when_none_may_be_pulled_out(max_extract, release,
+                                                                             expected):
+    """``release_sealed``: an obstacle sealed while the extraction budget is used up is let
+    go where it is (suction off, the TCP held), and pushing goes on once it has let go."""
+    from forcediff.sim.expert import ScriptedExpert
+    from forcediff.sim.expert_phases import PHASES
+
+    ex = ScriptedExpert(max_extract=max_extract, release_sealed=release)
+    ex.phase, ex.cmd = "push", np.array([0.3, 0.0, 0.0])
+    ex.path = Path([(0.2, 0.0, 0.0), (0.45, 0.0, 0.0)])
+    ex.grasp = grasp_pose("red_tea_box", np.array([0.49, 0.0, 0.06]), 0.0, 0.0)
+    assert PHASES["push"].step(ex, _let_go_tick(3)) is None
+    assert ex.phase == expected
+    if expected != "let_go":
+        return
+    for _ in range(2):   # held on until a chunk has passed and the obstacle has let go
+        chunk = PHASES["let_go"].step(ex, _let_go_tick(3))
+        assert chunk.shape == (8, ACTION_DIM) and np.all(chunk[:, 7] == 0.0)
+        np.testing.assert_allclose(chunk[:, 0:2], 0.3 * np.r_[1.0, 0.0][None].repeat(8, 0), atol=1e-9)
+    assert PHASES["let_go"].step(ex, _let_go_tick(-1)) is None and ex.phase == "push"
+
+
+def test_lookahead_rejects_motions_that_seal_an_obstacle_that_may_not_be_pulled_out(env, monkeypatch):
+    """In front of a box with the suction on, some search candidates seal it; with
+    ``release_sealed`` and no extraction budget every such candidate is infeasible and the
+    chosen motion does not seal it."""
+    import forcediff.sim.expert as expert_mod
+    from forcediff.sim.calibration import custom_scene, move_to
+    from forcediff.sim.expert import ScriptedExpert
+    from forcediff.sim.objects import OBJECT_KINDS
+
+    r = OBJECT_KINDS["yellow"].radius
+    env.reset(seed=3, options={"scene": custom_scene([("red_tea_box", 0.49, 0.0),
+                                                      ("yellow", 0.25, 0.004)])})
+    obs, info = move_to(env, [0.25 - r - 0.006, 0.0, 0.06], suction=False, speed=0.05)[-1]
+    tcp = np.asarray(obs["tcp_pose"], dtype=np.float64)
+    pose = np.array([tcp[0], tcp[1], quat_to_yaw(tcp[3:7])])
+    seen = []
+    real = expert_mod.evaluate
+    monkeypatch.setattr(expert_mod, "evaluate", lambda *a, **k: seen.append(real(*a, **k)) or seen[-1])
+    chosen = {}
+    for release in (False, True):
+        agent = ScriptedExpert(env=env, max_extract=0, release_sealed=release)
+        agent.reset(3)
+        agent._priv = info["privileged"]
+        agent._plan(info["privileged"])
+        agent.cmd = pose.copy()
+        seen.clear()
+        with env.lookahead():
+            chosen[release] = agent._search(env, pose, info["privileged"], True, None)
+        sealing = [c for c in seen if c.held > 0]
+        assert sealing, "the scene must offer candidates that seal the box"
+        if release:
+            assert not any(c.feasible for c in sealing)
+    assert chosen[True].held <= 0

@@ -37,11 +37,12 @@ Behaviour (the paper's criteria, with privileged state for deciding):
 6. **Grasp, retract, drop.** Near the target the suction is switched on; the cup seals
    (the pressure confirms, the lookahead predicts which object is held); the target is
    pulled back along the line (up to 5 cm/s) and carried to HOME_POSE with the same
-   lookahead (no candidate may break the seal), then released above the goal region.
+   lookahead (no candidate may break the seal), held still there for ``home_dwell_s``, then
+   released above the goal region.
 
 Each step above is a phase (:mod:`~forcediff.sim.expert_phases`, one small class each: plan,
-push, reenter, extract, drop, release_obstacle, retract, home, release, give_up); this class
-holds the state they share and the search they use.
+push, reenter, extract, drop, release_obstacle, let_go, retract, home, settle, release,
+give_up); this class holds the state they share and the search they use.
 
 Speeds: 6 cm/s advance while the last chunk touched nothing, 3 cm/s pushing, 5 cm/s
 pulling a held object inside the shelf, 7.5 cm/s outside it. ``give_up_s`` (100 s) abandons
@@ -55,7 +56,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from forcediff.schema import make_action, quat_to_yaw
+from forcediff.schema import CONTROL_DT, make_action, quat_to_yaw
 from forcediff.sim.expert_geometry import (
     ENTRY_X,
     Line,
@@ -118,6 +119,12 @@ class ScriptedExpert:
         limits: force budget of the lookahead (:class:`~forcediff.sim.expert_search.Limits`).
         shove_weight: cost (m per m) of shoving obstacles forward along the tool axis.
         max_extract: obstacles that may be pulled out of the shelf by suction per episode.
+        release_sealed: an obstacle sealed while ``max_extract`` is used up (by accident: the
+            suction is on near the grasp) is let go where it is instead of pulled out, and
+            the lookahead rejects motions predicted to seal one; with ``max_extract=0`` the
+            cup never carries an obstacle. False: it is pulled out anyway (past the budget).
+        home_dwell_s: s the held target is kept still at HOME_POSE before the release (whole
+            0.8 s chunks; 0 = release as soon as the TCP is at home).
         grab_after: chunks without progress before trying to seal the obstacle in front.
         give_up_s: an episode whose target is neither held nor within 3 cm at this sim time
             is abandoned (back out, idle until the timeout; None: never). Too late for the
@@ -141,6 +148,7 @@ class ScriptedExpert:
                  grab_after: int = GRAB_AFTER, give_up_s: float | None = GIVE_UP_S,
                  grab_cost: float | None = None, fast_step: float = FAST_STEP,
                  probe_lines: int = PROBE_LINES, probe_chunks: int = PROBE_CHUNKS,
+                 release_sealed: bool = False, home_dwell_s: float = 0.0,
                  verbose: bool = False):
         self.env = env
         if int(chunk) != WINDOW:
@@ -157,6 +165,10 @@ class ScriptedExpert:
         self.fast_step = float(fast_step)
         self.probe_lines = int(probe_lines)
         self.probe_chunks = int(probe_chunks)
+        self.release_sealed = bool(release_sealed)
+        if home_dwell_s < 0:
+            raise ValueError(f"home_dwell_s must be >= 0 s, got {home_dwell_s}")
+        self.home_dwell_chunks = math.ceil(round(float(home_dwell_s) / (CONTROL_DT * self.chunk), 6))
         self.verbose = bool(verbose)
         self.reset(None)
 
@@ -185,6 +197,7 @@ class ScriptedExpert:
         """Obstacles pulled out of the shelf by suction this episode."""
         self.extract_k = -1
         self.release_chunks = 0
+        self.settle_chunks = 0
         self._pose = None
         self.n_probes = 0
         """Line probes run this episode (:mod:`~forcediff.sim.expert_probe`)."""
@@ -367,6 +380,11 @@ class ScriptedExpert:
         if name is None or priv["target_held"]:
             return -1
         return int(priv["names"].index(name))
+
+    def extraction_forbidden(self) -> bool:
+        """Whether a sealed obstacle is to be let go in place (``release_sealed`` and the
+        ``max_extract`` budget used up) rather than pulled out."""
+        return self.release_sealed and self.n_extract >= self.max_extract
 
     def _begin_extract(self, pose, k: int) -> None:
         """An obstacle is sealed on the cup: pull it straight back out of the shelf."""
@@ -553,6 +571,9 @@ class ScriptedExpert:
                      0.3 if self.phase in ("retract", "home", "extract", "drop") else 1.5,
                      obj0=obj0, shove_weight=self.shove_weight if self.phase == "push" else 0.0)
             self.n_evals += 1
+            if c.held > 0 and self.phase == "push" and self.extraction_forbidden():
+                c.violation += 1.0   # it would seal an obstacle that may not be pulled out
+                c.feasible = False
             if c.feasible and c.label == self.last_label:
                 c.score += 0.002  # hysteresis against left/right dithering
             if c.feasible and c.progress > c.accept:

@@ -7,8 +7,9 @@ new phase then gets the same tick, so one chunk may pass through several phases 
 target that seals while pushing: push -> retract). The phase names are the strings the
 expert logs in ``events``::
 
-    plan -> push -> retract -> home -> release              (the target)
+    plan -> push -> retract -> home [-> settle] -> release  (the target)
     push -> extract -> drop -> release_obstacle -> reenter  (an obstacle pulled out)
+    push -> let_go -> push                                   (an obstacle let go in place)
     push | retract | home | extract | drop -> reenter -> push
     push | reenter -> give_up                                (a hopeless episode)
 """
@@ -90,7 +91,11 @@ class Push(Phase):
             ex.stall = 0
             return None
         if tick.held_obs > 0:
-            ex._begin_extract(pose, tick.held_obs)
+            if ex.extraction_forbidden():
+                ex._set_phase("let_go")
+                ex.release_chunks = 0
+            else:
+                ex._begin_extract(pose, tick.held_obs)
             return None
         if self.gives_up(ex, tick):
             return None
@@ -174,6 +179,20 @@ class ReleaseObstacle(Phase):
         return ex._hold(pose, suction=False)
 
 
+class LetGo(Phase):
+    """An obstacle sealed on the cup while none may be pulled out (``release_sealed``):
+    suction off where it is and hold until it has let go, then push on."""
+
+    name = "let_go"
+
+    def step(self, ex, tick):
+        if ex.release_chunks >= 1 and tick.held_obs < 0:
+            ex._set_phase("push")
+            return None
+        ex.release_chunks += 1
+        return ex._hold(tick.pose, suction=False)
+
+
 class Retract(Phase):
     """The target sealed: pull it back along the line out of the shelf."""
 
@@ -200,12 +219,30 @@ class Home(Phase):
 
     def step(self, ex, tick):
         if at_home(tick.tcp) and tick.priv["target_held"]:
-            ex._set_phase("release")
+            ex._set_phase("settle" if ex.home_dwell_chunks > 0 else "release")
+            ex.settle_chunks = 0
             return None
         if not tick.priv["target_held"]:
             ex._begin_reentry(tick.pose)
             return None
         return ex._search(tick.env, tick.pose, tick.priv, True, 0).actions
+
+
+class Settle(Phase):
+    """At home with the target held: hold it still at HOME_POSE for ``home_dwell_s`` (whole
+    chunks), then release."""
+
+    name = "settle"
+
+    def step(self, ex, tick):
+        if not tick.priv["target_held"]:
+            ex._begin_reentry(tick.pose)
+            return None
+        if ex.settle_chunks >= ex.home_dwell_chunks:
+            ex._set_phase("release")
+            return None
+        ex.settle_chunks += 1
+        return ex._hold_home(suction=True)
 
 
 class Release(Phase):
@@ -229,6 +266,6 @@ class GiveUp(Phase):
 
 
 PHASES: dict[str, Phase] = {p.name: p for p in (Plan(), Push(), Reenter(), Extract(), Drop(),
-                                                 ReleaseObstacle(), Retract(), Home(), Release(),
-                                                 GiveUp())}
+                                                 ReleaseObstacle(), LetGo(), Retract(), Home(),
+                                                 Settle(), Release(), GiveUp())}
 """Every phase by the name the expert logs."""

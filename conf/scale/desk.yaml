@@ -10,7 +10,7 @@ task:
   # Departure 1, scene density: 16-20 obstacles per shelf instead of the paper's 25-28, so
   # that demonstrations are short enough to collect (and episodes to evaluate) on 2 cores.
   # Demonstrations, learning curve and evaluation all use this density.
-  dataset_path: data/${task.name}_desk_k1000_dart/demos.zarr
+  dataset_path: data/${task.name}_desk_k1000_dart_dwell/demos.zarr
   env:
     n_obstacles: [16, 20]
     # Departure 7, arm stiffness: the simulated arm's Cartesian TCP stiffness is 1000 N/m
@@ -24,6 +24,15 @@ task:
   # buffer records the expert's own commands, so the demonstrations show how to recover from
   # the few-millimetre errors a learned policy makes (docs/sim.md, "Perturbed demonstrations").
   collect_perturbation: {p_chunk: 0.4, sigma: 0.008, max_offset: 0.016}
+  # Departure 10, what the expert demonstrates: it never carries an obstacle (none is pulled
+  # out; one sealed by accident is let go where it is) and it holds the retrieved target still
+  # at home for 1.6 s before the release. With obstacles carried to drop slots beside home
+  # and a release at the first step within 3 cm of home, the desk policies that retrieved the
+  # target carried it on past home to the workspace edge and held it there until the timeout.
+  agent:
+    max_extract: 0
+    release_sealed: true
+    home_dwell_s: 1.6
 data:
   batch_size: 64               # the paper's batch
 training:

@@ -1,7 +1,7 @@
 task:
   name: sim_cabinet
   source: sim
-  dataset_path: /work/main/data/sim_cabinet_desk_k1000_dart/demos.zarr
+  dataset_path: /work/main/data/sim_cabinet_desk_k1000_dart_dwell/demos.zarr
   n_demos: 100
   n_val_demos: 10
   collect_workers: 2
@@ -18,6 +18,9 @@ task:
       damping_lin: 87.0
   agent:
     _target_: forcediff.sim.expert.ScriptedExpert
+    max_extract: 0
+    release_sealed: true
+    home_dwell_s: 1.6
   collect_perturbation:
     p_chunk: 0.4
     sigma: 0.008
@@ -131,5 +134,5 @@ distributed:
   timeout_s: 7200
   find_unused_parameters: false
 seed: 0
-resume: true
+resume: false
 run_dir: /work/main/outputs/ablation_desk/train/wrench_tactile

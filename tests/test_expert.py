@@ -13,7 +13,7 @@ import pytest
 from forcediff.analysis.reactions import failed_reactions
 from forcediff.rollout import Agent, run_episode
 from forcediff.safety import Outcome
-from forcediff.schema import ACTION_DIM, quat_to_yaw
+from forcediff.schema import ACTION_DIM, CONTROL_DT, quat_to_yaw
 from forcediff.sim.expert_geometry import Path, corridor_cost, grasp_pose, insertion_lines
 from forcediff.sim.expert_search import chunk_actions
 from forcediff.task import eval_seed
@@ -344,7 +344,7 @@ def test_home_dwell_holds_the_target_still_at_home_before_the_release():
     assert [p for _, p in agent.events][-3:] == ["home", "settle", "release"]
     assert times["release"] - times["settle"] == pytest.approx(1.6, abs=1e-6)
     assert r.success_time == pytest.approx(times["release"], abs=0.11)
-    step = round(times["settle"] / 0.1)
+    step = round(times["settle"] / CONTROL_DT)
     dwell = r.episode["action"][step:step + 16]
     np.testing.assert_allclose(dwell[:, 0:3], np.repeat(HOME_POSE[None, 0:3], 16, axis=0))
     assert np.all(dwell[:, 7] == 1.0)                        # suction on while it dwells
@@ -412,10 +412,8 @@ def test_lookahead_rejects_motions_that_seal_an_obstacle_that_may_not_be_pulled_
         agent._plan(info["privileged"])
         agent.cmd = pose.copy()
         seen.clear()
-        with env.lookahead():
-            chosen[release] = agent._search(env, pose, info["privileged"], True, None)
+        chosen[release] = agent._search(env, pose, info["privileged"], True, None)
         sealing = [c for c in seen if c.held > 0]
-        assert sealing, "the scene must offer candidates that seal the box"
-        if release:
-            assert not any(c.feasible for c in sealing)
+        # without release_sealed some sealing motion is feasible; with it, none is
+        assert any(c.feasible for c in sealing) != release, [(c.label, c.feasible) for c in sealing]
     assert chosen[True].held <= 0

@@ -164,19 +164,27 @@ class Drop(Phase):
         return ex._search(tick.env, tick.pose, tick.priv, True, ex.extract_k).actions
 
 
+def suction_off_until_let_go(ex, tick: Tick) -> np.ndarray | None:
+    """One chunk of letting an obstacle go: suction off with the TCP held (the chunk), or
+    None once at least one such chunk has passed and the cup holds no obstacle. The phase
+    that starts letting go sets ``ex.release_chunks = 0``."""
+    if ex.release_chunks >= 1 and tick.held_obs < 0:
+        return None
+    ex.release_chunks += 1
+    return ex._hold(tick.pose, suction=False)
+
+
 class ReleaseObstacle(Phase):
     """Suction off and hold until the obstacle has let go, then in again on the best line."""
 
     name = "release_obstacle"
 
     def step(self, ex, tick):
-        pose = tick.pose
-        if ex.release_chunks >= 1 and tick.held_obs < 0:
+        chunk = suction_off_until_let_go(ex, tick)
+        if chunk is None:
             # slide out sideways behind the put-down object, then to the next entry
-            ex._begin_reentry(pose, fresh=True, via=(pose[0] - 0.005, 0.0))
-            return None
-        ex.release_chunks += 1
-        return ex._hold(pose, suction=False)
+            ex._begin_reentry(tick.pose, fresh=True, via=(tick.pose[0] - 0.005, 0.0))
+        return chunk
 
 
 class LetGo(Phase):
@@ -186,11 +194,10 @@ class LetGo(Phase):
     name = "let_go"
 
     def step(self, ex, tick):
-        if ex.release_chunks >= 1 and tick.held_obs < 0:
+        chunk = suction_off_until_let_go(ex, tick)
+        if chunk is None:
             ex._set_phase("push")
-            return None
-        ex.release_chunks += 1
-        return ex._hold(tick.pose, suction=False)
+        return chunk
 
 
 class Retract(Phase):

@@ -135,6 +135,18 @@ def test_streaming_epoch_yields_every_window_once_and_resumes(buffer):
         torch.testing.assert_close(a["action"], b["action"])
 
 
+def test_streaming_and_in_memory_windows_agree_with_pad_after(buffer):
+    """pad_after = horizon - n_obs_steps: one window per step (its current frame), on both paths."""
+    from forcediff.data.replay_buffer import ReplayBuffer
+
+    full = SequenceDataset(buffer, keys=["action"], pad_after=14)
+    assert len(full) == ReplayBuffer.open(buffer).n_steps
+    sl = StreamingLoader(buffer, batch_size=7, episodes_per_block=2, keys=["action"], seed=1, pad_after=14)
+    assert _window_set(list(sl)) == _window_set([full.get_batch(np.arange(len(full)))])
+    val = SequenceDataset(buffer, keys=["action"], split="train", val_ratio=0.3, pad_after=14)
+    assert val.get_validation_dataset().sampler.pad_after == 14
+
+
 def test_streaming_ranks_get_disjoint_episodes_and_equal_batch_counts(buffer):
     loaders = [StreamingLoader(buffer, batch_size=4, episodes_per_block=2, keys=["action"], seed=0,
                                rank=r, world_size=2, drop_last=True) for r in range(2)]

@@ -3,16 +3,17 @@
 import numpy as np
 import pytest
 
-from forcediff.data.sampler import BatchSampler, SequenceSampler, split_episodes
+from forcediff.data.sampler import BatchSampler, SequenceSampler, split_episodes, windows_per_episode
 
 
-def _brute_force(lengths, horizon, n_obs, n_act, data, mask=None):
+def _brute_force(lengths, horizon, n_obs, n_act, data, mask=None, pad_after=None):
     """Reference: every window by explicit loops and clamping, per Diffusion Policy."""
     out = []
     start = 0
+    pad = n_act - 1 if pad_after is None else pad_after
     for e, L in enumerate(lengths):
         if mask is None or mask[e]:
-            for t0 in range(-(n_obs - 1), L - horizon + (n_act - 1) + 1):
+            for t0 in range(-(n_obs - 1), L - horizon + pad + 1):
                 w = {}
                 for k, v in data.items():
                     T = horizon if k == "action" else n_obs
@@ -56,6 +57,39 @@ def test_padding_is_edge_repetition_of_the_paper_geometry():
     last = s.sample_sequence(len(s) - 1, {"action": step, "tcp_pose": step})
     np.testing.assert_array_equal(last["tcp_pose"].ravel(), [11, 12])
     np.testing.assert_array_equal(last["action"].ravel(), list(range(11, 20)) + [19] * 7)
+
+
+@pytest.mark.parametrize("horizon, n_obs, n_act, pad", [(16, 2, 8, 14), (10, 3, 4, 0), (8, 1, 8, 5)])
+def test_pad_after_windows_match_brute_force(horizon, n_obs, n_act, pad):
+    rng = np.random.default_rng(1)
+    lengths = [30, 9, 16, 3, 25]
+    n = sum(lengths)
+    data = {"action": rng.normal(size=(n, 8)), "wrench": np.arange(n * 6).reshape(n, 6)}
+    s = SequenceSampler(np.cumsum(lengths), horizon, n_obs, n_act, pad_after=pad)
+    ref = _brute_force(lengths, horizon, n_obs, n_act, data, pad_after=pad)
+    assert len(s) == len(ref) == windows_per_episode(lengths, horizon, n_obs, n_act, pad).sum()
+    batch = s.sample_batch(np.arange(len(s)), data)
+    for i, w in enumerate(ref):
+        for k in data:
+            np.testing.assert_array_equal(batch[k][i], w[k])
+
+
+def test_largest_pad_after_makes_the_last_step_a_current_frame():
+    """pad_after = horizon - n_obs_steps: the last window's current frame is the episode's last
+    step and its actions are the last one repeated; with the default the last step is only the
+    last executed action of one window."""
+    L = 20
+    step = np.arange(L, dtype=float)[:, None]
+    default, full = SequenceSampler([L]), SequenceSampler([L], pad_after=14)
+    assert len(full) == L and len(default) == L - 7
+    last = full.sample_sequence(len(full) - 1, {"action": step, "tcp_pose": step})
+    np.testing.assert_array_equal(last["tcp_pose"].ravel(), [18, 19])
+    np.testing.assert_array_equal(last["action"].ravel(), [18, 19] + [19] * 14)
+    executed = default.sample_batch(np.arange(len(default)), {"action": step})["action"][:, 1:9, 0]
+    assert np.sum(executed == L - 1) == 1
+    for bad in (15, -1, 2.5):
+        with pytest.raises(ValueError, match="pad_after"):
+            SequenceSampler([L], pad_after=bad)
 
 
 def test_impossible_geometry_rejected():

@@ -354,6 +354,35 @@ def test_home_dwell_holds_the_target_still_at_home_before_the_release():
         ScriptedExpert(home_dwell_s=-1.0)
 
 
+def test_home_lift_raises_the_target_over_the_dwell_and_releases_at_its_top():
+    """``home_lift_m``: the dwell's commanded height rises linearly to HOME_POSE's + the lift
+    at the dwell's last step, the release is commanded at that height, at home; success."""
+    from forcediff.sim.env import CabinetEnv
+    from forcediff.sim.expert import ScriptedExpert
+    from forcediff.task import HOME_POSE, at_home
+
+    empty = CabinetEnv(sensor_noise=True, camera=False, n_obstacles=(0, 0))
+    try:
+        agent = ScriptedExpert(env=empty, home_dwell_s=1.6, home_lift_m=0.015)
+        r = run_episode(empty, agent, seed=eval_seed(0))
+    finally:
+        empty.close()
+    assert r.outcome == Outcome.SUCCESS, r.outcome
+    step = round({phase: t for t, phase in agent.events}["settle"] / CONTROL_DT)
+    act, tcp = r.episode["action"], r.episode["tcp_pose"]
+    lift = HOME_POSE[2] + 0.015 * np.arange(1, 17) / 16
+    np.testing.assert_allclose(act[step:step + 16, 2], lift, atol=1e-7)
+    np.testing.assert_allclose(act[step:step + 16, 0:2], np.repeat(HOME_POSE[None, 0:2], 16, axis=0))
+    assert np.all(act[step:step + 16, 7] == 1.0)
+    release = act[step + 16]
+    assert release[7] == 0.0 and release[2] == pytest.approx(HOME_POSE[2] + 0.015, abs=1e-7)
+    assert tcp[step + 16, 2] > HOME_POSE[2] + 0.008 and at_home(tcp[step + 16])   # lifted, at home
+    for bad in ({"home_lift_m": 0.03, "home_dwell_s": 1.6}, {"home_lift_m": -0.001, "home_dwell_s": 1.6},
+                {"home_lift_m": 0.01}):
+        with pytest.raises(ValueError, match="home_lift_m"):
+            ScriptedExpert(**bad)
+
+
 def _let_go_tick(held_obs: int):
     from forcediff.sim.expert_phases import Tick
 

@@ -11,13 +11,17 @@ from forcediff.collect import collect_demos
 from forcediff.data.replay_buffer import ReplayBuffer
 from forcediff.rollout import run_episode
 from forcediff.sim.perturbation import (
+    OVERSHOOT_ZONE,
     PERTURBATION_SALT,
     Perturbation,
     PerturbedExecution,
+    carrying_to_home,
     offset_ramp,
     perturbed_env_spec,
     sample_offset,
+    sample_overshoot,
 )
+from forcediff.task import HOME_POS_TOL, HOME_POSE, at_home, train_seed
 
 ENV = {"_target_": "_trace_env.ForceTraceEnv", "success_every": 1, "success_step": 40,
        "max_steps": 60}
@@ -49,8 +53,70 @@ def test_offsets_follow_p_chunk_and_the_clip():
     assert got == want and 90 < got < 150
 
 
+def test_overshoot_offsets_point_out_along_x_within_the_range():
+    rng = np.random.default_rng(1)
+    assert not np.any(sample_overshoot(rng, Perturbation(p_overshoot=0.0)))
+    cfg = Perturbation(p_overshoot=1.0, overshoot_min=0.03, overshoot_max=0.08)
+    d = np.array([sample_overshoot(rng, cfg) for _ in range(300)])
+    assert np.all(d[:, 1] == 0.0) and np.all((-0.08 <= d[:, 0]) & (d[:, 0] <= -0.03))
+    assert d[:, 0].std() > 0.01          # spread over the range, not one value
+    # the share of offset episodes matches a brute-force count on the same generator
+    cfg = Perturbation(p_overshoot=0.5)
+    a, b = np.random.default_rng(9), np.random.default_rng(9)
+    got = sum(bool(np.any(sample_overshoot(a, cfg))) for _ in range(200))
+    want = 0
+    for _ in range(200):
+        if b.random() < 0.5:
+            want += 1
+            b.uniform()
+    assert got == want and 70 < got < 130
+
+
+def test_the_carry_to_home_is_its_last_stretch_with_the_target_held():
+    home = HOME_POSE.copy()
+    def at(x, y=0.0):
+        p = home.copy()
+        p[0:2] = (x, y)
+        return p
+    assert carrying_to_home(at(HOME_POSE[0] + OVERSHOOT_ZONE - 0.005), True)
+    assert not carrying_to_home(at(HOME_POSE[0] + OVERSHOOT_ZONE + 0.005), True)   # still further in
+    assert not carrying_to_home(at(HOME_POSE[0] + 0.01), True)                      # at home
+    assert carrying_to_home(at(HOME_POSE[0] + 0.01, 0.08), True)                    # beside home
+    assert carrying_to_home(at(-0.19), True)                                        # past home
+    assert not carrying_to_home(at(-0.08), False)                                   # nothing held
+
+
+def test_an_overshoot_passes_home_with_the_target_and_the_expert_brings_it_back():
+    """MuJoCo, empty shelf, the expert with its home dwell: the offset chunk carries the TCP past
+    home; the recorded commands there lead back to home, and the episode still ends in success
+    with the release at home."""
+    from forcediff.rollout import Outcome
+    from forcediff.sim.env import CabinetEnv
+    from forcediff.sim.expert import ScriptedExpert
+
+    env = PerturbedExecution(CabinetEnv(sensor_noise=True, camera=False, n_obstacles=(0, 0),
+                                        physics={"kp_lin": 1000.0, "damping_lin": 87.0}),
+                             p_chunk=0.0, p_overshoot=1.0, overshoot_min=0.07, overshoot_max=0.08)
+    try:
+        agent = ScriptedExpert(env=env.unwrapped, home_dwell_s=1.6)
+        r = run_episode(env, agent, seed=train_seed(0))
+    finally:
+        env.close()
+    assert r.outcome == Outcome.SUCCESS, r.outcome
+    k = env.overshoot_chunk
+    assert k is not None and -0.08 <= env.executed_offsets[k][0] <= -0.07
+    assert sum(bool(np.any(o)) for o in env.executed_offsets) == 1        # one chunk per episode
+    tcp, act = r.episode["tcp_pose"], r.episode["action"]
+    assert tcp[8 * k, 0] < HOME_POSE[0] + OVERSHOOT_ZONE and not at_home(tcp[8 * k])
+    far = int(np.argmin(tcp[:, 0]))
+    assert tcp[far, 0] < HOME_POSE[0] - HOME_POS_TOL and act[far, 7] == 1.0   # past home, held
+    assert act[far, 0] > tcp[far, 0]                                    # ... the command leads back
+    assert at_home(tcp[-1]) and act[-1, 7] == 0.0
+
+
 @pytest.mark.parametrize("bad", [{"p_chunk": 1.5}, {"sigma": -0.001}, {"max_offset": float("nan")},
-                                 {"chunk": 0}])
+                                 {"chunk": 0}, {"p_overshoot": -0.1},
+                                 {"overshoot_min": 0.05, "overshoot_max": 0.03}])
 def test_bad_settings_are_refused(bad):
     with pytest.raises(ValueError, match="perturbation"):
         Perturbation(**bad)
@@ -89,7 +155,8 @@ def test_collection_records_the_settings(tmp_path):
                   perturbation={"p_chunk": 1.0, "sigma": 0.003})
     buf = ReplayBuffer.open(out, mode="r")
     meta = buf.episode_meta(0)
-    assert meta["perturbation"] == {"p_chunk": 1.0, "sigma": 0.003, "max_offset": 0.012, "chunk": 8}
+    assert meta["perturbation"] == {"p_chunk": 1.0, "sigma": 0.003, "max_offset": 0.012, "chunk": 8,
+                                    "p_overshoot": 0.0, "overshoot_min": 0.03, "overshoot_max": 0.08}
     ep = buf.get_episode(1)
     assert not np.allclose(ep["tcp_pose"][1:, 0], ep["action"][:-1, 0])
     plain = tmp_path / "plain.zarr"

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from forcediff.data.replay_buffer import ReplayBuffer
-from forcediff.data.sampler import BatchSampler, SequenceSampler, split_episodes
+from forcediff.data.sampler import BatchSampler, SequenceSampler, split_episodes, windows_per_episode
 from forcediff.schema import HORIZON, N_ACTION_STEPS, N_OBS_STEPS
 
 
@@ -56,6 +56,7 @@ class SequenceDataset(torch.utils.data.Dataset):
         source: a :class:`ReplayBuffer` or its path.
         horizon, n_obs_steps, n_action_steps: window geometry (paper: 16, 2, 8).
         keys: data keys to yield (default: all keys of the buffer).
+        pad_after: padded steps after each episode (:class:`~forcediff.data.sampler.SequenceSampler`).
         split: 'train', 'val' or 'all' episodes, from :func:`split_episodes`
             (``val_ratio``, ``split_seed``); or pass ``episode_mask`` directly.
         in_memory: copy the selected keys into RAM once (fast) or read from zarr per request.
@@ -68,7 +69,8 @@ class SequenceDataset(torch.utils.data.Dataset):
     def __init__(self, source, horizon: int = HORIZON, n_obs_steps: int = N_OBS_STEPS,
                  n_action_steps: int = N_ACTION_STEPS, keys: Iterable[str] | None = None,
                  split: str = "all", val_ratio: float = 0.0, split_seed: int = 0,
-                 episode_mask=None, in_memory: bool = True, extra: Mapping[str, np.ndarray] | None = None):
+                 episode_mask=None, in_memory: bool = True, extra: Mapping[str, np.ndarray] | None = None,
+                 pad_after: int | None = None):
         if split not in ("train", "val", "all"):
             raise ValueError(f"split must be 'train', 'val' or 'all', got {split!r}")
         self.buffer = _open(source)
@@ -76,7 +78,8 @@ class SequenceDataset(torch.utils.data.Dataset):
         missing = [k for k in self.keys if k not in self.buffer]
         if missing:
             raise KeyError(f"replay buffer {self.buffer.path} has no key(s) {missing}")
-        self._geometry = dict(horizon=horizon, n_obs_steps=n_obs_steps, n_action_steps=n_action_steps)
+        self._geometry = dict(horizon=horizon, n_obs_steps=n_obs_steps, n_action_steps=n_action_steps,
+                              pad_after=pad_after)
         self._split = dict(val_ratio=val_ratio, split_seed=split_seed)
         self.episode_mask = _episode_mask(self.buffer, split, val_ratio, split_seed, episode_mask)
         self.sampler = SequenceSampler(self.buffer.episode_ends, episode_mask=self.episode_mask,
@@ -188,19 +191,20 @@ class StreamingLoader:
                  n_obs_steps: int = N_OBS_STEPS, n_action_steps: int = N_ACTION_STEPS,
                  keys: Iterable[str] | None = None, split: str = "all", val_ratio: float = 0.0,
                  split_seed: int = 0, episode_mask=None, seed: int = 0, drop_last: bool = False,
-                 rank: int = 0, world_size: int = 1, prefetch: bool = True):
+                 rank: int = 0, world_size: int = 1, prefetch: bool = True, pad_after: int | None = None):
         self.buffer = _open(source)
         self.prefetch = bool(prefetch)
         self.keys = tuple(keys or self.buffer.keys)
         self.batch_size, self.episodes_per_block = int(batch_size), int(episodes_per_block)
-        self.geometry = dict(horizon=horizon, n_obs_steps=n_obs_steps, n_action_steps=n_action_steps)
+        self.geometry = dict(horizon=horizon, n_obs_steps=n_obs_steps, n_action_steps=n_action_steps,
+                             pad_after=pad_after)
         mask = _episode_mask(self.buffer, split, val_ratio, split_seed, episode_mask)
         self.episodes = np.flatnonzero(mask)
         self.seed, self.drop_last, self.rank, self.world_size = int(seed), bool(drop_last), rank, world_size
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} outside world_size {world_size}")
         lengths = self.buffer.episode_lengths()
-        self._windows = np.maximum(0, lengths - horizon + n_obs_steps + n_action_steps - 1)
+        self._windows = windows_per_episode(lengths, **self.geometry)
         self.epoch, self.position = 0, 0
 
     def _plan(self, epoch: int, rank: int) -> list[tuple[np.ndarray, int]]:

@@ -2,11 +2,18 @@
 resumable, shardable batch-index sampler (BatchSampler).
 
 A window of ``horizon`` steps starts at episode-relative step t0 ∈ [−pad_before,
-L − horizon + pad_after] with pad_before = n_obs_steps − 1 and pad_after =
+L − horizon + pad_after] with pad_before = n_obs_steps − 1 and, by default, pad_after =
 n_action_steps − 1 (Diffusion Policy's padding); steps outside [0, L) repeat the episode's
-first / last frame. Observation keys read only the window's first ``n_obs_steps`` frames,
-``action`` all ``horizon``: obs frame j and action j share time step t0 + j, so the actions
-executed after an inference are ``action[:, n_obs_steps - 1 : n_obs_steps - 1 + n_action_steps]``.
+first / last frame. With the default the last window's current frame is step L − 8, so an
+episode's last seven steps are never a window's current step and its last action is only ever
+the last executed action of one window. ``pad_after = horizon − n_obs_steps`` (the largest)
+lets windows start up to the episode's last step (current frame L − 1, the actions after it
+padded with the last one), so what the demonstrations do at their very end (the expert's
+release) is learned from the states where it happens.
+
+Observation keys read only the window's first ``n_obs_steps`` frames, ``action`` all
+``horizon``: obs frame j and action j share time step t0 + j, so the actions executed after an
+inference are ``action[:, n_obs_steps - 1 : n_obs_steps - 1 + n_action_steps]``.
 """
 
 from __future__ import annotations
@@ -34,6 +41,25 @@ def split_episodes(n_episodes: int, val_ratio: float = 0.0, seed: int = 0) -> tu
     return ~val, val
 
 
+def resolve_pad_after(pad_after: int | None, horizon: int = HORIZON, n_obs_steps: int = N_OBS_STEPS,
+                      n_action_steps: int = N_ACTION_STEPS) -> int:
+    """``pad_after`` (None = ``n_action_steps - 1``, Diffusion Policy's), checked against
+    0 .. ``horizon - n_obs_steps`` (beyond it a window's current frame would lie past the end)."""
+    if pad_after is None:
+        return n_action_steps - 1
+    if int(pad_after) != pad_after or not 0 <= pad_after <= horizon - n_obs_steps:
+        raise ValueError(f"pad_after must be an integer in [0, {horizon - n_obs_steps}] "
+                         f"(horizon - n_obs_steps), got {pad_after}")
+    return int(pad_after)
+
+
+def windows_per_episode(lengths, horizon: int = HORIZON, n_obs_steps: int = N_OBS_STEPS,
+                        n_action_steps: int = N_ACTION_STEPS, pad_after: int | None = None) -> np.ndarray:
+    """Number of windows of each episode of ``lengths`` (n_episodes,) steps."""
+    pad = resolve_pad_after(pad_after, horizon, n_obs_steps, n_action_steps)
+    return np.maximum(0, np.asarray(lengths, dtype=np.int64) - horizon + n_obs_steps + pad)
+
+
 class SequenceSampler:
     """All padded windows of the selected episodes, with vectorised gathering.
 
@@ -42,13 +68,16 @@ class SequenceSampler:
         horizon, n_obs_steps, n_action_steps: window geometry (defaults: the paper's 16, 2, 8).
         episode_mask: optional boolean (n_episodes,) selecting the episodes to sample.
         key_horizons: steps read per key (default: ``action`` -> horizon, others -> n_obs_steps).
+        pad_after: padded steps after each episode's end (default ``n_action_steps - 1``; at
+            most ``horizon - n_obs_steps``, which makes the episode's last step a window's
+            current step; see the module docstring).
     Attributes:
         indices: (n_windows, 3) int64 rows (episode start step, episode length, t0).
     """
 
     def __init__(self, episode_ends, horizon: int = HORIZON, n_obs_steps: int = N_OBS_STEPS,
                  n_action_steps: int = N_ACTION_STEPS, episode_mask=None,
-                 key_horizons: Mapping[str, int] | None = None):
+                 key_horizons: Mapping[str, int] | None = None, pad_after: int | None = None):
         if not 1 <= n_obs_steps <= horizon or not 1 <= n_action_steps <= horizon - n_obs_steps + 1:
             raise ValueError(f"impossible window: horizon={horizon}, n_obs_steps={n_obs_steps}, "
                              f"n_action_steps={n_action_steps} (need n_obs + n_act - 1 <= horizon)")
@@ -63,7 +92,8 @@ class SequenceSampler:
         if episode_mask.shape != ends.shape:
             raise ValueError(f"episode_mask shape {episode_mask.shape} != ({len(ends)},)")
         self.horizon, self.n_obs_steps, self.n_action_steps = horizon, n_obs_steps, n_action_steps
-        self.pad_before, self.pad_after = n_obs_steps - 1, n_action_steps - 1
+        self.pad_before = n_obs_steps - 1
+        self.pad_after = resolve_pad_after(pad_after, horizon, n_obs_steps, n_action_steps)
         self.key_horizons = dict(key_horizons or {})
         self.episode_mask = episode_mask
         rows = []

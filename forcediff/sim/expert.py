@@ -37,8 +37,9 @@ Behaviour (the paper's criteria, with privileged state for deciding):
 6. **Grasp, retract, drop.** Near the target the suction is switched on; the cup seals
    (the pressure confirms, the lookahead predicts which object is held); the target is
    pulled back along the line (up to 5 cm/s) and carried to HOME_POSE with the same
-   lookahead (no candidate may break the seal), held still there for ``home_dwell_s``, then
-   released above the goal region.
+   lookahead (no candidate may break the seal), held still there for ``home_dwell_s`` (or
+   lifted steadily by ``home_lift_m`` over that time, so that the lift's height tells how
+   far the dwell has got), then released above the goal region.
 
 Each step above is a phase (:mod:`~forcediff.sim.expert_phases`, one small class each: plan,
 push, reenter, extract, drop, release_obstacle, let_go, retract, home, settle, release,
@@ -68,7 +69,7 @@ from forcediff.sim.expert_geometry import (
 from forcediff.sim.expert_phases import DROP_SLOTS, PHASES, RETRACT_X, Tick
 from forcediff.sim.expert_probe import probe_path
 from forcediff.sim.expert_search import WINDOW, Candidate, Limits, chunk_actions, evaluate
-from forcediff.task import HOME_POSE
+from forcediff.task import HOME_POS_TOL, HOME_POSE
 
 EXPERT_VERSION = "0.3"
 Z_TRAVEL: float = float(HOME_POSE[2])
@@ -125,6 +126,10 @@ class ScriptedExpert:
             cup never carries an obstacle. False: it is pulled out anyway (past the budget).
         home_dwell_s: s the held target is kept still at HOME_POSE before the release (whole
             0.8 s chunks; 0 = release as soon as the TCP is at home).
+        home_lift_m: during the dwell the commanded height rises linearly from HOME_POSE's
+            by this much (m) and reaches it at the dwell's last step; the release follows
+            at that height. The lift makes the dwell's progress observable (the TCP height),
+            where a still dwell looks the same at its first step and its last. 0 = still.
         grab_after: chunks without progress before trying to seal the obstacle in front.
         give_up_s: an episode whose target is neither held nor within 3 cm at this sim time
             is abandoned (back out, idle until the timeout; None: never). Too late for the
@@ -149,7 +154,7 @@ class ScriptedExpert:
                  grab_cost: float | None = None, fast_step: float = FAST_STEP,
                  probe_lines: int = PROBE_LINES, probe_chunks: int = PROBE_CHUNKS,
                  release_sealed: bool = False, home_dwell_s: float = 0.0,
-                 verbose: bool = False):
+                 home_lift_m: float = 0.0, verbose: bool = False):
         self.env = env
         if int(chunk) != WINDOW:
             raise ValueError(f"chunk must be {WINDOW} (the lookahead window), got {chunk}")
@@ -169,6 +174,12 @@ class ScriptedExpert:
         if home_dwell_s < 0:
             raise ValueError(f"home_dwell_s must be >= 0 s, got {home_dwell_s}")
         self.home_dwell_chunks = math.ceil(round(float(home_dwell_s) / (CONTROL_DT * self.chunk), 6))
+        if not (math.isfinite(home_lift_m) and 0.0 <= home_lift_m < HOME_POS_TOL):
+            raise ValueError(f"home_lift_m must be in [0, {HOME_POS_TOL}) m (the release must stay "
+                             f"at home), got {home_lift_m}")
+        if home_lift_m > 0 and self.home_dwell_chunks == 0:
+            raise ValueError("home_lift_m needs a dwell to lift over (home_dwell_s > 0)")
+        self.home_lift_m = float(home_lift_m)
         self.verbose = bool(verbose)
         self.reset(None)
 
@@ -600,6 +611,14 @@ class ScriptedExpert:
         self.hist_peak = np.r_[self.hist_peak, c.f_peak][-WINDOW:]
 
     # ---------------------------------------------------------------- outside the shelf
-    def _hold_home(self, suction: bool) -> np.ndarray:
-        a = make_action(HOME_POSE[0:3], 0.0, suction)
-        return np.repeat(a[None], self.chunk, axis=0)
+    def _hold_home(self, suction: bool, lift: np.ndarray | float = 0.0) -> np.ndarray:
+        """A chunk at HOME_POSE, raised by ``lift`` (m; a scalar or one per step)."""
+        lift = np.broadcast_to(np.asarray(lift, dtype=np.float64), (self.chunk,))
+        return np.stack([make_action(HOME_POSE[0:3] + np.r_[0.0, 0.0, h], 0.0, suction) for h in lift])
+
+    def dwell_lift(self, chunk_i: int) -> np.ndarray:
+        """The lift (m) commanded at each step of the dwell's ``chunk_i``-th chunk (0-based):
+        ``home_lift_m * (k + 1) / n`` at the dwell's step k of n, so the last step reaches it."""
+        n = self.home_dwell_chunks * self.chunk
+        k = chunk_i * self.chunk + np.arange(self.chunk)
+        return self.home_lift_m * (k + 1) / n

@@ -237,7 +237,7 @@ class Home(Phase):
 
 class Settle(Phase):
     """At home with the target held: hold it still at HOME_POSE for ``home_dwell_s`` (whole
-    chunks), then release."""
+    chunks; rising by ``home_lift_m`` over them), then release."""
 
     name = "settle"
 
@@ -249,16 +249,17 @@ class Settle(Phase):
             ex._set_phase("release")
             return None
         ex.settle_chunks += 1
-        return ex._hold_home(suction=True)
+        return ex._hold_home(suction=True, lift=ex.dwell_lift(ex.settle_chunks - 1))
 
 
 class Release(Phase):
-    """At home: suction off, hold still (the target drops into the goal region)."""
+    """At home (raised by ``home_lift_m``): suction off, hold still (the target drops into the
+    goal region)."""
 
     name = "release"
 
     def step(self, ex, tick):
-        return ex._hold_home(suction=False)
+        return ex._hold_home(suction=False, lift=ex.home_lift_m)
 
 
 class GiveUp(Phase):

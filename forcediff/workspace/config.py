@@ -106,6 +106,11 @@ class DataConfig:
     split_seed: int = 0
     in_memory: bool = True
     """Load the whole buffer into RAM (fast vectorised batches) instead of streaming from disk."""
+    pad_after: Optional[int] = None
+    """Padded steps after each episode's end (null = n_action_steps - 1, Diffusion Policy's; at
+    most horizon - n_obs_steps, which lets windows start up to an episode's last step so that
+    its final actions are learned from the states where they happen;
+    :class:`forcediff.data.sampler.SequenceSampler`)."""
 
 
 @dataclass

@@ -530,8 +530,9 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
     if extra is not None:
         policy.set_aux_label_stats(*training_steps(buffer, train_eps, extra[AUX_TARGET_KEY],
                                                    extra[AUX_VALID_KEY]))
-    train_data, val_data = make_datasets(buffer, train_eps, val_eps, policy, c.data.in_memory, extra)
-    normalizer = Normalizer().fit(normalizer_source(buffer, train_eps, policy))
+    train_data, val_data = make_datasets(buffer, train_eps, val_eps, policy, c.data.in_memory, extra,
+                                         pad_after=c.data.pad_after)
+    normalizer = Normalizer().fit(normalizer_source(buffer, train_eps, policy, pad_after=c.data.pad_after))
     policy.set_normalizer(normalizer)
     policy.to(dist.device)
 
@@ -876,11 +877,11 @@ def training_steps(buffer, episodes: list[int], *per_step: np.ndarray) -> list[n
 
 
 def make_datasets(buffer, train_eps: list[int], val_eps: list[int], policy, in_memory: bool,
-                  extra: dict[str, np.ndarray] | None = None):
+                  extra: dict[str, np.ndarray] | None = None, pad_after: int | None = None):
     """:class:`forcediff.data.dataset.SequenceDataset` over the training and validation
-    episodes, with the policy's window geometry. The training windows live in RAM when
-    ``in_memory``; validation (a few episodes) reads from the zarr store, so the buffer is
-    not copied twice. ``extra``: per-step arrays beside the buffer's keys (the auxiliary
+    episodes, with the policy's window geometry (and ``data.pad_after``). The training windows
+    live in RAM when ``in_memory``; validation (a few episodes) reads from the zarr store, so the
+    buffer is not copied twice. ``extra``: per-step arrays beside the buffer's keys (the auxiliary
     target labels), in both datasets."""
     from forcediff.data.dataset import SequenceDataset
     from forcediff.schema import ALL_FIELDS, HORIZON, N_ACTION_STEPS, N_OBS_STEPS
@@ -888,7 +889,7 @@ def make_datasets(buffer, train_eps: list[int], val_eps: list[int], policy, in_m
     keys = [k for k in ALL_FIELDS if k in buffer.keys]
     geo = dict(horizon=int(getattr(policy, "horizon", HORIZON)),
                n_obs_steps=int(getattr(policy, "n_obs_steps", N_OBS_STEPS)),
-               n_action_steps=int(getattr(policy, "n_action_steps", N_ACTION_STEPS)))
+               n_action_steps=int(getattr(policy, "n_action_steps", N_ACTION_STEPS)), pad_after=pad_after)
 
     def mask(eps):
         m = np.zeros(buffer.n_episodes, dtype=bool)
@@ -902,7 +903,8 @@ def make_datasets(buffer, train_eps: list[int], val_eps: list[int], policy, in_m
     return train, val
 
 
-def normalizer_source(buffer, episodes: list[int], policy=None) -> dict[str, np.ndarray]:
+def normalizer_source(buffer, episodes: list[int], policy=None, pad_after: int | None = None
+                      ) -> dict[str, np.ndarray]:
     """Every step of ``episodes`` for the fitted (low-dim) keys, key -> (N, ...), for
     ``Normalizer.fit``: the normaliser sees the training episodes only.
 
@@ -921,7 +923,7 @@ def normalizer_source(buffer, episodes: list[int], policy=None) -> dict[str, np.
         return src
     ends = np.cumsum([len(p[ACTION_KEY]) for p in parts])
     sampler = SequenceSampler(ends, horizon=policy.horizon, n_obs_steps=policy.n_obs_steps,
-                              n_action_steps=policy.n_action_steps)
+                              n_action_steps=policy.n_action_steps, pad_after=pad_after)
     windows = sampler.sample_batch(np.arange(len(sampler)), src, keys=(ACTION_KEY, "tcp_pose"))
     target = policy.action_target(torch.from_numpy(windows[ACTION_KEY]).double(),
                                   torch.from_numpy(windows["tcp_pose"]).double())

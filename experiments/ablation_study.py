@@ -488,7 +488,9 @@ def shipped_policy(opts: dict, rd: Path, st) -> Path:
 
 
 def evaluation_jobs(opts: dict, task: dict, num_epochs: int, eval_o: list[str]):
-    """PolicyJobs of every finished policy selected, and the expert."""
+    """PolicyJobs of every finished policy selected, and the expert (identified by its settings,
+    so that records of an expert with other settings are evaluated again)."""
+    from forcediff.analysis.records import json_safe
     from forcediff.workspace.evaluate import PolicyJob, checkpoint_jobs
 
     jobs = []
@@ -523,7 +525,7 @@ def evaluation_jobs(opts: dict, task: dict, num_epochs: int, eval_o: list[str]):
                 EXPERT,
                 opts["out"] / EVAL_DIR / EXPERT,
                 spec,
-                {"checkpoint": spec["_target_"], "modalities": {}, "epoch": -1},
+                {"checkpoint": spec["_target_"], "modalities": {}, "epoch": -1, "agent": json_safe(spec)},
             )
         )
     return jobs

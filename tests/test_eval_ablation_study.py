@@ -221,6 +221,11 @@ def test_missing_scenes_are_evaluated_and_half_trained_policies_wait(study, tmp_
     assert recorded_scenes(jobs["baseline"], range(4)) == [0, 1, 2]  # scene 3 still to do
     (jobs["wrench"].out / "episodes" / "episode_0001.npz").unlink()  # a killed evaluation
     assert recorded_scenes(jobs["wrench"], range(3)) == [0, 2]
+    # an expert with other settings is a different evaluation: its scenes are not recorded
+    other = {**TASK, "agent": {**TASK["agent"], "home_dwell_s": 1.6, "home_lift_m": 0.015}}
+    moved = [j for j in study.evaluation_jobs(opts, other, 8, []) if j.name == "expert"]
+    assert recorded_scenes(jobs["expert"], range(3)) == [0, 1, 2]
+    assert recorded_scenes(moved[0], range(3)) == []
     fake_run(study.run_dir(opts, "tactile"), epoch=5)  # half-trained: not evaluated
     assert "tactile" not in {j.name for j in study.evaluation_jobs(opts, TASK, 8, [])}
     sel = study.parse_args(["scale=desk", "only=evaluate:expert"])[0]["selection"]
@@ -281,7 +286,7 @@ def test_report_writes_every_file_from_synthetic_records(tmp_path):
     assert "| wrench_tactile | 6 |" in md and "What it implies" in md and "eval_seed` indices 0–99" in md
     assert "| wrench | 8 / 8 | 3200 | 1.10 |" in md and "python train.py x" in md
     wins = sum(r.outcome == "success" for r in records["wrench_tactile"])
-    assert f"| wrench_tactile | 6 | – | – | – | {wins} |" in md     # synthetic records: no grasp traces
+    assert f"| wrench_tactile | 6 | – | – | – | – | {wins} |" in md     # synthetic records: no grasp traces
 
 
 def test_report_names_what_is_missing(tmp_path):

@@ -344,8 +344,8 @@ def _run_slots(envs_per_worker: int, report: Callable[[dict], None] | None = Non
 
 
 def episode_recorded(job: PolicyJob, index: int, max_steps) -> bool:
-    """A finished record of this scene, same checkpoint (content id where known) and step
-    limit, already exists."""
+    """A finished record of this scene, same checkpoint (content id where known; for a job
+    whose meta names an ``agent`` spec, the same spec) and step limit, already exists."""
     p = episode_path(job.out, index)
     if not p.exists():
         return False
@@ -357,6 +357,8 @@ def episode_recorded(job: PolicyJob, index: int, max_steps) -> bool:
         same = r.meta["checkpoint_id"] == job.meta["checkpoint_id"]
     else:  # a record of an older forcediff (no content id): prepare_output checked its path
         same = r.meta.get("checkpoint") == job.meta.get("checkpoint")
+    if "agent" in job.meta:   # a scripted agent: its settings are its identity
+        same = same and r.meta.get("agent") == job.meta["agent"]
     return same and r.meta.get("max_steps") == max_steps
 
 

@@ -4,7 +4,7 @@
 
 Each DIR is one policy's evaluation folder (``DIR/episodes/*.npz``, as ``eval.py`` writes it).
 Prints, per folder, how many episodes sealed the cup on something, held the target, carried it
-out of the shelf, and succeeded.
+out of the shelf, held it at home, and succeeded.
 """
 
 from __future__ import annotations

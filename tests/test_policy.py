@@ -279,6 +279,18 @@ def test_relative_action_position_adds_back_the_current_tcp_position(episode):
         DiffusionPolicy(ABLATIONS["baseline"], action_position="delta", **TINY)
 
 
+def test_relative_xy_keeps_the_height_absolute(episode):
+    """action_position=relative_xy: x, y minus the current TCP's, z and the rest as commanded;
+    the inverse restores the actions exactly."""
+    policy = DiffusionPolicy(ABLATIONS["wrench_tactile"], action_position="relative_xy", **TINY).eval()
+    batch = train_batch(episode, b=2, start=5)
+    target = policy.action_target(batch["action"], batch["tcp_pose"])
+    cur = batch["tcp_pose"][:, 1, :2]
+    torch.testing.assert_close(target[..., :2], batch["action"][..., :2] - cur[:, None])
+    assert torch.equal(target[..., 2:], batch["action"][..., 2:])
+    torch.testing.assert_close(policy.action_from_target(target, batch["tcp_pose"]), batch["action"])
+
+
 @pytest.mark.parametrize("key, index, value", [
     ("wrench", (0, 1, 0), float("nan")),
     ("wrench", (0, 1, 2), 1e6),            # a huge force: no sensor reads that

@@ -35,7 +35,7 @@ scheduler: ddim
 num_inference_steps: 10
 ddim_eta: 0.0
 inference_dtype: float32   # | bfloat16 | int8 (persistent low-precision U-Net weights in predict_action)
-# action representation: absolute (the paper) | relative (position minus the current TCP position)
+# action representation: absolute (the paper) | relative (position minus the current TCP position) | relative_xy (x, y relative, z absolute)
 action_position: absolute
 train_bf16: ${training.bf16}        # the training.bf16 switch
 channels_last: true

@@ -85,11 +85,15 @@ label component by the training labels' mean and standard deviation instead
 (:meth:`DiffusionUnetPolicy.set_aux_label_stats`); hidden width of the head's MLP."""
 INFERENCE_DTYPES = {"float32": None, "bfloat16": torch.bfloat16, "int8": torch.int8}
 """``inference_dtype`` name -> the dtype of the U-Net's inference weight copies (None: fp32)."""
-ACTION_POSITIONS: tuple[str, ...] = ("absolute", "relative")
+ACTION_POSITIONS: tuple[str, ...] = ("absolute", "relative", "relative_xy")
 """How the network's target holds the commanded TCP position: ``absolute`` (the paper: the
-cabinet-frame position) or ``relative`` (minus the current measured TCP position, i.e. the
-position part of ``tcp_pose`` at the last observation step; added back in ``predict_action``).
-Orientation and gripper stay absolute either way; ``predict_action`` returns absolute poses."""
+cabinet-frame position), ``relative`` (minus the current measured TCP position, i.e. the
+position part of ``tcp_pose`` at the last observation step; added back in ``predict_action``)
+or ``relative_xy`` (x and y relative, the height absolute: a height that is nearly always
+constant keeps its anchor instead of adding each chunk's error to the last). Orientation and
+gripper stay absolute either way; ``predict_action`` returns absolute poses."""
+RELATIVE_COMPONENTS: dict[str, slice] = {"relative": ACTION_POS, "relative_xy": slice(ACTION_POS.start, 2)}
+"""The action components each relative ``action_position`` takes relative to the TCP."""
 
 PRESETS: dict[str, dict] = {
     # tests and smoke runs: full ResNet-18 encoders (same structure), a narrow U-Net
@@ -319,19 +323,22 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
 
         ``tcp_pose`` is the raw observation history (B, n_obs_steps, 7); with
         ``action_position="relative"`` its position at the last observation step (the current
-        step) is subtracted from the commanded positions. Identity for ``"absolute"``.
+        step) is subtracted from the commanded positions (only x, y with ``"relative_xy"``).
+        Identity for ``"absolute"``.
         """
         if self.action_position == "absolute":
             return action
-        current = tcp_pose[:, self.n_obs_steps - 1, ACTION_POS].to(action.device, action.dtype)
-        return torch.cat([action[..., ACTION_POS] - current[:, None], action[..., ACTION_POS.stop:]], -1)
+        rel = RELATIVE_COMPONENTS[self.action_position]
+        current = tcp_pose[:, self.n_obs_steps - 1, rel].to(action.device, action.dtype)
+        return torch.cat([action[..., rel] - current[:, None], action[..., rel.stop:]], -1)
 
     def action_from_target(self, target: torch.Tensor, tcp_pose: torch.Tensor) -> torch.Tensor:
         """Inverse of :meth:`action_target`: (B, T, 8) targets -> raw actions."""
         if self.action_position == "absolute":
             return target
-        current = tcp_pose[:, self.n_obs_steps - 1, ACTION_POS].to(target.device, target.dtype)
-        return torch.cat([target[..., ACTION_POS] + current[:, None], target[..., ACTION_POS.stop:]], -1)
+        rel = RELATIVE_COMPONENTS[self.action_position]
+        current = tcp_pose[:, self.n_obs_steps - 1, rel].to(target.device, target.dtype)
+        return torch.cat([target[..., rel] + current[:, None], target[..., rel.stop:]], -1)
 
     # ------------------------------------------------------------------ training
     def compute_loss(self, batch: dict[str, torch.Tensor], modality_dropout=None) -> torch.Tensor:

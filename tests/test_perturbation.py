@@ -28,6 +28,17 @@ ENV = {"_target_": "_trace_env.ForceTraceEnv", "success_every": 1, "success_step
 AGENT = {"_target_": "_trace_env.CountingAgent"}
 
 
+def _brute_force_draws(seed: int, n: int, p: float, draw) -> int:
+    """How many of ``n`` draws of a generator seeded ``seed`` hit probability ``p``, each hit
+    consuming what ``draw(rng)`` consumes (the reference for the samplers' streams)."""
+    rng, hits = np.random.default_rng(seed), 0
+    for _ in range(n):
+        if rng.random() < p:
+            hits += 1
+            draw(rng)
+    return hits
+
+
 def test_ramp_reaches_the_offset_at_the_chunk_end():
     r = offset_ramp(np.array([0.008, -0.004]), 4)
     np.testing.assert_allclose(r, [[0.002, -0.001], [0.004, -0.002], [0.006, -0.003], [0.008, -0.004]])
@@ -43,13 +54,9 @@ def test_offsets_follow_p_chunk_and_the_clip():
     assert abs(np.mean(np.isclose(norms, 0.01)) - np.exp(-0.125)) < 0.04
     # the share of perturbed chunks matches a brute-force count on the same generator
     cfg = Perturbation(p_chunk=0.3)
-    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    a = np.random.default_rng(5)
     got = sum(bool(np.any(sample_offset(a, cfg))) for _ in range(400))
-    want = 0
-    for _ in range(400):
-        if b.random() < 0.3:
-            want += 1
-            b.normal(size=2)
+    want = _brute_force_draws(5, 400, 0.3, lambda rng: rng.normal(size=2))
     assert got == want and 90 < got < 150
 
 
@@ -62,13 +69,9 @@ def test_overshoot_offsets_point_out_along_x_within_the_range():
     assert d[:, 0].std() > 0.01          # spread over the range, not one value
     # the share of offset episodes matches a brute-force count on the same generator
     cfg = Perturbation(p_overshoot=0.5)
-    a, b = np.random.default_rng(9), np.random.default_rng(9)
+    a = np.random.default_rng(9)
     got = sum(bool(np.any(sample_overshoot(a, cfg))) for _ in range(200))
-    want = 0
-    for _ in range(200):
-        if b.random() < 0.5:
-            want += 1
-            b.uniform()
+    want = _brute_force_draws(9, 200, 0.5, lambda rng: rng.uniform())
     assert got == want and 70 < got < 130
 
 

@@ -114,6 +114,8 @@ def test_an_overshoot_passes_home_with_the_target_and_the_expert_brings_it_back(
     far = int(np.argmin(tcp[:, 0]))
     assert tcp[far, 0] < HOME_POSE[0] - HOME_POS_TOL and act[far, 7] == 1.0   # past home, held
     assert act[far, 0] > tcp[far, 0]                                    # ... the command leads back
+    back = int(np.argmax([at_home(p) for p in tcp[far:]]))
+    assert 0 < back <= 8, back                     # ... straight back at the carrying speed
     assert at_home(tcp[-1]) and act[-1, 7] == 0.0
 
 

@@ -69,12 +69,13 @@ policy:
   # Departure 4, U-Net width: [128, 256, 512] instead of [512, 1024, 2048] (a quarter of the
   # width; ~16x fewer U-Net weights).
   down_dims: [128, 256, 512]
-  # Departure 5, action representation: the network's target is the commanded position minus
-  # the current TCP position (orientation and suction stay absolute; the policy still outputs
-  # absolute TCP poses). Its normalised unit is centimetres instead of tens of centimetres,
-  # so the sampler's residual error costs millimetres, which the 3000 N/m TCP stiffness turns
-  # into newtons.
-  action_position: relative
+  # Departure 5, action representation: the network's target for x and y is the commanded
+  # position minus the current TCP position; the height, orientation and suction stay absolute
+  # (the policy still outputs absolute TCP poses). Its normalised unit in x, y is centimetres
+  # instead of tens of centimetres, so the sampler's residual error costs millimetres, which the
+  # TCP stiffness turns into newtons. The height stays absolute so that the expert's lift at home
+  # has an anchor: with a relative height every chunk's height error adds to the last one.
+  action_position: relative_xy
   # Departure 6, what the denoiser regresses: the clean action sequence x_0 ("sample") instead
   # of the noise (the paper's epsilon). Within a desk budget an epsilon model leaves DDIM-10
   # samples jittery (command steps of 30-100 mm, ~10x the expert's) with the suction command a

@@ -71,7 +71,7 @@ from forcediff.sim.expert_probe import probe_path
 from forcediff.sim.expert_search import WINDOW, Candidate, Limits, chunk_actions, evaluate
 from forcediff.task import HOME_POS_TOL, HOME_POSE
 
-EXPERT_VERSION = "0.3"
+EXPERT_VERSION = "0.4"
 Z_TRAVEL: float = float(HOME_POSE[2])
 """TCP height during the whole episode, m (the plate's mid-height on the objects)."""
 MAX_CHUNK_MOVE: float = 0.06

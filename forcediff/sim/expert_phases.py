@@ -220,7 +220,9 @@ class Retract(Phase):
 
 
 class Home(Phase):
-    """Carry the held target to HOME_POSE above the goal region."""
+    """Carry the held target to HOME_POSE above the goal region. Carried past home (further
+    out than HOME_POSE's x, e.g. by an overshoot), it heads straight back to HOME_POSE from
+    where the TCP is, at the carrying speed."""
 
     name = "home"
 
@@ -232,6 +234,9 @@ class Home(Phase):
         if not tick.priv["target_held"]:
             ex._begin_reentry(tick.pose)
             return None
+        if tick.tcp[0] < HOME_POSE[0]:
+            p = tick.pose
+            ex.path = Path([(p[0], p[1], p[2]), (HOME_POSE[0], HOME_POSE[1], 0.0)])
         return ex._search(tick.env, tick.pose, tick.priv, True, 0).actions
 
 

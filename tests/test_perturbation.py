@@ -10,6 +10,7 @@ from hydra.utils import instantiate
 from forcediff.collect import collect_demos
 from forcediff.data.replay_buffer import ReplayBuffer
 from forcediff.rollout import run_episode
+from forcediff.schema import CONTROL_DT
 from forcediff.sim.perturbation import (
     OVERSHOOT_ZONE,
     PERTURBATION_SALT,
@@ -117,6 +118,43 @@ def test_an_overshoot_passes_home_with_the_target_and_the_expert_brings_it_back(
     back = int(np.argmax([at_home(p) for p in tcp[far:]]))
     assert 0 < back <= 8, back                     # ... straight back at the carrying speed
     assert at_home(tcp[-1]) and act[-1, 7] == 0.0
+
+
+def test_home_settle_radius_closes_in_on_home_before_the_dwell():
+    """``ScriptedExpert(home_settle_m)``: back from an overshoot the TCP enters the home
+    tolerance near its edge; inside it the expert commands HOME_POSE itself until the TCP is
+    within the radius, and only then starts the dwell. The default starts the dwell at once."""
+    from forcediff.rollout import Outcome
+    from forcediff.sim.env import CabinetEnv
+    from forcediff.sim.expert import ScriptedExpert
+
+    starts = {}
+    for radius in (HOME_POS_TOL, 0.01):
+        env = PerturbedExecution(CabinetEnv(sensor_noise=True, camera=False, n_obstacles=(0, 0),
+                                            physics={"kp_lin": 1000.0, "damping_lin": 87.0}),
+                                 p_chunk=0.0, p_overshoot=1.0, overshoot_min=0.07, overshoot_max=0.08)
+        try:
+            agent = ScriptedExpert(env=env.unwrapped, home_dwell_s=0.8, home_settle_m=radius)
+            r = run_episode(env, agent, seed=train_seed(0))
+        finally:
+            env.close()
+        assert r.outcome == Outcome.SUCCESS, (radius, r.outcome)
+        events = {phase: round(t / CONTROL_DT) for t, phase in agent.events}
+        tcp, act = r.episode["tcp_pose"], r.episode["action"]
+        arrived = events["home"] + int(np.argmax([at_home(p) for p in tcp[events["home"]:]]))
+        settle = events["settle"]
+        starts[radius] = np.linalg.norm(tcp[settle, 0:3] - HOME_POSE[0:3])
+        if radius == HOME_POS_TOL:
+            assert settle - arrived < 8 and starts[radius] > 0.01     # the next chunk boundary
+        else:
+            assert starts[radius] <= radius
+            closing = act[settle - 8:settle]                        # the chunk before the dwell
+            assert at_home(tcp[settle - 8]) and np.linalg.norm(tcp[settle - 8, 0:3] - HOME_POSE[0:3]) > radius
+            np.testing.assert_allclose(closing[:, 0:3], np.repeat(HOME_POSE[None, 0:3], 8, axis=0))
+            assert np.all(closing[:, 7] == 1.0)
+    for bad in (0.0, HOME_POS_TOL + 0.001, float("nan")):
+        with pytest.raises(ValueError, match="home_settle_m"):
+            ScriptedExpert(home_settle_m=bad)
 
 
 @pytest.mark.parametrize("bad", [{"p_chunk": 1.5}, {"sigma": -0.001}, {"max_offset": float("nan")},

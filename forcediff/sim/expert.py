@@ -130,6 +130,11 @@ class ScriptedExpert:
             by this much (m) and reaches it at the dwell's last step; the release follows
             at that height. The lift makes the dwell's progress observable (the TCP height),
             where a still dwell looks the same at its first step and its last. 0 = still.
+        home_settle_m: the carry to home goes on until the TCP is within this distance (m) of
+            HOME_POSE's position (and within the yaw tolerance); then the dwell (or the
+            release) begins. The default is the home tolerance itself (HOME_POS_TOL): the dwell
+            starts at its edge. A smaller radius makes the demonstrations arrive at home before
+            they lift.
         grab_after: chunks without progress before trying to seal the obstacle in front.
         give_up_s: an episode whose target is neither held nor within 3 cm at this sim time
             is abandoned (back out, idle until the timeout; None: never). Too late for the
@@ -154,7 +159,8 @@ class ScriptedExpert:
                  grab_cost: float | None = None, fast_step: float = FAST_STEP,
                  probe_lines: int = PROBE_LINES, probe_chunks: int = PROBE_CHUNKS,
                  release_sealed: bool = False, home_dwell_s: float = 0.0,
-                 home_lift_m: float = 0.0, verbose: bool = False):
+                 home_lift_m: float = 0.0, home_settle_m: float = HOME_POS_TOL,
+                 verbose: bool = False):
         self.env = env
         if int(chunk) != WINDOW:
             raise ValueError(f"chunk must be {WINDOW} (the lookahead window), got {chunk}")
@@ -180,6 +186,10 @@ class ScriptedExpert:
         if home_lift_m > 0 and self.home_dwell_chunks == 0:
             raise ValueError("home_lift_m needs a dwell to lift over (home_dwell_s > 0)")
         self.home_lift_m = float(home_lift_m)
+        if not (math.isfinite(home_settle_m) and 0.0 < home_settle_m <= HOME_POS_TOL):
+            raise ValueError(f"home_settle_m must be in (0, {HOME_POS_TOL}] m (inside the home "
+                             f"tolerance), got {home_settle_m}")
+        self.home_settle_m = float(home_settle_m)
         self.verbose = bool(verbose)
         self.reset(None)
 

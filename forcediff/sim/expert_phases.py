@@ -222,12 +222,15 @@ class Retract(Phase):
 class Home(Phase):
     """Carry the held target to HOME_POSE above the goal region. Carried past home (further
     out than HOME_POSE's x, e.g. by an overshoot), it heads straight back to HOME_POSE from
-    where the TCP is, at the carrying speed."""
+    where the TCP is, at the carrying speed. Within the home tolerance but further than
+    ``home_settle_m`` from HOME_POSE it commands HOME_POSE itself until it is that close."""
 
     name = "home"
 
     def step(self, ex, tick):
         if at_home(tick.tcp) and tick.priv["target_held"]:
+            if np.linalg.norm(tick.tcp[0:3] - HOME_POSE[0:3]) > ex.home_settle_m:
+                return ex._hold_home(suction=True)   # inside the tolerance: close in on home
             ex._set_phase("settle" if ex.home_dwell_chunks > 0 else "release")
             ex.settle_chunks = 0
             return None

@@ -10,7 +10,7 @@ task:
   # Departure 1, scene density: 16-20 obstacles per shelf instead of the paper's 25-28, so
   # that demonstrations are short enough to collect (and episodes to evaluate) on 2 cores.
   # Demonstrations, learning curve and evaluation all use this density.
-  dataset_path: data/${task.name}_desk_k1000_dart_lift_overshoot/demos.zarr
+  dataset_path: data/${task.name}_desk_k1000_dart_lift_return/demos.zarr
   env:
     n_obstacles: [16, 20]
     # Departure 7, arm stiffness: the simulated arm's Cartesian TCP stiffness is 1000 N/m
@@ -25,13 +25,16 @@ task:
   # the few-millimetre errors a learned policy makes (docs/sim.md, "Perturbed demonstrations").
   # Departure 11, the way back to home: in half of the demonstrations the carry's last chunk
   # before home is executed 5-10 cm further out along -x, so the TCP passes home with the target
-  # held and the recorded commands lead back to it. Policies that carried the target out kept
-  # pulling past home to the workspace edge (x = -0.20 m), where no demonstration had been.
+  # held and the recorded commands lead straight back to it (at the carrying speed). Policies
+  # that carried the target out kept pulling past home to the workspace edge (x = -0.20 m),
+  # where no demonstration had been.
   collect_perturbation: {p_chunk: 0.4, sigma: 0.008, max_offset: 0.016, p_overshoot: 0.5,
                          overshoot_min: 0.05, overshoot_max: 0.10}
   # Departure 10, what the expert demonstrates: it never carries an obstacle (none is pulled
   # out; one sealed by accident is let go where it is) and at home it lifts the retrieved
-  # target steadily by 1.5 cm over 1.6 s, then releases it. With obstacles carried to drop
+  # target steadily by 1.5 cm over 1.6 s, then releases it; the lift starts once the TCP is
+  # within 1 cm of home (inside the 3 cm tolerance it first closes in on home itself: policies
+  # stopped 3-4 cm from home and lifted there). With obstacles carried to drop
   # slots beside home and a release at the first step within 3 cm of home, the desk policies
   # that retrieved the target carried it on past home to the workspace edge; with a still
   # 1.6 s dwell they stopped at home and never released (a still dwell looks the same at its
@@ -41,6 +44,7 @@ task:
     release_sealed: true
     home_dwell_s: 1.6
     home_lift_m: 0.015
+    home_settle_m: 0.01
 data:
   batch_size: 64               # the paper's batch
   # Departure 12, windows up to the end of each demonstration: a training window may start at

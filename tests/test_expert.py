@@ -15,6 +15,7 @@ from forcediff.rollout import Agent, run_episode
 from forcediff.safety import Outcome
 from forcediff.schema import ACTION_DIM, CONTROL_DT, quat_to_yaw
 from forcediff.sim.expert_geometry import Path, corridor_cost, grasp_pose, insertion_lines
+from forcediff.sim.expert_motion import search, try_grab
 from forcediff.sim.expert_search import chunk_actions
 from forcediff.task import eval_seed
 
@@ -211,7 +212,7 @@ def test_grab_seals_the_obstacle_in_front(env):
     tcp = np.asarray(obs["tcp_pose"], dtype=np.float64)
     pose = np.array([tcp[0], tcp[1], quat_to_yaw(tcp[3:7])])
     agent.cmd = pose.copy()
-    grab = agent._try_grab(env, pose, info["privileged"])
+    grab = try_grab(agent, env, pose, info["privileged"])
     assert grab is not None and grab.held == 1
     assert np.all(grab.actions[:, 7] == 1.0)
     for a in grab.actions:
@@ -267,7 +268,8 @@ def test_empty_shelf_runs_at_the_top_of_the_speed_ladder():
     is pulled back at the ladder's first rung (nothing drags, the seal holds), so the whole
     retrieval takes about the kinematic minimum."""
     from forcediff.sim.env import CabinetEnv
-    from forcediff.sim.expert import FAST_STEP, RETRACT_LADDER, ScriptedExpert
+    from forcediff.sim.expert import FAST_STEP, ScriptedExpert
+    from forcediff.sim.expert_motion import RETRACT_LADDER
 
     empty = CabinetEnv(sensor_noise=True, camera=False, n_obstacles=(0, 0))
     try:
@@ -419,7 +421,7 @@ def test_lookahead_rejects_motions_that_seal_an_obstacle_that_may_not_be_pulled_
     """In front of a box with the suction on, some search candidates seal it; with
     ``release_sealed`` and no extraction budget every such candidate is infeasible and the
     chosen motion does not seal it."""
-    import forcediff.sim.expert as expert_mod
+    import forcediff.sim.expert_motion as motion_mod
     from forcediff.sim.calibration import custom_scene, move_to
     from forcediff.sim.expert import ScriptedExpert
     from forcediff.sim.objects import OBJECT_KINDS
@@ -431,8 +433,8 @@ def test_lookahead_rejects_motions_that_seal_an_obstacle_that_may_not_be_pulled_
     tcp = np.asarray(obs["tcp_pose"], dtype=np.float64)
     pose = np.array([tcp[0], tcp[1], quat_to_yaw(tcp[3:7])])
     seen = []
-    real = expert_mod.evaluate
-    monkeypatch.setattr(expert_mod, "evaluate", lambda *a, **k: seen.append(real(*a, **k)) or seen[-1])
+    real = motion_mod.evaluate
+    monkeypatch.setattr(motion_mod, "evaluate", lambda *a, **k: seen.append(real(*a, **k)) or seen[-1])
     chosen = {}
     for release in (False, True):
         agent = ScriptedExpert(env=env, max_extract=0, release_sealed=release)
@@ -441,7 +443,7 @@ def test_lookahead_rejects_motions_that_seal_an_obstacle_that_may_not_be_pulled_
         agent._plan(info["privileged"])
         agent.cmd = pose.copy()
         seen.clear()
-        chosen[release] = agent._search(env, pose, info["privileged"], True, None)
+        chosen[release] = search(agent, env, pose, info["privileged"], True, None)
         sealing = [c for c in seen if c.held > 0]
         # without release_sealed some sealing motion is feasible; with it, none is
         assert any(c.feasible for c in sealing) != release, [(c.label, c.feasible) for c in sealing]

@@ -43,7 +43,8 @@ Behaviour (the paper's criteria, with privileged state for deciding):
 
 Each step above is a phase (:mod:`~forcediff.sim.expert_phases`, one small class each: plan,
 push, reenter, extract, drop, release_obstacle, let_go, retract, home, settle, release,
-give_up); this class holds the state they share and the search they use.
+give_up); the chunk search they move with is :mod:`~forcediff.sim.expert_motion`; this class
+holds the state they share and chooses the insertion lines.
 
 Speeds: 6 cm/s advance while the last chunk touched nothing, 3 cm/s pushing, 5 cm/s
 pulling a held object inside the shelf, 7.5 cm/s outside it. ``give_up_s`` (100 s) abandons
@@ -68,45 +69,24 @@ from forcediff.sim.expert_geometry import (
 )
 from forcediff.sim.expert_phases import DROP_SLOTS, PHASES, RETRACT_X, Tick
 from forcediff.sim.expert_probe import probe_path
-from forcediff.sim.expert_search import WINDOW, Candidate, Limits, chunk_actions, evaluate
+from forcediff.sim.expert_search import WINDOW, Limits
 from forcediff.task import HOME_POS_TOL, HOME_POSE
 
 EXPERT_VERSION = "0.4"
-Z_TRAVEL: float = float(HOME_POSE[2])
-"""TCP height during the whole episode, m (the plate's mid-height on the objects)."""
-MAX_CHUNK_MOVE: float = 0.06
-"""Largest commanded move per 0.8 s chunk out of contact, m (7.5 cm/s); 3 cm in the shelf."""
-RETRACT_STEP: float = 0.04
-"""First-choice pull per 0.8 s chunk with the target held (5 cm/s), m; slower candidates
-follow when the seal or the force budget would not hold."""
-RETRACT_LADDER: tuple[float, ...] = (RETRACT_STEP, 0.03, 0.022, 0.016)
-"""Pulls per chunk (m) tried in turn with an object held (5, 3.75, 2.75, 2 cm/s): the first
-the lookahead predicts keeps the seal within the force budget (and makes at least half its
-nominal progress) is executed; the slower and sideways candidates are compared only when none
-does."""
 STALL_S: float = 4.0
 """Seconds without 1 cm of progress (relaxing counts double) before re-entering elsewhere."""
 GIVE_UP_S: float = 100.0
 """Sim time (s) after which an episode whose target is not held nor within 3 cm is abandoned."""
 FAST_STEP: float = 0.048
 """Advance per chunk (6 cm/s) while the last chunk touched nothing much, m; else 2.4 cm."""
-FREE_FORCE: float = 4.0
-"""Net force (N) below which a chunk counts as free of contact for the fast advance."""
 GRAB_AFTER: int = 1
 """Chunks without progress before the expert tries to seal the obstacle in front (0.8 s)."""
-GRAB_REACH: float = 0.03
-"""An obstacle counts as in front of the cup when its face is within this distance, m."""
-GRAB_MAX_MOVE: float = 0.04
-"""Longest move (m) of a grab chunk onto an obstacle's face."""
 PROBE_LINES: int = 3
 """Insertion lines probed before each choice of line (:mod:`~forcediff.sim.expert_probe`)."""
 PROBE_CHUNKS: int = 24
 """Longest probe along a line, 0.8 s chunks (19.2 s of sim time, plus the way to its entry)."""
 PROBE_YAW_SEP: float = math.radians(8.0)
 """Probed lines differ in yaw by at least this much (neighbouring lines sweep alike)."""
-MAX_LEAD: float = 0.004
-"""Largest distance (m) a new chunk starts from the measured TCP (caps the stored spring
-force of the compliant drive at ~12 N)."""
 
 
 class ScriptedExpert:
@@ -416,75 +396,6 @@ class ScriptedExpert:
         self.best_to_go = math.inf
         self.stall = 0
 
-    def _blockers_ahead(self, pose, priv) -> list[int]:
-        """Objects in front of the cup (touching or nearly): the target first, then the
-        obstacles, nearest first."""
-        from forcediff.sim.objects import OBJECT_KINDS
-
-        xyz = np.asarray(priv["xyz"], dtype=np.float64)
-        u = np.array([math.cos(pose[2]), math.sin(pose[2])])
-        n = np.array([-u[1], u[0]])
-        out = []
-        for j in range(len(xyz)):
-            r = OBJECT_KINDS[priv["kinds"][j]].radius
-            rel = xyz[j, :2] - pose[:2]
-            along, lat = float(rel @ u), abs(float(rel @ n))
-            if 0.0 < along < r + GRAB_REACH and lat < r + 0.01 and xyz[j, 0] > 0.0 \
-                    and priv["tilt"][j] < 0.2:
-                out.append((along if j else -1.0, j))
-        return [j for _, j in sorted(out)][:2]
-
-    def _try_grab(self, env, pose, priv) -> Candidate | None:
-        """Stalled in front of an obstacle: find (by lookahead) a short suction-on motion
-        onto one of its faces that seals it, to pull it out of the shelf (the paper:
-        "multiple suction attempts to move impeding obstacles aside")."""
-        start = self._start(pose)
-        tilt0 = np.asarray(priv["tilt"], dtype=np.float64)
-        xyz = np.asarray(priv["xyz"], dtype=np.float64)
-        cands = []
-        for j in self._blockers_ahead(pose, priv):
-            if j and self.n_extract >= self.max_extract:
-                continue
-            rel = xyz[j, :2] - pose[:2]
-            toward = math.atan2(rel[1], rel[0])
-            yaws = [pose[2]] if abs(wrap(toward - pose[2])) < 0.02 else [toward, pose[2]]
-            for ay in yaws:
-                ay = pose[2] + float(np.clip(wrap(ay - pose[2]), -0.35, 0.35))
-                g = grasp_pose(priv["kinds"][j], xyz[j], float(priv["yaw"][j]), ay)
-                if abs(wrap(g.yaw - pose[2])) > 0.35:
-                    continue
-                for deeper in (0.003, 0.008):
-                    end = np.array([g.x + deeper * g.axis[0], g.y + deeper * g.axis[1], g.yaw])
-                    if float(np.linalg.norm(end[:2] - start[:2])) > GRAB_MAX_MOVE:
-                        continue
-                    cands.append((j, deeper, end))
-        for j, deeper, end in cands:
-            c = Candidate(f"grab{j}", end)
-            c.end[2] = start[2] + float(np.clip(wrap(end[2] - start[2]), -0.2, 0.2))
-            c.actions = chunk_actions(start, c.end, Z_TRAVEL, True)
-            evaluate(env, c, self.path, pose, self.hist_net, self.hist_peak, tilt0,
-                     self.limits, j, 1.5)
-            self.n_evals += 1
-            if self.verbose:
-                print(f"[expert] t={self.t:5.1f} grab obj{j} deeper={deeper} held={c.held} "
-                      f"viol={c.violation:.3f} fmax={c.f_net.max():.1f}/{c.f_peak.max():.1f}")
-            if c.feasible:
-                self._commit(c)
-                self.trace.append((round(self.t, 1), self.phase, c.label, 0.0,
-                                   round(self.path.to_go(pose), 3),
-                                   round(float(c.f_net.max()), 1),
-                                   round(float(c.f_peak.max()), 1), c.held))
-                return c
-        return None
-
-    def _hold(self, pose, suction: bool) -> np.ndarray:
-        c = self._start(pose)
-        self.cmd = c.copy()
-        a = make_action([c[0], c[1], Z_TRAVEL], c[2], suction)
-        self.hist_net = np.r_[self.hist_net, np.zeros(WINDOW)][-WINDOW:]
-        self.hist_peak = np.r_[self.hist_peak, np.zeros(WINDOW)][-WINDOW:]
-        return np.repeat(a[None], self.chunk, axis=0)
-
     def _near_grasp(self, pose, within: float = 0.05) -> bool:
         s, lat = self.path.project(pose[:2])
         return self.path.length - s < within and lat < 0.03
@@ -499,127 +410,6 @@ class ScriptedExpert:
         self.path = Path([(pose[0], pose[1], pose[2]), (out[0], out[1], pose[2])])
 
     # -------------------------------------------------------------------------- search
-    def _start(self, pose) -> np.ndarray:
-        """Start of the next chunk: the last command, pulled to within MAX_LEAD of the TCP."""
-        c = self.cmd.copy()
-        d = c[:2] - pose[:2]
-        n = float(np.linalg.norm(d))
-        if n > MAX_LEAD:
-            c[:2] = pose[:2] + d * (MAX_LEAD / n)
-        dy = wrap(c[2] - pose[2])
-        c[2] = pose[2] + float(np.clip(dy, -0.05, 0.05))
-        return c
-
-    def _candidates(self, pose, start) -> list[Candidate]:
-        path = self.path
-        s0, _ = path.project(pose[:2])
-        out = []
-
-        def frame(s):
-            p = path.at(s)
-            i = int(np.clip(np.searchsorted(path.cum, s, side="right") - 1, 0, len(path.seg_len) - 1))
-            u = path.seg_dir[i]
-            return p, u, np.array([-u[1], u[0]])
-
-        # signed lateral offset of the TCP from the path
-        p0, u0, n0 = frame(s0)
-        lat0 = float((pose[:2] - p0[:2]) @ n0)
-
-        def make(label, a, lat, dyaw=0.0, accept=math.inf):
-            """``accept``: progress (m) above which this candidate is executed without
-            simulating the rest (the speed ladder: fastest first)."""
-            p, u, n = frame(s0 + a)
-            lat = float(np.clip(lat, -0.035, 0.035))
-            xy = p[:2] + lat * n
-            yaw = float(np.clip(wrap(p[2] + dyaw), -math.pi / 3, math.pi / 3))
-            out.append(Candidate(label, np.array([xy[0], xy[1], yaw]), accept=accept))
-
-        if self.phase in ("reenter", "give_up"):
-            make("advance", MAX_CHUNK_MOVE, 0.3 * lat0, accept=0.014)
-            make("advance_slow", 0.025, 0.5 * lat0, accept=0.007)
-            for sgn, tag in ((1, "L"), (-1, "R")):
-                make(f"diag{tag}", 0.02, lat0 + sgn * 0.010)
-        elif self.phase in ("retract", "home", "extract", "drop"):
-            # speed ladder: the fastest pull the seal and the force budget allow
-            if pose[0] < -0.01:  # out of the shelf: carry at up to 7.5 cm/s
-                make("advance_out", MAX_CHUNK_MOVE, 0.5 * lat0, accept=0.5 * RETRACT_STEP)
-            for step in RETRACT_LADDER:
-                make(f"advance_{round(1000 * step)}mm", step, 0.5 * lat0, accept=0.5 * step)
-            make("advance_slow", 0.008, 0.7 * lat0)
-            make("creep", 0.004, 0.8 * lat0)
-            for sgn, tag in ((1, "L"), (-1, "R")):
-                make(f"creep{tag}", 0.006, lat0 + sgn * 0.006)
-            for sgn, tag in ((1, "L"), (-1, "R")):
-                make(f"diag{tag}", 0.012, lat0 + sgn * 0.012)
-                make(f"sweep{tag}", 0.004, lat0 + sgn * 0.02)
-                make(f"yaw{tag}", 0.008, lat0, sgn * 0.12)
-        else:
-            fast = self.free_chunks >= 1 and path.length - s0 > 0.08
-            if fast:  # nothing touched: faster
-                make("advance_fast", self.fast_step, 0.3 * lat0, accept=0.75 * self.fast_step)
-            make("advance", 0.024, 0.3 * lat0, accept=0.014)
-            make("advance_slow", 0.010, 0.5 * lat0, accept=math.inf if fast else 0.007)
-            if path.length - s0 < 0.06:  # fine alignment onto the grasp pose
-                make("fine", 0.005, 0.0)
-                for sgn, tag in ((1, "L"), (-1, "R")):
-                    make(f"fine{tag}", 0.003, lat0 + sgn * 0.004)
-            for sgn, tag in ((1, "L"), (-1, "R")):
-                make(f"diag{tag}", 0.016, lat0 + sgn * 0.010)
-                make(f"sweep{tag}", 0.004, lat0 + sgn * 0.012)
-                make(f"yaw{tag}", 0.008, lat0, sgn * 0.15)
-                make(f"back{tag}", -0.015, lat0 + sgn * 0.008)
-        out.append(Candidate("relax", pose.copy()))
-        return out
-
-    def _search(self, env, pose, priv, suction: bool, want_held) -> Candidate:
-        start = self._start(pose)
-        tilt0 = np.asarray(priv["tilt"], dtype=np.float64)
-        obj0 = np.asarray(priv["xyz"], dtype=np.float64)
-        cands = self._candidates(pose, start)
-        z = Z_TRAVEL
-        best = None
-        max_step = MAX_CHUNK_MOVE if (self.phase in ("reenter", "give_up") or pose[0] < 0.0) else (
-            RETRACT_STEP if self.phase in ("retract", "extract") else self.fast_step)
-        for c in cands:
-            d = c.end[:2] - start[:2]
-            n = float(np.linalg.norm(d))
-            if n > max_step:
-                c.end[:2] = start[:2] + d * (max_step / n)
-            c.end[2] = start[2] + float(np.clip(wrap(c.end[2] - start[2]), -0.2, 0.2))
-            c.actions = chunk_actions(start, c.end, z, suction)
-            evaluate(env, c, self.path, pose, self.hist_net, self.hist_peak, tilt0,
-                     self.limits, want_held,
-                     0.3 if self.phase in ("retract", "home", "extract", "drop") else 1.5,
-                     obj0=obj0, shove_weight=self.shove_weight if self.phase == "push" else 0.0)
-            self.n_evals += 1
-            if c.held > 0 and self.phase == "push" and self.extraction_forbidden():
-                c.violation += 1.0   # it would seal an obstacle that may not be pulled out
-                c.feasible = False
-            if c.feasible and c.label == self.last_label:
-                c.score += 0.002  # hysteresis against left/right dithering
-            if c.feasible and c.progress > c.accept:
-                best = c
-                break
-        if best is None:
-            feas = [c for c in cands if c.feasible]
-            if feas:
-                best = max(feas, key=lambda c: c.score)
-            else:
-                best = min(cands, key=lambda c: c.violation)
-        self._commit(best)
-        self.trace.append((round(self.t, 1), self.phase, best.label, round(best.progress, 4),
-                           round(self.path.to_go(pose), 3), round(float(best.f_net.max()), 1),
-                           round(float(best.f_peak.max()), 1), best.held))
-        return best
-
-    def _commit(self, c: Candidate) -> None:
-        free = float(c.f_net.max()) < FREE_FORCE and float(c.f_peak.max()) < 0.3 * FREE_FORCE
-        self.free_chunks = self.free_chunks + 1 if free else 0
-        self.cmd = c.end.copy()
-        self.last_label = c.label
-        self.hist_net = np.r_[self.hist_net, c.f_net][-WINDOW:]
-        self.hist_peak = np.r_[self.hist_peak, c.f_peak][-WINDOW:]
-
     # ---------------------------------------------------------------- outside the shelf
     def _hold_home(self, suction: bool, lift: np.ndarray | float = 0.0) -> np.ndarray:
         """A chunk at HOME_POSE, raised by ``lift`` (m; a scalar or one per step)."""

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from forcediff.sim.expert_geometry import ENTRY_X, Path
+from forcediff.sim.expert_motion import hold, search, try_grab
 from forcediff.task import HOME_POSE, at_home
 
 RETRACT_X: float = -0.09
@@ -101,11 +102,11 @@ class Push(Phase):
             return None
         ex._follow_target(priv)
         if ex.stall >= ex.grab_after and pose[0] > GRAB_MIN_X:
-            grab = ex._try_grab(tick.env, pose, priv)
+            grab = try_grab(ex, tick.env, pose, priv)
             if grab is not None:
                 ex._track_progress(pose, grab.label, reenter=False)
                 return grab.actions
-        cand = ex._search(tick.env, pose, priv, ex._near_grasp(pose), None)
+        cand = search(ex, tick.env, pose, priv, ex._near_grasp(pose), None)
         ex._track_progress(pose, cand.label)
         return cand.actions
 
@@ -118,7 +119,7 @@ class Reenter(Phase):
     def step(self, ex, tick):
         if self.gives_up(ex, tick):
             return None
-        cand = ex._search(tick.env, tick.pose, tick.priv, False, None)
+        cand = search(ex, tick.env, tick.pose, tick.priv, False, None)
         ex._track_reenter(tick.pose, cand)
         return cand.actions
 
@@ -143,7 +144,7 @@ class Extract(Phase):
             ex.path = Path([(pose[0], pose[1], pose[2]), (via[0], via[1], 0.0),
                             (slot[0], slot[1], 0.0)])
             return None
-        cand = ex._search(tick.env, pose, tick.priv, True, ex.extract_k)
+        cand = search(ex, tick.env, pose, tick.priv, True, ex.extract_k)
         ex._track_retract(pose, cand)
         return cand.actions
 
@@ -161,7 +162,7 @@ class Drop(Phase):
             ex._set_phase("release_obstacle")
             ex.release_chunks = 0
             return None
-        return ex._search(tick.env, tick.pose, tick.priv, True, ex.extract_k).actions
+        return search(ex, tick.env, tick.pose, tick.priv, True, ex.extract_k).actions
 
 
 def suction_off_until_let_go(ex, tick: Tick) -> np.ndarray | None:
@@ -171,7 +172,7 @@ def suction_off_until_let_go(ex, tick: Tick) -> np.ndarray | None:
     if ex.release_chunks >= 1 and tick.held_obs < 0:
         return None
     ex.release_chunks += 1
-    return ex._hold(tick.pose, suction=False)
+    return hold(ex, tick.pose, suction=False)
 
 
 class ReleaseObstacle(Phase):
@@ -214,7 +215,7 @@ class Retract(Phase):
         if not tick.priv["target_held"]:   # lost the target: back out and go in again
             ex._begin_reentry(pose)
             return None
-        cand = ex._search(tick.env, pose, tick.priv, True, 0)
+        cand = search(ex, tick.env, pose, tick.priv, True, 0)
         ex._track_retract(pose, cand)
         return cand.actions
 
@@ -240,7 +241,7 @@ class Home(Phase):
         if tick.tcp[0] < HOME_POSE[0]:
             p = tick.pose
             ex.path = Path([(p[0], p[1], p[2]), (HOME_POSE[0], HOME_POSE[1], 0.0)])
-        return ex._search(tick.env, tick.pose, tick.priv, True, 0).actions
+        return search(ex, tick.env, tick.pose, tick.priv, True, 0).actions
 
 
 class Settle(Phase):
@@ -277,8 +278,8 @@ class GiveUp(Phase):
 
     def step(self, ex, tick):
         if tick.tcp[0] < ENTRY_X:
-            return ex._hold(tick.pose, suction=False)  # out of the shelf: idle, no lookahead
-        return ex._search(tick.env, tick.pose, tick.priv, False, None).actions
+            return hold(ex, tick.pose, suction=False)  # out of the shelf: idle, no lookahead
+        return search(ex, tick.env, tick.pose, tick.priv, False, None).actions
 
 
 PHASES: dict[str, Phase] = {p.name: p for p in (Plan(), Push(), Reenter(), Extract(), Drop(),

@@ -3,7 +3,7 @@
 The static corridor cost (:func:`~forcediff.sim.expert_geometry.corridor_cost`) ranks lines
 by the clutter they sweep, but cannot see which pushes jam: packed rows against a wall, a
 neighbour squeezing the wrist mount. A *probe* runs the expert's own push search (the same
-candidates, force budget and scoring, :meth:`ScriptedExpert._search`) chunk after chunk on a
+candidates, force budget and scoring, :func:`~forcediff.sim.expert_motion.search`) chunk after chunk on a
 copy of the state, for at most ``max_chunks`` chunks of 0.8 s, and reports the distance it
 still had to go when it stopped (reached, stalled or out of time). The physics is
 deterministic, so a probe that reaches the target is what executing that line does, up to the
@@ -19,6 +19,7 @@ import numpy as np
 
 from forcediff.schema import quat_to_yaw
 from forcediff.sim.expert_geometry import Path
+from forcediff.sim.expert_motion import search
 
 PROBE_STALL: int = 3
 """A probe stops after this many chunks without 1 cm of progress (2.4 s)."""
@@ -63,7 +64,7 @@ def probe_path(expert, env, pose: np.ndarray, priv, path: Path, max_chunks: int)
     try:
         with env.lookahead():
             while k < max_chunks and best > PROBE_REACHED and stall < PROBE_STALL:
-                cand = expert._search(env, p, state, False, None)
+                cand = search(expert, env, p, state, False, None)
                 last = env.simulate_ahead(cand.actions)[-1]
                 k += 1
                 tcp = last["tcp_pose"]

@@ -62,8 +62,10 @@ from forcediff.workspace.study import (  # noqa: E402
     curve_epochs,
     next_stop,
     run_facts,
+    run_started_s,
     train_command,
     train_status,
+    training_wall_s,
 )
 from forcediff.workspace.study_archive import archive_dir, check_archived_config  # noqa: E402
 
@@ -718,7 +720,7 @@ def report(opts: dict, cfg, dataset: Path, num_epochs: int, log: Log, argv: list
         st = train_status(rd, num_epochs)
         if st.state != "new":
             training[a] = run_facts(rd, st)
-            training[a]["wall_time_s"] = sum(s["wall_s"] for s in log.stages if s["stage"] == f"train:{a}")
+            training[a]["wall_time_s"] = training_wall_s(log.stages, a, run_started_s(rd))
     rows, missing = curve_rows(opts, num_epochs) if opts["curve"] else ([], [])
     traces, stats = demonstrations(cfg, dataset)
     notes = [f"Settings: `conf/scale/{opts['scale']}.yaml` (its comments name every departure from the "

@@ -140,6 +140,28 @@ def test_learning_curve_points_are_quarters_and_pieces_stop_at_them():
     assert next_stop(8, 8, pts) is None
 
 
+def test_training_wall_counts_only_the_stages_of_the_current_run(tmp_path):
+    """A policy's run removed and trained again: the study log keeps both runs' stages; the
+    report's training wall is the stages that ended after the current run's train.log began."""
+    import calendar
+    import time
+
+    from forcediff.workspace.study import run_started_s, training_wall_s
+
+    stages = [{"stage": "train:wrench_tactile", "wall_s": 4925.2, "when": "2026-12-18 18:15"},
+              {"stage": "train:baseline", "wall_s": 1058.1, "when": "2026-12-18 19:08"},
+              {"stage": "train:wrench_tactile", "wall_s": 5157.0, "when": "2026-12-19 23:01"},
+              {"stage": "train:wrench_tactile", "wall_s": 700.0, "when": "2026-12-20 00:31"}]
+    began = calendar.timegm(time.strptime("2026-12-19 23:34:07", "%Y-%m-%d %H:%M:%S"))   # UTC
+    start = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(began))    # logging's local time
+    (tmp_path / "train.log").write_text(f"[{start},513][forcediff.train][INFO] - ablation ...\n")
+    started = run_started_s(tmp_path)
+    assert training_wall_s(stages, "wrench_tactile", started) == 700.0
+    assert training_wall_s(stages, "wrench_tactile", None) == 4925.2 + 5157.0 + 700.0
+    assert training_wall_s(stages, "baseline", started) == 0.0
+    assert run_started_s(tmp_path / "missing") is None
+
+
 def test_train_status_reads_new_partial_and_done_runs(tmp_path):
     assert train_status(tmp_path / "none", 8) == TrainStatus("new", 0, 8)
     fake_run(tmp_path / "half", epoch=3)

@@ -208,3 +208,35 @@ def run_facts(run_dir: Path, status: TrainStatus) -> dict:
             }
         )
     return facts
+
+
+def run_started_s(run_dir: Path) -> float | None:
+    """When the run in ``run_dir`` first started (s since the epoch), read from the first line
+    of its ``train.log`` (logging's local-time stamp ``[YYYY-MM-DD HH:MM:SS,mmm]``); None
+    without a log."""
+    import time
+
+    log = Path(run_dir) / "train.log"
+    if not log.is_file():
+        return None
+    with open(log) as f:
+        first = f.readline()
+    try:
+        return time.mktime(time.strptime(first[1:20], "%Y-%m-%d %H:%M:%S"))
+    except ValueError:
+        return None
+
+
+def training_wall_s(stages: list[dict], name: str, started_s: float | None) -> float:
+    """Wall seconds the study's ``train:<name>`` stages spent on the run that started at
+    ``started_s`` (s since the epoch): the stages that ended after it started (``when``: the
+    stage's end, UTC, to the minute). Stages of an earlier run with the same name that was
+    removed and trained again do not count; with ``started_s`` None every stage counts."""
+    import calendar
+    import time
+
+    def ended(s):
+        return calendar.timegm(time.strptime(s["when"], "%Y-%m-%d %H:%M")) + 60 if s.get("when") else math.inf
+
+    return float(sum(s.get("wall_s", 0.0) for s in stages if s["stage"] == f"train:{name}"
+                     and (started_s is None or ended(s) >= started_s)))

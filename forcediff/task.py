@@ -54,12 +54,17 @@ SETTLE_TIME: float = 1.5
 """After release, the target must come to rest in the goal region within this time (s)."""
 
 
+def home_distance(tcp_pose) -> float:
+    """Distance (m) from a TCP pose's position (the first 3 of (7,)) to HOME_POSE's."""
+    return float(_np.linalg.norm(_np.asarray(tcp_pose, dtype=_np.float64)[0:3] - HOME_POSE[0:3]))
+
+
 def at_home(tcp_pose) -> bool:
     """Whether a TCP pose (7,) (xyz + quat xyzw) is at HOME_POSE within the tolerances."""
     from forcediff.schema import quat_to_yaw
 
     p = _np.asarray(tcp_pose, dtype=_np.float64)
-    if _np.linalg.norm(p[0:3] - HOME_POSE[0:3]) > HOME_POS_TOL:
+    if home_distance(p) > HOME_POS_TOL:
         return False
     dyaw = quat_to_yaw(p[3:7]) - quat_to_yaw(HOME_POSE[3:7])
     dyaw = (dyaw + _np.pi) % (2 * _np.pi) - _np.pi

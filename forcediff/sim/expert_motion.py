@@ -103,9 +103,9 @@ def try_grab(ex, env, pose, priv) -> Candidate | None:
         if c.feasible:
             commit(ex, c)
             ex.trace.append((round(ex.t, 1), ex.phase, c.label, 0.0,
-                               round(ex.path.to_go(pose), 3),
-                               round(float(c.f_net.max()), 1),
-                               round(float(c.f_peak.max()), 1), c.held))
+                             round(ex.path.to_go(pose), 3),
+                             round(float(c.f_net.max()), 1),
+                             round(float(c.f_peak.max()), 1), c.held))
             return c
     return None
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from forcediff.sim.expert_geometry import ENTRY_X, Path
 from forcediff.sim.expert_motion import hold, search, try_grab
-from forcediff.task import HOME_POSE, at_home
+from forcediff.task import HOME_POSE, at_home, home_distance
 
 RETRACT_X: float = -0.09
 """The retraction ends with the tip here (m), the held target clear of the opening."""
@@ -230,7 +230,7 @@ class Home(Phase):
 
     def step(self, ex, tick):
         if at_home(tick.tcp) and tick.priv["target_held"]:
-            if np.linalg.norm(tick.tcp[0:3] - HOME_POSE[0:3]) > ex.home_settle_m:
+            if home_distance(tick.tcp) > ex.home_settle_m:
                 return ex._hold_home(suction=True)   # inside the tolerance: close in on home
             ex._set_phase("settle" if ex.home_dwell_chunks > 0 else "release")
             ex.settle_chunks = 0

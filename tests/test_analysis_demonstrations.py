@@ -4,7 +4,7 @@ counts of force events, reactions and failed reactions on constructed episodes."
 import numpy as np
 import pytest
 
-from forcediff.analysis.demonstrations import demonstration_stats, demonstration_traces, implication
+from forcediff.analysis.demonstrations import counted, demonstration_stats, demonstration_traces, implication
 from forcediff.data.replay_buffer import ReplayBuffer
 from forcediff.data.synthetic import synthetic_episode
 from forcediff.safety import F_NET, F_PEAK
@@ -66,3 +66,13 @@ def test_a_buffer_without_force_keys_is_named(tmp_path):
     with pytest.raises(KeyError, match="lacks \\['wrench', 'tactile'\\]"):
         demonstration_traces(buf, [0])
     buf.close()
+
+
+def test_counts_of_one_read_in_the_singular(tmp_path):
+    buf = ReplayBuffer.create(tmp_path / "one.zarr")
+    buf.add_episode(_episode(40, 3, net_at=[15], still_from=12), {"outcome": "success"})
+    s = demonstration_stats(demonstration_traces(buf, [0]))
+    buf.close()
+    assert (s.reacted, s.failed_reactions) == (0, 1)
+    assert "0 followed by a reaction, 1 failed reaction)" in implication(s)
+    assert counted(2, "was", "were") == "2 were" and counted(0, "was", "were") == "0 were"

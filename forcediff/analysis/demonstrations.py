@@ -124,6 +124,11 @@ def demonstration_stats(traces) -> DemonstrationStats:
     )
 
 
+def counted(n: int, singular: str, plural: str) -> str:
+    """``n`` with the noun phrase in the number it takes: ``counted(1, "was", "were")``."""
+    return f"{n} {singular if n == 1 else plural}"
+
+
 def implication(stats: DemonstrationStats) -> str:
     """One sentence on what the demonstrations' force events imply for the modality comparison,
     from the numbers only (the thresholds: fewer than 1 in 1000 judged steps over a limit is
@@ -133,7 +138,8 @@ def implication(stats: DemonstrationStats) -> str:
     where = (
         f"{stats.episodes_with_force_event} of {stats.n_episodes} demonstrations reach a force "
         f"limit ({over} of {stats.judged_steps} judged steps, {100 * frac:.2f} %; "
-        f"{stats.reacted} followed by a reaction, {stats.failed_reactions} failed reactions)"
+        f"{stats.reacted} followed by a reaction, "
+        f"{counted(stats.failed_reactions, 'failed reaction', 'failed reactions')})"
     )
     if over == 0:
         return (

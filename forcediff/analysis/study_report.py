@@ -219,8 +219,9 @@ def _demo_section(res: StudyResults) -> str:
     return f"""{s.n_episodes} training demonstrations, {s.steps} steps ({s.judged_steps} judged: a full 0.8 s
 future). Steps over F_net: {s.over_net}; over F_peak: {s.over_peak}; of the steps over a limit,
 {counted(s.reacted, "was", "were")} followed by ≥ 0.5 cm of TCP motion within 0.8 s and
-{counted(s.failed_reactions, "was a failed reaction", "were failed reactions")}. Largest measured net force {s.max_f_net:.1f} N (median over demonstrations of
-each one's largest: {s.median_episode_max_f_net:.1f} N), largest peak taxel force {s.max_f_peak:.2f} N.
+{counted(s.failed_reactions, "was a failed reaction", "were failed reactions")}.
+Largest measured net force {s.max_f_net:.1f} N (median over demonstrations of each one's
+largest: {s.median_episode_max_f_net:.1f} N), largest peak taxel force {s.max_f_peak:.2f} N.
 
 **What it implies.** {implication(s)}
 

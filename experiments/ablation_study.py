@@ -26,7 +26,9 @@ is half done, so the same command, run again after a kill or in the next session
 Arguments are ``key=value``: ``scale`` (desk | smoke | paper | test), ``out`` (working folder,
 default ``outputs/ablation_<scale>``), ``results`` (default ``results/desk`` for desk, else
 ``OUT``), ``only`` (``stage`` or ``stage:name``, comma-separated), ``stop_after`` (a stage),
-``n_scenes``, ``first_scene``, ``max_steps``, ``workers``, ``n_videos``, ``device``, ``dataset``,
+``n_scenes``, ``first_scene``, ``max_steps``, ``workers``, ``envs_per_worker`` (episodes each
+evaluation worker steps in lockstep with one batched inference; 8 at the desk scale, else 1),
+``n_videos``, ``device``, ``dataset``,
 ``influence_windows``, ``curve`` (true/false), ``curve_first_scene``, ``curve_n_scenes``,
 ``curve_points``, ``expert`` (true/false), ``ship`` (true/false: export ``wrench_tactile`` as int8
 to ``RESULTS/wrench_tactile/`` and evaluate that export; on at the desk scale);
@@ -76,13 +78,13 @@ __all__ = ["ABLATIONS", "PAPER_FAILED_REACTIONS", "main", "parse_args"]
 SCALES: dict[str, dict] = {
     # evaluation side of each training scale (conf/scale/<name>.yaml sets demos and the budget)
     "desk": {"n_scenes": 40, "max_steps": None, "n_videos": 2, "influence_windows": 64, "curve": True,
-             "ship": True},
+             "ship": True, "envs_per_worker": 8},
     "smoke": {"n_scenes": 2, "max_steps": None, "n_videos": 1, "influence_windows": 8, "curve": False,
-              "ship": False},
+              "ship": False, "envs_per_worker": 1},
     "paper": {"n_scenes": 40, "max_steps": None, "n_videos": 3, "influence_windows": 256, "curve": True,
-              "ship": False},
+              "ship": False, "envs_per_worker": 1},
     "test": {"n_scenes": 1, "max_steps": 10, "n_videos": 0, "influence_windows": 4, "curve": False,
-             "ship": False},
+             "ship": False, "envs_per_worker": 1},
 }
 DEFAULTS = {
     "scale": "smoke",
@@ -108,6 +110,7 @@ INT_KEYS = (
     "curve_first_scene",
     "curve_n_scenes",
     "curve_points",
+    "envs_per_worker",
 )
 BOOL_KEYS = ("expert", "curve", "ship")
 SHIPPED_POLICY = CURVE_POLICY
@@ -347,6 +350,7 @@ def evaluate_curve_point(opts: dict, env: dict, rd: Path, epoch: int, step: int,
             out,
             env=env,
             workers=opts["workers"],
+            envs_per_worker=opts["envs_per_worker"],
             max_steps=opts["max_steps"],
             n_videos=0,
             resume=True,
@@ -547,15 +551,17 @@ def evaluate_all(opts: dict, task: dict, num_epochs: int, log: Log, eval_o: list
     log.timed(
         "evaluate:" + ",".join(j.name for j in todo),
         f"forcediff.workspace.evaluate.evaluate({[j.name for j in todo]}, first_scene={scenes.start}, "
-        f"n_scenes={len(scenes)}, out={opts['out'] / EVAL_DIR}, env={task['env']}, resume=True) — "
+        f"n_scenes={len(scenes)}, out={opts['out'] / EVAL_DIR}, env={task['env']}, "
+        f"envs_per_worker={opts['envs_per_worker']}, resume=True) — "
         f"for the policies the same as python eval.py 'checkpoints=[...]' n_scenes={len(scenes)} "
-        f"first_scene={scenes.start} resume=true",
+        f"first_scene={scenes.start} envs_per_worker={opts['envs_per_worker']} resume=true",
         lambda: evaluate(
             todo,
             len(scenes),
             opts["out"] / EVAL_DIR,
             env=task["env"],
             workers=opts["workers"],
+            envs_per_worker=opts["envs_per_worker"],
             max_steps=opts["max_steps"],
             n_videos=opts["n_videos"],
             resume=True,

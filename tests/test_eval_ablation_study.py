@@ -107,13 +107,16 @@ def test_arguments_scales_and_passthrough(study, tmp_path):
     assert opts["selection"].wants("train", "wrench_tactile") and not opts["selection"].wants(
         "train", "wrench"
     )
+    assert opts["envs_per_worker"] == 8          # the desk evaluation batches its episodes
     opts, _, _ = study.parse_args(["scale=smoke", "n_scenes=3", "max_steps=50", "expert=false"])
-    assert (opts["n_scenes"], opts["max_steps"], opts["expert"]) == (3, 50, False)
+    assert (opts["n_scenes"], opts["max_steps"], opts["expert"], opts["envs_per_worker"]) == (3, 50, False, 1)
+    assert study.parse_args(["scale=desk", "envs_per_worker=2"])[0]["envs_per_worker"] == 2
     for bad, msg in (
         (["n_scene=3"], "unknown key"),
         (["scale=huge"], "scale"),
         (["only=trian"], "unknown stage"),
         (["stop_after=eval"], "stop_after"),
+        (["envs_per_worker=many"], "integer"),
     ):
         with pytest.raises(SystemExit, match=msg):
             study.parse_args(bad)

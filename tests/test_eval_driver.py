@@ -12,7 +12,7 @@ from forcediff.modalities import ablation_name
 from forcediff.safety import F_NET, Outcome
 from forcediff.schema import OBS_FIELDS
 from forcediff.task import eval_seed
-from forcediff.workspace.evaluate import EvaluationError, PolicyJob, evaluate
+from forcediff.workspace.evaluate import EvaluationError, PolicyJob, evaluate, lockstep_order
 
 
 class ScriptedEnv:
@@ -164,6 +164,22 @@ def test_lockstep_slots_give_the_same_records_and_resume_keeps_done_scenes(tmp_p
     assert sorted((r["policy"], r["index"]) for r in seen) == [(p, i) for p in ("baseline", "wrench_tactile")
                                                                for i in (5, 6)]
     assert len(read_records(tmp_path / "b" / "baseline")) == 7
+
+
+def test_lockstep_order_takes_scene_blocks_policy_by_policy(tmp_path):
+    a, b = _job(tmp_path, "baseline"), _job(tmp_path, "wrench")
+    tasks = [(j, i) for i in range(3, 8) for j in (b, a)]     # any order in, scenes 3..7
+
+    def order(block):
+        return [(t[0].name, t[1]) for t in lockstep_order(tasks, ["baseline", "wrench"], 3, block)]
+
+    assert order(1) == [(n, i) for i in range(3, 8) for n in ("baseline", "wrench")]
+    assert order(2) == [("baseline", 3), ("baseline", 4), ("wrench", 3), ("wrench", 4),
+                        ("baseline", 5), ("baseline", 6), ("wrench", 5), ("wrench", 6),
+                        ("baseline", 7), ("wrench", 7)]
+    assert order(10) == [(n, i) for n in ("baseline", "wrench") for i in range(3, 8)]
+    with pytest.raises(EvaluationError, match="block"):
+        lockstep_order(tasks, ["baseline", "wrench"], 3, 0)
 
 
 def test_envs_per_worker_must_be_positive(tmp_path):

@@ -528,6 +528,8 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
         envs_per_worker: episodes each worker steps in lockstep through the one rollout loop,
             with one batched ``predict_action`` per chunk boundary (a slot whose episode ends
             takes the next scene); each episode keeps its own noise generator. 1 = one at a time.
+            With N > 1 the scenes are taken in blocks of workers x N, policy by policy within a
+            block (:func:`lockstep_order`).
         max_steps: stop episodes after this many steps (counted as timeout); default 120 s.
         n_videos: record videos of the first ``n_videos`` scenes of every policy.
         latency_steps: simulated inference latency (see run_episode).
@@ -559,6 +561,8 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
     tasks = pending_tasks(jobs, scenes, env, max_steps, latency_steps, options, n_videos, resume)
     n_workers = min(resolve_workers(workers, error=EvaluationError), max(1, len(tasks)))
     n_slots = resolve_envs_per_worker(envs_per_worker, len(tasks), n_workers)
+    if n_slots > 1:   # the slots running at one time hold mostly one policy: one batched inference
+        tasks = lockstep_order(tasks, [j.name for j in jobs], first_scene, n_workers * n_slots)
     bar = tqdm(total=len(tasks), desc=f"evaluating {len(jobs)} policy(ies) x {n_scenes} scenes", unit="ep",
                disable=not progress, dynamic_ncols=True)
     counts: dict[str, int] = {}
@@ -606,8 +610,20 @@ def pending_tasks(jobs: list[PolicyJob], scenes: range, env, max_steps: int | No
         for i in scenes:
             if not (resume and episode_recorded(job, i, max_steps)):
                 tasks.append((job, i, max_steps, i - scenes.start < n_videos, latency_steps, options))
-    tasks.sort(key=lambda t: (t[1], [j.name for j in jobs].index(t[0].name)))
-    return tasks
+    return lockstep_order(tasks, [j.name for j in jobs], scenes.start, 1)
+
+
+def lockstep_order(tasks: list[tuple], names: list[str], first_scene: int, block: int) -> list[tuple]:
+    """Worker tasks in the order the workers take them: scenes in blocks of ``block``, and within a
+    block policy by policy (``names`` order), scene by scene.
+
+    ``block=1`` interleaves scene by scene (a partial run has every policy on the same scenes).
+    A lockstep evaluation uses ``block`` = its number of slots (workers x ``envs_per_worker``): the
+    slots running at one time then mostly hold one policy, whose episodes share one batched
+    inference, while a partial run still has every policy on the same scenes up to one block."""
+    if block < 1:
+        raise EvaluationError(f"block must be >= 1, got {block}")
+    return sorted(tasks, key=lambda t: ((t[1] - first_scene) // block, names.index(t[0].name), t[1]))
 
 
 def write_outputs(jobs: list[PolicyJob], out, scenes=None, max_steps: int | None = None,

@@ -26,8 +26,9 @@ Arguments are ``key=value``: ``scale``, ``out`` (default ``outputs/beyond_<scale
 ``train/<policy>/`` runs are evaluated), ``results`` (default ``results/desk_beyond`` for desk,
 else ``OUT/results``), ``study_results`` (default ``results/desk`` for desk, else
 ``STUDY_OUT``), ``only``, ``stop_after`` (as the study's; a row is named ``evaluate:<row>``),
-``n_scenes``, ``first_scene``, ``max_steps``, ``workers``, ``n_videos``, ``device``,
-``dataset``; ``train.<key>=v`` and ``eval.<key>=v`` are passed on to train.py / eval.py.
+``n_scenes``, ``first_scene``, ``max_steps``, ``workers``, ``envs_per_worker`` (as the study's:
+8 at the desk scale), ``n_videos``, ``device``, ``dataset``; ``train.<key>=v`` and ``eval.<key>=v``
+are passed on to train.py / eval.py.
 """
 
 from __future__ import annotations
@@ -87,7 +88,7 @@ DEFAULTS = {
     "stop_after": None,
     "first_scene": 0,
 }
-EVAL_KEYS = ("n_scenes", "max_steps", "n_videos")
+EVAL_KEYS = ("n_scenes", "max_steps", "n_videos", "envs_per_worker")
 
 
 def say(msg: str) -> None:
@@ -108,10 +109,11 @@ def parse_args(argv: list[str]) -> tuple[dict, list[str], list[str]]:
     for k in EVAL_KEYS:
         opts.setdefault(k, study.SCALES[scale][k])
     try:
-        opts["n_scenes"], opts["first_scene"], opts["n_videos"] = (
+        opts["n_scenes"], opts["first_scene"], opts["n_videos"], opts["envs_per_worker"] = (
             int(opts["n_scenes"]),
             int(opts["first_scene"]),
             int(opts["n_videos"]),
+            int(opts["envs_per_worker"]),
         )
         ms = opts["max_steps"]
         opts["max_steps"] = None if ms in (None, "null", "None", "") else int(ms)
@@ -165,6 +167,7 @@ def eval_command(opts: dict, name: str, row: Row, checkpoint: Path, eval_o: list
         f"n_scenes={len(s)}",
         f"first_scene={s.start}",
         f"workers={opts['workers']}",
+        f"envs_per_worker={opts['envs_per_worker']}",
         f"device={opts['device']}",
         f"n_videos={opts['n_videos']}",
         "resume=true",

@@ -69,7 +69,11 @@ def test_arguments_defaults_and_passthrough(beyond, tmp_path):
     )
     assert opts["n_scenes"] == 40 and opts["stop_after_epoch"] == 2 and tr == [] and ev == ["seed=1"]
     assert opts["study_out"].name == "ablation_desk" and opts["out"].name == "beyond_desk"
+    row = beyond.ROWS["wrench_tactile+blend"]
+    cmd = beyond.eval_command(opts, "wrench_tactile+blend", row, tmp_path / "ck.pt", ev)
+    assert "envs_per_worker=8" in cmd and cmd[-2:] == ["execution.handoff=blend", "seed=1"]
     opts = beyond.parse_args(["scale=smoke", "only=evaluate:dropout:tactile"])[0]
+    assert opts["envs_per_worker"] == 1
     assert opts["selection"].wants("evaluate", "dropout:tactile") and not opts["selection"].wants(
         "evaluate", "baseline+guard"
     )

@@ -14,7 +14,7 @@ import pytest
 from forcediff.analysis.demonstrations import demonstration_stats, demonstration_traces
 from forcediff.analysis.learning_curve import curve_row, read_curve
 from forcediff.analysis.records import summarize, write_record
-from forcediff.analysis.study_report import StudyResults, write_study_report
+from forcediff.analysis.study_report import StudyResults, success_times, write_study_report
 from forcediff.analysis.synthetic import synthetic_records
 from forcediff.data.synthetic import make_synthetic_buffer
 from forcediff.workspace.checkpoint import save_checkpoint
@@ -312,6 +312,14 @@ def test_report_writes_every_file_from_synthetic_records(tmp_path):
     assert "| wrench | 8 / 8 | 3200 | 1.10 |" in md and "python train.py x" in md
     wins = sum(r.outcome == "success" for r in records["wrench_tactile"])
     assert f"| wrench_tactile | 6 | – | – | – | – | {wins} |" in md     # synthetic records: no grasp traces
+
+
+def test_success_times_read_none_one_and_many():
+    rows = {"a": {"success": 0, "success_time_mean": None, "success_time_sem": None},
+            "b": {"success": 1, "success_time_mean": 52.94, "success_time_sem": None},
+            "c": {"success": 35, "success_time_mean": 32.61, "success_time_sem": 2.04}}
+    assert success_times(rows) == ("`a` – (no success); `b` 52.9 s (1 success); "
+                                   "`c` 32.6 ± 2.0 s (35 successes)")
 
 
 def test_report_names_what_is_missing(tmp_path):

@@ -241,6 +241,19 @@ def _save(fig, out_stem) -> None:
     plt.close(fig)
 
 
+def success_times(summaries: dict[str, dict]) -> str:
+    """One clause per policy: the mean success time ± its standard error over the successful
+    episodes (seconds), the mean alone for a single success, '–' for none."""
+    def clause(name: str, s: dict) -> str:
+        n = s["success"]
+        if not n:
+            return f"`{name}` – (no success)"
+        if n == 1:
+            return f"`{name}` {_fmt(s['success_time_mean'])} s (1 success)"
+        return f"`{name}` {_fmt(s['success_time_mean'])} ± {_fmt(s['success_time_sem'])} s ({n} successes)"
+    return "; ".join(clause(k, s) for k, s in summaries.items())
+
+
 def write_study_report(results_dir, res: StudyResults) -> Path:
     """Write every file of the results folder (see the module docstring); returns report.md."""
     from forcediff.analysis.figures import pyplot
@@ -354,11 +367,7 @@ def _report_markdown(res: StudyResults, summaries: dict, missing: list, table: s
         f"| {s['stage']} | {s.get('wall_s', 0):.0f} | {s.get('rc', 0)} | {s.get('when', '')} |"
         for s in res.stages
     )
-    times = "; ".join(
-        f"`{k}` {_fmt(s['success_time_mean'])} ± {_fmt(s['success_time_sem'])} s ({s['success']} successes)"
-        if s["success"] else f"`{k}` – (no success)"
-        for k, s in summaries.items()
-    )
+    times = success_times(summaries)
     md = f"""# Force ablation study — scale `{res.scale}`
 
 ```bash

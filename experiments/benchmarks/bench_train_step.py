@@ -72,13 +72,6 @@ def native_bf16() -> bool:
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
-def load_average() -> str:
-    try:
-        return f"{os.getloadavg()[0]:.1f}"
-    except OSError:
-        return "n/a"
-
-
 def build(config: str, bf16: bool):
     """(policy, optimiser, EMA, grad-clip norm) exactly as the trainer makes them."""
     from forcediff.data.normalizer import Normalizer
@@ -99,7 +92,6 @@ def build(config: str, bf16: bool):
 
 def phases(policy, opt, ema, clip, batch) -> dict[str, float]:
     """One trainer step, wall seconds of each phase."""
-    t = {}
     t0 = time.perf_counter()
     loss = policy.compute_losses(batch)["loss"]
     t1 = time.perf_counter()
@@ -113,8 +105,8 @@ def phases(policy, opt, ema, clip, batch) -> dict[str, float]:
     t4 = time.perf_counter()
     ema.step(policy)
     t5 = time.perf_counter()
-    t.update(forward=t1 - t0, backward=t2 - t1, clip=t3 - t2, optimiser=t4 - t3, ema=t5 - t4, step=t5 - t0)
-    return t
+    return {"forward": t1 - t0, "backward": t2 - t1, "clip": t3 - t2, "optimiser": t4 - t3, "ema": t5 - t4,
+            "step": t5 - t0}
 
 
 def op_kind(name: str) -> str:
@@ -196,7 +188,7 @@ def flops_of(fn) -> int:
     return int(fc.get_total_flops())
 
 
-def component(policy, mod, args, kwargs, bf16: bool) -> tuple[float, int]:
+def component(mod, args, kwargs, bf16: bool) -> tuple[float, int]:
     """(wall seconds, FLOPs) of ``mod`` forward + backward alone on its captured inputs."""
     def run():
         autocast = bf16 and getattr(mod, "allow_autocast", True)
@@ -248,7 +240,7 @@ def run(args) -> dict:
     policy, opt, ema, clip = build(args.config, bf16)
     batch = forcediff_batch(args.batch)
     res = {"config": args.config, "dtype": "bf16 autocast" if bf16 else "fp32", "batch": args.batch,
-           "threads": args.threads, "load_before": load_average()}
+           "threads": args.threads, "load_before": os.getloadavg()[0]}
     cap = Captured(policy)
     phases(policy, opt, ema, clip, batch)                       # warm-up, captures the inputs
     cap.remove()
@@ -260,18 +252,18 @@ def run(args) -> dict:
     res["components"] = {}
     for name, mod in cap.parts.items():
         a, kw = cap.inputs[name]
-        t, f = component(policy, mod, a, kw, bf16)
+        t, f = component(mod, a, kw, bf16)
         res["components"][name] = {"s": t, "gflop": f / 1e9}
     res["data_ms"] = data_batch_ms(args.batch)
     fl_s, fl_f, rows = floor(cap, bf16)
     res.update(floor_s=fl_s, floor_fwd_gflop=fl_f / 1e9, floor_rows=rows, ratio=res["step_s"] / fl_s)
-    res["load_after"] = load_average()
+    res["load_after"] = os.getloadavg()[0]
     return res
 
 
 def report(r: dict) -> str:
     lines = [f"{r['config']} configuration, batch {r['batch']}, {r['dtype']}, {r['threads']} threads; "
-             f"load average {r['load_before']} -> {r['load_after']}", "",
+             f"load average {r['load_before']:.1f} -> {r['load_after']:.1f}", "",
              "| phase | s |", "| --- | --- |"]
     lines += [f"| {k} | {v:.3f} |" for k, v in r["phases_s"].items()]
     tot = sum(r["profile_ms"].values())

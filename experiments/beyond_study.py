@@ -152,6 +152,30 @@ def trained_run(opts: dict, row: Row) -> Path:
     return (opts["out"] if row.trained_here else opts["study_out"]) / TRAIN_DIR / row.policy
 
 
+def row_checkpoint(opts: dict, row: Row, rd: Path) -> Path:
+    """The weights a row evaluates: for the policy the study ships (``SHIPPED_POLICY``), the
+    shipped export in ``STUDY_RESULTS`` (the weights the study's own row measured); otherwise,
+    and before anything is shipped, the run's final checkpoint ``rd/checkpoints/latest.pt``.
+
+    Raises StudyError when the shipped export comes from another checkpoint than the run's.
+    """
+    from forcediff.workspace.export import policy_source
+
+    latest = rd / "checkpoints" / "latest.pt"
+    ship = opts["study_results"] / study.SHIPPED_POLICY
+    if row.trained_here or row.policy != study.SHIPPED_POLICY or not (ship / "config.json").is_file():
+        return latest
+    if latest.is_file():
+        shipped_from = json.loads((ship / "config.json").read_text()).get("source", {}).get("checkpoint_id")
+        if shipped_from != policy_source(latest).content_id:
+            raise StudyError(
+                f"{ship} was exported from another checkpoint than {latest}; run the study's "
+                f"evaluate stage (python experiments/ablation_study.py scale={opts['scale']} "
+                "only=evaluate) so that it ships this run, then evaluate these rows"
+            )
+    return ship
+
+
 def scenes(opts: dict) -> range:
     return range(opts["first_scene"], opts["first_scene"] + opts["n_scenes"])
 
@@ -218,7 +242,7 @@ def evaluation_plan(opts: dict, task: dict, num_epochs: int, eval_o: list[str]) 
             plan["waiting"].append(name)
             continue
         study.check_env(rd, task["env"])
-        ck = rd / "checkpoints" / "latest.pt"
+        ck = row_checkpoint(opts, row, rd)
         if len(recorded(opts, name, ck)) == len(scenes(opts)):
             plan["done"].append(name)
             continue
@@ -299,7 +323,7 @@ def _f(x, spec: str = ".2f") -> str:
 
 
 def guard_verdict(name: str, s: dict, c: dict) -> str:
-    """The guard's target (issue 20): at least halve the reference's excessive-force count
+    """The guard's target: at least halve the reference's excessive-force count
     without lowering its success; says so when the reference's count is too small for a
     z-test to show a halving even at zero."""
     from forcediff.analysis.stats import two_proportion_ztest
@@ -413,7 +437,10 @@ def main(argv: list[str]) -> Path | None:
     )
     if train_it:
         study.train_policy(opts, DROPOUT_ABLATION, dataset, num_epochs, task["env"], log, train_o, eval_o=[])
-    rejected = evaluate_rows(opts, task, num_epochs, log, eval_o) if sel.stage("evaluate") else []
+    try:
+        rejected = evaluate_rows(opts, task, num_epochs, log, eval_o) if sel.stage("evaluate") else []
+    except StudyError as e:
+        raise SystemExit(f"[beyond] evaluate: {e}") from None
     path = None
     if sel.stage("report"):
         path = report(opts)
@@ -423,8 +450,7 @@ def main(argv: list[str]) -> Path | None:
         raise SystemExit(
             "[beyond] evaluate: eval.py does not accept the options of "
             + "; ".join(f"{n} ({' '.join(ROWS[n].overrides)}: {why})" for n, why in rejected)
-            + ". This forcediff lacks them (the gentleness guard, guard=on, and the chunk hand-off, "
-            "execution.handoff=, are issue 20's items 2 and 3); the other rows are evaluated and reported."
+            + ". This forcediff's eval.py lacks them; the other rows are evaluated and reported."
         )
     return path
 

@@ -234,3 +234,32 @@ def test_beyond_study_end_to_end_at_smoke_scale(tmp_path):
         "only=train,evaluate:dropout:tactile",
     )  # resumed: nothing redone
     assert "has all 1 scenes recorded, skipped" in r2.stdout and "is finished" in r2.stdout
+
+
+def test_rows_of_the_shipped_policy_evaluate_the_study_s_export(beyond, tmp_path):
+    """The study measures its shipped export, so the beyond rows of that policy evaluate the same
+    file; an export of another checkpoint is refused; every other row keeps latest.pt."""
+    from forcediff.workspace.export import policy_source
+
+    opts = _opts(beyond, tmp_path)
+    _trained(beyond, opts)
+    wt, base = beyond.ROWS["wrench_tactile+guard"], beyond.ROWS["baseline+guard"]
+    rd = beyond.trained_run(opts, wt)
+    latest = rd / "checkpoints" / "latest.pt"
+    assert beyond.row_checkpoint(opts, wt, rd) == latest  # nothing shipped yet
+    ship = opts["study_results"] / "wrench_tactile"
+    ship.mkdir(parents=True)
+    source = {"source": {"checkpoint_id": policy_source(latest).content_id}}
+    (ship / "config.json").write_text(json.dumps(source))
+    assert beyond.row_checkpoint(opts, wt, rd) == ship
+    assert beyond.row_checkpoint(opts, beyond.ROWS["wrench_tactile+blend"], rd) == ship
+    brd = beyond.trained_run(opts, base)
+    assert beyond.row_checkpoint(opts, base, brd) == brd / "checkpoints" / "latest.pt"
+    drop = beyond.ROWS["dropout:wrench_tactile"]
+    drd = beyond.trained_run(opts, drop)
+    assert beyond.row_checkpoint(opts, drop, drd) == drd / "checkpoints" / "latest.pt"
+    (ship / "config.json").write_text(json.dumps({"source": {"checkpoint_id": "another"}}))
+    with pytest.raises(beyond.StudyError, match="exported from another checkpoint"):
+        beyond.row_checkpoint(opts, wt, rd)
+    latest.unlink()  # an archived run (trained in an earlier session): the export is all there is
+    assert beyond.row_checkpoint(opts, wt, rd) == ship

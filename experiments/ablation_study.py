@@ -710,6 +710,15 @@ def curve_rows(opts: dict, num_epochs: int) -> tuple[list[dict], list[int]]:
     return rows, [e for e in curve_epochs(num_epochs, opts["curve_points"]) if e not in found]
 
 
+def run_wall_s(facts: dict, stages_s: float) -> float:
+    """A run's training wall (s): what train.py recorded over all its calls
+    (``training_wall_s``), else the study's recorded ``train:`` stages, but never less than the
+    epochs its ``train.log`` timed (a stage killed mid-run is not recorded, its epochs are)."""
+    if facts.get("training_wall_s") is not None:
+        return float(facts["training_wall_s"])
+    return max(stages_s, facts.get("logged_epoch_s") or 0.0)
+
+
 def report(opts: dict, cfg, dataset: Path, num_epochs: int, log: Log, argv: list[str]) -> Path:
     from forcediff.analysis.records import read_records
     from forcediff.analysis.study_report import StudyResults, write_study_report
@@ -726,7 +735,8 @@ def report(opts: dict, cfg, dataset: Path, num_epochs: int, log: Log, argv: list
         st = train_status(rd, num_epochs)
         if st.state != "new":
             training[a] = run_facts(rd, st)
-            training[a]["wall_time_s"] = training_wall_s(log.stages, a, run_started_s(rd))
+            stages_s = training_wall_s(log.stages, a, run_started_s(rd))
+            training[a]["wall_time_s"] = run_wall_s(training[a], stages_s)
     rows, missing = curve_rows(opts, num_epochs) if opts["curve"] else ([], [])
     traces, stats = demonstrations(cfg, dataset)
     notes = [f"Settings: `conf/scale/{opts['scale']}.yaml` (its comments name every departure from the "

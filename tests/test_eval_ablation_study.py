@@ -165,6 +165,27 @@ def test_training_wall_counts_only_the_stages_of_the_current_run(tmp_path):
     assert run_started_s(tmp_path / "missing") is None
 
 
+def test_a_runs_wall_is_what_train_recorded_else_never_less_than_its_logged_epochs(study, tmp_path):
+    """A run trained in pieces whose first piece was killed (its stage never recorded): its
+    train.log still times those epochs, and the report's wall counts them."""
+    from forcediff.workspace.study import logged_epoch_seconds
+
+    assert logged_epoch_seconds(tmp_path) is None
+    head = "[forcediff.train][INFO] - "
+    (tmp_path / "train.log").write_text(
+        f"[2026-12-20 06:00:49,419]{head}epoch=1 train_loss=0.17 epoch_time_s=563.84 val_loss=0.07\n"
+        f"[2026-12-20 06:09:21,892]{head}epoch=2 train_loss=0.089 lr=9e-05 epoch_time_s=497.5\n"
+        f"[2026-12-20 06:57:35,939]{head}resumed from latest.pt at epoch 1 (step 200)\n"
+        f"[2026-12-20 07:07:07,855]{head}epoch=2 train_loss=0.04 lr=1.6e-05 epoch_time_s=500.0\n"
+    )
+    assert logged_epoch_seconds(tmp_path) == 563.84 + 500.0  # epoch 2's rerun replaces the lost one
+    facts = {"training_wall_s": None, "logged_epoch_s": 1063.84}
+    assert study.run_wall_s(facts, 520.0) == 1063.84  # the killed piece's epochs count
+    assert study.run_wall_s(facts, 1500.0) == 1500.0  # stages (with start-up) when larger
+    assert study.run_wall_s({"training_wall_s": 1234.5, "logged_epoch_s": 1063.84}, 99.0) == 1234.5
+    assert study.run_wall_s({}, 99.0) == 99.0
+
+
 def test_train_status_reads_new_partial_and_done_runs(tmp_path):
     assert train_status(tmp_path / "none", 8) == TrainStatus("new", 0, 8)
     fake_run(tmp_path / "half", epoch=3)

@@ -150,6 +150,11 @@ def test_resume_continues_exactly(tmp_path, mixed_buffer):
     assert ca["ema_state"] == cb["ema_state"]
     s = _summary(b)
     assert s["start_epoch"] == 1
+    # the summary of the resumed run covers both calls: every epoch's metrics and the wall of both
+    assert [h["epoch"] for h in s["history"]] == [1, 2] == [h["epoch"] for h in _summary(a)["history"]]
+    assert half["progress"]["history"][0] == s["history"][0]
+    assert s["training_wall_s"] > half["progress"]["training_wall_s"] + s["history"][1]["epoch_time_s"]
+    assert s["training_wall_s"] > s["wall_time_s"] > 0
     # the mixed buffer holds timeouts (episodes 1 and 3): they are never trained on
     assert sorted(s["train_episodes"] + s["val_episodes"]) == [0, 2, 4]
     assert set(s["episode_outcomes"].values()) == {"success"}

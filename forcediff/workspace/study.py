@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -205,9 +206,24 @@ def run_facts(run_dir: Path, status: TrainStatus) -> dict:
                 "final_val_loss": s.get("final_val_loss"),
                 "final_train_loss": s.get("final_train_loss"),
                 "weights_digest": (s.get("rank_weight_digests") or [None])[0],
+                "training_wall_s": s.get("training_wall_s"),
             }
         )
+    facts["logged_epoch_s"] = logged_epoch_seconds(run_dir)
     return facts
+
+
+def logged_epoch_seconds(run_dir: Path) -> float | None:
+    """Sum of the epoch times (s) the run's ``train.log`` holds, the last line of each epoch
+    number counted once (the log is appended by every call, a killed one's finished epochs
+    included); None without a log or epoch lines."""
+    log = Path(run_dir) / "train.log"
+    if not log.is_file():
+        return None
+    times = {}
+    for m in re.finditer(r" - epoch=(\d+) .*?epoch_time_s=([0-9.eE+-]+)", log.read_text()):
+        times[int(m.group(1))] = float(m.group(2))
+    return float(sum(times.values())) if times else None
 
 
 def run_started_s(run_dir: Path) -> float | None:

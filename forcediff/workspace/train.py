@@ -29,7 +29,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -471,6 +471,18 @@ class TrainingRun:
     global_step: int = 0
     best_val: float = math.inf
     wandb_id: str | None = None
+    history: list = field(default_factory=list)
+    """Per-epoch metrics of every epoch trained so far, earlier calls' included (restored on resume)."""
+    earlier_wall_s: float | None = 0.0
+    """Training wall (s) of the calls before this one; None when resumed from a checkpoint that
+    did not record it."""
+    t_start: float = field(default_factory=time.perf_counter)
+
+    def training_wall_s(self) -> float | None:
+        """Wall seconds of training so far, over every call of this run (None: unknown)."""
+        if self.earlier_wall_s is None:
+            return None
+        return self.earlier_wall_s + time.perf_counter() - self.t_start
 
     @property
     def ckpt_dir(self) -> Path:
@@ -590,6 +602,9 @@ def _resume(run: TrainingRun) -> None:
     prog = ck["progress"]
     run.epoch0, run.global_step = int(prog["epoch"]), int(prog["global_step"])
     run.best_val = float(prog["best_val_loss"])
+    run.history = [dict(h) for h in prog.get("history", [])]
+    wall = prog.get("training_wall_s", None if run.epoch0 else 0.0)
+    run.earlier_wall_s = None if wall is None else float(wall)
     run.wandb_id = ck.get("wandb_run_id")
     if "sampler" in prog:
         run.batches.load_state_dict(prog["sampler"])  # same windows, batch size and world size
@@ -662,7 +677,8 @@ def checkpoint_payload(run: TrainingRun, epoch: int, metrics: dict[str, float], 
         "optimizer": run.optimizer.state_dict(), "lr_scheduler": run.scheduler.state_dict(),
         "shapes": shape_metadata(run.policy), "rng": rngs,
         "progress": {"epoch": epoch + 1, "global_step": run.global_step, "best_val_loss": run.best_val,
-                     "sampler": {**run.batches.state_dict(), "epoch": epoch + 1, "position": 0}},
+                     "sampler": {**run.batches.state_dict(), "epoch": epoch + 1, "position": 0},
+                     "history": [dict(h) for h in run.history], "training_wall_s": run.training_wall_s()},
         "metrics": {k: float(v) for k, v in metrics.items()},
         "forcediff_version": _version(), "torch_version": str(torch.__version__),
         "wandb_run_id": wandb_run_id,
@@ -698,7 +714,7 @@ def _write_summary(run: TrainingRun, history: list, last_train: float, val_loss:
         "ablation": run.name, "modalities": run.modalities, "scale": c.scale_name, "seed": c.seed,
         "world_size": run.dist.world_size, "device": str(run.dist.device),
         "epochs": c.training.num_epochs, "start_epoch": run.epoch0, "global_step": run.global_step,
-        "steps_per_epoch": run.steps_per_epoch, "history": history,
+        "steps_per_epoch": run.steps_per_epoch, "history": history, "training_wall_s": run.training_wall_s(),
         "final_train_loss": last_train, "final_val_loss": val_loss, "best_val_loss": run.best_val,
         "dataset": str(run.data_path), "train_episodes": run.train_eps, "val_episodes": run.val_eps,
         "episode_outcomes": {str(i): outcomes[i] for i in run.train_eps + run.val_eps},
@@ -727,7 +743,7 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     if dist.is_main:
         evaluator.start(run.epoch0)
 
-    history: list[dict[str, float]] = []
+    history: list[dict[str, float]] = run.history  # earlier calls' epochs first, when resumed
     last_train, val_loss, measured_eta = math.nan, math.nan, False
     for epoch in range(run.epoch0, c.training.num_epochs):
         t_epoch = time.perf_counter()

@@ -24,5 +24,6 @@ fi
 PIP=("$VENV/bin/python" -m pip install -q)
 "${PIP[@]}" --no-deps "lerobot==0.4.4"
 "${PIP[@]}" "datasets>=4.0,<5" "huggingface-hub>=0.34.2,<0.36" "draccus==0.10.0" "jsonlines>=4,<5" \
-  "accelerate>=1.10,<2" "einops>=0.8,<0.9" "deepdiff>=7.0.1,<9" "termcolor>=2.4,<4" "av>=15,<16" "packaging>=24.2,<26" torchcodec
+  "accelerate>=1.10,<2" "einops>=0.8,<0.9" "deepdiff>=7.0.1,<9" "termcolor>=2.4,<4" "av>=15,<16" "packaging>=24.2,<26" torchcodec \
+  "diffusers>=0.34,<0.36"  # LeRobot's policies import diffusers; a newer one needs a newer huggingface-hub
 "$VENV/bin/python" -c "from lerobot.datasets.lerobot_dataset import LeRobotDataset; import torchcodec; print('lerobot', __import__('lerobot').__version__ if hasattr(__import__('lerobot'), '__version__') else '0.4.4', 'torchcodec', torchcodec.__version__)"

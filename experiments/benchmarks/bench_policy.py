@@ -433,7 +433,26 @@ def report(r: dict) -> str:
     if not trained:
         rows = [r for r in rows if "training" not in r]
         full_rows = [r for r in full_rows if "training" not in r]
-    return "\n".join(rows) + "\n\n" + "\n".join(full_rows)
+    return "\n".join(rows) + "\n\n" + "\n".join(int8_rows(r)) + "\n\n" + "\n".join(full_rows)
+
+
+def int8_rows(r: dict) -> list[str]:
+    """forcediff's int8 weights (``inference_dtype=int8``) against LeRobot, same run."""
+    med = statistics.median
+    w, c, s = r["wall"], r["cpu"], r["step_s"]
+    floor8 = r["params"]["forcediff_unet"] / (r["read_bandwidth_gbs"] * 1e9)
+    rows = ["| inference, batch 1, DDIM 10 | LeRobot 0.4.4 (fp32) | forcediff int8 | ratio vs LeRobot |",
+            "| --- | --- | --- | --- |"]
+    for name, d in (("chunk latency, wall s", w), ("chunk latency, CPU s", c)):
+        lr, i8 = med(d["chunk_lerobot"]), med(d["chunk_forcediff_int8"])
+        rows.append(f"| {name} | {lr:.3f} | {i8:.3f} | **{lr / i8:.2f}x** |")
+    lr, i8 = med(s["lerobot"]), med(s["forcediff_int8"])
+    rows.append(f"| one denoising step (U-Net alone), ms | {1e3 * lr:.1f} | {1e3 * i8:.1f} "
+                f"| {lr / i8:.2f}x |")
+    rows.append(f"| int8 weight-streaming floor per step, ms | | {1e3 * floor8:.1f} | |")
+    if "chunk_full_int8" in w:
+        rows.append(f"| forcediff full configuration, chunk, wall s | | {med(w['chunk_full_int8']):.3f} | |")
+    return rows
 
 
 def main() -> None:

@@ -318,6 +318,18 @@ def comparisons(summaries: dict[str, dict], reference: dict[str, dict]) -> dict[
     return out
 
 
+def shown_path(path: Path) -> str:
+    """``path`` relative to the repository when inside it (as a report names it), else as is."""
+    try:
+        return str(Path(path).resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
+def _count(x) -> str:
+    return "–" if x is None else str(int(x))
+
+
 def _f(x, spec: str = ".2f") -> str:
     return "–" if x is None or x != x else format(x, spec)
 
@@ -345,14 +357,48 @@ def guard_verdict(name: str, s: dict, c: dict) -> str:
     return line
 
 
-def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str]) -> str:
+HANDOFF_FIELDS = ("chunks", "boundary_jump_mm", "within_jump_mm", "max_jump_mm", "failed_reactions")
+"""The summary fields of the hand-off table (the discontinuity at chunk boundaries, eval.py's)."""
+
+
+def handoff_table(summaries: dict, reference: dict) -> list[str]:
+    """Markdown lines: the commanded path's step-to-step jump of each hand-off row beside its
+    study row (the study executes whole chunks); [] without a hand-off row."""
+    names = [n for n in summaries if any(o.startswith("execution.handoff=") for o in ROWS[n].overrides)]
+    if not names:
+        return []
+    lines = [
+        "| row | chunks sampled | jump at a chunk's first step (mm, mean) | jump at other steps (mm, mean) "
+        "| largest jump (mm) | failed reactions |",
+        "|---|---|---|---|---|---|",
+    ]
+    refs = list(dict.fromkeys(ROWS[n].reference for n in names))
+    shown = [(f"`{r}` (study)", reference.get(r)) for r in refs] + [(f"`{n}`", summaries[n]) for n in names]
+    for label, sm in shown:
+        if sm is None:
+            continue
+        c, b, w, m, f = (sm.get(k) for k in HANDOFF_FIELDS)
+        jumps = " | ".join(_f(x, ".1f") for x in (b, w, m))
+        lines.append(f"| {label} | {_count(c)} | {jumps} | {_count(f)} |")
+    lines += [
+        "",
+        "Jump: the change of the commanded TCP step between consecutive control steps, "
+        "‖(p_t − p_(t−1)) − (p_(t−1) − p_(t−2))‖ (the velocity jump times 0.1 s). With `ensemble` "
+        "every step starts a new prediction, so all steps count as chunk starts.",
+    ]
+    return lines
+
+
+def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str],
+                    reference: dict | None = None) -> str:
     s = scenes(opts)
     lines = [
         f"# Beyond the paper ({opts['scale']} scale)",
         "",
         f"Command: `python experiments/beyond_study.py scale={opts['scale']}`. Scenes: `eval_seed` indices "
         f"{s.start}–{s.stop - 1} (the study's), step limit {opts['max_steps'] or '120 s'}. Each row is "
-        f"compared with the study's row of the same mask (`{opts['study_results']}/summaries.json`) by "
+        "compared with the study's row of the same mask "
+        f"(`{shown_path(opts['study_results'])}/summaries.json`) by "
         "two-proportion z-tests (p < 0.05 = significant).",
         "",
         "| row | eval.py options | n | success | 95 % CI | excessive force | timeout | reference | "
@@ -390,6 +436,9 @@ def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str]
     ]
     if guard:
         lines += ["", "## The gentleness guard", "", *guard]
+    handoff = handoff_table(summaries, reference or {})
+    if handoff:
+        lines += ["", "## Chunk hand-off", "", *handoff]
     if missing:
         lines += ["", "## Not evaluated yet", "", ", ".join(f"`{m}`" for m in missing) + "."]
     lines += [
@@ -414,7 +463,8 @@ def report(opts: dict) -> Path:
     (out / "summaries.json").write_text(json.dumps(json_safe(summaries), indent=2) + "\n")
     (out / "comparisons.json").write_text(json.dumps(json_safe(comps), indent=2) + "\n")
     path = out / "report.md"
-    path.write_text(report_markdown(opts, summaries, comps, [n for n in ROWS if n not in summaries]))
+    missing = [n for n in ROWS if n not in summaries]
+    path.write_text(report_markdown(opts, summaries, comps, missing, reference))
     return path
 
 

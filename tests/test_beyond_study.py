@@ -169,6 +169,23 @@ def test_report_on_synthetic_records_against_the_study(beyond, tmp_path):
     assert "| `dropout:tactile` | `mask=tactile` | 3 |" in md and "## The gentleness guard" in md
     assert "too few for a z-test" in md  # 3 scenes can never show a halving
     assert "## Not evaluated yet" in md and "`wrench_tactile+blend`" in md
+    assert "## Chunk hand-off" in md and "| `wrench_tactile+ensemble` |" in md
+    assert f"(`{opts['study_results']}/summaries.json`)" in md  # outside the repository: as given
+
+
+def test_handoff_table_puts_each_handoff_row_beside_its_study_row(beyond):
+    row = {"chunks": 10, "boundary_jump_mm": 6.14, "within_jump_mm": 7.0, "max_jump_mm": 28.04,
+           "failed_reactions": 3}
+    guard = dict(row, chunks=99)
+    study_row = {"chunks": 4, "boundary_jump_mm": 12.5, "within_jump_mm": None, "max_jump_mm": 43.6,
+                 "failed_reactions": 41}
+    lines = beyond.handoff_table({"baseline+guard": guard, "wrench_tactile+blend": row},
+                                 {"wrench_tactile": study_row, "baseline": guard})
+    assert lines[2:4] == ["| `wrench_tactile` (study) | 4 | 12.5 | – | 43.6 | 41 |",
+                          "| `wrench_tactile+blend` | 10 | 6.1 | 7.0 | 28.0 | 3 |"]
+    assert sum(line.startswith("| `") for line in lines) == 2  # a guard row is no hand-off
+    assert beyond.handoff_table({"baseline+guard": guard}, {"baseline": guard}) == []
+    assert beyond.shown_path(beyond.ROOT / "results" / "desk") == "results/desk"
 
 
 @pytest.mark.slow

@@ -229,18 +229,19 @@ def test_corridor_cost_caps_head_on_blockers_when_they_can_be_pulled_out():
     assert corridor_cost(g, *graze, grab_cost=0.0004) == corridor_cost(g, *graze)
 
 
-def test_expert_retrieves_the_target_on_the_first_two_eval_scenes(env):
-    """The default suite's full episodes: eval scenes 0 and 1 (the first of the range, not
-    picked) end in success within 120 s and within every force limit, with no failed reaction."""
+@pytest.mark.parametrize("i", [pytest.param(0, marks=pytest.mark.slow), 1])
+def test_expert_retrieves_the_target_on_the_first_two_eval_scenes(env, i):
+    """Full episodes: eval scenes 0 and 1 (the first of the range, not picked) end in success
+    within 120 s and within every force limit, with no failed reaction. Scene 1 runs in the
+    default suite, scene 0 (the longer one) with the slow tests."""
     from forcediff.analysis.reactions import count_failed_reactions
     from forcediff.sim.expert import ScriptedExpert
 
-    for i in range(2):
-        r = run_episode(env, ScriptedExpert(env=env), seed=eval_seed(i), record=False)
-        assert r.outcome == Outcome.SUCCESS, f"eval scene {i}: {r.outcome} {r.limit}"
-        assert r.limit is None and r.success_time <= 120.0
-        tr = r.traces
-        assert count_failed_reactions(tr["f_net"], tr["f_peak"], tr["tcp_pos"]) == 0, i
+    r = run_episode(env, ScriptedExpert(env=env), seed=eval_seed(i), record=False)
+    assert r.outcome == Outcome.SUCCESS, f"eval scene {i}: {r.outcome} {r.limit}"
+    assert r.limit is None and r.success_time <= 120.0
+    tr = r.traces
+    assert count_failed_reactions(tr["f_net"], tr["f_peak"], tr["tcp_pos"]) == 0, i
 
 
 @pytest.mark.slow

@@ -479,18 +479,27 @@ def shipped_policy(opts: dict, rd: Path, st) -> Path:
     checkpoint (EMA weights, the training env), written once per checkpoint (its
     ``source.checkpoint_id``); the study evaluates this export, so the committed file is what
     the report measures. An archived run (no checkpoint here) uses the export in the results."""
-    from forcediff.workspace.export import export_checkpoint, policy_source
+    from forcediff.workspace.export import export_checkpoint
 
     ship = Path(opts["results"]) / SHIPPED_POLICY
     if st.archived:
         return ship
     latest = rd / "checkpoints" / "latest.pt"
-    if (ship / "config.json").is_file():
-        stored = json.loads((ship / "config.json").read_text()).get("source", {}).get("checkpoint_id")
-        if stored == policy_source(latest).content_id:
-            return ship
+    if exported_from(ship, latest):
+        return ship
     say(f"ship: exporting {latest} as {SHIP_DTYPE} to {ship}")
     return export_checkpoint(latest, ship, dtype=SHIP_DTYPE)
+
+
+def exported_from(ship: Path, checkpoint: Path) -> bool:
+    """Whether the export folder ``ship`` holds ``checkpoint``'s weights (its
+    ``source.checkpoint_id`` is the checkpoint's content id); False without an export."""
+    from forcediff.workspace.export import policy_source
+
+    if not (ship / "config.json").is_file():
+        return False
+    stored = json.loads((ship / "config.json").read_text()).get("source", {}).get("checkpoint_id")
+    return stored == policy_source(checkpoint).content_id
 
 
 def evaluation_jobs(opts: dict, task: dict, num_epochs: int, eval_o: list[str]):

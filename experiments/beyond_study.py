@@ -159,15 +159,12 @@ def row_checkpoint(opts: dict, row: Row, rd: Path) -> Path:
 
     Raises StudyError when the shipped export comes from another checkpoint than the run's.
     """
-    from forcediff.workspace.export import policy_source
-
     latest = rd / "checkpoints" / "latest.pt"
     ship = opts["study_results"] / study.SHIPPED_POLICY
     if row.trained_here or row.policy != study.SHIPPED_POLICY or not (ship / "config.json").is_file():
         return latest
     if latest.is_file():
-        shipped_from = json.loads((ship / "config.json").read_text()).get("source", {}).get("checkpoint_id")
-        if shipped_from != policy_source(latest).content_id:
+        if not study.exported_from(ship, latest):
             raise StudyError(
                 f"{ship} was exported from another checkpoint than {latest}; run the study's "
                 f"evaluate stage (python experiments/ablation_study.py scale={opts['scale']} "

@@ -705,7 +705,7 @@ def _save_checkpoints(run: TrainingRun, epoch: int, metrics: dict[str, float], l
         export_best(run.eval_policy, ckpt_dir / BEST_EXPORT, run.cfg, payload)
 
 
-def _write_summary(run: TrainingRun, history: list, last_train: float, val_loss: float,
+def _write_summary(run: TrainingRun, last_train: float, val_loss: float,
                    digests: list, t_start: float) -> None:
     """``summary.json`` (rank 0): losses, timings, the episodes trained on, weight digests."""
     c, ckpt_dir = run.c, run.ckpt_dir
@@ -714,7 +714,8 @@ def _write_summary(run: TrainingRun, history: list, last_train: float, val_loss:
         "ablation": run.name, "modalities": run.modalities, "scale": c.scale_name, "seed": c.seed,
         "world_size": run.dist.world_size, "device": str(run.dist.device),
         "epochs": c.training.num_epochs, "start_epoch": run.epoch0, "global_step": run.global_step,
-        "steps_per_epoch": run.steps_per_epoch, "history": history, "training_wall_s": run.training_wall_s(),
+        "steps_per_epoch": run.steps_per_epoch, "history": run.history,
+        "training_wall_s": run.training_wall_s(),
         "final_train_loss": last_train, "final_val_loss": val_loss, "best_val_loss": run.best_val,
         "dataset": str(run.data_path), "train_episodes": run.train_eps, "val_episodes": run.val_eps,
         "episode_outcomes": {str(i): outcomes[i] for i in run.train_eps + run.val_eps},
@@ -743,7 +744,6 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     if dist.is_main:
         evaluator.start(run.epoch0)
 
-    history: list[dict[str, float]] = run.history  # earlier calls' epochs first, when resumed
     last_train, val_loss, measured_eta = math.nan, math.nan, False
     for epoch in range(run.epoch0, c.training.num_epochs):
         t_epoch = time.perf_counter()
@@ -763,7 +763,7 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
                 metrics.update({f"eval_{k}": float(row[k]) for k in ("success_rate", "excessive_force_rate")})
                 logger.log(evaluator.wandb_payload(row), run.global_step)
             dist.barrier()  # the other ranks wait while rank 0 evaluates
-        history.append(metrics)
+        run.history.append(metrics)  # after the earlier calls' epochs, when resumed
         logger.log({f"epoch/{k}": v for k, v in metrics.items()}, run.global_step)
         log(" ".join(f"{k}={v:.5g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items()),
             dist.rank)
@@ -781,7 +781,7 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     digests = dist.all_gather_object(weights_digest(run.policy))
     result = run.best_val if math.isfinite(run.best_val) else last_train
     if dist.is_main:
-        _write_summary(run, history, last_train, val_loss, digests, t_start)
+        _write_summary(run, last_train, val_loss, digests, t_start)
     logger.finish()
     run.buffer.close()
     return float(result)

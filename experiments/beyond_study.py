@@ -21,6 +21,13 @@ Stages, each resumable like the study's (finished training and recorded episodes
 report.md, summaries.json, comparisons.json). A row whose option eval.py does not accept
 stops the evaluate stage with a message naming it, after every other row (and the report).
 
+Like the study, it archives what is final (the rows' episode records, the dropout run's
+summary and config, its log) in ``RESULTS/archive/`` after each stage and restores it at the
+start of a call, together with the study's own archive (``STUDY_RESULTS/archive/`` into
+``STUDY_OUT``), so another machine goes on from it. A row whose records are on no machine any
+more keeps its entry of ``RESULTS/summaries.json`` when it covers the same scenes and step
+limit; the report lists such rows under "Kept from an earlier call".
+
 Arguments are ``key=value``: ``scale``, ``out`` (default ``outputs/beyond_<scale>``),
 ``study_out`` (the ablation study's working folder, default ``outputs/ablation_<scale>``, whose
 ``train/<policy>/`` runs are evaluated), ``results`` (default ``results/desk_beyond`` for desk,
@@ -48,7 +55,10 @@ for p in (ROOT, HERE):
 
 import ablation_study as study  # noqa: E402  (its stages and helpers: Log, collect, train_policy, ...)
 
+from forcediff.analysis.records import episode_path  # noqa: E402
 from forcediff.modalities import ABLATIONS, DROPOUT_ABLATION  # noqa: E402
+from forcediff.task import eval_seed  # noqa: E402
+from forcediff.workspace import study_archive  # noqa: E402
 from forcediff.workspace.study import EVAL_DIR, TRAIN_DIR, Selection, StudyError, train_status  # noqa: E402
 
 
@@ -146,6 +156,32 @@ def parse_args(argv: list[str]) -> tuple[dict, list[str], list[str]]:
     return opts, train_o, eval_o
 
 
+# ----------------------------------------------------------------------------- archive
+def archived_here(opts: dict) -> bool:
+    """Whether this call keeps an archive: not when ``RESULTS`` lies inside ``OUT`` (the smoke
+    scale's default), where it would only copy the working folder into itself."""
+    out, res = Path(opts["out"]).resolve(), Path(opts["results"]).resolve()
+    return res != out and out not in res.parents
+
+
+def restore_archives(opts: dict) -> int:
+    """Copy back, where missing, what earlier sessions archived: this study's (``RESULTS/archive``
+    into ``OUT``) and the ablation study's (``STUDY_RESULTS/archive`` into ``STUDY_OUT``, whose
+    finished runs then count as trained, see :func:`train_status`). Returns the files copied."""
+    n = study_archive.restore(opts["out"], opts["results"]) if archived_here(opts) else 0
+    return n + study.restore_archive({"out": opts["study_out"], "results": opts["study_results"]})
+
+
+def save_archive(opts: dict, num_epochs: int, log) -> int:
+    """Mirror what is final in ``OUT`` (the rows' episode records, the finished dropout run's
+    summary and config, the log) into ``RESULTS/archive``; returns the files changed."""
+    if not archived_here(opts):
+        return 0
+    log.save()
+    dropout_done = train_status(opts["out"] / TRAIN_DIR / DROPOUT_ABLATION, num_epochs).done
+    return study_archive.save(opts["out"], opts["results"], [DROPOUT_ABLATION] if dropout_done else [])
+
+
 # ----------------------------------------------------------------------------- evaluate
 def trained_run(opts: dict, row: Row) -> Path:
     """The run dir of a row's policy: the dropout policy's here, the others the study's."""
@@ -226,10 +262,12 @@ def recorded(opts: dict, name: str, checkpoint: Path) -> list[int]:
 
 
 def evaluation_plan(opts: dict, task: dict, num_epochs: int, eval_o: list[str]) -> dict[str, list]:
-    """{"todo": [(row name, eval.py command)], "done": [...], "waiting": [...], "rejected":
-    [(row name, reason)]}: which selected rows this call evaluates, which are complete,
-    whose policy is not trained yet, and whose overrides eval.py does not accept."""
-    plan: dict[str, list] = {"todo": [], "done": [], "waiting": [], "rejected": []}
+    """{"todo": [(row name, eval.py command)], "done": [...], "waiting": [...], "gone": [...],
+    "rejected": [(row name, reason)]}: which selected rows this call evaluates, which are
+    complete, whose policy is not trained yet, whose policy was trained in an earlier session
+    and has no weights on this machine (its records incomplete), and whose overrides eval.py
+    does not accept."""
+    plan: dict[str, list] = {"todo": [], "done": [], "waiting": [], "gone": [], "rejected": []}
     for name, row in ROWS.items():
         if not opts["selection"].wants("evaluate", name):
             continue
@@ -240,6 +278,11 @@ def evaluation_plan(opts: dict, task: dict, num_epochs: int, eval_o: list[str]) 
             continue
         study.check_env(rd, task["env"])
         ck = row_checkpoint(opts, row, rd)
+        if st.archived and not ck.exists():   # its weights were not kept: only its records count
+            row_out = opts["out"] / EVAL_DIR / row_dir(name)
+            complete = all(episode_path(row_out, i).is_file() for i in scenes(opts))
+            plan["done" if complete else "gone"].append(name)
+            continue
         if len(recorded(opts, name, ck)) == len(scenes(opts)):
             plan["done"].append(name)
             continue
@@ -261,8 +304,18 @@ def evaluate_rows(opts: dict, task: dict, num_epochs: int, log, eval_o: list[str
             f"evaluate: {name}: its policy {ROWS[name].policy} is not trained yet "
             f"({trained_run(opts, ROWS[name])}), skipped"
         )
+    for name in plan["gone"]:
+        rd = trained_run(opts, ROWS[name])
+        say(
+            f"evaluate: {name}: its policy {ROWS[name].policy} was trained in an earlier session and "
+            f"its checkpoint is not kept ({rd}), so its missing scenes cannot be evaluated here; "
+            "skipped (retrain the policy to evaluate the row again)"
+        )
     for name, cmd in plan["todo"]:
-        log.run(f"evaluate:{name}", cmd)
+        try:
+            log.run(f"evaluate:{name}", cmd)
+        finally:   # each row's records are archived as soon as its call ends (or fails)
+            save_archive(opts, num_epochs, log)
     return plan["rejected"]
 
 
@@ -286,6 +339,21 @@ def row_summaries(opts: dict) -> dict[str, dict]:
     )
     found = study_summaries(res)
     return {name: found[name] for name in ROWS if name in found}
+
+
+def earlier_rows(opts: dict, found: dict[str, dict]) -> dict[str, dict]:
+    """{row: summary} of the rows of ``RESULTS/summaries.json`` absent from ``found`` (no records
+    here or in the archive) that cover this call's scenes (their seeds) and step limit."""
+    path = opts["results"] / "summaries.json"
+    if not path.is_file():
+        return {}
+    seeds = [eval_seed(i) for i in scenes(opts)]
+    earlier = json.loads(path.read_text())
+    return {
+        name: sm for name, sm in earlier.items()
+        if name in ROWS and name not in found
+        and sm.get("seeds") == seeds and sm.get("max_steps") == opts["max_steps"]
+    }
 
 
 def comparisons(summaries: dict[str, dict], reference: dict[str, dict]) -> dict[str, dict]:
@@ -387,7 +455,7 @@ def handoff_table(summaries: dict, reference: dict) -> list[str]:
 
 
 def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str],
-                    reference: dict | None = None) -> str:
+                    reference: dict | None = None, kept: list[str] | None = None) -> str:
     s = scenes(opts)
     lines = [
         f"# Beyond the paper ({opts['scale']} scale)",
@@ -436,6 +504,15 @@ def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str]
     handoff = handoff_table(summaries, reference or {})
     if handoff:
         lines += ["", "## Chunk hand-off", "", *handoff]
+    if kept:
+        lines += [
+            "",
+            "## Kept from an earlier call",
+            "",
+            ", ".join(f"`{k}`" for k in kept) + ": no episode records of these rows are on this machine or "
+            "in the archive, so their rows are the earlier report's (`summaries.json`), unchanged. "
+            "Evaluating a row again replaces its entry.",
+        ]
     if missing:
         lines += ["", "## Not evaluated yet", "", ", ".join(f"`{m}`" for m in missing) + "."]
     lines += [
@@ -451,7 +528,9 @@ def report(opts: dict) -> Path:
 
     out = opts["results"]
     out.mkdir(parents=True, exist_ok=True)
-    summaries = row_summaries(opts)
+    found = row_summaries(opts)
+    kept = earlier_rows(opts, found)
+    summaries = {name: found.get(name, kept.get(name)) for name in ROWS if name in found or name in kept}
     ref_path = opts["study_results"] / "summaries.json"
     reference = json.loads(ref_path.read_text()) if ref_path.is_file() else {}
     if not reference:
@@ -461,7 +540,7 @@ def report(opts: dict) -> Path:
     (out / "comparisons.json").write_text(json.dumps(json_safe(comps), indent=2) + "\n")
     path = out / "report.md"
     missing = [n for n in ROWS if n not in summaries]
-    path.write_text(report_markdown(opts, summaries, comps, missing, reference))
+    path.write_text(report_markdown(opts, summaries, comps, missing, reference, kept=list(kept)))
     return path
 
 
@@ -472,7 +551,10 @@ def main(argv: list[str]) -> Path | None:
     opts, train_o, eval_o = parse_args(argv)
     sel: Selection = opts["selection"]
     opts["out"].mkdir(parents=True, exist_ok=True)
+    restored = restore_archives(opts)
     log = study.Log(opts["out"])
+    if restored:
+        say(f"restored {restored} files of earlier sessions from the archives")
     log.commands.append(f"# beyond: {shlex.join([sys.executable, __file__, *argv])}")
     t0 = time.perf_counter()
     cfg = study.training_config(opts["scale"], train_o)  # the study's training config (dataset, budget)
@@ -484,6 +566,7 @@ def main(argv: list[str]) -> Path | None:
     )
     if train_it:
         study.train_policy(opts, DROPOUT_ABLATION, dataset, num_epochs, task["env"], log, train_o, eval_o=[])
+        save_archive(opts, num_epochs, log)
     try:
         rejected = evaluate_rows(opts, task, num_epochs, log, eval_o) if sel.stage("evaluate") else []
     except StudyError as e:

@@ -280,3 +280,72 @@ def test_rows_of_the_shipped_policy_evaluate_the_study_s_export(beyond, tmp_path
         beyond.row_checkpoint(opts, wt, rd)
     latest.unlink()  # an archived run (trained in an earlier session): the export is all there is
     assert beyond.row_checkpoint(opts, wt, rd) == ship
+
+
+def test_archive_carries_rows_to_a_fresh_machine(beyond, tmp_path, monkeypatch):
+    """What a call leaves in RESULTS/archive brings another machine's OUT back: the rows'
+    records and the finished dropout run (no checkpoint); a study run kept only in the study's
+    archive counts as trained, its complete row as done and its incomplete one as gone."""
+    import shutil
+
+    opts = _opts(beyond, tmp_path)
+    monkeypatch.setattr(beyond, "rejected_override", lambda o: None)
+    _trained(beyond, opts)
+    _record(beyond, opts, "dropout:tactile")
+    _record(beyond, opts, "baseline+guard")
+    _record(beyond, opts, "wrench_tactile+guard", n=2)  # one scene missing
+    log = beyond.study.Log(opts["out"])
+    log.commands.append("# beyond: a call")
+    assert beyond.save_archive(opts, 8, log) > 0
+    arch = opts["results"] / "archive"
+    assert (arch / "eval" / "dropout_tactile" / "episodes").is_dir()
+    assert (arch / "train" / "dropout" / "summary.json").is_file()
+    assert not list(arch.rglob("*.pt")) and (arch / "commands.txt").is_file()
+    assert beyond.save_archive(opts, 8, log) == 0  # nothing changed since
+    # the study's own archive: its runs' summaries and configs, no checkpoints
+    for a in ("baseline", "wrench_tactile"):
+        rd = beyond.trained_run(opts, beyond.ROWS[f"{a}+guard"])
+        dst = opts["study_results"] / "archive" / "train" / a
+        dst.mkdir(parents=True)
+        for f in ("summary.json", "config.yaml"):
+            shutil.copyfile(rd / f, dst / f)
+    shutil.rmtree(opts["out"])
+    shutil.rmtree(opts["study_out"])  # another machine: no working folders
+    assert beyond.restore_archives(opts) > 0
+    assert not (opts["out"] / "train" / "dropout" / "checkpoints").exists()
+    assert (opts["study_out"] / "train" / "baseline" / "summary.json").is_file()
+    plan = beyond.evaluation_plan(opts, TASK, 8, [])
+    assert set(plan["done"]) == {"dropout:tactile", "baseline+guard"}
+    # the other rows' policies have no weights here (nothing shipped in this test): gone, not redone
+    assert set(plan["gone"]) == set(beyond.ROWS) - set(plan["done"])
+    assert not plan["todo"] and not plan["waiting"]
+    smoke = beyond.parse_args(["scale=smoke", f"out={tmp_path / 'o2'}"])[0]
+    assert not beyond.archived_here(smoke)  # its results lie inside OUT: nothing to archive
+
+
+def test_report_keeps_earlier_rows_without_records(beyond, tmp_path):
+    """A row of RESULTS/summaries.json with no records anywhere is kept when it covers the same
+    scenes and step limit, named in the report; records replace an earlier entry."""
+    from forcediff.task import eval_seed
+
+    opts = _opts(beyond, tmp_path)
+    _trained(beyond, opts)
+    recs = _record(beyond, opts, "dropout:tactile", p_success=1.0)
+    seeds = [eval_seed(i) for i in range(3)]
+    earlier = {
+        "dropout:tactile": {"n": 3, "success": 0, "seeds": seeds, "max_steps": None},
+        "baseline+guard": {**summarize(synthetic_records("g", n=3, n_steps=30, seed=5), "baseline+guard"),
+                           "seeds": seeds, "max_steps": None},
+        "wrench_tactile+blend": {"n": 2, "seeds": seeds[:2], "max_steps": None},  # other scenes
+        "no_such_row": {"seeds": seeds, "max_steps": None},
+    }
+    opts["results"].mkdir(parents=True)
+    (opts["results"] / "summaries.json").write_text(json.dumps(earlier))
+    path = beyond.report(opts)
+    summaries = json.loads((opts["results"] / "summaries.json").read_text())
+    assert list(summaries) == ["dropout:tactile", "baseline+guard"]
+    assert summaries["dropout:tactile"]["success"] == summarize(recs, "dropout:tactile")["success"] == 3
+    assert summaries["baseline+guard"] == json.loads(json.dumps(earlier["baseline+guard"]))
+    md = path.read_text()
+    assert "## Kept from an earlier call" in md and "`baseline+guard`: no episode records" in md
+    assert "`wrench_tactile+blend`" in md.split("## Not evaluated yet")[1]

@@ -150,8 +150,13 @@ class ObsHistory:
         self._frames.append(obs)
 
     def stacked(self) -> dict[str, np.ndarray]:
-        """key -> (n, *shape), oldest first."""
+        """key -> (n, *shape), oldest first. Raises RuntimeError when a frame in the window
+        was not rendered (``obs["camera"]`` None: see :meth:`CabinetEnv.skip_camera_once`)."""
         keys = [k for k in OBS_KEYS if k in self._frames[-1]]
+        for k in keys:
+            if any(f[k] is None for f in self._frames):
+                raise RuntimeError(f"observation '{k}' was skipped for a step the agent reads; "
+                                   "the rollout loop's camera schedule is wrong")
         return {k: np.stack([f[k] for f in self._frames]) for k in keys}
 
 
@@ -171,7 +176,7 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
                 meta: Mapping[str, Any] | None = None, max_steps: int | None = None,
                 latency_steps: int = 0, on_step: Callable[[dict, dict], None] | None = None,
                 guard: GuardConfig | None = None, execution: ExecutionConfig | None = None,
-                ) -> EpisodeResult:
+                skip_unread_camera: bool = True) -> EpisodeResult:
     """Run one episode of ``agent`` on ``env`` and (optionally) record it.
 
     Args:
@@ -194,6 +199,11 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
             before ``env.step``. None = off.
         execution: how chunks join (:class:`forcediff.handoff.ExecutionConfig`); None =
             ``handoff="none"``, whole chunks.
+        skip_unread_camera: with whole chunks, nothing recorded and no ``on_step``, do not
+            render the camera frames no observation history will hold (6 of every 8 steps
+            for 8-action chunks and 2 observation steps), when ``env`` offers
+            ``skip_camera_once`` (the simulator does). The episode is the same either way:
+            rendering changes neither physics nor sensor noise.
 
     Returns:
         An :class:`EpisodeResult`.
@@ -201,7 +211,8 @@ def run_episode(env, agent: Agent, seed: int | None = None, *, buffer=None,
     if buffer is not None and not record:
         raise ValueError("buffer given but record=False: nothing to append")
     loop = episode_loop(env, agent, seed, record=record, meta=meta, max_steps=max_steps,
-                        latency_steps=latency_steps, on_step=on_step, guard=guard, execution=execution)
+                        latency_steps=latency_steps, on_step=on_step, guard=guard, execution=execution,
+                        skip_unread_camera=skip_unread_camera)
     try:
         request = next(loop)
         while True:
@@ -325,6 +336,7 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
                  meta: Mapping[str, Any] | None = None, max_steps: int | None = None,
                  latency_steps: int = 0, on_step: Callable[[dict, dict], None] | None = None,
                  guard: GuardConfig | None = None, execution: ExecutionConfig | None = None,
+                 skip_unread_camera: bool = True,
                  ) -> Generator[ChunkRequest, np.ndarray, EpisodeResult]:
     """The rollout loop of one episode, as a generator that asks for its action chunks.
 
@@ -334,8 +346,8 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     :func:`run_lockstep` answers the requests of several episodes with one batched call.
 
     Args:
-        env, seed, record, meta, max_steps, latency_steps, on_step, guard, execution: as
-            :func:`run_episode`.
+        env, seed, record, meta, max_steps, latency_steps, on_step, guard, execution,
+            skip_unread_camera: as :func:`run_episode`.
         agent: supplies ``n_obs_steps``, ``name`` and ``version`` (metadata); it does not act here.
         reset: called with ``seed`` right after ``env.reset`` (default ``agent.reset``); a
             batched agent passes its per-episode reset.
@@ -354,11 +366,20 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     terminated = _outcome_of(info, False, False) != Outcome.RUNNING
     truncated = False
 
-    def do_step(action: np.ndarray, chunk_start: bool) -> None:
+    skip_camera = getattr(env, "skip_camera_once", None)
+    if not (skip_unread_camera and execution.handoff == "none" and not record and on_step is None):
+        skip_camera = None
+    n_read = history.n
+
+    def do_step(action: np.ndarray, chunk_start: bool, steps_to_ask: int | None = None) -> None:
+        """Execute ``action``; ``steps_to_ask``: how many steps follow before the next chunk
+        request (None: unknown), so whether this step's observation will be read."""
         nonlocal obs, info, terminated, truncated
         if gentle is not None:
             action = gentle.filter(action, obs, info)
         trace.acted(obs, action, chunk_start)
+        if skip_camera is not None and steps_to_ask is not None and steps_to_ask >= n_read:
+            skip_camera()
         obs, _, terminated, truncated, info = env.step(action)
         history.push(obs)
         trace.stepped(obs, info)
@@ -394,16 +415,16 @@ def _whole_chunks(ask, do_step, done, steps, name: str, latency_steps: int,
     held_action: np.ndarray | None = None
     while not done():
         chunk = _check_chunk((yield ask()), name)
-        if latency_steps and held_action is not None:
-            for _ in range(latency_steps):
-                if done():
-                    break
-                do_step(held_action, False)
-            chunk = chunk[latency_steps:]
+        held = latency_steps if latency_steps and held_action is not None else 0
+        chunk = chunk[held:]
+        for j in range(held):
+            if done():
+                break
+            do_step(held_action, False, held - j - 1 + len(chunk))
         for i, action in enumerate(chunk):
             if done():
                 break
-            do_step(action, i == 0)
+            do_step(action, i == 0, len(chunk) - i - 1)
             held_action = action
 
 

@@ -169,3 +169,61 @@ def test_lockstep_refuses_a_plain_agent_shared_by_two_slots():
     agent = CountingAgent()
     with pytest.raises(ValueError, match="counting.*act_batch"):
         _lockstep([_env_for_lockstep() for _ in range(2)], [agent, agent], [0, 1])
+
+
+class _SkippingEnv(ForceTraceEnv):
+    """ForceTraceEnv with the simulator's ``skip_camera_once``: a skipped step's camera is None."""
+
+    def reset(self, seed=None, options=None):
+        self.skip, self.rendered = False, []
+        return super().reset(seed=seed, options=options)
+
+    def skip_camera_once(self):
+        self.skip = True
+
+    def step(self, action):
+        out = super().step(action)
+        if self.skip:
+            out[0]["camera"] = None
+        else:
+            self.rendered.append(self.t)
+        self.skip = False
+        return out
+
+
+@pytest.mark.parametrize("chunk,n_obs,latency", [(8, 2, 0), (8, 2, 2), (5, 3, 1), (1, 2, 0)])
+def test_unread_camera_frames_are_skipped_without_changing_the_episode(chunk, n_obs, latency):
+    runs = {}
+    for skip in (True, False):
+        env, agent = _SkippingEnv(max_steps=21), CountingAgent(chunk=chunk, n_obs_steps=n_obs)
+        res = run_episode(env, agent, seed=3, record=False, latency_steps=latency, skip_unread_camera=skip)
+        runs[skip] = (res, agent.calls, env.rendered)
+    (res, calls, rendered), (res0, calls0, rendered0) = runs[True], runs[False]
+    np.testing.assert_array_equal(res.traces["action"], res0.traces["action"])
+    assert len(calls) == len(calls0)
+    for a, b in zip(calls, calls0):   # the agent saw the same histories, camera included
+        assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    assert rendered0 == list(range(1, 22))
+    # exactly the frames a chunk request reads (or would, had the episode gone on): the n_obs
+    # steps before each request; with a latency, the held steps stand in for the skipped actions
+    asked = np.cumsum([0] + [chunk] * 30)
+    read = {t for a in asked for t in range(a - n_obs + 1, a + 1) if 1 <= t <= 21}
+    assert set(rendered) == read
+    if chunk > n_obs:
+        assert len(rendered) < len(rendered0)
+
+
+def test_cameras_render_on_every_step_when_recorded_or_watched():
+    for kw in ({"record": True}, {"record": False, "on_step": lambda o, i: None}):
+        env = _SkippingEnv(max_steps=12)
+        run_episode(env, CountingAgent(chunk=8), seed=1, **kw)
+        assert env.rendered == list(range(1, 13))
+
+
+def test_history_refuses_a_skipped_frame_in_its_window():
+    h = ObsHistory(2)
+    frame = {"camera": np.zeros((2, 2, 3), np.uint8), "wrench": np.zeros(6, np.float32)}
+    h.reset(frame)
+    h.push({**frame, "camera": None})
+    with pytest.raises(RuntimeError, match="camera"):
+        h.stacked()

@@ -205,3 +205,40 @@ def test_settings_blocks_from_mappings_reach_the_compiled_model():
     j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "ee_x")
     assert m.dof_damping[m.jnt_dofadr[j]] == 87.0
     env.close()
+
+
+class _CameraSteeredAgent:
+    """Moves in y by the mean brightness of its newest camera frame: an episode whose actions
+    depend on every camera frame its histories hold."""
+
+    name, version, n_obs_steps = "camera_steered", "1", 2
+
+    def reset(self, seed):
+        self.inputs = []
+
+    def act(self, obs_history, info):
+        self.inputs.append(obs_history["camera"].copy())
+        y = 0.02 * (float(obs_history["camera"][-1].mean()) / 255.0 - 0.5)
+        pose = obs_history["tcp_pose"][-1]
+        return np.stack([make_action([pose[0] + 0.004 * (i + 1), y, pose[2]], 0.0, False) for i in range(8)])
+
+
+def test_skipping_unread_camera_frames_changes_nothing_in_a_simulated_episode():
+    """The rollout loop renders only the frames a chunk request reads: the same actions, forces
+    and agent inputs as rendering every step, with 3 frames of each 8-step chunk (2 read; the
+    reset frame) instead of 8."""
+    from forcediff.rollout import run_episode
+    from forcediff.sim import CabinetEnv
+
+    runs = {}
+    for skip in (True, False):
+        env, agent = CabinetEnv(sensor_noise=True, n_obstacles=(4, 6)), _CameraSteeredAgent()
+        res = run_episode(env, agent, seed=7, record=False, max_steps=24, skip_unread_camera=skip)
+        runs[skip] = (res, agent.inputs, env.timing["frames"])
+        env.close()
+    (res, inputs, frames), (res0, inputs0, frames0) = runs[True], runs[False]
+    for k in ("action", "f_net", "f_peak", "tcp_pos"):
+        np.testing.assert_array_equal(res.traces[k], res0.traces[k])
+    assert len(inputs) == len(inputs0) == 3 and all(np.array_equal(a, b) for a, b in zip(inputs, inputs0))
+    assert inputs[1].std() > 0   # real rendered frames, not blanks
+    assert frames0 == 1 + 24 and frames == 1 + 2 * 3

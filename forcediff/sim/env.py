@@ -197,9 +197,10 @@ class CabinetEnv(gym.Env):
         self._cam_renderer = None
         self._ext_renderer = None
         self._fisheye_maps = None
+        self._skip_camera = False
         self.judge = EpisodeJudge()
         self.monitor = self.judge.monitor
-        self.timing = {"physics": 0.0, "sensors": 0.0, "render": 0.0, "steps": 0}
+        self.timing = {"physics": 0.0, "sensors": 0.0, "render": 0.0, "steps": 0, "frames": 0}
 
     # ----------------------------------------------------------------------------------
     # Model lifecycle
@@ -272,6 +273,7 @@ class CabinetEnv(gym.Env):
         for _ in range(int(round(self.settle_time / m.opt.timestep))):
             mujoco.mj_step(m, d)
         self._step_count = 0
+        self._skip_camera = False
         self._success_time: float | None = None
         self._release: dict | None = None
         self._last_clipped = False
@@ -310,6 +312,14 @@ class CabinetEnv(gym.Env):
                                                  timeout_s=self.max_episode_steps * CONTROL_DT)
         reward = 1.0 if self._outcome == Outcome.SUCCESS else 0.0
         return obs, reward, terminated, truncated, self._info(status, true)
+
+    def skip_camera_once(self) -> None:
+        """Do not render the eye-in-hand camera for the next :meth:`step`'s observation: its
+        ``obs["camera"]`` is None. Rendering changes neither the physics nor the sensor noise,
+        so skipping a frame nobody reads changes nothing else; the rollout loop skips the frames
+        the next chunk's observation history will not hold (:func:`forcediff.rollout.episode_loop`).
+        :meth:`reset` always renders."""
+        self._skip_camera = True
 
     def render(self):
         """External view (``render_camera``: "overhead" or "front"), (H, W, 3) uint8."""
@@ -456,6 +466,7 @@ class CabinetEnv(gym.Env):
         if self.fisheye:
             img = self._warp(img)
         self.timing["render"] += time.perf_counter() - t0
+        self.timing["frames"] += 1
         return img
 
     def _warp(self, img: np.ndarray) -> np.ndarray:
@@ -483,8 +494,9 @@ class CabinetEnv(gym.Env):
             wrench = wrench + rng.normal(0, 1, 6) * np.r_[[nc.wrench_force] * 3, [nc.wrench_torque] * 3]
             tactile = tactile + rng.normal(0, nc.tactile, tactile.shape)
             pressure = pressure + rng.normal(0, nc.pressure)
+        skip, self._skip_camera = self._skip_camera, False
         obs = {
-            "camera": self._camera(),
+            "camera": None if skip else self._camera(),
             "tactile": tactile.astype(np.float32),
             "wrench": wrench.astype(np.float32),
             "tcp_pose": self._tcp_pose().astype(np.float32),

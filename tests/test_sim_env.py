@@ -225,8 +225,8 @@ class _CameraSteeredAgent:
 
 def test_skipping_unread_camera_frames_changes_nothing_in_a_simulated_episode():
     """The rollout loop renders only the frames a chunk request reads: the same actions, forces
-    and agent inputs as rendering every step, with 3 frames of each 8-step chunk (2 read; the
-    reset frame) instead of 8."""
+    and agent inputs as rendering every step, with 2 frames of each 8-step chunk (the 2 the
+    next request reads; and the reset frame) instead of 8."""
     from forcediff.rollout import run_episode
     from forcediff.sim import CabinetEnv
 

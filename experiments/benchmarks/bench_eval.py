@@ -3,11 +3,14 @@
 Both runs evaluate the same policy on the same scenes (``eval_seed(0 .. n-1)``) through
 :func:`forcediff.workspace.evaluate.evaluate` in the same process tree, one after the other:
 
-* **today**: ``workers=auto`` (one process per core, one thread each), one episode at a time;
+* **every frame**: ``workers=auto`` (one process per core, one thread each), one episode at a
+  time, the camera rendered at every step (as the rollout loop ran before it skipped the frames
+  no chunk request reads): the reference the throughput target is set against;
+* **one at a time**: the same with today's loop (unread camera frames skipped);
 * **batched**: ``workers=auto``, each worker steps ``N`` episodes in lockstep with one batched
-  ``predict_action`` per chunk boundary.
+  ``predict_action`` per chunk boundary (unread frames skipped).
 
-Reported: episodes per hour and control steps per second of each run and their ratio, the
+Reported: episodes per hour and control steps per second of each run and their ratios, the
 outcome agreement per scene, and — before both — the first chunk of every scene from the real
 environment, one episode at a time against all scenes in one batch (max |Δ| in normalised
 action units). The policy is the network of ``scale=desk`` (two ResNet-18s, the camera at
@@ -63,6 +66,16 @@ def bench_agent(checkpoint: str | None = None, env=None):
     return PolicyAgent(bench_policy(), seed=0)
 
 
+def every_frame_env():
+    """The evaluation simulator with the camera rendered at every step: without
+    ``skip_camera_once`` the rollout loop cannot skip a frame."""
+    from forcediff.sim import CabinetEnv
+
+    env = CabinetEnv(sensor_noise=True)
+    env.skip_camera_once = None
+    return env
+
+
 def first_chunk_agreement(agent_factory, n_scenes: int) -> float:
     """max |Δ| (normalised action units) between each scene's first chunk alone and in one batch."""
     import torch
@@ -91,7 +104,8 @@ def first_chunk_agreement(agent_factory, n_scenes: int) -> float:
                for a, b in zip(ref, got))
 
 
-def run(label: str, agent, n_scenes: int, out: Path, workers, envs_per_worker: int, max_steps: int) -> dict:
+def run(label: str, agent, n_scenes: int, out: Path, workers, envs_per_worker: int, max_steps: int,
+        env=None) -> dict:
     from forcediff.analysis.records import read_records
     from forcediff.workspace.evaluate import PolicyJob, evaluate
 
@@ -99,8 +113,8 @@ def run(label: str, agent, n_scenes: int, out: Path, workers, envs_per_worker: i
                     {"checkpoint": "bench", "modalities": {"wrench": True, "tactile": True}})
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
-    evaluate([job], n_scenes, out, workers=workers, envs_per_worker=envs_per_worker, max_steps=max_steps,
-             n_videos=0, progress=False, figures=False)
+    evaluate([job], n_scenes, out, env=env, workers=workers, envs_per_worker=envs_per_worker,
+             max_steps=max_steps, n_videos=0, progress=False, figures=False)
     wall = time.perf_counter() - t0
     recs = read_records(out)
     steps = sum(r.n_steps for r in recs)
@@ -133,19 +147,31 @@ def main() -> None:
     print(f"first chunk, one episode vs one batch of the scenes: max |delta| = {dmax:.2e} (normalised units)",
           flush=True)
     with tempfile.TemporaryDirectory() as tmp:
-        base = run("today (one episode at a time)", agent, args.scenes, Path(tmp) / "one", args.workers, 1,
-                   args.max_steps)
+        every = run("every frame (one episode at a time, camera at every step)", agent, args.scenes,
+                    Path(tmp) / "every", args.workers, 1, args.max_steps, env=every_frame_env)
+        base = run("one at a time (unread frames skipped)", agent, args.scenes, Path(tmp) / "one",
+                   args.workers, 1, args.max_steps)
         bat = run(f"batched (envs_per_worker={args.envs_per_worker})", agent, args.scenes,
                   Path(tmp) / "batched", args.workers, args.envs_per_worker, args.max_steps)
+    n = len(every["outcomes"])
+    same_skip = sum(every["outcomes"][i] == base["outcomes"][i] for i in every["outcomes"])
     same = sum(base["outcomes"][i][0] == bat["outcomes"][i][0] for i in base["outcomes"])
     same_len = sum(base["outcomes"][i] == bat["outcomes"][i] for i in base["outcomes"])
-    ratio = bat["episodes_per_hour"] / base["episodes_per_hour"]
-    print(f"\nepisodes/h ratio batched / today: {ratio:.2f}x; outcome agreement "
-          f"{same}/{len(base['outcomes'])} scenes (same outcome and length: {same_len})")
+    ratio = bat["episodes_per_hour"] / every["episodes_per_hour"]
+    ratio_skip = base["episodes_per_hour"] / every["episodes_per_hour"]
+    ratio_batch = bat["episodes_per_hour"] / base["episodes_per_hour"]
+    print(f"\nepisodes/h ratios: batched / every frame {ratio:.2f}x (skipping unread frames "
+          f"{ratio_skip:.2f}x, then batching {ratio_batch:.2f}x)")
+    print(f"skipping frames: same outcome and length on {same_skip}/{n} scenes (must be all)")
+    print(f"batched vs one at a time: outcome agreement {same}/{n} scenes "
+          f"(same outcome and length: {same_len})")
     if args.json:
-        Path(args.json).write_text(json.dumps({"first_chunk_max_delta": dmax, "today": base, "batched": bat,
-                                               "ratio": ratio, "agree": same, "agree_len": same_len,
-                                               "n": len(base["outcomes"])}, indent=2, default=str) + "\n")
+        Path(args.json).write_text(json.dumps({"first_chunk_max_delta": dmax, "every_frame": every,
+                                               "today": base, "batched": bat, "ratio": ratio,
+                                               "ratio_skip": ratio_skip,
+                                               "ratio_batch": ratio_batch, "same_skip": same_skip,
+                                               "agree": same, "agree_len": same_len, "n": n},
+                                              indent=2, default=str) + "\n")
 
 
 if __name__ == "__main__":

@@ -422,6 +422,52 @@ def guard_verdict(name: str, s: dict, c: dict) -> str:
     return line
 
 
+def per_episode(sm: dict | None, key: str) -> str:
+    """``sm[key] / sm["n"]`` to one decimal ("–" without the row or the field)."""
+    if sm is None or sm.get(key) is None or not sm.get("n"):
+        return "–"
+    return f"{sm[key] / sm['n']:.1f}"
+
+
+def training_walls(opts: dict) -> tuple[float | None, float | None]:
+    """(the dropout policy's training wall, the study's four policies' together), s; None where
+    a record is missing (``OUT/train/dropout/summary.json``, ``STUDY_RESULTS/training.json``)."""
+    summary = opts["out"] / TRAIN_DIR / DROPOUT_ABLATION / "summary.json"
+    mine = json.loads(summary.read_text()).get("training_wall_s") if summary.is_file() else None
+    study_path = opts["study_results"] / "training.json"
+    theirs = None
+    if study_path.is_file():
+        walls = [json.loads(study_path.read_text()).get(a, {}).get("wall_time_s") for a in ABLATIONS]
+        theirs = sum(walls) if all(w is not None for w in walls) else None
+    return mine, theirs
+
+
+def dropout_table(opts: dict, summaries: dict, reference: dict) -> list[str]:
+    """Markdown lines: each ``dropout:<mask>`` row beside its dedicated policy (outcomes and failed
+    reactions per episode) and the cost of one training against four; [] without a dropout row."""
+    names = [n for n in summaries if ROWS[n].trained_here]
+    if not names:
+        return []
+    lines = [
+        "| mask | success (one model / dedicated) | excessive force | timeout "
+        "| failed reactions per episode |",
+        "|---|---|---|---|---|",
+    ]
+    for n in names:
+        sm, ref = summaries[n], reference.get(ROWS[n].reference)
+        pair = [f"{sm[k]} / {_count(None if ref is None else ref.get(k))}"
+                for k in ("success", "excessive_force", "timeout")]
+        fr = f"{per_episode(sm, 'failed_reactions')} / {per_episode(ref, 'failed_reactions')}"
+        lines.append(f"| `{ROWS[n].reference}` | " + " | ".join(pair) + f" | {fr} |")
+    mine, theirs = training_walls(opts)
+    if mine is not None:
+        cost = f"One training took {mine:.0f} s"
+        if theirs is not None:
+            cost += f"; the study's four dedicated policies took {theirs:.0f} s together"
+        lines += ["", cost + " (same dataset and step budget; wall times of different sessions)."]
+    return lines
+
+
 HANDOFF_FIELDS = ("chunks", "boundary_jump_mm", "within_jump_mm", "max_jump_mm", "failed_reactions")
 """The summary fields of the hand-off table (the discontinuity at chunk boundaries, eval.py's)."""
 
@@ -496,6 +542,9 @@ def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str]
                 _f(ef["p"], ".3f"),
             ]
         lines.append("| " + " | ".join(cells) + " |")
+    one_model = dropout_table(opts, summaries, reference or {})
+    if one_model:
+        lines += ["", "## One model for every sensor set", "", *one_model]
     guard = [
         guard_verdict(n, summaries[n], comps[n]) for n in summaries if n.endswith("+guard") and n in comps
     ]
@@ -576,6 +625,7 @@ def main(argv: list[str]) -> Path | None:
         path = report(opts)
         say(f"report: {path}  (this call {time.perf_counter() - t0:.0f} s)")
     log.save()
+    save_archive(opts, num_epochs, log)
     if rejected:
         raise SystemExit(
             "[beyond] evaluate: eval.py does not accept the options of "

@@ -171,6 +171,17 @@ def test_report_on_synthetic_records_against_the_study(beyond, tmp_path):
     assert "## Not evaluated yet" in md and "`wrench_tactile+blend`" in md
     assert "## Chunk hand-off" in md and "| `wrench_tactile+ensemble` |" in md
     assert f"(`{opts['study_results']}/summaries.json`)" in md  # outside the repository: as given
+    assert "## One model for every sensor set" in md
+    s, ref = summaries["dropout:tactile"], study_rows["tactile"]
+    pairs = f"{s['success']} / {ref['success']} | {s['excessive_force']} / {ref['excessive_force']}"
+    assert f"| `tactile` | {pairs} |" in md
+    assert "One training took" not in md  # no training wall recorded in these runs
+    (opts["out"] / "train" / "dropout" / "summary.json").write_text(json.dumps({"training_wall_s": 100.0}))
+    (opts["study_results"] / "training.json").write_text(
+        json.dumps({a: {"wall_time_s": 50.0} for a in ("baseline", "wrench", "tactile", "wrench_tactile")}))
+    assert beyond.training_walls(opts) == (100.0, 200.0)
+    md = beyond.report(opts).read_text()
+    assert "One training took 100 s; the study's four dedicated policies took 200 s" in md
 
 
 def test_handoff_table_puts_each_handoff_row_beside_its_study_row(beyond):

@@ -9,6 +9,9 @@ Both runs evaluate the same policy on the same scenes (``eval_seed(0 .. n-1)``) 
 * **one at a time**: the same with today's loop (unread camera frames skipped);
 * **batched**: ``workers=auto``, each worker steps ``N`` episodes in lockstep with one batched
   ``predict_action`` per chunk boundary (unread frames skipped).
+* **simulator alone**: the same loop and workers with an agent that costs nothing (it holds the
+  TCP where it is): the control steps per second no inference speed-up can exceed, an upper
+  bound (holding still, the TCP touches nothing, so its physics is cheaper than in contact).
 
 Reported: episodes per hour and control steps per second of each run and their ratios, the
 outcome agreement per scene, and — before both — the first chunk of every scene from the real
@@ -64,6 +67,24 @@ def bench_agent(checkpoint: str | None = None, env=None):
     if checkpoint:
         return load_policy_agent(checkpoint, seed=0)
     return PolicyAgent(bench_policy(), seed=0)
+
+
+class HoldAgent:
+    """An agent that costs nothing: every chunk holds the current TCP pose, suction off."""
+
+    name, version, n_obs_steps = "hold", "1", 1
+
+    def __init__(self, env=None):
+        pass
+
+    def reset(self, seed):
+        pass
+
+    def act(self, obs_history, info):
+        import numpy as np
+
+        pose = np.asarray(obs_history["tcp_pose"][-1], np.float32)
+        return np.tile(np.concatenate([pose, [0.0]]).astype(np.float32), (8, 1))
 
 
 def every_frame_env():
@@ -153,6 +174,8 @@ def main() -> None:
                    args.workers, 1, args.max_steps)
         bat = run(f"batched (envs_per_worker={args.envs_per_worker})", agent, args.scenes,
                   Path(tmp) / "batched", args.workers, args.envs_per_worker, args.max_steps)
+        alone = run("simulator alone (an agent that costs nothing)", HoldAgent, args.scenes,
+                    Path(tmp) / "alone", args.workers, 1, args.max_steps)
     n = len(every["outcomes"])
     same_skip = sum(every["outcomes"][i] == base["outcomes"][i] for i in every["outcomes"])
     same = sum(base["outcomes"][i][0] == bat["outcomes"][i][0] for i in base["outcomes"])
@@ -162,6 +185,9 @@ def main() -> None:
     ratio_batch = bat["episodes_per_hour"] / base["episodes_per_hour"]
     print(f"\nepisodes/h ratios: batched / every frame {ratio:.2f}x (skipping unread frames "
           f"{ratio_skip:.2f}x, then batching {ratio_batch:.2f}x)")
+    ceiling = alone["steps_per_s"] / every["steps_per_s"]
+    print(f"control steps/s: batched / every frame {bat['steps_per_s'] / every['steps_per_s']:.2f}x; "
+          f"simulator alone / every frame {ceiling:.2f}x (no faster inference can exceed this)")
     print(f"skipping frames: same outcome and length on {same_skip}/{n} scenes (must be all)")
     print(f"batched vs one at a time: outcome agreement {same}/{n} scenes "
           f"(same outcome and length: {same_len})")
@@ -169,7 +195,8 @@ def main() -> None:
         Path(args.json).write_text(json.dumps({"first_chunk_max_delta": dmax, "every_frame": every,
                                                "today": base, "batched": bat, "ratio": ratio,
                                                "ratio_skip": ratio_skip,
-                                               "ratio_batch": ratio_batch, "same_skip": same_skip,
+                                               "ratio_batch": ratio_batch, "alone": alone,
+                                               "ceiling_steps": ceiling, "same_skip": same_skip,
                                                "agree": same, "agree_len": same_len, "n": n},
                                               indent=2, default=str) + "\n")
 

@@ -52,7 +52,6 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from forcediff.analysis.records import episode_path  # noqa: E402
 from forcediff.analysis.study_report import EXPERT, PAPER_FAILED_REACTIONS, POLICIES  # noqa: E402
 from forcediff.workspace import study_archive  # noqa: E402
 from forcediff.workspace.study import (  # noqa: E402
@@ -521,7 +520,7 @@ def evaluation_jobs(opts: dict, task: dict, num_epochs: int, eval_o: list[str]):
         shipped = Path(opts["results"]) / SHIPPED_POLICY / "config.json"
         if st.archived and not (opts["ship"] and a == SHIPPED_POLICY and shipped.is_file()):
             scenes = range(opts["first_scene"], opts["first_scene"] + opts["n_scenes"])
-            if not all(episode_path(opts["out"] / EVAL_DIR / a, i).is_file() for i in scenes):
+            if not study_archive.records_complete(opts["out"] / EVAL_DIR / a, scenes):
                 raise SystemExit(
                     f"[ablation] evaluate: {a} was trained in an earlier session and its checkpoint is not "
                     f"kept, but its evaluation lacks scenes of {scenes.start}..{scenes.stop - 1}; remove "

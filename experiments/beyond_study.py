@@ -55,7 +55,6 @@ for p in (ROOT, HERE):
 
 import ablation_study as study  # noqa: E402  (its stages and helpers: Log, collect, train_policy, ...)
 
-from forcediff.analysis.records import episode_path  # noqa: E402
 from forcediff.modalities import ABLATIONS, DROPOUT_ABLATION  # noqa: E402
 from forcediff.task import eval_seed  # noqa: E402
 from forcediff.workspace import study_archive  # noqa: E402
@@ -168,7 +167,7 @@ def restore_archives(opts: dict) -> int:
     """Copy back, where missing, what earlier sessions archived: this study's (``RESULTS/archive``
     into ``OUT``) and the ablation study's (``STUDY_RESULTS/archive`` into ``STUDY_OUT``, whose
     finished runs then count as trained, see :func:`train_status`). Returns the files copied."""
-    n = study_archive.restore(opts["out"], opts["results"]) if archived_here(opts) else 0
+    n = study.restore_archive(opts) if archived_here(opts) else 0
     return n + study.restore_archive({"out": opts["study_out"], "results": opts["study_results"]})
 
 
@@ -279,8 +278,7 @@ def evaluation_plan(opts: dict, task: dict, num_epochs: int, eval_o: list[str]) 
         study.check_env(rd, task["env"])
         ck = row_checkpoint(opts, row, rd)
         if st.archived and not ck.exists():   # its weights were not kept: only its records count
-            row_out = opts["out"] / EVAL_DIR / row_dir(name)
-            complete = all(episode_path(row_out, i).is_file() for i in scenes(opts))
+            complete = study_archive.records_complete(opts["out"] / EVAL_DIR / row_dir(name), scenes(opts))
             plan["done" if complete else "gone"].append(name)
             continue
         if len(recorded(opts, name, ck)) == len(scenes(opts)):
@@ -437,7 +435,8 @@ def training_walls(opts: dict) -> tuple[float | None, float | None]:
     study_path = opts["study_results"] / "training.json"
     theirs = None
     if study_path.is_file():
-        walls = [json.loads(study_path.read_text()).get(a, {}).get("wall_time_s") for a in ABLATIONS]
+        runs = json.loads(study_path.read_text())
+        walls = [runs.get(a, {}).get("wall_time_s") for a in ABLATIONS]
         theirs = sum(walls) if all(w is not None for w in walls) else None
     return mine, theirs
 

@@ -79,6 +79,14 @@ def finished_files(out: Path, finished_runs: list[str]) -> Iterator[Path]:
             yield out / name
 
 
+def records_complete(folder: Path, scenes) -> bool:
+    """Whether the evaluation ``folder`` holds an episode record of every scene index in
+    ``scenes``: what a run restored without its checkpoint can still count as evaluated."""
+    from forcediff.analysis.records import episode_path
+
+    return all(episode_path(folder, i).is_file() for i in scenes)
+
+
 def _copy_if_changed(src: Path, dst: Path) -> bool:
     if dst.is_file() and filecmp.cmp(src, dst, shallow=False):
         return False

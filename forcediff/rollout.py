@@ -492,13 +492,16 @@ class LockstepEpisode:
     options: dict[str, Any] = field(default_factory=dict)
 
 
-def run_lockstep(envs, next_episode: Callable[[int], LockstepEpisode | None]) -> int:
+def run_lockstep(envs, next_episode: Callable[[int], LockstepEpisode | None],
+                 on_round: Callable[[int], None] | None = None) -> int:
     """Run episodes on ``len(envs)`` environments in lockstep, batching the agents' inference.
 
     Every slot (one env each) runs :func:`episode_loop`; at each round all running episodes
     ask for their next chunk, and the requests of episodes that share a :class:`BatchAgent` are
     answered by one ``act_batch`` call. A slot whose episode ends asks ``next_episode(slot)``
     for its next one (``None``: no more work); the run ends when every slot is idle.
+    ``on_round``, if given, is called with the number of running episodes before each round's
+    inference (e.g. to give a worker more threads once its peers are done).
 
     Returns:
         The number of episodes run.
@@ -522,6 +525,8 @@ def run_lockstep(envs, next_episode: Callable[[int], LockstepEpisode | None]) ->
     for slot in range(len(envs)):
         start(slot)
     while active:
+        if on_round is not None:
+            on_round(len(active))
         groups: dict[int, list[int]] = {}
         for slot, (ep, _, _) in active.items():
             groups.setdefault(id(ep.agent), []).append(slot)

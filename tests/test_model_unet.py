@@ -117,3 +117,26 @@ def test_weight_cache_survives_dtype_switches_and_is_rebuilt_only_on_weight_chan
     assert not torch.equal(y_bf16, y_fp32)
     net.release_inference_cache()
     assert lin._cache is None
+
+
+def test_split_film_equals_the_joint_product_and_int8_blocks_keep_the_joint_path():
+    torch.manual_seed(5)
+    net = ConditionalUnet1D(8, 300, down_dims=[32, 64]).eval()
+    cond, steps = torch.randn(3, 300), torch.tensor([900, 500, 100, 0])
+    with torch.no_grad():
+        split = net.film_params(steps, cond)
+        ConditionalUnet1D.split_film = False
+        try:
+            joint = net.film_params(steps, cond)
+        finally:
+            ConditionalUnet1D.split_film = True
+        assert len(split) == len(joint) == len(net._blocks())
+        for a, b in zip(split, joint):
+            assert a.shape == b.shape == (4, 3, b.shape[-1])
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+        net.set_inference_dtype(torch.int8)      # no plain matrix to split: the joint product
+        q = net.film_params(steps, cond)
+        x = torch.randn(3, 16, 8)
+        for k, t in enumerate(steps.tolist()):
+            torch.testing.assert_close(net(x, None, None, film=[f[k] for f in q]),
+                                       net(x, torch.full((3,), t), cond), rtol=1e-5, atol=1e-5)

@@ -165,6 +165,40 @@ def test_lockstep_batches_a_shared_batch_agent_once_per_round():
     assert sum(len(b) for b in agent.batches) == sum(-(-ref[s].n_steps // 8) for s in seeds)
 
 
+def test_lockstep_round_hook_sees_the_running_episodes_before_each_batch():
+    agent = BatchCountingAgent()
+    seen = []
+    queue = list(range(5))
+
+    def next_episode(slot):
+        return LockstepEpisode(agent, queue.pop(0), lambda r: None) if queue else None
+
+    assert run_lockstep([_env_for_lockstep() for _ in range(2)], next_episode, on_round=seen.append) == 5
+    assert len(seen) == len(agent.batches)                        # one call per round
+    assert seen == [len(b) for b in agent.batches]                # ... with that round's batch size
+    assert seen[0] == 2 and seen[-1] == 1                         # the last episode runs alone
+
+
+def test_share_idle_cores_gives_a_worker_the_cores_of_finished_peers():
+    import multiprocessing as mp
+
+    import torch
+
+    from forcediff.workspace.evaluate import share_idle_cores
+
+    before = torch.get_num_threads()
+    running = mp.get_context("spawn").Value("i", 2)
+    hook = share_idle_cores(running, cores=2, threads=1)
+    try:
+        hook(8)
+        assert torch.get_num_threads() == 1                       # both workers running
+        running.value = 1
+        hook(3)
+        assert torch.get_num_threads() == 2                       # the peer is done
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_lockstep_refuses_a_plain_agent_shared_by_two_slots():
     agent = CountingAgent()
     with pytest.raises(ValueError, match="counting.*act_batch"):

@@ -3,10 +3,13 @@
 Both runs evaluate the same policy on the same scenes (``eval_seed(0 .. n-1)``) through
 :func:`forcediff.workspace.evaluate.evaluate` in the same process tree, one after the other:
 
-* **every frame**: ``workers=auto`` (one process per core, one thread each), one episode at a
-  time, the camera rendered at every step (as the rollout loop ran before it skipped the frames
-  no chunk request reads): the reference the throughput target is set against;
-* **one at a time**: the same with today's loop (unread camera frames skipped);
+* **reference**: ``eval.py workers=auto`` as it was before batched evaluation — one process per
+  core, one thread each, one episode at a time, the camera rendered at every step, and none of
+  the speed levers added since (each switched off: the dense product for tiny convolution maps,
+  :class:`~forcediff.model.small_conv.SmallMapConv2d`; the split FiLM products,
+  :attr:`~forcediff.model.unet.ConditionalUnet1D.split_film`; idle cores given to the last
+  worker, ``share_cores``): the run the throughput target is set against;
+* **one at a time**: today's loop with every lever, one episode at a time;
 * **batched**: ``workers=auto``, each worker steps ``N`` episodes in lockstep with one batched
   ``predict_action`` per chunk boundary (unread frames skipped).
 * **simulator alone**: the same loop and workers with an agent that costs nothing (it holds the
@@ -60,10 +63,20 @@ def bench_policy():
     return policy.eval()
 
 
-def bench_agent(checkpoint: str | None = None, env=None):
-    """The benchmark's :class:`~forcediff.agents.PolicyAgent` (built in every worker)."""
+def set_inference_levers(on: bool) -> None:
+    """Switch this process's inference speed levers on (today's path) or off (the reference)."""
+    from forcediff.model.small_conv import SmallMapConv2d
+    from forcediff.model.unet import ConditionalUnet1D
+
+    SmallMapConv2d.dense_enabled = ConditionalUnet1D.split_film = bool(on)
+
+
+def bench_agent(checkpoint: str | None = None, env=None, levers: bool = True):
+    """The benchmark's :class:`~forcediff.agents.PolicyAgent` (built in every worker), with the
+    inference levers on or off (:func:`set_inference_levers`)."""
     from forcediff.agents import PolicyAgent, load_policy_agent
 
+    set_inference_levers(levers)
     if checkpoint:
         return load_policy_agent(checkpoint, seed=0)
     return PolicyAgent(bench_policy(), seed=0)
@@ -126,7 +139,7 @@ def first_chunk_agreement(agent_factory, n_scenes: int) -> float:
 
 
 def run(label: str, agent, n_scenes: int, out: Path, workers, envs_per_worker: int, max_steps: int,
-        env=None) -> dict:
+        env=None, share_cores: bool = True) -> dict:
     from forcediff.analysis.records import read_records
     from forcediff.workspace.evaluate import PolicyJob, evaluate
 
@@ -135,7 +148,7 @@ def run(label: str, agent, n_scenes: int, out: Path, workers, envs_per_worker: i
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
     evaluate([job], n_scenes, out, env=env, workers=workers, envs_per_worker=envs_per_worker,
-             max_steps=max_steps, n_videos=0, progress=False, figures=False)
+             max_steps=max_steps, n_videos=0, progress=False, figures=False, share_cores=share_cores)
     wall = time.perf_counter() - t0
     recs = read_records(out)
     steps = sum(r.n_steps for r in recs)
@@ -168,36 +181,41 @@ def main() -> None:
     print(f"first chunk, one episode vs one batch of the scenes: max |delta| = {dmax:.2e} (normalised units)",
           flush=True)
     with tempfile.TemporaryDirectory() as tmp:
-        every = run("every frame (one episode at a time, camera at every step)", agent, args.scenes,
-                    Path(tmp) / "every", args.workers, 1, args.max_steps, env=every_frame_env)
-        base = run("one at a time (unread frames skipped)", agent, args.scenes, Path(tmp) / "one",
+        every = run("reference (one at a time, every frame, no lever)",
+                    functools.partial(bench_agent, args.checkpoint, levers=False), args.scenes,
+                    Path(tmp) / "every", args.workers, 1, args.max_steps, env=every_frame_env,
+                    share_cores=False)
+        base = run("one at a time (every lever)", agent, args.scenes, Path(tmp) / "one",
                    args.workers, 1, args.max_steps)
         bat = run(f"batched (envs_per_worker={args.envs_per_worker})", agent, args.scenes,
                   Path(tmp) / "batched", args.workers, args.envs_per_worker, args.max_steps)
         alone = run("simulator alone (an agent that costs nothing)", HoldAgent, args.scenes,
                     Path(tmp) / "alone", args.workers, 1, args.max_steps)
     n = len(every["outcomes"])
-    same_skip = sum(every["outcomes"][i] == base["outcomes"][i] for i in every["outcomes"])
-    same = sum(base["outcomes"][i][0] == bat["outcomes"][i][0] for i in base["outcomes"])
-    same_len = sum(base["outcomes"][i] == bat["outcomes"][i] for i in base["outcomes"])
-    ratio = bat["episodes_per_hour"] / every["episodes_per_hour"]
-    ratio_skip = base["episodes_per_hour"] / every["episodes_per_hour"]
-    ratio_batch = bat["episodes_per_hour"] / base["episodes_per_hour"]
-    print(f"\nepisodes/h ratios: batched / every frame {ratio:.2f}x (skipping unread frames "
-          f"{ratio_skip:.2f}x, then batching {ratio_batch:.2f}x)")
-    ceiling = alone["steps_per_s"] / every["steps_per_s"]
-    print(f"control steps/s: batched / every frame {bat['steps_per_s'] / every['steps_per_s']:.2f}x; "
-          f"simulator alone / every frame {ceiling:.2f}x (no faster inference can exceed this)")
-    print(f"skipping frames: same outcome and length on {same_skip}/{n} scenes (must be all)")
-    print(f"batched vs one at a time: outcome agreement {same}/{n} scenes "
-          f"(same outcome and length: {same_len})")
+
+    def agree(x: dict, y: dict) -> tuple[int, int]:
+        """Scenes with the same outcome, and with the same outcome and length."""
+        return (sum(x["outcomes"][i][0] == y["outcomes"][i][0] for i in x["outcomes"]),
+                sum(x["outcomes"][i] == y["outcomes"][i] for i in x["outcomes"]))
+
+    ratios = {f"{key}_{unit}": run_[unit] / every[unit]
+              for key, run_ in (("batched", bat), ("one_at_a_time", base), ("alone", alone))
+              for unit in ("episodes_per_hour", "steps_per_s")}
+    ratios["batching"] = bat["episodes_per_hour"] / base["episodes_per_hour"]
+    print(f"\nbatched / reference: {ratios['batched_episodes_per_hour']:.2f}x episodes/h, "
+          f"{ratios['batched_steps_per_s']:.2f}x control steps/s (one at a time with every lever: "
+          f"{ratios['one_at_a_time_episodes_per_hour']:.2f}x / {ratios['one_at_a_time_steps_per_s']:.2f}x; "
+          f"then batching {ratios['batching']:.2f}x episodes/h)")
+    print(f"simulator alone / reference: {ratios['alone_steps_per_s']:.2f}x control steps/s "
+          "(no faster inference can exceed this)")
+    agreement = {"levers_vs_reference": agree(every, base), "batched_vs_one_at_a_time": agree(base, bat)}
+    for key, (same, same_len) in agreement.items():
+        print(f"outcome agreement, {key.replace('_', ' ')}: {same}/{n} scenes (same outcome and length: "
+              f"{same_len}); the levers and batching change float rounding only")
     if args.json:
-        Path(args.json).write_text(json.dumps({"first_chunk_max_delta": dmax, "every_frame": every,
-                                               "today": base, "batched": bat, "ratio": ratio,
-                                               "ratio_skip": ratio_skip,
-                                               "ratio_batch": ratio_batch, "alone": alone,
-                                               "ceiling_steps": ceiling, "same_skip": same_skip,
-                                               "agree": same, "agree_len": same_len, "n": n},
+        Path(args.json).write_text(json.dumps({"first_chunk_max_delta": dmax, "reference": every,
+                                               "one_at_a_time": base, "batched": bat, "alone": alone,
+                                               "ratios": ratios, "agreement": agreement, "n": n},
                                               indent=2, default=str) + "\n")
 
 

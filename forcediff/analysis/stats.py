@@ -11,7 +11,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats as _st
 
 SIGNIFICANCE: float = 0.05
 """p below this is marked in the outcome table (paper: p < 0.05)."""
@@ -52,7 +51,9 @@ def two_proportion_ztest(k1: int, n1: int, k2: int, n2: int) -> ZTest:
     if var <= 0.0:
         return ZTest(0.0, 1.0)
     z = diff / math.sqrt(var)
-    return ZTest(float(z), float(2.0 * _st.norm.sf(abs(z))))
+    from scipy import stats  # imported here: it takes ~1 s, and evaluation workers never need it
+
+    return ZTest(float(z), float(2.0 * stats.norm.sf(abs(z))))
 
 
 def wilson_interval(k: int, n: int, alpha: float = SIGNIFICANCE) -> tuple[float, float]:
@@ -64,7 +65,9 @@ def wilson_interval(k: int, n: int, alpha: float = SIGNIFICANCE) -> tuple[float,
     _check_counts(k, n, "proportion")
     if n == 0:
         return (float("nan"), float("nan"))
-    z = float(_st.norm.isf(alpha / 2.0))
+    from scipy import stats
+
+    z = float(stats.norm.isf(alpha / 2.0))
     p = k / n
     denom = 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / denom

@@ -226,6 +226,10 @@ class ConditionalUnet1D(nn.Module):
         step_embed_dim: diffusion step embedding size (128).
     """
 
+    split_film = True
+    """Class switch of :meth:`film_params`: split each FiLM product into its step and observation
+    parts (False: one product over every step and batch row, the reference path)."""
+
     def __init__(self, action_dim: int, global_cond_dim: int, down_dims=(512, 1024, 2048),
                  kernel_size: int = 5, n_groups: int = 8, step_embed_dim: int = 128):
         super().__init__()
@@ -319,9 +323,15 @@ class ConditionalUnet1D(nn.Module):
     def film_params(self, timesteps: torch.Tensor, global_cond: torch.Tensor) -> list[torch.Tensor]:
         """Every block's FiLM (scale, bias) for all denoising steps at once.
 
-        The FiLM layers see only (t, global_cond), which are known before sampling starts; one
-        matrix product per block over S steps reads each FiLM weight once instead of S times
-        (exactly the same numbers as computing them step by step).
+        The FiLM layers see only (t, global_cond), which are known before sampling starts. Each
+        block's ``Linear(Mish(c))`` with ``c = [e(t), g]`` splits exactly into a step part and an
+        observation part, ``W_e Mish(e(t)) + W_g Mish(g) + b`` (Mish acts element by element), so
+        the wide observation part is computed once per batch row instead of once per row and
+        step: S x fewer multiply-adds for the same numbers up to float rounding (the two partial
+        sums are added in another order). Blocks whose weight copy is int8 (an
+        ``inference_dtype`` that stores no plain matrix to split), and every block when the class
+        switch :attr:`split_film` is False (the reference path), compute ``Linear(Mish(c))`` over
+        all S x B rows as one product.
 
         Args:
             timesteps: (S,) the sampler's steps; global_cond: (B, D).
@@ -329,9 +339,25 @@ class ConditionalUnet1D(nn.Module):
             one (S, B, 2 C_block) tensor per block, in forward order.
         """
         s, b = timesteps.shape[0], global_cond.shape[0]
-        t = timesteps.repeat_interleave(b)                                 # (S*B,)
-        cond = self.condition(t, global_cond.repeat(s, 1))                 # (S*B, cond_dim)
-        return [blk.film(cond).reshape(s, b, -1) for blk in self._blocks()]
+        step = self.step_encoder(timesteps).to(global_cond.dtype)          # (S, E)
+        n_step = step.shape[1]
+        m_step, m_obs = F.mish(step), F.mish(global_cond)
+        joint = None
+        out = []
+        for blk in self._blocks():
+            act, lin = blk.film
+            w = lin._weight_matrix()
+            if not (self.split_film and isinstance(act, nn.Mish) and isinstance(w, torch.Tensor)):
+                if joint is None:   # (S*B, cond_dim), row k*B + j: step k, batch row j
+                    joint = self.condition(timesteps.repeat_interleave(b), global_cond.repeat(s, 1))
+                out.append(blk.film(joint).reshape(s, b, -1))
+                continue
+            f_step = lin._matmul(m_step, w[:, :n_step])                      # (S, 2C)
+            f_obs = lin._matmul(m_obs, w[:, n_step:])                        # (B, 2C)
+            if lin.bias is not None:
+                f_obs = f_obs + lin.bias.to(f_obs.dtype)
+            out.append(f_step[:, None, :] + f_obs[None, :, :])
+        return out
 
     def forward(self, x: torch.Tensor, timestep: torch.Tensor | None, global_cond: torch.Tensor | None,
                 film: list[torch.Tensor] | None = None) -> torch.Tensor:

@@ -36,6 +36,8 @@ import torch.nn.functional as F
 import torchvision
 from torch import nn
 
+from forcediff.model.small_conv import use_small_map_convs
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 RESNET18_HUB_FILE = "resnet18-f37072fd.pth"
@@ -129,6 +131,7 @@ class ResNet18Encoder(nn.Module):
                                  f"missing {missing[:5]}, unexpected {unexpected[:5]}")
         else:
             replace_batchnorm_with_groupnorm(net)
+        use_small_map_convs(net)   # layer4's tiny maps: one dense product at inference
         self.trunk = nn.Sequential(*list(net.children())[:-2])   # up to layer4, (N, 512, h, w)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)

@@ -259,12 +259,29 @@ _WORKER: dict[str, Any] = {}
 Task = tuple  # (job, scene index, max_steps, video, latency_steps, execution options)
 
 
-def _init_worker(env_spec, threads: int = 1, tasks: list | None = None, counter=None, results=None) -> None:
+def _init_worker(env_spec, threads: int = 1, tasks: list | None = None, counter=None, results=None,
+                 running=None, cores: int | None = None) -> None:
     """Set up a worker: its env spec, thread count and (with several workers) the shared task
-    list, the shared next-task counter and the queue its results go to."""
+    list, the shared next-task counter, the queue its results go to and, to share idle cores,
+    the shared count of workers still running and the cores they share."""
     set_worker_threads(threads)
     _WORKER.clear()
-    _WORKER.update(env_spec=env_spec, agents={}, envs=[], tasks=tasks, counter=counter, results=results)
+    _WORKER.update(env_spec=env_spec, agents={}, envs=[], tasks=tasks, counter=counter, results=results,
+                   running=running, threads=threads, cores=cores)
+
+
+def share_idle_cores(running, cores: int, threads: int) -> Callable[[int], None]:
+    """A :func:`~forcediff.rollout.run_lockstep` round hook: once peers have finished (no scene
+    left for them), this worker's inference takes the cores they left, ``cores // running``
+    threads (at least ``threads``). ``running``: a shared counter of the workers still running."""
+    import torch
+
+    def on_round(n_active: int) -> None:  # noqa: ARG001 - the threads depend on the peers only
+        want = max(threads, cores // max(1, running.value))
+        if want != torch.get_num_threads():
+            torch.set_num_threads(want)
+
+    return on_round
 
 
 def _env(slot: int = 0):
@@ -340,7 +357,14 @@ def _run_slots(envs_per_worker: int, report: Callable[[dict], None] | None = Non
             counter.value += 1
         return None if i >= len(tasks) else _episode(tasks[i], slot, report)
 
-    return run_lockstep([_env(s) for s in range(envs_per_worker)], next_episode)
+    running = _WORKER.get("running")
+    on_round = None if running is None else share_idle_cores(running, _WORKER["cores"], _WORKER["threads"])
+    try:
+        return run_lockstep([_env(s) for s in range(envs_per_worker)], next_episode, on_round)
+    finally:
+        if running is not None:
+            with running.get_lock():
+                running.value -= 1
 
 
 def episode_recorded(job: PolicyJob, index: int, max_steps) -> bool:
@@ -516,7 +540,7 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
              max_steps: int | None = None, n_videos: int = 2, latency_steps: int = 0,
              resume: bool = False, progress: bool = True, first_scene: int = 0,
              on_result: Callable[[dict], None] | None = None, figures: bool = True,
-             envs_per_worker=1, guard=None, execution=None) -> dict[str, dict]:
+             envs_per_worker=1, guard=None, execution=None, share_cores: bool = True) -> dict[str, dict]:
     """Evaluate every job on scenes ``first_scene .. first_scene + n_scenes - 1``.
 
     Args:
@@ -541,6 +565,9 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
             config block); None or ``enabled: false`` = off.
         execution: chunk hand-off (a :class:`~forcediff.handoff.ExecutionConfig` or an
             ``execution`` block ``{handoff: none|ensemble|blend, ...}``); None = ``none``.
+        share_cores: with several workers, a worker whose peers have run out of scenes gives
+            its inference their cores (:func:`share_idle_cores`): the run's last episodes
+            finish sooner. False: one thread per worker throughout.
 
     Returns:
         {policy name: summary dict} (also written to each job's ``summary.json``).
@@ -581,7 +608,9 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
         elif tasks:
             ctx = spawn_context()
             results, counter = ctx.Queue(), ctx.Value("q", 0)
-            with process_pool(n_workers, _init_worker, (env, 1, tasks, counter, results)) as pool:
+            running = ctx.Value("i", n_workers) if share_cores else None
+            with process_pool(n_workers, _init_worker,
+                              (env, 1, tasks, counter, results, running, n_workers)) as pool:
                 futs = [pool.submit(_run_slots, n_slots) for _ in range(n_workers)]
                 try:
                     _collect(futs, results, done)

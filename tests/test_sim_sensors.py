@@ -179,3 +179,98 @@ def test_shear_up_the_end_effector_raises_green(env, side):
     pressed = block[..., 0] > 10
     assert pressed.sum() >= 5
     assert block[..., 1][pressed].mean() > 130
+
+
+# ------------------------------------------------------------------------------------
+# The wrench sums, step by step, against a brute-force loop over MuJoCo's contacts
+# ------------------------------------------------------------------------------------
+def _wrench_oracle(env, held_body: int) -> np.ndarray:
+    """One physics step's TCP-frame wrench on the end-effector (and the object it holds),
+    contact by contact: every contact of an end-effector geom or the held object's, except
+    those between the two, plus the held object's weight."""
+    m, d = env.model, env.data
+    ee_geoms = {m.geom(n).id for n in ("ee_plate", "ee_nose", "ee_mount")}
+    tcp = d.xpos[env.ee_body]
+    R = d.xmat[env.ee_body].reshape(3, 3)
+    force, torque, f6 = np.zeros(3), np.zeros(3), np.zeros(6)
+    for i in range(d.ncon):
+        g = (int(d.contact.geom1[i]), int(d.contact.geom2[i]))
+        on_ee = [gi in ee_geoms for gi in g]
+        on_held = [held_body >= 0 and m.geom_bodyid[gi] == held_body for gi in g]
+        ours = [a or b for a, b in zip(on_ee, on_held)]
+        if not any(ours) or all(ours):   # untouched, or inside the end-effector + held pair
+            continue
+        mujoco.mj_contactForce(m, d, i, f6)
+        f = d.contact.frame[i].reshape(3, 3).T @ f6[:3]    # on geom2
+        f = f if ours[1] else -f
+        force += f
+        torque += np.cross(d.contact.pos[i] - tcp, f)
+    if held_body >= 0:
+        w = np.array([0.0, 0.0, -9.81 * m.body_mass[held_body]])
+        force += w
+        torque += np.cross(d.xipos[held_body] - tcp, w)
+    return np.concatenate([R.T @ force, R.T @ torque])
+
+
+def _check_every_accumulate(env, every: int = 1) -> dict:
+    """Patch ContactSensors.accumulate so that every ``every``-th call compares its increment of
+    the wrench sums with :func:`_wrench_oracle`; returns the counts per branch (restore with
+    the returned ``restore``)."""
+    from forcediff.sim.sensors import ContactSensors
+
+    accumulate = ContactSensors.accumulate
+    checked = {"touch": 0, "free": 0, "held": 0}
+    calls = iter(range(10 ** 9))
+
+    def checked_accumulate(sensors, data, held_body=-1):
+        if next(calls) % every:
+            return accumulate(sensors, data, held_body)
+        before = sensors._wrench_sum.copy()
+        accumulate(sensors, data, held_body)
+        step = sensors._wrench_sum - before
+        np.testing.assert_allclose(step, _wrench_oracle(env, held_body), rtol=1e-9, atol=1e-9)
+        key = "held" if held_body >= 0 else ("touch" if np.any(step) else "free")
+        checked[key] += 1
+
+    ContactSensors.accumulate = checked_accumulate
+    return checked, lambda: setattr(ContactSensors, "accumulate", accumulate)
+
+
+def test_wrench_sums_match_a_brute_force_contact_loop_while_sweeping_through_clutter():
+    from forcediff.sim import CabinetEnv
+    from forcediff.task import eval_seed
+
+    env = CabinetEnv(sensor_noise=False, camera=False)
+    checked, restore = _check_every_accumulate(env)
+    try:
+        env.reset(seed=eval_seed(0))
+        for i in range(90):   # into the clutter, weaving (the simulator benchmark's sweep)
+            x = min(-0.12 + 0.0025 * i, 0.42)
+            y = 0.04 * np.sin(2 * np.pi * i / 40.0)
+            yaw = 0.15 * np.sin(2 * np.pi * i / 40.0)
+            *_, terminated, truncated, _ = env.step(make_action([x, y, 0.06], yaw, False))
+            if terminated or truncated:
+                break
+    finally:
+        restore()
+        env.close()
+    assert checked["touch"] > 50 and checked["free"] > 50, checked
+
+
+@pytest.mark.slow
+def test_wrench_sums_match_a_brute_force_contact_loop_while_pushing_and_holding():
+    from forcediff.rollout import run_episode
+    from forcediff.sim import CabinetEnv
+    from forcediff.sim.expert import ScriptedExpert
+    from forcediff.task import eval_seed
+
+    env = CabinetEnv(sensor_noise=False, camera=False)
+    checked, restore = _check_every_accumulate(env, every=20)   # the oracle is slow
+    try:
+        expert = ScriptedExpert(env)
+        res = run_episode(env, expert, seed=eval_seed(1), record=False, max_steps=700)
+    finally:
+        restore()
+        env.close()
+    assert res.success
+    assert min(checked.values()) > 20, checked        # every branch seen many times

@@ -143,14 +143,12 @@ class ContactSensors:
             held_body: body id of the object held by suction, or -1.
         """
         self._n += 1
-        ncon = data.ncon
-        tcp = data.xpos[self.ee_body]
-        R = data.xmat[self.ee_body].reshape(3, 3)
-        force = np.zeros(3)
-        torque = np.zeros(3)
         self.last_ee_contacts = []
+        ncon = data.ncon
+        idx = None
         if ncon:
-            geom = data.contact.geom[:ncon]
+            contact = data.contact
+            geom = contact.geom[:ncon]
             ee = self._is_ee[geom]  # (n, 2)
             sel = ee[:, 0] | ee[:, 1]
             if held_body >= 0:
@@ -158,8 +156,14 @@ class ContactSensors:
                 held_c = (hb[:, 0] & ~ee[:, 1]) | (hb[:, 1] & ~ee[:, 0])
                 sel = sel | held_c
             idx = np.flatnonzero(sel)
-            if idx.size:
-                self._add_contacts(data, idx, geom[idx], ee[idx], held_body, tcp, R, force, torque)
+        if held_body < 0 and (idx is None or not idx.size):
+            return   # nothing acts on the TCP: the step adds exactly zero to the sums
+        tcp = data.xpos[self.ee_body]
+        R = data.xmat[self.ee_body].reshape(3, 3)
+        force = np.zeros(3)
+        torque = np.zeros(3)
+        if idx is not None and idx.size:
+            self._add_contacts(data, contact, idx, geom[idx], ee[idx], held_body, tcp, R, force, torque)
         if held_body >= 0:
             w = np.array([0.0, 0.0, -GRAVITY * self.model.body_mass[held_body]])
             force += w
@@ -167,34 +171,43 @@ class ContactSensors:
         self._wrench_sum[0:3] += R.T @ force
         self._wrench_sum[3:6] += R.T @ torque
 
-    def _add_contacts(self, data, idx, geom, ee, held_body, tcp, R, force, torque) -> None:
+    def _add_contacts(self, data, contact, idx, geom, ee, held_body, tcp, R, force, torque) -> None:
         k = idx.size
-        f_c = np.empty((k, 3))
-        for j, i in enumerate(idx):
-            mujoco.mj_contactForce(self.model, data, int(i), self._f6)
-            f_c[j] = self._f6[:3]
-        frames = data.contact.frame[idx].reshape(k, 3, 3)
+        f6 = np.empty((k, 6))
+        for j, i in enumerate(idx.tolist()):
+            mujoco.mj_contactForce(self.model, data, i, f6[j])
+        f_c = f6[:, :3]
+        frames = contact.frame[idx].reshape(k, 3, 3)
         f_w = np.einsum("kji,kj->ki", frames, f_c)  # force on geom2 (normal: geom1 -> geom2)
         body = self._geom_body[geom]
-        is_ee = ee[:, 0] | ee[:, 1]
-        # the geom a force acts on: the end-effector's for its contacts, else the held object's
-        on2 = np.where(is_ee, ee[:, 1], body[:, 1] == held_body)
-        f_w = np.where(on2[:, None], f_w, -f_w)
-        other = np.where(ee[:, 0], body[:, 1], body[:, 0])
-        internal = is_ee & (other == held_body)  # ee <-> held object: inside the rigid pair
-        ext = ~internal
-        pos = data.contact.pos[idx]
-        force += f_w[ext].sum(axis=0)
-        torque += _cross(pos[ext] - tcp, f_w[ext]).sum(axis=0)
-        if is_ee.any():
-            norms = np.linalg.norm(f_w[is_ee], axis=1)
-            self.last_ee_contacts = list(zip(other[is_ee].tolist(), norms.tolist()))
-            ee_geom = np.where(ee[:, 0], geom[:, 0], geom[:, 1])
-            skin = is_ee & self._is_skin[ee_geom]
-            if skin.any():
-                p_l = (pos[skin] - tcp) @ R  # rows: R.T @ (p - tcp)
-                f_l = f_w[skin] @ R
-                self._add_skin(p_l, f_l)
+        pos = contact.pos[idx]
+        if held_body < 0:   # every selected contact is the end-effector's, none internal
+            f_w = np.where(ee[:, 1:2], f_w, -f_w)
+            other = np.where(ee[:, 0], body[:, 1], body[:, 0])
+            force += f_w.sum(axis=0)
+            torque += _cross(pos - tcp, f_w).sum(axis=0)
+            is_ee = None
+        else:
+            is_ee = ee[:, 0] | ee[:, 1]
+            # the geom a force acts on: the end-effector's for its contacts, else the held object's
+            on2 = np.where(is_ee, ee[:, 1], body[:, 1] == held_body)
+            f_w = np.where(on2[:, None], f_w, -f_w)
+            other = np.where(ee[:, 0], body[:, 1], body[:, 0])
+            internal = is_ee & (other == held_body)  # ee <-> held object: inside the rigid pair
+            ext = ~internal
+            force += f_w[ext].sum(axis=0)
+            torque += _cross(pos[ext] - tcp, f_w[ext]).sum(axis=0)
+            if not is_ee.any():
+                return
+        f_ee = f_w if is_ee is None else f_w[is_ee]
+        norms = np.linalg.norm(f_ee, axis=1)
+        self.last_ee_contacts = list(zip((other if is_ee is None else other[is_ee]).tolist(), norms.tolist()))
+        ee_geom = np.where(ee[:, 0], geom[:, 0], geom[:, 1])
+        skin = self._is_skin[ee_geom] if is_ee is None else is_ee & self._is_skin[ee_geom]
+        if skin.any():
+            p_l = (pos[skin] - tcp) @ R  # rows: R.T @ (p - tcp)
+            f_l = f_w[skin] @ R
+            self._add_skin(p_l, f_l)
 
     def _add_skin(self, p_tcp: np.ndarray, f_tcp: np.ndarray) -> None:
         """Keep the contacts (k, 3) TCP frame that lie on a patch, per side."""

@@ -9,6 +9,7 @@ and each builds its own environment and agent in its initialiser from plain spec
 
 from __future__ import annotations
 
+import atexit
 import functools
 import multiprocessing as mp
 import os
@@ -51,7 +52,22 @@ def process_pool(n_workers: int, initializer: Callable[..., None], initargs: tup
 
 def _die_with_parent_then(parent: int, initializer: Callable[..., None], *initargs) -> None:
     die_with_parent(parent)
+    atexit.register(exit_without_teardown)   # registered first: runs after torch's own hooks
     initializer(*initargs)
+
+
+def exit_without_teardown() -> None:
+    """The last exit hook of a pool worker: flush stdio and leave without the interpreter's
+    teardown (with torch loaded it takes ≈ 1 s, and the pool's shutdown waits for it).
+
+    By then the worker's results are delivered: multiprocessing flushes its queues when the
+    worker's main function returns, before any exit hook runs."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # noqa: BLE001 - a closed stream: nothing to flush
+            pass
+    os._exit(0)
 
 
 def die_with_parent(parent: int) -> bool:

@@ -242,3 +242,18 @@ def test_skipping_unread_camera_frames_changes_nothing_in_a_simulated_episode():
     assert len(inputs) == len(inputs0) == 3 and all(np.array_equal(a, b) for a, b in zip(inputs, inputs0))
     assert inputs[1].std() > 0   # real rendered frames, not blanks
     assert frames0 == 1 + 24 and frames == 1 + 2 * 3
+
+
+def test_privileged_yaw_is_each_objects_yaw():
+    from forcediff.schema import quat_to_yaw, quat_wxyz_to_xyzw
+    from forcediff.sim import CabinetEnv
+
+    env = CabinetEnv(sensor_noise=False, camera=False)
+    env.reset(seed=3)
+    for _ in range(3):
+        env.step(make_action([-0.05, 0.02, 0.06], 0.1, False))
+    priv = env.privileged()
+    one_by_one = [quat_to_yaw(quat_wxyz_to_xyzw(env.data.xquat[b])) for b in env.obj_body]
+    assert priv["yaw"].shape == (len(env.obj_body),)
+    np.testing.assert_array_equal(priv["yaw"], np.array(one_by_one))
+    env.close()

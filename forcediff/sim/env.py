@@ -525,7 +525,7 @@ class CabinetEnv(gym.Env):
         d = self.data
         xyz = d.xpos[self.obj_body].copy()
         quat = d.xquat[self.obj_body]
-        yaw = np.array([quat_to_yaw(quat_wxyz_to_xyzw(q)) for q in quat])
+        yaw = quat_to_yaw(quat_wxyz_to_xyzw(quat))   # (n,), element by element as one array
         held = self.suction.state.held
         t_pose = np.concatenate([xyz[0], quat_wxyz_to_xyzw(quat[0])])
         contacts = {}

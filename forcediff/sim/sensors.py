@@ -96,11 +96,14 @@ def tcp_to_sensor(f_tcp: np.ndarray, side: int) -> np.ndarray:
     return np.stack([-f[..., 0], -f[..., 2], -f[..., 1]], axis=-1)  # z = -y, x = -x, y = -z
 
 
+_NEXT = np.array([1, 2, 0])
+_PREV = np.array([2, 0, 1])
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of (..., 3) arrays (faster than np.cross on tiny inputs)."""
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+    """Cross product of (..., 3) arrays (faster than np.cross on tiny inputs): component i is
+    ``a[i+1] b[i+2] - a[i+2] b[i+1]``, the same two products and difference as np.cross."""
+    return a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT]
 
 
 class ContactSensors:

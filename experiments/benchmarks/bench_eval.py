@@ -14,7 +14,10 @@ Both runs evaluate the same policy on the same scenes (``eval_seed(0 .. n-1)``) 
   ``predict_action`` per chunk boundary (unread frames skipped).
 * **simulator alone**: the same loop and workers with an agent that costs nothing (it holds the
   TCP where it is): the control steps per second no inference speed-up can exceed, an upper
-  bound (holding still, the TCP touches nothing, so its physics is cheaper than in contact).
+  bound (holding still, the TCP touches nothing, so its physics is cheaper than in contact);
+* **reference again**: the reference repeated last. A shared host's speed drifts by tens of
+  per cent over minutes, so every ratio is taken against the mean of the two reference runs
+  (which must give the same outcomes: the reference path is deterministic).
 
 Reported: episodes per hour and control steps per second of each run and their ratios, the
 outcome agreement per scene, and — before both — the first chunk of every scene from the real
@@ -191,6 +194,15 @@ def main() -> None:
                   Path(tmp) / "batched", args.workers, args.envs_per_worker, args.max_steps)
         alone = run("simulator alone (an agent that costs nothing)", HoldAgent, args.scenes,
                     Path(tmp) / "alone", args.workers, 1, args.max_steps)
+        again = run("reference again (the host's speed drifts: the ratios use the mean of both)",
+                    functools.partial(bench_agent, args.checkpoint, levers=False), args.scenes,
+                    Path(tmp) / "again", args.workers, 1, args.max_steps, env=every_frame_env,
+                    share_cores=False)
+    if again["outcomes"] != every["outcomes"]:
+        raise RuntimeError("the two reference runs disagree: the reference path is not deterministic")
+    every = {**every, "wall_s": (every["wall_s"] + again["wall_s"]) / 2}
+    for unit in ("episodes_per_hour", "steps_per_s"):
+        every[unit] = (every[unit] + again[unit]) / 2
     n = len(every["outcomes"])
 
     def agree(x: dict, y: dict) -> tuple[int, int]:
@@ -214,6 +226,7 @@ def main() -> None:
               f"{same_len}); the levers and batching change float rounding only")
     if args.json:
         Path(args.json).write_text(json.dumps({"first_chunk_max_delta": dmax, "reference": every,
+                                               "reference_again": again,
                                                "one_at_a_time": base, "batched": bat, "alone": alone,
                                                "ratios": ratios, "agreement": agreement, "n": n},
                                               indent=2, default=str) + "\n")

@@ -15,7 +15,7 @@ def _send_then_return(n: int) -> int:
     import torch  # noqa: F401 - loaded, as in an evaluation worker (its teardown is the slow one)
 
     for i in range(n):
-        _QUEUE.put(("result", i, "x" * 1000))   # still in the feeder thread when the task returns
+        _QUEUE.put(("result", i, "x" * 1000))   # through the queue's feeder thread, read as sent
     return n
 
 

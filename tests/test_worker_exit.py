@@ -19,7 +19,7 @@ def _send_then_return(n: int) -> int:
     return n
 
 
-def test_pool_workers_deliver_every_result_and_exit_quickly():
+def test_pool_workers_deliver_every_result_and_shut_down():
     queue = mp.get_context("spawn").Queue()
     pool = process_pool(2, _init, (queue,))
     futures = [pool.submit(_send_then_return, 500) for _ in range(2)]
@@ -30,4 +30,21 @@ def test_pool_workers_deliver_every_result_and_exit_quickly():
     shutdown_s = time.perf_counter() - t0
     assert sorted(i for _, i, _ in got) == sorted(list(range(500)) * 2)
     assert queue.empty()
-    assert shutdown_s < 5.0, f"workers took {shutdown_s:.1f} s to exit"
+    assert shutdown_s < 5.0, f"workers took {shutdown_s:.1f} s to exit"   # a hung exit, not speed
+
+
+def test_exit_without_teardown_skips_the_exit_work_registered_before_it():
+    """Exit hooks run last-registered first: the pool registers this one before the worker's
+    initialiser, so hooks registered earlier (and the interpreter's teardown) never run, while
+    what was printed still reaches the parent."""
+    import subprocess
+    import sys
+
+    code = ("import atexit\n"
+            "atexit.register(lambda: print('teardown ran', flush=True))\n"
+            "from forcediff.workers import exit_without_teardown\n"
+            "atexit.register(exit_without_teardown)\n"
+            "print('work done')\n")   # left in the buffer: the hook must flush it
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0
+    assert out.stdout.splitlines() == ["work done"]

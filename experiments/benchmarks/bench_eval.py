@@ -1,6 +1,6 @@
 """Evaluation throughput: lockstep batches (``envs_per_worker=N``) against one episode at a time.
 
-Both runs evaluate the same policy on the same scenes (``eval_seed(0 .. n-1)``) through
+Every run evaluates the same policy on the same scenes (``eval_seed(0 .. n-1)``) through
 :func:`forcediff.workspace.evaluate.evaluate` in the same process tree, one after the other:
 
 * **reference**: ``eval.py workers=auto`` as it was before batched evaluation — one process per
@@ -20,7 +20,7 @@ Both runs evaluate the same policy on the same scenes (``eval_seed(0 .. n-1)``) 
   (which must give the same outcomes: the reference path is deterministic).
 
 Reported: episodes per hour and control steps per second of each run and their ratios, the
-outcome agreement per scene, and — before both — the first chunk of every scene from the real
+outcome agreement per scene, and — before the runs — the first chunk of every scene from the real
 environment, one episode at a time against all scenes in one batch (max |Δ| in normalised
 action units). The policy is the network of ``scale=desk`` (two ResNet-18s, the camera at
 64² cropped to 58², U-Net [128, 256, 512], DDIM 10, fp32) with seeded random weights and a

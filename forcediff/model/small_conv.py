@@ -80,12 +80,11 @@ class SmallMapConv2d(nn.Conv2d):
 
     def _dense(self, h: int, w: int, dtype: torch.dtype, device: torch.device):
         """The cached (H W C_in, H_out W_out C_out) matrix for an (H, W) input."""
-        weight = self.weight
-        key = (h, w, dtype, device, weight.data_ptr(), weight._version)
+        version = (self.weight.data_ptr(), self.weight._version)   # changes with any weight update
         cache = self.__dict__.setdefault("_dense_cache", {})
         entry = cache.get((h, w, dtype, device))
-        if entry is None or entry[0] != key:
-            entry = cache[(h, w, dtype, device)] = (key, self._build_dense(h, w, dtype, device))
+        if entry is None or entry[0] != version:
+            entry = cache[(h, w, dtype, device)] = (version, self._build_dense(h, w, dtype, device))
         return entry[1]
 
     def _build_dense(self, h: int, w: int, dtype: torch.dtype, device: torch.device):

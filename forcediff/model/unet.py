@@ -345,9 +345,9 @@ class ConditionalUnet1D(nn.Module):
         joint = None
         out = []
         for blk in self._blocks():
-            act, lin = blk.film
+            lin = blk.film[1]                    # film = Sequential(Mish, MatmulLinear)
             w = lin._weight_matrix()
-            if not (self.split_film and isinstance(act, nn.Mish) and isinstance(w, torch.Tensor)):
+            if not (self.split_film and isinstance(w, torch.Tensor)):
                 if joint is None:   # (S*B, cond_dim), row k*B + j: step k, batch row j
                     joint = self.condition(timesteps.repeat_interleave(b), global_cond.repeat(s, 1))
                 out.append(blk.film(joint).reshape(s, b, -1))

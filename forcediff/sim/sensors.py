@@ -126,7 +126,6 @@ class ContactSensors:
         self._is_skin = np.zeros(model.ngeom, dtype=bool)
         self._is_skin[self.skin_geoms] = True
         self._geom_body = model.geom_bodyid.copy()
-        self._f6 = np.zeros(6)
         self.reset_period()
 
     # ----------------------------------------------------------------------------------
@@ -184,9 +183,9 @@ class ContactSensors:
         f_w = np.einsum("kji,kj->ki", frames, f_c)  # force on geom2 (normal: geom1 -> geom2)
         body = self._geom_body[geom]
         pos = contact.pos[idx]
+        other = np.where(ee[:, 0], body[:, 1], body[:, 0])   # the body an end-effector geom touches
         if held_body < 0:   # every selected contact is the end-effector's, none internal
             f_w = np.where(ee[:, 1:2], f_w, -f_w)
-            other = np.where(ee[:, 0], body[:, 1], body[:, 0])
             force += f_w.sum(axis=0)
             torque += _cross(pos - tcp, f_w).sum(axis=0)
             is_ee = None
@@ -195,7 +194,6 @@ class ContactSensors:
             # the geom a force acts on: the end-effector's for its contacts, else the held object's
             on2 = np.where(is_ee, ee[:, 1], body[:, 1] == held_body)
             f_w = np.where(on2[:, None], f_w, -f_w)
-            other = np.where(ee[:, 0], body[:, 1], body[:, 0])
             internal = is_ee & (other == held_body)  # ee <-> held object: inside the rigid pair
             ext = ~internal
             force += f_w[ext].sum(axis=0)

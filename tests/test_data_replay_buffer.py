@@ -1,15 +1,18 @@
 """ReplayBuffer: layout, metadata, clear errors, and atomic appends under SIGKILL."""
 
+import json
 import os
 import random
+import shutil
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import zarr
 
-from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError
+from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError, records_digest
 from forcediff.data.synthetic import synthetic_episode
 from forcediff.safety import Outcome
 from forcediff.schema import ALL_FIELDS, SchemaError
@@ -143,8 +146,7 @@ def test_one_writer_at_a_time(tmp_path):
 # ----------------------------------------------------------------------------- SIGKILL
 def _child_add_with_kill_point(path, episode, kill_op, kill_put, wfd):
     """Forked writer: append ``episode``; stop dead (await SIGKILL) before op ``kill_op`` of
-    (resize | __setitem__ | attrs.update), or half-way through chunk-file write ``kill_put``."""
-    import zarr.core.attributes as zattrs
+    (resize | __setitem__ | update_attributes), or half-way through file write ``kill_put``."""
     import zarr.storage._local as zlocal
 
     counter = {"op": 0, "put": 0}
@@ -177,7 +179,7 @@ def _child_add_with_kill_point(path, episode, kill_op, kill_put, wfd):
         buf = ReplayBuffer.open(path, mode="a")
         zarr.Array.resize = wrap(zarr.Array.resize)
         zarr.Array.__setitem__ = wrap(zarr.Array.__setitem__)
-        zattrs.Attributes.update = wrap(zattrs.Attributes.update)
+        zarr.Group.update_attributes = wrap(zarr.Group.update_attributes)
         zlocal._put = put
         buf.add_episode(episode, {"seed": 99})
         os.write(wfd, b"d")
@@ -236,6 +238,68 @@ def test_killed_writer_leaves_earlier_episodes_intact(tmp_path, kill_op, kill_pu
     for i in range(n_pre + 2):
         _assert_episode_equal(buf, i)
     assert buf.meta_values("seed")[-2:] == [99, 100]
+
+
+def _log_file_writes(monkeypatch) -> list:
+    """From now on, record (path, bytes) of every file zarr's LocalStore writes."""
+    import zarr.storage._local as zlocal
+    real_put = zlocal._put
+    writes = []
+
+    def put(path_, value, exclusive=False):
+        writes.append((Path(path_), bytes(value.as_buffer_like())))
+        return real_put(path_, value, exclusive=exclusive)
+
+    monkeypatch.setattr(zlocal, "_put", put)
+    return writes
+
+
+def test_every_metadata_write_is_a_state_a_reader_accepts(tmp_path, monkeypatch):
+    """A kill can land between any two file writes, so each zarr.json the buffer writes must
+    be whole on its own: the meta group's records always beside their own hash, the root's
+    identity (format, version, keys) all at once. Covers create, appends and a tail repair."""
+    writes = _log_file_writes(monkeypatch)
+    path = tmp_path / "b.zarr"
+    _make(path, 2).close()
+    zarr.open_array(str(path / "meta" / "episode_ends"), mode="r+").resize((1,))  # record, no end
+    buf = ReplayBuffer.open(path, mode="a")  # repairs the torn tail: rewrites the records
+    assert buf.n_episodes == 1
+    buf.add_episode(_ep(1), {"seed": 1})
+    buf.close()
+    meta = [json.loads(b)["attributes"] for p, b in writes if p == path / "meta" / "zarr.json"]
+    meta = [a for a in meta if a]  # the group's creation writes it empty, before the root's identity
+    for a in meta:
+        assert a["episodes_sha256"] == records_digest(a["episodes"])
+    assert len(meta) == 1 + 2 + 1 + 1  # create, 2 appends, repair, append: one write each
+    assert [len(a["episodes"]) for a in meta] == [0, 1, 2, 1, 2]
+    root = [json.loads(b)["attributes"] for p, b in writes if p == path / "zarr.json"]
+    assert root[-1]["format"] == "forcediff.replay_buffer"
+    assert all(a == {} or set(a) == {"format", "version", "keys"} for a in root)
+
+
+def test_writer_killed_before_any_file_write_of_an_append(tmp_path, monkeypatch):
+    """SIGKILL just before each file ``add_episode`` writes (chunks, array and group
+    zarr.json, records, ends), a half-written temp file left behind: the committed episode
+    reads back intact and ``mode="a"`` repairs the rest, every time."""
+    base = tmp_path / "base.zarr"
+    _make(base, 1).close()
+    dry = tmp_path / "dry.zarr"
+    shutil.copytree(base, dry)
+    buf = ReplayBuffer.open(dry, mode="a")
+    writes = _log_file_writes(monkeypatch)
+    buf.add_episode(_ep(1), {"seed": 99})
+    buf.close()
+    monkeypatch.undo()
+    assert len(writes) >= 2 * len(ALL_FIELDS) + 3
+    for k in range(1, len(writes) + 1):
+        path = tmp_path / f"kill{k}.zarr"
+        shutil.copytree(base, path)
+        assert _fork_and_kill(_child_add_with_kill_point, path, _ep(1), 0, k) == b"k"
+        buf = ReplayBuffer.open(path)
+        assert buf.n_episodes == 1, f"killed before write {k} ({writes[k - 1][0].relative_to(dry)})"
+        _assert_episode_equal(buf, 0)
+        ReplayBuffer.open(path, mode="a").close()
+        assert not list(path.rglob("*.partial"))
 
 
 def _child_append_forever(path, start, wfd):

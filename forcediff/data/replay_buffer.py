@@ -14,12 +14,12 @@ A per-episode record holds what the caller passed as ``meta`` (scene ``seed``, `
 Atomic append
 -------------
 ``add_episode`` writes, in this order: (1) every ``data/<key>`` (resize, then the slice),
-(2) the episode record list in the ``meta`` attributes, (3) ``meta/episode_ends`` (resize,
-then the value) — the commit. An episode is committed only when ``episode_ends[k]`` equals
-the cumulative sum of the records' lengths up to ``k``; since the records are written after
-all data, a matching pair implies every byte of the episode is on disk. Readers trust only
-the committed prefix; anything beyond (a torn tail) is ignored, and opening with
-``mode="a"`` truncates it away.
+(2) the episode record list and its hash in the ``meta`` attributes (one ``zarr.json``
+write), (3) ``meta/episode_ends`` (resize, then the value) — the commit. An episode is
+committed only when ``episode_ends[k]`` equals the cumulative sum of the records' lengths up
+to ``k``; since the records are written after all data, a matching pair implies every byte
+of the episode is on disk. Readers trust only the committed prefix; anything beyond (a torn
+tail) is ignored, and opening with ``mode="a"`` truncates it away.
 
 Why committed bytes cannot be torn: an episode usually starts inside a chunk that already
 holds the end of the previous (committed) episode. zarr 3.1.6's ``LocalStore`` writes every
@@ -111,6 +111,16 @@ def _codecs(key: str) -> tuple:
 
 
 _WRITE_ALL_CHUNKS = {"write_empty_chunks": True}
+
+
+def _set_attributes(node: zarr.Group, attrs: Mapping[str, Any]) -> None:
+    """Set several attributes of ``node`` in one atomic ``zarr.json`` write.
+
+    ``node.attrs.update(...)`` is not that: zarr's ``Attributes`` inherits
+    ``MutableMapping.update``, which writes the file once per key, so a process killed between
+    two keys leaves the first new value beside the second old one (records without their hash).
+    """
+    node.update_attributes(dict(attrs))
 
 
 def records_digest(records: list) -> str:
@@ -259,8 +269,8 @@ class ReplayBuffer:
                               fill_value=0, compressors=_codecs(k), config=_WRITE_ALL_CHUNKS)
         meta.create_array("episode_ends", shape=(0,), chunks=(4096,), dtype=np.int64, fill_value=0,
                           compressors=(Crc32cCodec(),), config=_WRITE_ALL_CHUNKS)
-        meta.attrs.update({"episodes": [], "episodes_sha256": records_digest([])})
-        root.attrs.update({"format": FORMAT_NAME, "version": FORMAT_VERSION, "keys": list(keys)})
+        _set_attributes(meta, {"episodes": [], "episodes_sha256": records_digest([])})
+        _set_attributes(root, {"format": FORMAT_NAME, "version": FORMAT_VERSION, "keys": list(keys)})
         return cls.open(path, mode="a")
 
     @classmethod
@@ -425,7 +435,7 @@ class ReplayBuffer:
         attrs = {"episodes": records}
         if self.version >= CHECKED_VERSION:
             attrs["episodes_sha256"] = records_digest(records)
-        self._meta.attrs.update(attrs)
+        _set_attributes(self._meta, attrs)
 
     def add_episode(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any] | None = None) -> int:
         """Append one episode atomically; returns its index.

@@ -46,6 +46,14 @@ def test_wilson_matches_statsmodels(k, n, alpha):
     assert lo == pytest.approx(lo_ref, abs=1e-12) and hi == pytest.approx(hi_ref, abs=1e-12)
 
 
+def test_wilson_interval_ends_exactly_at_0_and_1():
+    """No/all successes bound the interval at exactly 0 / 1 (the formula reaches them only up
+    to rounding, and a bar's error below 0 is an error for matplotlib)."""
+    for n in (2, 7, 40, 64, 1000):
+        assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 1.0
+        assert 0.0 < wilson_interval(1, n)[0] and wilson_interval(n - 1, n)[1] < 1.0
+
+
 def test_relative_improvement_paper_headline():
     assert relative_improvement(18 / 40, 10 / 40) == pytest.approx(0.8)   # "80 % improvement"
     assert relative_improvement(0.2, 0.0) == math.inf

@@ -1,14 +1,17 @@
 """Statistics for the outcome table (paper Fig. 6): two-sided two-proportion z-tests,
 Wilson score intervals, relative improvement and success time mean ± standard error.
 
-Implemented with numpy/scipy only; the tests check them against statsmodels'
-``proportions_ztest`` (pooled variance) and ``proportion_confint(method="wilson")``.
+Implemented with numpy and the standard library's normal distribution (``math.erfc``,
+:class:`statistics.NormalDist`), so writing an evaluation's summary imports nothing heavy; the
+tests check them against statsmodels' ``proportions_ztest`` (pooled variance) and
+``proportion_confint(method="wilson")``.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numpy as np
 
@@ -51,9 +54,7 @@ def two_proportion_ztest(k1: int, n1: int, k2: int, n2: int) -> ZTest:
     if var <= 0.0:
         return ZTest(0.0, 1.0)
     z = diff / math.sqrt(var)
-    from scipy import stats  # imported here: it takes ~1 s, and evaluation workers never need it
-
-    return ZTest(float(z), float(2.0 * stats.norm.sf(abs(z))))
+    return ZTest(float(z), math.erfc(abs(z) / math.sqrt(2.0)))   # 2 (1 − Φ(|z|))
 
 
 def wilson_interval(k: int, n: int, alpha: float = SIGNIFICANCE) -> tuple[float, float]:
@@ -65,14 +66,14 @@ def wilson_interval(k: int, n: int, alpha: float = SIGNIFICANCE) -> tuple[float,
     _check_counts(k, n, "proportion")
     if n == 0:
         return (float("nan"), float("nan"))
-    from scipy import stats
-
-    z = float(stats.norm.isf(alpha / 2.0))
+    z = NormalDist().inv_cdf(1.0 - alpha / 2.0)
     p = k / n
     denom = 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    lo = 0.0 if k == 0 else max(0.0, centre - half)   # exact ends: the formula cancels to 0 / 1
+    hi = 1.0 if k == n else min(1.0, centre + half)    # there only up to rounding
+    return (lo, hi)
 
 
 def relative_improvement(p: float, p_reference: float) -> float:

@@ -1,8 +1,10 @@
 """ResNet-18 image encoders for the eye-in-hand camera and the 20x5 tactile image.
 
-Both are torchvision's ResNet-18 with the classifier removed (``fc``), ending in either global
-average pooling (a 512-d feature, the default) or a spatial soft-argmax over learned keypoints
-(Diffusion Policy / LeRobot's variant: 2 x num_keypoints coordinates through Linear + ReLU).
+Both are a ResNet-18 laid out like torchvision's (:mod:`forcediff.model.resnet`: the same
+state dict, initialisation and arithmetic, without importing torchvision) with the classifier
+removed (``fc``), ending in either global average pooling (a 512-d feature, the default) or a
+spatial soft-argmax over learned keypoints (Diffusion Policy / LeRobot's variant: 2 x
+num_keypoints coordinates through Linear + ReLU).
 
 Normalisation layers — a departure from the paper
 -------------------------------------------------
@@ -33,9 +35,9 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-import torchvision
 from torch import nn
 
+from forcediff.model.resnet import resnet18
 from forcediff.model.small_conv import use_small_map_convs
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -88,7 +90,7 @@ class SpatialSoftmax(nn.Module):
 
 
 class ResNet18Encoder(nn.Module):
-    """torchvision ResNet-18 trunk -> feature vector.
+    """ResNet-18 trunk -> feature vector.
 
     Args:
         input_size: (H, W) of the images the encoder will see (after cropping/upsampling);
@@ -118,7 +120,7 @@ class ResNet18Encoder(nn.Module):
             raise ValueError(f"pool must be one of {POOLS}, got {pool!r}")
         if input_range not in ("unit", "symmetric"):
             raise ValueError(f"input_range must be 'unit' or 'symmetric', got {input_range!r}")
-        net = torchvision.models.resnet18(weights=None)
+        net = resnet18()
         self.pretrained = bool(pretrained)
         if self.pretrained:
             src = find_pretrained_resnet18(pretrained_path)

@@ -76,9 +76,33 @@ def select_gl_backend() -> str | None:
     return None
 
 
+def load_llvm_users_first() -> bool:
+    """Load triton's native library (when installed) before this process's first GL context.
+
+    Mesa's software rasteriser (llvmpipe, behind both EGL and OSMesa here) and triton's
+    ``libtriton`` each carry their own LLVM; loaded in the order Mesa, then triton, the process
+    dies of a segmentation fault — and triton gets imported late by anything that imports
+    ``torch._dynamo`` (``torch.compile``, ``torch.profiler``). In the other order both work.
+    Costs ≈ 0.2 s once per process; returns whether the library is loaded."""
+    import importlib.util
+
+    if "triton._C.libtriton" in sys.modules:
+        return True
+    try:
+        if importlib.util.find_spec("triton") is None:
+            return False
+        importlib.import_module("triton._C.libtriton")
+        return True
+    except Exception:  # noqa: BLE001 - a broken triton install: nothing to protect
+        return False
+
+
 def make_renderer(model, height: int, width: int):
-    """``mujoco.Renderer`` or a :class:`RenderBackendError` naming what to install."""
+    """``mujoco.Renderer`` or a :class:`RenderBackendError` naming what to install (triton's
+    LLVM loaded first: :func:`load_llvm_users_first`)."""
     import mujoco
+
+    load_llvm_users_first()
 
     try:
         return mujoco.Renderer(model, height=height, width=width)

@@ -7,8 +7,9 @@ Every run evaluates the same policy on the same scenes (``eval_seed(0 .. n-1)``)
   core, one thread each, one episode at a time, the camera rendered at every step, and none of
   the speed levers added since (each switched off: the dense product for tiny convolution maps,
   :class:`~forcediff.model.small_conv.SmallMapConv2d`; the split FiLM products,
-  :attr:`~forcediff.model.unet.ConditionalUnet1D.split_film`; idle cores given to the last
-  worker, ``share_cores``): the run the throughput target is set against;
+  :attr:`~forcediff.model.unet.ConditionalUnet1D.split_film`; Mish by one exp,
+  :attr:`~forcediff.model.activations.Mish.fast_enabled`; idle cores given to the last worker,
+  ``share_cores``): the run the throughput target is set against;
 * **one at a time**: today's loop with every lever, one episode at a time;
 * **batched**: ``workers=auto``, each worker steps ``N`` episodes in lockstep with one batched
   ``predict_action`` per chunk boundary (unread frames skipped).
@@ -68,10 +69,11 @@ def bench_policy():
 
 def set_inference_levers(on: bool) -> None:
     """Switch this process's inference speed levers on (today's path) or off (the reference)."""
+    from forcediff.model.activations import Mish
     from forcediff.model.small_conv import SmallMapConv2d
     from forcediff.model.unet import ConditionalUnet1D
 
-    SmallMapConv2d.dense_enabled = ConditionalUnet1D.split_film = bool(on)
+    SmallMapConv2d.dense_enabled = ConditionalUnet1D.split_film = Mish.fast_enabled = bool(on)
 
 
 def bench_agent(checkpoint: str | None = None, env=None, levers: bool = True):

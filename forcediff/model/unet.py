@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from forcediff.model.activations import Mish
 from forcediff.model.quant import Int8Matrix
 
 
@@ -185,11 +186,12 @@ class SinusoidalStepEmbedding(nn.Module):
 
 
 class Conv1dBlock(nn.Sequential):
-    """Conv1d (same padding) -> GroupNorm -> Mish on (B, C, T)."""
+    """Conv1d (same padding) -> GroupNorm -> Mish on (B, C, T) (:class:`~forcediff.model.activations.Mish`:
+    ``nn.Mish`` with a cheaper inference path for batched fp32 activations)."""
 
     def __init__(self, c_in: int, c_out: int, kernel_size: int, n_groups: int):
         super().__init__(MatmulConv1d(c_in, c_out, kernel_size, padding=kernel_size // 2),
-                         nn.GroupNorm(n_groups, c_out), nn.Mish())
+                         nn.GroupNorm(n_groups, c_out), Mish())
 
 
 class FiLMResBlock1D(nn.Module):

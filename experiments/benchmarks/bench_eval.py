@@ -9,10 +9,14 @@ Every run evaluates the same policy on the same scenes (``eval_seed(0 .. n-1)``)
   :class:`~forcediff.model.small_conv.SmallMapConv2d`; the split FiLM products,
   :attr:`~forcediff.model.unet.ConditionalUnet1D.split_film`; Mish by one exp,
   :attr:`~forcediff.model.activations.Mish.fast_enabled`; idle cores given to the last worker,
-  ``share_cores``): the run the throughput target is set against;
+  ``share_cores``; workers forked ready from the worker server,
+  :func:`~forcediff.workers.start_worker_server`, instead of spawned; encoders without
+  torchvision, whose import the reference's workers pay as they did): the run the throughput
+  target is set against. Its workers leave without the interpreter's teardown and its summary
+  needs no scipy (levers kept in the reference, which only makes it faster);
 * **one at a time**: today's loop with every lever, one episode at a time;
 * **batched**: ``workers=auto``, each worker steps ``N`` episodes in lockstep with one batched
-  ``predict_action`` per chunk boundary (unread frames skipped).
+  ``predict_action`` per chunk boundary (unread frames skipped); one run per ``N`` given.
 * **simulator alone**: the same loop and workers with an agent that costs nothing (it holds the
   TCP where it is): the control steps per second no inference speed-up can exceed, an upper
   bound (holding still, the TCP touches nothing, so its physics is cheaper than in contact);
@@ -28,7 +32,7 @@ action units). The policy is the network of ``scale=desk`` (two ResNet-18s, the 
 normaliser fitted on a synthetic episode, unless ``--checkpoint`` gives a trained one. The
 machine's load average is printed beside every figure.
 
-    python experiments/benchmarks/bench_eval.py [--scenes 20 --envs-per-worker 8 --max-steps 240]
+    python experiments/benchmarks/bench_eval.py [--scenes 40 --envs-per-worker 16 20 --max-steps 240]
         [--checkpoint PATH] [--workers auto]
 """
 
@@ -106,8 +110,12 @@ class HoldAgent:
 
 
 def every_frame_env():
-    """The evaluation simulator with the camera rendered at every step: without
-    ``skip_camera_once`` the rollout loop cannot skip a frame."""
+    """The reference's simulator: the camera rendered at every step (without
+    ``skip_camera_once`` the rollout loop cannot skip a frame), built in a worker that imports
+    torchvision first, as every evaluation worker did while the encoders were torchvision's
+    ResNet-18s (≈ 2 s a worker)."""
+    import torchvision  # noqa: F401 - the reference's cost, not a use
+
     from forcediff.sim import CabinetEnv
 
     env = CabinetEnv(sensor_noise=True)
@@ -144,9 +152,12 @@ def first_chunk_agreement(agent_factory, n_scenes: int) -> float:
 
 
 def run(label: str, agent, n_scenes: int, out: Path, workers, envs_per_worker: int, max_steps: int,
-        env=None, share_cores: bool = True) -> dict:
+        env=None, share_cores: bool = True, worker_server: bool = True) -> dict:
     from forcediff.analysis.records import read_records
+    from forcediff.workers import pools_use_worker_server
     from forcediff.workspace.evaluate import PolicyJob, evaluate
+
+    pools_use_worker_server(worker_server)
 
     job = PolicyJob("bench", out, agent,
                     {"checkpoint": "bench", "modalities": {"wrench": True, "tactile": True}})
@@ -168,13 +179,17 @@ def run(label: str, agent, n_scenes: int, out: Path, workers, envs_per_worker: i
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--scenes", type=int, default=20)
-    ap.add_argument("--envs-per-worker", type=int, default=8)
+    ap.add_argument("--scenes", type=int, default=40)
+    ap.add_argument("--envs-per-worker", type=int, nargs="+", default=[20],
+                    help="one batched run per value (20 on 2 workers: all 40 scenes in one wave)")
     ap.add_argument("--workers", default="auto")
     ap.add_argument("--max-steps", type=int, default=240, help="cut episodes here (24 s of task time)")
     ap.add_argument("--checkpoint", default=None, help="a trained checkpoint instead of the random policy")
     ap.add_argument("--json", default=None, help="write the results here")
     args = ap.parse_args()
+    from forcediff.workers import start_worker_server
+
+    start_worker_server()   # first thing, as eval.py does; the reference runs spawn, as before it
 
     import torch
 
@@ -189,17 +204,17 @@ def main() -> None:
         every = run("reference (one at a time, every frame, no lever)",
                     functools.partial(bench_agent, args.checkpoint, levers=False), args.scenes,
                     Path(tmp) / "every", args.workers, 1, args.max_steps, env=every_frame_env,
-                    share_cores=False)
+                    share_cores=False, worker_server=False)
         base = run("one at a time (every lever)", agent, args.scenes, Path(tmp) / "one",
                    args.workers, 1, args.max_steps)
-        bat = run(f"batched (envs_per_worker={args.envs_per_worker})", agent, args.scenes,
-                  Path(tmp) / "batched", args.workers, args.envs_per_worker, args.max_steps)
+        batched = {n: run(f"batched (envs_per_worker={n})", agent, args.scenes, Path(tmp) / f"batched{n}",
+                          args.workers, n, args.max_steps) for n in args.envs_per_worker}
         alone = run("simulator alone (an agent that costs nothing)", HoldAgent, args.scenes,
                     Path(tmp) / "alone", args.workers, 1, args.max_steps)
         again = run("reference again (the host's speed drifts: the ratios use the mean of both)",
                     functools.partial(bench_agent, args.checkpoint, levers=False), args.scenes,
                     Path(tmp) / "again", args.workers, 1, args.max_steps, env=every_frame_env,
-                    share_cores=False)
+                    share_cores=False, worker_server=False)
     if again["outcomes"] != every["outcomes"]:
         raise RuntimeError("the two reference runs disagree: the reference path is not deterministic")
     every = {**every, "wall_s": (every["wall_s"] + again["wall_s"]) / 2}
@@ -212,26 +227,29 @@ def main() -> None:
         return (sum(x["outcomes"][i][0] == y["outcomes"][i][0] for i in x["outcomes"]),
                 sum(x["outcomes"][i] == y["outcomes"][i] for i in x["outcomes"]))
 
+    runs = [("one_at_a_time", base), ("alone", alone)] + [(f"batched_n{k}", r) for k, r in batched.items()]
     ratios = {f"{key}_{unit}": run_[unit] / every[unit]
-              for key, run_ in (("batched", bat), ("one_at_a_time", base), ("alone", alone))
-              for unit in ("episodes_per_hour", "steps_per_s")}
-    ratios["batching"] = bat["episodes_per_hour"] / base["episodes_per_hour"]
-    print(f"\nbatched / reference: {ratios['batched_episodes_per_hour']:.2f}x episodes/h, "
-          f"{ratios['batched_steps_per_s']:.2f}x control steps/s (one at a time with every lever: "
-          f"{ratios['one_at_a_time_episodes_per_hour']:.2f}x / {ratios['one_at_a_time_steps_per_s']:.2f}x; "
-          f"then batching {ratios['batching']:.2f}x episodes/h)")
+              for key, run_ in runs for unit in ("episodes_per_hour", "steps_per_s")}
+    print(f"\none at a time with every lever / reference: {ratios['one_at_a_time_episodes_per_hour']:.2f}x "
+          f"episodes/h, {ratios['one_at_a_time_steps_per_s']:.2f}x control steps/s")
+    agreement = {"levers_vs_reference": agree(every, base)}
+    for k, bat in batched.items():
+        ratios[f"batching_n{k}"] = bat["episodes_per_hour"] / base["episodes_per_hour"]
+        agreement[f"batched_n{k}_vs_one_at_a_time"] = agree(base, bat)
+        print(f"batched N = {k} / reference: {ratios[f'batched_n{k}_episodes_per_hour']:.2f}x episodes/h, "
+              f"{ratios[f'batched_n{k}_steps_per_s']:.2f}x control steps/s (batching alone "
+              f"{ratios[f'batching_n{k}']:.2f}x episodes/h)")
     print(f"simulator alone / reference: {ratios['alone_steps_per_s']:.2f}x control steps/s "
           "(no faster inference can exceed this)")
-    agreement = {"levers_vs_reference": agree(every, base), "batched_vs_one_at_a_time": agree(base, bat)}
     for key, (same, same_len) in agreement.items():
         print(f"outcome agreement, {key.replace('_', ' ')}: {same}/{n} scenes (same outcome and length: "
               f"{same_len}); the levers and batching change float rounding only")
     if args.json:
         Path(args.json).write_text(json.dumps({"first_chunk_max_delta": dmax, "reference": every,
-                                               "reference_again": again,
-                                               "one_at_a_time": base, "batched": bat, "alone": alone,
-                                               "ratios": ratios, "agreement": agreement, "n": n},
-                                              indent=2, default=str) + "\n")
+                                               "reference_again": again, "one_at_a_time": base,
+                                               "batched": {str(k): r for k, r in batched.items()},
+                                               "alone": alone, "ratios": ratios, "agreement": agreement,
+                                               "n": n}, indent=2, default=str) + "\n")
 
 
 if __name__ == "__main__":

@@ -58,5 +58,10 @@ def _main(cfg: DictConfig) -> None:
 
 
 def main() -> None:
-    """Entry point of ``forcediff-eval`` and ``python eval.py``."""
+    """Entry point of ``forcediff-eval`` and ``python eval.py``. The worker server starts first:
+    it imports what evaluation workers need while this process composes the config, imports
+    torch and reads the checkpoints, so the workers start forked and ready."""
+    from forcediff.workers import start_worker_server
+
+    start_worker_server()
     _main()

@@ -45,7 +45,13 @@ from forcediff.analysis.records import (
 from forcediff.arguments import checked_int
 from forcediff.modalities import ABLATIONS, ablation_name, check_modalities, policy_name
 from forcediff.task import DEFAULT_ENV, eval_seed
-from forcediff.workers import process_pool, resolve_device, resolve_workers, set_worker_threads, spawn_context
+from forcediff.workers import (
+    process_pool,
+    resolve_device,
+    resolve_workers,
+    set_worker_threads,
+    worker_context,
+)
 
 VIDEO_DIR = "videos"
 OUTCOME_HOLD_S = 1.5
@@ -603,10 +609,10 @@ def evaluate(jobs: list[PolicyJob], n_scenes: int, out, env=None, workers="auto"
 
     try:
         if n_workers <= 1:
-            _init_worker(env, max(1, os.cpu_count() or 1), tasks, spawn_context().Value("q", 0))
+            _init_worker(env, max(1, os.cpu_count() or 1), tasks, worker_context().Value("q", 0))
             _run_slots(n_slots, report=done)
         elif tasks:
-            ctx = spawn_context()
+            ctx = worker_context()
             results, counter = ctx.Queue(), ctx.Value("q", 0)
             running = ctx.Value("i", n_workers) if share_cores else None
             with process_pool(n_workers, _init_worker,

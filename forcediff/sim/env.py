@@ -426,11 +426,12 @@ class CabinetEnv(gym.Env):
         m, d = self.model, self.data
         dt = m.opt.timestep
         max_step = np.array([MAX_LIN_SPEED * dt] * 3 + [MAX_YAW_SPEED * dt])
+        min_step = -max_step
         self.sensors.reset_period()
         t_phys = t_sens = 0.0
         for _ in range(self.n_substeps):
-            t0 = time.perf_counter()
-            self._setpoint += np.clip(self._target - self._setpoint, -max_step, max_step)
+            t0 = time.perf_counter()   # below: np.clip's arithmetic without its Python wrapper
+            self._setpoint += np.minimum(np.maximum(self._target - self._setpoint, min_step), max_step)
             d.ctrl[:] = self._setpoint
             self.suction.step(d, self._command, dt)
             mujoco.mj_step(m, d)

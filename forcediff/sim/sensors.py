@@ -152,6 +152,8 @@ class ContactSensors:
             contact = data.contact
             geom = contact.geom[:ncon]
             ee = self._is_ee[geom]  # (n, 2)
+            if held_body < 0 and not np.count_nonzero(ee):
+                return   # the common step: contacts, none of them the end-effector's
             sel = ee[:, 0] | ee[:, 1]
             if held_body >= 0:
                 hb = self._geom_body[geom] == held_body

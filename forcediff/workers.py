@@ -50,12 +50,16 @@ WORKER_PRELOAD: tuple[str, ...] = ("torch", "forcediff.workspace.evaluate", "for
 collection worker imports (torch alone takes ≈ 2 s)."""
 
 
+_SERVER: dict[str, bool] = {"started": False, "running": False}
+"""started: the server runs; running: pools fork from it (see :func:`pools_use_worker_server`)."""
+
+
 def start_worker_server(preload: tuple[str, ...] = WORKER_PRELOAD) -> bool:
-    """Start the worker server now and let it import ``preload`` in the background; from then
-    on :func:`process_pool` forks its workers from it, ready in milliseconds instead of
-    importing everything again. Call it first thing (``eval.py`` does, before its own imports):
-    the server's imports then overlap the caller's start-up on another core. Returns False
-    (pools keep spawning) where forkserver is unavailable (not POSIX)."""
+    """Start the worker server now and let it import ``preload`` in the background; from then on
+    :func:`process_pool` forks its workers from it, with nothing left to import. Call it first
+    thing (``eval.py`` does, before its own imports): the server's imports then overlap the
+    caller's start-up on another core. Returns False (pools keep spawning) where forkserver is
+    unavailable (not POSIX)."""
     if "forkserver" not in mp.get_all_start_methods():
         return False
     from multiprocessing import forkserver
@@ -67,15 +71,12 @@ def start_worker_server(preload: tuple[str, ...] = WORKER_PRELOAD) -> bool:
     return True
 
 
-_SERVER: dict[str, bool] = {"running": False}
-
-
 def pools_use_worker_server(on: bool) -> bool:
     """Whether :func:`process_pool` forks from the worker server (True: once it is started)
     or spawns (False: as before the server existed, e.g. a benchmark's reference run).
     Returns the previous setting."""
     previous = _SERVER["running"]
-    _SERVER["running"] = bool(on) and _SERVER.get("started", False)
+    _SERVER["running"] = bool(on) and _SERVER["started"]
     return previous
 
 

@@ -123,6 +123,41 @@ def every_frame_env():
     return env
 
 
+def recorded_lengths(spec: str) -> dict[int, int]:
+    """Scene seed -> control steps of one policy's episodes in an evaluation's episodes.csv,
+    ``spec`` = ``PATH:POLICY`` (e.g. ``results/desk/episodes.csv:wrench_tactile``)."""
+    import csv
+
+    path, _, policy = spec.rpartition(":")
+    rows = [r for r in csv.DictReader(open(path)) if r["policy"] == policy]
+    if not rows:
+        raise SystemExit(f"{path} holds no episodes of policy {policy!r}")
+    return {int(r["seed"]): int(r["n_steps"]) for r in rows}
+
+
+def recorded_length_env(lengths: dict[int, int] | None = None, every_frame: bool = False):
+    """The evaluation simulator whose timeout for each scene is the length a recorded
+    evaluation's episode had there (``lengths``: seed -> steps; None: the task's 120 s), so that
+    a random policy's runs have a trained policy's episode lengths (it may still end sooner, by
+    force). ``every_frame``: the reference's simulator (:func:`every_frame_env`)."""
+    env = every_frame_env() if every_frame else _plain_env()
+    if lengths:
+        reset = env.reset
+
+        def reset_with_recorded_length(*, seed=None, options=None):
+            env.max_episode_steps = int(lengths[seed])
+            return reset(seed=seed, options=options)
+
+        env.reset = reset_with_recorded_length
+    return env
+
+
+def _plain_env():
+    from forcediff.sim import CabinetEnv
+
+    return CabinetEnv(sensor_noise=True)
+
+
 def first_chunk_agreement(agent_factory, n_scenes: int) -> float:
     """max |Δ| (normalised action units) between each scene's first chunk alone and in one batch."""
     import torch
@@ -186,7 +221,15 @@ def main() -> None:
     ap.add_argument("--max-steps", type=int, default=240, help="cut episodes here (24 s of task time)")
     ap.add_argument("--checkpoint", default=None, help="a trained checkpoint instead of the random policy")
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--skip-extra", action="store_true",
+                    help="only the reference runs and the batched ones (no one-at-a-time with levers, "
+                         "no simulator-alone run): for long episodes")
+    ap.add_argument("--lengths-from", default=None, metavar="EPISODES_CSV:POLICY",
+                    help="end each scene at the latest after the steps a recorded evaluation took "
+                         "there (e.g. results/desk/episodes.csv:wrench_tactile); use with --max-steps 0")
     args = ap.parse_args()
+    lengths = recorded_lengths(args.lengths_from) if args.lengths_from else None
+    max_steps = args.max_steps or None   # 0: no cut beyond the env's own timeout
     from forcediff.workers import start_worker_server
 
     start_worker_server()   # first thing, as eval.py does; the reference runs spawn, as before it
@@ -200,21 +243,23 @@ def main() -> None:
     dmax = first_chunk_agreement(agent, min(args.scenes, 10 if args.scenes >= 10 else args.scenes))
     print(f"first chunk, one episode vs one batch of the scenes: max |delta| = {dmax:.2e} (normalised units)",
           flush=True)
+    ref_env = functools.partial(recorded_length_env, lengths, True)
+    env = functools.partial(recorded_length_env, lengths) if lengths else None
+    ref_agent = functools.partial(bench_agent, args.checkpoint, levers=False)
     with tempfile.TemporaryDirectory() as tmp:
-        every = run("reference (one at a time, every frame, no lever)",
-                    functools.partial(bench_agent, args.checkpoint, levers=False), args.scenes,
-                    Path(tmp) / "every", args.workers, 1, args.max_steps, env=every_frame_env,
+        every = run("reference (one at a time, every frame, no lever)", ref_agent, args.scenes,
+                    Path(tmp) / "every", args.workers, 1, max_steps, env=ref_env,
                     share_cores=False, worker_server=False)
-        base = run("one at a time (every lever)", agent, args.scenes, Path(tmp) / "one",
-                   args.workers, 1, args.max_steps)
+        base = None if args.skip_extra else run("one at a time (every lever)", agent, args.scenes,
+                                                Path(tmp) / "one", args.workers, 1, max_steps, env=env)
         batched = {n: run(f"batched (envs_per_worker={n})", agent, args.scenes, Path(tmp) / f"batched{n}",
-                          args.workers, n, args.max_steps) for n in args.envs_per_worker}
-        alone = run("simulator alone (an agent that costs nothing)", HoldAgent, args.scenes,
-                    Path(tmp) / "alone", args.workers, 1, args.max_steps)
+                          args.workers, n, max_steps, env=env) for n in args.envs_per_worker}
+        alone = None if args.skip_extra else run(
+            "simulator alone (an agent that costs nothing)", HoldAgent, args.scenes,
+            Path(tmp) / "alone", args.workers, 1, max_steps, env=env)
         again = run("reference again (the host's speed drifts: the ratios use the mean of both)",
-                    functools.partial(bench_agent, args.checkpoint, levers=False), args.scenes,
-                    Path(tmp) / "again", args.workers, 1, args.max_steps, env=every_frame_env,
-                    share_cores=False, worker_server=False)
+                    ref_agent, args.scenes, Path(tmp) / "again", args.workers, 1, max_steps,
+                    env=ref_env, share_cores=False, worker_server=False)
     if again["outcomes"] != every["outcomes"]:
         raise RuntimeError("the two reference runs disagree: the reference path is not deterministic")
     every = {**every, "wall_s": (every["wall_s"] + again["wall_s"]) / 2}
@@ -229,18 +274,26 @@ def main() -> None:
 
     runs = [("one_at_a_time", base), ("alone", alone)] + [(f"batched_n{k}", r) for k, r in batched.items()]
     ratios = {f"{key}_{unit}": run_[unit] / every[unit]
-              for key, run_ in runs for unit in ("episodes_per_hour", "steps_per_s")}
-    print(f"\none at a time with every lever / reference: {ratios['one_at_a_time_episodes_per_hour']:.2f}x "
-          f"episodes/h, {ratios['one_at_a_time_steps_per_s']:.2f}x control steps/s")
-    agreement = {"levers_vs_reference": agree(every, base)}
+              for key, run_ in runs if run_ is not None for unit in ("episodes_per_hour", "steps_per_s")}
+    agreement = {}
+    if base is not None:
+        print(f"\none at a time with every lever / reference: "
+              f"{ratios['one_at_a_time_episodes_per_hour']:.2f}x episodes/h, "
+              f"{ratios['one_at_a_time_steps_per_s']:.2f}x control steps/s")
+        agreement["levers_vs_reference"] = agree(every, base)
     for k, bat in batched.items():
-        ratios[f"batching_n{k}"] = bat["episodes_per_hour"] / base["episodes_per_hour"]
-        agreement[f"batched_n{k}_vs_one_at_a_time"] = agree(base, bat)
+        alone_x = ""
+        if base is not None:
+            ratios[f"batching_n{k}"] = bat["episodes_per_hour"] / base["episodes_per_hour"]
+            agreement[f"batched_n{k}_vs_one_at_a_time"] = agree(base, bat)
+            alone_x = f" (batching alone {ratios[f'batching_n{k}']:.2f}x episodes/h)"
+        else:
+            agreement[f"batched_n{k}_vs_reference"] = agree(every, bat)
         print(f"batched N = {k} / reference: {ratios[f'batched_n{k}_episodes_per_hour']:.2f}x episodes/h, "
-              f"{ratios[f'batched_n{k}_steps_per_s']:.2f}x control steps/s (batching alone "
-              f"{ratios[f'batching_n{k}']:.2f}x episodes/h)")
-    print(f"simulator alone / reference: {ratios['alone_steps_per_s']:.2f}x control steps/s "
-          "(no faster inference can exceed this)")
+              f"{ratios[f'batched_n{k}_steps_per_s']:.2f}x control steps/s{alone_x}")
+    if alone is not None:
+        print(f"simulator alone / reference: {ratios['alone_steps_per_s']:.2f}x control steps/s "
+              "(no faster inference can exceed this)")
     for key, (same, same_len) in agreement.items():
         print(f"outcome agreement, {key.replace('_', ' ')}: {same}/{n} scenes (same outcome and length: "
               f"{same_len}); the levers and batching change float rounding only")

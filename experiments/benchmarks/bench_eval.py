@@ -215,7 +215,7 @@ def run(label: str, agent, n_scenes: int, out: Path, workers, envs_per_worker: i
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", type=int, default=40)
-    ap.add_argument("--envs-per-worker", type=int, nargs="+", default=[20],
+    ap.add_argument("--envs-per-worker", type=int, nargs="+", default=[16, 20],
                     help="one batched run per value (20 on 2 workers: all 40 scenes in one wave)")
     ap.add_argument("--workers", default="auto")
     ap.add_argument("--max-steps", type=int, default=240, help="cut episodes here (24 s of task time)")

@@ -31,19 +31,24 @@ def _alive(pid: int) -> bool:
         return f.read().split(")")[-1].split()[0] != "Z"
 
 
+def kill_and_wait_for_worker(proc: subprocess.Popen, worker: int, timeout_s: float = 20.0) -> bool:
+    """SIGKILL the pool's process ``proc`` (no cleanup code of it runs) and wait up to
+    ``timeout_s`` for ``worker`` to end; returns whether it did."""
+    assert _alive(worker)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    deadline = time.monotonic() + timeout_s
+    while _alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return not _alive(worker)
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl(PR_SET_PDEATHSIG) is Linux-only")
 def test_a_killed_parent_takes_its_workers_with_it(tmp_path):
     script = tmp_path / "parent.py"
     script.write_text(PARENT)
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
     try:
-        worker = int(proc.stdout.readline())
-        assert _alive(worker)
-        proc.send_signal(signal.SIGKILL)          # no cleanup code of the parent runs
-        proc.wait(timeout=30)
-        deadline = time.monotonic() + 20
-        while _alive(worker) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not _alive(worker)
+        assert kill_and_wait_for_worker(proc, int(proc.stdout.readline()))
     finally:
         proc.kill()

@@ -2,15 +2,13 @@
 and a killed parent still takes its workers with it."""
 
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 from test_eval_driver import ScriptedEnv, _job
-from test_worker_parent_death import _alive
+from test_worker_parent_death import kill_and_wait_for_worker
 
 from forcediff.analysis.records import read_records
 from forcediff.workers import pools_use_worker_server, process_pool, start_worker_server
@@ -47,16 +45,9 @@ def test_server_workers_come_preloaded_and_die_with_the_process_that_made_the_po
     proc = subprocess.Popen([sys.executable, str(parent_script)], stdout=subprocess.PIPE, text=True)
     try:
         pid, child_of_main, torch_loaded, sim_loaded = proc.stdout.readline().split()
-        worker = int(pid)
         # forked by the server, not by the pool's process, with torch and the simulator imported
         assert (child_of_main, torch_loaded, sim_loaded) == ("False", "True", "True")
-        assert _alive(worker)
-        proc.send_signal(signal.SIGKILL)   # no cleanup code of the parent runs
-        proc.wait(timeout=30)
-        deadline = time.monotonic() + 20
-        while _alive(worker) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not _alive(worker)
+        assert kill_and_wait_for_worker(proc, int(pid))
     finally:
         proc.kill()
 

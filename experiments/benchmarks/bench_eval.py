@@ -229,6 +229,13 @@ def main() -> None:
                          "there (e.g. results/desk/episodes.csv:wrench_tactile); use with --max-steps 0")
     args = ap.parse_args()
     lengths = recorded_lengths(args.lengths_from) if args.lengths_from else None
+    if lengths:
+        from forcediff.task import eval_seed
+
+        missing = [i for i in range(args.scenes) if eval_seed(i) not in lengths]
+        if missing:
+            raise SystemExit(f"{args.lengths_from} records no episode for scene(s) {missing[:5]} "
+                             f"(of {len(missing)}); use --scenes {args.scenes - len(missing)} or fewer")
     max_steps = args.max_steps or None   # 0: no cut beyond the env's own timeout
     from forcediff.workers import start_worker_server
 

@@ -12,6 +12,7 @@ libosmesa6.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import os
 import subprocess
@@ -76,6 +77,7 @@ def select_gl_backend() -> str | None:
     return None
 
 
+@functools.cache
 def load_llvm_users_first() -> bool:
     """Load triton's native library (when installed) before this process's first GL context.
 
@@ -83,11 +85,9 @@ def load_llvm_users_first() -> bool:
     ``libtriton`` each carry their own LLVM; loaded in the order Mesa, then triton, the process
     dies of a segmentation fault — and triton gets imported late by anything that imports
     ``torch._dynamo`` (``torch.compile``, ``torch.profiler``). In the other order both work.
-    Costs ≈ 0.2 s once per process; returns whether the library is loaded."""
+    Costs ≈ 0.2 s once per process (the answer is kept); returns whether the library is loaded."""
     import importlib.util
 
-    if "triton._C.libtriton" in sys.modules:
-        return True
     try:
         if importlib.util.find_spec("triton") is None:
             return False

@@ -160,8 +160,8 @@ class ContactSensors:
                 held_c = (hb[:, 0] & ~ee[:, 1]) | (hb[:, 1] & ~ee[:, 0])
                 sel = sel | held_c
             idx = np.flatnonzero(sel)
-        if held_body < 0 and (idx is None or not idx.size):
-            return   # nothing acts on the TCP: the step adds exactly zero to the sums
+        if held_body < 0 and idx is None:
+            return   # no contact at all: the step adds exactly zero to the sums
         tcp = data.xpos[self.ee_body]
         R = data.xmat[self.ee_body].reshape(3, 3)
         force = np.zeros(3)

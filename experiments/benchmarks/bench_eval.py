@@ -29,8 +29,9 @@ outcome agreement per scene, and — before the runs — the first chunk of ever
 environment, one episode at a time against all scenes in one batch (max |Δ| in normalised
 action units). The policy is the network of ``scale=desk`` (two ResNet-18s, the camera at
 64² cropped to 58², U-Net [128, 256, 512], DDIM 10, fp32) with seeded random weights and a
-normaliser fitted on a synthetic episode, unless ``--checkpoint`` gives a trained one. The
-machine's load average is printed beside every figure.
+normaliser fitted on a synthetic episode, unless ``--checkpoint`` gives a trained one, which
+then runs in the simulator stored in it (its training task's obstacles and physics), as in
+``eval.py``. The machine's load average is printed beside every figure.
 
     python experiments/benchmarks/bench_eval.py [--scenes 40 --envs-per-worker 16 20 --max-steps 240]
         [--checkpoint PATH] [--workers auto]
@@ -109,17 +110,40 @@ class HoldAgent:
         return np.tile(np.concatenate([pose, [0.0]]).astype(np.float32), (8, 1))
 
 
-def every_frame_env():
-    """The reference's simulator: the camera rendered at every step (without
-    ``skip_camera_once`` the rollout loop cannot skip a frame), built in a worker that imports
-    torchvision first, as every evaluation worker did while the encoders were torchvision's
-    ResNet-18s (≈ 2 s a worker)."""
-    import torchvision  # noqa: F401 - the reference's cost, not a use
+def env_spec_of(checkpoint: str | None):
+    """The simulator a policy is evaluated in, as ``eval.py`` chooses it: the training task's env
+    stored in ``checkpoint`` (its obstacle count and physics settings), else the default task."""
+    from forcediff.task import DEFAULT_ENV
+    from forcediff.workspace.evaluate import checkpoint_info, evaluation_env
 
-    from forcediff.sim import CabinetEnv
+    return evaluation_env(None, [checkpoint_info(checkpoint)]) if checkpoint else dict(DEFAULT_ENV)
 
-    env = CabinetEnv(sensor_noise=True)
-    env.skip_camera_once = None
+
+def bench_env(spec, lengths: dict[int, int] | None = None, every_frame: bool = False):
+    """The evaluation simulator built from ``spec`` (:func:`env_spec_of`).
+
+    ``lengths`` (seed -> control steps, None: the task's 120 s): each scene's timeout is the
+    length a recorded evaluation's episode had there, so that a random policy's runs have a
+    trained policy's episode lengths (it may still end sooner, by force). ``every_frame``: the
+    reference's simulator, the camera rendered at every step (without ``skip_camera_once`` the
+    rollout loop cannot skip a frame), built in a worker that imports torchvision first, as
+    every evaluation worker did while the encoders were torchvision's ResNet-18s (≈ 2 s a worker).
+    """
+    from forcediff.workspace.evaluate import build_spec
+
+    if every_frame:
+        import torchvision  # noqa: F401 - the reference's cost, not a use
+    env = build_spec(spec)
+    if every_frame:
+        env.skip_camera_once = None
+    if lengths:
+        reset = env.reset
+
+        def reset_with_recorded_length(*, seed=None, options=None):
+            env.max_episode_steps = int(lengths[seed])
+            return reset(seed=seed, options=options)
+
+        env.reset = reset_with_recorded_length
     return env
 
 
@@ -135,39 +159,15 @@ def recorded_lengths(spec: str) -> dict[int, int]:
     return {int(r["seed"]): int(r["n_steps"]) for r in rows}
 
 
-def recorded_length_env(lengths: dict[int, int] | None = None, every_frame: bool = False):
-    """The evaluation simulator whose timeout for each scene is the length a recorded
-    evaluation's episode had there (``lengths``: seed -> steps; None: the task's 120 s), so that
-    a random policy's runs have a trained policy's episode lengths (it may still end sooner, by
-    force). ``every_frame``: the reference's simulator (:func:`every_frame_env`)."""
-    env = every_frame_env() if every_frame else _plain_env()
-    if lengths:
-        reset = env.reset
-
-        def reset_with_recorded_length(*, seed=None, options=None):
-            env.max_episode_steps = int(lengths[seed])
-            return reset(seed=seed, options=options)
-
-        env.reset = reset_with_recorded_length
-    return env
-
-
-def _plain_env():
-    from forcediff.sim import CabinetEnv
-
-    return CabinetEnv(sensor_noise=True)
-
-
-def first_chunk_agreement(agent_factory, n_scenes: int) -> float:
+def first_chunk_agreement(agent_factory, n_scenes: int, env_spec) -> float:
     """max |Δ| (normalised action units) between each scene's first chunk alone and in one batch."""
     import torch
 
     from forcediff.rollout import ObsHistory
     from forcediff.schema import ACTION_KEY
-    from forcediff.sim import CabinetEnv
     from forcediff.task import eval_seed
 
-    env = CabinetEnv(sensor_noise=True)
+    env = bench_env(env_spec)
     single, batched = agent_factory(), agent_factory()
     hists, ref = [], []
     for i in range(n_scenes):
@@ -247,11 +247,12 @@ def main() -> None:
     agent = functools.partial(bench_agent, args.checkpoint)
     print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}; policy: "
           f"{args.checkpoint or 'desk network, random weights'}", flush=True)
-    dmax = first_chunk_agreement(agent, min(args.scenes, 10 if args.scenes >= 10 else args.scenes))
+    env_spec = env_spec_of(args.checkpoint)
+    dmax = first_chunk_agreement(agent, min(args.scenes, 10), env_spec)
     print(f"first chunk, one episode vs one batch of the scenes: max |delta| = {dmax:.2e} (normalised units)",
           flush=True)
-    ref_env = functools.partial(recorded_length_env, lengths, True)
-    env = functools.partial(recorded_length_env, lengths) if lengths else None
+    ref_env = functools.partial(bench_env, env_spec, lengths, True)
+    env = functools.partial(bench_env, env_spec, lengths)
     ref_agent = functools.partial(bench_agent, args.checkpoint, levers=False)
     with tempfile.TemporaryDirectory() as tmp:
         every = run("reference (one at a time, every frame, no lever)", ref_agent, args.scenes,

@@ -212,28 +212,43 @@ def _wrench_oracle(env, held_body: int) -> np.ndarray:
     return np.concatenate([R.T @ force, R.T @ torque])
 
 
-def _check_every_accumulate(env, every: int = 1) -> dict:
-    """Patch ContactSensors.accumulate so that every ``every``-th call compares its increment of
-    the wrench sums with :func:`_wrench_oracle`; returns the counts per branch (restore with
-    the returned ``restore``)."""
+def _check_every_period(env, every: int = 1) -> dict:
+    """Patch ContactSensors so that every ``every``-th control period's mean wrench is compared
+    with the mean of :func:`_wrench_oracle` over its physics steps; returns the counts of
+    steps per branch (and ``restore``). The sensors evaluate a period's contacts together when
+    its means are read, so the check is per period, over many steps at once."""
     from forcediff.sim.sensors import ContactSensors
 
-    accumulate = ContactSensors.accumulate
+    originals = accumulate, reset, means = (ContactSensors.accumulate, ContactSensors.reset_period,
+                                            ContactSensors.period_means)
     checked = {"touch": 0, "free": 0, "held": 0}
-    calls = iter(range(10 ** 9))
+    periods = iter(range(10 ** 9))
+    oracle: dict[int, np.ndarray | None] = {}
+
+    def checked_reset(sensors):
+        reset(sensors)
+        oracle[id(sensors)] = None if next(periods) % every else np.zeros(6)
 
     def checked_accumulate(sensors, data, held_body=-1):
-        if next(calls) % every:
-            return accumulate(sensors, data, held_body)
-        before = sensors._wrench_sum.copy()
         accumulate(sensors, data, held_body)
-        step = sensors._wrench_sum - before
-        np.testing.assert_allclose(step, _wrench_oracle(env, held_body), rtol=1e-9, atol=1e-9)
-        key = "held" if held_body >= 0 else ("touch" if np.any(step) else "free")
-        checked[key] += 1
+        if oracle.get(id(sensors)) is not None:
+            step = _wrench_oracle(env, held_body)
+            oracle[id(sensors)] += step
+            checked["held" if held_body >= 0 else ("touch" if np.any(step) else "free")] += 1
 
-    ContactSensors.accumulate = checked_accumulate
-    return checked, lambda: setattr(ContactSensors, "accumulate", accumulate)
+    def checked_means(sensors):
+        wrench, tactile = means(sensors)
+        if oracle.get(id(sensors)) is not None:
+            np.testing.assert_allclose(wrench, oracle[id(sensors)] / max(sensors._n, 1), rtol=1e-9, atol=1e-9)
+        return wrench, tactile
+
+    ContactSensors.accumulate, ContactSensors.reset_period = checked_accumulate, checked_reset
+    ContactSensors.period_means = checked_means
+
+    def restore():
+        ContactSensors.accumulate, ContactSensors.reset_period, ContactSensors.period_means = originals
+
+    return checked, restore
 
 
 def test_wrench_sums_match_a_brute_force_contact_loop_while_sweeping_through_clutter():
@@ -241,7 +256,7 @@ def test_wrench_sums_match_a_brute_force_contact_loop_while_sweeping_through_clu
     from forcediff.task import eval_seed
 
     env = CabinetEnv(sensor_noise=False, camera=False)
-    checked, restore = _check_every_accumulate(env)
+    checked, restore = _check_every_period(env)
     try:
         env.reset(seed=eval_seed(0))
         for i in range(90):   # into the clutter, weaving (the simulator benchmark's sweep)
@@ -265,7 +280,7 @@ def test_wrench_sums_match_a_brute_force_contact_loop_while_pushing_and_holding(
     from forcediff.task import eval_seed
 
     env = CabinetEnv(sensor_noise=False, camera=False)
-    checked, restore = _check_every_accumulate(env, every=20)   # the oracle is slow
+    checked, restore = _check_every_period(env, every=20)   # the oracle is slow
     try:
         expert = ScriptedExpert(env)
         res = run_episode(env, expert, seed=eval_seed(1), record=False, max_steps=700)
@@ -274,3 +289,108 @@ def test_wrench_sums_match_a_brute_force_contact_loop_while_pushing_and_holding(
         env.close()
     assert res.success
     assert min(checked.values()) > 20, checked        # every branch seen many times
+
+
+def _with_step_by_step_twin() -> tuple[dict, callable]:
+    """Patch ContactSensors so that every sensor has a twin that evaluates its contacts after
+    every physics step (each step alone, as contact-by-contact code does) while the sensor
+    itself evaluates a control period's contacts in one pass when its means are read; every
+    period's means and last contacts must be bitwise the twin's. Returns counts and
+    ``restore``."""
+    from forcediff.sim.sensors import ContactSensors
+
+    accumulate, means = ContactSensors.accumulate, ContactSensors.period_means
+    twins: dict[int, ContactSensors] = {}
+    seen = {"periods": 0, "touching": 0, "holding": 0, "many": 0}
+
+    def twin_of(sensors):
+        if id(sensors) not in twins:
+            twins[id(sensors)] = ContactSensors(sensors.model, sensors.skin)
+        return twins[id(sensors)]
+
+    def both_accumulate(sensors, data, held_body=-1):
+        accumulate(sensors, data, held_body)
+        twin = twin_of(sensors)
+        if sensors._n == 1:
+            twin.reset_period()
+        accumulate(twin, data, held_body)
+        seen["many"] += bool(twin._blocks) and len(twin._blocks[0][1]) >= 8   # summed pairwise
+        twin._flush()
+        seen["holding"] += held_body >= 0
+
+    def both_means(sensors):
+        wrench, tactile = means(sensors)
+        t_wrench, t_tactile = means(twin_of(sensors))
+        assert wrench.tobytes() == t_wrench.tobytes() and tactile.tobytes() == t_tactile.tobytes()
+        assert sensors.last_ee_contacts == twin_of(sensors).last_ee_contacts
+        seen["periods"] += 1
+        seen["touching"] += bool(sensors.last_ee_contacts)
+        return wrench, tactile
+
+    ContactSensors.accumulate, ContactSensors.period_means = both_accumulate, both_means
+
+    def restore():
+        ContactSensors.accumulate, ContactSensors.period_means = accumulate, means
+
+    return seen, restore
+
+
+def test_a_periods_contacts_evaluated_together_equal_step_by_step_bitwise_in_clutter():
+    from forcediff.sim import CabinetEnv
+    from forcediff.task import eval_seed
+
+    env = CabinetEnv(sensor_noise=False, camera=False)
+    seen, restore = _with_step_by_step_twin()
+    try:
+        env.reset(seed=eval_seed(0))
+        for i in range(90):   # the sweep above
+            x = min(-0.12 + 0.0025 * i, 0.42)
+            y = 0.04 * np.sin(2 * np.pi * i / 40.0)
+            yaw = 0.15 * np.sin(2 * np.pi * i / 40.0)
+            *_, terminated, truncated, _ = env.step(make_action([x, y, 0.06], yaw, False))
+            if terminated or truncated:
+                break
+    finally:
+        restore()
+        env.close()
+    assert seen["touching"] > 20, seen
+
+
+@pytest.mark.slow
+def test_a_periods_contacts_evaluated_together_equal_step_by_step_bitwise_holding():
+    from forcediff.rollout import run_episode
+    from forcediff.sim import CabinetEnv
+    from forcediff.sim.expert import ScriptedExpert
+    from forcediff.task import eval_seed
+
+    env = CabinetEnv(sensor_noise=False, camera=False)
+    seen, restore = _with_step_by_step_twin()
+    try:
+        res = run_episode(env, ScriptedExpert(env), seed=eval_seed(0), record=False, max_steps=300)
+    finally:
+        restore()
+        env.close()
+    assert res.n_steps > 100 and seen["touching"] > 30 and seen["holding"] > 100 and seen["many"] > 100, seen
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_sums_by_step_are_bitwise_each_steps_own_sums(seed):
+    """Force and torque sums of many steps' contacts at once equal, bit for bit, each step's
+    own ``zeros + sum(axis=0)`` of its forces and of its torques computed for it alone, for
+    1 to 12 contacts a step (numpy sums 8 or more rows of the torques' column-major
+    array pairwise)."""
+    from forcediff.sim.sensors import ContactSensors, _cross
+
+    rng = np.random.default_rng(seed)
+    counts = rng.integers(1, 13, size=40)
+    step = np.repeat(np.arange(40), counts)
+    arm, f = rng.normal(size=(len(step), 3)) * 0.1, rng.normal(size=(len(step), 3)) * 5
+    force, torque = np.zeros((40, 3)), np.zeros((40, 3))
+    ContactSensors._add_by_step(force, torque, step, f, _cross(arm, f))
+    for s in range(40):
+        rows = step == s
+        own_f, own_t = np.zeros(3), np.zeros(3)
+        own_f += f[rows].sum(axis=0)
+        own_t += _cross(arm[rows], f[rows]).sum(axis=0)
+        assert force[s].tobytes() == own_f.tobytes() and torque[s].tobytes() == own_t.tobytes(), s
+    assert (counts >= 8).any() and (counts < 8).any()

@@ -96,6 +96,7 @@ def tcp_to_sensor(f_tcp: np.ndarray, side: int) -> np.ndarray:
     return np.stack([-f[..., 0], -f[..., 2], -f[..., 1]], axis=-1)  # z = -y, x = -x, y = -z
 
 
+_NO_COM = np.zeros(3)
 _NEXT = np.array([1, 2, 0])
 _PREV = np.array([2, 0, 1])
 
@@ -108,6 +109,13 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 class ContactSensors:
     """Per-physics-step contact bookkeeping and per-control-period means.
+
+    :meth:`accumulate` (once per physics step) only copies what the step's contacts leave in
+    ``MjData`` (their forces from ``mj_contactForce``, frames and points, the TCP pose); the
+    arithmetic runs over all of a period's contacts at once when its means (or the last
+    step's contacts) are read. Every value is computed by the same operations on the same
+    numbers as contact by contact, in the same order, so the results are bitwise those of a
+    per-step evaluation (the sums are added step after step).
 
     Args:
         model: the compiled cabinet model (:mod:`forcediff.sim.mjcf`).
@@ -135,7 +143,20 @@ class ContactSensors:
         self._skin_pts: list[list[np.ndarray]] = [[], []]
         self._skin_f: list[list[np.ndarray]] = [[], []]
         self._n = 0
-        self.last_ee_contacts: list[tuple[int, float]] = []
+        self._last_ee: list[tuple[int, float]] = []
+        self._clear_pending()
+
+    def _clear_pending(self) -> None:
+        # one row per physics step that adds to the sums: TCP position (3,), rotation (9,),
+        # held body (-1: none), held body's centre of mass (3,)
+        self._tcp: list[np.ndarray] = []
+        self._rot: list[np.ndarray] = []
+        self._held: list[int] = []
+        self._held_com: list[np.ndarray] = []
+        # one block per such step with contacts of ours: (row, force in the contact frame (k, 3),
+        # contact frames (k, 9), points (k, 3), geom pairs (k, 2), end-effector flags (k, 2))
+        self._blocks: list[tuple] = []
+        self._last_row: int | None = None   # row of the latest step, when it had contacts
 
     def accumulate(self, data: mujoco.MjData, held_body: int = -1) -> None:
         """Add this physics step's contact forces to the period's sums.
@@ -145,7 +166,8 @@ class ContactSensors:
             held_body: body id of the object held by suction, or -1.
         """
         self._n += 1
-        self.last_ee_contacts = []
+        self._last_ee = []
+        self._last_row = None
         ncon = data.ncon
         idx = None
         if ncon:
@@ -162,55 +184,90 @@ class ContactSensors:
             idx = np.flatnonzero(sel)
         if held_body < 0 and idx is None:
             return   # no contact at all: the step adds exactly zero to the sums
-        tcp = data.xpos[self.ee_body]
-        R = data.xmat[self.ee_body].reshape(3, 3)
-        force = np.zeros(3)
-        torque = np.zeros(3)
+        row = len(self._tcp)
+        self._tcp.append(data.xpos[self.ee_body].copy())
+        self._rot.append(data.xmat[self.ee_body].copy())
+        self._held.append(held_body)
+        self._held_com.append(data.xipos[held_body].copy() if held_body >= 0 else _NO_COM)
         if idx is not None and idx.size:
-            self._add_contacts(data, contact, idx, geom[idx], ee[idx], held_body, tcp, R, force, torque)
-        if held_body >= 0:
-            w = np.array([0.0, 0.0, -GRAVITY * self.model.body_mass[held_body]])
-            force += w
-            torque += _cross(data.xipos[held_body] - tcp, w)
-        self._wrench_sum[0:3] += R.T @ force
-        self._wrench_sum[3:6] += R.T @ torque
+            k = idx.size
+            f6 = np.empty((k, 6))
+            for j, i in enumerate(idx.tolist()):
+                mujoco.mj_contactForce(self.model, data, i, f6[j])
+            self._blocks.append((row, f6[:, :3], contact.frame[idx], contact.pos[idx], geom[idx], ee[idx]))
+            self._last_row = row
 
-    def _add_contacts(self, data, contact, idx, geom, ee, held_body, tcp, R, force, torque) -> None:
-        k = idx.size
-        f6 = np.empty((k, 6))
-        for j, i in enumerate(idx.tolist()):
-            mujoco.mj_contactForce(self.model, data, i, f6[j])
-        f_c = f6[:, :3]
-        frames = contact.frame[idx].reshape(k, 3, 3)
-        f_w = np.einsum("kji,kj->ki", frames, f_c)  # force on geom2 (normal: geom1 -> geom2)
-        body = self._geom_body[geom]
-        pos = contact.pos[idx]
-        other = np.where(ee[:, 0], body[:, 1], body[:, 0])   # the body an end-effector geom touches
-        if held_body < 0:   # every selected contact is the end-effector's, none internal
-            f_w = np.where(ee[:, 1:2], f_w, -f_w)
-            force += f_w.sum(axis=0)
-            torque += _cross(pos - tcp, f_w).sum(axis=0)
-            is_ee = None
-        else:
+    @property
+    def last_ee_contacts(self) -> list[tuple[int, float]]:
+        """The latest physics step's end-effector contacts: (body touched, |force| N) each."""
+        self._flush()
+        return self._last_ee
+
+    def _flush(self) -> None:
+        """Turn the pending steps' contacts into the period's wrench sum and skin points."""
+        if not self._tcp:
+            return
+        n = len(self._tcp)
+        tcp = np.array(self._tcp)                      # (n, 3)
+        rot = np.array(self._rot).reshape(n, 3, 3)     # rows: world -> TCP axes as columns
+        held = np.array(self._held)
+        force, torque = np.zeros((n, 3)), np.zeros((n, 3))
+        if self._blocks:
+            rows, f_c, frames, pos, geom, ee = zip(*self._blocks)
+            step = np.repeat(np.array(rows), [len(f) for f in f_c])   # (K,) row of each contact
+            f_c, pos, geom, ee = (np.concatenate(a) for a in (f_c, pos, geom, ee))
+            frames = np.concatenate(frames).reshape(-1, 3, 3)
+            f_w = np.einsum("kji,kj->ki", frames, f_c)  # force on geom2 (normal: geom1 -> geom2)
+            body = self._geom_body[geom]
+            other = np.where(ee[:, 0], body[:, 1], body[:, 0])   # the body an end-effector geom touches
             is_ee = ee[:, 0] | ee[:, 1]
+            held_k = held[step]
             # the geom a force acts on: the end-effector's for its contacts, else the held object's
-            on2 = np.where(is_ee, ee[:, 1], body[:, 1] == held_body)
+            on2 = np.where(is_ee, ee[:, 1], body[:, 1] == held_k)
             f_w = np.where(on2[:, None], f_w, -f_w)
-            internal = is_ee & (other == held_body)  # ee <-> held object: inside the rigid pair
-            ext = ~internal
-            force += f_w[ext].sum(axis=0)
-            torque += _cross(pos[ext] - tcp, f_w[ext]).sum(axis=0)
-            if not is_ee.any():
-                return
-        f_ee = f_w if is_ee is None else f_w[is_ee]
-        norms = np.linalg.norm(f_ee, axis=1)
-        self.last_ee_contacts = list(zip((other if is_ee is None else other[is_ee]).tolist(), norms.tolist()))
+            ext = np.flatnonzero(~(is_ee & (other == held_k)))   # ee <-> held object: inside the rigid pair
+            self._add_by_step(force, torque, step[ext], f_w[ext], _cross(pos[ext] - tcp[step[ext]], f_w[ext]))
+            self._skin_points(step, f_w, pos, geom, ee, is_ee, tcp, rot)
+            if self._last_row is not None:
+                last = (step == self._last_row) & is_ee
+                self._last_ee = list(zip(other[last].tolist(), np.linalg.norm(f_w[last], axis=1).tolist()))
+        holding = np.flatnonzero(held >= 0)
+        if holding.size:
+            w = np.zeros((holding.size, 3))
+            w[:, 2] = -GRAVITY * self.model.body_mass[held[holding]]
+            force[holding] += w
+            torque[holding] += _cross(np.array(self._held_com)[holding] - tcp[holding], w)
+        wrench = np.concatenate([np.einsum("sji,sj->si", rot, force),      # R.T @ f, step by step
+                                 np.einsum("sji,sj->si", rot, torque)], axis=1)
+        for w6 in wrench:
+            self._wrench_sum += w6
+        self._clear_pending()
+
+    @staticmethod
+    def _add_by_step(force, torque, step, f, tq) -> None:
+        """force[s] += the sum of the rows ``f`` of step s (``step``: sorted), torque likewise.
+
+        Rows are added one after the other, as ``sum(axis=0)`` adds the rows of a row-major
+        array; but it sums 8 or more rows of a column-major one (``tq``, from :func:`_cross`)
+        pairwise, so such steps' torques are summed that way, as one step's own sum was.
+        """
+        np.add.at(force, step, f)
+        np.add.at(torque, step, tq)
+        starts = np.flatnonzero(np.r_[True, step[1:] != step[:-1]])
+        for a, b in zip(starts.tolist(), [*starts[1:].tolist(), len(step)]):
+            if b - a >= 8:
+                torque[step[a]] = np.zeros(3) + tq[a:b].sum(axis=0)
+
+    def _skin_points(self, step, f_w, pos, geom, ee, is_ee, tcp, rot) -> None:
+        """Keep the end-effector contacts that lie on a skin geom, in the TCP frame, step by
+        step (the kernel's sums depend on each step's array layout)."""
         ee_geom = np.where(ee[:, 0], geom[:, 0], geom[:, 1])
-        skin = self._is_skin[ee_geom] if is_ee is None else is_ee & self._is_skin[ee_geom]
-        if skin.any():
-            p_l = (pos[skin] - tcp) @ R  # rows: R.T @ (p - tcp)
-            f_l = f_w[skin] @ R
-            self._add_skin(p_l, f_l)
+        on_skin = np.flatnonzero(is_ee & self._is_skin[ee_geom])
+        if not on_skin.size:
+            return
+        for part in np.split(on_skin, np.flatnonzero(np.diff(step[on_skin])) + 1):
+            s = step[part[0]]
+            self._add_skin((pos[part] - tcp[s]) @ rot[s], f_w[part] @ rot[s])   # rows: R.T @ (p - tcp)
 
     def _add_skin(self, p_tcp: np.ndarray, f_tcp: np.ndarray) -> None:
         """Keep the contacts (k, 3) TCP frame that lie on a patch, per side."""
@@ -233,6 +290,7 @@ class ContactSensors:
             wrench (6,) float64 (N, N·m, TCP frame) and tactile (2, 49, 3) float64 (N,
             sensor frames).
         """
+        self._flush()
         n = max(self._n, 1)
         tactile = np.zeros((2, N_TAXELS, 3))
         for side in (LEFT, RIGHT):

@@ -293,10 +293,10 @@ def test_wrench_sums_match_a_brute_force_contact_loop_while_pushing_and_holding(
 
 def _with_step_by_step_twin() -> tuple[dict, callable]:
     """Patch ContactSensors so that every sensor has a twin that evaluates its contacts after
-    every physics step (each step alone, as contact-by-contact code does) while the sensor
-    itself evaluates a control period's contacts in one pass when its means are read; every
-    period's means and last contacts must be bitwise the twin's. Returns counts and
-    ``restore``."""
+    every physics step (``batch_periods=False``: each step alone, as contact-by-contact code
+    does) while the sensor itself evaluates a control period's contacts in one pass when its
+    means are read; every period's means and last contacts must be bitwise the twin's.
+    Returns counts and ``restore``."""
     from forcediff.sim.sensors import ContactSensors
 
     accumulate, means = ContactSensors.accumulate, ContactSensors.period_means
@@ -306,16 +306,18 @@ def _with_step_by_step_twin() -> tuple[dict, callable]:
     def twin_of(sensors):
         if id(sensors) not in twins:
             twins[id(sensors)] = ContactSensors(sensors.model, sensors.skin)
+            twins[id(sensors)].batch_periods = False
         return twins[id(sensors)]
 
     def both_accumulate(sensors, data, held_body=-1):
         accumulate(sensors, data, held_body)
+        if sensors._last_row is not None:   # this step's contacts: 8 or more are summed pairwise
+            seen["many"] += len(sensors._blocks[-1][1]) >= 8
         twin = twin_of(sensors)
         if sensors._n == 1:
             twin.reset_period()
         accumulate(twin, data, held_body)
-        seen["many"] += bool(twin._blocks) and len(twin._blocks[0][1]) >= 8   # summed pairwise
-        twin._flush()
+        assert not twin._tcp   # evaluated at once
         seen["holding"] += held_body >= 0
 
     def both_means(sensors):

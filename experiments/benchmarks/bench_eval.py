@@ -8,12 +8,15 @@ Every run evaluates the same policy on the same scenes (``eval_seed(0 .. n-1)``)
   the speed levers added since (each switched off: the dense product for tiny convolution maps,
   :class:`~forcediff.model.small_conv.SmallMapConv2d`; the split FiLM products,
   :attr:`~forcediff.model.unet.ConditionalUnet1D.split_film`; Mish by one exp,
-  :attr:`~forcediff.model.activations.Mish.fast_enabled`; idle cores given to the last worker,
+  :attr:`~forcediff.model.activations.Mish.fast_enabled`; the simulator's contacts evaluated
+  once per control period, :attr:`~forcediff.sim.sensors.ContactSensors.batch_periods`;
+  idle cores given to the last worker,
   ``share_cores``; workers forked ready from the worker server,
   :func:`~forcediff.workers.start_worker_server`, instead of spawned; encoders without
   torchvision, whose import the reference's workers pay as they did): the run the throughput
-  target is set against. Its workers leave without the interpreter's teardown and its summary
-  needs no scipy (levers kept in the reference, which only makes it faster);
+  target is set against. Its workers leave without the interpreter's teardown, its summary
+  needs no scipy and its simulator's substep loop skips contacts none of which is the
+  end-effector's (levers without a switch, kept in the reference, which only makes it faster);
 * **one at a time**: today's loop with every lever, one episode at a time;
 * **batched**: ``workers=auto``, each worker steps ``N`` episodes in lockstep with one batched
   ``predict_action`` per chunk boundary (unread frames skipped); one run per ``N`` given.
@@ -72,21 +75,26 @@ def bench_policy():
     return policy.eval()
 
 
-def set_inference_levers(on: bool) -> None:
-    """Switch this process's inference speed levers on (today's path) or off (the reference)."""
+def set_levers(on: bool) -> None:
+    """Switch this process's speed levers that have a plain path on (today's path) or off (the
+    reference): the inference levers, and the simulator's contacts evaluated per period
+    (:attr:`~forcediff.sim.sensors.ContactSensors.batch_periods`; its envs are built in the
+    same worker after this call)."""
     from forcediff.model.activations import Mish
     from forcediff.model.small_conv import SmallMapConv2d
     from forcediff.model.unet import ConditionalUnet1D
+    from forcediff.sim.sensors import ContactSensors
 
     SmallMapConv2d.dense_enabled = ConditionalUnet1D.split_film = Mish.fast_enabled = bool(on)
+    ContactSensors.batch_periods = bool(on)
 
 
 def bench_agent(checkpoint: str | None = None, env=None, levers: bool = True):
     """The benchmark's :class:`~forcediff.agents.PolicyAgent` (built in every worker), with the
-    inference levers on or off (:func:`set_inference_levers`)."""
+    speed levers on or off (:func:`set_levers`)."""
     from forcediff.agents import PolicyAgent, load_policy_agent
 
-    set_inference_levers(levers)
+    set_levers(levers)
     if checkpoint:
         return load_policy_agent(checkpoint, seed=0)
     return PolicyAgent(bench_policy(), seed=0)

@@ -122,6 +122,10 @@ class ContactSensors:
         skin: skin configuration.
     """
 
+    batch_periods: bool = True
+    """Evaluate a period's contacts in one pass when read (True) or at every physics step
+    (False: the step-by-step path, bitwise the same results, slower)."""
+
     def __init__(self, model: mujoco.MjModel, skin: SkinConfig | None = None):
         self.model = model
         self.skin = skin or SkinConfig()
@@ -196,6 +200,8 @@ class ContactSensors:
                 mujoco.mj_contactForce(self.model, data, i, f6[j])
             self._blocks.append((row, f6[:, :3], contact.frame[idx], contact.pos[idx], geom[idx], ee[idx]))
             self._last_row = row
+        if not self.batch_periods:
+            self._flush()
 
     @property
     def last_ee_contacts(self) -> list[tuple[int, float]]:

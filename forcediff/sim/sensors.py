@@ -123,8 +123,9 @@ class ContactSensors:
     """
 
     batch_periods: bool = True
-    """Evaluate a period's contacts in one pass when read (True) or at every physics step
-    (False: the step-by-step path, bitwise the same results, slower)."""
+    """Evaluate a period's contacts in one pass when read (True) or each physics step's at once,
+    contact arrays of one step at a time (False: the plain path, bitwise the same results,
+    slower)."""
 
     def __init__(self, model: mujoco.MjModel, skin: SkinConfig | None = None):
         self.model = model
@@ -188,6 +189,9 @@ class ContactSensors:
             idx = np.flatnonzero(sel)
         if held_body < 0 and idx is None:
             return   # no contact at all: the step adds exactly zero to the sums
+        if not self.batch_periods:
+            self._add_step(data, idx, held_body)
+            return
         row = len(self._tcp)
         self._tcp.append(data.xpos[self.ee_body].copy())
         self._rot.append(data.xmat[self.ee_body].copy())
@@ -200,8 +204,49 @@ class ContactSensors:
                 mujoco.mj_contactForce(self.model, data, i, f6[j])
             self._blocks.append((row, f6[:, :3], contact.frame[idx], contact.pos[idx], geom[idx], ee[idx]))
             self._last_row = row
-        if not self.batch_periods:
-            self._flush()
+
+    def _add_step(self, data: mujoco.MjData, idx: np.ndarray | None, held_body: int) -> None:
+        """The plain path: this step's contacts ``idx`` (selected by :meth:`accumulate`) added
+        to the sums at once."""
+        tcp = data.xpos[self.ee_body]
+        R = data.xmat[self.ee_body].reshape(3, 3)
+        force = np.zeros(3)
+        torque = np.zeros(3)
+        if idx is not None and idx.size:
+            self._add_step_contacts(data, idx, held_body, tcp, R, force, torque)
+        if held_body >= 0:
+            w = np.array([0.0, 0.0, -GRAVITY * self.model.body_mass[held_body]])
+            force += w
+            torque += _cross(data.xipos[held_body] - tcp, w)
+        self._wrench_sum[0:3] += R.T @ force
+        self._wrench_sum[3:6] += R.T @ torque
+
+    def _add_step_contacts(self, data, idx, held_body, tcp, R, force, torque) -> None:
+        contact = data.contact
+        k = idx.size
+        geom = contact.geom[idx]
+        ee = self._is_ee[geom]
+        f6 = np.empty((k, 6))
+        for j, i in enumerate(idx.tolist()):
+            mujoco.mj_contactForce(self.model, data, i, f6[j])
+        frames = contact.frame[idx].reshape(k, 3, 3)
+        f_w = np.einsum("kji,kj->ki", frames, f6[:, :3])  # force on geom2 (normal: geom1 -> geom2)
+        body = self._geom_body[geom]
+        pos = contact.pos[idx]
+        other = np.where(ee[:, 0], body[:, 1], body[:, 0])   # the body an end-effector geom touches
+        is_ee = ee[:, 0] | ee[:, 1]
+        on2 = np.where(is_ee, ee[:, 1], body[:, 1] == held_body)
+        f_w = np.where(on2[:, None], f_w, -f_w)
+        ext = ~(is_ee & (other == held_body))
+        force += f_w[ext].sum(axis=0)
+        torque += _cross(pos[ext] - tcp, f_w[ext]).sum(axis=0)
+        if not is_ee.any():
+            return
+        self._last_ee = list(zip(other[is_ee].tolist(), np.linalg.norm(f_w[is_ee], axis=1).tolist()))
+        ee_geom = np.where(ee[:, 0], geom[:, 0], geom[:, 1])
+        skin = is_ee & self._is_skin[ee_geom]
+        if skin.any():
+            self._add_skin((pos[skin] - tcp) @ R, f_w[skin] @ R)   # rows: R.T @ (p - tcp)
 
     @property
     def last_ee_contacts(self) -> list[tuple[int, float]]:

@@ -251,21 +251,27 @@ def _check_every_period(env, every: int = 1) -> dict:
     return checked, restore
 
 
+def _sweep_through_clutter(env, steps: int = 90) -> None:
+    """Into the clutter of eval scene 0, weaving (the simulator benchmark's sweep)."""
+    from forcediff.task import eval_seed
+
+    env.reset(seed=eval_seed(0))
+    for i in range(steps):
+        x = min(-0.12 + 0.0025 * i, 0.42)
+        y = 0.04 * np.sin(2 * np.pi * i / 40.0)
+        yaw = 0.15 * np.sin(2 * np.pi * i / 40.0)
+        *_, terminated, truncated, _ = env.step(make_action([x, y, 0.06], yaw, False))
+        if terminated or truncated:
+            break
+
+
 def test_wrench_sums_match_a_brute_force_contact_loop_while_sweeping_through_clutter():
     from forcediff.sim import CabinetEnv
-    from forcediff.task import eval_seed
 
     env = CabinetEnv(sensor_noise=False, camera=False)
     checked, restore = _check_every_period(env)
     try:
-        env.reset(seed=eval_seed(0))
-        for i in range(90):   # into the clutter, weaving (the simulator benchmark's sweep)
-            x = min(-0.12 + 0.0025 * i, 0.42)
-            y = 0.04 * np.sin(2 * np.pi * i / 40.0)
-            yaw = 0.15 * np.sin(2 * np.pi * i / 40.0)
-            *_, terminated, truncated, _ = env.step(make_action([x, y, 0.06], yaw, False))
-            if terminated or truncated:
-                break
+        _sweep_through_clutter(env)
     finally:
         restore()
         env.close()
@@ -339,19 +345,11 @@ def _with_step_by_step_twin() -> tuple[dict, callable]:
 
 def test_a_periods_contacts_evaluated_together_equal_step_by_step_bitwise_in_clutter():
     from forcediff.sim import CabinetEnv
-    from forcediff.task import eval_seed
 
     env = CabinetEnv(sensor_noise=False, camera=False)
     seen, restore = _with_step_by_step_twin()
     try:
-        env.reset(seed=eval_seed(0))
-        for i in range(90):   # the sweep above
-            x = min(-0.12 + 0.0025 * i, 0.42)
-            y = 0.04 * np.sin(2 * np.pi * i / 40.0)
-            yaw = 0.15 * np.sin(2 * np.pi * i / 40.0)
-            *_, terminated, truncated, _ = env.step(make_action([x, y, 0.06], yaw, False))
-            if terminated or truncated:
-                break
+        _sweep_through_clutter(env)
     finally:
         restore()
         env.close()

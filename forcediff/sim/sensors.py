@@ -190,7 +190,8 @@ class ContactSensors:
         if held_body < 0 and idx is None:
             return   # no contact at all: the step adds exactly zero to the sums
         if not self.batch_periods:
-            self._add_step(data, idx, held_body)
+            self._add_step(data, idx, None if idx is None else geom[idx], None if idx is None else ee[idx],
+                           held_body)
             return
         row = len(self._tcp)
         self._tcp.append(data.xpos[self.ee_body].copy())
@@ -205,15 +206,16 @@ class ContactSensors:
             self._blocks.append((row, f6[:, :3], contact.frame[idx], contact.pos[idx], geom[idx], ee[idx]))
             self._last_row = row
 
-    def _add_step(self, data: mujoco.MjData, idx: np.ndarray | None, held_body: int) -> None:
-        """The plain path: this step's contacts ``idx`` (selected by :meth:`accumulate`) added
-        to the sums at once."""
+    def _add_step(self, data: mujoco.MjData, idx: np.ndarray | None, geom: np.ndarray | None,
+                  ee: np.ndarray | None, held_body: int) -> None:
+        """The plain path: this step's contacts ``idx`` (selected by :meth:`accumulate`, with
+        their geom pairs and end-effector flags) added to the sums at once."""
         tcp = data.xpos[self.ee_body]
         R = data.xmat[self.ee_body].reshape(3, 3)
         force = np.zeros(3)
         torque = np.zeros(3)
         if idx is not None and idx.size:
-            self._add_step_contacts(data, idx, held_body, tcp, R, force, torque)
+            self._add_step_contacts(data, idx, geom, ee, held_body, tcp, R, force, torque)
         if held_body >= 0:
             w = np.array([0.0, 0.0, -GRAVITY * self.model.body_mass[held_body]])
             force += w
@@ -221,11 +223,9 @@ class ContactSensors:
         self._wrench_sum[0:3] += R.T @ force
         self._wrench_sum[3:6] += R.T @ torque
 
-    def _add_step_contacts(self, data, idx, held_body, tcp, R, force, torque) -> None:
+    def _add_step_contacts(self, data, idx, geom, ee, held_body, tcp, R, force, torque) -> None:
         contact = data.contact
         k = idx.size
-        geom = contact.geom[idx]
-        ee = self._is_ee[geom]
         f6 = np.empty((k, 6))
         for j, i in enumerate(idx.tolist()):
             mujoco.mj_contactForce(self.model, data, i, f6[j])

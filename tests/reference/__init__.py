@@ -1,0 +1,1 @@
+"""Frozen reference outputs of forcediff (see README.md beside this file)."""

@@ -117,12 +117,8 @@ def test_dependency_rules(src):
     assert not bad, f"{src} breaks its dependency rule:\n" + "\n".join(bad)
 
 
-def test_rooms_form_no_cycle():
-    """The room graph (the root package's lazy entry points aside) has no cycle."""
-    graph: dict[str, set[str]] = {}
-    for a, b, *_ in edges():
-        if "forcediff" not in (a, b):
-            graph.setdefault(a, set()).add(b)
+def assert_acyclic(graph: dict[str, set[str]]) -> None:
+    """Raise AssertionError naming the first cycle of ``graph`` (node -> nodes it imports)."""
     state: dict[str, int] = {}
 
     def visit(n, path):
@@ -137,6 +133,40 @@ def test_rooms_form_no_cycle():
 
     for n in sorted(graph):
         visit(n, [])
+
+
+def test_rooms_form_no_cycle():
+    """The room graph (the root package's lazy entry points aside) has no cycle."""
+    graph: dict[str, set[str]] = {}
+    for a, b, *_ in edges():
+        if "forcediff" not in (a, b):
+            graph.setdefault(a, set()).add(b)
+    assert_acyclic(graph)
+
+
+def module_of(name: str) -> str:
+    """The module an imported name lives in: ``forcediff.data.convert.main`` ->
+    ``forcediff.data.convert`` (the longest prefix that is a module or package)."""
+    parts = name.split(".")
+    while len(parts) > 1:
+        path = PACKAGE.parent.joinpath(*parts)
+        if path.with_suffix(".py").exists() or (path / "__init__.py").exists():
+            break
+        parts.pop()
+    return ".".join(parts)
+
+
+def test_modules_form_no_cycle():
+    """Nor do the modules, inside a room too (the root package's lazy entry points aside):
+    shared definitions sit in a module below the ones that use them."""
+    graph: dict[str, set[str]] = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        mod = module_name(path)
+        for name, _ in imported_modules(path.read_text(), mod, path.name == "__init__.py"):
+            target = module_of(name)
+            if target != mod and "forcediff" not in (mod, target):
+                graph.setdefault(mod, set()).add(target)
+    assert_acyclic(graph)
 
 
 MAX_FUNCTION_LINES = 80

@@ -13,31 +13,15 @@ The key and unit mapping of every format is tabulated in ``docs/interop.md``.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import shutil
 import sys
-from pathlib import Path
 
-from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError
+from forcediff.data.conversion import ConversionError, new_buffer
+from forcediff.data.replay_buffer import ReplayBufferError
 from forcediff.schema import SchemaError
 
-
-class ConversionError(ReplayBufferError):
-    """A source cannot be converted (missing key, incompatible shape or dtype); the message
-    names the key or file at fault."""
-
-
-@contextlib.contextmanager
-def new_buffer(dst, overwrite: bool = False):
-    """A new replay buffer at ``dst`` for the block to fill; deleted again if the block fails,
-    so a refused conversion leaves no half-written dataset."""
-    out = ReplayBuffer.create(dst, overwrite=overwrite)
-    try:
-        yield out
-    except BaseException:
-        out.close()
-        shutil.rmtree(Path(dst), ignore_errors=True)
-        raise
+__all__ = ["ConversionError", "build_parser", "main", "new_buffer"]
+"""``ConversionError`` and ``new_buffer`` live in :mod:`forcediff.data.conversion` (shared by the
+converters) and are re-exported here, where the command line's users find them."""
 
 
 def build_parser() -> argparse.ArgumentParser:

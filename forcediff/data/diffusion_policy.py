@@ -26,7 +26,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from forcediff.data.convert import ConversionError, new_buffer
+from forcediff.data.conversion import ConversionError, new_buffer
 from forcediff.data.replay_buffer import ReplayBuffer
 from forcediff.modalities import MASKABLE
 from forcediff.schema import ALL_FIELDS, OBS_FIELDS

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from forcediff.data.convert import ConversionError, new_buffer
+from forcediff.data.conversion import ConversionError, new_buffer
 from forcediff.data.replay_buffer import ReplayBuffer
 from forcediff.schema import ALL_FIELDS, CONTROL_HZ
 

@@ -9,6 +9,7 @@ import numpy as np
 from forcediff.hardware.operator_view import (
     GRASP_COLOUR,
     IDLE_COLOUR,
+    WINDOW_SDL_HINTS,
     OperatorView,
     OperatorWindow,
     compose_operator_frame,
@@ -84,3 +85,34 @@ def test_window_shows_the_frame_headless():
         assert win.closed
     finally:
         win.close()
+
+
+def test_window_opens_with_a_software_framebuffer_unless_the_environment_chooses(monkeypatch):
+    """The hint that keeps SDL from giving the window an OpenGL context (which clashes with
+    MuJoCo's renderer on a real X server: tests/test_operator_window_xvfb.py) is in the
+    environment before the display starts; a value the user set there is kept."""
+    import pygame
+
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    assert WINDOW_SDL_HINTS == {"SDL_FRAMEBUFFER_ACCELERATION": "0"}
+    seen, display_init = {}, pygame.display.init
+
+    def init():   # what SDL finds in the environment when the display starts
+        seen["hint"] = os.environ.get("SDL_FRAMEBUFFER_ACCELERATION")
+        display_init()
+
+    monkeypatch.setattr(pygame.display, "init", init)
+    for chosen in (None, "software"):
+        if chosen is None:
+            monkeypatch.delenv("SDL_FRAMEBUFFER_ACCELERATION", raising=False)
+        else:
+            monkeypatch.setenv("SDL_FRAMEBUFFER_ACCELERATION", chosen)
+        win = OperatorWindow()
+        try:
+            frame = compose_operator_frame(np.full((128, 128, 3), 77, np.uint8), np.zeros((2, 49, 3)),
+                                           0.0, 0.0, 0.0, 0.0)
+            win.show(frame)
+            np.testing.assert_array_equal(win.pixels(), frame)
+        finally:
+            win.close()
+        assert seen["hint"] == (chosen or "0")

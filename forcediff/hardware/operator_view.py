@@ -6,7 +6,9 @@ excessive-force image and the suction state in one frame, shown in a pygame wind
 :class:`~forcediff.safety.ImpulseMonitor`) and draws into an :class:`OperatorWindow`
 (pygame; opencv-python-headless cannot open windows). It works with the simulator and the
 real robot alike: it only reads schema observations. Run headless with
-``SDL_VIDEODRIVER=dummy``.
+``SDL_VIDEODRIVER=dummy``. The window draws into a software framebuffer
+(:data:`WINDOW_SDL_HINTS`), so it shares a process with MuJoCo's offscreen renderer on a real
+X server.
 
 Layout (scale s, default 3): camera (128 s square) on the left; on the right, top to
 bottom: the left and right tactile blocks side by side (each 10x5 taxels, 16 s/3 px per
@@ -16,6 +18,7 @@ the binary grasp signal is 1, with the line pressure in kPa).
 
 from __future__ import annotations
 
+import os
 from collections import deque
 
 import numpy as np
@@ -28,6 +31,13 @@ TAXEL_PX = 16
 """Pixels per tactile-image taxel at scale 3 (the tactile blocks are 160 x 80 px)."""
 GRASP_COLOUR = (40, 200, 60)
 IDLE_COLOUR = (90, 90, 90)
+WINDOW_SDL_HINTS: dict[str, str] = {"SDL_FRAMEBUFFER_ACCELERATION": "0"}
+"""SDL hints the operator window opens with, unless the environment sets them: a software
+framebuffer. With an accelerated one SDL gives the window its own OpenGL context, and on a real
+X server that context and MuJoCo's offscreen renderer (EGL or GLX) in the same process refuse
+each other, whichever comes first (``BadAccess ... X_GLXMakeCurrent`` when the window is
+drawn, or ``EGL_BAD_ACCESS`` when the renderer starts). The frame is a numpy image blitted once
+per control step, so acceleration gains nothing here."""
 
 
 def _up(img: np.ndarray, k: int) -> np.ndarray:
@@ -92,11 +102,16 @@ def compose_operator_frame(camera, tactile, pressure_kpa: float, f_peak_left: fl
 
 class OperatorWindow:
     """A pygame window showing RGB frames. ``poll()`` returns pending non-key events' types
-    (key events are left to :class:`~forcediff.hardware.keyboard.KeyboardInput`)."""
+    (key events are left to :class:`~forcediff.hardware.keyboard.KeyboardInput`).
+
+    Opens with :data:`WINDOW_SDL_HINTS` (set in this process's environment, where SDL reads
+    hints, before the display starts; a value already set there is kept)."""
 
     def __init__(self, title: str = "forcediff operator view"):
         import pygame
 
+        for name, value in WINDOW_SDL_HINTS.items():
+            os.environ.setdefault(name, value)
         self.pg = pygame
         pygame.display.init()
         pygame.display.set_caption(title)

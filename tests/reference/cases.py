@@ -63,11 +63,12 @@ DROPOUT_EVAL_MASKS: dict[str, dict[str, bool]] = dict(ABLATIONS)
 BUFFER_EPISODE_LENGTHS: tuple[int, ...] = (5, 7, 4)
 """Steps of each episode of the normaliser's fixed replay buffer."""
 NORMALIZER_KEYS: tuple[str, ...] = ("tcp_pose", "wrench", ACTION_KEY)
-"""The keys the fixed buffer holds (the normaliser's fitted keys)."""
+"""The keys the fixed buffer holds: the normaliser's fitted keys, spelled out (a normaliser that
+fits another key no longer fits this buffer, and the test says so)."""
 SCHEDULER_TRAIN_STEPS = 100
-"""num_train_timesteps of the scheduler cases (the policy's default)."""
+"""num_train_timesteps of the scheduler cases (fixed here; the policy's default too)."""
 DDIM_STEPS = 10
-"""DDIM sampler steps (the policy's default)."""
+"""DDIM sampler steps of the scheduler cases (fixed here; the policy's default too)."""
 
 
 # ----------------------------------------------------------------------------- inputs

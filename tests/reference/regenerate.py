@@ -34,10 +34,10 @@ THRESHOLD_MARGIN = 1e-3
 """Least distance of a reference's gripper value from 0.5 and of its quaternion's w from 0."""
 
 
-def load_inputs(folder: Path) -> dict[str, torch.Tensor]:
-    """The committed fixed inputs (``folder``'s copy when it has one, else this folder's)."""
-    path = folder / cases.INPUTS_FILE
-    return load_file(path if path.exists() else cases.REFERENCE_DIR / cases.INPUTS_FILE)
+def load_reference(folder: Path, name: str) -> dict[str, torch.Tensor]:
+    """A reference file: ``folder``'s copy when it has one, else the committed one."""
+    path = folder / name
+    return load_file(path if path.exists() else cases.REFERENCE_DIR / name)
 
 
 def threshold_margins(policy, obs: dict[str, torch.Tensor], mask,
@@ -101,7 +101,7 @@ def compute(only: list[str], inputs, folder: Path) -> tuple[dict[str, dict[str, 
         out["schedulers"] = cases.scheduler_outputs(inputs)
     manifest = {}
     if "policy" in only:
-        norm = out.get("normalizer") or load_file(folder / cases.OUTPUT_FILES["normalizer"])
+        norm = out.get("normalizer") or load_reference(folder, cases.OUTPUT_FILES["normalizer"])
         out["policy"], manifest = policy_outputs(inputs, norm)
     return out, manifest
 
@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.new_inputs:
         drawn = {k: torch.from_numpy(v) for k, v in cases.make_inputs().items()}
         save_file(drawn, args.out / cases.INPUTS_FILE)
-    inputs = load_inputs(args.out)
+    inputs = load_reference(args.out, cases.INPUTS_FILE)
     with cases.one_thread():
         outputs, policy_manifest = compute(only, inputs, args.out)
     for file, tensors in outputs.items():

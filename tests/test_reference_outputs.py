@@ -106,9 +106,8 @@ def test_sampling_noise_is_the_noise_the_references_were_made_with(frozen):
 @pytest.mark.parametrize("case", cases.POLICY_CASES)
 def test_predict_action_matches_the_reference(case, policy_runs, frozen, manifest):
     policy, actions, sums = policy_runs[case]
-    recorded = manifest["cases"][case]["config"]
-    changed = {k: (v, policy.config.get(k, "<missing>")) for k, v in recorded.items()
-               if policy.config.get(k) != v}
+    recorded, config = manifest["cases"][case]["config"], cases.policy_config(policy)
+    changed = {k: (v, config.get(k, "<missing>")) for k, v in recorded.items() if config.get(k) != v}
     assert not changed, f"the reference policy's constructor arguments changed (reference, now): {changed}"
     weights = manifest["weight_sums"][cases.weight_architecture(case)]
     assert weight_sums_mismatch(case, sums, weights) is None

@@ -25,6 +25,7 @@ output file            what it freezes
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import platform as _platform
 from pathlib import Path
@@ -268,6 +269,12 @@ def build_policy(case: str, normalizer_state: dict[str, torch.Tensor]):
     policy = DiffusionPolicy(modalities=dict(modalities), **POLICY_CONFIG, **extra)
     policy.normalizer.load_state_dict(normalizer_state)
     return policy.eval()
+
+
+def policy_config(policy) -> dict:
+    """The policy's stored constructor arguments as a plain dict (a dataclass config too)."""
+    config = policy.config
+    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
 
 
 def policy_actions(policy, obs: dict[str, torch.Tensor],

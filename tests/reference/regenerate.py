@@ -81,7 +81,7 @@ def policy_outputs(inputs, normalizer_state) -> tuple[dict[str, torch.Tensor], d
                                  f"threshold (need {THRESHOLD_MARGIN}); change cases.NOISE_SEED or the "
                                  "inputs")
         tensors |= actions
-        manifest["cases"][case] = {"config": policy.config}
+        manifest["cases"][case] = {"config": cases.policy_config(policy)}
         sums = cases.weight_sums(policy)
         arch = manifest["weight_sums"].setdefault(cases.weight_architecture(case), sums)
         if arch != sums:

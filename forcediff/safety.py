@@ -17,13 +17,23 @@ for a whole window: ``NaN >= limit`` is false).
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
 
-from forcediff.schema import CONTROL_HZ, N_ACTION_STEPS, SENSOR_KEYS, VALUE_RANGES, value_problem
+from forcediff.schema import (
+    CONTROL_HZ,
+    N_ACTION_STEPS,
+    OBS_FIELDS,
+    SENSOR_KEYS,
+    VALUE_RANGES,
+    SchemaError,
+    value_problem,
+)
 
 F_NET: float = 26.0
 """Net force threshold on ‖F_wrench‖, N."""
@@ -106,24 +116,49 @@ def sensor_fault(wrench, tactile, pressure=None) -> str | None:
     return None
 
 
+def _positive(name: str, value) -> float:
+    """``value`` as a float; raise naming ``name`` unless it is a finite real number > 0."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
+            or value <= 0:
+        raise ValueError(f"ImpulseMonitor: {name} must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+def _sample(key: str, value) -> np.ndarray:
+    """One sample of ``key`` as float64 of the schema's per-step shape; raise naming the key,
+    the shape given and the shape wanted otherwise."""
+    want = OBS_FIELDS[key].shape
+    try:
+        x = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise SchemaError(f"ImpulseMonitor.update: '{key}' must be a numeric array of shape "
+                          f"{want}, got {type(value).__name__}") from e
+    if x.shape != want:
+        raise SchemaError(f"ImpulseMonitor.update: '{key}' has shape {x.shape}, expected {want} "
+                          f"(one sample, {OBS_FIELDS[key].unit})")
+    return x
+
+
 class ImpulseMonitor:
     """Sliding-window impulse monitor over measured signals.
 
     Args:
         fs: sample rate of ``update`` calls, Hz. The window holds round(DT_REACT·fs) samples.
         warning_fraction: fraction of a force threshold that raises ``warning``.
+        f_net, f_peak: force thresholds, N; dt_react: the window, s.
+
+    Every argument must be a finite number > 0 (``ValueError`` otherwise: a NaN threshold would
+    never trip, since ``x >= NaN`` is false).
     """
 
     def __init__(self, fs: float = CONTROL_HZ, warning_fraction: float = WARNING_FRACTION,
                  f_net: float = F_NET, f_peak: float = F_PEAK, dt_react: float = DT_REACT):
-        if fs <= 0:
-            raise ValueError(f"fs must be positive, got {fs}")
-        self.fs = float(fs)
-        self.dt_react = float(dt_react)
+        self.fs = _positive("fs", fs)
+        self.dt_react = _positive("dt_react", dt_react)
         self.window = max(1, int(round(self.dt_react * self.fs)))
-        self.warning_fraction = float(warning_fraction)
-        self.f_net_threshold = float(f_net)
-        self.f_peak_threshold = float(f_peak)
+        self.warning_fraction = _positive("warning_fraction", warning_fraction)
+        self.f_net_threshold = _positive("f_net", f_net)
+        self.f_peak_threshold = _positive("f_peak", f_peak)
         self.i_net_limit = self.f_net_threshold * self.dt_react
         self.i_peak_limit = self.f_peak_threshold * self.dt_react
         self.reset()
@@ -137,7 +172,15 @@ class ImpulseMonitor:
     def update(self, wrench, tactile, pressure=None) -> ImpulseStatus:
         """Add one measured sample: wrench (6,) N/N·m, tactile (2, 49, 3) N and, when given,
         pressure (1,) kPa (checked for faults only). An impossible reading sets
-        ``fault`` and enters the windows as its :func:`possible_part`."""
+        ``fault`` and enters the windows as its :func:`possible_part`.
+
+        Raises:
+            SchemaError: a sample of another shape (e.g. a force-only wrench (3,), one tactile
+                array (49, 3)) or not numeric, naming the key.
+        """
+        wrench, tactile = _sample("wrench", wrench), _sample("tactile", tactile)
+        if pressure is not None:
+            pressure = _sample("pressure", pressure)
         fault = sensor_fault(wrench, tactile, pressure)
         if fault is not None:
             wrench, tactile = possible_part("wrench", wrench), possible_part("tactile", tactile)

@@ -147,7 +147,20 @@ VALUE_RANGES: dict[str, tuple[np.ndarray, np.ndarray]] = {
                  np.r_[[TCP_POSITION_RANGE_M] * 3, [1.0 + 1e-3] * 4]),
 }
 """key -> (low, high) per component of the last axis: the physically possible readings.
-Camera bytes are always possible; actions are checked by the environments."""
+Camera bytes are always possible; actions are checked by the environments when executed, and
+by :func:`episode_value_problem` when recorded."""
+ACTION_RANGES: tuple[np.ndarray, np.ndarray] = (
+    np.r_[[-TCP_POSITION_RANGE_M] * 3, [-1.0 - 1e-3] * 4, [0.0]],
+    np.r_[[TCP_POSITION_RANGE_M] * 3, [1.0 + 1e-3] * 4, [1.0]])
+"""(low, high) per component of a recordable action: a TCP position target within
+:data:`TCP_POSITION_RANGE_M`, quaternion components, and the suction command in [0, 1]
+(binary by convention; > 0.5 is on)."""
+QUAT_NORM_TOLERANCE: float = 1e-3
+"""Largest |‖q‖ − 1| of a quaternion that counts as a unit quaternion: float32 rounding of a
+unit quaternion is ~1e-7, so anything beyond 1e-3 was never normalised (or is not a
+rotation, e.g. all zeros); the same bound as the ±1.001 component range above."""
+QUAT_SLICES: dict[str, slice] = {"tcp_pose": POSE_QUAT, ACTION_KEY: ACTION_QUAT}
+"""key -> the slice of the last axis that holds the key's quaternion (x, y, z, w)."""
 SENSOR_KEYS: tuple[str, ...] = ("wrench", "tactile", "pressure")
 """The measured signals whose readings the safety monitor checks every step."""
 
@@ -172,6 +185,38 @@ def value_problem(key: str, values) -> str | None:
         return f"{where} is {v} (non-finite)"
     return (f"{where} = {v:.6g} {ALL_FIELDS[key].unit} is outside the possible range "
             f"[{lo[c]:.6g}, {hi[c]:.6g}]")
+
+
+def episode_value_problem(key: str, values) -> str | None:
+    """Why ``values`` (T, *field shape) of ``key``, one episode as recorded, are not possible,
+    or None: a component outside :data:`VALUE_RANGES` (:data:`ACTION_RANGES` for ``action``)
+    or non-finite, or a quaternion whose norm is off 1 by more than
+    :data:`QUAT_NORM_TOLERANCE`. The message names the key, the step, the component and the
+    value. Camera bytes are always possible."""
+    ranges = ACTION_RANGES if key == ACTION_KEY else VALUE_RANGES.get(key)
+    if ranges is None:
+        return None
+    x = np.asarray(values, dtype=np.float64)
+    lo, hi = ranges
+    bad = ~np.isfinite(x) | (x < lo) | (x > hi)
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        v, c = x[idx], idx[-1]
+        where = f"'{key}' step {idx[0]}, component {', '.join(map(str, idx[1:]))}"
+        if not np.isfinite(v):
+            return f"{where} is {v} (non-finite)"
+        return (f"{where} = {v:.6g} {ALL_FIELDS[key].unit} is outside the possible range "
+                f"[{lo[c]:.6g}, {hi[c]:.6g}]")
+    if key in QUAT_SLICES:
+        norm = np.linalg.norm(x[..., QUAT_SLICES[key]], axis=-1)
+        off = np.abs(norm - 1.0) > QUAT_NORM_TOLERANCE
+        if off.any():
+            step = int(np.argwhere(off)[0][0])
+            q = x[step, QUAT_SLICES[key]]
+            return (f"'{key}' step {step}: quaternion (x, y, z, w) {np.round(q, 6).tolist()} has "
+                    f"norm {norm[step]:.6g}, not 1 ± {QUAT_NORM_TOLERANCE:g} (normalise it, or "
+                    f"convert from w-first with quat_wxyz_to_xyzw)")
+    return None
 
 
 def check_values(arrays: Mapping[str, np.ndarray], keys=None, context: str = "") -> None:

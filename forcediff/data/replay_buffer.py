@@ -62,12 +62,14 @@ named read errors apply.
 
 from __future__ import annotations
 
-import fcntl
+import contextlib
 import hashlib
 import json
 import math
 import os
-from enum import Enum
+import shutil
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -75,7 +77,9 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, Crc32cCodec
 
-from forcediff.schema import ALL_FIELDS, SchemaError, validate_step_arrays
+from forcediff.data.buffer_locks import LOCK_FILES, WRITER_LOCK, WriterLocks, os_reason, shared_commit_lock
+from forcediff.data.episode_record import RecordError, episode_record
+from forcediff.schema import ALL_FIELDS, SchemaError, episode_value_problem, validate_step_arrays
 
 FORMAT_NAME = "forcediff.replay_buffer"
 FORMAT_VERSION = 2
@@ -88,7 +92,11 @@ ENDS_KEY = "meta/episode_ends"
 CHUNK_BYTES: int = 3 << 20
 """Target raw bytes per chunk (per key); the step count is rounded to a power of two."""
 MAX_CHUNK_STEPS: int = 8192
-LOCK_NAME = ".writer.lock"
+LOCK_NAME = WRITER_LOCK
+OPEN_RETRY_S: float = 10.0
+"""How long a reader that could not take the commit lock keeps re-reading a changing buffer, s."""
+OPEN_RETRY_PAUSE_S: float = 0.1
+"""Pause between two such reads, s (longer than a commit's two metadata writes take)."""
 
 
 class ReplayBufferError(ValueError):
@@ -111,6 +119,23 @@ def _codecs(key: str) -> tuple:
 
 
 _WRITE_ALL_CHUNKS = {"write_empty_chunks": True}
+
+
+def _write_empty(path: Path, keys: tuple[str, ...], chunk_steps: Mapping[str, int]) -> None:
+    """Write an empty version-:data:`FORMAT_VERSION` buffer into the (empty) directory ``path``;
+    the root's identity last, so a killed create leaves no buffer that opens."""
+    root = zarr.open_group(str(path), mode="a", zarr_format=3)
+    data = root.create_group("data")
+    meta = root.create_group("meta")
+    for k in keys:
+        f = ALL_FIELDS[k]
+        c = int(chunk_steps.get(k, default_chunk_steps(k)))
+        data.create_array(k, shape=(0, *f.shape), chunks=(c, *f.shape), dtype=f.dtype,
+                          fill_value=0, compressors=_codecs(k), config=_WRITE_ALL_CHUNKS)
+    meta.create_array("episode_ends", shape=(0,), chunks=(4096,), dtype=np.int64, fill_value=0,
+                      compressors=(Crc32cCodec(),), config=_WRITE_ALL_CHUNKS)
+    _set_attributes(meta, {"episodes": [], "episodes_sha256": records_digest([])})
+    _set_attributes(root, {"format": FORMAT_NAME, "version": FORMAT_VERSION, "keys": list(keys)})
 
 
 def _set_attributes(node: zarr.Group, attrs: Mapping[str, Any]) -> None:
@@ -195,23 +220,150 @@ class CheckedArray:
         return self._read(ids, lambda: self.raw.get_orthogonal_selection(selection))
 
 
-def _jsonable(name: str, value: Any) -> Any:
-    """Convert numpy scalars/arrays and enums to JSON values; raise naming ``name`` otherwise."""
-    if isinstance(value, (np.generic,)):
-        value = value.item()
-    elif isinstance(value, np.ndarray):
-        value = value.tolist()
-    elif isinstance(value, Enum):
-        value = value.value  # Enum, e.g. safety.Outcome
-    elif isinstance(value, Mapping):
-        value = {str(k): _jsonable(f"{name}.{k}", v) for k, v in value.items()}
-    elif isinstance(value, (list, tuple)):
-        value = [_jsonable(f"{name}[{i}]", v) for i, v in enumerate(value)]
+class _Inconsistent(ReplayBufferError):
+    """The metadata read disagree (damage, or a commit read half-way without the lock)."""
+
+
+@dataclass
+class _State:
+    """One read of a buffer's commit state: the ends first, then the records, then the data's
+    lengths (the reverse of the order ``add_episode`` writes them, so each later read is at
+    least as new as the earlier ones)."""
+
+    ends_array: zarr.Array
+    ends: np.ndarray
+    meta: zarr.Group
+    meta_attrs: dict
+    data: dict[str, zarr.Array]
+    locked: bool = False
+    """Read while holding the shared commit lock (no half commit can be in it)."""
+
+    @property
+    def signature(self) -> tuple:
+        """What changes when a writer appends: compared by a reader that retries."""
+        records = self.meta_attrs.get("episodes")
+        return (tuple(self.ends.tolist()), len(records) if isinstance(records, list) else -1,
+                self.meta_attrs.get("episodes_sha256"),
+                tuple(int(a.shape[0]) for a in self.data.values()))
+
+
+def _identity(path: Path, attrs: Mapping) -> tuple[int, tuple[str, ...]]:
+    """The root attributes' (version, keys); raise naming what is not a readable buffer. The
+    version is an ``int`` of :data:`READABLE_VERSIONS` (``True`` and ``2.0`` are not)."""
+    if attrs.get("format") != FORMAT_NAME:
+        raise ReplayBufferError(f"{path} is a zarr group but not a forcediff replay buffer "
+                                f"(root attribute format={attrs.get('format')!r})")
+    version = attrs.get("version")
+    if type(version) is not int or version not in READABLE_VERSIONS:
+        raise ReplayBufferError(f"{path}: replay buffer version {version!r} unsupported (this code "
+                                f"reads the integers {list(READABLE_VERSIONS)})")
+    keys = attrs.get("keys")
+    if (not isinstance(keys, list) or not keys or any(not isinstance(k, str) or k not in ALL_FIELDS
+                                                      for k in keys) or len(set(keys)) != len(keys)):
+        raise ReplayBufferError(f"{path}: root attribute 'keys' must list distinct schema keys "
+                                f"{list(ALL_FIELDS)}, got {keys!r}")
+    return version, tuple(keys)
+
+
+def _open_root(path: Path, mode: str) -> zarr.Group:
     try:
-        json.dumps(value, allow_nan=False)
-    except (TypeError, ValueError) as e:
-        raise ReplayBufferError(f"episode meta '{name}' is not JSON-serialisable: {value!r}") from e
-    return value
+        return zarr.open_group(str(path), mode="r" if mode == "r" else "r+", zarr_format=3)
+    except Exception as e:  # zarr raises several types for a non-group path
+        raise ReplayBufferError(f"{path} is not a zarr v3 group (not a replay buffer): {e}") from e
+
+
+def _node(path: Path, root: zarr.Group, name: str) -> zarr.Array:
+    """The array ``name`` (``data/<key>`` or :data:`ENDS_KEY`), its metadata read now; checked
+    against the schema's dtype and shape."""
+    try:
+        node = root[name]
+    except Exception as e:  # noqa: BLE001 - missing or unreadable zarr.json
+        raise ReplayBufferError(f"{path}: replay buffer is missing array '{name}' "
+                                f"(or its zarr.json is unreadable: {e})") from e
+    field = ALL_FIELDS[name.removeprefix("data/")] if name != ENDS_KEY else None
+    want = (np.dtype(np.int64), 1) if field is None else (field.dtype, 1 + len(field.shape))
+    if (not isinstance(node, zarr.Array) or node.dtype != want[0] or node.ndim != want[1]
+            or (field is not None and tuple(node.shape[1:]) != field.shape)):
+        raise ReplayBufferError(f"{path}: array '{name}' has the wrong type, dtype or shape "
+                                f"({getattr(node, 'dtype', '?')} {getattr(node, 'shape', '?')})")
+    return node
+
+
+def _read_state(path: Path, root: zarr.Group, keys: tuple[str, ...], shared_lock: bool) -> _State:
+    """Read the commit state now: ``meta/episode_ends`` (metadata and values), then the records
+    (``meta/zarr.json``) — both under the shared commit lock when ``shared_lock`` — then the
+    data arrays' metadata (the data only grows, so its lengths read after the records cover them)."""
+    with (shared_commit_lock(path) if shared_lock else contextlib.nullcontext(True)) as locked:
+        ends_array, ends, meta, meta_attrs = _read_commit(path, root)
+    data = {k: _node(path, root, f"data/{k}") for k in keys}
+    return _State(ends_array, ends, meta, meta_attrs, data, locked)
+
+
+def _read_commit(path: Path, root: zarr.Group) -> tuple:
+    """``meta/episode_ends`` (array, values), then the meta group and its attributes."""
+    ends_array = _node(path, root, ENDS_KEY)
+    try:
+        ends = np.asarray(ends_array[:], dtype=np.int64)
+    except Exception as e:  # noqa: BLE001 - name the damaged chunk
+        CheckedArray(path, ENDS_KEY, ends_array, False)[0:ends_array.shape[0]]
+        raise ReplayBufferError(f"{path}: cannot read '{ENDS_KEY}': {e}") from e
+    try:
+        meta = root["meta"]
+        meta_attrs = dict(meta.attrs)
+    except Exception as e:  # noqa: BLE001 - missing or unreadable meta/zarr.json
+        raise ReplayBufferError(f"{path}: replay buffer group 'meta' is missing or its "
+                                f"zarr.json is unreadable: {e}") from e
+    if not isinstance(meta, zarr.Group):
+        raise ReplayBufferError(f"{path}: 'meta' is not a zarr group")
+    return ends_array, ends, meta, meta_attrs
+
+
+def _has_checksum(a: zarr.Array) -> bool:
+    return any(isinstance(c, Crc32cCodec) for c in a.metadata.codecs)
+
+
+def _check_checksums(path: Path, version: int, state: _State) -> None:
+    """A version-2 buffer must checksum every array; a version-1 buffer must carry no checksum
+    (a version edited back to 1 would otherwise read a checksummed buffer without its checks)."""
+    arrays = {ENDS_KEY: state.ends_array, **{f"data/{k}": a for k, a in state.data.items()}}
+    if version >= CHECKED_VERSION:
+        missing = [n for n, a in arrays.items() if not _has_checksum(a)]
+        if missing:
+            raise ReplayBufferError(f"{path}: version-{version} buffer whose arrays {missing} carry "
+                                    f"no CRC-32C checksum codec (edited zarr.json?); refused")
+    else:
+        marks = [n for n, a in arrays.items() if _has_checksum(a)]
+        marks += ["meta: episodes_sha256"] if "episodes_sha256" in state.meta_attrs else []
+        if marks:
+            raise ReplayBufferError(f"{path}: root attribute version is 1 but the buffer carries "
+                                    f"version-{CHECKED_VERSION} checksums ({', '.join(marks)}): the "
+                                    f"version was edited; refused (it would be read unchecked)")
+
+
+def _check_replaceable(path: Path) -> None:
+    """``create(overwrite=True)`` replaces only a replay buffer (or what a killed create left: a
+    zarr group without attributes), never another directory's contents."""
+    try:
+        doc = json.loads((path / "zarr.json").read_text())
+    except (OSError, ValueError):
+        doc = None
+    attrs = doc.get("attributes") if isinstance(doc, dict) else None
+    if not (isinstance(doc, dict) and doc.get("node_type") == "group" and isinstance(attrs, dict)
+            and (not attrs or attrs.get("format") == FORMAT_NAME)):
+        raise ReplayBufferError(f"{path} is not empty and not a forcediff replay buffer; "
+                                f"overwrite=True replaces only a replay buffer (delete the "
+                                f"directory yourself if you mean to)")
+
+
+def _clear(path: Path) -> None:
+    """Delete everything in ``path`` but its lock files (which stay held)."""
+    for p in path.iterdir():
+        if p.name in LOCK_FILES:
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
 
 
 class ReplayBuffer:
@@ -220,26 +372,31 @@ class ReplayBuffer:
     Attributes:
         path: the directory.
         keys: the data keys every episode holds (subset of :data:`forcediff.schema.ALL_FIELDS`).
-        mode: 'r' (read only) or 'a' (append; one writer at a time, held by a file lock).
+        mode: 'r' (read only) or 'a' (append; one writer at a time, held by a file lock until
+            :meth:`close`, after which the buffer refuses writes).
     """
 
-    def __init__(self, path: Path, group: zarr.Group, mode: str, lock_fd: int | None):
+    def __init__(self, path: Path, mode: str, version: int, keys: tuple[str, ...],
+                 state: _State, locks: WriterLocks | None):
         self.path = Path(path)
-        self._root = group
         self.mode = mode
-        self._lock_fd = lock_fd
-        self.keys: tuple[str, ...] = tuple(group.attrs["keys"])
-        self.version = int(group.attrs["version"])
+        self.version = version
+        self.keys: tuple[str, ...] = keys
+        self._locks = locks
+        self._needs_repair = False
+        self._attach(state)
+
+    def _attach(self, state: _State) -> None:
+        """Use the arrays of ``state`` and find its committed prefix."""
         checked = self.version >= CHECKED_VERSION
 
-        def array(name: str) -> zarr.Array:
-            a = group[name]
-            return a.with_config(_WRITE_ALL_CHUNKS) if mode == "a" and checked else a
+        def array(a: zarr.Array) -> zarr.Array:
+            return a.with_config(_WRITE_ALL_CHUNKS) if self.mode == "a" and checked else a
 
-        self._data = {k: CheckedArray(self.path, k, array(f"data/{k}"), checked) for k in self.keys}
-        self._meta = group["meta"]
-        self._ends_arr = CheckedArray(self.path, ENDS_KEY, array(ENDS_KEY), checked)
-        self._load_committed()
+        self._data = {k: CheckedArray(self.path, k, array(a), checked) for k, a in state.data.items()}
+        self._meta = state.meta
+        self._ends_arr = CheckedArray(self.path, ENDS_KEY, array(state.ends_array), checked)
+        self._load_committed(state)
 
     # ------------------------------------------------------------------ open/create
     @classmethod
@@ -250,94 +407,91 @@ class ReplayBuffer:
         Args:
             keys: data keys (default: every key of the schema, observations and action).
             chunk_steps: optional per-key override of steps per chunk.
-            overwrite: replace an existing buffer; otherwise an existing path is an error.
+            overwrite: replace an existing replay buffer (never another directory's contents);
+                refused while another writer has it open. Otherwise a non-empty path is an error.
         """
         path = Path(path)
         keys = tuple(ALL_FIELDS) if keys is None else tuple(keys)
         unknown = [k for k in keys if k not in ALL_FIELDS]
         if unknown:
             raise ReplayBufferError(f"unknown key(s) {unknown}; schema keys are {list(ALL_FIELDS)}")
-        if path.exists() and any(path.iterdir()) and not overwrite:
-            raise ReplayBufferError(f"{path} already exists and is not empty (pass overwrite=True)")
-        root = zarr.open_group(str(path), mode="w", zarr_format=3)
-        data = root.create_group("data")
-        meta = root.create_group("meta")
-        for k in keys:
-            f = ALL_FIELDS[k]
-            c = int((chunk_steps or {}).get(k, default_chunk_steps(k)))
-            data.create_array(k, shape=(0, *f.shape), chunks=(c, *f.shape), dtype=f.dtype,
-                              fill_value=0, compressors=_codecs(k), config=_WRITE_ALL_CHUNKS)
-        meta.create_array("episode_ends", shape=(0,), chunks=(4096,), dtype=np.int64, fill_value=0,
-                          compressors=(Crc32cCodec(),), config=_WRITE_ALL_CHUNKS)
-        _set_attributes(meta, {"episodes": [], "episodes_sha256": records_digest([])})
-        _set_attributes(root, {"format": FORMAT_NAME, "version": FORMAT_VERSION, "keys": list(keys)})
-        return cls.open(path, mode="a")
+        if path.exists() and not path.is_dir():
+            raise ReplayBufferError(f"{path} is a file, not a directory for a replay buffer")
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ReplayBufferError(f"{path}: cannot create the buffer: {os_reason(e)}") from e
+        locks = WriterLocks(path, ReplayBufferError)
+        try:
+            with locks.commit():
+                if any(p.name not in LOCK_FILES for p in path.iterdir()):
+                    if not overwrite:
+                        raise ReplayBufferError(f"{path} already exists and is not empty "
+                                                f"(pass overwrite=True)")
+                    _check_replaceable(path)
+                    _clear(path)
+                _write_empty(path, keys, chunk_steps or {})
+            return cls._load(path, "a", locks)
+        except OSError as e:
+            locks.release()
+            raise ReplayBufferError(f"{path}: cannot create the buffer: {os_reason(e)}") from e
+        except BaseException:
+            locks.release()
+            raise
 
     @classmethod
     def open(cls, path, mode: str = "r") -> "ReplayBuffer":
         """Open an existing buffer. ``mode="a"`` locks it for this writer and truncates any
-        uncommitted tail left by a killed writer; ``mode="r"`` changes nothing on disk."""
+        uncommitted tail left by a killed writer; ``mode="r"`` changes nothing on disk and reads
+        one consistent commit, even while a writer appends."""
         path = Path(path)
         if mode not in ("r", "a"):
             raise ValueError(f"mode must be 'r' or 'a', got {mode!r}")
         if not path.is_dir():
             raise ReplayBufferError(f"{path}: no such directory (not a replay buffer)")
+        locks = WriterLocks(path, ReplayBufferError) if mode == "a" else None
         try:
-            root = zarr.open_group(str(path), mode="r" if mode == "r" else "r+", zarr_format=3)
-            attrs = dict(root.attrs)
-        except Exception as e:  # zarr raises several types for a non-group path
-            raise ReplayBufferError(f"{path} is not a zarr v3 group (not a replay buffer): {e}") from e
-        if attrs.get("format") != FORMAT_NAME:
-            raise ReplayBufferError(f"{path} is a zarr group but not a forcediff replay buffer "
-                                    f"(root attribute format={attrs.get('format')!r})")
-        if attrs.get("version") not in READABLE_VERSIONS:
-            raise ReplayBufferError(f"{path}: replay buffer version {attrs.get('version')} "
-                                    f"unsupported (this code reads {list(READABLE_VERSIONS)})")
-        keys = attrs.get("keys")
-        if (not isinstance(keys, list) or not keys or any(k not in ALL_FIELDS for k in keys)
-                or len(set(keys)) != len(keys)):
-            raise ReplayBufferError(f"{path}: root attribute 'keys' must list distinct schema keys "
-                                    f"{list(ALL_FIELDS)}, got {keys!r}")
-        try:
-            meta = root["meta"]
-            dict(meta.attrs)
-        except Exception as e:  # noqa: BLE001 - missing or unreadable meta/zarr.json
-            raise ReplayBufferError(f"{path}: replay buffer group 'meta' is missing or its "
-                                    f"zarr.json is unreadable: {e}") from e
-        if not isinstance(meta, zarr.Group):
-            raise ReplayBufferError(f"{path}: 'meta' is not a zarr group")
-        for name in [f"data/{k}" for k in keys] + [ENDS_KEY]:
+            buf = cls._load(path, mode, locks)
+            if mode == "a":
+                with locks.commit():
+                    buf._truncate_tail()
+            return buf
+        except BaseException as e:
+            if locks is not None:
+                locks.release()
+            if isinstance(e, OSError):
+                raise ReplayBufferError(f"{path}: cannot open ({mode!r}): {os_reason(e)}") from e
+            raise
+
+    @classmethod
+    def _load(cls, path: Path, mode: str, locks: WriterLocks | None) -> "ReplayBuffer":
+        """Read the metadata and build the buffer. A reader holds the shared commit lock while it
+        reads; one that cannot re-reads until two reads :data:`OPEN_RETRY_PAUSE_S` apart agree,
+        so a commit in flight is never reported as damage (for :data:`OPEN_RETRY_S` at most)."""
+        root = _open_root(path, mode)
+        version, keys = _identity(path, dict(root.attrs))
+        deadline, previous = time.monotonic() + OPEN_RETRY_S, None
+        while True:
+            # with the writer lock held (mode 'a') nothing else writes: no commit lock needed
+            state = _read_state(path, root, keys, shared_lock=mode == "r")
+            _check_checksums(path, version, state)
             try:
-                node = root[name]
-            except Exception as e:  # noqa: BLE001 - missing or unreadable zarr.json
-                raise ReplayBufferError(f"{path}: replay buffer is missing array '{name}' "
-                                        f"(or its zarr.json is unreadable: {e})") from e
-            field = ALL_FIELDS[name.removeprefix("data/")] if name != ENDS_KEY else None
-            want = ((np.dtype(np.int64), 1) if field is None
-                    else (field.dtype, 1 + len(field.shape)))
-            if (not isinstance(node, zarr.Array) or node.dtype != want[0] or node.ndim != want[1]
-                    or (field is not None and tuple(node.shape[1:]) != field.shape)):
-                raise ReplayBufferError(f"{path}: array '{name}' has the wrong type, dtype or shape "
-                                        f"({getattr(node, 'dtype', '?')} {getattr(node, 'shape', '?')})")
-        lock_fd = None
-        if mode == "a":
-            lock_fd = os.open(path / LOCK_NAME, os.O_CREAT | os.O_RDWR, 0o644)
-            try:
-                fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError as e:
-                os.close(lock_fd)
-                raise ReplayBufferError(f"{path} is open for appending by another process") from e
-        buf = cls(path, root, mode, lock_fd)
-        if mode == "a":
-            buf._truncate_tail()
-        return buf
+                return cls(path, mode, version, keys, state, locks)
+            except _Inconsistent:
+                if state.locked or state.signature == previous:
+                    raise
+                if time.monotonic() > deadline:
+                    raise ReplayBufferError(
+                        f"{path}: the buffer's metadata changed on every read for {OPEN_RETRY_S:g} s "
+                        f"(a writer appending without the commit lock?); not damage, try again") from None
+            previous = state.signature
+            time.sleep(OPEN_RETRY_PAUSE_S)
 
     def close(self) -> None:
-        """Release the writer lock (if any)."""
-        if self._lock_fd is not None:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            os.close(self._lock_fd)
-            self._lock_fd = None
+        """Release the writer lock (if any); the buffer then refuses writes."""
+        if self._locks is not None:
+            self._locks.release()
+            self._locks = None
 
     def __enter__(self):
         return self
@@ -353,11 +507,11 @@ class ReplayBuffer:
 
     # ------------------------------------------------------------------ commit logic
     def _inconsistent(self, what: str) -> ReplayBufferError:
-        return ReplayBufferError(f"{self.path}: inconsistent replay buffer metadata ({what}); "
-                                 f"nothing was changed. Only a torn last episode is ever dropped: "
-                                 f"restore '{ENDS_KEY}' and meta/zarr.json from a copy")
+        return _Inconsistent(f"{self.path}: inconsistent replay buffer metadata ({what}); "
+                             f"nothing was changed. Only a torn last episode is ever dropped: "
+                             f"restore '{ENDS_KEY}' and meta/zarr.json from a copy")
 
-    def _load_committed(self) -> None:
+    def _load_committed(self, state: _State) -> None:
         """Find the committed prefix and check that everything beyond it is a torn tail.
 
         Committed: episode k whose ``episode_ends[k]`` equals the cumulative sum of the records'
@@ -368,7 +522,7 @@ class ReplayBuffer:
         as long as the committed steps (the new record's steps too once it is written). Any
         other state is damage and raises :class:`ReplayBufferError`, whatever the mode.
         """
-        attrs = dict(self._meta.attrs)
+        attrs = state.meta_attrs
         records = attrs.get("episodes", None)
         if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
             raise self._inconsistent("meta attribute 'episodes' is missing or not a list of records")
@@ -381,13 +535,9 @@ class ReplayBuffer:
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise self._inconsistent(f"episode {i} record has length {v!r}; must be an int >= 1")
             lengths.append(v)
-        try:  # chunk presence is checked below, once the committed prefix is known
-            ends = np.asarray(self._ends_arr.raw[:], dtype=np.int64)
-        except Exception:  # noqa: BLE001 - name the damaged chunk
-            self._ends_arr[0:len(self._ends_arr)]
-            raise
+        ends = state.ends
         cum = np.cumsum(np.asarray(lengths, dtype=np.int64))
-        data_len = {k: int(a.shape[0]) for k, a in self._data.items()}
+        data_len = {k: int(a.shape[0]) for k, a in state.data.items()}
         shortest = min(data_len.values())
         m = min(len(records), len(ends))
         ok = (ends[:m] == cum[:m]) & (ends[:m] <= shortest)
@@ -414,7 +564,8 @@ class ReplayBuffer:
         self._torn = (extra_records or extra_ends or any(v != steps for v in data_len.values()))
 
     def _truncate_tail(self) -> None:
-        """Drop everything a killed writer left beyond the committed prefix (mode 'a')."""
+        """Drop everything a killed writer left beyond the committed prefix (mode 'a'; under the
+        commit lock)."""
         for p in self.path.rglob("*.partial"):
             p.unlink(missing_ok=True)
         if not self._torn:
@@ -437,47 +588,105 @@ class ReplayBuffer:
             attrs["episodes_sha256"] = records_digest(records)
         _set_attributes(self._meta, attrs)
 
+    def _check_writable(self) -> None:
+        if self.mode != "a":
+            raise ReplayBufferError(f"{self.path} is open read-only; open(path, mode='a') to append")
+        if self._locks is None:
+            raise ReplayBufferError(f"{self.path}: this ReplayBuffer was closed (its writer lock "
+                                    f"released); ReplayBuffer.open(path, mode='a') to append again")
+        if not self._locks.held:
+            raise ReplayBufferError(f"{self.path} was opened for appending by process "
+                                    f"{self._locks.pid}, not this one ({os.getpid()}, a fork): "
+                                    f"open it here with ReplayBuffer.open(path, mode='a')")
+
     def add_episode(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any] | None = None) -> int:
         """Append one episode atomically; returns its index.
 
         Args:
             arrays: key -> (T, *field_shape) array for every key of the buffer, schema dtypes,
-                finite floats, T ≥ 1 equal across keys.
-            meta: JSON-able per-episode record (seed, outcome, source, agent, ...).
+                T ≥ 1 equal across keys, values physically possible
+                (:func:`forcediff.schema.episode_value_problem`: the sensor ranges the safety
+                monitor uses, TCP positions within 2 m, unit quaternions within
+                :data:`~forcediff.schema.QUAT_NORM_TOLERANCE`, suction commands in [0, 1]).
+            meta: per-episode record: string keys, JSON values (seed, outcome, source, agent, ...;
+                see :func:`forcediff.data.episode_record.episode_record`).
         Raises:
-            SchemaError: missing/unexpected key, wrong dtype/shape, length mismatch, NaN/inf.
-            ReplayBufferError: read-only buffer, non-JSON meta, empty episode.
+            SchemaError: missing/unexpected key, wrong dtype/shape, length mismatch, NaN/inf, an
+                impossible value (naming the key, the step and the value).
+            ReplayBufferError: read-only or closed buffer, invalid meta, empty episode; an OS
+                error while writing (disk full, read-only file system): the episode is then not
+                committed and the committed ones are intact, as the message says.
         """
-        if self.mode != "a":
-            raise ReplayBufferError(f"{self.path} is open read-only; open(path, mode='a') to append")
+        self._check_writable()
         extra = [k for k in arrays if k not in self.keys]
         if extra:
             raise SchemaError(f"unexpected key(s) {extra}; this buffer holds {list(self.keys)}")
         T = validate_step_arrays(arrays, keys=self.keys, leading=1, check_finite=True)
         if T < 1:
             raise ReplayBufferError("episode has no steps")
-        record = {str(k): _jsonable(str(k), v) for k, v in dict(meta or {}).items()}
-        if "length" in record and record["length"] != T:
-            raise ReplayBufferError(f"episode meta length={record['length']} but arrays have {T} steps")
-        record["length"] = T
+        for k in self.keys:
+            problem = episode_value_problem(k, arrays[k])
+            if problem:
+                raise SchemaError(f"add_episode: {problem}; episode not written")
+        try:
+            record = episode_record(meta, T)
+        except RecordError as e:
+            raise ReplayBufferError(str(e)) from None
+        n = self.n_episodes
+        try:
+            if self._needs_repair:
+                self._repair()
+            self._append(arrays, record, T)
+        except OSError as e:
+            self._needs_repair = True
+            raise self._failed_write(e, n) from e
+        return n
+
+    def _append(self, arrays: Mapping[str, np.ndarray], record: dict, T: int) -> None:
+        """(1) the data, (2) the records, (3) the end: the commit (2-3 under the commit lock)."""
         start, end = self.n_steps, self.n_steps + T
-        # (1) data
         for k in self.keys:
             a = self._data[k].raw
             a.resize((end, *a.shape[1:]))
             a[start:end] = np.asarray(arrays[k])
-        # (2) records (written after all data: a record proves its data is complete)
         records = self._records + [record]
-        self._write_records(records)
-        # (3) commit
         n = len(self._ends)
-        self._ends_arr.raw.resize((n + 1,))
-        self._ends_arr.raw[n] = end
+        with self._locks.commit():
+            self._write_records(records)  # after all data: a record proves its data is complete
+            self._ends_arr.raw.resize((n + 1,))
+            self._ends_arr.raw[n] = end
         self._records = records
         ends = np.append(self._ends, end)
         ends.setflags(write=False)
         self._ends = ends
-        return n
+
+    def _repair(self) -> None:
+        """After a failed write: re-read the buffer from disk and drop the torn tail."""
+        n = self.n_episodes
+        self._attach(_read_state(self.path, _open_root(self.path, "a"), self.keys, shared_lock=False))
+        if self.n_episodes != n:
+            raise ReplayBufferError(f"{self.path}: {self.n_episodes} committed episodes on disk, "
+                                    f"{n} expected after a failed write; reopen the buffer")
+        with self._locks.commit():
+            self._truncate_tail()
+        self._needs_repair = False
+
+    def _failed_write(self, e: OSError, n: int) -> ReplayBufferError:
+        """The error for an OS error while appending episode ``n``, with what is on disk now."""
+        try:
+            probe = ReplayBuffer(self.path, "r", self.version, self.keys,
+                                 _read_state(self.path, _open_root(self.path, "r"), self.keys, shared_lock=False), None)
+            on_disk = probe.n_episodes
+        except Exception as check:  # noqa: BLE001 - report, do not mask the write error
+            return ReplayBufferError(f"{self.path}: {os_reason(e)} while appending episode {n}; "
+                                     f"the buffer could not be re-read to check it: {check}")
+        if on_disk == n:
+            return ReplayBufferError(
+                f"{self.path}: {os_reason(e)} while appending episode {n}: it was not committed, "
+                f"and the {n} committed episodes are intact (re-read from disk). Free space (or "
+                f"make the file system writable) and add the episode again")
+        return ReplayBufferError(f"{self.path}: {os_reason(e)} while appending episode {n}; "
+                                 f"{on_disk} committed episodes on disk, {n} expected")
 
     # ------------------------------------------------------------------ reading
     @property

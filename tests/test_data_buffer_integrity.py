@@ -221,3 +221,33 @@ def test_fuzz_damaged_buffers_read_identically_or_raise_naming_key_and_path(pris
                 assert _same(got, want), f"trial {trial} {what}: silently different data"
                 outcomes["identical"] += 1
     assert outcomes["refused"] > 12 and outcomes["identical"] > 0, outcomes
+
+
+# ------------------------------------------------------------------------------ version
+def _edit_json(path: Path, fn) -> None:
+    doc = json.loads(path.read_text())
+    fn(doc)
+    path.write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize("version", [True, 1, "2", 2.0, None, 3])
+def test_an_edited_root_version_never_switches_the_checks_off(pristine, tmp_path, version):
+    """Reproduction: version ``true`` (``True in (1, 2)``) or 1 opened a checksummed buffer
+    unchecked: a deleted chunk then read as zeros and an edited seed was accepted."""
+    path = _copy(pristine, tmp_path)
+    _edit_json(path / "zarr.json", lambda d: d["attributes"].__setitem__("version", version))
+    (path / "data" / "wrench" / "c" / "1" / "0").unlink()
+    _edit_records(path, lambda at: at["episodes"][0].update(seed=7))
+    for mode in ("r", "a"):
+        with pytest.raises(ReplayBufferError, match=str(path) + ".*version") as e:
+            ReplayBuffer.open(path, mode=mode)
+        want = "checksums" if type(version) is int and version == 1 else "unsupported"
+        assert want in str(e.value)
+
+
+def test_a_checksum_codec_removed_from_one_array_is_refused(pristine, tmp_path):
+    path = _copy(pristine, tmp_path)
+    _edit_json(path / "data" / "tactile" / "zarr.json",
+               lambda d: d.__setitem__("codecs", [c for c in d["codecs"] if c["name"] != "crc32c"]))
+    with pytest.raises(ReplayBufferError, match=r"arrays \['data/tactile'\] carry no CRC-32C"):
+        ReplayBuffer.open(path)

@@ -5,7 +5,7 @@ import pytest
 
 from forcediff import safety
 from forcediff.safety import ImpulseMonitor, Outcome, classify_outcome, net_force, peak_taxel_force
-from forcediff.schema import WRENCH_FORCE_RANGE_N
+from forcediff.schema import WRENCH_FORCE_RANGE_N, SchemaError
 
 
 def _wrench(fx=0.0, fy=0.0, fz=0.0, tx=0.0, ty=0.0, tz=0.0):
@@ -192,3 +192,36 @@ def test_episode_judge_is_monitor_then_outcome_then_flags():
     j.start({**calm, "pressure": np.array([np.nan])})
     assert j.outcome == Outcome.FAULT                     # an impossible first reading
     assert j.monitor.last.i_net == 0.0                    # start() emptied the windows
+
+
+@pytest.mark.parametrize("arg", ["fs", "warning_fraction", "f_net", "f_peak", "dt_react"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf"), 0.0, -26.0, True, "26", None])
+def test_monitor_thresholds_must_be_finite_and_positive(arg, value):
+    """Reproduction: ImpulseMonitor(f_net=nan) never tripped (``x >= NaN`` is false)."""
+    with pytest.raises(ValueError, match=rf"ImpulseMonitor: {arg} must be a finite number > 0, got"):
+        ImpulseMonitor(**{arg: value})
+
+
+def test_monitor_thresholds_given_are_the_ones_that_trip():
+    m = ImpulseMonitor(f_net=np.float32(10.0), f_peak=2, dt_react=0.4)
+    assert (m.window, m.i_net_limit, m.i_peak_limit) == (4, pytest.approx(4.0), pytest.approx(0.8))
+    hits = [m.update(_wrench(fx=-10.0), _tactile()).exceeded for _ in range(4)]
+    assert hits == [False, False, False, True]
+
+
+@pytest.mark.parametrize("wrench, tactile, pressure, match", [
+    (np.zeros(3), _tactile(), None, r"'wrench' has shape \(3,\), expected \(6,\)"),
+    (_wrench(), np.zeros((49, 3)), None, r"'tactile' has shape \(49, 3\), expected \(2, 49, 3\)"),
+    (_wrench(), np.zeros((2, 49)), None, r"'tactile' has shape \(2, 49\)"),
+    (np.zeros((1, 6)), _tactile(), None, r"'wrench' has shape \(1, 6\)"),
+    (_wrench(), _tactile(), np.zeros(2), r"'pressure' has shape \(2,\), expected \(1,\)"),
+    ("fast", _tactile(), None, r"'wrench' must be a numeric array of shape \(6,\), got str"),
+    (None, _tactile(), None, r"'wrench' has shape \(\), expected \(6,\)"),
+])
+def test_monitor_samples_of_the_wrong_shape_are_one_clear_error(wrench, tactile, pressure, match):
+    """Unclean before: a force-only wrench (3,) or one tactile array (49, 3) raised numpy's
+    broadcast / axis errors from deep inside."""
+    with pytest.raises(SchemaError, match=r"ImpulseMonitor.update: " + match):
+        ImpulseMonitor().update(wrench, tactile, pressure)
+    m = ImpulseMonitor()  # lists of the right shape still work
+    assert m.update([0, 0, -30.0, 0, 0, 0], _tactile().tolist(), [0.0]).f_net_now == pytest.approx(30.0)

@@ -205,8 +205,10 @@ def episode_value_problem(key: str, values) -> str | None:
         where = f"'{key}' step {idx[0]}, component {', '.join(map(str, idx[1:]))}"
         if not np.isfinite(v):
             return f"{where} is {v} (non-finite)"
-        return (f"{where} = {v:.6g} {ALL_FIELDS[key].unit} is outside the possible range "
-                f"[{lo[c]:.6g}, {hi[c]:.6g}]")
+        units = ALL_FIELDS[key].unit.split(", ")  # per group of 3 components: "N, N·m"
+        unit = units[min(c // 3, len(units) - 1)] if key != "tactile" else units[0]
+        return (f"{where} = {v:.6g}{'' if unit == '-' else ' ' + unit} is outside the possible "
+                f"range [{lo[c]:.6g}, {hi[c]:.6g}]")
     if key in QUAT_SLICES:
         norm = np.linalg.norm(x[..., QUAT_SLICES[key]], axis=-1)
         off = np.abs(norm - 1.0) > QUAT_NORM_TOLERANCE

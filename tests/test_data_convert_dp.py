@@ -26,9 +26,13 @@ def _dp_buffer(path: Path, keys=DP_KEYS) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(0)
     T = sum(LENGTHS)
     colours = np.repeat(np.arange(len(LENGTHS)) * 100 + 20, LENGTHS).astype(np.uint8)
+    quat = rng.normal(size=(T, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    pose = np.concatenate([rng.uniform(-0.3, 0.3, (T, 3)), quat], axis=1)  # float64, as DP stores it
+    action = np.concatenate([pose[::-1], rng.integers(0, 2, (T, 1))], axis=1)
     arrays = {"camera_0": np.broadcast_to(colours[:, None, None, None], (T, 96, 96, 3)).copy(),
-              "robot_eef_pose": rng.normal(size=(T, 7)),            # float64, as DP stores it
-              "action": rng.normal(size=(T, 8)), "pressure": rng.normal(size=(T, 1)).astype(np.float32),
+              "robot_eef_pose": pose, "action": action,
+              "pressure": rng.normal(size=(T, 1)).astype(np.float32),
               "tactile": rng.normal(size=(T, 2, 49, 3)).astype(np.float32)}
     root = zarr.open_group(str(path), mode="w", zarr_format=2)
     data, meta = root.create_group("data"), root.create_group("meta")

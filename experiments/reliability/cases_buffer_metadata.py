@@ -6,7 +6,11 @@
 append-mode open once resized every array to 0 steps when the episode ends were zeroed).
 The one state that is repaired is the torn tail a killed writer leaves after its last
 committed episode; it must read back as exactly the committed episodes. The records carry a
-SHA-256 beside them, so an edited seed or outcome is caught too. Not covered: an edit that
+SHA-256 beside them, so an edited seed or outcome is caught too. The root ``version`` is
+checked by type and value (``true`` passed as 1 once, since ``True in (1, 2)``), and a buffer
+that carries checksums is never read without them: a version edited back to 1, or a checksum
+codec removed from one array's ``zarr.json``, is refused (both once opened the buffer
+unchecked, so a deleted chunk read as zeros). Not covered: an edit that
 removes the last record *and* the last end together is indistinguishable from a buffer that
 never had that episode.
 """
@@ -25,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _buffers import KEYS, LENGTHS, build  # noqa: E402
 
+from forcediff.data.buffer_locks import LOCK_FILES  # noqa: E402
 from forcediff.data.replay_buffer import ENDS_KEY, ReplayBuffer, ReplayBufferError  # noqa: E402
 
 CLASS_NAME = "buffer metadata"
@@ -38,11 +43,30 @@ def snapshot(path: Path) -> tuple:
 
 def files(path: Path) -> dict:
     return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*"))
-            if p.is_file() and p.name != ".writer.lock"}
+            if p.is_file() and p.name not in LOCK_FILES}
 
 
 def _ends(fn):
     return lambda p: fn(zarr.open_array(str(p / ENDS_KEY), mode="r+"))
+
+
+def _json(name, fn):
+    def edit(p):
+        f = p / name / "zarr.json" if name else p / "zarr.json"
+        doc = json.loads(f.read_text())
+        fn(doc)
+        f.write_text(json.dumps(doc))
+    return edit
+
+
+def _version(v):
+    """Root version set to ``v``, a chunk deleted and a seed edited: unchecked, the buffer would
+    read the chunk as zeros and accept the seed."""
+    def edit(p):
+        _json("", lambda d: d["attributes"].__setitem__("version", v))(p)
+        (p / "data" / "wrench" / "c" / "1" / "0").unlink()
+        _records(lambda at: at["episodes"][0].update(seed=7))(p)
+    return edit
 
 
 def _records(fn):
@@ -71,6 +95,12 @@ DAMAGE = {
     "data array shortened": lambda p: zarr.open_array(str(p / "data" / "wrench"), mode="r+").resize((40, 6)),
     "root keys edited": lambda p: zarr.open_group(str(p), mode="r+").attrs.update({"keys": ["joints"]}),
     "meta zarr.json deleted": lambda p: (p / "meta" / "zarr.json").unlink(),
+    "root version true": _version(True),
+    "root version edited back to 1": _version(1),
+    "root version the string '2'": _version("2"),
+    "root version 2.0": _version(2.0),
+    "checksum codec removed from one array": _json("data/tactile", lambda d: d.__setitem__(
+        "codecs", [c for c in d["codecs"] if c["name"] != "crc32c"])),
 }
 
 

@@ -1,0 +1,98 @@
+"""Readers that open a replay buffer while another process appends to it (a training job or
+a notebook reading a buffer that collection is still filling).
+
+*Refused cleanly* — here, handled correctly: every ``ReplayBuffer.open(path, "r")`` reads one
+whole commit: its episodes and records agree and the newest episode reads back exactly. The
+reader holds a shared commit lock while it reads the episode ends and records (the writer
+holds it exclusively for its two commit writes), reads them in the reverse of the writer's
+order, and, where it cannot take the lock (no lock file, a file system without ``flock``),
+re-reads until two reads agree. Each case opens the buffer again and again while a forked
+writer appends, with every zarr node read slowed by 3 ms (as on a loaded machine, where an
+append then lands inside most opens). *Data lost*: any open that failed — it used to report
+the append in flight as damage and advise restoring a healthy buffer from a copy (3 of 413
+opens under load) — or read a prefix that differs from what was written.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _buffers import KEYS, LENGTHS, build, episode  # noqa: E402
+from _processes import child  # noqa: E402
+
+from forcediff.data import replay_buffer as rb  # noqa: E402
+from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError  # noqa: E402
+
+CLASS_NAME = "buffer readers during appends"
+N_APPENDS = 40
+
+
+def _append(path, send):
+    buf = ReplayBuffer.open(path, mode="a")
+    for i in range(N_APPENDS):
+        n = buf.n_episodes
+        buf.add_episode(episode(n % len(LENGTHS)), {"seed": n, "outcome": "success"})
+    buf.close()
+    send(b"d")
+
+
+@contextlib.contextmanager
+def _patched(obj, name, value):
+    old = getattr(obj, name)
+    setattr(obj, name, value)
+    try:
+        yield
+    finally:
+        setattr(obj, name, old)
+
+
+def _slow(real):
+    def slow(self, key):
+        time.sleep(0.003)
+        return real(self, key)
+    return slow
+
+
+def _opens_during_appends(without_lock: bool):
+    def run() -> str:
+        import zarr
+
+        @contextlib.contextmanager
+        def no_lock(path, wait_s=0.0):
+            yield False
+
+        with contextlib.ExitStack() as stack, tempfile.TemporaryDirectory() as tmp:
+            path = build(Path(tmp) / "b.zarr")
+            if without_lock:
+                stack.enter_context(_patched(rb, "shared_commit_lock", no_lock))
+                stack.enter_context(_patched(rb, "OPEN_RETRY_PAUSE_S", 0.005))
+            stack.enter_context(_patched(zarr.Group, "__getitem__", _slow(zarr.Group.__getitem__)))
+            total, opens, failed, wrong = len(LENGTHS) + N_APPENDS, 0, 0, 0
+            with child(_append, path):
+                n, deadline = 0, time.monotonic() + 120
+                while n < total and time.monotonic() < deadline:
+                    try:
+                        buf = ReplayBuffer.open(path)
+                    except ReplayBufferError:
+                        failed += 1
+                        continue
+                    opens, n = opens + 1, buf.n_episodes
+                    last = buf.get_episode(n - 1)
+                    want = episode((n - 1) % len(LENGTHS))
+                    wrong += (buf.meta_values("seed")[len(LENGTHS):] != list(range(len(LENGTHS), n))
+                              or any(last[k].tobytes() != want[k].tobytes() for k in KEYS))
+            return "fine" if failed == 0 and wrong == 0 and n == total and opens > 10 else "lost"
+    return run
+
+
+def cases():
+    return [
+        (f"opens while a process appends {N_APPENDS} episodes (commit lock)", _opens_during_appends(False)),
+        (f"opens while a process appends {N_APPENDS} episodes (no lock: re-read)", _opens_during_appends(True)),
+    ]

@@ -33,6 +33,29 @@ new inode) so a zarr upgrade that wrote in place would fail loudly. The guarante
 process death (SIGKILL, crash); surviving power loss would additionally need fsync, which
 zarr does not do.
 
+Writers and readers
+-------------------
+One writer at a time (``forcediff.data.buffer_locks``): ``open(path, "a")`` and ``create``
+take the writer lock and hold it until :meth:`ReplayBuffer.close`; a closed buffer, and a
+forked child's copy of a writer, refuse ``add_episode``. ``create(path, overwrite=True)``
+takes the lock before deleting anything (refused while another writer appends), keeps the
+lock files, and replaces only a replay buffer. A commit (the record and the end) is written
+under an exclusive commit lock that readers share while they read the ends and the records
+(in that order, the reverse of the writer's), then the data's lengths; so ``open(path, "r")``
+reads one whole commit while another process appends. A reader that cannot take the lock
+re-reads until two reads agree; only a state that stays the same is reported as damage.
+
+An OS error while appending (``ENOSPC``, ``EROFS``) is one :class:`ReplayBufferError` that
+says whether the committed episodes are intact, re-read from disk to check (a failed write
+leaves a torn tail at most: zarr writes each file to a temp file first); the next
+``add_episode`` of the same writer drops that tail and appends.
+
+What an episode may hold: schema dtypes and shapes, and physically possible values
+(:func:`forcediff.schema.episode_value_problem`: the sensor ranges the safety monitor uses for
+faults, positions within 2 m, unit quaternions within ``QUAT_NORM_TOLERANCE``, suction in
+[0, 1]); its record is a JSON object with string keys
+(:func:`forcediff.data.episode_record.episode_record`).
+
 Chunking: chunks span :data:`CHUNK_BYTES` of raw data per key (camera: 64 steps, 3 MiB raw;
 tactile 2048 steps; low-dim signals 8192 steps), compressed with Blosc and byte shuffle —
 lz4 for camera frames (faster to decode than zstd), zstd level 3
@@ -57,7 +80,9 @@ Untrusted or damaged bytes never become data:
 
 Buffers of version 1 (written before checksums) still open and append (as version 1); for
 them a missing chunk cannot be told from an all-zero one, so only the metadata checks and the
-named read errors apply.
+named read errors apply. The root ``version`` must be the integer 1 or 2 (``true`` and ``2.0``
+are refused), a version-2 buffer must checksum every array, and a "version 1" that carries
+checksums (a version edited back) is refused: a checksummed buffer is never read unchecked.
 """
 
 from __future__ import annotations

@@ -166,3 +166,30 @@ def test_disk_full_at_every_file_write_of_an_append(tmp_path, monkeypatch):
         for i, ep in enumerate((eps[0], eps[2])):
             for key in small:
                 np.testing.assert_array_equal(got.get_episode(i)[key], ep[key])
+
+
+def test_an_append_interrupted_by_an_exception_is_dropped_by_the_next_one(tmp_path, monkeypatch):
+    """KeyboardInterrupt between the records and the end leaves a torn tail on disk; the
+    committed episode reads back and the same writer appends after it."""
+    import zarr
+    small = ("wrench", "tcp_pose", "action")
+    buf = ReplayBuffer.create(tmp_path / "b.zarr", keys=small)
+    eps = [synthetic_episode(n, seed=n, keys=small) for n in (9, 11, 7)]
+    buf.add_episode(eps[0], {"seed": 0})
+    real = zarr.Array.resize
+
+    def interrupt(self, shape):
+        if self.shape == (1,):  # the ends array, after the records were written
+            raise KeyboardInterrupt
+        return real(self, shape)
+
+    monkeypatch.setattr(zarr.Array, "resize", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        buf.add_episode(eps[1], {"seed": 1})
+    monkeypatch.undo()
+    assert ReplayBuffer.open(buf.path).n_episodes == 1
+    buf.add_episode(eps[2], {"seed": 2})
+    buf.close()
+    got = ReplayBuffer.open(buf.path)
+    assert got.meta_values("seed") == [0, 2]
+    np.testing.assert_array_equal(got.get_episode(1)["action"], eps[2]["action"])

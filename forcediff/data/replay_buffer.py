@@ -662,9 +662,11 @@ class ReplayBuffer:
             if self._needs_repair:
                 self._repair()
             self._append(arrays, record, T)
-        except OSError as e:
+        except BaseException as e:  # an interrupted append leaves a torn tail: drop it next time
             self._needs_repair = True
-            raise self._failed_write(e, n) from e
+            if isinstance(e, OSError):
+                raise self._failed_write(e, n) from e
+            raise
         return n
 
     def _append(self, arrays: Mapping[str, np.ndarray], record: dict, T: int) -> None:

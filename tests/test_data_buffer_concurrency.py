@@ -163,7 +163,10 @@ def test_overwrite_replaces_only_a_replay_buffer(tmp_path, content):
     before = sorted(p.name for p in path.iterdir())
     with pytest.raises(ReplayBufferError, match="not a forcediff replay buffer"):
         ReplayBuffer.create(path, overwrite=True)
-    assert sorted(p.name for p in path.iterdir() if p.name not in (WRITER_LOCK, COMMIT_LOCK)) == before
+    assert sorted(p.name for p in path.iterdir()) == before  # not even a lock file left there
+    with pytest.raises(ReplayBufferError, match="not empty"):
+        ReplayBuffer.create(path)
+    assert sorted(p.name for p in path.iterdir()) == before
     (tmp_path / "file").write_text("x")
     with pytest.raises(ReplayBufferError, match="is a file"):
         ReplayBuffer.create(tmp_path / "file", overwrite=True)

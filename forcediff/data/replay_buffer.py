@@ -442,6 +442,16 @@ class ReplayBuffer:
             raise ReplayBufferError(f"unknown key(s) {unknown}; schema keys are {list(ALL_FIELDS)}")
         if path.exists() and not path.is_dir():
             raise ReplayBufferError(f"{path} is a file, not a directory for a replay buffer")
+
+        def check_content() -> bool:  # before taking the lock too: no lock file left in a refusal
+            if not (path.is_dir() and any(p.name not in LOCK_FILES for p in path.iterdir())):
+                return False
+            if not overwrite:
+                raise ReplayBufferError(f"{path} already exists and is not empty (pass overwrite=True)")
+            _check_replaceable(path)
+            return True
+
+        check_content()
         try:
             path.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -449,11 +459,7 @@ class ReplayBuffer:
         locks = WriterLocks(path, ReplayBufferError)
         try:
             with locks.commit():
-                if any(p.name not in LOCK_FILES for p in path.iterdir()):
-                    if not overwrite:
-                        raise ReplayBufferError(f"{path} already exists and is not empty "
-                                                f"(pass overwrite=True)")
-                    _check_replaceable(path)
+                if check_content():
                     _clear(path)
                 _write_empty(path, keys, chunk_steps or {})
             return cls._load(path, "a", locks)

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import zarr
 
+from forcediff.data.buffer_locks import LOCK_FILES
 from forcediff.data.dataset import SequenceDataset
 from forcediff.data.replay_buffer import ENDS_KEY, ReplayBuffer, ReplayBufferError
 from forcediff.data.synthetic import synthetic_episode
@@ -57,7 +58,7 @@ def _copy(pristine: Path, tmp_path: Path) -> Path:
 
 def _files(path: Path) -> dict:
     return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*"))
-            if p.is_file() and p.name != ".writer.lock"}
+            if p.is_file() and p.name not in LOCK_FILES}
 
 
 def _edit_ends(path: Path, fn) -> None:

@@ -59,7 +59,8 @@ def _quat(key, step, q):
 
 
 IMPOSSIBLE = [  # (edit, what the error must say)
-    (_set("wrench", 7, 0, 1e9), r"'wrench' step 7, component 0 = 1e\+09 N.* outside the possible range \[-200, 200\]"),
+    (_set("wrench", 7, 0, 1e9),
+     r"'wrench' step 7, component 0 = 1e\+09 N is outside the possible range \[-200, 200\]"),
     (_set("wrench", 3, 5, -41.0), r"'wrench' step 3, component 5 = -41"),
     (_set("tactile", 4, (1, 30, 2), -40.0), r"'tactile' step 4, component 1, 30, 2 = -40 N"),
     (_set("pressure", 0, 0, -150.0), r"'pressure' step 0, component 0 = -150 kPa"),
@@ -68,7 +69,8 @@ IMPOSSIBLE = [  # (edit, what the error must say)
     (_quat("tcp_pose", 5, [0, 0, 0, 0]), r"'tcp_pose' step 5: quaternion .* has norm 0, not 1 ± 0.001"),
     (_quat("tcp_pose", 1, [0, 0, 0.8, 0.8]), r"'tcp_pose' step 1: quaternion .* norm 1.13"),
     (_quat("tcp_pose", 6, [0, 0, 0, 1.0 + 3 * QUAT_NORM_TOLERANCE]), r"'tcp_pose' step 6, component 6"),
-    (_quat("tcp_pose", 6, [0, 0, 0, 1.0 - 3 * QUAT_NORM_TOLERANCE]), r"'tcp_pose' step 6: quaternion .* norm 0.997"),
+    (_quat("tcp_pose", 6, [0, 0, 0, 1.0 - 3 * QUAT_NORM_TOLERANCE]),
+     r"'tcp_pose' step 6: quaternion .* norm 0.997"),
     (_quat("action", 11, [0, 0, 0, 0]), r"'action' step 11: quaternion .* has norm 0"),
     (_set("action", 3, 0, -10.0), r"'action' step 3, component 0 = -10"),
     (_set("action", 8, 7, 3.0), r"'action' step 8, component 7 = 3 .*\[0, 1\]"),

@@ -71,8 +71,11 @@ def main() -> None:
         res = run_episode(env, agent, seed=seed, record=True)
         collect_s = time.perf_counter() - t0
         ep, meta = res.episode, res.meta
-        checks_s = _median_s(lambda: ([episode_value_problem(k, v) for k, v in ep.items()],
-                                      episode_record(meta, len(ep["action"]))), args.repeats)
+        def checks(ep=ep, meta=meta):
+            return ([episode_value_problem(k, v) for k, v in ep.items()],
+                    episode_record(meta, len(ep["action"])))
+
+        checks_s = _median_s(checks, args.repeats)
         with_s = _add_s(ep, meta, args.repeats, checks=True)
         without_s = _add_s(ep, meta, args.repeats, checks=False)
         shares.append(checks_s / collect_s)

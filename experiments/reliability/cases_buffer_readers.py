@@ -35,7 +35,7 @@ N_APPENDS = 40
 
 def _append(path, send):
     buf = ReplayBuffer.open(path, mode="a")
-    for i in range(N_APPENDS):
+    for _ in range(N_APPENDS):
         n = buf.n_episodes
         buf.add_episode(episode(n % len(LENGTHS)), {"seed": n, "outcome": "success"})
     buf.close()
@@ -93,6 +93,8 @@ def _opens_during_appends(without_lock: bool):
 
 def cases():
     return [
-        (f"opens while a process appends {N_APPENDS} episodes (commit lock)", _opens_during_appends(False)),
-        (f"opens while a process appends {N_APPENDS} episodes (no lock: re-read)", _opens_during_appends(True)),
+        (f"opens while a process appends {N_APPENDS} episodes (commit lock)",
+         _opens_during_appends(False)),
+        (f"opens while a process appends {N_APPENDS} episodes (no lock: re-read)",
+         _opens_during_appends(True)),
     ]

@@ -102,7 +102,7 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, Crc32cCodec
 
-from forcediff.data.buffer_locks import LOCK_FILES, WRITER_LOCK, WriterLocks, os_reason, shared_commit_lock
+from forcediff.data.buffer_locks import LOCK_FILES, WriterLocks, os_reason, shared_commit_lock
 from forcediff.data.episode_record import RecordError, episode_record
 from forcediff.schema import ALL_FIELDS, SchemaError, episode_value_problem, validate_step_arrays
 
@@ -117,7 +117,6 @@ ENDS_KEY = "meta/episode_ends"
 CHUNK_BYTES: int = 3 << 20
 """Target raw bytes per chunk (per key); the step count is rounded to a power of two."""
 MAX_CHUNK_STEPS: int = 8192
-LOCK_NAME = WRITER_LOCK
 OPEN_RETRY_S: float = 10.0
 """How long a reader that could not take the commit lock keeps re-reading a changing buffer, s."""
 OPEN_RETRY_PAUSE_S: float = 0.1
@@ -707,8 +706,8 @@ class ReplayBuffer:
     def _failed_write(self, e: OSError, n: int) -> ReplayBufferError:
         """The error for an OS error while appending episode ``n``, with what is on disk now."""
         try:
-            probe = ReplayBuffer(self.path, "r", self.version, self.keys,
-                                 _read_state(self.path, _open_root(self.path, "r"), self.keys, shared_lock=False), None)
+            state = _read_state(self.path, _open_root(self.path, "r"), self.keys, shared_lock=False)
+            probe = ReplayBuffer(self.path, "r", self.version, self.keys, state, None)
             on_disk = probe.n_episodes
         except Exception as check:  # noqa: BLE001 - report, do not mask the write error
             return ReplayBufferError(f"{self.path}: {os_reason(e)} while appending episode {n}; "

@@ -194,7 +194,7 @@ def test_forked_child_cannot_append_through_the_parents_buffer_nor_unlock_it(tmp
         try:
             buf.add_episode(_ep(1), {"seed": 1})
         except ReplayBufferError as e:
-            send(b"r" if "a fork" in str(e) else b"?")
+            send(b"r" if "does not hold the writer lock" in str(e) else b"?")
         else:
             send(b"x")
         buf.close()
@@ -304,3 +304,20 @@ def test_damage_is_still_refused_at_once_by_a_reader(tmp_path):
     with pytest.raises(ReplayBufferError, match="inconsistent replay buffer metadata"):
         ReplayBuffer.open(path)
     assert not (path / COMMIT_LOCK).exists()  # a reader creates nothing
+
+
+def test_a_pickled_writer_holds_no_descriptor_and_cannot_append(tmp_path):
+    """A buffer sent to a spawned worker: its lock descriptors' numbers would name unrelated
+    files there, so the copy carries none; it reads, and refuses to append."""
+    import pickle
+    path = tmp_path / "b.zarr"
+    buf = _make(path, 2)
+    copy = pickle.loads(pickle.dumps(buf))
+    assert copy._locks.writer_fd is None and copy._locks.commit_fd is None
+    assert copy.get_episode(1)["action"].tobytes() == _ep(1)["action"].tobytes()
+    with pytest.raises(ReplayBufferError, match="does not hold the writer lock.*a pickled copy"):
+        copy.add_episode(_ep(2), {"seed": 2})
+    copy.close()  # closes nothing of the original's
+    buf.add_episode(_ep(2), {"seed": 2})
+    buf.close()
+    _assert_episodes(path, 3)

@@ -16,6 +16,7 @@ releases when their holder dies, so a killed writer never leaves a buffer locked
 
 A forked child inherits the writer's lock file descriptors; it may not append through them
 (``ReplayBuffer.add_episode`` refuses), and closing its copy never unlocks the parent's lock.
+A pickled copy (a buffer sent to a spawned worker) carries no descriptor at all.
 """
 
 from __future__ import annotations
@@ -72,6 +73,11 @@ class WriterLocks:
         except BaseException:
             self._close_fds()
             raise
+
+    def __getstate__(self) -> dict:
+        """A pickled copy (a buffer sent to a worker process) holds no descriptor: its numbers
+        would name unrelated files there."""
+        return {**self.__dict__, "writer_fd": None, "commit_fd": None}
 
     @property
     def held(self) -> bool:

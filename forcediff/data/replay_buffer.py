@@ -625,8 +625,9 @@ class ReplayBuffer:
             raise ReplayBufferError(f"{self.path}: this ReplayBuffer was closed (its writer lock "
                                     f"released); ReplayBuffer.open(path, mode='a') to append again")
         if not self._locks.held:
-            raise ReplayBufferError(f"{self.path} was opened for appending by process "
-                                    f"{self._locks.pid}, not this one ({os.getpid()}, a fork): "
+            raise ReplayBufferError(f"{self.path}: this ReplayBuffer does not hold the writer "
+                                    f"lock (opened for appending by process {self._locks.pid}; "
+                                    f"this is process {os.getpid()}: a fork or a pickled copy); "
                                     f"open it here with ReplayBuffer.open(path, mode='a')")
 
     def add_episode(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any] | None = None) -> int:

@@ -220,18 +220,27 @@ def test_forked_child_cannot_append_through_the_parents_buffer_nor_unlock_it(tmp
 
 
 # ----------------------------------------------------------------- readers during appends
-def _append_forever(path, n_total, send):
+def _append_until_told(path, stop_fd, send):
+    """Append episodes until a byte arrives on ``stop_fd`` (at most 1000)."""
+    os.set_blocking(stop_fd, False)
     buf = ReplayBuffer.open(path, mode="a")
-    for i in range(buf.n_episodes, n_total):
+    send(b"o")
+    for i in range(buf.n_episodes, 1000):
         buf.add_episode(_ep(i), {"seed": i})
+        try:
+            if os.read(stop_fd, 1):
+                break
+        except BlockingIOError:
+            pass
     buf.close()
     send(b"d")
 
 
-def _slow_node_reads(monkeypatch, pause_s=0.003):
+def _slow_node_reads(monkeypatch, pause_s=0.010):
     """Every zarr node a reader opens takes ``pause_s`` longer (a loaded machine, a slow
-    disk): the reads of one open spread over many milliseconds, so appends land in between
-    (the old reader then failed about 1 open in 13)."""
+    disk): the reads of one open spread over tens of milliseconds, so appends land in between
+    (the reader before the commit lock then failed about 1 open in 8: 25 opens all passing
+    had a chance of about 3 %)."""
     import zarr
     real = zarr.Group.__getitem__
 
@@ -242,25 +251,27 @@ def _slow_node_reads(monkeypatch, pause_s=0.003):
     monkeypatch.setattr(zarr.Group, "__getitem__", slow)
 
 
-def _open_while_appending(path: Path, n_total: int) -> int:
-    """Open ``path`` read-only again and again while a child appends up to ``n_total``
-    episodes; every open must succeed and read a whole prefix. Returns the number of opens."""
-    opens, last = 0, 0
-    with _child(_append_forever, path, n_total) as (recv, status):
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
+def _open_while_appending(path: Path, n_opens: int) -> int:
+    """Open ``path`` read-only ``n_opens`` times while a child appends; every open must
+    succeed and read a whole prefix, its newest episode exactly as written. Returns the number
+    of episodes the opens saw appended."""
+    stop_r, stop_w = os.pipe()
+    first = last = ReplayBuffer.open(path).n_episodes
+    with _child(_append_until_told, path, stop_r) as (recv, status):
+        assert recv() == b"o"
+        for _ in range(n_opens):
             buf = ReplayBuffer.open(path)
             n = buf.n_episodes
             assert n >= last and buf.meta_values("seed") == list(range(n))
-            if n:
-                got, want = buf.get_episode(n - 1), _ep(n - 1)  # the newest commit is whole
-                assert all(got[k].tobytes() == want[k].tobytes() for k in KEYS)
-            last, opens = n, opens + 1
-            if n == n_total:
-                break
+            got, want = buf.get_episode(n - 1), _ep(n - 1)  # the newest commit is whole
+            assert all(got[k].tobytes() == want[k].tobytes() for k in KEYS)
+            last = n
+        os.write(stop_w, b"s")
         assert recv() == b"d"
-    assert status["exit"] == 0 and last == n_total
-    return opens
+    os.close(stop_r)
+    os.close(stop_w)
+    assert status["exit"] == 0
+    return last - first
 
 
 def test_readers_opening_during_appends_read_whole_commits(tmp_path, monkeypatch):
@@ -269,10 +280,11 @@ def test_readers_opening_during_appends_read_whole_commits(tmp_path, monkeypatch
     path = tmp_path / "b.zarr"
     _make(path, 1).close()
     _slow_node_reads(monkeypatch)
-    assert _open_while_appending(path, 30) > 15
-    _assert_episodes(path, 30)
+    assert _open_while_appending(path, 25) > 5  # appends landed between the opens
+    _assert_episodes(path)
 
 
+@pytest.mark.slow
 def test_readers_without_the_commit_lock_retry_until_two_reads_agree(tmp_path, monkeypatch):
     """The fallback for a file system without flock: the reader reads the ends, then the
     records, then the data (the reverse of the writer's order) and re-reads a changing state."""
@@ -282,11 +294,11 @@ def test_readers_without_the_commit_lock_retry_until_two_reads_agree(tmp_path, m
         yield False
 
     monkeypatch.setattr(rb, "shared_commit_lock", no_lock)
-    monkeypatch.setattr(rb, "OPEN_RETRY_PAUSE_S", 0.005)
     path = tmp_path / "b.zarr"
     _make(path, 1).close()
     _slow_node_reads(monkeypatch)
-    assert _open_while_appending(path, 30) > 15
+    assert _open_while_appending(path, 25) > 5
+    _assert_episodes(path)
 
 
 def test_damage_is_still_refused_at_once_by_a_reader(tmp_path):

@@ -6,9 +6,9 @@ whole commit: its episodes and records agree and the newest episode reads back e
 reader holds a shared commit lock while it reads the episode ends and records (the writer
 holds it exclusively for its two commit writes), reads them in the reverse of the writer's
 order, and, where it cannot take the lock (no lock file, a file system without ``flock``),
-re-reads until two reads agree. Each case opens the buffer again and again while a forked
-writer appends, with every zarr node read slowed by 3 ms (as on a loaded machine, where an
-append then lands inside most opens). *Data lost*: any open that failed — it used to report
+re-reads until two reads agree. Each case opens the buffer 30 times while a forked writer
+appends, with every zarr node read slowed by 10 ms (as on a loaded machine, where an append
+then lands inside many opens: the reader before the commit lock failed about 1 open in 8). *Data lost*: any open that failed — it used to report
 the append in flight as damage and advise restoring a healthy buffer from a copy (3 of 413
 opens under load) — or read a prefix that differs from what was written.
 """
@@ -16,6 +16,7 @@ opens under load) — or read a prefix that differs from what was written.
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 import tempfile
 import time
@@ -30,14 +31,20 @@ from forcediff.data import replay_buffer as rb  # noqa: E402
 from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError  # noqa: E402
 
 CLASS_NAME = "buffer readers during appends"
-N_APPENDS = 40
+N_OPENS = 30
 
 
-def _append(path, send):
+def _append_until_told(path, stop_fd, send):
+    os.set_blocking(stop_fd, False)
     buf = ReplayBuffer.open(path, mode="a")
-    for _ in range(N_APPENDS):
-        n = buf.n_episodes
+    send(b"o")
+    for n in range(buf.n_episodes, 2000):
         buf.add_episode(episode(n % len(LENGTHS)), {"seed": n, "outcome": "success"})
+        try:
+            if os.read(stop_fd, 1):
+                break
+        except BlockingIOError:
+            pass
     buf.close()
     send(b"d")
 
@@ -54,7 +61,7 @@ def _patched(obj, name, value):
 
 def _slow(real):
     def slow(self, key):
-        time.sleep(0.003)
+        time.sleep(0.010)
         return real(self, key)
     return slow
 
@@ -71,30 +78,32 @@ def _opens_during_appends(without_lock: bool):
             path = build(Path(tmp) / "b.zarr")
             if without_lock:
                 stack.enter_context(_patched(rb, "shared_commit_lock", no_lock))
-                stack.enter_context(_patched(rb, "OPEN_RETRY_PAUSE_S", 0.005))
             stack.enter_context(_patched(zarr.Group, "__getitem__", _slow(zarr.Group.__getitem__)))
-            total, opens, failed, wrong = len(LENGTHS) + N_APPENDS, 0, 0, 0
-            with child(_append, path):
-                n, deadline = 0, time.monotonic() + 120
-                while n < total and time.monotonic() < deadline:
+            failed = wrong = 0
+            n = first = len(LENGTHS)
+            stop_r, stop_w = os.pipe()
+            with child(_append_until_told, path, stop_r) as recv:
+                recv()
+                for _ in range(N_OPENS):
                     try:
                         buf = ReplayBuffer.open(path)
                     except ReplayBufferError:
                         failed += 1
                         continue
-                    opens, n = opens + 1, buf.n_episodes
-                    last = buf.get_episode(n - 1)
-                    want = episode((n - 1) % len(LENGTHS))
-                    wrong += (buf.meta_values("seed")[len(LENGTHS):] != list(range(len(LENGTHS), n))
+                    n = buf.n_episodes
+                    last, want = buf.get_episode(n - 1), episode((n - 1) % len(LENGTHS))
+                    wrong += (buf.meta_values("seed")[first:] != list(range(first, n))
                               or any(last[k].tobytes() != want[k].tobytes() for k in KEYS))
-            return "fine" if failed == 0 and wrong == 0 and n == total and opens > 10 else "lost"
+                os.write(stop_w, b"s")
+                recv()
+            os.close(stop_r)
+            os.close(stop_w)
+            return "fine" if failed == 0 and wrong == 0 and n > first else "lost"
     return run
 
 
 def cases():
     return [
-        (f"opens while a process appends {N_APPENDS} episodes (commit lock)",
-         _opens_during_appends(False)),
-        (f"opens while a process appends {N_APPENDS} episodes (no lock: re-read)",
-         _opens_during_appends(True)),
+        (f"{N_OPENS} opens while a process appends (commit lock)", _opens_during_appends(False)),
+        (f"{N_OPENS} opens while a process appends (no lock: re-read)", _opens_during_appends(True)),
     ]

@@ -132,9 +132,11 @@ def _raise_at(monkeypatch, k: int, code: int = errno.ENOSPC) -> None:
     monkeypatch.setattr(zlocal, "_put", put)
 
 
-def test_disk_full_at_every_file_write_of_an_append(tmp_path, monkeypatch):
-    """ENOSPC before each file an append writes (chunks, array zarr.json, records, ends): one
-    error, the committed episodes intact, and the same writer appends once space is back."""
+@pytest.mark.parametrize("every", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_disk_full_at_every_file_write_of_an_append(tmp_path, monkeypatch, every):
+    """ENOSPC before each file an append writes (chunks, array zarr.json, records, ends; by
+    default the first two, a data chunk, the records and the ends' two): one error, the
+    committed episodes intact, and the same writer appends once space is back."""
     base = tmp_path / "base.zarr"
     small = ("wrench", "tcp_pose", "action")
     b = ReplayBuffer.create(base, keys=small, chunk_steps={k: 16 for k in small})
@@ -148,7 +150,9 @@ def test_disk_full_at_every_file_write_of_an_append(tmp_path, monkeypatch):
         buf.add_episode(eps[1], {"seed": 1})
     monkeypatch.undo()
     assert len(writes) >= 2 * len(small) + 3
-    cases = [(k, errno.ENOSPC) for k in range(1, len(writes) + 1)] + [(len(writes), errno.EROFS)]
+    n = len(writes)
+    picked = range(1, n + 1) if every else (1, 2, n - 4, n - 2, n - 1, n)
+    cases = [(k, errno.ENOSPC) for k in picked] + [(n, errno.EROFS)]
     for k, code in cases:
         path = tmp_path / f"full{k}-{code}.zarr"
         shutil.copytree(base, path)

@@ -138,27 +138,28 @@ and the line has no source of overpressure."""
 TCP_POSITION_RANGE_M: float = 2.0
 """|x|, |y|, |z| of a possible TCP position in the cabinet frame, m (the arm reaches < 1 m)."""
 
+QUAT_NORM_TOLERANCE: float = 1e-3
+"""Largest |‖q‖ − 1| of a quaternion that counts as a unit quaternion: float32 rounding of a
+unit quaternion is ~1e-7, so anything beyond 1e-3 was never normalised (or is not a
+rotation, e.g. all zeros). A quaternion component's possible range is ±(1 + this)."""
+
 VALUE_RANGES: dict[str, tuple[np.ndarray, np.ndarray]] = {
     "wrench": (-np.r_[[WRENCH_FORCE_RANGE_N] * 3, [WRENCH_TORQUE_RANGE_NM] * 3],
                np.r_[[WRENCH_FORCE_RANGE_N] * 3, [WRENCH_TORQUE_RANGE_NM] * 3]),
     "tactile": (np.full(3, -TACTILE_RANGE_N), np.full(3, TACTILE_RANGE_N)),
     "pressure": (np.array([PRESSURE_RANGE_KPA[0]]), np.array([PRESSURE_RANGE_KPA[1]])),
-    "tcp_pose": (np.r_[[-TCP_POSITION_RANGE_M] * 3, [-1.0 - 1e-3] * 4],
-                 np.r_[[TCP_POSITION_RANGE_M] * 3, [1.0 + 1e-3] * 4]),
+    "tcp_pose": (np.r_[[-TCP_POSITION_RANGE_M] * 3, [-1.0 - QUAT_NORM_TOLERANCE] * 4],
+                 np.r_[[TCP_POSITION_RANGE_M] * 3, [1.0 + QUAT_NORM_TOLERANCE] * 4]),
 }
 """key -> (low, high) per component of the last axis: the physically possible readings.
 Camera bytes are always possible; actions are checked by the environments when executed, and
 by :func:`episode_value_problem` when recorded."""
 ACTION_RANGES: tuple[np.ndarray, np.ndarray] = (
-    np.r_[[-TCP_POSITION_RANGE_M] * 3, [-1.0 - 1e-3] * 4, [0.0]],
-    np.r_[[TCP_POSITION_RANGE_M] * 3, [1.0 + 1e-3] * 4, [1.0]])
+    np.r_[[-TCP_POSITION_RANGE_M] * 3, [-1.0 - QUAT_NORM_TOLERANCE] * 4, [0.0]],
+    np.r_[[TCP_POSITION_RANGE_M] * 3, [1.0 + QUAT_NORM_TOLERANCE] * 4, [1.0]])
 """(low, high) per component of a recordable action: a TCP position target within
 :data:`TCP_POSITION_RANGE_M`, quaternion components, and the suction command in [0, 1]
 (binary by convention; > 0.5 is on)."""
-QUAT_NORM_TOLERANCE: float = 1e-3
-"""Largest |‖q‖ − 1| of a quaternion that counts as a unit quaternion: float32 rounding of a
-unit quaternion is ~1e-7, so anything beyond 1e-3 was never normalised (or is not a
-rotation, e.g. all zeros); the same bound as the ±1.001 component range above."""
 QUAT_SLICES: dict[str, slice] = {"tcp_pose": POSE_QUAT, ACTION_KEY: ACTION_QUAT}
 """key -> the slice of the last axis that holds the key's quaternion (x, y, z, w)."""
 SENSOR_KEYS: tuple[str, ...] = ("wrench", "tactile", "pressure")

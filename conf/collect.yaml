@@ -1,6 +1,6 @@
 # python experiments/collect_sim_demos.py n_demos=100 out=data/sim_demos.zarr
 defaults:
-  - agent: expert
+  - agent: operator
   - env: sim
   - _self_
   - override hydra/job_logging: forcediff   # conf/hydra/job_logging/forcediff.yaml
@@ -18,13 +18,14 @@ hydra:
   help:
     app_name: forcediff-collect (python experiments/collect_sim_demos.py)
     template: |-
-      Collect simulated demonstrations with the scripted expert into a replay buffer
+      Collect simulated demonstrations into a replay buffer; only successful attempts are kept
       (resumable: running it again tops the buffer up to n_demos).
 
         python experiments/collect_sim_demos.py n_demos=100 [out=PATH] [key=value ...]  (or: forcediff-collect ...)
 
       Config groups (group=option):
-        agent   expert (the scripted expert, conf/agent/expert.yaml)
+        agent   operator (default: sees only the observations, conf/agent/operator.yaml),
+                oracle (the scripted expert with the simulator's state, conf/agent/oracle.yaml)
         env     sim (the MuJoCo cabinet, conf/env/sim.yaml)
 
       Keys (conf/collect.yaml):

@@ -1,7 +1,7 @@
 """Collect simulated demonstrations into a replay buffer.
 
     python experiments/collect_sim_demos.py n_demos=100 out=data/sim_demos.zarr
-    python experiments/collect_sim_demos.py n_demos=10 workers=1 agent=expert
+    python experiments/collect_sim_demos.py n_demos=10 workers=1 agent=oracle   # the scripted expert
 
 Resumable: re-running tops the buffer up to ``n_demos`` (seeds already recorded or
 discarded are skipped). Ctrl-C leaves a consistent buffer. Installed as ``forcediff-collect``;

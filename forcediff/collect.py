@@ -33,6 +33,8 @@ ATTEMPTS_LOG = "collection_attempts.jsonl"
 DATA_ROOT = Path("data")
 
 DEFAULT_AGENT: dict[str, Any] = {"_target_": "forcediff.sim.expert.ScriptedExpert"}
+"""The library's default demonstrator when no agent spec is given (the oracle). The configs
+choose the operator (``conf/agent/operator.yaml``; ``scale=desk``, ``scale=paper``)."""
 
 
 _LOG = logging.getLogger("forcediff.collect")
@@ -59,9 +61,13 @@ class CollectionReport:
     interrupted: bool = False
 
     def summary(self) -> str:
+        """One line: demonstrations kept, attempts, successes per attempt, discard reasons."""
         by = ", ".join(f"{k}: {v}" for k, v in sorted(self.discarded_by_outcome.items())) or "none"
+        judged = self.added + self.discarded
+        rate = f"{100.0 * self.added / judged:.0f} %" if judged else "-"
         return (f"{self.path}: +{self.added} demonstrations ({self.n_demos} wanted), "
-                f"{self.discarded} discarded ({by}), {self.attempts} attempts, "
+                f"{self.attempts} attempts, {self.added} successes ({rate} of the judged attempts), "
+                f"{self.discarded} discarded ({by}), "
                 f"{self.wall_time:.0f} s" + (" [interrupted]" if self.interrupted else ""))
 
 
@@ -101,6 +107,13 @@ def _run_seed(seed: int):
 
 
 # ----------------------------------------------------------------------------- writer side
+def discard_reason(result) -> str:
+    """Why an attempt is not kept: its outcome, with the limit that fired for excessive force
+    (``excessive_force:net``, ``excessive_force:peak``)."""
+    reason = result.outcome.value
+    return f"{reason}:{result.limit}" if result.outcome == Outcome.EXCESSIVE_FORCE and result.limit else reason
+
+
 def _read_attempts(path: Path) -> list[dict]:
     log = path / ATTEMPTS_LOG
     if not log.exists():
@@ -197,12 +210,14 @@ def _top_up(buffer, report: CollectionReport, env: dict, agent: dict, workers, m
             bar.update(1)
         elif not kept:
             report.discarded += 1
-            key = result.outcome.value
+            key = discard_reason(result)
             report.discarded_by_outcome[key] = report.discarded_by_outcome.get(key, 0) + 1
         else:
             return  # an extra success beyond the target: not logged, free for a later run
         _log_attempt(path, {"seed": result.seed, "outcome": result.outcome.value, "kept": kept,
-                            "steps": result.n_steps, "wall_time": round(result.wall_time, 3),
+                            "reason": None if kept else discard_reason(result),
+                            "steps": result.n_steps, "sim_time": round(result.sim_time, 2),
+                            "wall_time": round(result.wall_time, 3),
                             "agent": result.meta.get("agent")})
         bar.set_postfix(ok=report.added, discarded=report.discarded, attempts=report.attempts)
 

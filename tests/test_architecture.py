@@ -21,11 +21,13 @@ FORBIDDEN: dict[str, tuple[str, ...]] = {
     "analysis": ("model", "sim", "hardware", "workspace", "sessions"),
     "rollout": ("sim", "hardware", "workspace", "sessions"),
     "workspace": ("hardware", "sessions"),
+    "operator": ("sim", "hardware", "workspace", "sessions"),
 }
 """room -> rooms it must not import (``*``: nothing of the package but itself)."""
 
 ALLOWED: dict[str, tuple[str, ...]] = {
     "hardware": ("schema", "tactile", "safety", "task", "handoff"),
+    "operator": ("schema", "tactile", "safety", "task"),
 }
 """room -> the only other rooms it may import (a backend: drivers over the shared contract)."""
 
@@ -94,6 +96,20 @@ def test_parser_sees_lazy_relative_and_importlib_imports():
                    "forcediff.hardware.flexiv"]
     assert [room(n) for n in got] == ["sim", "workspace", "analysis", "hardware"]
     assert room("forcediff.__version__") == "forcediff" and room("forcediff.safety.Outcome") == "safety"
+
+
+def test_operator_reaches_no_simulator_state():
+    """The operator demonstrator decides from observations only: none of its modules imports
+    MuJoCo (or any other physics handle), lazily or not."""
+    bad = []
+    for path in sorted((PACKAGE / "operator").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            bad += [f"{path.name}:{node.lineno} imports {n}" for n in names
+                    if n.split(".")[0] in ("mujoco", "gymnasium", "dm_control")]
+    assert (PACKAGE / "operator" / "agent.py").exists()
+    assert not bad, "\n".join(bad)
 
 
 def test_rules_name_existing_rooms():

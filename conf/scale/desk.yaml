@@ -10,14 +10,14 @@ task:
   # Departure 1, scene density: 16-20 obstacles per shelf instead of the paper's 25-28, so
   # that demonstrations are short enough to collect (and episodes to evaluate) on 2 cores.
   # Demonstrations, learning curve and evaluation all use this density.
-  dataset_path: data/${task.name}_desk_k1000_dart_lift_return/demos.zarr
+  dataset_path: data/${task.name}_desk_operator/demos.zarr
   env:
     n_obstacles: [16, 20]
     # Departure 7, arm stiffness: the simulated arm's Cartesian TCP stiffness is 1000 N/m
     # (damping 87 N s/m, the default damping ratio) instead of the simulator's default 3000 N/m
     # (the paper does not fix it). At 3000 N/m ~9 mm of command lead against a blocked object
     # already exceeds the 26 N limit, and a learned policy's in-contact command error is ~11 mm;
-    # at 1000 N/m the same error costs ~11 N. The expert succeeds as often (110 of 114 attempts).
+    # at 1000 N/m the same error costs ~11 N. The oracle succeeds as often (110 of 114 attempts).
     physics: {kp_lin: 1000.0, damping_lin: 87.0}
   # Departure 8, perturbed demonstrations: 40 % of the expert's chunks are executed with a
   # random horizontal offset (sigma 8 mm, at most 16 mm, ramped over the chunk) while the
@@ -30,18 +30,16 @@ task:
   # where no demonstration had been.
   collect_perturbation: {p_chunk: 0.4, sigma: 0.008, max_offset: 0.016, p_overshoot: 0.5,
                          overshoot_min: 0.05, overshoot_max: 0.10}
-  # Departure 10, what the expert demonstrates: it never carries an obstacle (none is pulled
-  # out; one sealed by accident is let go where it is) and at home it lifts the retrieved
-  # target steadily by 1.5 cm over 1.6 s, then releases it; the lift starts once the TCP is
-  # within 1 cm of home (inside the 3 cm tolerance it first closes in on home itself: policies
-  # stopped 3-4 cm from home and lifted there). With obstacles carried to drop
-  # slots beside home and a release at the first step within 3 cm of home, the desk policies
-  # that retrieved the target carried it on past home to the workspace edge; with a still
-  # 1.6 s dwell they stopped at home and never released (a still dwell looks the same at its
-  # first step and its last; the lift's height says when to let go).
+  # Departure 10, the demonstrator: the operator (forcediff/operator/agent.py), which decides
+  # only from the policy's observations, the excessive-force image and fixed task knowledge,
+  # as the paper's teleoperator did (docs/expert.md); the oracle (agent=oracle, the scripted
+  # expert with the simulator's state and lookahead) demonstrated the earlier desk studies,
+  # whose policies could not learn its decisions (docs/desk_scale.md). At home it lifts the
+  # retrieved target steadily by 1.5 cm over 1.6 s, then releases it (the lift starts once the
+  # TCP is within 1 cm of home): a still dwell looks the same at its first step and its last,
+  # so a cloned policy cannot tell from its observations when to let go; the height can.
   agent:
-    max_extract: 0
-    release_sealed: true
+    _target_: forcediff.operator.agent.OperatorAgent
     home_dwell_s: 1.6
     home_lift_m: 0.015
     home_settle_m: 0.01

@@ -1,0 +1,311 @@
+"""``OperatorAgent``: the demonstrator that sees only the operator's screen.
+
+The paper's demonstrator had no external view of the scene: they saw the eye-in-hand camera,
+the two tactile images, the suction pressure and the excessive-force image, and knew the task
+(cabinet, home pose, speed limits). This agent decides from exactly that: the observation
+history the rollout loop gives every agent (``camera``, ``tactile``, ``wrench``, ``tcp_pose``,
+``pressure``) plus :mod:`forcediff.operator.knowledge`. It never reads ``info`` (no privileged
+state), holds no environment and simulates nothing ahead, so it runs as well on a recorded
+observation stream as live (``tests/test_operator.py`` replays one).
+
+The paper's criteria, one named rule each (checked in this order every chunk, 0.4 s):
+
+* ``carry`` — the pressure says sealed and the red target fills the view: pull it straight
+  out of the shelf, carry it home, close in on home, lift 1.5 cm over 1.6 s, release.
+* ``let_go`` — sealed while the red does not fill the view (an obstacle): suction off, back off.
+* ``react`` — a portion of the excessive-force image warned (beyond 80 % of its threshold)
+  during the last chunk: move away from the side that warns (left skin → right, right skin →
+  left) and back; the net-force portion alone → back off and sidestep. The reaction is the
+  next chunk, within 0.4 s of the warning (inside the paper's 0.8 s window).
+* ``reenter`` — no 1 cm of progress toward the target for ``stall_s`` seconds: retract to the
+  opening and re-enter in the next lane around where the target was last seen.
+* ``acquire`` — the target is visible, near (wide in the image) and roughly centred: suction
+  on, centre it and advance slowly until the pressure says sealed.
+* ``steer`` / ``search`` — advance toward the target's estimated position (visible: from its
+  bearing and the back row's known depth; never seen yet: the initial direction, +y for even
+  seeds and −y for odd ones), turning the camera toward it, with a sideways snaking offset that
+  alternates every chunk to push obstacles aside.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping
+
+import numpy as np
+
+from forcediff.operator.knowledge import (
+    CAMERA_BEHIND_TCP,
+    MAX_SPEED_OUTSIDE,
+    MAX_SPEED_SHELF,
+    MAX_YAW,
+    SHELF_WIDTH,
+    TARGET_LANES,
+    TARGET_ROW_X,
+    TARGET_WIDTH,
+)
+from forcediff.operator.motion import limit_step, ramp, rotate
+from forcediff.operator.perception import ForcePortions, TargetView, force_portions, see_target
+from forcediff.schema import CONTROL_DT, GRASP_PRESSURE_KPA, POSE_POS, POSE_QUAT, quat_to_yaw
+from forcediff.task import HOME_POSE
+
+OPERATOR_VERSION = "0.1"
+CHUNK: int = 4
+"""Actions per chunk (0.4 s): the operator looks at its screen this often."""
+TARGET_FACE_X: float = TARGET_ROW_X - TARGET_WIDTH / 2
+"""Depth of the target's front face when it stands where the task puts it, m."""
+ENTRY_X: float = -0.03
+"""TCP depth at which the operator lines up before entering the shelf, m."""
+WALL_MARGIN: float = 0.03
+"""The TCP stays this far from a side wall inside the shelf, m."""
+HELD_FILL: float = 0.7
+"""A sealed cup holds the target only while red fills at least this fraction of the view."""
+ACQUIRE_DEPTH: float = 0.09
+"""Acquisition starts this close (m, along x) to where the target's face stands."""
+ALIGNED_BEARING: float = 0.04
+"""The red region counts as centred on the cup's line within this bearing, rad."""
+RULES: tuple[str, ...] = ("carry", "let_go", "react", "reenter", "acquire", "steer", "search")
+"""The operator's rules in the order they are checked."""
+
+
+class OperatorAgent:
+    """The rollout :class:`~forcediff.rollout.Agent` of the operator (see the module docstring).
+
+    Args:
+        stall_s: seconds without 1 cm of progress before re-entering elsewhere.
+        snake_m: sideways amplitude of the snaking push, m.
+        home_dwell_s: seconds held at home with the target before the release.
+        home_lift_m: height gained steadily over the dwell, m (the release happens up there).
+        home_settle_m: the dwell starts once the TCP is this close to home, m.
+        env: ignored (drivers build every agent with ``env=``); never stored or read.
+    """
+
+    name = "operator"
+    version = OPERATOR_VERSION
+    n_obs_steps = CHUNK
+
+    def __init__(self, stall_s: float = 6.0, snake_m: float = 0.008, home_dwell_s: float = 1.6,
+                 home_lift_m: float = 0.015, home_settle_m: float = 0.01, env: Any = None):
+        del env
+        for key, v in (("stall_s", stall_s), ("home_dwell_s", home_dwell_s)):
+            if not float(v) > 0:
+                raise ValueError(f"OperatorAgent {key} must be > 0 s, got {v}")
+        for key, v in (("snake_m", snake_m), ("home_lift_m", home_lift_m), ("home_settle_m", home_settle_m)):
+            if not 0 <= float(v) <= 0.05:
+                raise ValueError(f"OperatorAgent {key} must be in [0, 0.05] m, got {v}")
+        self.stall_s, self.snake_m = float(stall_s), float(snake_m)
+        self.home_dwell_s, self.home_lift_m = float(home_dwell_s), float(home_lift_m)
+        self.home_settle_m = float(home_settle_m)
+        self.reset(None)
+
+    def reset(self, seed: int | None) -> None:
+        """A new episode: the initial direction comes from the seed's parity."""
+        self.side = 1.0 if seed is None or int(seed) % 2 == 0 else -1.0
+        self.t = 0.0                      # episode time at the current observation, s
+        self.target_y: float | None = None  # where the target was last seen, m
+        self.lane = 0                     # re-entries so far
+        self.best_x = -math.inf
+        self.progress_t = 0.0
+        self.phase = "enter"
+        self.snake = 1.0
+        self.carry_stage = "pull"
+        self.dwell_steps = 0
+        self.released = False
+        self.log: list[str] = []          # the rule that made each chunk
+
+    # ------------------------------------------------------------------ what the operator sees
+    def _look(self, obs: Mapping[str, np.ndarray]) -> dict:
+        latest = {k: np.asarray(v)[-1] for k, v in obs.items()}
+        portions = [force_portions(t, w) for t, w in zip(obs["tactile"], obs["wrench"])]
+        worst = ForcePortions(max(p.left for p in portions), max(p.centre for p in portions),
+                              max(p.right for p in portions))
+        pose = latest["tcp_pose"]
+        return {"xy": np.asarray(pose[POSE_POS][:2], dtype=np.float64),
+                "yaw": float(quat_to_yaw(pose[POSE_QUAT])),
+                "view": see_target(latest["camera"]), "forces": worst,
+                "sealed": float(np.asarray(latest["pressure"]).reshape(-1)[0]) < GRASP_PRESSURE_KPA}
+
+    def _update_target(self, s: dict) -> None:
+        """Where the target stands (y, m), from its bearing and the back row's depth."""
+        v: TargetView = s["view"]
+        if not v.visible or v.touches_left and v.touches_right:
+            return
+        cam = s["xy"] - CAMERA_BEHIND_TCP * np.array([math.cos(s["yaw"]), math.sin(s["yaw"])])
+        depth = max(TARGET_FACE_X - cam[0], 0.02)
+        y = cam[1] + depth * math.tan(s["yaw"] + v.bearing)
+        y = float(np.clip(y, TARGET_LANES[2] - 0.04, TARGET_LANES[0] + 0.04))
+        self.target_y = y if self.target_y is None else 0.5 * (self.target_y + y)
+
+    # ------------------------------------------------------------------ the loop's interface
+    def act(self, obs_history: Mapping[str, np.ndarray], info: Mapping[str, Any] | None = None) -> np.ndarray:
+        """The next chunk (CHUNK, 8) from the observation history alone (``info`` unused)."""
+        s = self._look(obs_history)
+        if self.t == 0.0 and self.phase == "enter":
+            self._update_target(s)
+        rule, chunk = self._decide(s)
+        self.log.append(rule)
+        self.t += CHUNK * CONTROL_DT
+        return chunk
+
+    def _decide(self, s: dict) -> tuple[str, np.ndarray]:
+        if self.phase == "carry" or (s["sealed"] and s["view"].fill > HELD_FILL and not self.released):
+            return "carry", self._carry(s)
+        if self.released:
+            return "carry", self._hold(s, suction=False)
+        if s["sealed"]:
+            return "let_go", self._back_off(s, 0.02, 0.0, suction=False)
+        if s["forces"].any_warning:
+            return "react", self._react(s)
+        self._update_target(s)
+        self._track_progress(s)
+        if self.phase == "reenter" or self.t - self.progress_t > self.stall_s:
+            return "reenter", self._reenter(s)
+        v = s["view"]
+        near = TARGET_FACE_X - float(s["xy"][0]) < ACQUIRE_DEPTH
+        if v.visible and near and v.fill > 0.04 and abs(v.bearing) < 0.35:
+            return "acquire", self._acquire(s)
+        return ("steer" if self.target_y is not None else "search"), self._advance(s)
+
+    # ------------------------------------------------------------------ rules
+    def _aim_y(self) -> float:
+        """The y the operator heads for: where the target was seen, else the initial side."""
+        if self.target_y is not None:
+            return self.target_y
+        return TARGET_LANES[0] if self.side > 0 else TARGET_LANES[2]
+
+    def _lane_y(self) -> float:
+        """The y of the current entry: the aim first, then alternately beside it."""
+        offsets = (0.0, 0.035, -0.035, 0.07, -0.07)
+        y = self._aim_y() + self.side * offsets[self.lane % len(offsets)]
+        return float(np.clip(y, -SHELF_WIDTH / 2 + WALL_MARGIN, SHELF_WIDTH / 2 - WALL_MARGIN))
+
+    def _track_progress(self, s: dict) -> None:
+        x = float(s["xy"][0])
+        if x < ENTRY_X + 0.01 or x > self.best_x + 0.01:
+            self.best_x = max(self.best_x, x) if x >= ENTRY_X + 0.01 else -math.inf
+            self.progress_t = self.t
+
+    def _step_len(self, s: dict, free: float) -> float:
+        """How far the next chunk advances, m: less the harder the last chunk pushed."""
+        f = s["forces"]
+        load = max(f.centre, f.left, f.right)
+        return free if load < 0.3 else 0.5 * free if load < 0.55 else 0.2 * free
+
+    def _advance(self, s: dict) -> np.ndarray:
+        """``steer`` / ``search``: toward the aim through the current lane, snaking."""
+        xy, yaw = s["xy"], s["yaw"]
+        aim = np.array([TARGET_FACE_X, self._aim_y()])
+        if xy[0] < ENTRY_X:                        # outside: line up with the lane
+            goal = np.array([ENTRY_X + 0.01, self._lane_y()])
+            step = limit_step(goal - xy, MAX_SPEED_OUTSIDE * CHUNK * CONTROL_DT)
+            yaw1 = self._turn(yaw, self._heading_yaw(goal, aim), 0.15)
+            return ramp(xy, xy + step, yaw, yaw1, HOME_POSE[2], HOME_POSE[2], False, CHUNK)
+        heading = aim - xy
+        dist = float(np.linalg.norm(heading))
+        unit = heading / max(dist, 1e-6)
+        step = unit * min(self._step_len(s, MAX_SPEED_SHELF * CHUNK * CONTROL_DT), max(dist, 0.005))
+        self.snake = -self.snake
+        perp = np.array([-unit[1], unit[0]]) * self.snake * self.snake_m
+        end = xy + step + perp
+        end[1] = np.clip(end[1], -SHELF_WIDTH / 2 + WALL_MARGIN, SHELF_WIDTH / 2 - WALL_MARGIN)
+        yaw1 = self._turn(yaw, self._heading_yaw(xy, aim), 0.06)
+        return ramp(xy, end, yaw, yaw1, HOME_POSE[2], HOME_POSE[2], False, CHUNK)
+
+    @staticmethod
+    def _heading_yaw(frm, to) -> float:
+        d = np.asarray(to) - np.asarray(frm)
+        return float(np.clip(math.atan2(d[1], max(d[0], 0.05)), -MAX_YAW, MAX_YAW))
+
+    @staticmethod
+    def _turn(yaw: float, goal: float, max_step: float) -> float:
+        return yaw + float(np.clip(goal - yaw, -max_step, max_step))
+
+    def _react(self, s: dict) -> np.ndarray:
+        """``react``: away from the side whose portion warns, and back; net force alone: back
+        off and sidestep to the snaking side."""
+        f: ForcePortions = s["forces"]
+        if f.warn_left and not f.warn_right:
+            back, side = 0.015, -0.015
+        elif f.warn_right and not f.warn_left:
+            back, side = 0.015, 0.015
+        else:
+            back, side = 0.02, 0.01 * self.snake if not (f.warn_left and f.warn_right) else 0.0
+        return self._back_off(s, back, side, suction=self.phase == "acquire")
+
+    def _back_off(self, s: dict, back: float, side: float, suction: bool) -> np.ndarray:
+        """Move ``back`` m along the end-effector's axis and ``side`` m to its left."""
+        xy, yaw = s["xy"], s["yaw"]
+        end = xy + rotate((-back, side), yaw)
+        end[1] = np.clip(end[1], -SHELF_WIDTH / 2 + WALL_MARGIN, SHELF_WIDTH / 2 - WALL_MARGIN)
+        return ramp(xy, end, yaw, yaw, HOME_POSE[2], HOME_POSE[2], suction, CHUNK)
+
+    def _reenter(self, s: dict) -> np.ndarray:
+        """``reenter``: back out along the end-effector's axis to the opening, then the next lane."""
+        xy, yaw = s["xy"], s["yaw"]
+        if self.phase != "reenter":
+            self.phase = "reenter"
+        if xy[0] <= ENTRY_X + 0.005:
+            self.phase, self.lane = "enter", self.lane + 1
+            self.best_x, self.progress_t = -math.inf, self.t
+            return self._advance(s)
+        back = min(MAX_SPEED_OUTSIDE * CHUNK * CONTROL_DT, (xy[0] - ENTRY_X) / max(math.cos(yaw), 0.5))
+        end = xy + rotate((-back, 0.0), yaw)
+        return ramp(xy, end, yaw, yaw, HOME_POSE[2], HOME_POSE[2], False, CHUNK)
+
+    def _acquire(self, s: dict) -> np.ndarray:
+        """``acquire``: suction on; centre the red region on the cup's line (sideways, backing
+        off 1 cm when pressing off-centre), then advance slowly until the pressure says sealed."""
+        self.phase = "acquire"
+        xy, yaw, v = s["xy"], s["yaw"], s["view"]
+        to_axis = min(v.range_m, 0.3) + CAMERA_BEHIND_TCP + TARGET_WIDTH / 2
+        centred = v.touches_left and v.touches_right or abs(v.bearing) < ALIGNED_BEARING
+        lateral = 0.0 if v.touches_left and v.touches_right else to_axis * math.tan(v.bearing)
+        lateral = float(np.clip(lateral, -0.01, 0.01))
+        pressing = s["forces"].centre > 0.2
+        fwd = self._step_len(s, 0.01) if centred else (-0.01 if pressing else 0.0)
+        end = xy + rotate((fwd, lateral), yaw)
+        yaw1 = self._turn(yaw, float(np.clip(yaw, -0.25, 0.25)), 0.04)
+        return ramp(xy, end, yaw, yaw1, HOME_POSE[2], HOME_POSE[2], True, CHUNK)
+
+    def _carry(self, s: dict) -> np.ndarray:
+        """``carry``: pull the sealed target out, carry it home, dwell lifting, release."""
+        xy, yaw = s["xy"], s["yaw"]
+        if self.phase != "carry":
+            self.phase, self.carry_stage = "carry", "pull"
+        if self.released:
+            return self._hold(s, suction=False)
+        if not s["sealed"] or s["view"].fill < HELD_FILL:   # lost it, or it is not the target
+            self.phase, self.best_x, self.progress_t = "enter", -math.inf, self.t
+            return self._back_off(s, 0.02, 0.0, suction=False)
+        z = HOME_POSE[2]
+        if self.carry_stage == "pull":
+            if xy[0] < ENTRY_X - 0.02:
+                self.carry_stage = "home"
+            back = 0.016 if not s["forces"].any_warning else 0.004
+            end = xy + np.array([-back, 0.0])
+            return ramp(xy, end, yaw, self._turn(yaw, 0.0, 0.03), z, z, True, CHUNK)
+        if self.carry_stage == "home":
+            d = HOME_POSE[:2] - xy
+            if float(np.linalg.norm(d)) <= self.home_settle_m:
+                self.carry_stage, self.dwell_steps = "dwell", 0
+            else:
+                step = limit_step(d, MAX_SPEED_OUTSIDE * CHUNK * CONTROL_DT)
+                return ramp(xy, xy + step, yaw, self._turn(yaw, 0.0, 0.1), z, z, True, CHUNK)
+        return self._dwell(s)
+
+    def _dwell(self, s: dict) -> np.ndarray:
+        """Hold the target at home, lifting steadily, then release it up there."""
+        n_dwell = int(round(self.home_dwell_s / CONTROL_DT))
+        home = HOME_POSE[:2]
+        z0 = HOME_POSE[2] + self.home_lift_m * self.dwell_steps / n_dwell
+        if self.dwell_steps >= n_dwell:
+            self.released = True
+            return self._hold(s, suction=False)
+        n = min(CHUNK, n_dwell - self.dwell_steps)
+        self.dwell_steps += n
+        z1 = HOME_POSE[2] + self.home_lift_m * self.dwell_steps / n_dwell
+        return ramp(home, home, 0.0, 0.0, z0 + (z1 - z0) / n, z1, True, n)[:n] if n else self._hold(s, True)
+
+    def _hold(self, s: dict, suction: bool) -> np.ndarray:
+        z = HOME_POSE[2] + self.home_lift_m
+        return ramp(HOME_POSE[:2], HOME_POSE[:2], 0.0, 0.0, z, z, suction, CHUNK)

@@ -58,8 +58,17 @@ ENTRY_X: float = -0.03
 """TCP depth at which the operator lines up before entering the shelf, m."""
 WALL_MARGIN: float = 0.03
 """The TCP stays this far from a side wall inside the shelf, m."""
+HELD_AHEAD: float = 0.6
+"""A sealed cup holds the target only while red fills at least this fraction of the view
+straight in front of the cup (:data:`~forcediff.operator.perception.CUP_PATCH`)."""
 HELD_FILL: float = 0.7
-"""A sealed cup holds the target only while red fills at least this fraction of the view."""
+"""Red filling this fraction of the whole view means the cup is at the target's face."""
+CLEAR_AHEAD: float = 0.5
+"""The cup's line of approach counts as clear (red straight ahead) above this red fraction."""
+CENTRING_GAIN: float = 0.6
+"""Fraction of the seen offset of the target's centre corrected per chunk while acquiring."""
+SWEEP_M: float = 0.015
+"""Sideways sweep while acquiring against an obstacle in front of the target, m."""
 ACQUIRE_DEPTH: float = 0.09
 """Acquisition starts this close (m, along x) to where the target's face stands."""
 ALIGNED_BEARING: float = 0.04
@@ -148,7 +157,7 @@ class OperatorAgent:
         return chunk
 
     def _decide(self, s: dict) -> tuple[str, np.ndarray]:
-        if self.phase == "carry" or (s["sealed"] and s["view"].fill > HELD_FILL and not self.released):
+        if self.phase == "carry" or (s["sealed"] and s["view"].ahead > HELD_AHEAD and not self.released):
             return "carry", self._carry(s)
         if self.released:
             return "carry", self._hold(s, suction=False)
@@ -168,15 +177,20 @@ class OperatorAgent:
 
     # ------------------------------------------------------------------ rules
     def _aim_y(self) -> float:
-        """The y the operator heads for: where the target was seen, else the initial side."""
+        """The y the operator heads for: where the target was seen, else the current lane's
+        column (the initial side first)."""
         if self.target_y is not None:
             return self.target_y
-        return TARGET_LANES[0] if self.side > 0 else TARGET_LANES[2]
+        return self.side * TARGET_LANES[0] * (1, 0, -1)[self.lane % 3]
 
     def _lane_y(self) -> float:
-        """The y of the current entry: the aim first, then alternately beside it."""
-        offsets = (0.0, 0.035, -0.035, 0.07, -0.07)
-        y = self._aim_y() + self.side * offsets[self.lane % len(offsets)]
+        """The y of the current entry: never seen yet, the target's three possible columns
+        from the initial side on; seen, its estimated y first, then alternately beside it."""
+        if self.target_y is None:
+            y = self.side * TARGET_LANES[0] * (1, 0, -1)[self.lane % 3]
+        else:
+            offsets = (0.0, 0.035, -0.035, 0.07, -0.07)
+            y = self._aim_y() + self.side * offsets[self.lane % len(offsets)]
         return float(np.clip(y, -SHELF_WIDTH / 2 + WALL_MARGIN, SHELF_WIDTH / 2 - WALL_MARGIN))
 
     def _track_progress(self, s: dict) -> None:
@@ -253,19 +267,27 @@ class OperatorAgent:
         return ramp(xy, end, yaw, yaw, HOME_POSE[2], HOME_POSE[2], False, CHUNK)
 
     def _acquire(self, s: dict) -> np.ndarray:
-        """``acquire``: suction on; centre the red region on the cup's line (sideways, backing
-        off 1 cm when pressing off-centre), then advance slowly until the pressure says sealed."""
+        """``acquire``: with red straight ahead of the cup, suction on; centre the red region on
+        the cup's line (sideways, backing off 1 cm when pressing off-centre), then advance
+        slowly until the pressure says sealed. Something else straight ahead (an obstacle in
+        front of the target): suction off, sweep it aside diagonally."""
         self.phase = "acquire"
         xy, yaw, v = s["xy"], s["yaw"], s["view"]
-        to_axis = min(v.range_m, 0.3) + CAMERA_BEHIND_TCP + TARGET_WIDTH / 2
+        depth = max(TARGET_FACE_X - float(xy[0]), 0.0) / max(math.cos(yaw), 0.5)
+        to_axis = min(v.range_m, depth) + CAMERA_BEHIND_TCP + TARGET_WIDTH / 2
         centred = v.touches_left and v.touches_right or abs(v.bearing) < ALIGNED_BEARING
-        lateral = 0.0 if v.touches_left and v.touches_right else to_axis * math.tan(v.bearing)
+        lateral = 0.0 if v.touches_left and v.touches_right else CENTRING_GAIN * to_axis * math.tan(v.bearing)
         lateral = float(np.clip(lateral, -0.01, 0.01))
         pressing = s["forces"].centre > 0.2
-        fwd = self._step_len(s, 0.01) if centred else (-0.01 if pressing else 0.0)
+        clear = v.ahead > CLEAR_AHEAD
+        if not clear and (pressing or v.fill < HELD_FILL / 2):   # an obstacle in front of it
+            self.snake = -self.snake                              # push it aside: diagonal sweeps
+            fwd, lateral = 0.004, self.snake * SWEEP_M
+        else:
+            fwd = self._step_len(s, 0.01) if centred else (-0.01 if pressing else 0.0)
         end = xy + rotate((fwd, lateral), yaw)
         yaw1 = self._turn(yaw, float(np.clip(yaw, -0.25, 0.25)), 0.04)
-        return ramp(xy, end, yaw, yaw1, HOME_POSE[2], HOME_POSE[2], True, CHUNK)
+        return ramp(xy, end, yaw, yaw1, HOME_POSE[2], HOME_POSE[2], clear, CHUNK)
 
     def _carry(self, s: dict) -> np.ndarray:
         """``carry``: pull the sealed target out, carry it home, dwell lifting, release."""
@@ -274,7 +296,7 @@ class OperatorAgent:
             self.phase, self.carry_stage = "carry", "pull"
         if self.released:
             return self._hold(s, suction=False)
-        if not s["sealed"] or s["view"].fill < HELD_FILL:   # lost it, or it is not the target
+        if not s["sealed"] or s["view"].ahead < HELD_AHEAD:   # lost it, or it is not the target
             self.phase, self.best_x, self.progress_t = "enter", -math.inf, self.t
             return self._back_off(s, 0.02, 0.0, suction=False)
         z = HOME_POSE[2]

@@ -19,6 +19,11 @@ from forcediff.safety import F_NET, F_PEAK, WARNING_FRACTION, net_force
 from forcediff.schema import LEFT, RIGHT
 
 MIN_RED_PIXELS: int = 12
+CUP_PATCH: tuple[float, float, float, float] = (0.88, 1.0, 0.40, 0.60)
+"""What stands right in front of the suction cup appears in the image's bottom centre (rows
+from / to, columns from / to as fractions of the height / width): the camera sits 3.8 cm above
+the cup and 1 cm behind it, tilted down 12°, so its lowest ray meets the cup's height ~2 cm
+ahead of the cup and the shelf floor ~7 cm ahead; a short obstacle in front shows its top there."""
 """Fewer red pixels than this (of 128 x 128) count as not visible."""
 
 
@@ -38,6 +43,8 @@ class TargetView:
             the TCP frame); 0 when not visible.
         range_m: rough distance to the target's face from its apparent width, m (inf when
             not visible; only a lower bound while it touches an image edge).
+        ahead: fraction of red in :data:`CUP_PATCH`, where what stands right in front of the
+            suction cup appears.
     """
 
     visible: bool
@@ -49,6 +56,7 @@ class TargetView:
     touches_right: bool
     bearing: float
     range_m: float
+    ahead: float = 0.0
 
 
 def red_mask(image: np.ndarray) -> np.ndarray:
@@ -83,8 +91,10 @@ def see_target(image: np.ndarray) -> TargetView:
     f = focal_px(w)
     bearing = -math.atan((centre - (w - 1) / 2) / f)
     range_m = TARGET_WIDTH * f / max(width, 1)
+    r0, r1, c0, c1 = CUP_PATCH
+    ahead = float(mask[int(r0 * h):int(r1 * h), int(c0 * w):int(c1 * w)].mean())
     return TargetView(True, n, n / mask.size, float(centre), int(width), bool(left == 0),
-                      bool(right == w - 1), float(bearing), float(range_m))
+                      bool(right == w - 1), float(bearing), float(range_m), ahead)
 
 
 @dataclass(frozen=True)

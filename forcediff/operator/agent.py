@@ -67,6 +67,12 @@ CLEAR_AHEAD: float = 0.5
 """The cup's line of approach counts as clear (red straight ahead) above this red fraction."""
 CENTRING_GAIN: float = 0.6
 """Fraction of the seen offset of the target's centre corrected per chunk while acquiring."""
+ACQUIRE_YAW: float = 0.3
+"""Largest yaw while acquiring, rad: a box seals only on a face within 20° (0.35 rad)."""
+REALIGN_S: float = 1.6
+"""Acquiring without 5 mm of progress this long (s) backs off to re-aim in free space."""
+REALIGN_BACK: float = 0.03
+"""How far (m) that back-off goes."""
 SWEEP_M: float = 0.015
 """Sideways sweep while acquiring against an obstacle in front of the target, m."""
 ACQUIRE_DEPTH: float = 0.09
@@ -120,6 +126,7 @@ class OperatorAgent:
         self.carry_stage = "pull"
         self.dwell_steps = 0
         self.released = False
+        self.acquire_x, self.acquire_t = -math.inf, 0.0
         self.log: list[str] = []          # the rule that made each chunk
 
     # ------------------------------------------------------------------ what the operator sees
@@ -268,11 +275,18 @@ class OperatorAgent:
 
     def _acquire(self, s: dict) -> np.ndarray:
         """``acquire``: with red straight ahead of the cup, suction on; centre the red region on
-        the cup's line (sideways, backing off 1 cm when pressing off-centre), then advance
+        the cup's line (turning toward it and half as much sideways, backing off 1 cm when
+        pressing off-centre), then advance
         slowly until the pressure says sealed. Something else straight ahead (an obstacle in
         front of the target): suction off, sweep it aside diagonally."""
-        self.phase = "acquire"
         xy, yaw, v = s["xy"], s["yaw"], s["view"]
+        if self.phase != "acquire":
+            self.phase, self.acquire_x, self.acquire_t = "acquire", float(xy[0]), self.t
+        if xy[0] > self.acquire_x + 0.005:
+            self.acquire_x, self.acquire_t = float(xy[0]), self.t
+        elif self.t - self.acquire_t > REALIGN_S:        # stuck short of a seal: back off, re-aim
+            self.acquire_x, self.acquire_t = float(xy[0]) - REALIGN_BACK, self.t
+            return self._back_off(s, REALIGN_BACK, 0.0, suction=False)
         depth = max(TARGET_FACE_X - float(xy[0]), 0.0) / max(math.cos(yaw), 0.5)
         to_axis = min(v.range_m, depth) + CAMERA_BEHIND_TCP + TARGET_WIDTH / 2
         centred = v.touches_left and v.touches_right or abs(v.bearing) < ALIGNED_BEARING
@@ -285,8 +299,9 @@ class OperatorAgent:
             fwd, lateral = 0.004, self.snake * SWEEP_M
         else:
             fwd = self._step_len(s, 0.01) if centred else (-0.01 if pressing else 0.0)
-        end = xy + rotate((fwd, lateral), yaw)
-        yaw1 = self._turn(yaw, float(np.clip(yaw, -0.25, 0.25)), 0.04)
+        end = xy + rotate((fwd, 0.5 * lateral), yaw)
+        turn = 0.0 if v.touches_left and v.touches_right else CENTRING_GAIN * v.bearing
+        yaw1 = float(np.clip(self._turn(yaw, yaw + turn, 0.08), -ACQUIRE_YAW, ACQUIRE_YAW))
         return ramp(xy, end, yaw, yaw1, HOME_POSE[2], HOME_POSE[2], clear, CHUNK)
 
     def _carry(self, s: dict) -> np.ndarray:

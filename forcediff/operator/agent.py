@@ -69,6 +69,8 @@ CENTRING_GAIN: float = 0.6
 """Fraction of the seen offset of the target's centre corrected per chunk while acquiring."""
 ACQUIRE_YAW: float = 0.3
 """Largest yaw while acquiring, rad: a box seals only on a face within 20° (0.35 rad)."""
+FREE_SPEEDUP: float = 1.5
+"""Advance this much faster while the last chunk touched almost nothing (< 15 % of every threshold)."""
 REALIGN_S: float = 1.6
 """Acquiring without 5 mm of progress this long (s) backs off to re-aim in free space."""
 REALIGN_BACK: float = 0.03
@@ -92,6 +94,9 @@ class OperatorAgent:
         home_dwell_s: seconds held at home with the target before the release.
         home_lift_m: height gained steadily over the dwell, m (the release happens up there).
         home_settle_m: the dwell starts once the TCP is this close to home, m.
+        push_lead_m: a push starts from the last push's command pulled to within this of the
+            measured TCP, m, so that a blocked push builds force (about 10 N per cm at the desk
+            scale's 1000 N/m) up to the warning instead of resting on the obstacle.
         env: ignored (drivers build every agent with ``env=``); never stored or read.
     """
 
@@ -99,18 +104,20 @@ class OperatorAgent:
     version = OPERATOR_VERSION
     n_obs_steps = CHUNK
 
-    def __init__(self, stall_s: float = 6.0, snake_m: float = 0.008, home_dwell_s: float = 1.6,
-                 home_lift_m: float = 0.015, home_settle_m: float = 0.01, env: Any = None):
+    def __init__(self, stall_s: float = 5.0, snake_m: float = 0.008, home_dwell_s: float = 1.6,
+                 home_lift_m: float = 0.015, home_settle_m: float = 0.01, push_lead_m: float = 0.01,
+                 env: Any = None):
         del env
         for key, v in (("stall_s", stall_s), ("home_dwell_s", home_dwell_s)):
             if not float(v) > 0:
                 raise ValueError(f"OperatorAgent {key} must be > 0 s, got {v}")
-        for key, v in (("snake_m", snake_m), ("home_lift_m", home_lift_m), ("home_settle_m", home_settle_m)):
+        for key, v in (("snake_m", snake_m), ("home_lift_m", home_lift_m), ("home_settle_m", home_settle_m),
+                       ("push_lead_m", push_lead_m)):
             if not 0 <= float(v) <= 0.05:
                 raise ValueError(f"OperatorAgent {key} must be in [0, 0.05] m, got {v}")
         self.stall_s, self.snake_m = float(stall_s), float(snake_m)
         self.home_dwell_s, self.home_lift_m = float(home_dwell_s), float(home_lift_m)
-        self.home_settle_m = float(home_settle_m)
+        self.home_settle_m, self.push_lead_m = float(home_settle_m), float(push_lead_m)
         self.reset(None)
 
     def reset(self, seed: int | None) -> None:
@@ -127,6 +134,7 @@ class OperatorAgent:
         self.dwell_steps = 0
         self.released = False
         self.acquire_x, self.acquire_t = -math.inf, 0.0
+        self.last_end: np.ndarray | None = None
         self.log: list[str] = []          # the rule that made each chunk
 
     # ------------------------------------------------------------------ what the operator sees
@@ -158,12 +166,16 @@ class OperatorAgent:
         s = self._look(obs_history)
         if self.t == 0.0 and self.phase == "enter":
             self._update_target(s)
-        rule, chunk = self._decide(s)
+        last_end = self.last_end
+        self.last_end = None
+        rule, chunk = self._decide(s, last_end)
         self.log.append(rule)
         self.t += CHUNK * CONTROL_DT
         return chunk
 
-    def _decide(self, s: dict) -> tuple[str, np.ndarray]:
+    def _decide(self, s: dict, last_end) -> tuple[str, np.ndarray]:
+        """The first rule that applies and its chunk; ``last_end``: where the previous chunk's
+        command ended when it was a push (``steer`` / ``search``), else None."""
         if self.phase == "carry" or (s["sealed"] and s["view"].ahead > HELD_AHEAD and not self.released):
             return "carry", self._carry(s)
         if self.released:
@@ -180,6 +192,7 @@ class OperatorAgent:
         near = TARGET_FACE_X - float(s["xy"][0]) < ACQUIRE_DEPTH
         if v.visible and near and v.fill > 0.04 and abs(v.bearing) < 0.35:
             return "acquire", self._acquire(s)
+        self.last_end = last_end
         return ("steer" if self.target_y is not None else "search"), self._advance(s)
 
     # ------------------------------------------------------------------ rules
@@ -207,9 +220,12 @@ class OperatorAgent:
             self.progress_t = self.t
 
     def _step_len(self, s: dict, free: float) -> float:
-        """How far the next chunk advances, m: less the harder the last chunk pushed."""
+        """How far the next chunk advances, m: ``free`` while the last chunk pushed lightly,
+        1.5x that while it touched almost nothing, less the harder it pushed."""
         f = s["forces"]
         load = max(f.centre, f.left, f.right)
+        if load < 0.15:
+            return FREE_SPEEDUP * free
         return free if load < 0.3 else 0.5 * free if load < 0.55 else 0.2 * free
 
     def _advance(self, s: dict) -> np.ndarray:
@@ -227,9 +243,12 @@ class OperatorAgent:
         step = unit * min(self._step_len(s, MAX_SPEED_SHELF * CHUNK * CONTROL_DT), max(dist, 0.005))
         self.snake = -self.snake
         perp = np.array([-unit[1], unit[0]]) * self.snake * self.snake_m
+        if self.last_end is not None:             # keep pushing: part of the last command's lead
+            xy = xy + limit_step(self.last_end - xy, self.push_lead_m)
         end = xy + step + perp
         end[1] = np.clip(end[1], -SHELF_WIDTH / 2 + WALL_MARGIN, SHELF_WIDTH / 2 - WALL_MARGIN)
         yaw1 = self._turn(yaw, self._heading_yaw(xy, aim), 0.06)
+        self.last_end = end
         return ramp(xy, end, yaw, yaw1, HOME_POSE[2], HOME_POSE[2], False, CHUNK)
 
     @staticmethod

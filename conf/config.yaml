@@ -40,6 +40,7 @@ training:              # Diffusion Policy's image-UNet defaults, the same for al
   checkpoint_every: 1
   stop_after_epoch: null   # end this process after N epochs (time-limited jobs); resume=true continues
   ema: {enabled: true, power: 0.75, max_value: 0.9999, min_value: 0.0, inv_gamma: 1.0, update_after_step: 0}
+  init_from: null      # start a new run from these weights (.pt or export folder; EMA weights + normaliser); null = seeded init
   eval_every: null     # closed-loop rollouts of the (EMA) policy every N epochs (and after the last); null = off
   eval_scenes:         # held-out scenes eval_seed(first_scene ..); results in <run_dir>/eval_during_training.csv
     first_scene: 0

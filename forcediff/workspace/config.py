@@ -190,6 +190,10 @@ class TrainingConfig:
     eval_scenes: EvalScenesConfig = field(default_factory=EvalScenesConfig)
     modality_dropout: "ModalityDropoutConfig" = field(default_factory=lambda: ModalityDropoutConfig())
     """Hide each visible modality of each training sample at random (``+ablation=dropout``)."""
+    init_from: Optional[str] = None
+    """Start a new run from these weights (a ``.pt`` checkpoint or an export folder; its EMA
+    weights and normaliser) instead of the seeded initialisation: fine-tuning on a changed
+    buffer, e.g. DAgger's rounds. The optimiser, schedule and step count start afresh; null = off."""
 
 
 @dataclass

@@ -618,6 +618,28 @@ def _resume(run: TrainingRun) -> None:
     log(f"resumed from {latest} at epoch {run.epoch0} (step {run.global_step})", dist.rank)
 
 
+def _init_from(run: TrainingRun, path: Path) -> None:
+    """``training.init_from``: the weights (EMA weights of a ``.pt`` or an export) and the
+    normaliser of ``path`` become this new run's starting point, for the trained and the EMA
+    copy alike; the optimiser, schedule and step count start afresh. The path is in the run's
+    saved config."""
+    from forcediff import load_policy
+
+    source = load_policy(path, device=run.dist.device)
+    if dict(getattr(source, "modalities", {})) != run.modalities:
+        raise CheckpointError(f"training.init_from: {path} was trained with modalities "
+                              f"{dict(source.modalities)}, this run asks for {run.modalities} (+ablation={run.name})")
+    try:
+        run.policy.load_state_dict(source.state_dict())
+    except RuntimeError as err:
+        raise CheckpointError(f"training.init_from: the weights in {path} do not fit the policy this "
+                              f"config builds: {str(err).splitlines()[0][:300]}") from err
+    if run.ema is not None:
+        run.ema.averaged_model.load_state_dict(source.state_dict())
+    run.normalizer.load_state_dict(source.normalizer.state_dict())
+    log(f"initialised from {path} (its weights and normaliser)", run.dist.rank)
+
+
 def _train_epoch(run: TrainingRun, epoch: int, logger: "WandbLogger",
                  measured_eta: bool) -> tuple[float, bool, dict[str, float]]:
     """One epoch of optimiser steps; returns (mean training loss over all ranks, whether the
@@ -739,6 +761,8 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
         _resume(run)
     else:
         seed_everything(c.seed + 7919 * (dist.rank + 1))
+        if c.training.init_from:
+            _init_from(run, resolve_path(c.training.init_from))
     logger = WandbLogger(c, cfg, run.run_dir, dist.is_main, run.wandb_id)
     evaluator = make_evaluator(c, run.run_dir)
     if dist.is_main:

@@ -1,0 +1,34 @@
+# DAgger with the operator as the labeller:
+#   python experiments/dagger.py scale=desk +ablation=wrench_tactile [KEY=VALUE ...]   (or forcediff-dagger)
+# Keys of this file go here; every other override (scale=, +ablation=, task.*, training.*, ...)
+# composes the training config (conf/config.yaml), as train.py would, for the rounds' training.
+# Each round: roll out the current policy on training scenes with a beta-mixture of policy and
+# operator chunks, label every visited observation history with the operator's chunk, append
+# the episodes to the buffer (meta source: dagger, round, beta), continue training from the
+# current weights on the grown buffer, evaluate on eval_seed 40-49. Then a final evaluation on
+# eval_seed 0-39. Every stage is resumable: rerun the same command after a kill.
+out: null                 # working folder; null = outputs/dagger_<scale>_<ablation>
+base_checkpoint: null     # the policy round 1 starts from; null = outputs/ablation_<scale>/train/<ablation>/checkpoints/best
+base_buffer: null         # demonstrations copied into OUT/buffer.zarr first; null = the training config's task.dataset_path
+rounds: 4
+episodes_per_round: 6
+beta: [0.5, 0.25, 0.125, 0.0]   # per round: probability that a chunk is the operator's (one value = every round)
+first_scene: 500          # rollouts use train_seed(first_scene + (round - 1) * episodes_per_round + j): training scenes the demonstrations did not use
+max_steps: null           # per rollout episode; null = the task's 120 s
+seed: 0                   # base seed of the per-chunk draws and of the policy's sampling noise
+device: auto              # rollout inference device
+steps_per_round: 200      # optimiser steps of each round's training (one epoch of this many steps)
+lr_warmup_steps: 20
+val_fraction: 0.05        # held-out episodes of each round's training (the validation loss)
+evaluate_every_round: true
+eval_first_scene: 40      # after every round: eval_seed(40 .. 49), tuning scenes
+eval_n_scenes: 10
+final_evaluation: true    # after the last round: eval_seed(0 .. 39), the study's test scenes
+final_first_scene: 0
+final_n_scenes: 40
+eval_max_steps: null      # per evaluation episode; null = the task's 120 s
+workers: auto             # evaluation worker processes
+envs_per_worker: 8        # evaluation episodes a worker steps in lockstep (one batched inference)
+results: null             # where the final row goes; null = results/desk_beyond at scale=desk, else OUT/results
+study_results: results/desk   # the study's summaries.json, whose row of the same mask the final row is compared with
+progress: true

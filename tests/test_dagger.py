@@ -1,0 +1,190 @@
+"""DAgger with the operator as the labeller (forcediff/dagger): the mixture at β = 1 is a plain
+operator episode; a round on a tiny buffer appends episodes labelled with the operator's
+actions (checked by replaying a fresh operator on the recorded observations), tagged in their
+meta, and resumes after a kill in the rollout and between stages; training.init_from starts a
+new run from the given weights. Real simulator, real zarr buffer, real Hydra composition."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import compose_train_config
+
+from forcediff.dagger.mixture import MixtureAgent
+from forcediff.operator.agent import CHUNK, OperatorAgent
+from forcediff.schema import OBS_KEYS
+from forcediff.task import is_eval_seed, train_seed
+
+ROOT = Path(__file__).resolve().parents[1]
+STEPS = 16
+"""Steps of every episode here (1.6 s: four operator chunks, two policy chunks)."""
+TRAIN = ["+ablation=wrench_tactile", "scale=test", "task.n_demos=0", "task.only_successful=false",
+         "training.num_epochs=1", "training.max_steps_per_epoch=1", "data.batch_size=2"]
+
+
+def _operator_episode(env, seed: int):
+    from forcediff.rollout import run_episode
+
+    return run_episode(env, OperatorAgent(), seed=seed, record=True, max_steps=STEPS)
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    """(buffer, checkpoint): three 1.6 s operator episodes and a tiny policy trained on them."""
+    from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.sim import CabinetEnv
+    from forcediff.workspace.config import register_configs
+    from forcediff.workspace.train import train
+
+    root = tmp_path_factory.mktemp("dagger_base")
+    buffer = root / "demos.zarr"
+    env = CabinetEnv(sensor_noise=True)
+    with ReplayBuffer.create(buffer) as buf:
+        for i in range(3):
+            r = _operator_episode(env, train_seed(i))
+            buf.add_episode(r.episode, meta=r.meta)
+    env.close()
+    register_configs()
+    train(compose_train_config([*TRAIN, f"task.dataset_path={buffer}", f"run_dir={root / 'run'}"]))
+    return buffer, root / "run" / "checkpoints" / "latest.pt"
+
+
+def test_mixture_with_beta_one_is_the_operator_episode():
+    """β = 1: the same seed gives the plain operator episode's actions and observations
+    exactly, every action executed by the operator and labelled with itself."""
+    from forcediff.rollout import run_episode
+    from forcediff.sim import CabinetEnv
+
+    env = CabinetEnv(sensor_noise=True)
+    seed = train_seed(7)
+    plain = _operator_episode(env, seed)
+    mix = MixtureAgent(None, OperatorAgent(), beta=1.0, seed=3)
+    mixed = run_episode(env, mix, seed=seed, record=True, max_steps=STEPS)
+    env.close()
+    assert mixed.n_steps == plain.n_steps == STEPS
+    for k in (*OBS_KEYS, "action"):
+        np.testing.assert_array_equal(mixed.episode[k], plain.episode[k], err_msg=k)
+    np.testing.assert_array_equal(mix.labels[:STEPS], plain.episode["action"])
+    assert mix.by_operator.all() and len(mix.by_operator) == STEPS
+
+
+def test_bad_beta_is_refused():
+    with pytest.raises(ValueError, match="beta must be in"):
+        MixtureAgent(None, OperatorAgent(), beta=1.5)
+    with pytest.raises(ValueError, match="needs a policy"):
+        MixtureAgent(None, OperatorAgent(), beta=0.5)
+
+
+def _operator_replay(episode: dict, seed: int) -> np.ndarray:
+    """A fresh operator's actions on the recorded observations (its history of CHUNK frames at
+    every CHUNK-th step, padded at the start), the independent oracle of the labels."""
+    op = OperatorAgent()
+    op.reset(seed)
+    out = []
+    for t in range(0, len(episode["action"]), CHUNK):
+        idx = [max(t - CHUNK + 1 + j, 0) for j in range(CHUNK)]
+        out.append(op.act({k: episode[k][idx] for k in OBS_KEYS}, {}))
+    return np.concatenate(out)[: len(episode["action"])]
+
+
+def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, monkeypatch):
+    """One round (β = 0: the policy executes every chunk): killed during its second rollout
+    episode, then between rollout and training; each rerun goes on. The buffer ends with the
+    3 demonstrations and 2 new episodes tagged source dagger / round 1 / β 0, on training seeds,
+    whose actions are the operator's (a fresh operator replayed on their observations), not the
+    executed policy's; training started from the base weights."""
+    import forcediff.dagger.stages as stages
+    import forcediff.rollout as rollout
+    from forcediff.dagger.cli import run
+    from forcediff.data.replay_buffer import ReplayBuffer
+
+    buffer, ckpt = base
+    out = tmp_path / "dagger"
+    argv = [*TRAIN, f"out={out}", f"base_checkpoint={ckpt}", f"base_buffer={buffer}", "rounds=1",
+            "episodes_per_round=2", "beta=[0.0]", f"max_steps={STEPS}", "steps_per_round=2",
+            "evaluate_every_round=false", "final_evaluation=false", "progress=false", "device=cpu"]
+    real_episode, calls = rollout.run_episode, []
+
+    def killed_on_second(*a, **kw):
+        calls.append(kw.get("seed"))
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_episode(*a, **kw)
+
+    monkeypatch.setattr(rollout, "run_episode", killed_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        run(argv, log=lambda _: None)
+    assert ReplayBuffer.open(out / "buffer.zarr").n_episodes == 4
+    monkeypatch.setattr(rollout, "run_episode", real_episode)
+
+    def killed_train(*a, **kw):
+        raise KeyboardInterrupt
+
+    real_train = stages.train_round
+    monkeypatch.setattr(stages, "train_round", killed_train)
+    with pytest.raises(KeyboardInterrupt):
+        run(argv, log=lambda _: None)
+    state = json.loads((out / "round_1" / "state.json").read_text())
+    assert set(state) == {"rollout"} and state["rollout"]["episodes"] == 2
+    monkeypatch.setattr(stages, "train_round", real_train)
+    lines: list[str] = []
+    run(argv, log=lines.append)
+
+    buf = ReplayBuffer.open(out / "buffer.zarr")
+    assert buf.n_episodes == 5
+    new = [buf.episode_meta(i) for i in range(3, 5)]
+    assert [m["seed"] for m in new] == [train_seed(500), train_seed(501)]
+    assert not any(is_eval_seed(m["seed"]) for m in new)
+    assert all(m["source"] == "dagger" and m["round"] == 1 and m["beta"] == 0.0 and m["agent"] == "operator"
+               and m["operator_fraction"] == 0.0 and m["length"] == STEPS for m in new)
+    for i, m in zip(range(3, 5), new):
+        ep = buf.get_episode(i)
+        np.testing.assert_array_equal(ep["action"], _operator_replay(ep, m["seed"]))
+    state = json.loads((out / "round_1" / "summary.json").read_text())
+    assert set(state) == {"round", "rollout", "train"} and state["train"]["init_from"] == str(ckpt)
+    assert state["train"]["global_step"] == 2 and state["train"]["train_episodes"] >= 4
+    assert "init_from: " + str(ckpt) in (out / "round_1" / "train" / "config.yaml").read_text()
+    assert any(line.startswith("round 1: beta 0, +2 episodes (32 labelled steps, 0 % executed by the operator")
+               for line in lines), lines
+
+
+def test_policy_chunks_are_not_the_labels(base):
+    """β = 0 executes the policy's chunks (whole, in operator-sized pieces) and records the
+    operator's: the executed actions are the policy's own, and they differ from the labels."""
+    from forcediff.rollout import run_episode
+    from forcediff.sim import CabinetEnv
+    from forcediff.workspace.evaluate import policy_agent
+
+    _, ckpt = base
+    env = CabinetEnv(sensor_noise=True)
+    seed = train_seed(9)
+    plain = run_episode(env, policy_agent(str(ckpt), device="cpu"), seed=seed, record=True, max_steps=STEPS)
+    mix = MixtureAgent(policy_agent(str(ckpt), device="cpu"), OperatorAgent(), beta=0.0)
+    mixed = run_episode(env, mix, seed=seed, record=True, max_steps=STEPS)
+    env.close()
+    np.testing.assert_array_equal(mixed.traces["action"], plain.traces["action"])
+    assert not mix.by_operator.any()
+    assert np.abs(mix.labels[:STEPS] - mixed.traces["action"]).max() > 1e-3
+
+
+def test_init_from_starts_a_new_run_from_the_given_weights(base, tmp_path):
+    """training.init_from with a vanishing learning rate (1e-12: Adam moves a weight by about
+    that per step): the new run's weights and normaliser are the source's EMA weights, not
+    the new run's seeded initialisation (seed 5) or its own normaliser fit."""
+    from forcediff import load_policy
+    from forcediff.workspace.checkpoint import load_checkpoint
+    from forcediff.workspace.train import train
+
+    buffer, ckpt = base
+    run_dir = tmp_path / "run"
+    train(compose_train_config([*TRAIN, f"task.dataset_path={buffer}", f"run_dir={run_dir}", "seed=5",
+                                "training.lr=1e-12", f"training.init_from={ckpt}"]))
+    source = load_policy(ckpt).state_dict()
+    got = load_checkpoint(run_dir / "checkpoints" / "latest.pt")["model"]
+    assert set(got) == set(source)
+    for k, v in source.items():
+        torch.testing.assert_close(got[k], v, rtol=0, atol=1e-9, msg=k)

@@ -132,7 +132,10 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
     assert set(state) == {"rollout"} and state["rollout"]["episodes"] == 2
     monkeypatch.setattr(stages, "train_round", real_train)
     lines: list[str] = []
-    run(argv, log=lines.append)
+    results = tmp_path / "results"
+    run([*argv, "evaluate_every_round=true", "eval_n_scenes=1", "eval_max_steps=8", "final_evaluation=true",
+         "final_first_scene=41", "final_n_scenes=1", "workers=1", "envs_per_worker=1", f"results={results}",
+         f"study_results={ROOT / 'results' / 'desk'}"], log=lines.append)
 
     buf = ReplayBuffer.open(out / "buffer.zarr")
     assert buf.n_episodes == 5
@@ -145,7 +148,12 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
         ep = buf.get_episode(i)
         np.testing.assert_array_equal(ep["action"], _operator_replay(ep, m["seed"]))
     state = json.loads((out / "round_1" / "summary.json").read_text())
-    assert set(state) == {"round", "rollout", "train"} and state["train"]["init_from"] == str(ckpt)
+    assert set(state) == {"round", "rollout", "train", "evaluate"} and state["train"]["init_from"] == str(ckpt)
+    assert state["evaluate"]["scenes"] == [40, 40] and state["evaluate"]["n"] == 1
+    assert state["evaluate"]["timeout"] == 1   # cut at 8 steps
+    row = json.loads((results / "dagger.json").read_text())["row"]
+    assert row["row"] == "wrench_tactile+dagger" and row["scenes"] == [41, 41] and row["n"] == 1
+    assert row["comparison"]["success"]["study"] == 1 and row["comparison"]["study_n"] == 40
     assert state["train"]["global_step"] == 2 and state["train"]["train_episodes"] >= 4
     assert "init_from: " + str(ckpt) in (out / "round_1" / "train" / "config.yaml").read_text()
     assert any(line.startswith("round 1: beta 0, +2 episodes (32 labelled steps, 0 % executed by the operator")

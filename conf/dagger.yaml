@@ -15,7 +15,7 @@ episodes_per_round: 6
 beta: [0.5, 0.25, 0.125, 0.0]   # per round: probability that a chunk is the operator's (one value = every round)
 first_scene: 500          # rollouts use train_seed(first_scene + (round - 1) * episodes_per_round + j): training scenes the demonstrations did not use
 max_steps: null           # per rollout episode; null = the task's 120 s
-seed: 0                   # base seed of the per-chunk draws and of the policy's sampling noise
+rollout_seed: 0           # base seed of the per-chunk draws and of the policy's sampling noise (seed= is the training's)
 device: auto              # rollout inference device
 steps_per_round: 200      # optimiser steps of each round's training (one epoch of this many steps)
 lr_warmup_steps: 20

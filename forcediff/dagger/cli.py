@@ -63,7 +63,11 @@ def run(argv: list[str], conf_dir: Path = CONF_DIR, log=print) -> list[dict]:
 
 @exit_on_user_error
 def main(argv: list[str] | None = None) -> None:
-    run(sys.argv[1:] if argv is None else list(argv))
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if {"-h", "--help"} & set(argv):
+        print(__doc__.strip() + "\n\nconf/dagger.yaml:\n\n" + (CONF_DIR / f"{DAGGER_CONFIG}.yaml").read_text())
+        return
+    run(argv)
 
 
 if __name__ == "__main__":

@@ -96,7 +96,7 @@ def settings(d: DictConfig, train_cfg: DictConfig, ablation: str) -> Settings:
         out=out, base_checkpoint=Path(base), base_buffer=Path(d.base_buffer or train_cfg.task.dataset_path),
         rounds=rounds, episodes_per_round=_int(d, "episodes_per_round", 1), betas=betas,
         first_scene=_int(d, "first_scene", 0), max_steps=_int(d, "max_steps", 1, optional=True),
-        seed=int(d.seed), device=str(d.device), steps_per_round=_int(d, "steps_per_round", 1),
+        seed=int(d.rollout_seed), device=str(d.device), steps_per_round=_int(d, "steps_per_round", 1),
         lr_warmup_steps=_int(d, "lr_warmup_steps", 0), val_fraction=val,
         evaluate_every_round=bool(d.evaluate_every_round), eval_first_scene=_int(d, "eval_first_scene", 0),
         eval_n_scenes=_int(d, "eval_n_scenes", 1), final_evaluation=bool(d.final_evaluation),

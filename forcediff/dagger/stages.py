@@ -107,8 +107,7 @@ def final_row(s: Settings, ablation: str, final: Mapping[str, Any]) -> dict:
 def run_dagger(s: Settings, train_cfg: DictConfig, compose: Callable[[list[str]], DictConfig],
                ablation: str, log: Callable[[str], None] = print) -> list[dict]:
     """Every round, then the final evaluation; returns the rounds' states. Each stage is
-    skipped when its round's state says done (see :mod:`forcediff.dagger.rounds`). Long: the
-    stage sequence of the method, kept in one place."""
+    skipped when its round's state says done (see :mod:`forcediff.dagger.rounds`)."""
     if not s.base_checkpoint.exists():
         raise DaggerError(f"config key `base_checkpoint`: {s.base_checkpoint} does not exist (the policy "
                           "round 1 starts from: train it first, e.g. with the ablation study)")

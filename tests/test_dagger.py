@@ -196,3 +196,48 @@ def test_init_from_starts_a_new_run_from_the_given_weights(base, tmp_path):
     assert set(got) == set(source)
     for k, v in source.items():
         torch.testing.assert_close(got[k], v, rtol=0, atol=1e-9, msg=k)
+
+
+def test_overrides_split_between_dagger_and_training():
+    """Keys of conf/dagger.yaml go to DAgger, the rest (groups, nested and top-level training
+    keys, seed= included) compose the training config."""
+    from omegaconf import OmegaConf
+
+    from forcediff.dagger.cli import split_overrides
+
+    keys = set(OmegaConf.load(ROOT / "conf" / "dagger.yaml").keys())
+    mine, train = split_overrides(["scale=desk", "+ablation=wrench_tactile", "seed=3", "rollout_seed=2",
+                                   "beta=[0.5,0]", "rounds=2", "training.lr=1e-4", "+task.env.x=1"], keys)
+    assert mine == ["rollout_seed=2", "beta=[0.5,0]", "rounds=2"]
+    assert train == ["scale=desk", "+ablation=wrench_tactile", "seed=3", "training.lr=1e-4", "+task.env.x=1"]
+
+
+@pytest.mark.parametrize("override, message", [
+    ("beta=[0.5,0.2]", "config key `beta`: 2 values for rounds=4"),
+    ("beta=1.2", "config key `beta`: values must lie in"),
+    ("rounds=0", "rounds must be >= 1"),
+    ("val_fraction=1.0", "config key `val_fraction`"),
+])
+def test_bad_settings_name_their_key(override, message):
+    from forcediff.dagger.cli import compose
+    from forcediff.dagger.rounds import DaggerError, settings
+
+    train_cfg = compose("config", ["+ablation=wrench_tactile", "scale=desk"])
+    with pytest.raises(DaggerError, match=message.replace("[", r"\[")):
+        settings(compose("dagger", [override]), train_cfg, "wrench_tactile")
+
+
+def test_desk_defaults_fit_the_issue():
+    """The desk defaults: 4 rounds, β falling to 0, rollouts on training scenes only, the
+    study's policy as the base, the final row under results/desk_beyond."""
+    from forcediff.dagger.cli import compose
+    from forcediff.dagger.rounds import round_seeds, settings
+
+    train_cfg = compose("config", ["+ablation=wrench_tactile", "scale=desk"])
+    s = settings(compose("dagger", []), train_cfg, "wrench_tactile")
+    assert s.rounds == 4 and s.betas == [0.5, 0.25, 0.125, 0.0]
+    assert s.base_checkpoint == Path("outputs/ablation_desk/train/wrench_tactile/checkpoints/best")
+    assert s.base_buffer == Path(train_cfg.task.dataset_path) and s.results == Path("results/desk_beyond")
+    assert (s.eval_first_scene, s.eval_n_scenes, s.final_first_scene, s.final_n_scenes) == (40, 10, 0, 40)
+    seeds = [x for k in range(1, s.rounds + 1) for x in round_seeds(s, k)]
+    assert len(set(seeds)) == 24 and not any(is_eval_seed(x) for x in seeds)

@@ -81,9 +81,10 @@ def settings(d: DictConfig, train_cfg: DictConfig, ablation: str) -> Settings:
     scale = str(train_cfg.scale_name)
     rounds = _int(d, "rounds", 1)
     beta = list(d.beta) if OmegaConf.is_list(d.beta) else [d.beta]
-    if len(beta) not in (1, rounds):
-        raise DaggerError(f"config key `beta`: {len(beta)} values for rounds={rounds} (give 1 or {rounds})")
-    betas = [float(b) for b in beta] * (rounds if len(beta) == 1 else 1)
+    if len(beta) != 1 and len(beta) < rounds:
+        raise DaggerError(f"config key `beta`: {len(beta)} values for rounds={rounds} (give 1, or at "
+                          f"least {rounds}: the first {rounds} are used)")
+    betas = [float(b) for b in beta] * rounds if len(beta) == 1 else [float(b) for b in beta[:rounds]]
     if not all(0.0 <= b <= 1.0 for b in betas):
         raise DaggerError(f"config key `beta`: values must lie in [0, 1], got {betas}")
     out = Path(d.out or f"outputs/dagger_{scale}_{ablation}")

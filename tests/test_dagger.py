@@ -94,7 +94,7 @@ def _operator_replay(episode: dict, seed: int) -> np.ndarray:
 def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, monkeypatch):
     """One round (β = 0: the policy executes every chunk): killed during its second rollout
     episode, then between rollout and training; each rerun goes on. The buffer ends with the
-    3 demonstrations and 2 new episodes tagged source dagger / round 1 / β 0, on training seeds,
+    3 demonstrations and 2 new episodes tagged collection dagger / round 1 / β 0 (source sim), on training seeds,
     whose actions are the operator's (a fresh operator replayed on their observations), not the
     executed policy's; training started from the base weights."""
     import forcediff.dagger.stages as stages
@@ -142,7 +142,7 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
     new = [buf.episode_meta(i) for i in range(3, 5)]
     assert [m["seed"] for m in new] == [train_seed(500), train_seed(501)]
     assert not any(is_eval_seed(m["seed"]) for m in new)
-    assert all(m["source"] == "dagger" and m["round"] == 1 and m["beta"] == 0.0 and m["agent"] == "operator"
+    assert all(m["collection"] == "dagger" and m["source"] == "sim" and m["round"] == 1 and m["beta"] == 0.0 and m["agent"] == "operator"
                and m["operator_fraction"] == 0.0 and m["length"] == STEPS for m in new)
     for i, m in zip(range(3, 5), new):
         ep = buf.get_episode(i)

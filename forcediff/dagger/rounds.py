@@ -11,7 +11,7 @@ Layout of the working folder ``OUT``::
     OUT/final_eval/               the last round's policy on eval_seed(final_first_scene ..)
 
 A kill at any point loses at most the episode or training epoch in flight: rollout episodes are
-appended atomically and found again by their meta (``source: dagger``, ``round``); a round's
+appended atomically and found again by their meta (``collection: dagger``, ``round``); a round's
 training resumes its own ``latest.pt`` (same buffer, same config); evaluation keeps the
 episodes already recorded (``resume=True``).
 """
@@ -32,8 +32,10 @@ from omegaconf import DictConfig, OmegaConf
 from forcediff.task import train_seed
 from forcediff.workspace.config import ConfigError
 
-SOURCE = "dagger"
-"""``source`` of every episode DAgger appends (per-episode meta of the buffer)."""
+COLLECTION = "dagger"
+"""``collection`` of every episode DAgger appends (per-episode meta of the buffer). Its
+``source`` stays where the data came from (``sim``): the buffer's convention, which the
+auxiliary target loss and conversions read."""
 STAGES = ("rollout", "train", "evaluate")
 OPERATOR_TARGET = "forcediff.operator.agent.OperatorAgent"
 EPOCH_STEPS = 50
@@ -207,7 +209,7 @@ def rollout(s: Settings, k: int, checkpoint: Path, env_spec: Mapping[str, Any], 
             if result.n_steps == 0:
                 continue
             mine = agent.by_operator[: result.n_steps]
-            meta = {**result.meta, "source": SOURCE, "round": k, "beta": beta, "agent": agent.operator.name,
+            meta = {**result.meta, "collection": COLLECTION, "round": k, "beta": beta, "agent": agent.operator.name,
                     "agent_version": str(agent.operator.version), "executed_by": agent.name,
                     "policy_checkpoint": str(checkpoint), "operator_fraction": float(mine.mean())}
             episode = {key: v for key, v in labelled_episode(result, agent).items() if key in buf.keys}
@@ -222,13 +224,13 @@ def rollout(s: Settings, k: int, checkpoint: Path, env_spec: Mapping[str, Any], 
 def _round_seeds_recorded(buf, k: int) -> set[int]:
     """Seeds of round ``k``'s episodes already in ``buf``."""
     metas = (buf.episode_meta(i) for i in range(buf.n_episodes))
-    return {int(m["seed"]) for m in metas if m.get("source") == SOURCE and m.get("round") == k}
+    return {int(m["seed"]) for m in metas if m.get("collection") == COLLECTION and m.get("round") == k}
 
 
 def rollout_summary(buf, k: int) -> dict:
     """Round ``k``'s episodes in ``buf``: count, outcomes, steps, operator-executed fraction."""
     metas = [buf.episode_meta(i) for i in range(buf.n_episodes)]
-    mine = [m for m in metas if m.get("source") == SOURCE and m.get("round") == k]
+    mine = [m for m in metas if m.get("collection") == COLLECTION and m.get("round") == k]
     outcomes: dict[str, int] = {}
     for m in mine:
         outcomes[m["outcome"]] = outcomes.get(m["outcome"], 0) + 1

@@ -11,7 +11,7 @@ out: null                 # working folder; null = outputs/dagger_<scale>_<ablat
 base_checkpoint: null     # the policy round 1 starts from; null = outputs/ablation_<scale>/train/<ablation>/checkpoints/best
 base_buffer: null         # demonstrations copied into OUT/buffer.zarr first; null = the training config's task.dataset_path
 rounds: 4
-episodes_per_round: 6
+episodes_per_round: 5
 beta: [0.5, 0.25, 0.125, 0.0]   # per round: probability that a chunk is the operator's (one value = every round; fewer rounds use the first values)
 first_scene: 500          # rollouts use train_seed(first_scene + (round - 1) * episodes_per_round + j): training scenes the demonstrations did not use
 max_steps: null           # per rollout episode; null = the task's 120 s

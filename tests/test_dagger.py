@@ -96,11 +96,13 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
     episode, then between rollout and training; each rerun goes on. The buffer ends with the
     3 demonstrations and 2 new episodes tagged collection dagger / round 1 / β 0 (source sim), on training seeds,
     whose actions are the operator's (a fresh operator replayed on their observations), not the
-    executed policy's; training started from the base weights."""
+    executed policy's; training started from the base weights; the final row was written."""
     import forcediff.dagger.stages as stages
     import forcediff.rollout as rollout
+    from forcediff import load_policy
     from forcediff.dagger.cli import run
     from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.workspace.checkpoint import load_checkpoint
 
     buffer, ckpt = base
     out = tmp_path / "dagger"
@@ -133,9 +135,9 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
     monkeypatch.setattr(stages, "train_round", real_train)
     lines: list[str] = []
     results = tmp_path / "results"
-    run([*argv, "evaluate_every_round=true", "eval_n_scenes=1", "eval_max_steps=8", "final_evaluation=true",
-         "final_first_scene=41", "final_n_scenes=1", "workers=1", "envs_per_worker=1", f"results={results}",
-         f"study_results={ROOT / 'results' / 'desk'}"], log=lines.append)
+    run([*argv, "final_evaluation=true", "final_first_scene=41", "final_n_scenes=1", "eval_max_steps=8",
+         "workers=1", "envs_per_worker=1", f"results={results}", f"study_results={ROOT / 'results' / 'desk'}",
+         "training.lr=1e-12"], log=lines.append)
 
     buf = ReplayBuffer.open(out / "buffer.zarr")
     assert buf.n_episodes == 5
@@ -148,12 +150,20 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
         ep = buf.get_episode(i)
         np.testing.assert_array_equal(ep["action"], _operator_replay(ep, m["seed"]))
     state = json.loads((out / "round_1" / "summary.json").read_text())
-    assert set(state) == {"round", "rollout", "train", "evaluate"} and state["train"]["init_from"] == str(ckpt)
-    assert state["evaluate"]["scenes"] == [40, 40] and state["evaluate"]["n"] == 1
-    assert state["evaluate"]["timeout"] == 1   # cut at 8 steps
-    row = json.loads((results / "dagger.json").read_text())["row"]
+    assert set(state) == {"round", "rollout", "train"} and state["train"]["init_from"] == str(ckpt)
+    written = json.loads((results / "dagger.json").read_text())
+    row = written["row"]
     assert row["row"] == "wrench_tactile+dagger" and row["scenes"] == [41, 41] and row["n"] == 1
-    assert row["comparison"]["success"]["study"] == 1 and row["comparison"]["study_n"] == 40
+    assert row["timeout"] == 1 and row["comparison"]["study_n"] == 40   # cut at 8 steps
+    assert [r["round"] for r in written["rounds"]] == [1]
+    # training.init_from: with a vanishing learning rate (1e-12: Adam moves a weight by about
+    # that a step) the round's weights are the base policy's (its EMA weights), not the new
+    # run's seeded initialisation
+    source = load_policy(ckpt).state_dict()
+    got = load_checkpoint(out / "round_1" / "train" / "checkpoints" / "latest.pt")["model"]
+    assert set(got) == set(source)
+    for k, v in source.items():
+        torch.testing.assert_close(got[k], v, rtol=0, atol=1e-9, msg=k)
     assert state["train"]["global_step"] == 2 and state["train"]["train_episodes"] >= 4
     assert "init_from: " + str(ckpt) in (out / "round_1" / "train" / "config.yaml").read_text()
     assert any(line.startswith("round 1: beta 0, +2 episodes (32 labelled steps, 0 % executed by the operator")
@@ -170,32 +180,15 @@ def test_policy_chunks_are_not_the_labels(base):
     _, ckpt = base
     env = CabinetEnv(sensor_noise=True)
     seed = train_seed(9)
-    plain = run_episode(env, policy_agent(str(ckpt), device="cpu"), seed=seed, record=True, max_steps=STEPS)
-    mix = MixtureAgent(policy_agent(str(ckpt), device="cpu"), OperatorAgent(), beta=0.0)
+    policy = policy_agent(str(ckpt), device="cpu")   # its noise restarts at every episode's reset
+    plain = run_episode(env, policy, seed=seed, record=True, max_steps=STEPS)
+    mix = MixtureAgent(policy, OperatorAgent(), beta=0.0)
     mixed = run_episode(env, mix, seed=seed, record=True, max_steps=STEPS)
     env.close()
     np.testing.assert_array_equal(mixed.traces["action"], plain.traces["action"])
-    assert not mix.by_operator.any()
-    assert np.abs(mix.labels[:STEPS] - mixed.traces["action"]).max() > 1e-3
-
-
-def test_init_from_starts_a_new_run_from_the_given_weights(base, tmp_path):
-    """training.init_from with a vanishing learning rate (1e-12: Adam moves a weight by about
-    that per step): the new run's weights and normaliser are the source's EMA weights, not
-    the new run's seeded initialisation (seed 5) or its own normaliser fit."""
-    from forcediff import load_policy
-    from forcediff.workspace.checkpoint import load_checkpoint
-    from forcediff.workspace.train import train
-
-    buffer, ckpt = base
-    run_dir = tmp_path / "run"
-    train(compose_train_config([*TRAIN, f"task.dataset_path={buffer}", f"run_dir={run_dir}", "seed=5",
-                                "training.lr=1e-12", f"training.init_from={ckpt}"]))
-    source = load_policy(ckpt).state_dict()
-    got = load_checkpoint(run_dir / "checkpoints" / "latest.pt")["model"]
-    assert set(got) == set(source)
-    for k, v in source.items():
-        torch.testing.assert_close(got[k], v, rtol=0, atol=1e-9, msg=k)
+    np.testing.assert_array_equal(mixed.episode["camera"], plain.episode["camera"])
+    assert not mix.by_operator.any() and len(mix.labels) == STEPS
+    assert np.abs(mix.labels - mixed.traces["action"]).max() > 1e-3
 
 
 def test_overrides_split_between_dagger_and_training():
@@ -241,3 +234,30 @@ def test_desk_defaults_fit_the_issue():
     assert (s.eval_first_scene, s.eval_n_scenes, s.final_first_scene, s.final_n_scenes) == (40, 10, 0, 40)
     seeds = [x for k in range(1, s.rounds + 1) for x in round_seeds(s, k)]
     assert len(set(seeds)) == 20 and not any(is_eval_seed(x) for x in seeds)
+
+
+def test_final_row_is_compared_with_the_study_by_z_tests(tmp_path):
+    """The final row beside the study's row of the same mask (results/desk/summaries.json):
+    the pooled two-proportion z of success and excessive force, computed here by hand."""
+    import math
+
+    from forcediff.dagger.cli import compose
+    from forcediff.dagger.rounds import settings
+    from forcediff.dagger.stages import final_row
+
+    train_cfg = compose("config", ["+ablation=wrench_tactile", "scale=desk"])
+    s = settings(compose("dagger", [f"study_results={ROOT / 'results' / 'desk'}"]), train_cfg, "wrench_tactile")
+    ref = json.loads((ROOT / "results" / "desk" / "summaries.json").read_text())["wrench_tactile"]
+    final = {"scenes": [0, 39], "n": 40, "success": 6, "excessive_force": 10, "timeout": 24}
+    row = final_row(s, "wrench_tactile", final)
+    assert row["row"] == "wrench_tactile+dagger" and row["reference"] == "wrench_tactile"
+    for o in ("success", "excessive_force"):
+        k1, k2, n = final[o], ref[o], ref["n"]
+        p = (k1 + k2) / (40 + n)
+        z = (k1 / 40 - k2 / n) / math.sqrt(p * (1 - p) * (1 / 40 + 1 / n))
+        assert row["comparison"][o]["study"] == k2
+        assert row["comparison"][o]["z"] == pytest.approx(z, rel=1e-12)
+        assert row["comparison"][o]["p"] == pytest.approx(math.erfc(abs(z) / math.sqrt(2)), rel=1e-9)
+    missing = final_row(settings(compose("dagger", [f"study_results={tmp_path}"]), train_cfg, "wrench_tactile"),
+                        "wrench_tactile", final)
+    assert missing["comparison"].startswith("no row 'wrench_tactile'")

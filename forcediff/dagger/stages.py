@@ -62,12 +62,18 @@ def evaluate_policy(s: Settings, checkpoint: Path, name: str, out: Path, first_s
                     env_spec: Mapping[str, Any]) -> dict:
     """``checkpoint`` on ``eval_seed(first_scene ..)`` with the project's evaluation
     (:func:`forcediff.workspace.evaluate.evaluate`, records kept on a rerun); the outcome counts."""
+    import torch
+
     from forcediff.workspace.evaluate import checkpoint_jobs, evaluate
 
     jobs = checkpoint_jobs([str(checkpoint)], out, names=[name], device=s.device, seed=s.seed)
-    summary = evaluate(jobs, n_scenes, out, env=dict(env_spec), workers=s.workers, max_steps=s.eval_max_steps,
-                       n_videos=0, resume=True, progress=s.progress, first_scene=first_scene,
-                       figures=False, envs_per_worker=s.envs_per_worker)[name]
+    threads = torch.get_num_threads()   # an in-process evaluation (workers=1) sets its own
+    try:
+        summary = evaluate(jobs, n_scenes, out, env=dict(env_spec), workers=s.workers,
+                           max_steps=s.eval_max_steps, n_videos=0, resume=True, progress=s.progress,
+                           first_scene=first_scene, figures=False, envs_per_worker=s.envs_per_worker)[name]
+    finally:
+        torch.set_num_threads(threads)
     return {"scenes": [first_scene, first_scene + n_scenes - 1], "n": summary["n"],
             **{o: summary[o] for o in OUTCOMES}, "success_rate": summary["success_rate"],
             "summary": str(out / "summary.json")}

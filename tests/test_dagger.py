@@ -94,7 +94,8 @@ def _operator_replay(episode: dict, seed: int) -> np.ndarray:
 def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, monkeypatch):
     """One round (β = 0: the policy executes every chunk): killed during its second rollout
     episode, then between rollout and training; each rerun goes on. The buffer ends with the
-    3 demonstrations and 2 new episodes tagged collection dagger / round 1 / β 0 (source sim), on training seeds,
+    3 demonstrations and 2 new episodes tagged collection dagger / round 1 / β 0 (source sim), on
+    training seeds,
     whose actions are the operator's (a fresh operator replayed on their observations), not the
     executed policy's; training started from the base weights; the final row was written."""
     import forcediff.dagger.stages as stages
@@ -144,7 +145,8 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
     new = [buf.episode_meta(i) for i in range(3, 5)]
     assert [m["seed"] for m in new] == [train_seed(500), train_seed(501)]
     assert not any(is_eval_seed(m["seed"]) for m in new)
-    assert all(m["collection"] == "dagger" and m["source"] == "sim" and m["round"] == 1 and m["beta"] == 0.0 and m["agent"] == "operator"
+    assert all(m["collection"] == "dagger" and m["source"] == "sim" and m["round"] == 1 and m["beta"] == 0.0
+               and m["agent"] == "operator"
                and m["operator_fraction"] == 0.0 and m["length"] == STEPS for m in new)
     for i, m in zip(range(3, 5), new):
         ep = buf.get_episode(i)
@@ -166,7 +168,8 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
         torch.testing.assert_close(got[k], v, rtol=0, atol=1e-9, msg=k)
     assert state["train"]["global_step"] == 2 and state["train"]["train_episodes"] >= 4
     assert "init_from: " + str(ckpt) in (out / "round_1" / "train" / "config.yaml").read_text()
-    assert any(line.startswith("round 1: beta 0, +2 episodes (32 labelled steps, 0 % executed by the operator")
+    assert any(line.startswith("round 1: beta 0, +2 episodes (32 labelled steps, 0 % executed by the "
+                               "operator")
                for line in lines), lines
 
 
@@ -246,7 +249,8 @@ def test_final_row_is_compared_with_the_study_by_z_tests(tmp_path):
     from forcediff.dagger.stages import final_row
 
     train_cfg = compose("config", ["+ablation=wrench_tactile", "scale=desk"])
-    s = settings(compose("dagger", [f"study_results={ROOT / 'results' / 'desk'}"]), train_cfg, "wrench_tactile")
+    study = ROOT / "results" / "desk"
+    s = settings(compose("dagger", [f"study_results={study}"]), train_cfg, "wrench_tactile")
     ref = json.loads((ROOT / "results" / "desk" / "summaries.json").read_text())["wrench_tactile"]
     final = {"scenes": [0, 39], "n": 40, "success": 6, "excessive_force": 10, "timeout": 24}
     row = final_row(s, "wrench_tactile", final)
@@ -258,6 +262,6 @@ def test_final_row_is_compared_with_the_study_by_z_tests(tmp_path):
         assert row["comparison"][o]["study"] == k2
         assert row["comparison"][o]["z"] == pytest.approx(z, rel=1e-12)
         assert row["comparison"][o]["p"] == pytest.approx(math.erfc(abs(z) / math.sqrt(2)), rel=1e-9)
-    missing = final_row(settings(compose("dagger", [f"study_results={tmp_path}"]), train_cfg, "wrench_tactile"),
-                        "wrench_tactile", final)
+    elsewhere = settings(compose("dagger", [f"study_results={tmp_path}"]), train_cfg, "wrench_tactile")
+    missing = final_row(elsewhere, "wrench_tactile", final)
     assert missing["comparison"].startswith("no row 'wrench_tactile'")

@@ -65,7 +65,8 @@ def run(argv: list[str], conf_dir: Path = CONF_DIR, log=print) -> list[dict]:
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else list(argv)
     if {"-h", "--help"} & set(argv):
-        print(__doc__.strip() + "\n\nconf/dagger.yaml:\n\n" + (CONF_DIR / f"{DAGGER_CONFIG}.yaml").read_text())
+        settings_file = (CONF_DIR / f"{DAGGER_CONFIG}.yaml").read_text()
+        print(__doc__.strip() + "\n\nconf/dagger.yaml:\n\n" + settings_file)
         return
     run(argv)
 

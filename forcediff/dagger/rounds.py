@@ -25,7 +25,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -209,8 +209,9 @@ def rollout(s: Settings, k: int, checkpoint: Path, env_spec: Mapping[str, Any], 
             if result.n_steps == 0:
                 continue
             mine = agent.by_operator[: result.n_steps]
-            meta = {**result.meta, "collection": COLLECTION, "round": k, "beta": beta, "agent": agent.operator.name,
-                    "agent_version": str(agent.operator.version), "executed_by": agent.name,
+            meta = {**result.meta, "collection": COLLECTION, "round": k, "beta": beta,
+                    "agent": agent.operator.name, "agent_version": str(agent.operator.version),
+                    "executed_by": agent.name,
                     "policy_checkpoint": str(checkpoint), "operator_fraction": float(mine.mean())}
             episode = {key: v for key, v in labelled_episode(result, agent).items() if key in buf.keys}
             buf.add_episode(episode, meta=meta)

@@ -82,7 +82,8 @@ def evaluate_policy(s: Settings, checkpoint: Path, name: str, out: Path, first_s
 def round_line(k: int, state: Mapping[str, Any]) -> str:
     """One line of round ``k``'s summary."""
     r, t = state["rollout"], state["train"]
-    line = (f"round {k}: beta {r['beta']:g}, +{r['episodes']} episodes ({r['labelled_steps']} labelled steps, "
+    line = (f"round {k}: beta {r['beta']:g}, +{r['episodes']} episodes "
+            f"({r['labelled_steps']} labelled steps, "
             f"{100 * r['operator_fraction']:.0f} % executed by the operator; outcomes {r['outcomes']}), "
             f"trained to step {t['global_step']} (loss {t['final_train_loss']:.4g})")
     e = state.get("evaluate")
@@ -129,8 +130,9 @@ def run_dagger(s: Settings, train_cfg: DictConfig, compose: Callable[[list[str]]
             st.mark("train", train_round(s, k, compose, buffer, policy))
         policy = st.dir / CHECKPOINT
         if s.evaluate_every_round and not st.done("evaluate"):
-            st.mark("evaluate", evaluate_policy(s, policy, f"{ablation}{ROW_SUFFIX}_round{k}", st.dir / "eval",
-                                                s.eval_first_scene, s.eval_n_scenes, env_spec))
+            name = f"{ablation}{ROW_SUFFIX}_round{k}"
+            st.mark("evaluate", evaluate_policy(s, policy, name, st.dir / "eval", s.eval_first_scene,
+                                                s.eval_n_scenes, env_spec))
         _write_json(st.dir / "summary.json", {"round": k, **st.data})
         log(round_line(k, st.data))
         states.append({"round": k, **st.data})

@@ -628,7 +628,8 @@ def _init_from(run: TrainingRun, path: Path) -> None:
     source = load_policy(path, device=run.dist.device)
     if dict(getattr(source, "modalities", {})) != run.modalities:
         raise CheckpointError(f"training.init_from: {path} was trained with modalities "
-                              f"{dict(source.modalities)}, this run asks for {run.modalities} (+ablation={run.name})")
+                              f"{dict(source.modalities)}, this run asks for {run.modalities} "
+                              f"(+ablation={run.name})")
     try:
         run.policy.load_state_dict(source.state_dict())
     except RuntimeError as err:

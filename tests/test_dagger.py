@@ -1,0 +1,267 @@
+"""DAgger with the operator as the labeller (forcediff/dagger): the mixture at β = 1 is a plain
+operator episode; a round on a tiny buffer appends episodes labelled with the operator's
+actions (checked by replaying a fresh operator on the recorded observations), tagged in their
+meta, and resumes after a kill in the rollout and between stages; training.init_from starts a
+new run from the given weights. Real simulator, real zarr buffer, real Hydra composition."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import compose_train_config
+
+from forcediff.dagger.mixture import MixtureAgent
+from forcediff.operator.agent import CHUNK, OperatorAgent
+from forcediff.schema import OBS_KEYS
+from forcediff.task import is_eval_seed, train_seed
+
+ROOT = Path(__file__).resolve().parents[1]
+STEPS = 16
+"""Steps of every episode here (1.6 s: four operator chunks, two policy chunks)."""
+TRAIN = ["+ablation=wrench_tactile", "scale=test", "task.n_demos=0", "task.only_successful=false",
+         "training.num_epochs=1", "training.max_steps_per_epoch=1", "data.batch_size=2"]
+
+
+def _operator_episode(env, seed: int):
+    from forcediff.rollout import run_episode
+
+    return run_episode(env, OperatorAgent(), seed=seed, record=True, max_steps=STEPS)
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    """(buffer, checkpoint): three 1.6 s operator episodes and a tiny policy trained on them."""
+    from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.sim import CabinetEnv
+    from forcediff.workspace.config import register_configs
+    from forcediff.workspace.train import train
+
+    root = tmp_path_factory.mktemp("dagger_base")
+    buffer = root / "demos.zarr"
+    env = CabinetEnv(sensor_noise=True)
+    with ReplayBuffer.create(buffer) as buf:
+        for i in range(3):
+            r = _operator_episode(env, train_seed(i))
+            buf.add_episode(r.episode, meta=r.meta)
+    env.close()
+    register_configs()
+    train(compose_train_config([*TRAIN, f"task.dataset_path={buffer}", f"run_dir={root / 'run'}"]))
+    return buffer, root / "run" / "checkpoints" / "latest.pt"
+
+
+def test_mixture_with_beta_one_is_the_operator_episode():
+    """β = 1: the same seed gives the plain operator episode's actions and observations
+    exactly, every action executed by the operator and labelled with itself."""
+    from forcediff.rollout import run_episode
+    from forcediff.sim import CabinetEnv
+
+    env = CabinetEnv(sensor_noise=True)
+    seed = train_seed(7)
+    plain = _operator_episode(env, seed)
+    mix = MixtureAgent(None, OperatorAgent(), beta=1.0, seed=3)
+    mixed = run_episode(env, mix, seed=seed, record=True, max_steps=STEPS)
+    env.close()
+    assert mixed.n_steps == plain.n_steps == STEPS
+    for k in (*OBS_KEYS, "action"):
+        np.testing.assert_array_equal(mixed.episode[k], plain.episode[k], err_msg=k)
+    np.testing.assert_array_equal(mix.labels[:STEPS], plain.episode["action"])
+    assert mix.by_operator.all() and len(mix.by_operator) == STEPS
+
+
+def test_bad_beta_is_refused():
+    with pytest.raises(ValueError, match="beta must be in"):
+        MixtureAgent(None, OperatorAgent(), beta=1.5)
+    with pytest.raises(ValueError, match="needs a policy"):
+        MixtureAgent(None, OperatorAgent(), beta=0.5)
+
+
+def _operator_replay(episode: dict, seed: int) -> np.ndarray:
+    """A fresh operator's actions on the recorded observations (its history of CHUNK frames at
+    every CHUNK-th step, padded at the start), the independent oracle of the labels."""
+    op = OperatorAgent()
+    op.reset(seed)
+    out = []
+    for t in range(0, len(episode["action"]), CHUNK):
+        idx = [max(t - CHUNK + 1 + j, 0) for j in range(CHUNK)]
+        out.append(op.act({k: episode[k][idx] for k in OBS_KEYS}, {}))
+    return np.concatenate(out)[: len(episode["action"])]
+
+
+def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, monkeypatch):
+    """One round (β = 0: the policy executes every chunk): killed during its second rollout
+    episode, then between rollout and training; each rerun goes on. The buffer ends with the
+    3 demonstrations and 2 new episodes tagged collection dagger / round 1 / β 0 (source sim), on
+    training seeds,
+    whose actions are the operator's (a fresh operator replayed on their observations), not the
+    executed policy's; training started from the base weights; the final row was written."""
+    import forcediff.dagger.stages as stages
+    import forcediff.rollout as rollout
+    from forcediff import load_policy
+    from forcediff.dagger.cli import run
+    from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.workspace.checkpoint import load_checkpoint
+
+    buffer, ckpt = base
+    out = tmp_path / "dagger"
+    argv = [*TRAIN, f"out={out}", f"base_checkpoint={ckpt}", f"base_buffer={buffer}", "rounds=1",
+            "episodes_per_round=2", "beta=[0.0]", f"max_steps={STEPS}", "steps_per_round=2",
+            "evaluate_every_round=false", "final_evaluation=false", "progress=false", "device=cpu"]
+    real_episode, calls = rollout.run_episode, []
+
+    def killed_on_second(*a, **kw):
+        calls.append(kw.get("seed"))
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_episode(*a, **kw)
+
+    monkeypatch.setattr(rollout, "run_episode", killed_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        run(argv, log=lambda _: None)
+    assert ReplayBuffer.open(out / "buffer.zarr").n_episodes == 4
+    monkeypatch.setattr(rollout, "run_episode", real_episode)
+
+    def killed_train(*a, **kw):
+        raise KeyboardInterrupt
+
+    real_train = stages.train_round
+    monkeypatch.setattr(stages, "train_round", killed_train)
+    with pytest.raises(KeyboardInterrupt):
+        run(argv, log=lambda _: None)
+    state = json.loads((out / "round_1" / "state.json").read_text())
+    assert set(state) == {"rollout"} and state["rollout"]["episodes"] == 2
+    monkeypatch.setattr(stages, "train_round", real_train)
+    lines: list[str] = []
+    results = tmp_path / "results"
+    run([*argv, "final_evaluation=true", "final_first_scene=41", "final_n_scenes=1", "eval_max_steps=8",
+         "workers=1", "envs_per_worker=1", f"results={results}", f"study_results={ROOT / 'results' / 'desk'}",
+         "training.lr=1e-12"], log=lines.append)
+
+    buf = ReplayBuffer.open(out / "buffer.zarr")
+    assert buf.n_episodes == 5
+    new = [buf.episode_meta(i) for i in range(3, 5)]
+    assert [m["seed"] for m in new] == [train_seed(500), train_seed(501)]
+    assert not any(is_eval_seed(m["seed"]) for m in new)
+    assert all(m["collection"] == "dagger" and m["source"] == "sim" and m["round"] == 1 and m["beta"] == 0.0
+               and m["agent"] == "operator"
+               and m["operator_fraction"] == 0.0 and m["length"] == STEPS for m in new)
+    for i, m in zip(range(3, 5), new):
+        ep = buf.get_episode(i)
+        np.testing.assert_array_equal(ep["action"], _operator_replay(ep, m["seed"]))
+    state = json.loads((out / "round_1" / "summary.json").read_text())
+    assert set(state) == {"round", "rollout", "train"} and state["train"]["init_from"] == str(ckpt)
+    written = json.loads((results / "dagger.json").read_text())
+    row = written["row"]
+    assert row["row"] == "wrench_tactile+dagger" and row["scenes"] == [41, 41] and row["n"] == 1
+    assert row["timeout"] == 1 and row["comparison"]["study_n"] == 40   # cut at 8 steps
+    assert [r["round"] for r in written["rounds"]] == [1]
+    # training.init_from: with a vanishing learning rate (1e-12: Adam moves a weight by about
+    # that a step) the round's weights are the base policy's (its EMA weights), not the new
+    # run's seeded initialisation
+    source = load_policy(ckpt).state_dict()
+    got = load_checkpoint(out / "round_1" / "train" / "checkpoints" / "latest.pt")["model"]
+    assert set(got) == set(source)
+    for k, v in source.items():
+        torch.testing.assert_close(got[k], v, rtol=0, atol=1e-9, msg=k)
+    assert state["train"]["global_step"] == 2 and state["train"]["train_episodes"] >= 4
+    assert "init_from: " + str(ckpt) in (out / "round_1" / "train" / "config.yaml").read_text()
+    assert any(line.startswith("round 1: beta 0, +2 episodes (32 labelled steps, 0 % executed by the "
+                               "operator")
+               for line in lines), lines
+
+
+def test_policy_chunks_are_not_the_labels(base):
+    """β = 0 executes the policy's chunks (whole, in operator-sized pieces) and records the
+    operator's: the executed actions are the policy's own, and they differ from the labels."""
+    from forcediff.rollout import run_episode
+    from forcediff.sim import CabinetEnv
+    from forcediff.workspace.evaluate import policy_agent
+
+    _, ckpt = base
+    env = CabinetEnv(sensor_noise=True)
+    seed = train_seed(9)
+    policy = policy_agent(str(ckpt), device="cpu")   # its noise restarts at every episode's reset
+    plain = run_episode(env, policy, seed=seed, record=True, max_steps=STEPS)
+    mix = MixtureAgent(policy, OperatorAgent(), beta=0.0)
+    mixed = run_episode(env, mix, seed=seed, record=True, max_steps=STEPS)
+    env.close()
+    np.testing.assert_array_equal(mixed.traces["action"], plain.traces["action"])
+    np.testing.assert_array_equal(mixed.episode["camera"], plain.episode["camera"])
+    assert not mix.by_operator.any() and len(mix.labels) == STEPS
+    assert np.abs(mix.labels - mixed.traces["action"]).max() > 1e-3
+
+
+def test_overrides_split_between_dagger_and_training():
+    """Keys of conf/dagger.yaml go to DAgger, the rest (groups, nested and top-level training
+    keys, seed= included) compose the training config."""
+    from omegaconf import OmegaConf
+
+    from forcediff.dagger.cli import split_overrides
+
+    keys = set(OmegaConf.load(ROOT / "conf" / "dagger.yaml").keys())
+    mine, train = split_overrides(["scale=desk", "+ablation=wrench_tactile", "seed=3", "rollout_seed=2",
+                                   "beta=[0.5,0]", "rounds=2", "training.lr=1e-4", "+task.env.x=1"], keys)
+    assert mine == ["rollout_seed=2", "beta=[0.5,0]", "rounds=2"]
+    assert train == ["scale=desk", "+ablation=wrench_tactile", "seed=3", "training.lr=1e-4", "+task.env.x=1"]
+
+
+@pytest.mark.parametrize("override, message", [
+    ("beta=[0.5,0.2]", "config key `beta`: 2 values for rounds=4"),
+    ("beta=1.2", "config key `beta`: values must lie in"),
+    ("rounds=0", "rounds must be >= 1"),
+    ("val_fraction=1.0", "config key `val_fraction`"),
+])
+def test_bad_settings_name_their_key(override, message):
+    from forcediff.dagger.cli import compose
+    from forcediff.dagger.rounds import DaggerError, settings
+
+    train_cfg = compose("config", ["+ablation=wrench_tactile", "scale=desk"])
+    with pytest.raises(DaggerError, match=message.replace("[", r"\[")):
+        settings(compose("dagger", [override]), train_cfg, "wrench_tactile")
+
+
+def test_desk_defaults_fit_the_issue():
+    """The desk defaults: 4 rounds, β falling to 0, rollouts on training scenes only, the
+    study's policy as the base, the final row under results/desk_beyond."""
+    from forcediff.dagger.cli import compose
+    from forcediff.dagger.rounds import round_seeds, settings
+
+    train_cfg = compose("config", ["+ablation=wrench_tactile", "scale=desk"])
+    s = settings(compose("dagger", []), train_cfg, "wrench_tactile")
+    assert s.rounds == 4 and s.betas == [0.5, 0.25, 0.125, 0.0]
+    assert s.base_checkpoint == Path("outputs/ablation_desk/train/wrench_tactile/checkpoints/best")
+    assert s.base_buffer == Path(train_cfg.task.dataset_path) and s.results == Path("results/desk_beyond")
+    assert (s.eval_first_scene, s.eval_n_scenes, s.final_first_scene, s.final_n_scenes) == (40, 10, 0, 40)
+    seeds = [x for k in range(1, s.rounds + 1) for x in round_seeds(s, k)]
+    assert len(set(seeds)) == 20 and not any(is_eval_seed(x) for x in seeds)
+
+
+def test_final_row_is_compared_with_the_study_by_z_tests(tmp_path):
+    """The final row beside the study's row of the same mask (results/desk/summaries.json):
+    the pooled two-proportion z of success and excessive force, computed here by hand."""
+    import math
+
+    from forcediff.dagger.cli import compose
+    from forcediff.dagger.rounds import settings
+    from forcediff.dagger.stages import final_row
+
+    train_cfg = compose("config", ["+ablation=wrench_tactile", "scale=desk"])
+    study = ROOT / "results" / "desk"
+    s = settings(compose("dagger", [f"study_results={study}"]), train_cfg, "wrench_tactile")
+    ref = json.loads((ROOT / "results" / "desk" / "summaries.json").read_text())["wrench_tactile"]
+    final = {"scenes": [0, 39], "n": 40, "success": 6, "excessive_force": 10, "timeout": 24}
+    row = final_row(s, "wrench_tactile", final)
+    assert row["row"] == "wrench_tactile+dagger" and row["reference"] == "wrench_tactile"
+    for o in ("success", "excessive_force"):
+        k1, k2, n = final[o], ref[o], ref["n"]
+        p = (k1 + k2) / (40 + n)
+        z = (k1 / 40 - k2 / n) / math.sqrt(p * (1 - p) * (1 / 40 + 1 / n))
+        assert row["comparison"][o]["study"] == k2
+        assert row["comparison"][o]["z"] == pytest.approx(z, rel=1e-12)
+        assert row["comparison"][o]["p"] == pytest.approx(math.erfc(abs(z) / math.sqrt(2)), rel=1e-9)
+    elsewhere = settings(compose("dagger", [f"study_results={tmp_path}"]), train_cfg, "wrench_tactile")
+    missing = final_row(elsewhere, "wrench_tactile", final)
+    assert missing["comparison"].startswith("no row 'wrench_tactile'")

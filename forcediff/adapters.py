@@ -44,10 +44,41 @@ IMAGE_KEYS: tuple[str, ...] = tuple(k for k, f in OBS_FIELDS.items() if f.dtype 
 Diffusion Policy."""
 
 
+FLOAT_IMAGE_TOLERANCE: float = 0.5 / 255.0
+"""How far outside [0, 1] a float image value may lie: half a grey level, which
+``round(x * 255)`` maps to 0 or 255 exactly as it would without the excess."""
+
+
+def check_float_image(x: torch.Tensor, key: str) -> None:
+    """Refuse a float image that is not in [0, 1] (:data:`FLOAT_IMAGE_TOLERANCE`) or holds NaN
+    or inf, naming ``key``; one that looks like [0, 255] bytes says to divide by 255."""
+    x = x.detach()
+    if x.numel() == 0:
+        return
+    finite = torch.isfinite(x)
+    if not bool(finite.all()):
+        idx = tuple(int(i) for i in torch.nonzero(~finite)[0])
+        raise SchemaError(f"key '{key}'[{', '.join(map(str, idx))}] is {float(x[idx])} (non-finite); a float "
+                          "image holds finite values in [0, 1]")
+    lo, hi = float(x.min()), float(x.max())
+    if lo >= -FLOAT_IMAGE_TOLERANCE and hi <= 1.0 + FLOAT_IMAGE_TOLERANCE:
+        return
+    hint = (" (it looks like bytes in [0, 255]: pass image / 255, or the uint8 image to the native "
+            "predict_action)" if lo >= -FLOAT_IMAGE_TOLERANCE and hi <= 255.0 + 255 * FLOAT_IMAGE_TOLERANCE
+            else "")
+    raise SchemaError(f"key '{key}': float image values span [{lo:.6g}, {hi:.6g}], expected [0, 1]{hint}")
+
+
 def image_from_float(x: torch.Tensor, key: str) -> torch.Tensor:
-    """(..., 3, H, W) float in [0, 1] -> the schema's (..., H, W, 3) uint8 (round(x * 255))."""
-    if x.dtype == torch.uint8:
-        raise SchemaError(f"key '{key}': expected a float image in [0, 1] (..., 3, H, W), got uint8")
+    """(..., 3, H, W) float in [0, 1] -> the schema's (..., H, W, 3) uint8 (round(x * 255)).
+
+    Raises:
+        SchemaError: ``x`` is not a float tensor, holds NaN/inf or values outside [0, 1]
+            (:func:`check_float_image`: nothing is clamped into range).
+    """
+    if not x.is_floating_point():
+        raise SchemaError(f"key '{key}': expected a float image in [0, 1] (..., 3, H, W), got {x.dtype}")
+    check_float_image(x, key)
     return (x.float().clamp(0.0, 1.0) * 255.0).round().to(torch.uint8).movedim(-3, -1)
 
 

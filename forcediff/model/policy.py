@@ -54,6 +54,7 @@ from forcediff.data.aux_target import AUX_VALID_KEY
 from forcediff.data.normalizer import Normalizer
 from forcediff.modalities import check_modalities, combine
 from forcediff.model.obs_encoder import ObsEncoder, draw_visible
+from forcediff.model.policy_checks import check_batch_size, check_quaternions, check_sampling_values
 from forcediff.model.schedulers import DDIMScheduler, DDPMScheduler, Generators, make_scheduler, randn
 from forcediff.model.unet import ConditionalUnet1D
 from forcediff.schema import (
@@ -129,7 +130,8 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         num_train_timesteps, beta_schedule, clip_sample, prediction_type: the diffusion process.
         scheduler: ``"ddim"`` (default) or ``"ddpm"`` sampler for ``predict_action``.
         num_inference_steps: sampler steps (10).
-        ddim_eta: DDIM stochasticity (0 = deterministic).
+        ddim_eta: DDIM stochasticity in [0, 1] (0 = deterministic); impossible sampling values
+            are refused (:func:`~forcediff.model.policy_checks.check_sampling_values`).
         action_position: see :data:`ACTION_POSITIONS` (the normaliser is fitted on the targets
             :meth:`action_target` makes, so its range is that of the chosen representation).
         inference_dtype: ``"float32"``, ``"bfloat16"`` (persistent bf16 U-Net weights + autocast
@@ -188,9 +190,7 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         if inference_dtype not in INFERENCE_DTYPES:
             raise ValueError(f"inference_dtype must be one of {list(INFERENCE_DTYPES)}, "
                              f"got {inference_dtype!r}")
-        if not 1 <= int(num_inference_steps) <= int(num_train_timesteps):
-            raise ValueError(f"num_inference_steps={num_inference_steps} must be in [1, num_train_timesteps="
-                             f"{num_train_timesteps}]")
+        check_sampling_values(num_train_timesteps, num_inference_steps, ddim_eta)
         self.normalizer = Normalizer()
         self.obs_encoder = ObsEncoder(
             self.modalities, self.n_obs_steps, crop_size, camera_pool, num_keypoints, camera_pretrained,
@@ -433,9 +433,11 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
             (B, n_action_steps, 8) float32 actions [x, y, z, qx, qy, qz, qw, g] from the current
             step on: unit quaternions in the canonical hemisphere, gripper in {0, 1}.
         Raises:
-            SchemaError: a key is missing or misshapen, or a *visible* input is NaN/inf or
-                outside its possible range (:data:`forcediff.schema.VALUE_RANGES`), naming the
-                key. Hidden (masked) modalities may hold anything: their normalised input is
+            SchemaError: a key is missing or misshapen, the batch is empty, a *visible* input is
+                NaN/inf or outside its possible range (:data:`forcediff.schema.VALUE_RANGES`), or a
+                ``tcp_pose`` quaternion is not unit
+                (:data:`~forcediff.model.policy_checks.QUAT_NORM_TOLERANCE`), naming the key.
+                Hidden (masked) modalities may hold anything: their normalised input is
                 replaced, not multiplied, so it never reaches the networks.
         """
         start = self.n_obs_steps - 1
@@ -447,7 +449,8 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         """The whole sampled horizon behind :meth:`predict_action`: (B, horizon, 8) actions
         from the first observation step on (Diffusion Policy's ``action_pred``), post-processed
         the same way; ``predict_action`` is its slice from step ``n_obs_steps - 1``."""
-        validate_obs_batch(obs, self.n_obs_steps, torch.Tensor)
+        check_batch_size(validate_obs_batch(obs, self.n_obs_steps, torch.Tensor), "predict_action")
+        check_quaternions(obs["tcp_pose"], "predict_action: visible input ")
         check_visible_values(obs, self.visible_keys)
         nobs = self.normalize_obs(obs)
         with self._autocast(self.inference_dtype == "bfloat16"):

@@ -340,13 +340,22 @@ def stored_config(data: Mapping[str, Any], path: str | os.PathLike = "checkpoint
     """The stored training config as plain containers, *unresolved*: it is untrusted input, so
     an interpolation stays a string (and is refused if it reaches a block that is built).
 
+    Its cost is bounded before it is parsed (:mod:`forcediff.workspace.stored_limits`: size,
+    nesting, values after alias expansion, number length).
+
     Raises:
-        CheckpointError: ``config_yaml`` is not a YAML mapping, naming ``path``.
+        CheckpointError: ``config_yaml`` is not a YAML mapping or exceeds those limits, naming
+        ``path``.
     """
     from omegaconf import OmegaConf
 
+    from forcediff.workspace.stored_limits import StoredConfigError, check_yaml_cost
+
     try:
+        check_yaml_cost(data["config_yaml"], f"checkpoint {path}: config_yaml")
         plain = OmegaConf.to_container(OmegaConf.create(data["config_yaml"]), resolve=False)
+    except StoredConfigError as e:
+        raise CheckpointError(str(e)) from None
     except Exception as e:  # noqa: BLE001 - YAML syntax, duplicate keys, ...
         first = str(e).splitlines()[0][:200] if str(e) else ""
         raise CheckpointError(f"checkpoint {path}: config_yaml is not valid YAML: "

@@ -53,6 +53,7 @@ from forcediff.workspace.checkpoint import (
     rebuild_policy,
     stored_config,
 )
+from forcediff.workspace.stored_limits import StoredConfigError, load_json_bounded
 
 EXPORT_FORMAT = "forcediff-policy"
 EXPORT_FORMAT_VERSION = 1
@@ -276,9 +277,10 @@ def read_export(path: str | os.PathLike) -> Export:
     """Read and verify an export folder (no code runs; nothing is unpickled).
 
     Raises:
-        CheckpointError: naming the folder and file — a missing file, a header or JSON that
-        does not parse, a digest that differs (changed or torn bytes, a hand-edited
-        ``config.json``), an unknown format, or mistyped keys.
+        CheckpointError: naming the folder and file — a missing file, a header or JSON
+        that does not parse or exceeds what a stored config may cost
+        (:mod:`forcediff.workspace.stored_limits`), a digest that differs (changed or torn
+        bytes, a hand-edited ``config.json``), an unknown format, or mistyped keys.
     """
     from safetensors.torch import load as st_load
 
@@ -311,7 +313,9 @@ def read_export(path: str | os.PathLike) -> Export:
         raise _fail(path, f"{WEIGHTS_FILE} is corrupt: its tensor digest differs from the one stored when "
                           "it was written")
     try:
-        config = json.loads(files[CONFIG_FILE].decode("utf-8"))
+        config = load_json_bounded(files[CONFIG_FILE], CONFIG_FILE)
+    except StoredConfigError as e:
+        raise _fail(path, str(e)) from None
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise _fail(path, f"{CONFIG_FILE} is not valid JSON: {e}") from None
     _check_config(path, config)
@@ -327,7 +331,9 @@ def _safetensors_metadata(path: Path, raw: bytes) -> dict[str, str]:
         raise _fail(path, f"{WEIGHTS_FILE} is truncated or corrupt (a header of {n} bytes in a file of "
                           f"{len(raw)})")
     try:
-        header = json.loads(raw[8:8 + n].decode("utf-8"))
+        header = load_json_bounded(raw[8:8 + n], f"{WEIGHTS_FILE} header")
+    except StoredConfigError as e:
+        raise _fail(path, str(e)) from None
     except (UnicodeDecodeError, json.JSONDecodeError):
         raise _fail(path, f"{WEIGHTS_FILE} has a corrupt header (not JSON)") from None
     meta = header.get("__metadata__") if isinstance(header, dict) else None

@@ -167,8 +167,9 @@ def test_resume_refuses_another_ablations_checkpoint(tmp_path, mixed_buffer):
               "training.num_epochs=1", "training.max_steps_per_epoch=1", "data.val_fraction=0"]
     train(_compose(["+ablation=baseline"] + common))
     from forcediff.workspace.checkpoint import CheckpointError
+    from forcediff.workspace.config import ConfigError
 
-    with pytest.raises(CheckpointError, match="modalities"):
+    with pytest.raises(ConfigError, match="modalities.wrench: False in the checkpoint, True now"):
         train(_compose(["+ablation=wrench", "resume=true"] + common))
     (tmp_path / "checkpoints" / "latest.pt").write_bytes(b"PK\x03\x04 truncated")
     with pytest.raises(CheckpointError, match="latest.pt"):

@@ -37,7 +37,7 @@ def run_dir_overrides(argv: list[str]) -> list[str]:
     """Extra Hydra overrides for ``argv`` (the command line after the program name).
 
     Single runs: ``run_dir=PATH`` is also Hydra's run directory (logs and .hydra/ beside the
-    checkpoints). Under torchrun only rank 0 owns a run directory: the other ranks get a
+    checkpoints; with ``resume=true`` Hydra writes no .hydra/, so the first call's stays). Under torchrun only rank 0 owns a run directory: the other ranks get a
     throw-away one (the driver hands them rank 0's) and write no .hydra/ files."""
     if "-m" in argv or "--multirun" in argv or any(a.startswith("hydra.run.dir=") for a in argv):
         return []
@@ -47,7 +47,9 @@ def run_dir_overrides(argv: list[str]) -> list[str]:
         return [f"hydra.run.dir={scratch}", "hydra.output_subdir=null"]
     run_dir = [a.split("=", 1)[1] for a in argv if a.startswith("run_dir=")]
     if run_dir and run_dir[-1] not in ("null", "None", ""):
-        return [f"hydra.run.dir={run_dir[-1]}"]
+        # a resumed run keeps the first call's .hydra/ (a refused resume must not rewrite it)
+        resuming = any(a.lower() in ("resume=true", "resume=1", "resume=yes") for a in argv)
+        return [f"hydra.run.dir={run_dir[-1]}"] + (["hydra.output_subdir=null"] if resuming else [])
     return []
 
 

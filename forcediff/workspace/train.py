@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import datetime
 import hashlib
-import json
 import logging
 import math
 import os
@@ -46,12 +45,19 @@ from forcediff.workspace.checkpoint import (
     build_policy,
     link_checkpoint,
     load_checkpoint,
+    load_policy,
     remove_stale_temp,
     rng_state,
     save_checkpoint,
     set_rng_state,
 )
 from forcediff.workspace.config import ConfigError, MissingPathError, TaskConfig, TrainConfig, validate_config
+from forcediff.workspace.resume import (
+    check_resumed_dataset,
+    dataset_content_id,
+    reconcile_best,
+    write_json_atomic,
+)
 
 CHECKPOINT_DIR = "checkpoints"
 LATEST = "latest.pt"
@@ -477,6 +483,12 @@ class TrainingRun:
     """Training wall (s) of the calls before this one; None when resumed from a checkpoint that
     did not record it."""
     t_start: float = field(default_factory=time.perf_counter)
+    resumed: dict | None = None
+    """The checkpoint ``resume=true`` continues (checked against this config and dataset), or None."""
+    dataset_id: str = ""
+    """:func:`~forcediff.workspace.resume.dataset_content_id` of the episodes used."""
+    resumes: list = field(default_factory=list)
+    """Every resume of this run so far: ``{"epoch": E, "changed": {key: [old, new]}}``."""
 
     def training_wall_s(self) -> float | None:
         """Wall seconds of training so far, over every call of this run (None: unknown)."""
@@ -520,7 +532,8 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
     if cfg.policy.get("mask_input", False):   # the modality-dropout policy
         name = DROPOUT_ABLATION
     resolved_yaml = OmegaConf.to_yaml(cfg, resolve=True)
-    if dist.is_main:
+    resumed, changed = load_for_resume(run_dir, cfg, dist) if c.resume else (None, {})
+    if dist.is_main and resumed is None:   # a resume writes it once its checks have passed
         (run_dir / RESOLVED_CONFIG).write_text(resolved_yaml)
     log(f"ablation {name} {modalities}, scale {c.scale_name}, task {c.task.name}, device {dist.device}, "
         f"world size {dist.world_size}, run dir {run_dir}", dist.rank)
@@ -534,6 +547,12 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
     buffer = ReplayBuffer.open(data_path, mode="r")
     episodes = select_episodes(buffer, c)
     check_zero_filled(buffer, episodes, modalities)
+    dataset_id = dataset_content_id(buffer, episodes)
+    if resumed is not None and not check_resumed_dataset(resumed.get("dataset"), dataset_id, data_path,
+                                                         str(run_dir / CHECKPOINT_DIR / LATEST)):
+        log("resume: the checkpoint predates dataset content ids; the dataset is not compared", dist.rank)
+    if dist.is_main and resumed is not None:   # the config and the data are the checkpoint's
+        (run_dir / RESOLVED_CONFIG).write_text(resolved_yaml)
     train_eps, val_eps = split_train_val(episodes, c)
     log(f"dataset {data_path}: {len(episodes)} episodes used of {buffer.n_episodes} "
         f"({len(train_eps)} train, {len(val_eps)} validation){episodes_note(buffer, episodes, c)}",
@@ -570,22 +589,45 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
         model = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
             find_unused_parameters=c.distributed.find_unused_parameters)
-    return TrainingRun(cfg, c, dist, run_dir, name, modalities, resolved_yaml, policy, data_path, buffer,
-                       train_eps, val_eps, val_data, normalizer, batches, steps_per_epoch, total_steps,
-                       optimizer, scheduler, ema, model, paper_on_cpu)
+    run = TrainingRun(cfg, c, dist, run_dir, name, modalities, resolved_yaml, policy, data_path, buffer,
+                      train_eps, val_eps, val_data, normalizer, batches, steps_per_epoch, total_steps,
+                      optimizer, scheduler, ema, model, paper_on_cpu, resumed=resumed, dataset_id=dataset_id)
+    if resumed is not None:
+        prog = resumed["progress"]
+        run.resumes = [dict(r) for r in prog.get("resumes", [])] + [{"epoch": int(prog["epoch"]),
+                                                                       "changed": changed}]
+    return run
 
 
-def _resume(run: TrainingRun) -> None:
-    """Continue ``checkpoints/latest.pt`` exactly: weights, EMA, optimiser, schedule, progress,
-    sampler position and every rank's RNG state (or reseed when the world size changed)."""
-    dist, latest = run.dist, run.ckpt_dir / LATEST
+def load_for_resume(run_dir: Path, cfg: DictConfig, dist: Dist) -> tuple[dict, dict]:
+    """Read ``run_dir/checkpoints/latest.pt`` for ``resume=true`` (temp files of an interrupted
+    save removed first) and check this config against the stored one
+    (:func:`forcediff.workspace.resume.check_resumed_config`); returns the checkpoint and the
+    allowed changes ``{key: [old, new]}`` (logged)."""
+    from forcediff.workspace.checkpoint import stored_config
+    from forcediff.workspace.resume import check_resumed_config
+
+    ckpt_dir = run_dir / CHECKPOINT_DIR
+    latest = ckpt_dir / LATEST
     if dist.is_main:
-        for p in remove_stale_temp(latest) + remove_stale_temp(run.ckpt_dir / BEST):
+        for p in remove_stale_temp(latest) + remove_stale_temp(ckpt_dir / BEST):
             log(f"resume: removed {p.name}, left by a save that was interrupted")
     if not latest.exists():
         raise CheckpointError(f"resume=true but {latest} does not exist; give the run to continue "
                               "with run_dir=PATH (its checkpoints/latest.pt is read)")
     ck = load_checkpoint(latest, map_location=dist.device)
+    changed = check_resumed_config(stored_config(ck, latest), OmegaConf.to_container(cfg, resolve=True),
+                                   str(latest))
+    for k, (old, new) in changed.items():
+        log(f"resume: {k} changes from {old!r} to {new!r} (recorded in the checkpoint and summary.json)",
+            dist.rank)
+    return ck, changed
+
+
+def _resume(run: TrainingRun) -> None:
+    """Continue ``checkpoints/latest.pt`` exactly: weights, EMA, optimiser, schedule, progress,
+    sampler position and every rank's RNG state (or reseed when the world size changed)."""
+    dist, latest, ck = run.dist, run.ckpt_dir / LATEST, run.resumed
     if dict(ck["modalities"]) != run.modalities:
         raise CheckpointError(f"resume: {latest} was trained with modalities {dict(ck['modalities'])}, "
                               f"this run asks for {run.modalities} (+ablation={run.name})")
@@ -607,7 +649,15 @@ def _resume(run: TrainingRun) -> None:
     run.earlier_wall_s = None if wall is None else float(wall)
     run.wandb_id = ck.get("wandb_run_id")
     if "sampler" in prog:
-        run.batches.load_state_dict(prog["sampler"])  # same windows, batch size and world size
+        try:
+            run.batches.load_state_dict(prog["sampler"])  # same windows, batch size and world size
+        except (ValueError, KeyError) as err:
+            raise CheckpointError(f"resume: the sampler position in {latest} does not fit this run's data: "
+                                  f"{err}") from None
+    if dist.is_main:
+        reconcile_best(run.ckpt_dir, ck, BEST, BEST_EXPORT, LATEST,
+                       lambda path, best: export_best(load_policy(path), run.ckpt_dir / BEST_EXPORT, run.cfg,
+                                                      best), log)
     rngs = ck["rng"]
     if len(rngs) == dist.world_size:
         set_rng_state(rngs[dist.rank])
@@ -678,11 +728,13 @@ def checkpoint_payload(run: TrainingRun, epoch: int, metrics: dict[str, float], 
         "shapes": shape_metadata(run.policy), "rng": rngs,
         "progress": {"epoch": epoch + 1, "global_step": run.global_step, "best_val_loss": run.best_val,
                      "sampler": {**run.batches.state_dict(), "epoch": epoch + 1, "position": 0},
-                     "history": [dict(h) for h in run.history], "training_wall_s": run.training_wall_s()},
+                     "history": [dict(h) for h in run.history], "training_wall_s": run.training_wall_s(),
+                     "resumes": run.resumes},
         "metrics": {k: float(v) for k, v in metrics.items()},
         "forcediff_version": _version(), "torch_version": str(torch.__version__),
         "wandb_run_id": wandb_run_id,
-        "dataset": {"path": str(run.data_path), "train_episodes": run.train_eps, "val_episodes": run.val_eps},
+        "dataset": {"path": str(run.data_path), "train_episodes": run.train_eps, "val_episodes": run.val_eps,
+                    "content_id": run.dataset_id},
     }
 
 
@@ -717,13 +769,14 @@ def _write_summary(run: TrainingRun, last_train: float, val_loss: float,
         "steps_per_epoch": run.steps_per_epoch, "history": run.history,
         "training_wall_s": run.training_wall_s(),
         "final_train_loss": last_train, "final_val_loss": val_loss, "best_val_loss": run.best_val,
-        "dataset": str(run.data_path), "train_episodes": run.train_eps, "val_episodes": run.val_eps,
+        "dataset": str(run.data_path), "dataset_content_id": run.dataset_id, "resumes": run.resumes,
+        "train_episodes": run.train_eps, "val_episodes": run.val_eps,
         "episode_outcomes": {str(i): outcomes[i] for i in run.train_eps + run.val_eps},
         "rank_weight_digests": digests, "wall_time_s": time.perf_counter() - t_start,
         "checkpoints": {k: str(ckpt_dir / f) if (ckpt_dir / f).exists() else None
                         for k, f in (("latest", LATEST), ("best", BEST), ("best_export", BEST_EXPORT))},
     }
-    (run.run_dir / SUMMARY).write_text(json.dumps(summary, indent=2, default=float))
+    write_json_atomic(run.run_dir / SUMMARY, summary)
     if len(set(digests)) != 1:
         raise RuntimeError(f"DDP ranks ended with different weights: {digests}")
     log(f"done in {summary['wall_time_s']:.0f} s: final train loss {last_train:.5g}, best val loss "
@@ -744,7 +797,9 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     if dist.is_main:
         evaluator.start(run.epoch0)
 
-    last_train, val_loss, measured_eta = math.nan, math.nan, False
+    last = run.history[-1] if run.history else {}   # a resumed run that has nothing left to train
+    last_train, val_loss = float(last.get("train_loss", math.nan)), float(last.get("val_loss", math.nan))
+    measured_eta = False
     for epoch in range(run.epoch0, c.training.num_epochs):
         t_epoch = time.perf_counter()
         last_train, measured_eta, train_parts = _train_epoch(run, epoch, logger, measured_eta)

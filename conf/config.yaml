@@ -72,6 +72,7 @@ hydra:
 
       Config groups (group=option):
         +ablation   required: baseline | wrench | tactile | wrench_tactile (the force modalities seen)
+                    | dropout (one policy seeing both, trained with each hidden at random)
         scale       paper (default, GPU) | desk (2-core CPU, hours) | smoke (CPU, minutes) | test
         task        sim_cabinet (default) | real_cabinet (a recorded dataset, task.dataset_path=...)
         policy      diffusion_unet

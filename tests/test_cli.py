@@ -106,6 +106,7 @@ def test_help_says_what_each_command_does_and_its_groups(tmp_path):
     train = _run([str(ROOT / "train.py"), "--help"], tmp_path).stdout
     assert train.startswith("Train a force-informed diffusion policy")
     assert "+ablation" in train and "scale" in train and "agent" not in train
+    assert "| dropout (" in train           # the fifth choice of +ablation
     ev = _run([str(ROOT / "eval.py"), "--help"], tmp_path).stdout
     assert ev.startswith("Evaluate trained policies") and "No other config groups apply" in ev
     assert "n_scenes: 40" in ev
@@ -145,6 +146,9 @@ def test_run_dir_overrides(monkeypatch):
     assert run_dir_overrides(["+ablation=wrench", "run_dir=runs/a"]) == ["hydra.run.dir=runs/a"]
     assert run_dir_overrides(["-m", "run_dir=runs/a"]) == []
     assert run_dir_overrides(["run_dir=null"]) == []
+    # a resume keeps the first call's .hydra/ (a refused resume must not rewrite it)
+    assert run_dir_overrides(["run_dir=runs/a", "resume=true"]) == ["hydra.run.dir=runs/a",
+                                                                     "hydra.output_subdir=null"]
 
 
 # ----------------------------------------------------------------------------- packaging

@@ -8,7 +8,9 @@ wheel a copy of it.
 
 User errors (a wrong key or value, an unreadable checkpoint or dataset, a path that does not
 exist) end the command with one ``error: ...`` line on stderr and exit status
-:data:`USER_ERROR_EXIT`; anything else is a bug and keeps its traceback.
+:data:`USER_ERROR_EXIT`; anything else is a bug and keeps its traceback. Hydra's own errors
+(a mistyped override, an unknown key or group option, an output folder that is a file) are
+turned into the same one line by :func:`forcediff.cli.hydra_errors.run_hydra_main`.
 """
 
 from __future__ import annotations
@@ -51,6 +53,9 @@ def exit_on_user_error(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        from forcediff.cli.hydra_errors import mark_task_started
+
+        mark_task_started()
         try:
             return fn(*args, **kwargs)
         except Exception as e:

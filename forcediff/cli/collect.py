@@ -36,4 +36,6 @@ def _main(cfg: DictConfig) -> None:
 
 def main() -> None:
     """Entry point of ``forcediff-collect`` and ``python experiments/collect_sim_demos.py``."""
-    _main()
+    from forcediff.cli.hydra_errors import run_hydra_main
+
+    run_hydra_main(_main, "collect", "forcediff-collect", output_keys=("out",))

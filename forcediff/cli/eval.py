@@ -61,7 +61,9 @@ def main() -> None:
     """Entry point of ``forcediff-eval`` and ``python eval.py``. The worker server starts first:
     it imports what evaluation workers need while this process composes the config, imports
     torch and reads the checkpoints, so the workers start forked and ready."""
+    from forcediff.cli.hydra_errors import run_hydra_main
+    from forcediff.cli.train import program
     from forcediff.workers import start_worker_server
 
     start_worker_server()
-    _main()
+    run_hydra_main(_main, "eval", program("eval"), output_keys=("out", "hydra.run.dir"))

@@ -37,7 +37,8 @@ def run_dir_overrides(argv: list[str]) -> list[str]:
     """Extra Hydra overrides for ``argv`` (the command line after the program name).
 
     Single runs: ``run_dir=PATH`` is also Hydra's run directory (logs and .hydra/ beside the
-    checkpoints; with ``resume=true`` Hydra writes no .hydra/, so the first call's stays). Under torchrun only rank 0 owns a run directory: the other ranks get a
+    checkpoints; with ``resume=true`` Hydra writes no .hydra/, so the first call's stays).
+    Under torchrun only rank 0 owns a run directory: the other ranks get a
     throw-away one (the driver hands them rank 0's) and write no .hydra/ files."""
     if "-m" in argv or "--multirun" in argv or any(a.startswith("hydra.run.dir=") for a in argv):
         return []
@@ -144,6 +145,7 @@ def _main(cfg: DictConfig) -> float:
 def main() -> None:
     """Entry point of ``forcediff-train`` and ``python train.py``."""
     import forcediff.workspace.config  # noqa: F401  (registers the schema `train_schema` and the ablation group)
+    from forcediff.cli.hydra_errors import run_hydra_main
 
     sys.argv += run_dir_overrides(sys.argv[1:])
-    _main()
+    run_hydra_main(_main, "config", program("train"), output_keys=("run_dir", "hydra.run.dir"))

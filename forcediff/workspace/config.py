@@ -49,7 +49,8 @@ def missing_ablation_message() -> str:
     names = ", ".join(ABLATIONS)
     return (
         "no ablation chosen: `modalities` is mandatory. Pick one of the four policies with "
-        f"+ablation=NAME, NAME one of: {names} "
+        f"+ablation=NAME, NAME one of: {names} (or {DROPOUT_ABLATION}: one policy trained with "
+        "modality dropout) "
         "(e.g. `python train.py +ablation=wrench_tactile scale=smoke`)."
     )
 

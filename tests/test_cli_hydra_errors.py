@@ -76,7 +76,7 @@ def test_output_folder_naming_a_file_is_refused_before_hydra_creates_it(monkeypa
     assert f.read_text() == "x"
 
 
-def test_a_bug_inside_the_command_keeps_its_traceback(monkeypatch):
+def test_a_bug_inside_the_command_keeps_its_traceback(monkeypatch, tmp_path):
     """Only Hydra's composition errors become one line: an exception of the command is raised."""
     import hydra
 
@@ -92,7 +92,7 @@ def test_a_bug_inside_the_command_keeps_its_traceback(monkeypatch):
 
     monkeypatch.delenv("HYDRA_FULL_ERROR", raising=False)
     monkeypatch.setattr(sys, "argv", ["eval.py", "hydra.output_subdir=null", "hydra/job_logging=disabled",
-                                      "hydra/hydra_logging=disabled", f"out={ROOT / 'outputs' / 'never'}"])
+                                      "hydra/hydra_logging=disabled", f"out={tmp_path / 'out'}"])
     from omegaconf.errors import OmegaConfBaseException
 
     with pytest.raises(OmegaConfBaseException):

@@ -163,23 +163,49 @@ def test_state_dict_and_config_rebuild_the_same_policy_via_hydra(policies, episo
     assert torch.equal(act(rebuilt, obs), act(policy, obs))
 
 
+BF16_UNIT_ROUNDOFF = 2.0 ** -8
+"""bf16 keeps 8 significant bits: rounding to it changes a value by at most 2^-8 of itself."""
+BF16_ROUNDINGS_PER_OP = 3
+"""A bf16 convolution or matmul rounds its weights, its input activations and its output to
+bf16, where the reference below rounds only the weights (and the condition once)."""
+
+
 def test_bf16_inference_stays_close_to_fp32_on_the_same_noise(normalizer, episode):
+    """The bound comes from bf16's precision, measured on this policy instead of guessed: a
+    reference runs the same sampler in fp32 arithmetic on bf16-rounded weights and a
+    bf16-rounded condition (one rounding of relative size <= 2^-8 per value: the error bf16
+    storage alone causes, whatever the CPU). Native bf16 inference rounds three times per
+    operation (weights, inputs, output), so with errors adding up linearly its deviation from
+    fp32 stays within 3x the reference's, on a CPU with emulated bf16 (AVX2) as on one with
+    native bf16 kernels (AVX-512 BF16 / AMX, whose fp32 accumulation differs in rounding
+    order only). A wrong weight or a skipped step is an O(1) deviation, far outside."""
+    import copy
+
     torch.manual_seed(1)
     policy = make_policy("small", ABLATIONS["wrench_tactile"], crop_size=[96, 96])
     policy.set_normalizer(normalizer)
     policy.eval()
     obs = obs_batch(episode)
     policy.set_inference_dtype("float32")
-    n32 = policy.normalize_obs(obs)
-    cond32 = policy.obs_encoder(n32)
-    x32 = policy.conditional_sample(cond32, torch.Generator().manual_seed(0))
-    policy.set_inference_dtype("bfloat16")
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        cond16 = policy.obs_encoder(n32).float()
-    x16 = policy.conditional_sample(cond16, torch.Generator().manual_seed(0))
-    # normalised actions live in [-1, 1]: bf16 (8-bit mantissa) drift stays within 0.05
-    assert (x16 - x32).abs().max() < 0.05
-    assert (x16 - x32).abs().mean() < 0.01
+    with torch.no_grad():
+        n32 = policy.normalize_obs(obs)
+        cond32 = policy.obs_encoder(n32)
+        x32 = policy.conditional_sample(cond32, torch.Generator().manual_seed(0))
+        ref = copy.deepcopy(policy)
+        for p in ref.parameters():
+            p.copy_(p.to(torch.bfloat16).float())
+        cond_ref = ref.obs_encoder(n32).to(torch.bfloat16).float()
+        x_ref = ref.conditional_sample(cond_ref, torch.Generator().manual_seed(0))
+        policy.set_inference_dtype("bfloat16")
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            cond16 = policy.obs_encoder(n32).float()
+        x16 = policy.conditional_sample(cond16, torch.Generator().manual_seed(0))
+    storage = (x_ref - x32).abs()
+    # the reference itself is bf16-sized: at most one bf16 ulp at 1.0 (2 x 2^-8) per denoising step
+    assert 0 < storage.max() <= policy.num_inference_steps * 2 * BF16_UNIT_ROUNDOFF
+    err = (x16 - x32).abs()
+    assert err.max() <= BF16_ROUNDINGS_PER_OP * storage.max()
+    assert err.mean() <= BF16_ROUNDINGS_PER_OP * storage.mean()
     a16 = act(policy, obs)
     assert a16.shape == (2, 8, 8) and torch.isfinite(a16).all()
 

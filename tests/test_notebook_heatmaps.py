@@ -46,3 +46,5 @@ def test_committed_notebook_holds_small_executed_outputs():
     assert all(c.get("execution_count") for c in nb.cells if c.cell_type == "code")
     text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
     assert "records: synthetic records" in text and "/tmp" not in text
+    # ... and the notebook says so before anything else: its saved figures are not a result
+    assert "saved in this notebook come from synthetic records" in "".join(nb.cells[0].source)

@@ -42,7 +42,8 @@ def _in_process(monkeypatch, capsys, module: str, args: list[str]) -> str:
 
 
 @pytest.mark.parametrize("args, want", [
-    (["training.lr=abc"], "error: training.lr=abc: Value 'abc' of type 'str' could not be converted to Float"),
+    (["training.lr=abc"],
+     "error: training.lr=abc: Value 'abc' of type 'str' could not be converted to Float"),
     (["seed=abc"], "error: seed=abc: Value 'abc' of type 'str' could not be converted to Integer"),
     (["training.lrr=1"], "has no setting 'training.lrr' (did you mean training.lr?)"),
     (["data.batch_sise=3"], "has no setting 'data.batch_sise' (did you mean data.batch_size?)"),
@@ -59,7 +60,8 @@ def test_train_override_errors_are_one_line(monkeypatch, capsys, args, want):
     (["scale=huge"], "python eval.py has no setting or config group 'scale'; its settings and groups: "
                      "python eval.py --help"),
     (["n_scene=3"], "has no setting 'n_scene' (did you mean n_scenes?)"),
-    (["guard.start_fractoin=0.4"], "has no setting 'guard.start_fractoin' (did you mean guard.start_fraction?)"),
+    (["guard.start_fractoin=0.4"],
+     "has no setting 'guard.start_fractoin' (did you mean guard.start_fraction?)"),
 ])
 def test_eval_override_errors_are_one_line(monkeypatch, capsys, args, want):
     assert want in _in_process(monkeypatch, capsys, "eval", args)
@@ -88,7 +90,7 @@ def test_a_bug_inside_the_command_keeps_its_traceback(monkeypatch, tmp_path):
     def buggy(cfg):
         from omegaconf import OmegaConf
 
-        OmegaConf.create({"a": 1}).b.c          # an OmegaConf error of the command's own code
+        return OmegaConf.create({"a": 1}).b.c   # an OmegaConf error of the command's own code
 
     monkeypatch.delenv("HYDRA_FULL_ERROR", raising=False)
     monkeypatch.setattr(sys, "argv", ["eval.py", "hydra.output_subdir=null", "hydra/job_logging=disabled",

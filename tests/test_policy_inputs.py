@@ -141,7 +141,8 @@ def test_empty_batch_is_one_clear_error_everywhere(policy, episode):
     ({"ddim_eta": float("nan")}, "ddim_eta"), ({"ddim_eta": float("inf")}, "ddim_eta"),
     ({"ddim_eta": -0.1}, "ddim_eta"), ({"ddim_eta": 1.5}, "ddim_eta"), ({"ddim_eta": "0"}, "ddim_eta"),
     ({"ddim_eta": True}, "ddim_eta"), ({"num_train_timesteps": 0}, "num_train_timesteps"),
-    ({"num_inference_steps": 0}, "num_inference_steps"), ({"num_inference_steps": 2.5}, "num_inference_steps"),
+    ({"num_inference_steps": 0}, "num_inference_steps"), ({"num_inference_steps": 2.5},
+                                                          "num_inference_steps"),
     ({"num_inference_steps": 101}, "num_inference_steps"),
 ])
 def test_impossible_sampling_settings_are_refused_at_construction(kwargs, key):
@@ -151,4 +152,5 @@ def test_impossible_sampling_settings_are_refused_at_construction(kwargs, key):
 
 def test_possible_sampling_settings_build():
     for eta in (0, 0.0, 0.5, 1.0):
-        assert DiffusionPolicy({"wrench": False, "tactile": False}, **{**TINY, "ddim_eta": eta}).ddim_eta == eta
+        assert DiffusionPolicy({"wrench": False, "tactile": False}, **{**TINY,
+                                                                       "ddim_eta": eta}).ddim_eta == eta

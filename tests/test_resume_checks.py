@@ -38,7 +38,8 @@ def buffers(tmp_path_factory):
     root = tmp_path_factory.mktemp("resume_data")
     a = _collect(root / "a.zarr", 4)
     shutil.copytree(a, root / "a_copy.zarr")
-    return {"a": a, "copy": root / "a_copy.zarr", "other": _collect(root / "other.zarr", 4, net_trace=[2.0] * 30)}
+    return {"a": a, "copy": root / "a_copy.zarr", "other": _collect(root / "other.zarr", 4,
+                                                                    net_trace=[2.0] * 30)}
 
 
 def _common(buffer: Path, run_dir: Path) -> list[str]:
@@ -89,7 +90,8 @@ def test_resume_with_another_setting_is_refused_by_name_and_writes_nothing(buffe
 def test_resume_on_another_buffer_of_the_same_shape_is_refused_a_copy_is_not(buffers, half_run, tmp_path):
     run = _copy(half_run, tmp_path / "run")
     before = _files(run)
-    with pytest.raises(ConfigError, match=r"other\.zarr holds other demonstrations than the run was trained on"):
+    with pytest.raises(ConfigError,
+                       match=r"other\.zarr holds other demonstrations than the run was trained on"):
         train(compose_train_config(_common(buffers["other"], run) + ["resume=true"]))
     assert _files(run) == before
     # the same demonstrations under another path: resumed, recorded, and config.yaml names the copy
@@ -115,7 +117,8 @@ def test_resume_on_a_grown_buffer_is_refused(buffers, half_run, tmp_path):
 
 
 def test_config_comparison_flattens_and_names_keys():
-    assert config_changes({"a": {"b": 1, "c": [1, 2]}, "d": True}, {"a": {"b": 1.0, "c": [1, 3]}, "d": 1}) == \
+    assert config_changes({"a": {"b": 1, "c": [1, 2]}, "d": True}, {"a": {"b": 1.0, "c": [1, 3]},
+                                                                    "d": 1}) == \
         {"a.c": ([1, 2], [1, 3]), "d": (True, 1)}
     assert config_changes({"x": float("nan")}, {"x": float("nan"), "y": 2}) == {"y": ("(absent)", 2)}
     assert may_change("logging.mode") and may_change("training.num_epochs")

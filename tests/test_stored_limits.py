@@ -5,6 +5,7 @@ second; an impossible sampling value (ddim_eta NaN / inf / 5) is refused at load
 
 from __future__ import annotations
 
+import functools
 import json
 import struct
 import time
@@ -21,7 +22,6 @@ from forcediff.workspace.export import (
     load_exported_policy,
     read_export,
     save_policy,
-    write_export,
 )
 from forcediff.workspace.stored_limits import (
     MAX_DEPTH,
@@ -46,16 +46,22 @@ def alias_bomb(levels: int = 9, width: int = 9) -> str:
     return "\n".join(out) + "\n"
 
 
+@functools.lru_cache(maxsize=None)
+def _weights() -> dict:
+    torch.manual_seed(0)
+    return DiffusionPolicy(MODS, **TINY).state_dict()
+
+
 def _ckpt(path, config_yaml: str):
-    p = DiffusionPolicy(MODS, **TINY)
-    return save_checkpoint({"config_yaml": config_yaml, "modalities": MODS, "model": p.state_dict(),
+    return save_checkpoint({"config_yaml": config_yaml, "modalities": MODS, "model": _weights(),
                             "ema_model": None, "shapes": {}}, path)
 
 
 @pytest.fixture(scope="module")
 def export_dir(tmp_path_factory):
-    torch.manual_seed(0)
-    return save_policy(DiffusionPolicy(MODS, **TINY), tmp_path_factory.mktemp("ex") / "policy")
+    p = DiffusionPolicy(MODS, **TINY)
+    p.load_state_dict(_weights())
+    return save_policy(p, tmp_path_factory.mktemp("ex") / "policy")
 
 
 def _timed_refusal(fn, match: str):
@@ -127,19 +133,26 @@ def test_safetensors_header_bombs_are_one_line(export_dir, tmp_path, inject, wha
     assert str(bad) in msg and WEIGHTS_FILE in msg
 
 
+@functools.lru_cache(maxsize=None)
+def _export_parts(export_dir) -> tuple:
+    from forcediff.workspace.checkpoint import payload_digest
+
+    ex = read_export(export_dir)
+    return ex.state, payload_digest(ex.state)
+
+
 def _forged_config(export_dir, tmp_path, text: bytes):
     """An export whose config.json is ``text``, digests recomputed (as a forger would)."""
     import hashlib
 
     from safetensors.torch import save as st_save
 
-    ex = read_export(export_dir)
+    state, digest = _export_parts(export_dir)
     out = tmp_path / "forged"
-    write_export(out, ex.config, ex.state)
+    out.mkdir()
     meta = {"format": "pt", "forcediff_format": "forcediff-policy", "format_version": "1",
-            "config_sha256": hashlib.sha256(text).hexdigest(),
-            "tensors_sha256": json.loads(_header(out))["__metadata__"]["tensors_sha256"]}
-    (out / WEIGHTS_FILE).write_bytes(st_save(dict(ex.state), metadata=meta))
+            "config_sha256": hashlib.sha256(text).hexdigest(), "tensors_sha256": digest}
+    (out / WEIGHTS_FILE).write_bytes(st_save(dict(state), metadata=meta))
     (out / CONFIG_FILE).write_bytes(text)
     return out
 

@@ -115,7 +115,13 @@ def check_yaml_cost(text: str, source: str) -> None:
             raise StoredConfigError(f"{source}: more than {MAX_NODES} values once its YAML aliases are "
                                     "expanded (an alias bomb?); refused before building it")
 
-    for ev in yaml.parse(text, Loader=yaml.SafeLoader):
+    loader = getattr(yaml, "CSafeLoader", None)   # libyaml: linear in flow nesting too
+    if loader is None:   # PyYAML's own scanner is quadratic in flow nesting: count brackets first
+        loader = yaml.SafeLoader
+        if json_depth(text.encode()) > MAX_DEPTH:
+            raise StoredConfigError(f"{source}: nested more than {MAX_DEPTH} levels deep, more than a "
+                                    "stored config may be")
+    for ev in yaml.parse(text, Loader=loader):
         if isinstance(ev, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
             opened.append((count, ev.anchor))
             add(1)
@@ -127,7 +133,7 @@ def check_yaml_cost(text: str, source: str) -> None:
             if anchor is not None:
                 sizes[anchor] = count - start
         elif isinstance(ev, yaml.ScalarEvent):
-            if ev.style is None and len(ev.value) > MAX_NUMBER_CHARS and _NUMBER.fullmatch(ev.value):
+            if not ev.style and len(ev.value) > MAX_NUMBER_CHARS and _NUMBER.fullmatch(ev.value):  # plain
                 raise StoredConfigError(f"{source}: a number of {len(ev.value)} characters (more than "
                                         f"{MAX_NUMBER_CHARS}: not a value forcediff writes)")
             if ev.anchor is not None:

@@ -78,27 +78,32 @@ def test_output_folder_naming_a_file_is_refused_before_hydra_creates_it(monkeypa
     assert f.read_text() == "x"
 
 
-def test_a_bug_inside_the_command_keeps_its_traceback(monkeypatch, tmp_path):
-    """Only Hydra's composition errors become one line: an exception of the command is raised."""
-    import hydra
+BUGGY_COMMAND = """
+import sys
+import hydra
+from forcediff.cli import CONF_DIR, exit_on_user_error
+from forcediff.cli.hydra_errors import run_hydra_main
 
-    from forcediff.cli import CONF_DIR, exit_on_user_error
-    from forcediff.cli.hydra_errors import run_hydra_main
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="eval")
+@exit_on_user_error
+def buggy(cfg):
+    from omegaconf import OmegaConf
+    return OmegaConf.create({"a": 1}).b.c      # an OmegaConf error of the command's own code
 
-    @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="eval")
-    @exit_on_user_error
-    def buggy(cfg):
-        from omegaconf import OmegaConf
+run_hydra_main(buggy, "eval", "python eval.py")
+"""
 
-        return OmegaConf.create({"a": 1}).b.c   # an OmegaConf error of the command's own code
 
-    monkeypatch.delenv("HYDRA_FULL_ERROR", raising=False)
-    monkeypatch.setattr(sys, "argv", ["eval.py", "hydra.output_subdir=null", "hydra/job_logging=disabled",
-                                      "hydra/hydra_logging=disabled", f"out={tmp_path / 'out'}"])
-    from omegaconf.errors import OmegaConfBaseException
-
-    with pytest.raises(OmegaConfBaseException):
-        run_hydra_main(buggy, "eval", "python eval.py")
+def test_a_bug_inside_the_command_keeps_its_traceback(tmp_path):
+    """Only Hydra's composition errors become one line: an exception of the command itself is
+    a bug and keeps its traceback (a subprocess: the job configures logging process-wide)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    env.pop("HYDRA_FULL_ERROR", None)
+    r = subprocess.run([sys.executable, "-c", BUGGY_COMMAND, f"out={tmp_path / 'out'}",
+                        "hydra.output_subdir=null"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 1
+    assert "Traceback" in r.stderr and "ConfigAttributeError" in r.stderr and "error: " not in r.stderr
 
 
 def test_train_py_reproduction_exits_2_with_one_line(tmp_path):

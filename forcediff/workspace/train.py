@@ -788,6 +788,7 @@ def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     the summary last. See the module docstring for the order of work."""
     t_start = time.perf_counter()
     run = _setup(cfg, c, dist)
+    run.t_start = t_start   # a call's training wall includes its set-up (and a resume's checks)
     if c.resume:
         _resume(run)
     else:

@@ -84,12 +84,19 @@ def test_yaml_alias_bomb_in_a_checkpoint_is_refused_before_it_is_built(tmp_path)
 
 @pytest.mark.parametrize("text, what", [
     ("seed: " + "9" * 5000 + "\n", "number of 5000 characters"),
-    ("x: " + "[" * 100_000 + "\n", f"more than {MAX_DEPTH} levels"),
-    ("x: " + "{a: " * 2000 + "1" + "}" * 2000 + "\n", f"more than {MAX_DEPTH} levels"),
+    ("x: " + "[" * 100_000 + "\n", f"nested 100000 levels deep, more than the {MAX_DEPTH}"),
+    ("x: " + "{a: " * 2000 + "1" + "}" * 2000 + "\n", f"nested 2000 levels deep, more than the {MAX_DEPTH}"),
 ])
 def test_huge_numbers_and_deep_nesting_in_config_yaml_are_one_line(tmp_path, text, what):
     path = _ckpt(tmp_path / "c.pt", text)
     _timed_refusal(lambda: load_policy(path), what)
+
+
+def test_block_nesting_is_bounded_from_the_events():
+    text = "".join("  " * i + f"k{i}:\n" for i in range(80)) + "  " * 80 + "v: 1\n"
+    with pytest.raises(StoredConfigError, match=f"nested more than {MAX_DEPTH} levels deep"):
+        check_yaml_cost(text, "block")
+    check_yaml_cost("".join("  " * i + f"k{i}:\n" for i in range(10)) + "  " * 10 + "v: 1\n", "ok")
 
 
 def test_the_node_bound_counts_expanded_aliases_exactly():

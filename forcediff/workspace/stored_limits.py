@@ -35,6 +35,7 @@ MAX_NUMBER_CHARS: int = 100
 
 _NUMBER = re.compile(r"[-+]?(\d[\d_]*)?(\.[\d_]*)?([eE][-+]?\d+)?")
 _JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
+_YAML_SINGLE_QUOTED = re.compile(rb"'(?:[^']|'')*'")
 
 
 class StoredConfigError(ValueError):
@@ -115,12 +116,13 @@ def check_yaml_cost(text: str, source: str) -> None:
             raise StoredConfigError(f"{source}: more than {MAX_NODES} values once its YAML aliases are "
                                     "expanded (an alias bomb?); refused before building it")
 
-    loader = getattr(yaml, "CSafeLoader", None)   # libyaml: linear in flow nesting too
-    if loader is None:   # PyYAML's own scanner is quadratic in flow nesting: count brackets first
-        loader = yaml.SafeLoader
-        if json_depth(text.encode()) > MAX_DEPTH:
-            raise StoredConfigError(f"{source}: nested more than {MAX_DEPTH} levels deep, more than a "
-                                    "stored config may be")
+    # flow nesting ([[[...) is counted before any parser sees it: PyYAML's own scanner is
+    # quadratic in it and libyaml stops at its own depth limit with a message of its own
+    depth = json_depth(_YAML_SINGLE_QUOTED.sub(b"''", text.encode()))
+    if depth > MAX_DEPTH:
+        raise StoredConfigError(f"{source}: nested {depth} levels deep, more than the {MAX_DEPTH} a stored "
+                                "config may be")
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # libyaml when present: faster
     for ev in yaml.parse(text, Loader=loader):
         if isinstance(ev, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
             opened.append((count, ev.anchor))

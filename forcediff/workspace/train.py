@@ -665,6 +665,7 @@ def _resume(run: TrainingRun) -> None:
         log(f"resume: checkpoint has RNG states of {len(rngs)} ranks, this run has "
             f"{dist.world_size}: reseeding (not bit-exact)", dist.rank)
         torch.manual_seed(run.c.seed + 7919 * (dist.rank + 1) + run.epoch0)
+    run.resumed = None   # its tensors are loaded: do not hold a second copy while training
     log(f"resumed from {latest} at epoch {run.epoch0} (step {run.global_step})", dist.rank)
 
 

@@ -21,7 +21,7 @@ from forcediff.collect import collect_demos
 from forcediff.workspace.checkpoint import load_checkpoint
 from forcediff.workspace.config import ConfigError
 from forcediff.workspace.export import read_export
-from forcediff.workspace.resume import best_epoch, config_changes, may_change
+from forcediff.workspace.resume import best_epoch, check_resumed_config, config_changes, may_change
 from forcediff.workspace.train import train
 
 ENV = {"_target_": "_trace_env.ForceTraceEnv", "success_every": 1, "success_step": 24, "max_steps": 30}
@@ -123,6 +123,17 @@ def test_config_comparison_flattens_and_names_keys():
     assert config_changes({"x": float("nan")}, {"x": float("nan"), "y": 2}) == {"y": ("(absent)", 2)}
     assert may_change("logging.mode") and may_change("training.num_epochs")
     assert not may_change("training.lr") and not may_change("training.num_epochs_x")
+
+
+def test_a_setting_newer_than_the_checkpoint_resumes_only_while_it_is_off():
+    stored = {"training": {"lr": 1e-4}}
+    for off in (None, False, [], {}):
+        now = {"training": {"lr": 1e-4, "init_from": off}}
+        assert check_resumed_config(stored, now, "latest.pt") == {"training.init_from": ["(absent)", off]}
+    with pytest.raises(ConfigError, match=r"training.init_from: '\(absent\)' in the checkpoint, 'x.pt' now"):
+        check_resumed_config(stored, {"training": {"lr": 1e-4, "init_from": "x.pt"}}, "latest.pt")
+    with pytest.raises(ConfigError, match="training.lr"):   # a stored key that vanished is no new setting
+        check_resumed_config({"training": {"lr": 1e-4, "old": None}}, {"training": {"lr": 2e-4}}, "latest.pt")
 
 
 # ----------------------------------------------------------------------------- SIGKILL during the saves

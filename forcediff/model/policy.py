@@ -436,7 +436,7 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
             SchemaError: a key is missing or misshapen, the batch is empty, a *visible* input is
                 NaN/inf or outside its possible range (:data:`forcediff.schema.VALUE_RANGES`), or a
                 ``tcp_pose`` quaternion is not unit
-                (:data:`~forcediff.model.policy_checks.QUAT_NORM_TOLERANCE`), naming the key.
+                (:data:`~forcediff.schema.QUAT_NORM_TOLERANCE`), naming the key.
                 Hidden (masked) modalities may hold anything: their normalised input is
                 replaced, not multiplied, so it never reaches the networks.
         """

@@ -11,7 +11,8 @@ Conventions checked here:
 * the policy's own ``camera`` key is uint8 (every byte is possible); float images (the LeRobot
   and Diffusion Policy layouts) are checked where they are converted,
   :func:`forcediff.adapters.check_float_image`.
-* ``tcp_pose`` quaternions (x, y, z, w) have unit norm within :data:`QUAT_NORM_TOLERANCE`.
+* ``tcp_pose`` quaternions (x, y, z, w) have unit norm within :data:`forcediff.schema.QUAT_NORM_TOLERANCE`
+  (the tolerance the replay buffer applies when an episode is written).
 * a batch holds at least one observation history.
 * the sampler's ``ddim_eta`` is finite and in [0, 1], and the process' sizes are positive.
 """
@@ -23,14 +24,10 @@ import numbers
 
 import torch
 
-from forcediff.schema import POSE_QUAT, SchemaError
+from forcediff.schema import POSE_QUAT, QUAT_NORM_TOLERANCE, SchemaError
 
-QUAT_NORM_TOLERANCE: float = 1e-3
-"""Largest accepted | ||q|| - 1 | of a ``tcp_pose`` quaternion: float32 poses from the
-simulator, the robot or a converted dataset are unit to about 1e-6; 1e-3 is the same margin
-:data:`forcediff.schema.VALUE_RANGES` allows each quaternion component beyond ±1. A larger
-error is not rounding: the pose is not a rotation (a zero, a doubled or a wxyz-swapped-in
-value)."""
+
+
 def check_batch_size(batch: int, context: str) -> None:
     """Refuse an empty batch (B = 0): there is nothing to predict, and the networks fail deep
     inside a convolution on it."""

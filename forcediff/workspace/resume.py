@@ -6,6 +6,8 @@ A resumed run continues ``checkpoints/latest.pt`` only when it would train the s
   settings in :data:`MAY_CHANGE_ON_RESUME` (when to stop, where and how fast to run, logging).
   A change of any other key (``training.lr``, ``seed``, ``data.batch_size``, ...) is refused
   with one line naming every differing key and both values; nothing is written first. A
+  setting newer than the checkpoint (absent from its config) is accepted while it is off
+  (``null``, ``false`` or empty), so a run resumes across a forcediff update that adds one. A
   change of an allowed key is logged and recorded (``progress.resumes`` in the checkpoint and
   ``resumes`` in ``summary.json``: the epoch it took effect and ``{key: [old, new]}``);
 * the dataset has the same content: :func:`dataset_content_id` of the episodes it selects
@@ -64,6 +66,13 @@ def may_change(key: str) -> bool:
     return any(key == k or (k.endswith(".") and key.startswith(k)) for k in MAY_CHANGE_ON_RESUME)
 
 
+def _new_setting_off(stored: Any, now: Any) -> bool:
+    """A setting the checkpoint predates (absent from its config) that is off now (``None``,
+    ``False`` or empty): the run trains as it did, so a resume accepts it and records it."""
+    return isinstance(stored, str) and stored == "(absent)" and (now is None or now is False
+                                                                 or now == [] or now == {})
+
+
 def config_changes(stored: Mapping[str, Any], now: Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:
     """``{key: (stored value, value now)}`` of every dotted key whose value differs (a key
     missing on one side is ``"(absent)"`` there)."""
@@ -87,7 +96,7 @@ def check_resumed_config(stored: Mapping[str, Any], now: Mapping[str, Any], sour
     from forcediff.workspace.config import ConfigError
 
     changes = config_changes(stored, now)
-    refused = {k: v for k, v in changes.items() if not may_change(k)}
+    refused = {k: v for k, v in changes.items() if not (may_change(k) or _new_setting_off(*v))}
     if refused:
         shown = "; ".join(f"{k}: {_short(a)} in the checkpoint, {_short(b)} now"
                           for k, (a, b) in refused.items())

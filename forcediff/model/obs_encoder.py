@@ -15,15 +15,31 @@ that :meth:`ObsEncoder.apply_masks` applies on top of the built one; an encoder 
 ``mask_input=True`` appends each sample's applied mask (one 0/1 value per maskable modality,
 :data:`forcediff.modalities.MASKABLE` order) to every frame's feature, so the network knows
 which inputs are real.
+
+Frozen encoders (``freeze_camera``, ``freeze_tactile``; :mod:`forcediff.model.frozen`): the
+encoder does not train and the camera crop is one of ``frozen_crops`` fixed crops; a batch may
+then carry the encoder's cached features (``camera_feature`` (B, T, K, D), ``tactile_feature``
+(B, T, D)) in place of the images, and :meth:`ObsEncoder.forward` looks them up. A hidden
+tactile input's feature is the encoder's output on the zero image, as when it runs.
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from forcediff.modalities import MASKABLE, check_dropout, check_modalities
+from forcediff.model.frozen import (
+    CAMERA_FEATURE,
+    TACTILE_FEATURE,
+    crop_at,
+    draw_crop_index,
+    fixed_crop_offsets,
+    freeze,
+)
 from forcediff.model.vision import ResNet18Encoder, crop_images
 from forcediff.schema import CAMERA_SIZE, OBS_FIELDS
 from forcediff.tactile import TACTILE_IMAGE_SHAPE
@@ -53,7 +69,8 @@ class ObsEncoder(nn.Module):
         n_obs_steps: frames per condition (2).
         crop_size: (H, W) camera crop; random in training, centred in evaluation (≈ 0.9 x 128).
         camera_pool, num_keypoints: pooling of the camera ResNet (``"avg"`` -> 512-d).
-        camera_pretrained, camera_pretrained_path: ImageNet weights (see forcediff.model.vision).
+        camera_pretrained, camera_pretrained_path: ``False``, ``"imagenet"`` or ``"sim"`` weights
+            and their file (see forcediff.model.vision).
         use_tactile_encoder: build the tactile ResNet-18 (False: camera + low-dim only).
         tactile_pool: pooling of the tactile ResNet (``"avg"``).
         tactile_pretrained, tactile_pretrained_path: as for the camera.
@@ -63,6 +80,9 @@ class ObsEncoder(nn.Module):
         channels_last: channels-last ResNets.
         mask_input: append each sample's applied mask (len(MASKABLE) values in {0, 1}) to every
             frame's feature (the modality-dropout policy).
+        freeze_camera, freeze_tactile: the encoder does not train (see the module docstring).
+        frozen_crops: K fixed camera crops of a frozen camera encoder (1: the centre crop).
+        camera_init, tactile_init: the record of an earlier pretrained load (build without a file).
     """
 
     def __init__(self, modalities, n_obs_steps: int = 2, crop_size=(116, 116), camera_pool: str = "avg",
@@ -70,7 +90,9 @@ class ObsEncoder(nn.Module):
                  camera_pretrained_path: str | None = None, use_tactile_encoder: bool = True,
                  tactile_pool: str = "avg", tactile_pretrained: bool = False,
                  tactile_pretrained_path: str | None = None, tactile_upsample=None, lowdim_mlp=None,
-                 channels_last: bool = True, camera_resize=None, mask_input: bool = False):
+                 channels_last: bool = True, camera_resize=None, mask_input: bool = False,
+                 freeze_camera: bool = False, freeze_tactile: bool = False, frozen_crops: int = 1,
+                 camera_init=None, tactile_init=None):
         super().__init__()
         self.mask_input = bool(mask_input)
         self.modalities = check_modalities(modalities)
@@ -86,12 +108,25 @@ class ObsEncoder(nn.Module):
             raise ValueError(f"crop_size must be (H, W) within the {image[0]}x{image[1]} camera image "
                              f"(after camera_resize), got {list(crop_size)}")
         self.camera = ResNet18Encoder(self.crop_size, camera_pool, num_keypoints, camera_pretrained,
-                                      camera_pretrained_path, "unit", None, channels_last)
+                                      camera_pretrained_path, "unit", None, channels_last, name="camera",
+                                      geometry={"camera_resize": self.camera_resize, "crop_size": self.crop_size},
+                                      init=camera_init)
         self.tactile = None
         if use_tactile_encoder:
             self.tactile = ResNet18Encoder(TACTILE_IMAGE_SHAPE[:2], tactile_pool, num_keypoints,
                                            tactile_pretrained, tactile_pretrained_path, "symmetric",
-                                           tactile_upsample, channels_last, allow_autocast=False)
+                                           tactile_upsample, channels_last, allow_autocast=False,
+                                           name="tactile", geometry={"tactile_upsample": tactile_upsample},
+                                           init=tactile_init)
+        self.freeze_camera = bool(freeze_camera)
+        self.freeze_tactile = bool(freeze_tactile) and self.tactile is not None
+        self.frozen_crops = int(frozen_crops)
+        self.register_buffer("crop_offsets", fixed_crop_offsets(image, self.crop_size, self.frozen_crops),
+                             persistent=False)
+        if self.freeze_camera:
+            freeze(self.camera)
+        if self.freeze_tactile:
+            freeze(self.tactile)
         layers, width = [], LOWDIM_DIM
         for hdim in (lowdim_mlp or []):
             layers += [nn.Linear(width, int(hdim)), nn.Mish()]
@@ -140,16 +175,62 @@ class ObsEncoder(nn.Module):
         """
         nobs = self.apply_masks(nobs, modalities, visible)
         b, t = nobs["tcp_pose"].shape[:2]
-        cam = nobs["camera"].flatten(0, 1)
-        if self.camera_resize is not None:   # area = exact block means for integer factors
-            cam = F.interpolate(cam, size=self.camera_resize, mode="area")
-        cam = crop_images(cam, self.crop_size, random=self.training)
-        feats = [self.camera(cam)]
+        feats = [self.camera_features(nobs)]
         if self.tactile is not None:
-            feats.append(self.tactile(nobs["tactile"].flatten(0, 1)))
+            feats.append(self.tactile_features(nobs, modalities, visible))
         low = torch.cat([nobs["tcp_pose"], nobs["wrench"], nobs["pressure"]], dim=-1).flatten(0, 1)
         feats.append(self.lowdim(low.to(feats[0].dtype)).float())
         if self.mask_input:   # the applied mask, the same for every frame of a sample
             applied = self.applied_mask(b, modalities, visible, device=low.device)
             feats.append(applied.float().repeat_interleave(t, dim=0))
         return torch.cat(feats, dim=-1).reshape(b, t * self.frame_dim)
+
+    def train(self, mode: bool = True) -> "ObsEncoder":
+        """As ``nn.Module.train``; a frozen encoder stays in eval mode (BatchNorm statistics fixed)."""
+        super().train(mode)
+        for frozen, enc in ((self.freeze_camera, self.camera), (self.freeze_tactile, self.tactile)):
+            if frozen:
+                enc.eval()
+        return self
+
+    def resize_camera(self, cam: torch.Tensor) -> torch.Tensor:
+        """(N, 3, 128, 128) in [0, 1] -> (N, 3, H, W) after ``camera_resize`` (area averaging)."""
+        if self.camera_resize is None:
+            return cam
+        return F.interpolate(cam, size=self.camera_resize, mode="area")   # exact block means
+
+    def camera_features(self, nobs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B * T, D) camera features: the cached ones when the batch has them (frozen encoder),
+        else the encoder on the resized, cropped images (random crop in training; with a frozen
+        encoder one of its fixed crops, no autograd)."""
+        if not self.freeze_camera:
+            cam = self.resize_camera(nobs["camera"].flatten(0, 1))
+            return self.camera(crop_images(cam, self.crop_size, random=self.training))
+        n = nobs["tcp_pose"].shape[0] * nobs["tcp_pose"].shape[1]
+        k = draw_crop_index(n, self.frozen_crops, self.training)
+        cached = nobs.get(CAMERA_FEATURE)
+        if cached is not None:
+            f = cached.flatten(0, 1)
+            if f.dim() != 3 or f.shape[1] != self.frozen_crops or f.shape[2] != self.camera.feature_dim:
+                raise ValueError(f"batch key '{CAMERA_FEATURE}': shape {tuple(cached.shape)}, expected "
+                                 f"(B, T, {self.frozen_crops}, {self.camera.feature_dim})")
+            return f[torch.arange(n, device=f.device), k.to(f.device)].float()
+        with torch.no_grad():
+            cam = self.resize_camera(nobs["camera"].flatten(0, 1))
+            return self.camera(crop_at(cam, self.crop_offsets[k.to(self.crop_offsets.device)], self.crop_size))
+
+    def tactile_features(self, nobs: dict[str, torch.Tensor], modalities=None, visible=None) -> torch.Tensor:
+        """(B * T, D) tactile features: cached when the batch has them (frozen encoder; a hidden
+        sample takes the encoder's feature of the zero image), else the encoder."""
+        cached = nobs.get(TACTILE_FEATURE) if self.freeze_tactile else None
+        if cached is None:
+            with torch.no_grad() if self.freeze_tactile else contextlib.nullcontext():
+                return self.tactile(nobs["tactile"].flatten(0, 1))
+        b, t = cached.shape[:2]
+        f = cached.flatten(0, 1).float()
+        shown = self.applied_mask(b, modalities, visible, device=f.device)[:, MASKABLE.index("tactile")]
+        if bool(shown.all()):
+            return f
+        with torch.no_grad():
+            zero = self.tactile(torch.zeros(1, *nobs["tactile"].shape[2:], device=f.device))
+        return torch.where(shown.repeat_interleave(t)[:, None], f, zero)

@@ -53,7 +53,9 @@ from forcediff.data.aux_target import AUX_TARGET_KEY as AUX_LABEL_KEY
 from forcediff.data.aux_target import AUX_VALID_KEY
 from forcediff.data.normalizer import Normalizer
 from forcediff.modalities import check_modalities, combine
+from forcediff.model.frozen import split_cached
 from forcediff.model.obs_encoder import ObsEncoder, draw_visible
+from forcediff.model.pretrained import encoder_init
 from forcediff.model.schedulers import DDIMScheduler, DDPMScheduler, Generators, make_scheduler, randn
 from forcediff.model.unet import ConditionalUnet1D
 from forcediff.schema import (
@@ -148,6 +150,12 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
             ``weight`` x its masked MSE is added to the diffusion loss
             (:meth:`compute_losses`). The head is built only when enabled, is never used by
             ``predict_action``, and travels in ``state_dict`` (an export with it loads and runs).
+        freeze_camera, freeze_tactile, frozen_crops: frozen encoders, whose features training may
+            read from a cache (:mod:`forcediff.model.frozen`).
+        camera_init, tactile_init: set by the policy itself (in :attr:`config`) to the record of
+            the pretrained weights its encoders started from (``{"kind", "path", "digest"}``, None
+            when random); a policy built with them reads no weight file (its weights come from
+            the state dict loaded next: how exports rebuild).
     """
 
     def __init__(self, modalities, n_obs_steps: int = N_OBS_STEPS, horizon: int = HORIZON,
@@ -162,7 +170,8 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
                  prediction_type: str = "epsilon", scheduler: str = "ddim", num_inference_steps: int = 10,
                  ddim_eta: float = 0.0, inference_dtype: str = "float32", train_bf16: bool = False,
                  channels_last: bool = True, action_position: str = "absolute", camera_resize=None,
-                 mask_input: bool = False, aux_target=None):
+                 mask_input: bool = False, aux_target=None, freeze_camera: bool = False,
+                 freeze_tactile: bool = False, frozen_crops: int = 1, camera_init=None, tactile_init=None):
         super().__init__()
         args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         self.modalities = check_modalities(modalities)
@@ -196,7 +205,9 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
             self.modalities, self.n_obs_steps, crop_size, camera_pool, num_keypoints, camera_pretrained,
             camera_pretrained_path, use_tactile_encoder, tactile_pool, tactile_pretrained,
             tactile_pretrained_path, tactile_upsample_size if use_tactile_upsample else None, lowdim_mlp,
-            channels_last, camera_resize, mask_input)
+            channels_last, camera_resize, mask_input, freeze_camera, freeze_tactile, frozen_crops,
+            camera_init, tactile_init)
+        self.config.update(encoder_init(self.obs_encoder))   # which weights the encoders started from
         self.mask_input = bool(mask_input)
         self.unet = ConditionalUnet1D(ACTION_DIM, self.obs_encoder.output_dim, down_dims, kernel_size,
                                       n_groups, step_embed_dim)
@@ -364,7 +375,8 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
             ``"aux_loss"`` (the unweighted masked MSE of :func:`aux_target_loss`) when
             ``aux_target`` is enabled; ``loss = diffusion_loss + weight * aux_loss``.
         """
-        nobs = self.normalize_obs(batch)
+        batch, cached = split_cached(batch)   # frozen encoders' cached features (model.frozen)
+        nobs = {**self.normalize_obs(batch), **{k: v.to(self.device) for k, v in cached.items()}}
         if ACTION_KEY not in batch:
             raise SchemaError(f"compute_loss: batch has no key '{ACTION_KEY}' "
                               f"(B, {self.horizon}, {ACTION_DIM})")

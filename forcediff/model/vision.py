@@ -11,10 +11,16 @@ Normalisation layers — a departure from the paper
 The paper used an ImageNet-pretrained ResNet-18. Nothing can be downloaded at run time here,
 so the default is **random initialisation with every BatchNorm replaced by GroupNorm**
 (groups = channels // 16), as Diffusion Policy trains its encoders (GroupNorm is also
-indifferent to batch size and to EMA averaging). ``pretrained=True`` loads ImageNet weights
-from ``pretrained_path`` (a torchvision ``resnet18`` state dict) or from the torch hub cache
+indifferent to batch size and to EMA averaging). ``pretrained="sim"`` loads the GroupNorm
+trunk that ``forcediff-pretrain`` trained on simulated frames (:mod:`forcediff.model.pretrained`:
+safetensors + JSON, digest-checked; the input is fed as without pretraining).
+``pretrained="imagenet"`` (or ``True``) loads ImageNet weights from ``pretrained_path`` (a
+torchvision ``resnet18`` state dict) or from the torch hub cache
 (``$TORCH_HOME/hub/checkpoints/resnet18-f37072fd.pth``), keeps BatchNorm (replacing it would
 ruin the weights) and normalises its [0, 1] input with the ImageNet mean and std.
+An encoder built with ``init`` (the record :attr:`ResNet18Encoder.init` of an earlier load,
+which exports carry) builds the same structure without reading any file: its weights come from
+the state dict loaded next.
 
 The tactile image on a ResNet-18
 --------------------------------
@@ -45,6 +51,20 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 RESNET18_HUB_FILE = "resnet18-f37072fd.pth"
 """File name torchvision uses for ImageNet ResNet-18 weights in the hub cache."""
 POOLS = ("avg", "spatial_softmax")
+PRETRAINED_KINDS: tuple[str, ...] = ("none", "imagenet", "sim")
+"""What an encoder starts from: random (GroupNorm), ImageNet (BatchNorm), the simulator (GroupNorm)."""
+
+
+def pretrained_kind(value) -> str:
+    """``False``/``None``/``"none"`` -> ``"none"``; ``True``/``"imagenet"`` -> ``"imagenet"``;
+    ``"sim"`` -> ``"sim"``; anything else is a ValueError naming the accepted values."""
+    if value is None or value is False or value == "none":
+        return "none"
+    if value is True or value == "imagenet":
+        return "imagenet"
+    if value == "sim":
+        return "sim"
+    raise ValueError(f"pretrained must be false, true, 'imagenet' or 'sim', got {value!r}")
 
 
 def replace_batchnorm_with_groupnorm(module: nn.Module, group_size: int = 16) -> nn.Module:
@@ -73,6 +93,38 @@ def find_pretrained_resnet18(path: str | os.PathLike | None) -> Path:
     return p
 
 
+def load_imagenet(net: nn.Module, path) -> dict:
+    """Load a torchvision ImageNet resnet18 state dict into ``net`` (BatchNorm); its record."""
+    src = find_pretrained_resnet18(path)
+    state = torch.load(src, map_location="cpu", weights_only=True)
+    missing, unexpected = net.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not k.startswith("fc.")]
+    unexpected = [k for k in unexpected if not k.startswith("fc.")]
+    if missing or unexpected:
+        raise ValueError(f"pretrained_path {str(src)!r} is not a torchvision resnet18 state dict: "
+                         f"missing {missing[:5]}, unexpected {unexpected[:5]}")
+    from forcediff.model.pretrained import state_digest
+
+    kept = {k: v for k, v in net.state_dict().items() if not k.startswith("fc.")}
+    return {"kind": "imagenet", "path": str(src), "digest": state_digest(kept)}
+
+
+def load_sim(net: nn.Module, path, name: str, geometry) -> dict:
+    """Load a ``forcediff-pretrain`` trunk into ``net`` (GroupNorm, no ``fc``); its record."""
+    from forcediff.model.pretrained import check_geometry, default_path, load_encoder
+
+    src = Path(path) if path else default_path(name)
+    state, info = load_encoder(src, name)
+    if geometry is not None:
+        check_geometry(info, src, name, geometry)
+    missing, unexpected = net.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not k.startswith("fc.")]
+    if missing or unexpected:
+        raise ValueError(f"{src}: not a ResNet-18 trunk with GroupNorm: missing {missing[:5]}, "
+                         f"unexpected {list(unexpected)[:5]}")
+    return {"kind": "sim", "path": str(src), "digest": info["digest"]}
+
+
 class SpatialSoftmax(nn.Module):
     """Soft-argmax keypoints: (N, C, H, W) -> (N, 2 * K) expected (x, y) in [-1, 1] per keypoint."""
 
@@ -97,8 +149,10 @@ class ResNet18Encoder(nn.Module):
             needed for the spatial-softmax grid.
         pool: ``"avg"`` (512-d) or ``"spatial_softmax"`` (2 * num_keypoints, Linear + ReLU).
         num_keypoints: keypoints of the spatial softmax.
-        pretrained: load ImageNet weights (see module docstring); keeps BatchNorm.
-        pretrained_path: local torchvision resnet18 state dict (default: hub cache).
+        pretrained: ``False``, ``"imagenet"`` (or ``True``: keeps BatchNorm) or ``"sim"`` (see
+            the module docstring).
+        pretrained_path: the weights file (ImageNet: a torchvision resnet18 state dict, default
+            the hub cache; sim: a ``forcediff-pretrain`` file, default ``data/encoders/<name>.safetensors``).
         input_range: ``"unit"`` for inputs in [0, 1] (camera) or ``"symmetric"`` for [-1, 1]
             (tactile); only matters for the ImageNet normalisation of a pretrained encoder.
         upsample_to: optional (H, W) nearest-neighbour upsampling applied first.
@@ -106,6 +160,12 @@ class ResNet18Encoder(nn.Module):
         allow_autocast: False runs this encoder in fp32 even inside a bf16 autocast region (the
             tactile encoder: its 3x1 ... 1x1 maps gain nothing from bf16, and torch 2.14's
             oneDNN bf16 CPU path produced NaNs on them).
+        name: ``"camera"`` or ``"tactile"``: which sim file and which error messages.
+        geometry: the input geometry a sim file must have been trained at (e.g.
+            ``{"camera_resize": [64, 64], "crop_size": [58, 58]}``); None: not checked.
+        init: the :attr:`init` record of an earlier load: build without reading a file.
+
+    :attr:`init` is None (random) or ``{"kind", "path", "digest"}`` of the loaded weights.
 
     Input (N, 3, H, W) float; output (N, feature_dim).
     """
@@ -113,7 +173,7 @@ class ResNet18Encoder(nn.Module):
     def __init__(self, input_size=(128, 128), pool: str = "avg", num_keypoints: int = 32,
                  pretrained: bool = False, pretrained_path: str | None = None,
                  input_range: str = "unit", upsample_to=None, channels_last: bool = True,
-                 allow_autocast: bool = True):
+                 allow_autocast: bool = True, name: str = "camera", geometry=None, init=None):
         super().__init__()
         self.allow_autocast = bool(allow_autocast)
         if pool not in POOLS:
@@ -121,18 +181,15 @@ class ResNet18Encoder(nn.Module):
         if input_range not in ("unit", "symmetric"):
             raise ValueError(f"input_range must be 'unit' or 'symmetric', got {input_range!r}")
         net = resnet18()
-        self.pretrained = bool(pretrained)
-        if self.pretrained:
-            src = find_pretrained_resnet18(pretrained_path)
-            state = torch.load(src, map_location="cpu", weights_only=True)
-            missing, unexpected = net.load_state_dict(state, strict=False)
-            missing = [k for k in missing if not k.startswith("fc.")]
-            unexpected = [k for k in unexpected if not k.startswith("fc.")]
-            if missing or unexpected:
-                raise ValueError(f"pretrained_path {str(src)!r} is not a torchvision resnet18 state dict: "
-                                 f"missing {missing[:5]}, unexpected {unexpected[:5]}")
-        else:
+        kind = pretrained_kind(pretrained)
+        self.pretrained = kind == "imagenet"   # BatchNorm and the ImageNet input statistics
+        self.init = None if init is None else dict(init)
+        if self.pretrained and init is None:
+            self.init = load_imagenet(net, pretrained_path)
+        if not self.pretrained:
             replace_batchnorm_with_groupnorm(net)
+        if kind == "sim" and init is None:
+            self.init = load_sim(net, pretrained_path, name, geometry)
         use_small_map_convs(net)   # layer4's tiny maps: one dense product at inference
         self.trunk = nn.Sequential(*list(net.children())[:-2])   # up to layer4, (N, 512, h, w)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)

@@ -542,8 +542,10 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
     if extra is not None:
         policy.set_aux_label_stats(*training_steps(buffer, train_eps, extra[AUX_TARGET_KEY],
                                                    extra[AUX_VALID_KEY]))
+    feats, cached = frozen_features(policy, buffer, data_path, dist, c.logging.progress_bar)
+    extra = {**(extra or {}), **feats} or None
     train_data, val_data = make_datasets(buffer, train_eps, val_eps, policy, c.data.in_memory, extra,
-                                         pad_after=c.data.pad_after)
+                                         pad_after=c.data.pad_after, skip_keys=cached)
     normalizer = Normalizer().fit(normalizer_source(buffer, train_eps, policy, pad_after=c.data.pad_after))
     policy.set_normalizer(normalizer)
     policy.to(dist.device)
@@ -676,6 +678,7 @@ def checkpoint_payload(run: TrainingRun, epoch: int, metrics: dict[str, float], 
         "normalizer": run.normalizer.state_dict(),
         "optimizer": run.optimizer.state_dict(), "lr_scheduler": run.scheduler.state_dict(),
         "shapes": shape_metadata(run.policy), "rng": rngs,
+        "encoder_init": {k: getattr(run.policy, "config", {}).get(k) for k in ("camera_init", "tactile_init")},
         "progress": {"epoch": epoch + 1, "global_step": run.global_step, "best_val_loss": run.best_val,
                      "sampler": {**run.batches.state_dict(), "epoch": epoch + 1, "position": 0},
                      "history": [dict(h) for h in run.history], "training_wall_s": run.training_wall_s()},
@@ -892,17 +895,30 @@ def training_steps(buffer, episodes: list[int], *per_step: np.ndarray) -> list[n
     return [a[rows] for a in per_step]
 
 
+def frozen_features(policy, buffer, data_path: Path, dist: Dist, progress: bool):
+    """The frozen encoders' cached features (:func:`forcediff.model.feature_cache.cached_inputs`:
+    rank 0 computes or reads the cache beside the buffer, the other ranks then read it) and
+    the raw keys they replace."""
+    from forcediff.model.feature_cache import cached_inputs
+
+    out = cached_inputs(policy, buffer, data_path, progress) if dist.is_main else None
+    dist.barrier()
+    return out if out is not None else cached_inputs(policy, buffer, data_path, False)
+
+
 def make_datasets(buffer, train_eps: list[int], val_eps: list[int], policy, in_memory: bool,
-                  extra: dict[str, np.ndarray] | None = None, pad_after: int | None = None):
+                  extra: dict[str, np.ndarray] | None = None, pad_after: int | None = None,
+                  skip_keys=()):
     """:class:`forcediff.data.dataset.SequenceDataset` over the training and validation
     episodes, with the policy's window geometry (and ``data.pad_after``). The training windows
     live in RAM when ``in_memory``; validation (a few episodes) reads from the zarr store, so the
     buffer is not copied twice. ``extra``: per-step arrays beside the buffer's keys (the auxiliary
-    target labels), in both datasets."""
+    target labels, the frozen encoders' features), in both datasets; ``skip_keys``: buffer keys
+    not loaded (the images whose features ``extra`` holds)."""
     from forcediff.data.dataset import SequenceDataset
     from forcediff.schema import ALL_FIELDS, HORIZON, N_ACTION_STEPS, N_OBS_STEPS
 
-    keys = [k for k in ALL_FIELDS if k in buffer.keys]
+    keys = [k for k in ALL_FIELDS if k in buffer.keys and k not in skip_keys]
     geo = dict(horizon=int(getattr(policy, "horizon", HORIZON)),
                n_obs_steps=int(getattr(policy, "n_obs_steps", N_OBS_STEPS)),
                n_action_steps=int(getattr(policy, "n_action_steps", N_ACTION_STEPS)), pad_after=pad_after)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any, Mapping
@@ -60,7 +61,7 @@ def state_digest(state: Mapping[str, torch.Tensor]) -> str:
     """``sha256:<hex>`` of the tensors: each name, dtype, shape and its bytes, in name order."""
     h = hashlib.sha256()
     for name in sorted(state):
-        t = state[name].detach().to("cpu").contiguous()
+        t = state[name].detach().to("cpu").clone(memory_format=torch.contiguous_format)
         h.update(f"{name}|{t.dtype}|{list(t.shape)}|".encode())
         h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return "sha256:" + h.hexdigest()
@@ -71,7 +72,8 @@ def trunk_state(trunk: torch.nn.Module) -> dict[str, torch.Tensor]:
     out = {}
     for key, t in trunk.state_dict().items():
         idx, rest = key.split(".", 1)
-        out[f"{TRUNK_NAMES[int(idx)]}.{rest}"] = t.detach().to("cpu", torch.float32).clone()
+        out[f"{TRUNK_NAMES[int(idx)]}.{rest}"] = t.detach().to("cpu", torch.float32).clone(
+            memory_format=torch.contiguous_format)
     return out
 
 
@@ -103,9 +105,22 @@ def save_encoder(path: str | os.PathLike, encoder: str, trunk: torch.nn.Module,
     meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "encoder": encoder, "digest": digest,
             "weights": path.name, **dict(info)}
     jtmp = info_path(path).with_name(f".{info_path(path).name}.tmp")
-    jtmp.write_text(json.dumps(meta, indent=2, default=float) + "\n")
+    jtmp.write_text(json.dumps(_finite(meta), indent=2, allow_nan=False) + "\n")
     os.replace(jtmp, info_path(path))
     return digest
+
+
+def _finite(v):
+    """Plain JSON data: numbers as floats/ints, NaN/inf as None, recursively."""
+    if isinstance(v, dict):
+        return {str(k): _finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite(x) for x in v]
+    if hasattr(v, "item") and not isinstance(v, (str, bytes)):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
 
 
 def load_encoder(path: str | os.PathLike | None, encoder: str) -> tuple[dict[str, torch.Tensor], dict]:

@@ -78,6 +78,36 @@ def insertion_poses(rng: np.random.Generator, target_xy, n: int) -> np.ndarray:
     return np.clip(out, WORKSPACE_LOW, WORKSPACE_HIGH)
 
 
+def scene_geoms(env: CabinetEnv) -> tuple[set[int], dict[int, int]]:
+    """(the end-effector's geom ids, geom id -> object index) of the env's current model."""
+    m = env.model
+    ee = set(np.flatnonzero(m.geom_bodyid == env.ee_body).tolist())
+    return ee, {int(g): i for i, b in enumerate(env.obj_body) for g in np.flatnonzero(m.geom_bodyid == b)}
+
+
+def clear_overlaps(env: CabinetEnv, ee_geoms: set[int], geom_obj: dict[int, int], keep: int | None = None
+                   ) -> list[int]:
+    """Move every object (but ``keep``) the end-effector penetrates at its current pose far below
+    the floor (the arm has pushed it aside); returns their indices."""
+    m, d = env.model, env.data
+    removed: list[int] = []
+    for _ in range(4):
+        mujoco.mj_forward(m, d)
+        hit = set()
+        for c in d.contact[:d.ncon]:
+            g1, g2 = int(c.geom1), int(c.geom2)
+            if c.dist < 0 and (g1 in ee_geoms) != (g2 in ee_geoms):
+                other = g2 if g1 in ee_geoms else g1
+                if other in geom_obj and geom_obj[other] != keep:
+                    hit.add(geom_obj[other])
+        if not hit:
+            break
+        for i in hit:
+            d.qpos[env.obj_qadr[i] + 2] = -5.0 - i   # out of sight, out of contact
+        removed += sorted(hit)
+    return removed
+
+
 class FrameRenderer:
     """Renders labelled eye-in-hand frames of one scene after another (one env, reused)."""
 
@@ -102,8 +132,7 @@ class FrameRenderer:
         self._seg.enable_segmentation_rendering()
         m, d = env.model, env.data
         self._target_geoms = np.flatnonzero(m.geom_bodyid == env.obj_body[0])
-        self._ee_geoms = set(np.flatnonzero(m.geom_bodyid == env.ee_body).tolist())
-        self._geom_obj = {int(g): i for i, b in enumerate(env.obj_body) for g in np.flatnonzero(m.geom_bodyid == b)}
+        self._ee_geoms, self._geom_obj = scene_geoms(env)
         qpos0 = d.qpos.copy()
         target_xy = d.xpos[env.obj_body[0], :2].copy()
         poses = insertion_poses(rng, target_xy, poses_per_scene)
@@ -118,24 +147,7 @@ class FrameRenderer:
         return np.stack(frames), {k: np.array([lab[k] for lab in labels]) for k in labels[0]}
 
     def _clear_overlaps(self) -> list[int]:
-        """Move every object the end-effector penetrates far below the floor; their indices."""
-        env, m, d = self.env, self.env.model, self.env.data
-        removed: list[int] = []
-        for _ in range(4):
-            mujoco.mj_forward(m, d)
-            hit = set()
-            for c in d.contact[:d.ncon]:
-                g1, g2 = int(c.geom1), int(c.geom2)
-                if c.dist < 0 and (g1 in self._ee_geoms) != (g2 in self._ee_geoms):
-                    other = g2 if g1 in self._ee_geoms else g1
-                    if other in self._geom_obj:
-                        hit.add(self._geom_obj[other])
-            if not hit:
-                break
-            for i in hit:
-                d.qpos[env.obj_qadr[i] + 2] = -5.0 - i   # out of sight, out of contact
-            removed += sorted(hit)
-        return removed
+        return clear_overlaps(self.env, self._ee_geoms, self._geom_obj)
 
     def _frame(self, pose: np.ndarray) -> tuple[np.ndarray, dict]:
         env, m, d = self.env, self.env.model, self.env.data

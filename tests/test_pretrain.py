@@ -144,8 +144,12 @@ def test_imagenet_option_loads_a_torchvision_state_dict_made_here(tmp_path):
     assert torch.equal(trunk[4][0].conv1.weight, ref.layer1[0].conv1.weight)
     assert torch.equal(trunk[7][1].bn2.running_var, ref.layer4[1].bn2.running_var)
     assert p.config["camera_init"]["kind"] == "imagenet" and p.config["camera_init"]["path"] == str(path)
-    old = _policy(camera_pretrained=True, camera_pretrained_path=str(path))   # the old spelling
-    assert torch.equal(old.obs_encoder.camera.trunk[0].weight, ref.conv1.weight)
+    from forcediff.model.vision import pretrained_kind
+
+    assert [pretrained_kind(v) for v in (True, "imagenet", False, None, "sim")] == \
+        ["imagenet", "imagenet", "none", "none", "sim"]                    # true: the old spelling
+    with pytest.raises(ValueError, match="'imagenet' or 'sim'"):
+        pretrained_kind("simulated")
 
 
 def test_pretraining_refuses_evaluation_seeds():

@@ -16,13 +16,16 @@ crop_size: [116, 116]
 camera_resize: null                # or [H, W]: resize the 128x128 image (area) before the crop
 camera_pool: avg
 num_keypoints: 32
-camera_pretrained: false
-camera_pretrained_path: null
+camera_pretrained: false           # | sim (forcediff-pretrain's file) | imagenet (BatchNorm; hub cache or a path)
+camera_pretrained_path: null       # sim: default data/encoders/camera.safetensors
+freeze_camera: false               # true: the camera encoder does not train; training reads its cached features
+frozen_crops: 1                    # fixed camera crops of a frozen encoder (1: the centre crop)
 # tactile ResNet-18 on the 20x5 tactile image
 use_tactile_encoder: true
 tactile_pool: avg
-tactile_pretrained: false
-tactile_pretrained_path: null
+tactile_pretrained: false          # | sim | imagenet
+tactile_pretrained_path: null      # sim: default data/encoders/tactile.safetensors
+freeze_tactile: false
 use_tactile_upsample: false
 tactile_upsample_size: [80, 20]
 lowdim_mlp: null

@@ -21,6 +21,7 @@ FORBIDDEN: dict[str, tuple[str, ...]] = {
     "analysis": ("model", "sim", "hardware", "workspace", "sessions"),
     "rollout": ("sim", "hardware", "workspace", "sessions"),
     "workspace": ("hardware", "sessions"),
+    "pretrain": ("hardware", "workspace", "sessions"),
 }
 """room -> rooms it must not import (``*``: nothing of the package but itself)."""
 

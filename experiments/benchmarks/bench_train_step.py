@@ -24,6 +24,14 @@ autocast where the CPU has native bf16 (AVX-512 BF16 or AMX), else in fp32 (bf16
 emulated and many times slower).
 
     python experiments/benchmarks/bench_train_step.py [--config desk --batch 64 --steps 5 --threads 2]
+
+``--compare-frozen`` measures instead, in one run on the same batch and weights, the
+end-to-end step (both ResNet-18s train) and the step of a policy with both encoders frozen
+(``policy.freeze_camera``, ``policy.freeze_tactile``) that reads their cached features
+(:mod:`forcediff.model.feature_cache`), and the one-off cost of the cache (frames encoded per
+second); ``--json`` then holds ``end_to_end_step_s``, ``frozen_step_s`` and their ratio.
+
+    python experiments/benchmarks/bench_train_step.py --config desk --compare-frozen [--json out.json]
 """
 
 from __future__ import annotations
@@ -72,7 +80,7 @@ def native_bf16() -> bool:
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
-def build(config: str, bf16: bool):
+def build(config: str, bf16: bool, **policy_kw):
     """(policy, optimiser, EMA, grad-clip norm) exactly as the trainer makes them."""
     from forcediff.data.normalizer import Normalizer
     from forcediff.data.synthetic import synthetic_episode
@@ -82,7 +90,7 @@ def build(config: str, bf16: bool):
     from forcediff.workspace.train import make_optimizer
 
     torch.manual_seed(0)
-    policy = DiffusionPolicy({"wrench": True, "tactile": True}, **CONFIGS[config])
+    policy = DiffusionPolicy({"wrench": True, "tactile": True}, **CONFIGS[config], **policy_kw)
     policy.set_normalizer(Normalizer().fit(synthetic_episode(200, seed=0)))
     policy.train_bf16 = bf16
     policy.train()
@@ -261,6 +269,62 @@ def run(args) -> dict:
     return res
 
 
+def cached_batch(policy, batch: dict) -> tuple[dict, float]:
+    """(the batch with the frozen encoders' features in place of its images, seconds per frame
+    to compute them: the cache's one-off cost), features from the cache's own encoder path."""
+    from forcediff.model.feature_cache import encode_frames
+    from forcediff.model.frozen import CAMERA_FEATURE, TACTILE_FEATURE
+
+    b, t = batch["camera"].shape[:2]
+    out = {k: v for k, v in batch.items() if k not in ("camera", "tactile")}
+    t0 = time.perf_counter()
+    cam = encode_frames(policy, "camera", batch["camera"].flatten(0, 1).numpy())
+    tac = encode_frames(policy, "tactile", batch["tactile"].flatten(0, 1).numpy())
+    per_frame = (time.perf_counter() - t0) / (b * t)
+    out[CAMERA_FEATURE] = torch.from_numpy(cam).reshape(b, t, *cam.shape[1:])
+    out[TACTILE_FEATURE] = torch.from_numpy(tac).reshape(b, t, -1)
+    return out, per_frame
+
+
+def compare_frozen(args) -> dict:
+    """End-to-end step against the frozen-encoder step on cached features, same run and weights."""
+    bf16 = native_bf16() if args.dtype == "auto" else args.dtype == "bf16"
+    torch.set_num_threads(args.threads)
+    batch = forcediff_batch(args.batch)
+    res = {"config": args.config, "dtype": "bf16 autocast" if bf16 else "fp32", "batch": args.batch,
+           "threads": args.threads, "steps": args.steps, "load_before": os.getloadavg()[0]}
+    full = build(args.config, bf16)
+    frozen = build(args.config, bf16, freeze_camera=True, freeze_tactile=True)
+    frozen[0].load_state_dict(full[0].state_dict())
+    fbatch, per_frame = cached_batch(frozen[0], batch)
+    rows = {}
+    for name, (policy, opt, ema, clip), data in (("end_to_end", full, batch), ("frozen", frozen, fbatch)):
+        phases(policy, opt, ema, clip, data)                         # warm-up
+        steps = [phases(policy, opt, ema, clip, data) for _ in range(args.steps)]
+        rows[name] = {k: statistics.median(st[k] for st in steps) for k in steps[0]}
+    res.update(end_to_end_phases_s=rows["end_to_end"], frozen_phases_s=rows["frozen"],
+               end_to_end_step_s=rows["end_to_end"]["step"], frozen_step_s=rows["frozen"]["step"],
+               cache_s_per_frame=per_frame, trainable_params={
+                   "end_to_end": sum(p.numel() for p in full[0].parameters() if p.requires_grad),
+                   "frozen": sum(p.numel() for p in frozen[0].parameters() if p.requires_grad)})
+    res["speedup"] = res["end_to_end_step_s"] / res["frozen_step_s"]
+    res["load_after"] = os.getloadavg()[0]
+    return res
+
+
+def report_frozen(r: dict) -> str:
+    lines = [f"{r['config']} configuration, batch {r['batch']}, {r['dtype']}, {r['threads']} threads, "
+             f"median of {r['steps']} steps; load average {r['load_before']:.1f} -> {r['load_after']:.1f}", "",
+             "| phase | end-to-end s | frozen encoders, cached features s |", "| --- | --- | --- |"]
+    lines += [f"| {k} | {v:.3f} | {r['frozen_phases_s'][k]:.3f} |" for k, v in r["end_to_end_phases_s"].items()]
+    lines += ["", f"trainable parameters: {r['trainable_params']['end_to_end'] / 1e6:.1f} M end-to-end, "
+              f"{r['trainable_params']['frozen'] / 1e6:.1f} M frozen; the cache costs "
+              f"{r['cache_s_per_frame'] * 1e3:.1f} ms per frame once", "",
+              f"end-to-end step {r['end_to_end_step_s']:.3f} s, frozen step {r['frozen_step_s']:.3f} s: "
+              f"**{r['speedup']:.1f}x**"]
+    return "\n".join(lines)
+
+
 def report(r: dict) -> str:
     lines = [f"{r['config']} configuration, batch {r['batch']}, {r['dtype']}, {r['threads']} threads; "
              f"load average {r['load_before']:.1f} -> {r['load_after']:.1f}", "",
@@ -295,9 +359,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--dtype", choices=("auto", "fp32", "bf16"), default="auto")
     ap.add_argument("--json", default=None, help="also write the raw results here")
+    ap.add_argument("--compare-frozen", action="store_true",
+                    help="end-to-end step against the frozen-encoder step on cached features")
     args = ap.parse_args()
-    r = run(args)
-    print(report(r))
+    r = compare_frozen(args) if args.compare_frozen else run(args)
+    print(report_frozen(r) if args.compare_frozen else report(r))
     if args.json:
         Path(args.json).write_text(json.dumps(r, indent=2) + "\n")
 

@@ -19,6 +19,7 @@ progress_bar: true
 camera:
   scenes: 500                     # x poses_per_scene = 20,000 frames
   poses_per_scene: 40
+  poses_from: null                # a replay buffer (demos.zarr): half the poses from its recorded TCP poses
   heldout_scenes: 25
   scenes_per_chunk: 25
   camera_resize: [64, 64]         # the policy's input geometry (policy.camera_resize, policy.crop_size)

@@ -161,17 +161,35 @@ def test_pretraining_refuses_evaluation_seeds():
         check_training_seed(eval_seed(0))
 
 
+def test_recorded_poses_read_a_buffers_tcp_pose(tmp_path):
+    from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.data.synthetic import synthetic_episode
+    from forcediff.pretrain.camera_frames import recorded_poses
+    from forcediff.schema import quat_to_yaw
+
+    ep = synthetic_episode(7, seed=1)
+    buf = ReplayBuffer.create(tmp_path / "b.zarr")
+    buf.add_episode(ep, {"seed": 1})
+    buf.close()
+    got = recorded_poses(tmp_path / "b.zarr")
+    np.testing.assert_allclose(got[:, :3], ep["tcp_pose"][:, :3], atol=1e-6)
+    np.testing.assert_allclose(got[:, 3], quat_to_yaw(ep["tcp_pose"][:, 3:7].astype(np.float64)), atol=1e-6)
+
+
 def test_frame_labels_agree_with_the_relative_target_and_segmentation(tmp_path):
     from forcediff.data.aux_target import relative_target
     from forcediff.pretrain.camera_frames import MIN_VISIBLE_PX, FrameRenderer
 
+    recorded = np.array([[0.12, 0.03, 0.06, 0.2]])          # a demonstration's TCP pose
     r = FrameRenderer(n_obstacles=(16, 20))
     try:
-        frames, lab = r.scene(7, 6, np.random.default_rng(0))
+        frames, lab = r.scene(7, 6, np.random.default_rng(0), recorded)
         target = r.env.data.xpos[r.env.obj_body[0], :2]
     finally:
         r.close()
     pose = lab["pose"]
+    assert np.abs(pose[:3, :2] - recorded[0, :2]).max() < 0.05 and np.all(pose[:3, 2] == 0.06)
+    assert np.abs(pose[:3, 3] - 0.2).max() <= np.radians(10) + 1e-9
     np.testing.assert_allclose(lab["target_xy"], relative_target(target, pose[:, :2], pose[:, 3]), atol=1e-9)
     assert frames.shape == (6, 128, 128, 3) and frames.dtype == np.uint8
     np.testing.assert_array_equal(lab["visible"], lab["target_px"] >= MIN_VISIBLE_PX)

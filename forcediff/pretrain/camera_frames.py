@@ -78,6 +78,19 @@ def insertion_poses(rng: np.random.Generator, target_xy, n: int) -> np.ndarray:
     return np.clip(out, WORKSPACE_LOW, WORKSPACE_HIGH)
 
 
+def recorded_poses(buffer_path) -> np.ndarray:
+    """(N, 4) TCP poses (x, y, z, yaw) of every step of a replay buffer's ``tcp_pose``."""
+    from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.schema import quat_to_yaw
+
+    buf = ReplayBuffer.open(buffer_path, mode="r")
+    try:
+        pose = np.asarray(buf.zarr_array("tcp_pose")[:], np.float64)
+    finally:
+        buf.close()
+    return np.concatenate([pose[:, :3], quat_to_yaw(pose[:, 3:7])[:, None]], axis=1)
+
+
 def scene_geoms(env: CabinetEnv) -> tuple[set[int], dict[int, int]]:
     """(the end-effector's geom ids, geom id -> object index) of the env's current model."""
     m = env.model
@@ -122,8 +135,11 @@ class FrameRenderer:
             self._seg.close()
         self.env.close()
 
-    def scene(self, seed: int, poses_per_scene: int, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
-        """(frames (P, 128, 128, 3) uint8, labels: key -> (P, ...)) of scene ``seed``."""
+    def scene(self, seed: int, poses_per_scene: int, rng: np.random.Generator,
+              recorded: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+        """(frames (P, 128, 128, 3) uint8, labels: key -> (P, ...)) of scene ``seed``; with
+        ``recorded`` (M, 4) TCP poses (x, y, z, yaw) of demonstrations, half the poses are
+        drawn from them (each moved by N(0, 1 cm) sideways and +-10° of yaw), half generated."""
         env = self.env
         env.reset(seed=check_training_seed(seed))
         if self._seg is not None:
@@ -136,6 +152,12 @@ class FrameRenderer:
         qpos0 = d.qpos.copy()
         target_xy = d.xpos[env.obj_body[0], :2].copy()
         poses = insertion_poses(rng, target_xy, poses_per_scene)
+        if recorded is not None and len(recorded):
+            k = poses_per_scene // 2
+            pick = recorded[rng.integers(0, len(recorded), k)].copy()
+            pick[:, :2] += rng.normal(0.0, 0.01, (k, 2))
+            pick[:, 3] += rng.uniform(-math.radians(10), math.radians(10), k)
+            poses[:k] = np.clip(pick, WORKSPACE_LOW, WORKSPACE_HIGH)
         frames, labels = [], []
         for pose in poses:
             d.qpos[:] = qpos0

@@ -8,7 +8,8 @@ For each encoder of ``encoders`` (``camera``, ``tactile``):
    (:mod:`forcediff.pretrain.camera_frames`) or push episodes (:mod:`forcediff.pretrain.tactile_episodes`)
    from training scenes ``train_seed(seed_offset + i)``, and as many held-out scenes again from
    ``train_seed(heldout_offset + i)`` (training seeds too, never evaluation seeds, and disjoint
-   from the scenes trained on);
+   from the scenes trained on); ``camera.poses_from`` (a replay buffer) draws half of each
+   scene's camera poses from its recorded TCP poses;
 2. **training** (:func:`forcediff.pretrain.training.train_encoder`), resumable from
    ``work_dir/<encoder>_train.pt``;
 3. **held-out label errors** and the weights file ``out_dir/<encoder>.safetensors`` + ``.json``
@@ -45,6 +46,11 @@ def _chunk_scenes(kind: str, split: str, c: DictConfig, work: Path, start: int, 
     paths, maker = [], None
     env_kw = {"physics": OmegaConf.to_container(c.physics, resolve=True)} if c.physics else {}
     n_obs = tuple(c.n_obstacles) if c.n_obstacles else None
+    recorded = None
+    if kind == "camera" and e.get("poses_from"):
+        from forcediff.pretrain.camera_frames import recorded_poses
+
+        recorded = recorded_poses(e.poses_from)
     bar = tqdm(total=n_scenes, desc=f"{kind} {split} scenes", disable=not progress)
     for k, s0 in enumerate(range(0, n_scenes, per)):
         path = work / kind / f"{split}_{k:04d}.npz"
@@ -61,7 +67,7 @@ def _chunk_scenes(kind: str, split: str, c: DictConfig, work: Path, start: int, 
             seed = train_seed(start + i)
             rng = np.random.default_rng([int(c.seed), seed])
             if kind == "camera":
-                x, lab = maker.scene(seed, int(e.poses_per_scene), rng)
+                x, lab = maker.scene(seed, int(e.poses_per_scene), rng, recorded)
             else:
                 x, lab = tactile_scene(maker, seed, int(e.pushes_per_scene), rng)
             if len(x):
@@ -126,7 +132,8 @@ def pretrain_encoder(kind: str, c: DictConfig, progress: bool = True) -> dict:
             "data": {"scenes": int(e.scenes), "samples": int(len(x)), "heldout_scenes": int(e.heldout_scenes),
                      "heldout_samples": int(len(hx)), "seed_indices": [int(c.seed_offset), int(c.heldout_offset)],
                      "n_obstacles": list(c.n_obstacles) if c.n_obstacles else None,
-                     "per_scene": int(e.poses_per_scene if kind == "camera" else e.pushes_per_scene)},
+                     "per_scene": int(e.poses_per_scene if kind == "camera" else e.pushes_per_scene),
+                     "poses_from": str(e.poses_from) if kind == "camera" and e.get("poses_from") else None},
             "training": {"steps": int(e.steps), "batch_size": int(e.batch_size), "lr": float(e.lr),
                          "seed": int(c.seed)},
             "heldout_errors": held, "train_errors_same_count": train_err,

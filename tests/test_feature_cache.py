@@ -118,27 +118,3 @@ def test_cached_features_give_the_loss_of_running_the_frozen_encoders(buffer, se
         enc = [k for k in after if k.startswith(("obs_encoder.camera.", "obs_encoder.tactile."))]
         assert enc and all(torch.equal(after[k], before[k]) for k in enc)
         assert any(not torch.equal(after[k], before[k]) for k in after if k.startswith("unet."))
-
-
-def test_a_training_run_with_frozen_encoders_reads_the_cache(tmp_path):
-    from conftest import compose_train_config
-
-    from forcediff.workspace.checkpoint import load_checkpoint
-    from forcediff.workspace.train import train
-
-    buf = tmp_path / "demos.zarr"
-    b = ReplayBuffer.create(buf)
-    for i in range(3):
-        b.add_episode(synthetic_episode(20, seed=i), {"seed": i, "source": "sim", "outcome": "success"})
-    b.close()
-    run = tmp_path / "run"
-    train(compose_train_config(["+ablation=wrench_tactile", "scale=test", f"task.dataset_path={buf}",
-                                "task.n_demos=2", "task.n_val_demos=1", "data.batch_size=4",
-                                "training.num_epochs=1", "training.max_steps_per_epoch=2",
-                                "training.val_max_batches=1", "training.num_threads=1",
-                                "logging.progress_bar=false", f"run_dir={run}", "policy.freeze_camera=true",
-                                "policy.freeze_tactile=true", "policy.aux_target.enabled=false"]))
-    assert (cache_dir(buf) / "camera.npz").is_file() and (cache_dir(buf) / "tactile.npz").is_file()
-    ck = load_checkpoint(run / "checkpoints" / "latest.pt")
-    assert ck["progress"]["global_step"] == 2
-    assert ck["encoder_init"] == {"camera_init": None, "tactile_init": None}

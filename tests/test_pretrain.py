@@ -217,3 +217,48 @@ def test_side_labels_from_taxel_forces():
     assert np.isnan(lab["location"][1]).all()
     f[1, 48, AXIS_Z] = -1.0
     assert side_labels(f)["side"] == 3
+
+
+def test_training_from_sim_weights_frozen_reads_the_cache_and_its_checkpoint_needs_no_weight_file(
+        encoders, tmp_path):
+    """A test-scale run with the sim camera encoder, both encoders frozen: the feature cache is
+    written beside the buffer, the checkpoint records the digest and loads after the weight file
+    is gone (its stored config carries the record)."""
+    import shutil
+
+    from conftest import compose_train_config
+
+    import forcediff
+    from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.data.synthetic import synthetic_episode
+    from forcediff.model.feature_cache import cache_dir
+    from forcediff.workspace.checkpoint import load_checkpoint
+    from forcediff.workspace.train import train
+
+    out, infos = encoders
+    weights = tmp_path / "enc" / "camera.safetensors"
+    weights.parent.mkdir()
+    shutil.copy(out / "camera.safetensors", weights)
+    shutil.copy(out / "camera.json", weights.with_suffix(".json"))
+    buf = tmp_path / "demos.zarr"
+    b = ReplayBuffer.create(buf)
+    for i in range(3):
+        b.add_episode(synthetic_episode(20, seed=i), {"seed": i, "source": "sim", "outcome": "success"})
+    b.close()
+    run = tmp_path / "run"
+    train(compose_train_config([
+        "+ablation=wrench_tactile", "scale=test", f"task.dataset_path={buf}", "task.n_demos=2",
+        "task.n_val_demos=1", "data.batch_size=4", "training.num_epochs=1", "training.max_steps_per_epoch=2",
+        "training.val_max_batches=1", "training.num_threads=1", "logging.progress_bar=false", f"run_dir={run}",
+        "policy.camera_resize=[64,64]", "policy.crop_size=[58,58]", "policy.camera_pretrained=sim",
+        f"policy.camera_pretrained_path={weights}", "policy.freeze_camera=true", "policy.freeze_tactile=true",
+        "policy.aux_target.enabled=false"]))
+    assert (cache_dir(buf) / "camera.npz").is_file() and (cache_dir(buf) / "tactile.npz").is_file()
+    ck = load_checkpoint(run / "checkpoints" / "latest.pt")
+    assert ck["progress"]["global_step"] == 2
+    assert ck["encoder_init"]["camera_init"]["digest"] == infos["camera"]["digest"]
+    state, _ = load_encoder(weights, "camera")
+    weights.unlink()
+    policy = forcediff.load_policy(run / "checkpoints" / "latest.pt")
+    trunk = policy.obs_encoder.camera.trunk.state_dict()
+    assert all(torch.equal(trunk[k], v) for k, v in to_trunk_keys(state).items())   # frozen: unchanged

@@ -173,3 +173,17 @@ def encoder_init(obs_encoder) -> dict[str, dict | None]:
     random initialisation), the policy config's record of the weights it started from."""
     tactile = getattr(obs_encoder, "tactile", None)
     return {"camera_init": obs_encoder.camera.init, "tactile_init": None if tactile is None else tactile.init}
+
+
+def record_init(policy_cfg, policy) -> bool:
+    """Write the policy's encoder records (``camera_init``, ``tactile_init`` of its config, when
+    set) into its config block ``policy_cfg`` (an OmegaConf node), so that a checkpoint's stored
+    config rebuilds the policy without the weight files; whether anything was written."""
+    from omegaconf import open_dict
+
+    records = {k: getattr(policy, "config", {}).get(k) for k in ("camera_init", "tactile_init")}
+    records = {k: v for k, v in records.items() if v is not None}
+    with open_dict(policy_cfg):
+        for k, v in records.items():
+            policy_cfg[k] = dict(v)
+    return bool(records)

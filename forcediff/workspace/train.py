@@ -513,6 +513,7 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
     from forcediff.data.normalizer import Normalizer
     from forcediff.data.replay_buffer import ReplayBuffer
     from forcediff.model.ema import EMAModel
+    from forcediff.model.pretrained import record_init
 
     run_dir = _run_dir(c, dist)
     name = ablation_name(OmegaConf.to_container(cfg.modalities))
@@ -529,6 +530,10 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
 
     torch.manual_seed(c.seed)
     policy = build_policy(cfg.policy, modalities)
+    if record_init(cfg.policy, policy):   # pretrained encoders: the stored config names their weights
+        resolved_yaml = OmegaConf.to_yaml(cfg, resolve=True)
+        if dist.is_main:
+            (run_dir / RESOLVED_CONFIG).write_text(resolved_yaml)
 
     data_path = ensure_task_dataset(c, dist)
     buffer = ReplayBuffer.open(data_path, mode="r")

@@ -29,7 +29,9 @@ emulated and many times slower).
 end-to-end step (both ResNet-18s train) and the step of a policy with both encoders frozen
 (``policy.freeze_camera``, ``policy.freeze_tactile``) that reads their cached features
 (:mod:`forcediff.model.feature_cache`), and the one-off cost of the cache (frames encoded per
-second); ``--json`` then holds ``end_to_end_step_s``, ``frozen_step_s`` and their ratio.
+second); ``--json`` then holds ``end_to_end_step_s``, ``frozen_step_s`` and their ratio, and the
+same for the process's CPU seconds per step (``*_cpu_s``: on a machine shared with other jobs
+the wall times stretch with the load, the CPU seconds much less).
 
     python experiments/benchmarks/bench_train_step.py --config desk --compare-frozen [--json out.json]
 """
@@ -297,11 +299,18 @@ def compare_frozen(args) -> dict:
     frozen = build(args.config, bf16, freeze_camera=True, freeze_tactile=True)
     frozen[0].load_state_dict(full[0].state_dict())
     fbatch, per_frame = cached_batch(frozen[0], batch)
-    rows = {}
+    rows, cpu = {}, {}
     for name, (policy, opt, ema, clip), data in (("end_to_end", full, batch), ("frozen", frozen, fbatch)):
         phases(policy, opt, ema, clip, data)                         # warm-up
-        steps = [phases(policy, opt, ema, clip, data) for _ in range(args.steps)]
+        steps, cpu_s = [], []
+        for _ in range(args.steps):
+            c0 = time.process_time()
+            steps.append(phases(policy, opt, ema, clip, data))
+            cpu_s.append(time.process_time() - c0)
         rows[name] = {k: statistics.median(st[k] for st in steps) for k in steps[0]}
+        cpu[name] = statistics.median(cpu_s)
+    res.update(end_to_end_step_cpu_s=cpu["end_to_end"], frozen_step_cpu_s=cpu["frozen"],
+               speedup_cpu=cpu["end_to_end"] / cpu["frozen"])
     res.update(end_to_end_phases_s=rows["end_to_end"], frozen_phases_s=rows["frozen"],
                end_to_end_step_s=rows["end_to_end"]["step"], frozen_step_s=rows["frozen"]["step"],
                cache_s_per_frame=per_frame, trainable_params={
@@ -321,7 +330,9 @@ def report_frozen(r: dict) -> str:
               f"{r['trainable_params']['frozen'] / 1e6:.1f} M frozen; the cache costs "
               f"{r['cache_s_per_frame'] * 1e3:.1f} ms per frame once", "",
               f"end-to-end step {r['end_to_end_step_s']:.3f} s, frozen step {r['frozen_step_s']:.3f} s: "
-              f"**{r['speedup']:.1f}x**"]
+              f"**{r['speedup']:.1f}x**; CPU seconds of this process (all threads; less sensitive "
+              f"to other load) {r['end_to_end_step_cpu_s']:.2f} vs {r['frozen_step_cpu_s']:.2f}: "
+              f"**{r['speedup_cpu']:.1f}x**"]
     return "\n".join(lines)
 
 

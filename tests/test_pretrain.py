@@ -217,6 +217,12 @@ def test_side_labels_from_taxel_forces():
     assert np.isnan(lab["location"][1]).all()
     f[1, 48, AXIS_Z] = -1.0
     assert side_labels(f)["side"] == 3
+    from forcediff.pretrain.tactile_episodes import plausible
+
+    wedged = side_labels(f)
+    wedged["normal"] = np.array([60.0, 1.0])
+    both = {k: np.stack([side_labels(f)[k], wedged[k]]) for k in wedged}
+    assert plausible(both).tolist() == [True, False]
 
 
 def test_training_from_sim_weights_frozen_reads_the_cache_and_its_checkpoint_needs_no_weight_file(

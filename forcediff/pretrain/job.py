@@ -88,6 +88,10 @@ def _write_chunk(path: Path, x: np.ndarray, labels: dict) -> None:
     os.replace(tmp, path)
 
 
+def _subset(x: np.ndarray, labels: dict, keep: np.ndarray) -> tuple[np.ndarray, dict]:
+    return x[keep], {k: v[keep] for k, v in labels.items()}
+
+
 def load_chunks(paths: list[Path]) -> tuple[np.ndarray, dict]:
     """Concatenate chunk files: (inputs, labels key -> array)."""
     xs, labs = [], []
@@ -109,6 +113,11 @@ def pretrain_encoder(kind: str, c: DictConfig, progress: bool = True) -> dict:
     t_data = time.perf_counter() - t0
     x_raw, labels = load_chunks(train_paths)
     hx_raw, hlabels = load_chunks(held_paths)
+    if kind == "tactile":   # drop the few samples of objects wedged at placement (tactile_episodes)
+        from forcediff.pretrain.tactile_episodes import plausible
+
+        x_raw, labels = _subset(x_raw, labels, plausible(labels))
+        hx_raw, hlabels = _subset(hx_raw, hlabels, plausible(hlabels))
     geometry = ({"camera_resize": list(e.camera_resize) if e.camera_resize else None,
                  "crop_size": list(e.crop_size)} if kind == "camera"
                 else {"tactile_upsample": list(e.tactile_upsample) if e.tactile_upsample else None})

@@ -39,6 +39,17 @@ PUSH_DEPTH = (0.0, 0.035)
 """m: how far past first touch the push is commanded (0: a graze or a miss)."""
 SLIDE = 0.015
 """m: the push's slide along the end-effector is uniform in +-SLIDE."""
+MAX_LABEL_N = 50.0
+"""N: samples whose total normal or shear force on a side exceeds this are dropped from training
+and evaluation (an object wedged against its neighbours when the end-effector was placed: about
+0.2 % of the samples, with forces up to tens of kN that would dominate the label statistics)."""
+
+
+def plausible(labels: dict) -> "np.ndarray":
+    """(S,) bool: the samples whose per-side normal and shear forces are within :data:`MAX_LABEL_N`."""
+    n = np.abs(labels["normal"]).reshape(len(labels["side"]), -1).max(1)
+    sh = np.abs(labels["shear"]).reshape(len(labels["side"]), -1).max(1)
+    return (n <= MAX_LABEL_N) & (sh <= MAX_LABEL_N)
 
 
 def side_labels(tactile_true: np.ndarray) -> dict:

@@ -23,6 +23,7 @@ FORBIDDEN: dict[str, tuple[str, ...]] = {
     "workspace": ("hardware", "sessions"),
     "dagger": ("hardware", "sessions"),
     "operator": ("sim", "hardware", "workspace", "sessions"),
+    "pretrain": ("hardware", "workspace", "sessions"),
 }
 """room -> rooms it must not import (``*``: nothing of the package but itself)."""
 

@@ -25,6 +25,17 @@ USER_ERROR_EXIT = 2
 """Exit status of a command stopped by a user error (argparse's status for bad arguments)."""
 
 
+class _CommandState:
+    """Whether the command function itself has started (:func:`exit_on_user_error` sets it):
+    an error after that is the command's own, not Hydra's composing of its config
+    (:func:`forcediff.cli.hydra_errors.run_hydra_main` reads it)."""
+
+    started: bool = False
+
+
+command_state = _CommandState()
+
+
 def user_error_types() -> tuple[type[BaseException], ...]:
     """The exception classes that report a user's mistake rather than a bug in forcediff."""
     from forcediff.collect import CollectionError
@@ -53,9 +64,7 @@ def exit_on_user_error(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from forcediff.cli.hydra_errors import mark_task_started
-
-        mark_task_started()
+        command_state.started = True
         try:
             return fn(*args, **kwargs)
         except Exception as e:

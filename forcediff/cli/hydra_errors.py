@@ -25,16 +25,6 @@ from typing import Callable
 _DROP = ("To append to your", "full_key:", "reference_type=", "object_type=", "Config search path",
          "provider=", "See https://", "Set the environment variable HYDRA_FULL_ERROR")
 
-_TASK_STARTED = False
-"""Set once the command function itself runs: an error after that is the command's, not Hydra's."""
-
-
-def mark_task_started() -> None:
-    """Called by :func:`forcediff.cli.exit_on_user_error` when the command function starts."""
-    global _TASK_STARTED
-    _TASK_STARTED = True
-
-
 def known_keys(config_name: str) -> list[str]:
     """Every dotted key of the command's composed config (no overrides), for suggestions."""
     from hydra import compose, initialize_config_dir
@@ -115,10 +105,9 @@ def run_hydra_main(main: Callable[[], object], config_name: str, program: str,
                    output_keys: tuple[str, ...] = ()) -> None:
     """Run the ``@hydra.main`` function ``main`` with Hydra's errors as one line (see the
     module docstring); ``output_keys`` are the folder arguments checked first."""
-    global _TASK_STARTED
-    from forcediff.cli import USER_ERROR_EXIT
+    from forcediff.cli import USER_ERROR_EXIT, command_state
 
-    _TASK_STARTED = False
+    command_state.started = False
     check_output_folders(sys.argv[1:], output_keys)
     if os.environ.get("HYDRA_FULL_ERROR") == "1":
         main()
@@ -130,7 +119,7 @@ def run_hydra_main(main: Callable[[], object], config_name: str, program: str,
         from hydra.errors import HydraException
         from omegaconf.errors import OmegaConfBaseException
 
-        if _TASK_STARTED or not isinstance(e, (HydraException, OmegaConfBaseException)):
+        if command_state.started or not isinstance(e, (HydraException, OmegaConfBaseException)):
             raise
         print(f"error: {error_line(e, config_name, program)}", file=sys.stderr, flush=True)
         raise SystemExit(USER_ERROR_EXIT) from None

@@ -523,7 +523,6 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
     """Run directory, policy (built first: a wrong argument fails before any data work), data,
     normaliser, optimiser, schedule, EMA and the (DDP-wrapped) loss module, in that order."""
     from forcediff.data.normalizer import Normalizer
-    from forcediff.data.replay_buffer import ReplayBuffer
     from forcediff.model.ema import EMAModel
     from forcediff.model.pretrained import record_init
 
@@ -548,14 +547,7 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
         if dist.is_main:
             (run_dir / RESOLVED_CONFIG).write_text(resolved_yaml)
 
-    data_path = ensure_task_dataset(c, dist)
-    buffer = ReplayBuffer.open(data_path, mode="r")
-    episodes = select_episodes(buffer, c)
-    check_zero_filled(buffer, episodes, modalities)
-    dataset_id = dataset_content_id(buffer, episodes)
-    if resumed is not None and not check_resumed_dataset(resumed.get("dataset"), dataset_id, data_path,
-                                                         str(run_dir / CHECKPOINT_DIR / LATEST)):
-        log("resume: the checkpoint predates dataset content ids; the dataset is not compared", dist.rank)
+    data_path, buffer, episodes, dataset_id = _open_training_data(c, dist, modalities, run_dir, resumed)
     if dist.is_main and resumed is not None:   # the config and the data are the checkpoint's
         (run_dir / RESOLVED_CONFIG).write_text(resolved_yaml)
     train_eps, val_eps = split_train_val(episodes, c)
@@ -604,6 +596,27 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
         run.resumes = [dict(r) for r in prog.get("resumes", [])] + [{"epoch": int(prog["epoch"]),
                                                                        "changed": changed}]
     return run
+
+
+def _open_training_data(c: TrainConfig, dist: Dist, modalities: dict, run_dir: Path,
+                        resumed: dict | None) -> tuple[Path, Any, list[int], str]:
+    """The task's dataset (collected first if missing), the episodes the config selects and
+    their content id; a resume refuses a dataset other than its checkpoint's.
+
+    Returns:
+        ``(path, buffer opened read-only, episode indices, content id)``.
+    """
+    from forcediff.data.replay_buffer import ReplayBuffer
+
+    data_path = ensure_task_dataset(c, dist)
+    buffer = ReplayBuffer.open(data_path, mode="r")
+    episodes = select_episodes(buffer, c)
+    check_zero_filled(buffer, episodes, modalities)
+    dataset_id = dataset_content_id(buffer, episodes)
+    if resumed is not None and not check_resumed_dataset(resumed.get("dataset"), dataset_id, data_path,
+                                                         str(run_dir / CHECKPOINT_DIR / LATEST)):
+        log("resume: the checkpoint predates dataset content ids; the dataset is not compared", dist.rank)
+    return data_path, buffer, episodes, dataset_id
 
 
 def load_for_resume(run_dir: Path, cfg: DictConfig, dist: Dist) -> tuple[dict, dict]:

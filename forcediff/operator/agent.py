@@ -69,8 +69,6 @@ CENTRING_GAIN: float = 0.6
 """Fraction of the seen offset of the target's centre corrected per chunk while acquiring."""
 ACQUIRE_YAW: float = 0.3
 """Largest yaw while acquiring, rad: a box seals only on a face within 20° (0.35 rad)."""
-SEARCH_ENTRY_Y: float = 0.025
-"""Where the first search enters the shelf beside the middle, m (toward the initial side)."""
 FREE_SPEEDUP: float = 1.5
 """Advance this much faster while the last chunk touched almost nothing (< 15 % of every threshold)."""
 REALIGN_S: float = 1.6
@@ -206,11 +204,10 @@ class OperatorAgent:
         return self.side * TARGET_LANES[0] * (1, 0, -1)[self.lane % 3]
 
     def _lane_y(self) -> float:
-        """The y of the current entry. Never seen yet: first just beside the middle toward the
-        initial side (heading for that side's column: forward-left or forward-right), then the
-        target's other possible columns; seen: its estimated y, then alternately beside it."""
+        """The y of the current entry: never seen yet, the target's three possible columns
+        from the initial side on; seen, its estimated y first, then alternately beside it."""
         if self.target_y is None:
-            y = self.side * (SEARCH_ENTRY_Y, 0.0, -TARGET_LANES[0])[self.lane % 3]
+            y = self.side * TARGET_LANES[0] * (1, 0, -1)[self.lane % 3]
         else:
             offsets = (0.0, 0.035, -0.035, 0.07, -0.07)
             y = self._aim_y() + self.side * offsets[self.lane % len(offsets)]

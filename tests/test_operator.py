@@ -252,3 +252,16 @@ def test_full_operator_episode_at_desk_density_succeeds():
     r = run_episode(env, OperatorAgent(), seed=train_seed(1), record=False)
     env.close()
     assert r.outcome == Outcome.SUCCESS, (r.outcome, r.sim_time)
+
+
+def test_discard_reasons_name_the_limit():
+    from types import SimpleNamespace
+
+    from forcediff.collect import CollectionReport, discard_reason
+    from forcediff.safety import Outcome
+
+    assert discard_reason(SimpleNamespace(outcome=Outcome.EXCESSIVE_FORCE, limit="peak")) == "excessive_force:peak"
+    assert discard_reason(SimpleNamespace(outcome=Outcome.TIMEOUT, limit=None)) == "timeout"
+    rep = CollectionReport(path=Path("d.zarr"), n_demos=4, added=3, discarded=1, attempts=4,
+                           discarded_by_outcome={"excessive_force:net": 1})
+    assert "4 attempts, 3 successes (75 % of the judged attempts), 1 discarded (excessive_force:net: 1)" in rep.summary()

@@ -5,6 +5,7 @@ how often the first 3 s move away from the target's lane; and the force–motion
     python experiments/operator_study.py --agent operator --density desk --scenes 0-19 --workers 2
     python experiments/operator_study.py --agent oracle --density desk --scenes 0-9
     python experiments/operator_study.py --heatmap outputs/operator_study/desk_operator.json outputs/operator_study/desk_oracle.json
+    python experiments/operator_study.py --buffer data/sim_cabinet_desk_operator/demos.zarr --density desk
 
 Scenes are training seeds (``task.train_seed``); ``--eval`` uses ``eval_seed`` (tune only on
 40–99). Desk physics (kp_lin 1000, damping 87) at both densities. Results: one JSON per run
@@ -161,6 +162,37 @@ def heatmap(paths: list[str], out_stem: str) -> None:
     print(f"wrote {out_stem}.png")
 
 
+def buffer_rows(path: str, density: str) -> Path:
+    """The same figures for the demonstrations of a replay buffer (e.g. a collection made with
+    the real CLI): every kept episode's recorded wrench, tactile and TCP pose."""
+    from forcediff.analysis.demonstrations import demonstration_traces
+    from forcediff.collect import ATTEMPTS_LOG
+    from forcediff.data.replay_buffer import ReplayBuffer
+
+    buf = ReplayBuffer.open(path, mode="r")
+    seeds = buf.meta_values("seed")
+    rows = []
+    for i, tr in enumerate(demonstration_traces(buf, range(buf.n_episodes))):
+        n_warn, n_react = warnings_and_reactions(tr["f_net"], tr["f_peak"], tr["tcp_pos"])
+        rows.append({"seed": int(seeds[i]), "outcome": "success", "limit": None, "steps": len(tr["f_net"]),
+                     "sim_time": len(tr["f_net"]) / 10, "wall_s": 0.0, "warnings": n_warn, "reacted": n_react,
+                     "failed_reactions": count_failed_reactions(tr["f_net"], tr["f_peak"], tr["tcp_pos"]),
+                     "peak_f_net": float(np.max(tr["f_net"])), "peak_f_peak": float(np.max(tr["f_peak"])),
+                     "lane_away": lane_away(tr["tcp_pos"], _target_y(int(seeds[i]), density)),
+                     "tcp_pos": tr["tcp_pos"].tolist(), "f_net": tr["f_net"].tolist(), "f_peak": tr["f_peak"].tolist()})
+    attempts = [json.loads(line) for line in (Path(path) / ATTEMPTS_LOG).read_text().splitlines() if line.strip()]
+    summ = {"buffer": str(path), "attempts_logged": len(attempts),
+            "kept": sum(bool(a.get("kept")) for a in attempts),
+            "discard_reasons": {r: sum(a.get("reason") == r for a in attempts if not a.get("kept"))
+                                for r in sorted({str(a.get("reason")) for a in attempts if not a.get("kept")})},
+            "demonstrations": summary(rows)["kept"]}
+    OUT.mkdir(parents=True, exist_ok=True)
+    out = OUT / f"{density}_buffer.json"
+    out.write_text(json.dumps({"agent": "buffer", "density": density, "summary": summ, "rows": rows}))
+    print(json.dumps(summ, indent=1))
+    return out
+
+
 def scene_list(spec: str) -> list[int]:
     out = []
     for part in spec.split(","):
@@ -177,10 +209,14 @@ def main() -> None:
     ap.add_argument("--eval", action="store_true", help="eval_seed scenes (tune only on 40-99)")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--heatmap", nargs="+", help="JSON results to draw side by side")
+    ap.add_argument("--buffer", help="a replay buffer of demonstrations to measure instead of running episodes")
     ap.add_argument("--out", default=str(OUT / "force_motion"))
     a = ap.parse_args()
     if a.heatmap:
         heatmap(a.heatmap, a.out)
+        return
+    if a.buffer:
+        buffer_rows(a.buffer, a.density)
         return
     run(a.agent, a.density, scene_list(a.scenes), a.eval, a.workers)
 

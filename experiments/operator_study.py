@@ -188,7 +188,7 @@ def buffer_rows(path: str, density: str) -> Path:
             "demonstrations": summary(rows)["kept"]}
     OUT.mkdir(parents=True, exist_ok=True)
     out = OUT / f"{density}_buffer.json"
-    out.write_text(json.dumps({"agent": "buffer", "density": density, "summary": summ, "rows": rows}))
+    out.write_text(json.dumps({"agent": "collected", "density": density, "summary": summ, "rows": rows}))
     print(json.dumps(summ, indent=1))
     return out
 

@@ -57,7 +57,7 @@ def lane_away(tcp_pos, target_y: float) -> bool:
 _W: dict = {}
 
 
-def _init(agent: str, density: str) -> None:
+def _init(agent: str, density: str, overrides: dict | None = None) -> None:
     from forcediff.collect import build
     from forcediff.sim import CabinetEnv
     from forcediff.workers import set_worker_threads
@@ -65,7 +65,7 @@ def _init(agent: str, density: str) -> None:
     set_worker_threads(1)
     _W["env"] = CabinetEnv(sensor_noise=True, n_obstacles=DENSITY[density],
                            physics={"kp_lin": 1000.0, "damping_lin": 87.0})
-    _W["agent"] = build(AGENTS[agent], env=_W["env"])
+    _W["agent"] = build({**AGENTS[agent], **(overrides or {})}, env=_W["env"])
 
 
 def _episode(seed: int) -> dict:
@@ -119,7 +119,8 @@ def summary(rows: list[dict]) -> dict:
     return out
 
 
-def run(agent: str, density: str, scenes: list[int], eval_scenes: bool, workers: int) -> Path:
+def run(agent: str, density: str, scenes: list[int], eval_scenes: bool, workers: int,
+        overrides: dict | None = None, tag: str = "") -> Path:
     from tqdm.auto import tqdm
 
     from forcediff.task import eval_seed, train_seed
@@ -128,20 +129,20 @@ def run(agent: str, density: str, scenes: list[int], eval_scenes: bool, workers:
     seeds = [(eval_seed if eval_scenes else train_seed)(i) for i in scenes]
     rows = []
     if workers <= 1:
-        _init(agent, density)
+        _init(agent, density, overrides)
         results = (_episode(s) for s in seeds)
         for r in tqdm(results, total=len(seeds), desc=f"{agent} {density}"):
             rows.append(r)
     else:
-        with process_pool(workers, _init, (agent, density)) as pool:
+        with process_pool(workers, _init, (agent, density, overrides)) as pool:
             for r in tqdm(pool.map(_episode, seeds), total=len(seeds), desc=f"{agent} {density}"):
                 rows.append(r)
     for r in rows:
         r["lane_away"] = lane_away(r["tcp_pos"], _target_y(r["seed"], density))
     OUT.mkdir(parents=True, exist_ok=True)
-    path = OUT / f"{density}_{agent}{'_eval' if eval_scenes else ''}.json"
+    path = OUT / f"{density}_{agent}{'_eval' if eval_scenes else ''}{tag}.json"
     summ = summary(rows)
-    path.write_text(json.dumps({"agent": agent, "density": density, "scenes": scenes,
+    path.write_text(json.dumps({"agent": agent, "density": density, "scenes": scenes, "overrides": overrides or {},
                                 "eval_scenes": eval_scenes, "summary": summ, "rows": rows}))
     print(json.dumps(summ, indent=1))
     print("per scene:", " ".join(f"{r['seed']}:{r['outcome'][:4]}" for r in rows))
@@ -209,6 +210,8 @@ def main() -> None:
     ap.add_argument("--eval", action="store_true", help="eval_seed scenes (tune only on 40-99)")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--heatmap", nargs="+", help="JSON results to draw side by side")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="agent settings, e.g. push_lead_m=0.02 (numbers)")
     ap.add_argument("--buffer", help="a replay buffer of demonstrations to measure instead of running episodes")
     ap.add_argument("--out", default=str(OUT / "force_motion"))
     a = ap.parse_args()
@@ -218,7 +221,9 @@ def main() -> None:
     if a.buffer:
         buffer_rows(a.buffer, a.density)
         return
-    run(a.agent, a.density, scene_list(a.scenes), a.eval, a.workers)
+    overrides = {k: float(v) for k, v in (kv.split("=", 1) for kv in a.set)}
+    tag = "".join(f"_{k}{v:g}" for k, v in overrides.items())
+    run(a.agent, a.density, scene_list(a.scenes), a.eval, a.workers, overrides, tag)
 
 
 if __name__ == "__main__":

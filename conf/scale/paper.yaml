@@ -5,7 +5,8 @@ task:
   n_demos: 100
   dataset_path: data/${task.name}_operator/demos_${task.n_demos}.zarr
   # The demonstrator: the operator, which sees only what the paper's teleoperator saw
-  # (docs/expert.md); agent=oracle for the scripted expert with the simulator's state.
+  # (docs/expert.md); task.agent._target_=forcediff.sim.expert.ScriptedExpert for the oracle.
+  # (The operator was tuned and measured at the desk arm's 1000 N/m, not this scale's 3000 N/m.)
   agent:
     _target_: forcediff.operator.agent.OperatorAgent
 data:

@@ -4,7 +4,8 @@ how often the first 3 s move away from the target's lane; and the force–motion
 
     python experiments/operator_study.py --agent operator --density desk --scenes 0-19 --workers 2
     python experiments/operator_study.py --agent oracle --density desk --scenes 0-9
-    python experiments/operator_study.py --heatmap outputs/operator_study/desk_operator.json outputs/operator_study/desk_oracle.json
+    python experiments/operator_study.py --heatmap outputs/operator_study/desk_operator.json \
+        outputs/operator_study/desk_oracle.json
     python experiments/operator_study.py --buffer data/sim_cabinet_desk_operator/demos.zarr --density desk
 
 Scenes are training seeds (``task.train_seed``); ``--eval`` uses ``eval_seed`` (tune only on
@@ -24,8 +25,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from forcediff.analysis.reactions import REACTION_STEPS, count_failed_reactions, displacement_next  # noqa: E402
-from forcediff.analysis.reactions import MIN_REACTION_DISPLACEMENT  # noqa: E402
+from forcediff.analysis.reactions import (  # noqa: E402
+    MIN_REACTION_DISPLACEMENT,  # noqa: E402
+    REACTION_STEPS,
+    count_failed_reactions,
+    displacement_next,
+)
 from forcediff.safety import F_NET, F_PEAK, WARNING_FRACTION  # noqa: E402
 
 OUT = Path("outputs/operator_study")

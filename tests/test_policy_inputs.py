@@ -14,8 +14,7 @@ from forcediff.adapters import FLOAT_IMAGE_TOLERANCE, DiffusionPolicyAdapter, im
 from forcediff.data.normalizer import Normalizer
 from forcediff.data.synthetic import synthetic_episode
 from forcediff.model.policy import DiffusionPolicy
-from forcediff.schema import QUAT_NORM_TOLERANCE
-from forcediff.schema import OBS_KEYS, POSE_QUAT, SchemaError
+from forcediff.schema import OBS_KEYS, POSE_QUAT, QUAT_NORM_TOLERANCE, SchemaError
 
 TINY = dict(down_dims=[16, 32], crop_size=[64, 64], num_inference_steps=2)
 

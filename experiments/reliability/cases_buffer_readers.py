@@ -8,7 +8,8 @@ holds it exclusively for its two commit writes), reads them in the reverse of th
 order, and, where it cannot take the lock (no lock file, a file system without ``flock``),
 re-reads until two reads agree. Each case opens the buffer 30 times while a forked writer
 appends, with every zarr node read slowed by 10 ms (as on a loaded machine, where an append
-then lands inside many opens: the reader before the commit lock failed about 1 open in 8). *Data lost*: any open that failed — it used to report
+then lands inside many opens: the reader before the commit lock failed about 1 open in 8). *Data
+lost*: any open that failed — it used to report
 the append in flight as damage and advise restoring a healthy buffer from a copy (3 of 413
 opens under load) — or read a prefix that differs from what was written.
 """

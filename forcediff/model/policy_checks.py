@@ -27,7 +27,6 @@ import torch
 from forcediff.schema import POSE_QUAT, QUAT_NORM_TOLERANCE, SchemaError
 
 
-
 def check_batch_size(batch: int, context: str) -> None:
     """Refuse an empty batch (B = 0): there is nothing to predict, and the networks fail deep
     inside a convolution on it."""

@@ -122,7 +122,8 @@ def pretrain_encoder(kind: str, c: DictConfig, progress: bool = True) -> dict:
                  "crop_size": list(e.crop_size)} if kind == "camera"
                 else {"tactile_upsample": list(e.tactile_upsample) if e.tactile_upsample else None})
     if kind == "camera":
-        prep = (lambda a: T.camera_inputs(a, e.camera_resize))
+        def prep(a):
+            return (T.camera_inputs(a, e.camera_resize))
         targets, errors = T.camera_targets(labels), T.camera_errors
         model = T.EncoderWithHead("camera", crop_size=e.crop_size)
     else:

@@ -160,7 +160,8 @@ def camera_errors(pred: dict, labels: dict) -> dict[str, float]:
     yaw = labels["target_yaw"]
     box = vis & np.isfinite(yaw)
     dyaw = np.abs((yaw_pred - np.nan_to_num(yaw) + math.pi / 4) % (math.pi / 2) - math.pi / 4)
-    med = (lambda a: float(np.median(a)) if len(a) else float("nan"))
+    def med(a):
+        return (float(np.median(a)) if len(a) else float("nan"))
     return {"n_frames": int(len(vis)), "n_visible": int(vis.sum()),
             "visibility_accuracy": float(((pred["visible"][:, 0] > 0) == vis).mean()),
             "target_lateral_mm_median": med(err[vis, 1]), "target_depth_mm_median": med(err[vis, 0]),
@@ -177,7 +178,8 @@ def tactile_errors(pred: dict, labels: dict) -> dict[str, float]:
     touch = np.stack([(side & 1) > 0, (side & 2) > 0], -1)
     shear = labels["shear"].reshape(-1, 2, 2)
     loc = labels["location"].reshape(-1, 2, 2)
-    mean = (lambda a: float(np.mean(a)) if a.size else float("nan"))
+    def mean(a):
+        return (float(np.mean(a)) if a.size else float("nan"))
     return {"n_samples": int(len(side)), "n_contact_sides": int(touch.sum()),
             "side_accuracy": float((pred["side"].argmax(-1) == side).mean()),
             "normal_N_mae": mean(np.abs(pred["normal"] - labels["normal"])[touch]),

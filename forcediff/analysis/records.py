@@ -17,7 +17,6 @@ Files are written to a temporary name and renamed, so a crash never leaves half 
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import numpy as np
 
 from forcediff.analysis.reactions import failed_reactions
 from forcediff.analysis.stats import mean_sem, wilson_interval
+from forcediff.atomic import atomic_path, write_json_atomic
 from forcediff.safety import FAILED_OUTCOMES, Outcome
 from forcediff.schema import MAX_EPISODE_STEPS
 
@@ -126,11 +126,11 @@ def write_record(out_dir, rec: EpisodeRecord) -> Path:
     meta = dict(rec.meta, policy=rec.policy, seed=int(rec.seed), index=int(rec.index),
                 outcome=rec.outcome, n_steps=int(rec.n_steps),
                 success_time=None if rec.success_time is None else float(rec.success_time))
-    tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez_compressed(tmp, meta=np.array(json.dumps(meta)),
-                        **{k: getattr(rec, k) for k in TRACE_KEYS},
-                        **{k: getattr(rec, k) for k in OPTIONAL_TRACE_KEYS if getattr(rec, k) is not None})
-    os.replace(tmp, path)
+    traces = {k: getattr(rec, k) for k in TRACE_KEYS}
+    traces.update({k: getattr(rec, k) for k in OPTIONAL_TRACE_KEYS
+                   if getattr(rec, k) is not None})
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **traces)
     return path
 
 
@@ -235,9 +235,7 @@ def write_summary(out_dir, summary: dict) -> Path:
     """Write ``DIR/summary.json`` (non-finite numbers become null)."""
     path = Path(out_dir) / SUMMARY_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(json_safe(summary), indent=2) + "\n")
-    os.replace(tmp, path)
+    write_json_atomic(path, json_safe(summary))
     return path
 
 

@@ -29,6 +29,7 @@ from typing import Any, Mapping
 
 from omegaconf import DictConfig, OmegaConf
 
+from forcediff.atomic import write_json_atomic
 from forcediff.task import train_seed
 from forcediff.workspace.config import ConfigError
 
@@ -118,9 +119,7 @@ def _int(d: DictConfig, key: str, low: int, optional: bool = False) -> int | Non
 # ----------------------------------------------------------------------------- state
 def _write_json(path: Path, data: Mapping[str, Any]) -> None:
     """Write ``data`` atomically (a kill leaves the old file or the new one)."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=float) + "\n")
-    os.replace(tmp, path)
+    write_json_atomic(path, data, default=float)
 
 
 class RoundState:

@@ -27,12 +27,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
+from forcediff.atomic import atomic_path
 from forcediff.schema import ACTION_GRIPPER, ACTION_KEY, quat_to_yaw
 
 AUX_TARGET_KEY = "aux_target"
@@ -142,11 +142,9 @@ def _read_cache(path: Path, key: str) -> dict[int, np.ndarray]:
 
 def _write_cache(path: Path, key: str, poses: Mapping[int, np.ndarray]) -> None:
     seeds = np.array(sorted(poses), dtype=np.int64)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, version=CACHE_VERSION, env_key=key, seeds=seeds,
-                 target_pose=np.stack([poses[int(s)] for s in seeds]) if len(seeds) else np.zeros((0, 7)))
-    os.replace(tmp, path)   # atomic: a reader sees the old cache or the new one
+    stacked = np.stack([poses[int(s)] for s in seeds]) if len(seeds) else np.zeros((0, 7))
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:   # a reader sees old or new
+        np.savez(f, version=CACHE_VERSION, env_key=key, seeds=seeds, target_pose=stacked)
 
 
 def target_poses(buffer, env_spec: Mapping[str, Any] | None, cache: bool = True) -> np.ndarray:

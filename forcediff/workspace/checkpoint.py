@@ -41,7 +41,6 @@ import hashlib
 import os
 import random
 import re
-import tempfile
 import warnings
 from collections import OrderedDict
 from pathlib import Path
@@ -49,6 +48,8 @@ from typing import Any, Mapping
 
 import numpy as np
 import torch
+
+from forcediff.atomic import atomic_path
 
 FORMAT = "forcediff-checkpoint"
 FORMAT_VERSION = 2
@@ -183,19 +184,8 @@ def save_checkpoint(payload: Mapping[str, Any], path: str | os.PathLike) -> Path
     data = {**payload, "format": FORMAT, "format_version": FORMAT_VERSION}
     data.pop(INTEGRITY_KEY, None)
     data[INTEGRITY_KEY] = {"algorithm": DIGEST_ALGORITHM, "digest": payload_digest(data)}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(data, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        torch.save(data, f)
     _fsync_dir(path.parent)
     return path
 

@@ -28,6 +28,8 @@ import os
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+from forcediff.atomic import write_json_atomic as _write_json_atomic
+
 MAY_CHANGE_ON_RESUME: tuple[str, ...] = (
     "resume", "run_dir", "task.dataset_path", "task.collect_workers",
     "training.num_epochs", "training.stop_after_epoch", "training.checkpoint_every",
@@ -212,17 +214,5 @@ def reconcile_best(ckpt_dir: Path, latest: Mapping[str, Any], best_name: str, ex
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
-    """Write ``data`` as indented JSON to ``path`` through a temp file and a rename (a kill
-    leaves the old file or the new one, never half of one)."""
-    import tempfile
-
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, default=float)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``data`` as indented JSON to ``path`` atomically (numpy scalars as floats)."""
+    _write_json_atomic(path, data, default=float)

@@ -23,13 +23,14 @@ from __future__ import annotations
 import csv
 import functools
 import math
-import os
 import time
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 import torch
+
+from forcediff.atomic import atomic_path
 
 EVAL_DIR = "eval"
 """Run-directory subfolder with one evaluation folder per evaluated epoch."""
@@ -64,13 +65,11 @@ def read_rows(path: Path) -> list[dict[str, str]]:
 
 
 def _write_rows(path: Path, rows: list[Mapping[str, Any]]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as f:
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(CSV_COLUMNS))
         w.writeheader()
         for r in rows:
             w.writerow({k: r.get(k, "") for k in CSV_COLUMNS})
-    os.replace(tmp, path)
 
 
 def _finite(x: float) -> float | str:

@@ -111,7 +111,9 @@ def discard_reason(result) -> str:
     """Why an attempt is not kept: its outcome, with the limit that fired for excessive force
     (``excessive_force:net``, ``excessive_force:peak``)."""
     reason = result.outcome.value
-    return f"{reason}:{result.limit}" if result.outcome == Outcome.EXCESSIVE_FORCE and result.limit else reason
+    if result.outcome == Outcome.EXCESSIVE_FORCE and result.limit:
+        return f"{reason}:{result.limit}"
+    return reason
 
 
 def _read_attempts(path: Path) -> list[dict]:

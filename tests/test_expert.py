@@ -229,11 +229,13 @@ def test_corridor_cost_caps_head_on_blockers_when_they_can_be_pulled_out():
     assert corridor_cost(g, *graze, grab_cost=0.0004) == corridor_cost(g, *graze)
 
 
-@pytest.mark.parametrize("i", [pytest.param(0, marks=pytest.mark.slow), 1])
+@pytest.mark.slow
+@pytest.mark.parametrize("i", [0, 1])
 def test_expert_retrieves_the_target_on_the_first_two_eval_scenes(env, i):
     """Full episodes: eval scenes 0 and 1 (the first of the range, not picked) end in success
-    within 120 s and within every force limit, with no failed reaction. Scene 1 runs in the
-    default suite, scene 0 (the longer one) with the slow tests."""
+    within 120 s and within every force limit, with no failed reaction. Slow (about 30 s
+    each): the oracle is no longer the default demonstrator; its interface, determinism and
+    planning geometry stay in the default suite."""
     from forcediff.analysis.reactions import count_failed_reactions
     from forcediff.sim.expert import ScriptedExpert
 

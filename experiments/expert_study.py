@@ -9,7 +9,7 @@ Runs ``ScriptedExpert`` on scenes ``forcediff.task.eval_seed(start) ... eval_see
 within the force limits), excessive-force rate (and which limit), timeout rate, median
 success time (sim s), failed reactions (``forcediff.analysis.reactions``), wall time, and one
 row per scene (``per_scene.csv``, ``summary.json``). ``--video K`` writes an mp4 of the first
-K scenes: the external (overhead) view beside the eye-in-hand view (``forcediff.sim.video``).
+K scenes: the external (overhead) view beside the eye-in-hand view (``forcediff.analysis.video``).
 """
 
 from __future__ import annotations
@@ -99,7 +99,7 @@ def write_video(path: Path, seeds: list[int], params: dict, max_steps: int | Non
     from forcediff.rollout import run_episode
     from forcediff.sim.env import CabinetEnv
     from forcediff.sim.expert import ScriptedExpert
-    from forcediff.sim.video import side_by_side, write_mp4
+    from forcediff.analysis.video import side_by_side, write_mp4
 
     env = CabinetEnv(sensor_noise=True, camera=True, render_size=(400, 480))
     agent = ScriptedExpert(env=env, **params)

@@ -36,7 +36,7 @@ def main() -> None:
 
     from forcediff.sim import CabinetEnv, render_schematic
     from forcediff.sim.calibration import custom_scene, move_to
-    from forcediff.sim.video import side_by_side, write_mp4
+    from forcediff.analysis.video import side_by_side, write_mp4
     from forcediff.tactile import tactile_image
 
     render_schematic(args.seed, out / "schematic.png")

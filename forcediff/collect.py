@@ -111,7 +111,9 @@ def discard_reason(result) -> str:
     """Why an attempt is not kept: its outcome, with the limit that fired for excessive force
     (``excessive_force:net``, ``excessive_force:peak``)."""
     reason = result.outcome.value
-    return f"{reason}:{result.limit}" if result.outcome == Outcome.EXCESSIVE_FORCE and result.limit else reason
+    if result.outcome == Outcome.EXCESSIVE_FORCE and result.limit:
+        return f"{reason}:{result.limit}"
+    return reason
 
 
 def _read_attempts(path: Path) -> list[dict]:
@@ -159,7 +161,7 @@ def collect_demos(out: str | os.PathLike, n_demos: int, env: Mapping[str, Any] |
         progress: show a tqdm bar with successes, discards and ETA.
         keep: 'success' (the paper's rule) or 'all' (keep every episode; for debugging).
         perturbation: execute the demonstrations with random chunk offsets while recording the
-            expert's commands (:class:`~forcediff.sim.perturbation.Perturbation` fields, e.g.
+            expert's commands (:class:`~forcediff.perturbation.Perturbation` fields, e.g.
             ``{"p_chunk": 0.3, "sigma": 0.006}``); None = as planned.
 
     Returns:
@@ -172,7 +174,7 @@ def collect_demos(out: str | os.PathLike, n_demos: int, env: Mapping[str, Any] |
                                hint="null = 5 x missing + 10; 0 would stop before the first attempt")
     if keep not in ("success", "all"):
         raise CollectionError(f"keep must be 'success' or 'all', got {keep!r}")
-    from forcediff.sim.perturbation import perturbed_env_spec
+    from forcediff.perturbation import perturbed_env_spec
 
     env = perturbed_env_spec(dict(env or DEFAULT_ENV), perturbation)
     agent = dict(agent or DEFAULT_AGENT)

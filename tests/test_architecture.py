@@ -30,6 +30,7 @@ FORBIDDEN: dict[str, tuple[str, ...]] = {
 ALLOWED: dict[str, tuple[str, ...]] = {
     "hardware": ("schema", "tactile", "safety", "task", "handoff"),
     "operator": ("schema", "tactile", "safety", "task"),
+    "perturbation": ("schema", "task"),
 }
 """room -> the only other rooms it may import (a backend: drivers over the shared contract)."""
 

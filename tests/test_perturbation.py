@@ -11,7 +11,7 @@ from forcediff.collect import collect_demos
 from forcediff.data.replay_buffer import ReplayBuffer
 from forcediff.rollout import run_episode
 from forcediff.schema import CONTROL_DT
-from forcediff.sim.perturbation import (
+from forcediff.perturbation import (
     OVERSHOOT_ZONE,
     PERTURBATION_SALT,
     Perturbation,

@@ -91,7 +91,7 @@ class TaskConfig:
     agent: Any = None
     """Demonstrating agent ``_target_`` block (default: the scripted expert)."""
     collect_perturbation: Any = None
-    """Collect with perturbed execution (:class:`forcediff.sim.perturbation.Perturbation`
+    """Collect with perturbed execution (:class:`forcediff.perturbation.Perturbation`
     fields, e.g. ``{p_chunk: 0.3, sigma: 0.006}``): the demonstrations record the expert's
     commands while chunks are executed with random offsets. Null = as planned. The env that
     policies are trained for and evaluated in (``env``) is unaffected."""

@@ -333,7 +333,7 @@ def _episode(task: Task, slot: int, report: Callable[[dict], None]):
         write_record(job.out, rec)
         if video and frames:
             from forcediff.analysis.episode_frames import outcome_frame
-            from forcediff.sim.video import write_mp4
+            from forcediff.analysis.video import write_mp4
 
             end = outcome_frame(frames[-1], rec.outcome, rec.success_time)
             frames.extend([end] * int(OUTCOME_HOLD_S * CONTROL_HZ))   # the outcome stays readable

@@ -115,6 +115,21 @@ def test_operator_reaches_no_simulator_state():
     assert not bad, "\n".join(bad)
 
 
+def test_expert_phases_use_only_the_public_expert_interface():
+    """The scripted expert's phases reach the expert only through the members that the
+    ``PhaseExpert`` protocol of ``sim/expert_phases.py`` declares, none of them private."""
+    tree = ast.parse((PACKAGE / "sim" / "expert_phases.py").read_text())
+    proto = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "PhaseExpert")
+    members = {n.target.id for n in proto.body if isinstance(n, ast.AnnAssign)}
+    members |= {n.name for n in proto.body if isinstance(n, ast.FunctionDef)}
+    assert members and not any(m.startswith("_") for m in members), sorted(members)
+    used = {(n.attr, n.lineno) for n in ast.walk(tree)
+            if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name) and n.value.id == "ex"}
+    assert {a for a, _ in used} >= {"set_phase", "plan", "begin_reentry"}   # the check sees them
+    bad = sorted(f"expert_phases.py:{line} uses ex.{a}" for a, line in used if a not in members)
+    assert not bad, "\n".join(bad)
+
+
 def test_rules_name_existing_rooms():
     rooms = {room(f"forcediff.{p.stem}") for p in PACKAGE.iterdir()
              if (p.suffix == ".py" and p.stem != "__init__") or (p / "__init__.py").exists()}

@@ -208,7 +208,7 @@ def test_grab_seals_the_obstacle_in_front(env):
     agent = ScriptedExpert(env=env)
     agent.reset(3)
     agent._priv = info["privileged"]
-    agent._plan(info["privileged"])
+    agent.plan(info["privileged"])
     tcp = np.asarray(obs["tcp_pose"], dtype=np.float64)
     pose = np.array([tcp[0], tcp[1], quat_to_yaw(tcp[3:7])])
     agent.cmd = pose.copy()
@@ -386,6 +386,25 @@ def test_home_lift_raises_the_target_over_the_dwell_and_releases_at_its_top():
             ScriptedExpert(**bad)
 
 
+def test_expert_offers_the_interface_its_phases_use():
+    """``PhaseExpert`` (what the phases may use) and ``ScriptedExpert`` agree: a fresh expert
+    has every member, and every method takes the protocol's parameters with its defaults."""
+    import inspect
+
+    from forcediff.sim.expert import ScriptedExpert
+    from forcediff.sim.expert_phases import PhaseExpert
+
+    ex = ScriptedExpert()
+    assert isinstance(ex, PhaseExpert)
+    methods = [n for n, v in vars(PhaseExpert).items() if inspect.isfunction(v) and not n.startswith("_")]
+    assert len(methods) == 14 and len(PhaseExpert.__annotations__) == 13
+    for name in methods:
+        want, got = (inspect.signature(getattr(cls, name)).parameters.values()
+                     for cls in (PhaseExpert, ScriptedExpert))
+        assert [(p.name, p.default) for p in want] == [(p.name, p.default) for p in got], name
+    assert not any(n.startswith("_") for n in methods + list(PhaseExpert.__annotations__))
+
+
 def _let_go_tick(held_obs: int):
     from forcediff.sim.expert_phases import Tick
 
@@ -441,7 +460,7 @@ def test_lookahead_rejects_motions_that_seal_an_obstacle_that_may_not_be_pulled_
         agent = ScriptedExpert(env=env, max_extract=0, release_sealed=release)
         agent.reset(3)
         agent._priv = info["privileged"]
-        agent._plan(info["privileged"])
+        agent.plan(info["privileged"])
         agent.cmd = pose.copy()
         seen.clear()
         chosen[release] = search(agent, env, pose, info["privileged"], True, None)

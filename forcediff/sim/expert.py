@@ -59,17 +59,10 @@ from typing import Any, Mapping
 import numpy as np
 
 from forcediff.schema import CONTROL_DT, make_action, quat_to_yaw
-from forcediff.sim.expert_geometry import (
-    ENTRY_X,
-    Line,
-    Path,
-    grasp_pose,
-    insertion_lines,
-    wrap,
-)
+from forcediff.sim.expert_geometry import ENTRY_X, Line, Path, grasp_pose, ranked_lines
 from forcediff.sim.expert_phases import DROP_SLOTS, PHASES, RETRACT_X, Tick
-from forcediff.sim.expert_probe import probe_path
-from forcediff.sim.expert_search import WINDOW, Limits
+from forcediff.sim.expert_probe import best_probed_line
+from forcediff.sim.expert_search import WINDOW, Candidate, Limits
 from forcediff.task import HOME_POS_TOL, HOME_POSE
 
 EXPERT_VERSION = "0.4"
@@ -85,8 +78,32 @@ PROBE_LINES: int = 3
 """Insertion lines probed before each choice of line (:mod:`~forcediff.sim.expert_probe`)."""
 PROBE_CHUNKS: int = 24
 """Longest probe along a line, 0.8 s chunks (19.2 s of sim time, plus the way to its entry)."""
-PROBE_YAW_SEP: float = math.radians(8.0)
-"""Probed lines differ in yaw by at least this much (neighbouring lines sweep alike)."""
+
+
+def home_dwell_chunks(home_dwell_s: float, home_lift_m: float, home_settle_m: float,
+                      chunk: int) -> int:
+    """The dwell at home in whole chunks of ``chunk`` actions (``home_dwell_s`` rounded up),
+    after checking the home settings of :class:`ScriptedExpert` (ValueError naming the bad one)."""
+    if home_dwell_s < 0:
+        raise ValueError(f"home_dwell_s must be >= 0 s, got {home_dwell_s}")
+    n = math.ceil(round(float(home_dwell_s) / (CONTROL_DT * chunk), 6))
+    if not (math.isfinite(home_lift_m) and 0.0 <= home_lift_m < HOME_POS_TOL):
+        raise ValueError(f"home_lift_m must be in [0, {HOME_POS_TOL}) m (the release must stay "
+                         f"at home), got {home_lift_m}")
+    if home_lift_m > 0 and n == 0:
+        raise ValueError("home_lift_m needs a dwell to lift over (home_dwell_s > 0)")
+    if not (math.isfinite(home_settle_m) and 0.0 < home_settle_m <= HOME_POS_TOL):
+        raise ValueError(f"home_settle_m must be in (0, {HOME_POS_TOL}] m (inside the home "
+                         f"tolerance), got {home_settle_m}")
+    return n
+
+
+def held_obstacle(priv: Mapping[str, Any]) -> int:
+    """Index (>= 1) of the obstacle the cup holds in the privileged state ``priv``, or -1."""
+    name = priv.get("held_object")
+    if name is None or priv["target_held"]:
+        return -1
+    return int(priv["names"].index(name))
 
 
 class ScriptedExpert:
@@ -157,18 +174,9 @@ class ScriptedExpert:
         self.probe_lines = int(probe_lines)
         self.probe_chunks = int(probe_chunks)
         self.release_sealed = bool(release_sealed)
-        if home_dwell_s < 0:
-            raise ValueError(f"home_dwell_s must be >= 0 s, got {home_dwell_s}")
-        self.home_dwell_chunks = math.ceil(round(float(home_dwell_s) / (CONTROL_DT * self.chunk), 6))
-        if not (math.isfinite(home_lift_m) and 0.0 <= home_lift_m < HOME_POS_TOL):
-            raise ValueError(f"home_lift_m must be in [0, {HOME_POS_TOL}) m (the release must stay "
-                             f"at home), got {home_lift_m}")
-        if home_lift_m > 0 and self.home_dwell_chunks == 0:
-            raise ValueError("home_lift_m needs a dwell to lift over (home_dwell_s > 0)")
+        self.home_dwell_chunks = home_dwell_chunks(home_dwell_s, home_lift_m, home_settle_m,
+                                                   self.chunk)
         self.home_lift_m = float(home_lift_m)
-        if not (math.isfinite(home_settle_m) and 0.0 < home_settle_m <= HOME_POS_TOL):
-            raise ValueError(f"home_settle_m must be in (0, {HOME_POS_TOL}] m (inside the home "
-                             f"tolerance), got {home_settle_m}")
         self.home_settle_m = float(home_settle_m)
         self.verbose = bool(verbose)
         self.reset(None)
@@ -220,7 +228,7 @@ class ScriptedExpert:
         self._pose = pose
         if self.cmd is None:
             self.cmd = pose.copy()
-        tick = Tick(env, priv, tcp, pose, self._held_obstacle(priv))
+        tick = Tick(env, priv, tcp, pose, held_obstacle(priv))
         for _ in range(len(PHASES)):   # a phase that hands over gets the same tick
             actions = PHASES[self.phase].step(self, tick)
             if actions is not None:
@@ -228,7 +236,7 @@ class ScriptedExpert:
         raise RuntimeError(f"scripted expert: no phase acted at t={self.t:.1f} s (phase {self.phase})")
 
     # ------------------------------------------------------------------------ planning
-    def _set_phase(self, phase: str) -> None:
+    def set_phase(self, phase: str) -> None:
         self.phase = phase
         self.events.append((self.t, phase))
         if self.verbose:
@@ -236,56 +244,29 @@ class ScriptedExpert:
 
     def _lines(self, priv, exclude=()) -> list:
         """Straight insertions ranked by the clutter in their corridor (current poses)."""
-        from forcediff.sim.objects import OBJECT_KINDS
-
-        xyz = np.asarray(priv["xyz"], dtype=np.float64)
-        kinds = priv["kinds"]
-        r = np.array([OBJECT_KINDS[k].radius for k in kinds[1:]])
-        offs = (0.0,) if OBJECT_KINDS[kinds[0]].shape == "can" else (-0.015, 0.0, 0.015)
         gc = self.grab_cost if self.n_extract < self.max_extract else None
-        lines = insertion_lines(kinds[0], xyz[0], float(priv["yaw"][0]), xyz[1:, :2], r,
-                                self.bias, offsets=offs, grab_cost=gc)
-        out = [ln for ln in lines
-               if all(abs(wrap(ln.grasp.yaw - y)) > math.radians(5.0) for y in exclude)]
-        if not (out or lines):  # nothing clears the walls (a displaced target): head-on
-            g = grasp_pose(kinds[0], xyz[0], float(priv["yaw"][0]), 0.0)
-            return [Line(g, math.inf)]
-        return out or lines
+        return ranked_lines(priv, self.bias, gc, exclude)
 
-    def _plan(self, priv) -> None:
+    def plan(self, priv: Mapping[str, Any]) -> None:
+        """Choose the first insertion line (:meth:`_choose_line`), then push."""
         self.tried: list[float] = []
         self._choose_line(priv)
-        self._set_phase("push")
+        self.set_phase("push")
 
     def _choose_line(self, priv, prefix=()) -> None:
         """The next insertion line: the least cluttered one, or with probing on, the one
-        among the ``probe_lines`` least cluttered (at least PROBE_YAW_SEP apart) whose probe
+        among the ``probe_lines`` least cluttered (at least
+        :data:`~forcediff.sim.expert_probe.PROBE_YAW_SEP` apart) whose probe
         gets closest to the grasp (the first that reaches it wins; ties go to clutter).
         ``prefix``: (x, y, yaw) waypoints the TCP passes through before the line's entry."""
         lines = self._lines(priv, self.tried[-2:])
         self.line = lines[0]
         env = getattr(self.env, "unwrapped", self.env)
         if self.probe_lines > 1 and env is not None and hasattr(env, "lookahead"):
-            picks = []
-            for ln in lines:
-                if all(abs(wrap(ln.grasp.yaw - q.grasp.yaw)) >= PROBE_YAW_SEP for q in picks):
-                    picks.append(ln)
-                if len(picks) == self.probe_lines:
-                    break
-            start = prefix[0] if prefix else self._pose
-            if len(picks) > 1 and start is not None:
-                pose = np.asarray(start, dtype=np.float64)
-                scored = []
-                for i, ln in enumerate(picks):
-                    line_path = ln.path()
-                    path = Path([*prefix, *line_path.w]) if prefix else line_path
-                    extra = int(math.ceil((path.length - line_path.length) / self.fast_step))
-                    pr = probe_path(self, env, pose, priv, path, self.probe_chunks + extra)
-                    scored.append((pr.key, i, ln))
-                    self.n_probes += 1
-                    if pr.reached:
-                        break
-                self.line = min(scored)[2]
+            best = best_probed_line(self, env, lines, priv, prefix,
+                                    start=prefix[0] if prefix else self._pose)
+            if best is not None:
+                self.line = best
         self.tried.append(self.line.grasp.yaw)
         self.grasp = self.line.grasp
         self.path = self.line.path()
@@ -293,7 +274,7 @@ class ScriptedExpert:
         self.best_to_go = math.inf
         self.stall = 0
 
-    def _follow_target(self, priv) -> None:
+    def follow_target(self, priv: Mapping[str, Any]) -> None:
         """Re-aim the current line at the target where pushing has displaced it."""
         xyz = np.asarray(priv["xyz"][0], dtype=np.float64)
         if np.linalg.norm(xyz[:2] - self.aim_xy) < 0.003:
@@ -303,7 +284,9 @@ class ScriptedExpert:
         self.grasp = g
         self.path = Line(g, self.line.cost).path()
 
-    def _retract_path(self, pose) -> None:
+    def set_retract_path(self, pose: np.ndarray) -> None:
+        """Path: from ``pose`` (x, y, yaw) straight back along the grasp axis until the tip is
+        at RETRACT_X - 5 mm."""
         u = self.grasp.axis
         s_back = (pose[0] - (RETRACT_X - 0.005)) / max(u[0], 1e-6)
         end = pose[:2] - s_back * u
@@ -311,12 +294,14 @@ class ScriptedExpert:
 
     def _next_lane(self, priv) -> None:
         self.lane_i += 1
-        self._set_phase("push")
+        self.set_phase("push")
         self.path = self.next_path
         self.best_to_go = math.inf
         self.stall = 0
 
-    def _track_progress(self, pose, label: str, reenter: bool = True) -> None:
+    def track_progress(self, pose: np.ndarray, label: str, reenter: bool = True) -> None:
+        """Count a pushing chunk (``label``) as progress (1 cm closer than the best so far) or a
+        stall; ``reenter``: stalled for ``stall_chunks``, begin the re-entry on the next line."""
         tg = self.path.to_go(pose)
         self.closest = min(self.closest, float(np.hypot(pose[0] - self.grasp.x, pose[1] - self.grasp.y)))
         if tg < self.best_to_go - 0.01:
@@ -325,9 +310,9 @@ class ScriptedExpert:
         else:
             self.stall += 2 if label == "relax" else 1
         if reenter and self.stall >= self.stall_chunks and self.lane_i < self.max_lanes - 1:
-            self._begin_reentry(pose)
+            self.begin_reentry(pose)
 
-    def _track_reenter(self, pose, cand) -> None:
+    def track_reenter(self, pose: np.ndarray, cand: Candidate) -> None:
         """At the entry: push along the new line; blocked on the way (a dislodged object in
         front of the opening): start pushing along the new line from where the TCP is."""
         tg = self.path.to_go(pose)
@@ -339,7 +324,7 @@ class ScriptedExpert:
         if tg < 0.01 or self.stall >= self.stall_chunks:
             self._next_lane(self._priv)
 
-    def _track_retract(self, pose, cand) -> None:
+    def track_retract(self, pose: np.ndarray, cand: Candidate) -> None:
         """A held target that cannot be pulled out without breaking the seal: let go and
         come in again on another line."""
         tg = self.path.to_go(pose, 0.3)
@@ -349,13 +334,13 @@ class ScriptedExpert:
         else:
             self.stall += 2 if cand.label == "relax" else 1
         if self.stall >= self.stall_chunks:
-            self._begin_reentry(pose)
+            self.begin_reentry(pose)
 
-    def _begin_reentry(self, pose, fresh: bool = False, via=None) -> None:
+    def begin_reentry(self, pose: np.ndarray, fresh: bool = False, via=None) -> None:
         """Retract along the current line to the opening, then slide to the next line
         (``fresh``: the best line for the current poses, e.g. the one just cleared by
         pulling an obstacle out; ``via``: go through this (x, y) instead of retracting)."""
-        self._set_phase("reenter")
+        self.set_phase("reenter")
         self.extract_k = -1
         self.best_to_go = math.inf
         self.stall = 0
@@ -375,35 +360,29 @@ class ScriptedExpert:
                           (entry[0], entry[1], entry[2])])
 
     # ---------------------------------------------------------- pulling obstacles out
-    def _held_obstacle(self, priv) -> int:
-        """Index (>= 1) of the obstacle the cup holds, or -1."""
-        name = priv.get("held_object")
-        if name is None or priv["target_held"]:
-            return -1
-        return int(priv["names"].index(name))
-
     def extraction_forbidden(self) -> bool:
         """Whether a sealed obstacle is to be let go in place (``release_sealed`` and the
         ``max_extract`` budget used up) rather than pulled out."""
         return self.release_sealed and self.n_extract >= self.max_extract
 
-    def _begin_extract(self, pose, k: int) -> None:
+    def begin_extract(self, pose: np.ndarray, k: int) -> None:
         """An obstacle is sealed on the cup: pull it straight back out of the shelf."""
         self.n_extract += 1
         self.extract_k = int(k)
-        self._set_phase("extract")
-        self._retract_path(pose)
+        self.set_phase("extract")
+        self.set_retract_path(pose)
         self.best_to_go = math.inf
         self.stall = 0
 
-    def _near_grasp(self, pose, within: float = 0.05) -> bool:
+    def near_grasp(self, pose: np.ndarray, within: float = 0.05) -> bool:
+        """Whether ``pose`` is within ``within`` (m) of the path's end and 3 cm of its line."""
         s, lat = self.path.project(pose[:2])
         return self.path.length - s < within and lat < 0.03
 
-    def _give_up(self, pose) -> None:
+    def give_up(self, pose: np.ndarray) -> None:
         """A hopeless episode (collection only needs successes): back out of the shelf
         along the current heading and idle there until the episode times out."""
-        self._set_phase("give_up")
+        self.set_phase("give_up")
         u = np.array([math.cos(pose[2]), math.sin(pose[2])])
         s_back = max(pose[0] - (ENTRY_X - 0.02), 0.0) / max(u[0], 1e-6)
         out = pose[:2] - s_back * u
@@ -411,7 +390,7 @@ class ScriptedExpert:
 
     # -------------------------------------------------------------------------- search
     # ---------------------------------------------------------------- outside the shelf
-    def _hold_home(self, suction: bool, lift: np.ndarray | float = 0.0) -> np.ndarray:
+    def hold_home(self, suction: bool, lift: np.ndarray | float = 0.0) -> np.ndarray:
         """A chunk at HOME_POSE, raised by ``lift`` (m; a scalar or one per step)."""
         lift = np.broadcast_to(np.asarray(lift, dtype=np.float64), (self.chunk,))
         return np.stack([make_action(HOME_POSE[0:3] + np.r_[0.0, 0.0, h], 0.0, suction) for h in lift])

@@ -275,3 +275,23 @@ def insertion_lines(kind: str, target_xyz, target_yaw: float, obj_xy, obj_r, bia
                 out.append(Line(g, c))
     out.sort(key=lambda ln: ln.cost)
     return out
+
+
+def ranked_lines(priv, bias: int, grab_cost: float | None, exclude=()) -> list[Line]:
+    """Straight insertions to the target of the privileged state ``priv`` (object kinds, xyz
+    (n, 3) m and yaw (n,) rad, the target first), ranked by the clutter in their corridor
+    (:func:`insertion_lines` with the seed's ``bias`` and ``grab_cost``; boxes also at lateral
+    offsets of ±15 mm). Lines within 5° of a yaw in ``exclude`` (rad) are left out unless no
+    other is left; with none clearing the walls (a displaced target), the head-on line."""
+    xyz = np.asarray(priv["xyz"], dtype=np.float64)
+    kinds = priv["kinds"]
+    r = np.array([OBJECT_KINDS[k].radius for k in kinds[1:]])
+    offs = (0.0,) if OBJECT_KINDS[kinds[0]].shape == "can" else (-0.015, 0.0, 0.015)
+    lines = insertion_lines(kinds[0], xyz[0], float(priv["yaw"][0]), xyz[1:, :2], r,
+                            bias, offsets=offs, grab_cost=grab_cost)
+    out = [ln for ln in lines
+           if all(abs(wrap(ln.grasp.yaw - y)) > math.radians(5.0) for y in exclude)]
+    if not (out or lines):  # nothing clears the walls (a displaced target): head-on
+        g = grasp_pose(kinds[0], xyz[0], float(priv["yaw"][0]), 0.0)
+        return [Line(g, math.inf)]
+    return out or lines

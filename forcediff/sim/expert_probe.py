@@ -13,18 +13,21 @@ and so is every attribute of the expert the search touches.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from forcediff.schema import quat_to_yaw
-from forcediff.sim.expert_geometry import Path
+from forcediff.sim.expert_geometry import Line, Path, wrap
 from forcediff.sim.expert_motion import search
 
 PROBE_STALL: int = 3
 """A probe stops after this many chunks without 1 cm of progress (2.4 s)."""
 PROBE_REACHED: float = 0.03
 """A probe that comes within this distance to go (m) counts as reaching the grasp."""
+PROBE_YAW_SEP: float = math.radians(8.0)
+"""Probed lines differ in yaw by at least this much (neighbouring lines sweep alike)."""
 _SEARCH_STATE = ("cmd", "free_chunks", "last_label", "hist_net", "hist_peak", "path", "phase")
 
 
@@ -83,6 +86,43 @@ def probe_path(expert, env, pose: np.ndarray, priv, path: Path, max_chunks: int)
         expert.n_probe_evals += expert.n_evals - n_evals
         expert.n_evals = n_evals
     return Probe(float(best), k, bool(best <= PROBE_REACHED))
+
+
+def best_probed_line(expert, env, lines: list[Line], priv, prefix, start) -> Line | None:
+    """The line to take among the ``expert.probe_lines`` first of ``lines`` (ranked best first)
+    that lie at least :data:`PROBE_YAW_SEP` apart: the one whose probe (:func:`probe_path`)
+    gets closest to the grasp (the first that reaches it wins; ties go to the ranking). None
+    when fewer than two lines are picked or ``start`` is None.
+
+    Args:
+        expert: the :class:`~forcediff.sim.expert.ScriptedExpert` (its ``probe_lines``,
+            ``probe_chunks`` and ``fast_step``; every probe run is counted in ``n_probes``).
+        env: the unwrapped CabinetEnv.
+        lines: candidate insertion lines, best first.
+        priv: the privileged observation now.
+        prefix: (x, y, yaw) waypoints the TCP passes through before each line's entry.
+        start: the TCP (x, y, yaw) the probes start from, m / rad.
+    """
+    picks = []
+    for ln in lines:
+        if all(abs(wrap(ln.grasp.yaw - q.grasp.yaw)) >= PROBE_YAW_SEP for q in picks):
+            picks.append(ln)
+        if len(picks) == expert.probe_lines:
+            break
+    if len(picks) <= 1 or start is None:
+        return None
+    pose = np.asarray(start, dtype=np.float64)
+    scored = []
+    for i, ln in enumerate(picks):
+        line_path = ln.path()
+        path = Path([*prefix, *line_path.w]) if prefix else line_path
+        extra = int(math.ceil((path.length - line_path.length) / expert.fast_step))
+        pr = probe_path(expert, env, pose, priv, path, expert.probe_chunks + extra)
+        scored.append((pr.key, i, ln))
+        expert.n_probes += 1
+        if pr.reached:
+            break
+    return min(scored)[2]
 
 
 def _copy(v):

@@ -30,7 +30,8 @@ from forcediff.modalities import ABLATIONS
 from forcediff.model.policy import DiffusionPolicy, aux_target_loss
 from forcediff.schema import OBS_KEYS, SchemaError
 from forcediff.workspace.config import ConfigError, validate_config
-from forcediff.workspace.train import select_episodes, split_train_val, train
+from forcediff.workspace.train import train
+from forcediff.workspace.training_data import select_episodes, split_train_val
 
 TINY = dict(down_dims=[16, 32], crop_size=[64, 64])
 TARGET_ENV = {"_target_": "_trace_env.TargetTraceEnv", "success_every": 1, "success_step": 24,

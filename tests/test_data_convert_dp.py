@@ -13,7 +13,7 @@ import zarr
 from forcediff.data.convert import ConversionError, main
 from forcediff.data.diffusion_policy import ZERO_FILLED, import_diffusion_policy
 from forcediff.data.replay_buffer import ReplayBuffer
-from forcediff.workspace.train import check_zero_filled
+from forcediff.workspace.training_data import check_zero_filled
 
 LENGTHS = (5, 7)
 

@@ -269,7 +269,7 @@ def test_relative_action_position_adds_back_the_current_tcp_position(episode):
     """action_position=relative: the target is the commanded position minus the TCP position at
     the current (last observed) step; predict_action adds exactly that position back, and the
     loss sees the relative target."""
-    from forcediff.workspace.train import normalizer_source
+    from forcediff.workspace.training_data import normalizer_source
 
     torch.manual_seed(0)
     policy = DiffusionPolicy(ABLATIONS["wrench_tactile"], action_position="relative", **TINY).eval()

@@ -236,7 +236,7 @@ def test_multirun_sweep_collects_once_then_runs_every_job(tmp_path):
 @pytest.mark.parametrize("fused", [True, False])
 def test_make_optimizer_follows_the_config_and_fused_equals_the_reference_update(fused):
     cfg = _compose(["+ablation=wrench_tactile", "scale=test", f"training.fused_optimizer={fused}"])
-    from forcediff.workspace.train import make_optimizer
+    from forcediff.workspace.optim import make_optimizer
 
     torch.manual_seed(0)
     net = torch.nn.Sequential(torch.nn.Linear(12, 32), torch.nn.Mish(), torch.nn.Linear(32, 3))
@@ -270,7 +270,7 @@ def test_policy_agent_applies_inference_overrides_to_a_saved_checkpoint(tmp_path
 
     from forcediff.workspace.checkpoint import build_policy, save_checkpoint
     from forcediff.workspace.evaluate import EvaluationError, policy_agent
-    from forcediff.workspace.train import shape_metadata
+    from forcediff.workspace.train_checkpoints import shape_metadata
 
     cfg = _compose(["+ablation=wrench", "scale=test"])
     mods = dict(cfg.modalities)

@@ -89,9 +89,9 @@ def n_params(module) -> int:
 
 
 def forcediff_optimizer(params):
-    """forcediff's training recipe (``forcediff.workspace.train.make_optimizer``, default config)."""
+    """forcediff's training recipe (``forcediff.workspace.optim.make_optimizer``, default config)."""
     from forcediff.workspace.config import TrainingConfig
-    from forcediff.workspace.train import make_optimizer
+    from forcediff.workspace.optim import make_optimizer
 
     return make_optimizer(params, TrainingConfig())
 

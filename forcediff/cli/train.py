@@ -89,7 +89,7 @@ def update_latest(run_dir: Path, cwd: Path) -> Path | None:
 def evaluation_command(run_dir: Path, cwd: Path) -> str:
     """The command that evaluates the run's lowest-validation-loss policy (its pickle-free
     ``checkpoints/best/``, else ``checkpoints/latest.pt``) into ``run_dir/eval``."""
-    from forcediff.workspace.train import BEST_EXPORT, CHECKPOINT_DIR, LATEST
+    from forcediff.workspace.training_run import BEST_EXPORT, CHECKPOINT_DIR, LATEST
 
     ck = run_dir / CHECKPOINT_DIR / BEST_EXPORT
     if not ck.is_dir():
@@ -104,7 +104,7 @@ def announce_run(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
-    from forcediff.workspace.train import hydra_run_dir, original_cwd, resolve_path
+    from forcediff.workspace.run_context import hydra_run_dir, original_cwd, resolve_path
 
     if int(os.environ.get("RANK", "0")) > 0 or HydraConfig.get().mode != RunMode.RUN:
         return
@@ -123,7 +123,7 @@ class SweepSummaryCallback(_HydraCallback):
     and how to evaluate all of its policies together."""
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
-        from forcediff.workspace.train import original_cwd
+        from forcediff.workspace.run_context import original_cwd
 
         sweep = Path(config.hydra.sweep.dir)
         sweep = sweep if sweep.is_absolute() else original_cwd() / sweep

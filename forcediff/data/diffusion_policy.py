@@ -12,7 +12,7 @@ name. A schema key the source lacks is refused, naming it, unless the mapping ze
 only the maskable modalities (:data:`forcediff.modalities.MASKABLE`: wrench,
 tactile) can be zero-filled, and every imported episode records them in its
 ``zero_filled`` meta entry, so training refuses a policy that would see them
-(:func:`forcediff.workspace.train.check_zero_filled`).
+(:func:`forcediff.workspace.training_data.check_zero_filled`).
 
 Values are converted at the boundary: floats are cast to the schema's float32, camera
 frames of another size are resized to 128 x 128 (area interpolation); any other shape or

@@ -19,13 +19,8 @@ def run_real_eval(cfg: RealEvalConfig, confirm: Callable[[str], bool] | None = N
     """Every policy on every scene, scene by scene; records + summaries like ``eval.py``."""
     from forcediff.analysis.records import EpisodeRecord, write_record
     from forcediff.rollout import run_episode
-    from forcediff.workspace.evaluate import (
-        checkpoint_jobs,
-        episode_recorded,
-        prepare_output,
-        run_identity,
-        write_outputs,
-    )
+    from forcediff.workspace.eval_resume import episode_recorded, prepare_output, run_identity
+    from forcediff.workspace.evaluate import checkpoint_jobs, write_outputs
 
     if not cfg.checkpoints:
         raise ValueError("real_eval needs checkpoints=[PATH, ...]")

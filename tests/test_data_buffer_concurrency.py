@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from forcediff.data import replay_buffer as rb
+from forcediff.data import buffer_state
 from forcediff.data.buffer_locks import COMMIT_LOCK, WRITER_LOCK
 from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError
 from forcediff.data.synthetic import synthetic_episode
@@ -293,7 +293,7 @@ def test_readers_without_the_commit_lock_retry_until_two_reads_agree(tmp_path, m
     def no_lock(path, wait_s=0.0):
         yield False
 
-    monkeypatch.setattr(rb, "shared_commit_lock", no_lock)
+    monkeypatch.setattr(buffer_state, "shared_commit_lock", no_lock)
     path = tmp_path / "b.zarr"
     _make(path, 1).close()
     _slow_node_reads(monkeypatch)

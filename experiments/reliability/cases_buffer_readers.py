@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _buffers import KEYS, LENGTHS, build, episode  # noqa: E402
 from _processes import child  # noqa: E402
 
-from forcediff.data import replay_buffer as rb  # noqa: E402
+from forcediff.data import buffer_state  # noqa: E402
 from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError  # noqa: E402
 
 CLASS_NAME = "buffer readers during appends"
@@ -78,7 +78,7 @@ def _opens_during_appends(without_lock: bool):
         with contextlib.ExitStack() as stack, tempfile.TemporaryDirectory() as tmp:
             path = build(Path(tmp) / "b.zarr")
             if without_lock:
-                stack.enter_context(_patched(rb, "shared_commit_lock", no_lock))
+                stack.enter_context(_patched(buffer_state, "shared_commit_lock", no_lock))
             stack.enter_context(_patched(zarr.Group, "__getitem__", _slow(zarr.Group.__getitem__)))
             failed = wrong = 0
             n = first = len(LENGTHS)

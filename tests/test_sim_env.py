@@ -127,9 +127,9 @@ def test_gymnasium_make_checker_render_and_close():
     frame = env.render()
     assert frame.shape == (96, 96, 3) and frame.dtype == np.uint8 and frame.std() > 5
     inner = env.unwrapped
-    assert inner._cam_renderer is not None
+    assert inner.renderers.camera_renderer is not None
     env.close()
-    assert inner._cam_renderer is None and inner._ext_renderer is None
+    assert inner.renderers.camera_renderer is None and inner.renderers.external_renderer is None
 
 
 def test_fisheye_warp_keeps_schema_and_changes_image():

@@ -10,7 +10,8 @@ GL_BACKEND = select_gl_backend()
 
 import gymnasium as _gym  # noqa: E402
 
-from forcediff.sim.env import CabinetEnv, NoiseConfig, SimState  # noqa: E402
+from forcediff.sim.env import CabinetEnv, NoiseConfig  # noqa: E402
+from forcediff.sim.lookahead import SimState  # noqa: E402
 from forcediff.sim.scene import Scene, render_schematic, sample_scene  # noqa: E402
 
 ENV_ID = "forcediff/CabinetRetrieval-v0"

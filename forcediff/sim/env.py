@@ -27,7 +27,8 @@ the end-effector), ``clipped`` (whether the action target was clipped).
 
 Planner interface (lookahead; the chosen motion must still be executed by ``step``)
 -------------------------------------------------------------------------------------
-``get_state()`` -> :class:`SimState` (a full copy: MuJoCo integration state + warm start,
+Mixed into the env from :mod:`forcediff.sim.lookahead`. ``get_state()`` ->
+:class:`~forcediff.sim.lookahead.SimState` (a full copy: MuJoCo integration state + warm start,
 drive set-point, suction state); ``set_state(state)`` restores it. ``simulate_ahead(actions)``
 steps the physics for one control period per action without rendering, noise, the monitor,
 the episode clock or the success bookkeeping, returning the noise-free sensor values; use it
@@ -36,15 +37,14 @@ inside ``with env.lookahead():`` (restores the state on exit) or pair it with ge
 
 from __future__ import annotations
 
-import contextlib
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 
-from forcediff.safety import EpisodeJudge, Outcome, net_force, peak_taxel_force
+from forcediff.safety import EpisodeJudge, Outcome
 from forcediff.schema import (
     ACTION_DIM,
     ACTION_GRIPPER,
@@ -62,12 +62,14 @@ from forcediff.schema import (
     suction_command,
     yaw_to_quat,
 )
-from forcediff.sim import gl
+from forcediff.sim.lookahead import LookaheadMixin
 from forcediff.sim.mjcf import PhysicsConfig, build_mjcf
+from forcediff.sim.release import ReleaseWatch
+from forcediff.sim.renderers import EnvRenderers
 from forcediff.sim.scene import CABINET_DEPTH, CABINET_WIDTH, Scene, sample_scene
 from forcediff.sim.sensors import ContactSensors, SkinConfig
-from forcediff.sim.suction import Suction, SuctionConfig, SuctionState
-from forcediff.task import HOME_POSE, SETTLE_TIME, at_home, success_test
+from forcediff.sim.suction import Suction, SuctionConfig
+from forcediff.task import HOME_POSE, at_home
 
 WORKSPACE_LOW: np.ndarray = np.array([-0.20, -CABINET_WIDTH / 2, 0.035, -math.pi / 3])
 """Lower clip of the action target (x, y, z m; yaw rad). z keeps the plate 5 mm off the floor."""
@@ -118,17 +120,23 @@ class NoiseConfig:
     """kPa."""
 
 
-@dataclass
-class SimState:
-    """A full snapshot for lookahead: restore with :meth:`CabinetEnv.set_state`."""
-
-    physics: mujoco.MjData
-    """A copy of the full MjData (mj_copyData: state, warm start, sleep state)."""
-    setpoint: np.ndarray
-    target: np.ndarray
-    command: bool
-    suction: SuctionState
-    extra: dict = field(default_factory=dict)
+def parse_action(action) -> tuple[np.ndarray, bool, bool]:
+    """``(target, suction on, clipped)`` of an 8-d schema action: the drive target (x, y, z,
+    yaw) (4,) m / rad clipped to WORKSPACE_LOW .. WORKSPACE_HIGH, the suction command, and
+    whether the clipping moved the target. Raises ValueError on a wrong shape, NaN/inf or a
+    zero quaternion."""
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != (ACTION_DIM,):
+        raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action contains NaN/inf: {a}")
+    q = a[ACTION_QUAT]
+    if np.linalg.norm(q) < 1e-6:
+        raise ValueError(f"action quaternion (x, y, z, w) has zero norm: {q}")
+    raw = np.array([*a[ACTION_POS], quat_to_yaw(q / np.linalg.norm(q))])
+    target = np.clip(raw, WORKSPACE_LOW, WORKSPACE_HIGH)
+    clipped = bool(np.any(np.abs(target - raw) > 1e-9))
+    return target, suction_command(a[ACTION_GRIPPER]), clipped
 
 
 def _obs_space() -> gym.spaces.Dict:
@@ -147,7 +155,7 @@ def _action_space() -> gym.spaces.Box:
     return gym.spaces.Box(low, high, (ACTION_DIM,), np.float32)
 
 
-class CabinetEnv(gym.Env):
+class CabinetEnv(LookaheadMixin, gym.Env):
     """The cabinet retrieval task (see the module docstring for the full semantics).
 
     Args:
@@ -194,19 +202,17 @@ class CabinetEnv(gym.Env):
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
         self.scene: Scene | None = None
-        self._cam_renderer = None
-        self._ext_renderer = None
-        self._fisheye_maps = None
         self._skip_camera = False
         self.judge = EpisodeJudge()
         self.monitor = self.judge.monitor
         self.timing = {"physics": 0.0, "sensors": 0.0, "render": 0.0, "steps": 0, "frames": 0}
+        self.renderers = EnvRenderers(self.render_size, self.fisheye, self.timing)
 
     # ----------------------------------------------------------------------------------
     # Model lifecycle
     # ----------------------------------------------------------------------------------
     def _build(self, scene: Scene) -> None:
-        self._close_renderers()
+        self.renderers.close()
         w, h = self.render_size
         xml = build_mjcf(scene, self.physics_cfg, offscreen_size=(max(w, CAMERA_SIZE), max(h, CAMERA_SIZE)),
                          weld_solref=self.suction_cfg.weld_solref)
@@ -231,16 +237,9 @@ class CabinetEnv(gym.Env):
         self._ext_option = mujoco.MjvOption()
         self._ext_option.geomgroup[3] = 0  # hide the ceiling in external views
 
-    def _close_renderers(self) -> None:
-        for r in (self._cam_renderer, self._ext_renderer):
-            if r is not None:
-                r.close()
-        self._cam_renderer = None
-        self._ext_renderer = None
-
     def close(self) -> None:
         """Release the renderers (GL contexts)."""
-        self._close_renderers()
+        self.renderers.close()
 
     # ----------------------------------------------------------------------------------
     # gymnasium API
@@ -274,8 +273,7 @@ class CabinetEnv(gym.Env):
             mujoco.mj_step(m, d)
         self._step_count = 0
         self._skip_camera = False
-        self._success_time: float | None = None
-        self._release: dict | None = None
+        self.release_watch = ReleaseWatch()
         self._last_clipped = False
         self.sensors.reset_period()
         for _ in range(self.n_substeps):
@@ -300,7 +298,7 @@ class CabinetEnv(gym.Env):
         t_cmd = self._step_count * CONTROL_DT
         release = self._command and not command and self.suction.state.held == 0
         if release:
-            self._release = {"time": t_cmd, "at_home": at_home(self._tcp_pose()), "steps": 0}
+            self.release_watch.released(t_cmd, at_home(self._tcp_pose()))
         self._target, self._command = target, command
         self._run_period(record=True)
         self._step_count += 1
@@ -330,91 +328,16 @@ class CabinetEnv(gym.Env):
     def render_view(self, camera: str = "overhead") -> np.ndarray:
         """Render a named camera of the model ("overhead", "front", "eye_in_hand") at
         ``render_size``, ceiling hidden except for the eye-in-hand view."""
-        import time
-
-        if self._ext_renderer is None:
-            w, h = self.render_size
-            self._ext_renderer = gl.make_renderer(self.model, h, w)
-        t0 = time.perf_counter()
         opt = None if camera == "eye_in_hand" else self._ext_option
-        self._ext_renderer.update_scene(self.data, camera=camera, scene_option=opt)
-        img = self._ext_renderer.render()
-        self.timing["render"] += time.perf_counter() - t0
-        return img
-
-    # ----------------------------------------------------------------------------------
-    # Planner interface
-    # ----------------------------------------------------------------------------------
-    def get_state(self) -> SimState:
-        """Full copy of the simulation state (physics, set-point, suction)."""
-        m, d = self.model, self.data
-        buf = mujoco.MjData(m)
-        mujoco.mj_copyData(buf, m, d)
-        return SimState(buf, self._setpoint.copy(), self._target.copy(), self._command,
-                        self.suction.state.copy())
-
-    def set_state(self, state: SimState) -> None:
-        """Restore a :meth:`get_state` snapshot (the episode clock and monitor are untouched)."""
-        m, d = self.model, self.data
-        mujoco.mj_copyData(d, m, state.physics)
-        self._setpoint = state.setpoint.copy()
-        self._target = state.target.copy()
-        self._command = state.command
-        self.suction.restore(state.suction, d)
-
-    @contextlib.contextmanager
-    def lookahead(self):
-        """``with env.lookahead(): env.simulate_ahead(...)`` restores the state afterwards."""
-        snap = self.get_state()
-        try:
-            yield snap
-        finally:
-            self.set_state(snap)
-
-    def simulate_ahead(self, actions, objects: bool = True) -> list[dict]:
-        """Simulate one control period per action (k, 8) or (8,) — physics only.
-
-        No rendering, noise, monitor update, episode clock or success bookkeeping. The
-        physics state *is* advanced: wrap in :meth:`lookahead` or restore with set_state.
-
-        Returns:
-            One dict per action: ``wrench`` (6,), ``tactile`` (2, 49, 3) (noise-free means
-            over the period), ``f_net``, ``f_peak`` (N, instantaneous: this period's mean),
-            ``tcp_pose`` (7,), ``pressure`` (kPa), ``held`` (object index or -1),
-            ``clipped`` and, with ``objects``, ``object_xyz`` (n, 3) and ``object_tilt`` (n,).
-        """
-        acts = np.atleast_2d(np.asarray(actions, dtype=np.float64))
-        out = []
-        for a in acts:
-            self._target, self._command = self._parse_action(a)
-            self._run_period(record=False)
-            wrench, tactile = self.sensors.period_means()
-            r = {"wrench": wrench, "tactile": tactile, "f_net": float(net_force(wrench)),
-                 "f_peak": float(peak_taxel_force(tactile)), "tcp_pose": self._tcp_pose(),
-                 "pressure": float(self.suction.state.pressure),
-                 "held": int(self.suction.state.held), "clipped": self._last_clipped}
-            if objects:
-                r["object_xyz"] = self.data.xpos[self.obj_body].copy()
-                r["object_tilt"] = self._tilts()
-            out.append(r)
-        return out
+        return self.renderers.view(self.model, self.data, camera, opt)
 
     # ----------------------------------------------------------------------------------
     # Internals
     # ----------------------------------------------------------------------------------
     def _parse_action(self, action) -> tuple[np.ndarray, bool]:
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action contains NaN/inf: {a}")
-        q = a[ACTION_QUAT]
-        if np.linalg.norm(q) < 1e-6:
-            raise ValueError(f"action quaternion (x, y, z, w) has zero norm: {q}")
-        raw = np.array([*a[ACTION_POS], quat_to_yaw(q / np.linalg.norm(q))])
-        target = np.clip(raw, WORKSPACE_LOW, WORKSPACE_HIGH)
-        self._last_clipped = bool(np.any(np.abs(target - raw) > 1e-9))
-        return target, suction_command(a[ACTION_GRIPPER])
+        """The drive target and suction command of ``action`` (:func:`parse_action`)."""
+        target, command, self._last_clipped = parse_action(action)
+        return target, command
 
     def _held_body(self) -> int:
         h = self.suction.state.held
@@ -455,36 +378,10 @@ class CabinetEnv(gym.Env):
         return np.arccos(np.clip(zz, -1.0, 1.0))
 
     def _camera(self) -> np.ndarray:
-        import time
-
+        """The eye-in-hand image (zeros when ``camera=False``), (128, 128, 3) uint8."""
         if not self.camera_enabled:
             return np.zeros(OBS_FIELDS["camera"].shape, np.uint8)
-        t0 = time.perf_counter()
-        if self._cam_renderer is None:
-            self._cam_renderer = gl.make_renderer(self.model, CAMERA_SIZE, CAMERA_SIZE)
-        self._cam_renderer.update_scene(self.data, camera="eye_in_hand")
-        img = self._cam_renderer.render()
-        if self.fisheye:
-            img = self._warp(img)
-        self.timing["render"] += time.perf_counter() - t0
-        self.timing["frames"] += 1
-        return img
-
-    def _warp(self, img: np.ndarray) -> np.ndarray:
-        """Fisheye-like barrel warp (r_src = r (1 + k r²), k = 0.35 on unit radius)."""
-        import cv2
-
-        if self._fisheye_maps is None:
-            n = CAMERA_SIZE
-            u = (np.arange(n) + 0.5) / n * 2 - 1
-            xx, yy = np.meshgrid(u, u)
-            r2 = xx ** 2 + yy ** 2
-            s = 1.0 / (1.0 + 0.35) * (1 + 0.35 * r2)
-            mx = ((xx * s + 1) / 2 * n - 0.5).astype(np.float32)
-            my = ((yy * s + 1) / 2 * n - 0.5).astype(np.float32)
-            self._fisheye_maps = (mx, my)
-        return cv2.remap(img, *self._fisheye_maps, interpolation=cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT)
+        return self.renderers.camera(self.model, self.data)
 
     def _observe(self) -> tuple[dict, dict]:
         wrench, tactile = self.sensors.period_means()
@@ -506,20 +403,9 @@ class CabinetEnv(gym.Env):
         return obs, true
 
     def _check_success(self) -> bool:
-        if self._success_time is not None:
-            return True
-        rel = self._release
-        if rel is None:
-            return False
-        rel["steps"] += 1
         v = self.data.qvel[self.obj_vadr[0]:self.obj_vadr[0] + 3]
         xy = self.data.xpos[self.obj_body[0], 0:2]
-        if success_test(rel["at_home"], xy, float(np.linalg.norm(v)), self.suction.state.held == 0):
-            self._success_time = rel["time"]
-            return True
-        if rel["steps"] * CONTROL_DT > SETTLE_TIME:
-            self._release = None
-        return False
+        return self.release_watch.check(float(np.linalg.norm(v)), xy, self.suction.state.held == 0)
 
     def privileged(self) -> dict:
         """Ground-truth state for experts and analysis (see the module docstring)."""
@@ -558,7 +444,7 @@ class CabinetEnv(gym.Env):
         return {
             "outcome": self._outcome.value,
             "impulse": status,
-            "success_time": self._success_time,
+            "success_time": self.release_watch.success_time,
             "sim_time": self._step_count * CONTROL_DT,
             "privileged": priv,
             "clipped": self._last_clipped,

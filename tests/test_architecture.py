@@ -115,6 +115,27 @@ def test_operator_reaches_no_simulator_state():
     assert not bad, "\n".join(bad)
 
 
+def test_operator_reads_no_privileged_state():
+    """Nor does it read what the simulator hands every agent besides the observations: no
+    function of the operator reads its ``info`` or ``env`` argument (``del env`` aside), and no
+    module names the privileged state."""
+    bad = []
+    for path in sorted((PACKAGE / "operator").rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        for fn in ast.walk(tree):
+            if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            args = {a.arg for a in fn.args.args + fn.args.kwonlyargs} & {"info", "env"}
+            deleted = {id(t) for n in ast.walk(fn) if isinstance(n, ast.Delete) for t in n.targets}
+            bad += [f"{path.name}:{n.lineno} {fn.name} reads {n.id}" for n in ast.walk(fn)
+                    if isinstance(n, ast.Name) and n.id in args and id(n) not in deleted]
+        bad += [f"{path.name}:{n.lineno} names {n.value!r}" for n in ast.walk(tree)
+                if isinstance(n, ast.Constant) and n.value in ("privileged", "unwrapped")]
+        bad += [f"{path.name}:{n.lineno} reads .{n.attr}" for n in ast.walk(tree)
+                if isinstance(n, ast.Attribute) and n.attr in ("privileged", "unwrapped", "data")]
+    assert not bad, "\n".join(bad)
+
+
 def test_expert_phases_use_only_the_public_expert_interface():
     """The scripted expert's phases reach the expert only through the members that the
     ``PhaseExpert`` protocol of ``sim/expert_phases.py`` declares, none of them private."""
@@ -221,3 +242,27 @@ def test_no_long_function_without_a_reason():
             if n > MAX_FUNCTION_LINES and "Long:" not in doc:
                 long.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno} {node.name} ({n} lines)")
     assert not long, "\n".join(long)
+
+
+MAX_MODULE_LINES = 600
+"""Longest module (lines of the file) in ``forcediff/``."""
+MAX_CLASS_LINES = 300
+"""Longest class (from its ``class`` line to its last line, docstrings included)."""
+
+
+def test_no_module_over_max_lines():
+    """Every module of ``forcediff/`` has at most MAX_MODULE_LINES lines: a bigger one holds
+    several jobs (split it into modules of one job each)."""
+    big = [f"{path.relative_to(PACKAGE.parent)} ({n} lines)" for path in sorted(PACKAGE.rglob("*.py"))
+           if (n := len(path.read_text().splitlines())) > MAX_MODULE_LINES]
+    assert not big, "\n".join(big)
+
+
+def test_no_class_over_max_lines():
+    """Every class of ``forcediff/`` spans at most MAX_CLASS_LINES lines."""
+    big = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ClassDef) and (n := node.end_lineno - node.lineno + 1) > MAX_CLASS_LINES:
+                big.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno} {node.name} ({n} lines)")
+    assert not big, "\n".join(big)

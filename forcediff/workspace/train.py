@@ -17,6 +17,14 @@ Order of work (each step fails early with a message naming the key or file at fa
    optional closed-loop rollouts on held-out scenes every ``training.eval_every`` epochs
    (:mod:`forcediff.workspace.train_eval`);
 8. write ``summary.json`` (losses, timings, the episodes trained on, per-rank weight digests).
+
+The steps are here; their helpers live beside it, one job each: the data
+(:mod:`~forcediff.workspace.training_data`), checkpoints and resume
+(:mod:`~forcediff.workspace.train_checkpoints`), the optimiser and schedule
+(:mod:`~forcediff.workspace.optim`), the process layout (:mod:`~forcediff.workspace.distributed`),
+what a run holds (:mod:`~forcediff.workspace.training_run`), wandb
+(:mod:`~forcediff.workspace.wandb_logger`) and paths and the log
+(:mod:`~forcediff.workspace.run_context`).
 """
 
 from __future__ import annotations

@@ -96,10 +96,10 @@ def summarize(rows: list[dict], wall: float) -> dict:
 
 def write_video(path: Path, seeds: list[int], params: dict, max_steps: int | None = None) -> Path:
     """mp4 of the expert on ``seeds``: overhead view beside the eye-in-hand camera."""
+    from forcediff.analysis.video import side_by_side, write_mp4
     from forcediff.rollout import run_episode
     from forcediff.sim.env import CabinetEnv
     from forcediff.sim.expert import ScriptedExpert
-    from forcediff.analysis.video import side_by_side, write_mp4
 
     env = CabinetEnv(sensor_noise=True, camera=True, render_size=(400, 480))
     agent = ScriptedExpert(env=env, **params)

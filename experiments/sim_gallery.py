@@ -34,9 +34,9 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
+    from forcediff.analysis.video import side_by_side, write_mp4
     from forcediff.sim import CabinetEnv, render_schematic
     from forcediff.sim.calibration import custom_scene, move_to
-    from forcediff.analysis.video import side_by_side, write_mp4
     from forcediff.tactile import tactile_image
 
     render_schematic(args.seed, out / "schematic.png")

@@ -9,8 +9,6 @@ from hydra.utils import instantiate
 
 from forcediff.collect import collect_demos
 from forcediff.data.replay_buffer import ReplayBuffer
-from forcediff.rollout import run_episode
-from forcediff.schema import CONTROL_DT
 from forcediff.perturbation import (
     OVERSHOOT_ZONE,
     PERTURBATION_SALT,
@@ -22,6 +20,8 @@ from forcediff.perturbation import (
     sample_offset,
     sample_overshoot,
 )
+from forcediff.rollout import run_episode
+from forcediff.schema import CONTROL_DT
 from forcediff.task import HOME_POS_TOL, HOME_POSE, at_home, train_seed
 
 ENV = {"_target_": "_trace_env.ForceTraceEnv", "success_every": 1, "success_step": 40,

@@ -20,19 +20,14 @@ Diffusion Policy's layout, (B, To, 3, H, W) float in [0, 1]. The native
 Both convert at the boundary only, then call the native sampler: with the same noise
 (``generator``) they return the native actions exactly.
 
-Hugging Face Hub layout (``policy.save_pretrained(DIR)``, ``DiffusionPolicy.from_pretrained(DIR)``):
-:class:`HubPretrained`, a mixin of :class:`~forcediff.model.policy.DiffusionPolicy`. The folder
-is forcediff's pickle-free export (:mod:`forcediff.workspace.export`: ``config.json`` +
-``model.safetensors``), so ``forcediff.load_policy(DIR)`` and ``eval.py checkpoint=DIR`` read
-it too, and an export written by ``forcediff.save_policy`` loads with ``from_pretrained``.
+The Hugging Face Hub layout (``policy.save_pretrained(DIR)``, ``DiffusionPolicy.from_pretrained(DIR)``)
+is the policy's own file format: :class:`forcediff.model.export.HubPretrained`.
 """
 
 from __future__ import annotations
 
-import os
 from collections import deque
-from pathlib import Path
-from typing import Any, Mapping
+from typing import Mapping
 
 import numpy as np
 import torch
@@ -170,54 +165,3 @@ class DiffusionPolicyAdapter:
         start = self.n_obs_steps - 1
         return {"action": pred[:, start:start + self.n_action_steps], "action_pred": pred}
 
-
-class HubPretrained:
-    """``save_pretrained(dir)`` / ``cls.from_pretrained(dir)``: a folder in the Hugging Face Hub
-    layout (``config.json`` + ``model.safetensors``), loadable by path with no network access
-    and no ``huggingface_hub``. It is the export of :func:`forcediff.workspace.export.save_policy`
-    (same files, same digests), not a second format."""
-
-    def save_pretrained(self, save_directory: str | os.PathLike, dtype: str = "float32",
-                        env: Mapping[str, Any] | None = None, source: Mapping[str, Any] | None = None,
-                        weights: str = "ema") -> Path:
-        """Write this policy to the folder ``save_directory`` (created; other files, e.g. a
-        ``README.md`` model card, are kept) and return its path.
-
-        Args:
-            dtype: storage dtype of the floating parameters, ``"float32"``, ``"bfloat16"``
-                (half the size) or ``"int8"`` (Linear/Conv weights as per-output-channel int8,
-                a quarter; the other parameters float32); buffers such as the normaliser stay
-                float32.
-            env: the environment block to evaluate it in (``eval.py`` reads it), or None.
-            source: plain provenance values recorded in ``config.json``.
-            weights: ``"ema"`` or ``"model"``: which weights these are, recorded in ``config.json``.
-        """
-        import forcediff
-
-        return forcediff.save_policy(self, save_directory, dtype=dtype, env=env, source=source,
-                                     weights=weights)
-
-    @classmethod
-    def from_pretrained(cls, pretrained_name_or_path: str | os.PathLike,
-                        device: str | torch.device = "cpu"):
-        """The policy saved in the local folder ``pretrained_name_or_path``, in eval mode on
-        ``device``.
-
-        Both files are verified against the digests written with them, and the policy block
-        may only name a registered ``_target_`` that is ``cls`` or a subclass (checked before
-        anything is built; see :mod:`forcediff.workspace.targets`).
-
-        Raises:
-            NotADirectoryError: not a local folder (a Hub repo id must be downloaded first,
-                e.g. with ``huggingface_hub.snapshot_download``).
-            CheckpointError: a missing, changed or corrupt file, an unregistered target or
-                another class than ``cls``; the message names the folder.
-        """
-        import forcediff
-
-        path = Path(pretrained_name_or_path)
-        if not path.is_dir():
-            raise NotADirectoryError(
-                f"from_pretrained: {str(pretrained_name_or_path)!r} is not a local folder; forcediff "
-                "loads by path only (download a Hub repo first, e.g. huggingface_hub.snapshot_download)")
-        return forcediff.load_policy(path, device=device, expect=cls)

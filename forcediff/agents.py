@@ -70,9 +70,3 @@ class PolicyAgent:
         out = actions.float().cpu().numpy().astype(np.float32)
         return [out[i] for i in range(len(slots))]
 
-
-def load_policy_agent(checkpoint: str, device: str = "cpu", seed: int = 0, env=None) -> PolicyAgent:
-    """Build a :class:`PolicyAgent` from a checkpoint path (EMA weights, stored masks)."""
-    from forcediff import load_policy
-
-    return PolicyAgent(load_policy(checkpoint, device=device), device=device, seed=seed)

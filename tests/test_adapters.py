@@ -15,11 +15,11 @@ import forcediff
 from forcediff.adapters import DiffusionPolicyAdapter
 from forcediff.data.normalizer import Normalizer
 from forcediff.data.synthetic import synthetic_episode
+from forcediff.model.export import CONFIG_FILE, WEIGHTS_FILE, read_export, write_export
 from forcediff.model.policy import DiffusionPolicy
 from forcediff.schema import OBS_KEYS, SchemaError
+from forcediff.stored.targets import register_target
 from forcediff.workspace.checkpoint import CheckpointError
-from forcediff.workspace.export import CONFIG_FILE, WEIGHTS_FILE, read_export, write_export
-from forcediff.workspace.targets import register_target
 
 TINY = dict(down_dims=[16, 32], crop_size=[64, 64], num_inference_steps=3)
 STEPS = 18

@@ -154,11 +154,10 @@ def assert_acyclic(graph: dict[str, set[str]]) -> None:
 
 
 def test_rooms_form_no_cycle():
-    """The room graph (the root package's lazy entry points aside) has no cycle."""
+    """The room graph, the root package included, has no cycle."""
     graph: dict[str, set[str]] = {}
     for a, b, *_ in edges():
-        if "forcediff" not in (a, b):
-            graph.setdefault(a, set()).add(b)
+        graph.setdefault(a, set()).add(b)
     assert_acyclic(graph)
 
 
@@ -175,14 +174,14 @@ def module_of(name: str) -> str:
 
 
 def test_modules_form_no_cycle():
-    """Nor do the modules, inside a room too (the root package's lazy entry points aside):
-    shared definitions sit in a module below the ones that use them."""
+    """Nor do the modules, inside a room too, the root package included: shared definitions
+    sit in a module below the ones that use them."""
     graph: dict[str, set[str]] = {}
     for path in sorted(PACKAGE.rglob("*.py")):
         mod = module_name(path)
         for name, _ in imported_modules(path.read_text(), mod, path.name == "__init__.py"):
             target = module_of(name)
-            if target != mod and "forcediff" not in (mod, target):
+            if target != mod:
                 graph.setdefault(mod, set()).add(target)
     assert_acyclic(graph)
 
@@ -205,3 +204,41 @@ def test_no_long_function_without_a_reason():
             if n > MAX_FUNCTION_LINES and "Long:" not in doc:
                 long.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno} {node.name} ({n} lines)")
     assert not long, "\n".join(long)
+
+
+def package_modules() -> list[Path]:
+    """The package's own module files: symlinks to scripts shipped with it (``cli/study_root``)
+    are not modules of the package."""
+    return [p for p in sorted(PACKAGE.rglob("*.py")) if not any(q.is_symlink() for q in (p, *p.parents))]
+
+
+def test_no_module_imports_the_root_package():
+    """The root package only re-exports (``forcediff.load_policy``, ``save_policy``,
+    ``register_target``, ``__version__``): no module inside it imports ``forcediff`` itself or a
+    name of the root, so the public entry points sit above everything they call."""
+    bad = []
+    for path in package_modules():
+        if path == PACKAGE / "__init__.py":
+            continue
+        mod = module_name(path)
+        for name, line in imported_modules(path.read_text(), mod, path.name == "__init__.py"):
+            if module_of(name) == "forcediff":
+                bad.append(f"{path.relative_to(PACKAGE.parent)}:{line} imports {name}")
+    assert not bad, "\n".join(bad)
+
+
+MODEL_MAY_USE: tuple[str, ...] = ("schema", "tactile", "modalities", "data", "adapters", "stored", "version")
+"""What ``model`` stands on: the data contract, the data room, the interface adapters and the
+stored-file checks (the policy's own export format lives in ``model``)."""
+
+
+def test_model_imports_nothing_above_it():
+    bad = [f"{path}:{line} imports {name}" for a, b, path, line, name in edges()
+           if a == "model" and b not in MODEL_MAY_USE]
+    assert not bad, "\n".join(bad)
+
+
+def test_stored_imports_nothing_of_the_package():
+    """``stored`` (target registry, cost limits, digests) sits below every room that reads files."""
+    bad = [f"{path}:{line} imports {name}" for a, b, path, line, name in edges() if a == "stored"]
+    assert not bad, "\n".join(bad)

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import torch
 
+from forcediff.stored.targets import TargetError
 from forcediff.workspace import checkpoint as ck
 from forcediff.workspace.checkpoint import CheckpointError, load_checkpoint, same_payload, save_checkpoint
-from forcediff.workspace.targets import TargetError
 
 
 def _payload(seed: int = 0) -> dict:

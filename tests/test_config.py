@@ -77,7 +77,7 @@ def test_optimiser_schedule_and_ema_are_diffusion_policy_defaults():
     assert t.device == "auto" and t.bf16 is False
     # paper scale: 100 demos, 200 epochs, batch 64, paper-size UNet
     assert (c.task.n_demos, t.num_epochs, c.data.batch_size) == (100, 200, 64)
-    assert list(c.policy["down_dims"]) == [512, 1024, 2048]
+    assert c.policy.down_dims == [512, 1024, 2048]
     assert c.logging.mode == "disabled"
     assert c.task.source == "sim" and c.task.name == "sim_cabinet"
 

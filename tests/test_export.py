@@ -12,17 +12,11 @@ import torch
 from torch import nn
 
 import forcediff
+from forcediff.model.export import CONFIG_FILE, WEIGHTS_FILE, read_export, save_policy
 from forcediff.schema import OBS_KEYS
+from forcediff.stored.targets import register_target
 from forcediff.workspace.checkpoint import CheckpointError, same_payload, save_checkpoint
-from forcediff.workspace.export import (
-    CONFIG_FILE,
-    WEIGHTS_FILE,
-    export_checkpoint,
-    policy_source,
-    read_export,
-    save_policy,
-)
-from forcediff.workspace.targets import register_target
+from forcediff.workspace.export import export_checkpoint, policy_source
 
 MODS = {"wrench": False, "tactile": True}
 
@@ -67,8 +61,8 @@ def test_round_trip_is_exact_and_leaves_other_files(tmp_path):
     other = save_policy(Net(MODS, width=7), tmp_path / "other", env=env, source={"epoch": 7})
     assert src.content_id != policy_source(other).content_id
     # eval.py reads an export folder like a .pt: name from the masks, content id, its env
+    from forcediff.stored.targets import StoredSpec
     from forcediff.workspace.evaluate import checkpoint_info, checkpoint_jobs, evaluation_env
-    from forcediff.workspace.targets import StoredSpec
 
     infos = [checkpoint_info(d)]
     (job,) = checkpoint_jobs([d], tmp_path / "eval", infos=infos)
@@ -197,8 +191,8 @@ x_0 prediction; the trained scale=desk policy: 0.028)."""
 
 def test_int8_storage_one_byte_per_weight_close_actions_keeps_the_integers(tmp_path):
     from forcediff.data.synthetic import synthetic_episode
+    from forcediff.model.export import SCALE_SUFFIX, int8_weights
     from forcediff.model.quant import Int8Matrix, quantize_module_weight
-    from forcediff.workspace.export import SCALE_SUFFIX, int8_weights
 
     p = _tiny_policy()
     d = save_policy(p, tmp_path / "int8", dtype="int8")
@@ -239,8 +233,8 @@ def test_int8_storage_tampering_and_inconsistent_tensors_are_refused(tmp_path):
     from safetensors.torch import load as st_load
     from safetensors.torch import save as st_save
 
+    from forcediff.model.export import SCALE_SUFFIX
     from forcediff.workspace.checkpoint import payload_digest
-    from forcediff.workspace.export import SCALE_SUFFIX
 
     d = save_policy(Net(MODS, width=64), tmp_path / "int8", dtype="int8")
     raw = (d / WEIGHTS_FILE).read_bytes()

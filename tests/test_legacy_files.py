@@ -118,5 +118,7 @@ def test_legacy_checkpoint_config_resumes_under_todays_config(tmp_path):
     overrides = ["+ablation=wrench_tactile", "scale=test", "task.dataset_path=data/legacy.zarr",
                  "run_dir=outputs/legacy", "resume=true"]
     now = OmegaConf.to_container(compose_train_config(overrides), resolve=True)
-    changes = check_resumed_config(stored, now, "legacy checkpoint")
-    assert set(changes) <= {"policy.camera_init", "policy.tactile_init"}, changes
+    changes = check_resumed_config(stored, now, "legacy checkpoint")   # raises on a refused key
+    assert changes, "the typed config adds the policy's records (camera_init, tactile_init)"
+    assert all(k.startswith("policy.") and old == "(absent)" and new in (None, False)
+               for k, (old, new) in changes.items()), changes

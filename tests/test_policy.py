@@ -1,5 +1,7 @@
 """DiffusionPolicy: raw-schema I/O, modality masks (all four ablations), errors, config round trip, bf16."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -153,7 +155,8 @@ def test_state_dict_and_config_rebuild_the_same_policy_via_hydra(policies, episo
     from hydra.utils import instantiate
 
     policy = policies["tactile"]
-    cfg = {"_target_": "forcediff.model.policy.DiffusionPolicy", **policy.config}
+    cfg = dataclasses.asdict(policy.config)           # the stored block: _target_ and every field
+    assert cfg["_target_"] == "forcediff.model.policy.DiffusionPolicy"
     assert cfg["modalities"] == ABLATIONS["tactile"] and cfg["down_dims"] == [16, 32]
     rebuilt = instantiate(cfg, _convert_="all")
     rebuilt.load_state_dict(policy.state_dict(), strict=True)      # normaliser travels in it

@@ -89,7 +89,8 @@ def test_export_records_the_digest_and_rebuilds_without_the_weights_file(encoder
 
     from forcediff.data.normalizer import Normalizer
     from forcediff.data.synthetic import synthetic_episode
-    from forcediff.workspace.export import load_policy, save_policy
+    from forcediff.model.export import save_policy
+    from forcediff.workspace.export import load_policy
 
     out, infos = encoders
     src = tmp_path / "camera.safetensors"

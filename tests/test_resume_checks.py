@@ -18,9 +18,9 @@ import torch
 from conftest import compose_train_config
 
 from forcediff.collect import collect_demos
+from forcediff.model.export import read_export
 from forcediff.workspace.checkpoint import load_checkpoint
 from forcediff.workspace.config import ConfigError
-from forcediff.workspace.export import read_export
 from forcediff.workspace.resume import best_epoch, check_resumed_config, config_changes, may_change
 from forcediff.workspace.train import train
 

@@ -14,16 +14,15 @@ import pytest
 import torch
 import yaml
 
-from forcediff.model.policy import DiffusionPolicy
-from forcediff.workspace.checkpoint import CheckpointError, load_policy, save_checkpoint, stored_config
-from forcediff.workspace.export import (
+from forcediff.model.export import (
     CONFIG_FILE,
     WEIGHTS_FILE,
     load_exported_policy,
     read_export,
     save_policy,
 )
-from forcediff.workspace.stored_limits import (
+from forcediff.model.policy import DiffusionPolicy
+from forcediff.stored.limits import (
     MAX_DEPTH,
     MAX_NODES,
     StoredConfigError,
@@ -31,6 +30,7 @@ from forcediff.workspace.stored_limits import (
     json_depth,
     load_json_bounded,
 )
+from forcediff.workspace.checkpoint import CheckpointError, load_policy, save_checkpoint, stored_config
 
 MODS = {"wrench": True, "tactile": False}
 TINY = dict(down_dims=[16, 32], crop_size=[32, 32], num_inference_steps=2)

@@ -9,11 +9,8 @@ import yaml
 from torch import nn
 
 import forcediff
-from forcediff.workspace.checkpoint import CheckpointError, load_policy, save_checkpoint
-from forcediff.workspace.config import ConfigError, check_targets
-from forcediff.workspace.evaluate import evaluation_env
-from forcediff.workspace.export import read_export, save_policy, write_export
-from forcediff.workspace.targets import (
+from forcediff.model.export import read_export, save_policy, write_export
+from forcediff.stored.targets import (
     BUILTIN_TARGETS,
     StoredSpec,
     TargetError,
@@ -21,6 +18,9 @@ from forcediff.workspace.targets import (
     register_target,
     resolve_target,
 )
+from forcediff.workspace.checkpoint import CheckpointError, load_policy, save_checkpoint
+from forcediff.workspace.config import ConfigError, check_targets
+from forcediff.workspace.evaluate import evaluation_env
 
 MODS = {"wrench": True, "tactile": False}
 

@@ -1,6 +1,11 @@
 # The paper's force-informed diffusion policy (forcediff/model/policy.py): camera and tactile
 # ResNet-18 encoders + normalised low-dim inputs -> ConditionalUnet1D; DDPM training, DDIM
-# inference. Keys mirror DiffusionPolicy's constructor one-to-one.
+# inference. Typed by DiffusionPolicyConfig (forcediff/model/policy_config.py, registered as
+# diffusion_policy_schema): an unknown key or a wrong type fails while the config is composed.
+defaults:
+  - diffusion_policy_schema
+  - _self_
+
 _target_: forcediff.model.policy.DiffusionPolicy
 modalities: ${modalities}          # the ablation's masks (true = visible), applied in ObsEncoder
 n_obs_steps: 2
@@ -42,6 +47,7 @@ inference_dtype: float32   # | bfloat16 | int8 (persistent low-precision U-Net w
 action_position: absolute
 train_bf16: ${training.bf16}        # the training.bf16 switch
 channels_last: true
+mask_input: false                   # the network sees the applied modality mask (+ablation=dropout sets it)
 # auxiliary target-localisation loss (training only; needs simulated demonstrations, see
 # docs/training.md): a head on the current camera feature predicts the target's position
 # relative to the TCP (privileged, from the simulator), weight x masked MSE added to the loss

@@ -92,11 +92,12 @@ def set_levers(on: bool) -> None:
 def bench_agent(checkpoint: str | None = None, env=None, levers: bool = True):
     """The benchmark's :class:`~forcediff.agents.PolicyAgent` (built in every worker), with the
     speed levers on or off (:func:`set_levers`)."""
-    from forcediff.agents import PolicyAgent, load_policy_agent
+    from forcediff.agents import PolicyAgent
+    from forcediff.workspace.export import load_policy
 
     set_levers(levers)
     if checkpoint:
-        return load_policy_agent(checkpoint, seed=0)
+        return PolicyAgent(load_policy(checkpoint), seed=0)
     return PolicyAgent(bench_policy(), seed=0)
 
 

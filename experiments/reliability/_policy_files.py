@@ -11,10 +11,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from forcediff.model.export import read_export, save_policy
+from forcediff.model.export import write_export as write_export_files
+from forcediff.stored.targets import register_target
 from forcediff.workspace.checkpoint import same_payload, save_checkpoint
-from forcediff.workspace.export import read_export, save_policy
-from forcediff.workspace.export import write_export as write_export_files
-from forcediff.workspace.targets import register_target
 
 MODS = {"wrench": True, "tactile": False}
 

@@ -21,8 +21,8 @@ CLASS_NAME = "policy export"
 def _edit_case(file: str, edit, other: bool = False):
     """``edit(raw)`` (``edit(raw, other_export)`` with ``other``) replaces ``file``'s bytes."""
     def run() -> str:
+        from forcediff.model.export import read_export
         from forcediff.workspace.checkpoint import CheckpointError
-        from forcediff.workspace.export import read_export
 
         d = workdir()
         ex = write_export(d / "exp")
@@ -45,8 +45,8 @@ def _edited_config(raw: bytes) -> bytes:
 
 def _missing(name: str):
     def run() -> str:
+        from forcediff.model.export import read_export
         from forcediff.workspace.checkpoint import CheckpointError
-        from forcediff.workspace.export import read_export
 
         ex = write_export(workdir() / "exp")
         (ex / name).unlink()
@@ -84,8 +84,8 @@ def _other_files_kept() -> str:
 
 
 def cases():
-    from forcediff.workspace.export import CONFIG_FILE as C
-    from forcediff.workspace.export import WEIGHTS_FILE as W
+    from forcediff.model.export import CONFIG_FILE as C
+    from forcediff.model.export import WEIGHTS_FILE as W
 
     return [
         ("float32 round trip is exact", _round_trip("float32")),

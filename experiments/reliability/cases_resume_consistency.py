@@ -106,8 +106,8 @@ def _allowed_change_is_recorded() -> str:
 
 def _killed_after_latest_then_resumed() -> str:
     """SIGKILL before the 2nd atomic replace of the last save (latest.pt done, best.pt not)."""
+    from forcediff.model.export import read_export
     from forcediff.workspace.checkpoint import load_checkpoint
-    from forcediff.workspace.export import read_export
     from forcediff.workspace.resume import best_epoch
     from forcediff.workspace.train import train
 

@@ -5,7 +5,7 @@ integer or 100,000-deep nesting there, in a safetensors header or in an export's
 ``ddim_eta: NaN`` / ``inf`` in a checkpoint or an export (loaded, then eval.py died).
 
 *Refused cleanly*: ``CheckpointError`` naming the file, in under 2 s, from the bounds of
-``forcediff.workspace.stored_limits`` (size, nesting, values after alias expansion, number
+``forcediff.stored.limits`` (size, nesting, values after alias expansion, number
 length) or from the policy's own check of its sampling values. *Data lost*: the file loaded.
 """
 
@@ -50,7 +50,7 @@ def _checkpoint(config_yaml: str) -> Path:
 
 @functools.lru_cache(maxsize=None)
 def _export() -> Path:
-    from forcediff.workspace.export import save_policy
+    from forcediff.model.export import save_policy
 
     return save_policy(_policy(), _tmp() / "export")
 
@@ -59,8 +59,8 @@ def _forged_config(text: bytes) -> Path:
     """An export whose config.json is ``text`` with digests recomputed (as a forger would)."""
     from safetensors.torch import save as st_save
 
+    from forcediff.model.export import read_export
     from forcediff.workspace.checkpoint import payload_digest
-    from forcediff.workspace.export import read_export
 
     ex = read_export(_export())
     out = _tmp() / "forged"

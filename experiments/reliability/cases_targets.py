@@ -1,7 +1,7 @@
 """Checkpoint `_target_` registry: a config read from a checkpoint or an export (the policy
 block, the training task's env) names objects to build, so a forged file could name any
 function (`forcediff.schema.np.savetxt` reaches `numpy.savetxt` through Hydra's attribute walk).
-Such configs may only name targets registered in `forcediff.workspace.targets` (what the
+Such configs may only name targets registered in `forcediff.stored.targets` (what the
 library writes, plus `forcediff.register_target(cls)`), looked up by exact string and built
 without Hydra: no `_partial_` / `_args_` / `_recursive_` / `_convert_`, no `${...}`
 interpolations, nested blocks checked the same way; `DiffusionPolicy.from_pretrained` also

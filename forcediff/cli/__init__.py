@@ -45,7 +45,7 @@ def user_error_types() -> tuple[type[BaseException], ...]:
     from forcediff.workspace.config import ConfigError, MissingPathError
     from forcediff.workspace.evaluate import EvaluationError
     from forcediff.workspace.study import StudyError
-    from forcediff.workspace.targets import TargetError
+    from forcediff.stored.targets import TargetError
 
     return (ConfigError, MissingPathError, CheckpointError, EvaluationError, SchemaError,
             ReplayBufferError, CollectionError, StudyError, TargetError)

@@ -32,30 +32,37 @@ The FiLM parameters of all steps are computed before the loop, and the loop itse
 synchronises with the device.
 ``train_bf16=True`` runs the networks of ``compute_loss`` under bf16 autocast (the loss in fp32).
 
-The constructor takes plain values only (ints, floats, bools, strings, lists, dicts) so that a
-Hydra ``_target_: forcediff.model.policy.DiffusionPolicy`` block builds it and a checkpoint can
-store :attr:`DiffusionPolicy.config`. :data:`PRESETS` holds a small (tests, smoke runs) and
-the paper-scale configuration.
+The policy is built from one typed config, ``DiffusionPolicy(config)`` with a
+:class:`~forcediff.model.policy_config.DiffusionPolicyConfig` (every setting, its type, its
+checks; Hydra's schema of the ``policy`` group), kept as :attr:`DiffusionPolicy.config`: what a
+checkpoint's policy block and an export's ``config.json`` store (``dataclasses.asdict``).
+``DiffusionPolicy(modalities, **fields)`` is short for ``DiffusionPolicy(DiffusionPolicyConfig(
+modalities, **fields))``. The policy saves and loads its own pickle-free files
+(``save_pretrained`` / ``from_pretrained``, :mod:`forcediff.model.export`). :data:`PRESETS` holds
+a small (tests, smoke runs) and the paper-scale configuration.
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from forcediff.adapters import HubPretrained, LeRobotActionQueue
+from forcediff.adapters import LeRobotActionQueue
 from forcediff.data.aux_target import AUX_TARGET_KEY as AUX_LABEL_KEY
 from forcediff.data.aux_target import AUX_VALID_KEY
 from forcediff.data.normalizer import Normalizer
-from forcediff.modalities import check_modalities, combine
+from forcediff.modalities import combine
+from forcediff.model.export import HubPretrained
 from forcediff.model.frozen import split_cached
 from forcediff.model.obs_encoder import ObsEncoder, draw_visible
-from forcediff.model.policy_checks import check_batch_size, check_quaternions, check_sampling_values
+from forcediff.model.policy_checks import check_batch_size, check_quaternions
+from forcediff.model.policy_config import INFERENCE_DTYPE_NAMES, AuxTargetConfig, DiffusionPolicyConfig
 from forcediff.model.pretrained import encoder_init
 from forcediff.model.schedulers import DDIMScheduler, DDPMScheduler, Generators, make_scheduler, randn
 from forcediff.model.unet import ConditionalUnet1D
@@ -65,9 +72,6 @@ from forcediff.schema import (
     ACTION_KEY,
     ACTION_POS,
     ACTION_QUAT,
-    HORIZON,
-    N_ACTION_STEPS,
-    N_OBS_STEPS,
     OBS_KEYS,
     VALUE_RANGES,
     SchemaError,
@@ -80,23 +84,11 @@ from forcediff.tactile import tactile_image_torch
 
 AUX_TARGET_DIM = 2
 """The auxiliary label: the target's (x, y) relative to the TCP in its horizontal frame."""
-AUX_TARGET_DEFAULTS: dict = {"enabled": False, "weight": 0.1, "scale": 0.1, "standardize": True,
-                             "hidden": 128}
-"""``aux_target`` defaults: off; weight of the auxiliary loss; label scale (m: without
-``standardize`` labels are divided by it, so 0.1 m -> 1); ``standardize``: centre and scale each
-label component by the training labels' mean and standard deviation instead
-(:meth:`DiffusionUnetPolicy.set_aux_label_stats`); hidden width of the head's MLP."""
-INFERENCE_DTYPES = {"float32": None, "bfloat16": torch.bfloat16, "int8": torch.int8}
+INFERENCE_DTYPES = dict(zip(INFERENCE_DTYPE_NAMES, (None, torch.bfloat16, torch.int8)))
 """``inference_dtype`` name -> the dtype of the U-Net's inference weight copies (None: fp32)."""
-ACTION_POSITIONS: tuple[str, ...] = ("absolute", "relative", "relative_xy")
-"""How the network's target holds the commanded TCP position: ``absolute`` (the paper: the
-cabinet-frame position), ``relative`` (minus the current measured TCP position, i.e. the
-position part of ``tcp_pose`` at the last observation step; added back in ``predict_action``)
-or ``relative_xy`` (x and y relative, the height absolute: a height that is nearly always
-constant keeps its anchor instead of adding each chunk's error to the last). Orientation and
-gripper stay absolute either way; ``predict_action`` returns absolute poses."""
 RELATIVE_COMPONENTS: dict[str, slice] = {"relative": ACTION_POS, "relative_xy": slice(ACTION_POS.start, 2)}
-"""The action components each relative ``action_position`` takes relative to the TCP."""
+"""The action components each relative ``action_position``
+(:data:`~forcediff.model.policy_config.ACTION_POSITIONS`) takes relative to the TCP."""
 
 PRESETS: dict[str, dict] = {
     # tests and smoke runs: full ResNet-18 encoders (same structure), a narrow U-Net
@@ -111,126 +103,67 @@ def make_policy(preset: str, modalities, **overrides) -> "DiffusionPolicy":
     """Build a :class:`DiffusionPolicy` from :data:`PRESETS` ``preset`` plus overrides."""
     if preset not in PRESETS:
         raise ValueError(f"policy preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    return DiffusionPolicy(modalities=modalities, **{**PRESETS[preset], **overrides})
+    return DiffusionPolicy(DiffusionPolicyConfig(modalities, **{**PRESETS[preset], **overrides}))
 
 
 class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
     """Observation-conditioned DDPM over 16-step action chunks.
 
     Args:
-        modalities: ``{"wrench": bool, "tactile": bool}``, true = visible (hidden -> zeros).
-        n_obs_steps, horizon, n_action_steps: 2, 16, 8 (n_action_steps ≤ horizon − n_obs_steps + 1).
-        down_dims, kernel_size, n_groups, step_embed_dim: the ConditionalUnet1D.
-        crop_size: [H, W] camera crop (default ≈ 0.9 x 128; of the resized image with camera_resize).
-        camera_resize: null, or [H, W] the 128 x 128 camera image is resized to (area
-            averaging) before the crop: a cheaper camera encoder for CPU-only training.
-        camera_pool, num_keypoints, camera_pretrained, camera_pretrained_path: camera ResNet-18.
-        use_tactile_encoder, tactile_pool, tactile_pretrained, tactile_pretrained_path: tactile ResNet-18.
-        use_tactile_upsample, tactile_upsample_size: upsample the 20x5 image (nearest) first
-            (off by default, the paper's variant; see forcediff.model.vision).
-        lowdim_mlp: hidden sizes of an MLP on the 14-d low-dim vector (None: concatenated as is).
-        num_train_timesteps, beta_schedule, clip_sample, prediction_type: the diffusion process.
-        scheduler: ``"ddim"`` (default) or ``"ddpm"`` sampler for ``predict_action``.
-        num_inference_steps: sampler steps (10).
-        ddim_eta: DDIM stochasticity in [0, 1] (0 = deterministic); impossible sampling values
-            are refused (:func:`~forcediff.model.policy_checks.check_sampling_values`).
-        action_position: see :data:`ACTION_POSITIONS` (the normaliser is fitted on the targets
-            :meth:`action_target` makes, so its range is that of the chosen representation).
-        inference_dtype: ``"float32"``, ``"bfloat16"`` (persistent bf16 U-Net weights + autocast
-            encoders in ``predict_action``) or ``"int8"`` (persistent int8 U-Net weights, weight
-            only: see :class:`~forcediff.model.quant.Int8Matrix`; fp32 encoders).
-        train_bf16: bf16 autocast for the networks in ``compute_loss``.
-        channels_last: channels-last ResNets.
-        mask_input: the network sees the applied modality mask (two 0/1 features per
-            observation step in the global condition; see :class:`ObsEncoder`): the
-            modality-dropout policy (``+ablation=dropout``). Off for the paper's four policies.
-        aux_target: the auxiliary target-localisation loss (training only), ``{"enabled": bool,
-            "weight": float, "scale": m, "standardize": bool, "hidden": int}``
-            (:data:`AUX_TARGET_DEFAULTS`; None = off): an MLP head on the camera feature of the
-            current observation step predicts the target's position relative to the TCP
-            (``batch["aux_target"]``, standardised per component or divided by ``scale``), and
-            ``weight`` x its masked MSE is added to the diffusion loss
-            (:meth:`compute_losses`). The head is built only when enabled, is never used by
-            ``predict_action``, and travels in ``state_dict`` (an export with it loads and runs).
-        freeze_camera, freeze_tactile, frozen_crops: frozen encoders, whose features training may
-            read from a cache (:mod:`forcediff.model.frozen`).
-        camera_init, tactile_init: set by the policy itself (in :attr:`config`) to the record of
-            the pretrained weights its encoders started from (``{"kind", "path", "digest"}``, None
-            when random); a policy built with them reads no weight file (its weights come from
-            the state dict loaded next: how exports rebuild).
+        config: every setting (:class:`~forcediff.model.policy_config.DiffusionPolicyConfig`),
+            or the ``modalities`` mask ``{"wrench": bool, "tactile": bool}`` (true = visible)
+            with the other settings as keywords.
+        fields: settings that replace the config's (or fill it, given a mask).
+
+    Raises:
+        ValueError: an unknown, mistyped or impossible setting, naming ``policy.<key>``.
     """
 
-    def __init__(self, modalities, n_obs_steps: int = N_OBS_STEPS, horizon: int = HORIZON,
-                 n_action_steps: int = N_ACTION_STEPS, down_dims=(512, 1024, 2048), kernel_size: int = 5,
-                 n_groups: int = 8, step_embed_dim: int = 128, crop_size=(116, 116),
-                 camera_pool: str = "avg", num_keypoints: int = 32, camera_pretrained: bool = False,
-                 camera_pretrained_path: str | None = None, use_tactile_encoder: bool = True,
-                 tactile_pool: str = "avg", tactile_pretrained: bool = False,
-                 tactile_pretrained_path: str | None = None, use_tactile_upsample: bool = False,
-                 tactile_upsample_size=(80, 20), lowdim_mlp=None, num_train_timesteps: int = 100,
-                 beta_schedule: str = "squaredcos_cap_v2", clip_sample: bool = True,
-                 prediction_type: str = "epsilon", scheduler: str = "ddim", num_inference_steps: int = 10,
-                 ddim_eta: float = 0.0, inference_dtype: str = "float32", train_bf16: bool = False,
-                 channels_last: bool = True, action_position: str = "absolute", camera_resize=None,
-                 mask_input: bool = False, aux_target=None, freeze_camera: bool = False,
-                 freeze_tactile: bool = False, frozen_crops: int = 1, camera_init=None, tactile_init=None):
+    config_class = DiffusionPolicyConfig
+    """What a stored policy block is read with (:func:`forcediff.model.export.policy_from_block`)."""
+
+    def __init__(self, config: DiffusionPolicyConfig | dict | None = None, **fields):
         super().__init__()
-        args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
-        self.modalities = check_modalities(modalities)
-        args["modalities"] = dict(self.modalities)
-        self.config = copy.deepcopy(_plain(args))
-        """The constructor arguments as plain values (what a checkpoint stores)."""
-        self.n_obs_steps, self.horizon = int(n_obs_steps), int(horizon)
-        self.n_action_steps = int(n_action_steps)
-        if self.n_obs_steps < 1 or self.horizon < 1 or self.n_action_steps < 1:
-            raise ValueError("n_obs_steps, horizon and n_action_steps must be >= 1, got "
-                             f"{n_obs_steps}, {horizon}, {n_action_steps}")
-        if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
-            raise ValueError(f"n_action_steps={n_action_steps} must be <= horizon - n_obs_steps + 1 = "
-                             f"{self.horizon - self.n_obs_steps + 1}")
-        multiple = 2 ** (len(down_dims) - 1)
-        if self.horizon % multiple:
-            raise ValueError(f"horizon={horizon} must be a multiple of {multiple} for "
-                             f"down_dims={list(down_dims)}")
-        if action_position not in ACTION_POSITIONS:
-            raise ValueError(f"action_position must be one of {list(ACTION_POSITIONS)}, "
-                             f"got {action_position!r}")
-        self.action_position = action_position
-        if inference_dtype not in INFERENCE_DTYPES:
-            raise ValueError(f"inference_dtype must be one of {list(INFERENCE_DTYPES)}, "
-                             f"got {inference_dtype!r}")
-        check_sampling_values(num_train_timesteps, num_inference_steps, ddim_eta)
+        if config is None:                                       # DiffusionPolicy(modalities=..., ...)
+            config = DiffusionPolicyConfig(**fields)
+        elif not isinstance(config, DiffusionPolicyConfig):      # DiffusionPolicy(modalities, **fields)
+            config = DiffusionPolicyConfig(config, **fields)
+        elif fields:
+            config = dataclasses.replace(config, **fields)
+        c = copy.deepcopy(config)
+        self.modalities = dict(c.modalities)
+        self.n_obs_steps, self.horizon, self.n_action_steps = c.n_obs_steps, c.horizon, c.n_action_steps
+        self.action_position = c.action_position
         self.normalizer = Normalizer()
         self.obs_encoder = ObsEncoder(
-            self.modalities, self.n_obs_steps, crop_size, camera_pool, num_keypoints, camera_pretrained,
-            camera_pretrained_path, use_tactile_encoder, tactile_pool, tactile_pretrained,
-            tactile_pretrained_path, tactile_upsample_size if use_tactile_upsample else None, lowdim_mlp,
-            channels_last, camera_resize, mask_input, freeze_camera, freeze_tactile, frozen_crops,
-            camera_init, tactile_init)
-        self.config.update(encoder_init(self.obs_encoder))   # which weights the encoders started from
-        self.mask_input = bool(mask_input)
-        self.unet = ConditionalUnet1D(ACTION_DIM, self.obs_encoder.output_dim, down_dims, kernel_size,
-                                      n_groups, step_embed_dim)
-        process = dict(num_train_timesteps=num_train_timesteps, beta_schedule=beta_schedule,
-                       clip_sample=clip_sample, prediction_type=prediction_type)
+            self.modalities, c.n_obs_steps, c.crop_size, c.camera_pool, c.num_keypoints, c.camera_pretrained,
+            c.camera_pretrained_path, c.use_tactile_encoder, c.tactile_pool, c.tactile_pretrained,
+            c.tactile_pretrained_path, c.tactile_upsample_size if c.use_tactile_upsample else None,
+            c.lowdim_mlp, c.channels_last, c.camera_resize, c.mask_input, c.freeze_camera, c.freeze_tactile,
+            c.frozen_crops, c.camera_init, c.tactile_init)
+        self.config: DiffusionPolicyConfig = dataclasses.replace(c, **encoder_init(self.obs_encoder))
+        """The settings, with the records of the weights the encoders started from (stored in
+        checkpoints and exports)."""
+        self.mask_input = c.mask_input
+        self.unet = ConditionalUnet1D(ACTION_DIM, self.obs_encoder.output_dim, c.down_dims, c.kernel_size,
+                                      c.n_groups, c.step_embed_dim)
+        process = dict(num_train_timesteps=c.num_train_timesteps, beta_schedule=c.beta_schedule,
+                       clip_sample=c.clip_sample, prediction_type=c.prediction_type)
         self.noise_scheduler = DDPMScheduler(**process)
-        self.sampler = make_scheduler(scheduler, **process)
-        self.num_inference_steps = int(num_inference_steps)
-        self.ddim_eta = float(ddim_eta)
-        self.train_bf16 = bool(train_bf16)
-        self.set_inference_dtype(inference_dtype)
+        self.sampler = make_scheduler(c.scheduler, **process)
+        self.num_inference_steps, self.ddim_eta = c.num_inference_steps, c.ddim_eta
+        self.train_bf16 = c.train_bf16
+        self.set_inference_dtype(c.inference_dtype)
         self.eval_modalities: dict[str, bool] | None = None
         """A mask chosen at evaluation time (:meth:`set_eval_modalities`); None = as trained."""
-        self.aux_target = check_aux_target(aux_target)
+        self.aux_target = c.aux_target if c.aux_target is not None else AuxTargetConfig()
         self.aux_head: nn.Module | None = None
-        if self.aux_target["enabled"]:   # built last: the other modules' initialisation is unchanged
-            hidden = self.aux_target["hidden"]
-            self.aux_head = nn.Sequential(nn.Linear(self.obs_encoder.camera.feature_dim, hidden), nn.Mish(),
-                                          nn.Linear(hidden, AUX_TARGET_DIM))
+        if self.aux_target.enabled:   # built last: the other modules' initialisation is unchanged
+            self.aux_head = aux_head(self.obs_encoder.camera.feature_dim, self.aux_target.hidden)
             # the label's transform, label_net = (label - aux_center) / aux_scale (m, (2,) each);
             # set from the training labels by set_aux_label_stats when ``standardize``
             self.register_buffer("aux_center", torch.zeros(AUX_TARGET_DIM))
-            self.register_buffer("aux_scale", torch.full((AUX_TARGET_DIM,), self.aux_target["scale"]))
+            self.register_buffer("aux_scale", torch.full((AUX_TARGET_DIM,), self.aux_target.scale))
 
     # ------------------------------------------------------------------ setup
     def set_aux_label_stats(self, labels, valid) -> None:
@@ -239,14 +172,11 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         valid ``labels`` per component, so depth (tens of cm) and lateral offset (cm) weigh
         alike in the loss. ``labels`` (N, 2) m, ``valid`` (N,) bool. No-op when the head is off
         or ``standardize`` is false (the label is then divided by ``aux_target.scale``)."""
-        if self.aux_head is None or not self.aux_target["standardize"]:
+        if self.aux_head is None or not self.aux_target.standardize:
             return
-        keep = torch.as_tensor(np.asarray(valid, bool))
-        lab = torch.as_tensor(np.asarray(labels), dtype=torch.float64)[keep]
-        if lab.shape[0] < 2:
-            raise ValueError(f"policy.aux_target.standardize: need >= 2 valid labels, got {lab.shape[0]}")
-        self.aux_center.copy_(lab.mean(dim=0).to(self.aux_center))
-        self.aux_scale.copy_(lab.std(dim=0).clamp_min(1e-3).to(self.aux_scale))
+        center, scale = aux_label_stats(labels, valid)
+        self.aux_center.copy_(center.to(self.aux_center))
+        self.aux_scale.copy_(scale.to(self.aux_scale))
 
     def set_normalizer(self, normalizer: Normalizer) -> None:
         """Copy a fitted :class:`Normalizer`'s tensors into the policy's own (keeps the device)."""
@@ -337,19 +267,20 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         step) is subtracted from the commanded positions (only x, y with ``"relative_xy"``).
         Identity for ``"absolute"``.
         """
-        if self.action_position == "absolute":
-            return action
-        rel = RELATIVE_COMPONENTS[self.action_position]
-        current = tcp_pose[:, self.n_obs_steps - 1, rel].to(action.device, action.dtype)
-        return torch.cat([action[..., rel] - current[:, None], action[..., rel.stop:]], -1)
+        return self._shift_positions(action, tcp_pose, -1.0)
 
     def action_from_target(self, target: torch.Tensor, tcp_pose: torch.Tensor) -> torch.Tensor:
         """Inverse of :meth:`action_target`: (B, T, 8) targets -> raw actions."""
+        return self._shift_positions(target, tcp_pose, 1.0)
+
+    def _shift_positions(self, x: torch.Tensor, tcp_pose: torch.Tensor, sign: float) -> torch.Tensor:
+        """``x`` with ``sign`` x the current TCP position added to its relative components."""
         if self.action_position == "absolute":
-            return target
+            return x
         rel = RELATIVE_COMPONENTS[self.action_position]
-        current = tcp_pose[:, self.n_obs_steps - 1, rel].to(target.device, target.dtype)
-        return torch.cat([target[..., rel] + current[:, None], target[..., rel.stop:]], -1)
+        current = tcp_pose[:, self.n_obs_steps - 1, rel].to(x.device, x.dtype)
+        shifted = x[..., rel] - current[:, None] if sign < 0 else x[..., rel] + current[:, None]
+        return torch.cat([shifted, x[..., rel.stop:]], -1)
 
     # ------------------------------------------------------------------ training
     def compute_loss(self, batch: dict[str, torch.Tensor], modality_dropout=None) -> torch.Tensor:
@@ -386,10 +317,7 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
             raise SchemaError(f"key '{ACTION_KEY}': shape {tuple(action.shape)} {action.dtype}, "
                               f"expected float ({b}, {self.horizon}, {ACTION_DIM})")
         if self.aux_head is not None:
-            for key in (AUX_LABEL_KEY, AUX_VALID_KEY):
-                if key not in batch:
-                    raise SchemaError(f"compute_loss: policy.aux_target is enabled but the batch has no "
-                                      f"key '{key}' (the dataset's privileged target labels)")
+            check_aux_batch(batch)
         naction = self.normalizer.normalize(
             ACTION_KEY, self.action_target(action.to(self.device), batch["tcp_pose"]))
         noise = torch.randn_like(naction)
@@ -410,7 +338,7 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         label = batch[AUX_LABEL_KEY][:, last].to(self.device, torch.float32)
         label = (label - self.aux_center) / self.aux_scale
         aux = aux_target_loss(aux_pred.float(), label, batch[AUX_VALID_KEY][:, last].to(self.device))
-        return {"loss": diffusion + self.aux_target["weight"] * aux, "diffusion_loss": diffusion,
+        return {"loss": diffusion + self.aux_target.weight * aux, "diffusion_loss": diffusion,
                 "aux_loss": aux}
 
     # ------------------------------------------------------------------ inference
@@ -475,19 +403,28 @@ class DiffusionPolicy(LeRobotActionQueue, HubPretrained, nn.Module):
         return torch.cat([action[..., :ACTION_QUAT.start], quat, grip], dim=-1)
 
 
-def check_aux_target(cfg) -> dict:
-    """``aux_target`` block -> ``{"enabled", "weight", "scale", "standardize", "hidden"}`` (missing keys from
-    :data:`AUX_TARGET_DEFAULTS`; None = off). Raises ValueError naming a bad key or value."""
-    cfg = dict(cfg or {})
-    unknown = sorted(set(cfg) - set(AUX_TARGET_DEFAULTS))
-    if unknown:
-        raise ValueError(f"policy.aux_target: unknown key(s) {unknown}; known: {sorted(AUX_TARGET_DEFAULTS)}")
-    out = {**AUX_TARGET_DEFAULTS, **cfg}
-    out = {"enabled": bool(out["enabled"]), "weight": float(out["weight"]), "scale": float(out["scale"]),
-           "standardize": bool(out["standardize"]), "hidden": int(out["hidden"])}
-    if out["weight"] < 0 or out["scale"] <= 0 or out["hidden"] < 1:
-        raise ValueError(f"policy.aux_target: need weight >= 0, scale > 0 and hidden >= 1, got {out}")
-    return out
+def aux_head(feature_dim: int, hidden: int) -> nn.Module:
+    """The auxiliary target head: camera feature (B, feature_dim) -> (B, 2) label, one hidden layer."""
+    return nn.Sequential(nn.Linear(feature_dim, hidden), nn.Mish(), nn.Linear(hidden, AUX_TARGET_DIM))
+
+
+def check_aux_batch(batch: dict[str, torch.Tensor]) -> None:
+    """Raise :class:`SchemaError` naming the privileged label key a batch lacks (``aux_target`` on)."""
+    for key in (AUX_LABEL_KEY, AUX_VALID_KEY):
+        if key not in batch:
+            raise SchemaError(f"compute_loss: policy.aux_target is enabled but the batch has no "
+                              f"key '{key}' (the dataset's privileged target labels)")
+
+
+def aux_label_stats(labels, valid) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mean and the standard deviation (>= 1 mm) per component of the valid auxiliary labels,
+    (2,) float64 each; ``labels`` (N, 2) m, ``valid`` (N,) bool. Raises ValueError with fewer
+    than 2 valid labels."""
+    keep = torch.as_tensor(np.asarray(valid, bool))
+    lab = torch.as_tensor(np.asarray(labels), dtype=torch.float64)[keep]
+    if lab.shape[0] < 2:
+        raise ValueError(f"policy.aux_target.standardize: need >= 2 valid labels, got {lab.shape[0]}")
+    return lab.mean(dim=0), lab.std(dim=0).clamp_min(1e-3)
 
 
 def aux_target_loss(pred: torch.Tensor, label: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -507,11 +444,3 @@ def check_visible_values(obs: dict[str, torch.Tensor], keys) -> None:
     check_values({k: obs[k].detach().to("cpu", torch.float64).numpy() for k in checked}, checked,
                  context="predict_action: visible input ")
 
-
-def _plain(v):
-    """Tuples -> lists, recursively (plain values for configs and checkpoints)."""
-    if isinstance(v, dict):
-        return {k: _plain(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
-    return v

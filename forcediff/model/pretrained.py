@@ -135,8 +135,8 @@ def load_encoder(path: str | os.PathLike | None, encoder: str) -> tuple[dict[str
 
     p = Path(path) if path else default_path(encoder)
     if not p.is_file():
-        raise EncoderWeightsError(f"policy.{encoder}_pretrained=sim: no encoder weights at {p}; make them with "
-                                  f"{PRETRAIN_COMMAND} or set policy.{encoder}_pretrained_path")
+        raise EncoderWeightsError(f"policy.{encoder}_pretrained=sim: no encoder weights at {p}; make them "
+                                  f"with {PRETRAIN_COMMAND} or set policy.{encoder}_pretrained_path")
     try:
         with safe_open(str(p), framework="pt") as f:
             meta = f.metadata() or {}
@@ -175,14 +175,22 @@ def encoder_init(obs_encoder) -> dict[str, dict | None]:
     return {"camera_init": obs_encoder.camera.init, "tactile_init": None if tactile is None else tactile.init}
 
 
+def encoder_records(policy) -> dict[str, dict | None]:
+    """``{"camera_init": record, "tactile_init": record}`` of a built policy's config (a
+    :class:`~forcediff.model.policy_config.DiffusionPolicyConfig` or a dict; None: random, or a
+    policy that keeps no records)."""
+    config = getattr(policy, "config", None)
+    get = config.get if isinstance(config, dict) else lambda k: getattr(config, k, None)
+    return {k: get(k) for k in ("camera_init", "tactile_init")}
+
+
 def record_init(policy_cfg, policy) -> bool:
     """Write the policy's encoder records (``camera_init``, ``tactile_init`` of its config, when
     set) into its config block ``policy_cfg`` (an OmegaConf node), so that a checkpoint's stored
     config rebuilds the policy without the weight files; whether anything was written."""
     from omegaconf import open_dict
 
-    records = {k: getattr(policy, "config", {}).get(k) for k in ("camera_init", "tactile_init")}
-    records = {k: v for k, v in records.items() if v is not None}
+    records = {k: v for k, v in encoder_records(policy).items() if v is not None}
     with open_dict(policy_cfg):
         for k, v in records.items():
             policy_cfg[k] = dict(v)

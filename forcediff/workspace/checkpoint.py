@@ -31,13 +31,13 @@ raises :class:`CheckpointError` naming the path. Version-1 files (written before
 existed) still load, unverified, with a warning.
 
 The policy is rebuilt from the stored ``policy`` block through the target registry
-(:mod:`forcediff.workspace.targets`), never by importing what the file names.
+(:mod:`forcediff.stored.targets`), never by importing what the file names
+(:func:`forcediff.model.export.rebuild_policy`, shared with exports).
 """
 
 from __future__ import annotations
 
 import glob
-import hashlib
 import os
 import random
 import re
@@ -50,17 +50,18 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
+from forcediff.stored.integrity import (
+    DIGEST_ALGORITHM,
+    INTEGRITY_KEY,
+    CheckpointError,
+    payload_digest,
+)
+
 FORMAT = "forcediff-checkpoint"
 FORMAT_VERSION = 2
 """2: with the ``integrity`` digest. Version 1 (no digest) is still read, unverified."""
 LEGACY_VERSIONS = (1,)
 REQUIRED_KEYS = ("format", "format_version", "config_yaml", "modalities", "model", "shapes")
-INTEGRITY_KEY = "integrity"
-DIGEST_ALGORITHM = "sha256"
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint file is missing, truncated, corrupt, unsafe or of another format."""
 
 
 # ----------------------------------------------------------------------------- RNG states
@@ -124,35 +125,6 @@ def check_plain(obj: Any, key: str = "checkpoint") -> None:
         return
     raise TypeError(f"{key}: {type(obj).__module__}.{type(obj).__qualname__} is not a tensor or plain "
                     "value; checkpoints hold tensors and plain values only")
-
-
-def _digest_update(h, obj: Any) -> None:
-    if isinstance(obj, torch.Tensor):
-        t = obj.detach().cpu().contiguous().reshape(-1)
-        h.update(f"T{t.dtype}{tuple(obj.shape)}:".encode())
-        h.update(t.view(torch.uint8).numpy())
-    elif isinstance(obj, dict):
-        h.update(f"D{len(obj)}{{".encode())
-        for k, v in sorted(obj.items(), key=lambda kv: (type(kv[0]).__name__, str(kv[0]))):
-            h.update(f"{type(k).__name__}:{k!r}=".encode())
-            _digest_update(h, v)
-        h.update(b"}")
-    elif isinstance(obj, (list, tuple)):
-        h.update(f"{type(obj).__name__}{len(obj)}[".encode())
-        for v in obj:
-            _digest_update(h, v)
-        h.update(b"]")
-    else:
-        h.update(f"{type(obj).__name__}:{obj!r};".encode())
-
-
-def payload_digest(payload: Mapping[str, Any]) -> str:
-    """SHA-256 (hex) of a checkpoint payload: every tensor's dtype, shape and bytes and every
-    plain value, with the key paths, excluding the ``integrity`` entry itself. Dict order does
-    not matter; a single changed bit anywhere does."""
-    h = hashlib.new(DIGEST_ALGORITHM)
-    _digest_update(h, {k: v for k, v in payload.items() if k != INTEGRITY_KEY})
-    return h.hexdigest()
 
 
 def remove_stale_temp(path: str | os.PathLike) -> list[Path]:
@@ -340,7 +312,7 @@ def stored_config(data: Mapping[str, Any], path: str | os.PathLike = "checkpoint
     """The stored training config as plain containers, *unresolved*: it is untrusted input, so
     an interpolation stays a string (and is refused if it reaches a block that is built).
 
-    Its cost is bounded before it is parsed (:mod:`forcediff.workspace.stored_limits`: size,
+    Its cost is bounded before it is parsed (:mod:`forcediff.stored.limits`: size,
     nesting, values after alias expansion, number length).
 
     Raises:
@@ -349,7 +321,7 @@ def stored_config(data: Mapping[str, Any], path: str | os.PathLike = "checkpoint
     """
     from omegaconf import OmegaConf
 
-    from forcediff.workspace.stored_limits import StoredConfigError, check_yaml_cost
+    from forcediff.stored.limits import StoredConfigError, check_yaml_cost
 
     try:
         check_yaml_cost(data["config_yaml"], f"checkpoint {path}: config_yaml")
@@ -366,9 +338,10 @@ def stored_config(data: Mapping[str, Any], path: str | os.PathLike = "checkpoint
 
 
 def build_policy(policy_cfg, modalities: Mapping[str, bool], source: str = "policy"):
-    """Build the policy from its ``_target_`` block through the target registry
-    (:func:`forcediff.workspace.targets.build_stored`): the same path for a typed training
-    config and for a block read from a checkpoint or export.
+    """Build the policy from its config block through the target registry
+    (:func:`forcediff.model.export.policy_from_block`): the same path for a typed training
+    config and for a block read from a checkpoint or export. A DiffusionPolicy is built from
+    its :class:`~forcediff.model.policy_config.DiffusionPolicyConfig`.
 
     Args:
         policy_cfg: the ``policy`` node: a DictConfig (a composed training config; resolved
@@ -381,61 +354,15 @@ def build_policy(policy_cfg, modalities: Mapping[str, bool], source: str = "poli
     Raises:
         TargetError: an unregistered ``_target_``, a Hydra special key, an interpolation in a
         plain block, or a value that is not plain data, naming the key.
+        ValueError: a setting the policy's config refuses, naming ``policy.<key>``.
     """
     from omegaconf import DictConfig, OmegaConf
 
-    from forcediff.workspace.targets import TargetError, build_stored
+    from forcediff.model.export import policy_from_block
 
     if isinstance(policy_cfg, DictConfig):
         policy_cfg = OmegaConf.to_container(policy_cfg, resolve=True)
-    if not isinstance(policy_cfg, Mapping):
-        raise TargetError(source, f"expected a _target_ block, got {type(policy_cfg).__name__}")
-    from forcediff.modalities import MASKABLE
-
-    cfg = dict(policy_cfg)
-    mask = {k: bool(modalities[k]) for k in MASKABLE}
-    block = cfg.get("modalities")
-    if block is not None and (not isinstance(block, Mapping) or dict(block) != mask):
-        raise TargetError(f"{source}.modalities", f"{block} differs from the run's modalities {mask} "
-                          "(the mask is set once, with +ablation=NAME)")
-    return build_stored(cfg, source)
-
-
-def rebuild_policy(block: Any, modalities: Mapping[str, bool], state: Mapping[str, torch.Tensor],
-                   path: str | os.PathLike, expect: type | None = None):
-    """Build a stored policy block and load ``state`` into it strictly; every failure is a
-    :class:`CheckpointError` naming ``path`` (the checkpoint or export it came from).
-
-    ``expect``: a class the policy must be (or derive from), checked on the registered
-    ``_target_`` before anything is built; None accepts any registered policy."""
-    from forcediff.workspace.targets import TARGET_KEY, TargetError, resolve_target
-
-    if expect is not None and isinstance(block, Mapping):
-        name = block.get(TARGET_KEY)
-        try:
-            built = resolve_target(name)
-        except TargetError:
-            built = None                    # build_policy below refuses it, naming the key
-        if built is not None and not (isinstance(built, type) and issubclass(built, expect)):
-            raise CheckpointError(f"checkpoint {path}: holds a {name!r}, not a "
-                                  f"{expect.__module__}.{expect.__qualname__}")
-    try:
-        policy = build_policy(block, modalities, source=f"{path}: policy")
-    except TargetError as e:
-        raise CheckpointError(f"checkpoint {e}") from None
-    except Exception as e:  # noqa: BLE001 - a stored argument the constructor rejects
-        raise CheckpointError(f"checkpoint {path}: its policy block does not build: {type(e).__name__}: "
-                              f"{str(e).splitlines()[0][:300] if str(e) else ''}") from None
-    try:
-        policy.load_state_dict(state, strict=True)
-    except Exception as e:  # noqa: BLE001 - missing/unexpected keys, shape mismatch
-        raise CheckpointError(f"checkpoint {path}: weights do not fit the policy its config builds: "
-                              f"{str(e).splitlines()[0][:300]}") from None
-    got = getattr(policy, "modalities", None)
-    if got is not None and dict(got) != dict(modalities):
-        raise CheckpointError(f"checkpoint {path}: policy modalities {dict(got)} != stored "
-                              f"{dict(modalities)}")
-    return policy
+    return policy_from_block(policy_cfg, modalities, source)
 
 
 def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu", use_ema: bool = True,
@@ -446,7 +373,8 @@ def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu", use
         path: a ``.pt`` file written by ``train.py`` (e.g. ``<run_dir>/checkpoints/latest.pt``).
         device: where the policy lives.
         use_ema: load the EMA weights (the default, as evaluation uses them) when present.
-        expect: a class the stored policy must be (see :func:`rebuild_policy`), or None.
+        expect: a class the stored policy must be (see
+            :func:`forcediff.model.export.rebuild_policy`), or None.
 
     Returns:
         The policy in eval mode, normaliser and ``modalities`` restored from the checkpoint;
@@ -456,6 +384,8 @@ def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu", use
         CheckpointError: unreadable, corrupt or unsafe file, or a policy block that names an
         unregistered target or does not fit the stored weights; the message names ``path``.
     """
+    from forcediff.model.export import rebuild_policy
+
     data = load_checkpoint(path)
     block = stored_config(data, path).get("policy")
     state = data["ema_model"] if use_ema and data.get("ema_model") is not None else data["model"]

@@ -8,9 +8,11 @@ in ``conf/config.yaml``'s defaults list, so
 - impossible combinations (negative learning rate, a validation fraction outside (0, 1), an
   unknown device) fail in :func:`validate_config` before any data is touched, naming the key.
 
-The policy block stays an open dict: it mirrors the constructor of
-:class:`forcediff.model.policy.DiffusionPolicy` one-to-one (a Hydra ``_target_`` block), and a
-wrong argument name fails when the policy is built, which happens before data collection.
+The policy block is typed too: :class:`forcediff.model.policy_config.DiffusionPolicyConfig` is
+registered as ``diffusion_policy_schema`` in the ``policy`` group and extended by
+``conf/policy/diffusion_unet.yaml``, so ``policy.horizn=16`` or ``policy.horizon=abc`` fails
+while Hydra composes the config, and an impossible policy setting fails in
+:func:`validate_config` (the dataclass's own checks), each naming the key.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from forcediff.modalities import (
     DROPOUT_P,
     MASKABLE,
 )
+from forcediff.model.policy_config import DiffusionPolicyConfig, PolicyConfigError
 
 TASK_SOURCES = ("sim", "real")
 DEVICES = ("auto", "cpu", "cuda")
@@ -227,7 +230,9 @@ class TrainConfig:
 
     task: TaskConfig = field(default_factory=TaskConfig)
     policy: Any = MISSING
-    """The policy's ``_target_`` block (forcediff.model.policy.DiffusionPolicy arguments)."""
+    """The policy's ``_target_`` block: for ``policy=diffusion_unet`` a
+    :class:`~forcediff.model.policy_config.DiffusionPolicyConfig` (typed by its schema in the
+    ``policy`` group; another registered policy class may bring its own block)."""
     modalities: ModalitiesConfig = field(default_factory=ModalitiesConfig)
     scale_name: str = "paper"
     data: DataConfig = field(default_factory=DataConfig)
@@ -241,14 +246,20 @@ class TrainConfig:
     """Output directory (null = Hydra's run directory); set it with resume=true."""
 
 
+POLICY_SCHEMA = "diffusion_policy_schema"
+"""The ``policy`` group's schema entry (``conf/policy/diffusion_unet.yaml`` extends it)."""
+
+
 def register_configs() -> None:
-    """Register the schema and the ``ablation`` group (``+ablation=NAME``, one entry per
-    :data:`forcediff.modalities.ABLATIONS` mask, setting the top-level ``modalities``, and
+    """Register the schema, the policy group's schema (:data:`POLICY_SCHEMA`) and the ``ablation``
+    group (``+ablation=NAME``, one entry per :data:`forcediff.modalities.ABLATIONS` mask,
+    setting the top-level ``modalities``, and
     ``+ablation=dropout``: both modalities visible, ``policy.mask_input=true`` and
     ``training.modality_dropout`` = :data:`forcediff.modalities.DROPOUT_P`) in Hydra's
     ConfigStore (idempotent)."""
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
+    cs.store(group="policy", name=POLICY_SCHEMA, node=DiffusionPolicyConfig)
     for name, mask in ABLATIONS.items():
         cs.store(group="ablation", name=name, node={"modalities": dict(mask)}, package="_global_")
     cs.store(group="ablation", name=DROPOUT_ABLATION, package="_global_", node={
@@ -268,9 +279,9 @@ def _check(ok: bool, key: str, msg: str) -> None:
 
 def check_targets(node: Any, key: str = "policy") -> None:
     """Refuse a block that a checkpoint could not rebuild: every ``_target_`` (recursively) must
-    be registered (:mod:`forcediff.workspace.targets`) and no Hydra special key (``_partial_``,
+    be registered (:mod:`forcediff.stored.targets`) and no Hydra special key (``_partial_``,
     ``_args_``, ...) may appear; the error names the key. Interpolations are resolved first."""
-    from forcediff.workspace.targets import TargetError, check_stored
+    from forcediff.stored.targets import TargetError, check_stored
 
     if isinstance(node, DictConfig) or OmegaConf.is_list(node):
         node = OmegaConf.to_container(node, resolve=True)
@@ -294,7 +305,10 @@ def validate_config(cfg: DictConfig) -> TrainConfig:
     missing = sorted(OmegaConf.missing_keys(cfg))
     _check(not missing, missing[0] if missing else "", "is mandatory (???) but was not set")
     check_targets(cfg.policy, "policy")  # the policy is rebuilt from checkpoints: registered targets only
-    c: TrainConfig = OmegaConf.to_object(cfg)  # type: ignore[assignment]
+    try:
+        c: TrainConfig = OmegaConf.to_object(cfg)  # type: ignore[assignment]
+    except PolicyConfigError as e:   # DiffusionPolicyConfig's own checks of the policy block
+        raise ConfigError(f"config key {e}") from None
     t, tr, d = c.task, c.training, c.data
     _check(t.source in TASK_SOURCES, "task.source", f"{t.source!r} not in {TASK_SOURCES}")
     _check(t.n_demos >= 0, "task.n_demos", f"must be >= 0, got {t.n_demos}")

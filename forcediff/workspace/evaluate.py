@@ -154,7 +154,7 @@ def evaluation_env(user_env: Mapping[str, Any] | None, infos: list[dict]):
 
     ``user_env`` (typed by the user, e.g. ``env=...`` on the command line) is used as given and
     built with Hydra. Otherwise the training task's env stored in the checkpoints (which must
-    agree) is used as a :class:`~forcediff.workspace.targets.StoredSpec`: untrusted, so only
+    agree) is used as a :class:`~forcediff.stored.targets.StoredSpec`: untrusted, so only
     registered targets are built. Without a stored env: the simulator (:data:`DEFAULT_ENV`).
 
     Raises:
@@ -163,7 +163,7 @@ def evaluation_env(user_env: Mapping[str, Any] | None, infos: list[dict]):
             interpolations or non-plain values, naming the checkpoint and key.
     """
     from forcediff.workspace.checkpoint import CheckpointError
-    from forcediff.workspace.targets import StoredSpec, TargetError
+    from forcediff.stored.targets import StoredSpec, TargetError
 
     if user_env is not None:
         if not isinstance(user_env, Mapping) or "_target_" not in user_env:
@@ -197,9 +197,11 @@ def policy_agent(checkpoint: str, device: str = "auto", seed: int = 0, num_infer
     evaluation time: hides modalities on top of the trained mask,
     :func:`forcediff.modalities.combine`).
     """
-    from forcediff.agents import load_policy_agent
+    from forcediff.agents import PolicyAgent
+    from forcediff.workspace.export import load_policy
 
-    agent = load_policy_agent(checkpoint, device=resolve_device(device), seed=seed)
+    dev = resolve_device(device)
+    agent = PolicyAgent(load_policy(checkpoint, device=dev), device=dev, seed=seed)
     policy = agent.policy
     for name, value in (("num_inference_steps", num_inference_steps), ("inference_dtype", inference_dtype),
                         ("n_action_steps", n_action_steps), ("set_eval_modalities", modalities)):
@@ -228,7 +230,7 @@ def policy_agent(checkpoint: str, device: str = "auto", seed: int = 0, num_infer
 
 
 def build_spec(spec, **kwargs):
-    """Build an env or agent from its spec: a callable (a :class:`~forcediff.workspace.targets.StoredSpec`
+    """Build an env or agent from its spec: a callable (a :class:`~forcediff.stored.targets.StoredSpec`
     of a checkpoint's stored env, or a factory) is called, a ``{"_target_": ...}`` block is
     instantiated; ``kwargs`` are passed on (e.g. ``env=`` for an expert)."""
     if callable(spec) and not isinstance(spec, Mapping):
@@ -394,7 +396,7 @@ def episode_recorded(job: PolicyJob, index: int, max_steps) -> bool:
 
 def _spec_identity(spec: Any) -> Any:
     """A JSON-comparable description of an env or agent spec (dict, stored block or callable)."""
-    from forcediff.workspace.targets import StoredSpec
+    from forcediff.stored.targets import StoredSpec
 
     if isinstance(spec, StoredSpec):
         return json_safe(dict(spec.block))

@@ -694,7 +694,7 @@ def _init_from(run: TrainingRun, path: Path) -> None:
     normaliser of ``path`` become this new run's starting point, for the trained and the EMA
     copy alike; the optimiser, schedule and step count start afresh. The path is in the run's
     saved config."""
-    from forcediff import load_policy
+    from forcediff.workspace.export import load_policy
 
     source = load_policy(path, device=run.dist.device)
     if dict(getattr(source, "modalities", {})) != run.modalities:
@@ -761,6 +761,8 @@ def _train_epoch(run: TrainingRun, epoch: int, logger: "WandbLogger",
 def checkpoint_payload(run: TrainingRun, epoch: int, metrics: dict[str, float], rngs: list,
                        wandb_run_id: str | None) -> dict:
     """What ``latest.pt`` / ``best.pt`` hold after ``epoch`` epochs (plain data only)."""
+    from forcediff.model.pretrained import encoder_records
+
     ema = run.ema
     return {
         "config_yaml": run.resolved_yaml, "modalities": run.modalities,
@@ -770,7 +772,7 @@ def checkpoint_payload(run: TrainingRun, epoch: int, metrics: dict[str, float], 
         "normalizer": run.normalizer.state_dict(),
         "optimizer": run.optimizer.state_dict(), "lr_scheduler": run.scheduler.state_dict(),
         "shapes": shape_metadata(run.policy), "rng": rngs,
-        "encoder_init": {k: getattr(run.policy, "config", {}).get(k) for k in ("camera_init", "tactile_init")},
+        "encoder_init": encoder_records(run.policy),
         "progress": {"epoch": epoch + 1, "global_step": run.global_step, "best_val_loss": run.best_val,
                      "sampler": {**run.batches.state_dict(), "epoch": epoch + 1, "position": 0},
                      "history": [dict(h) for h in run.history], "training_wall_s": run.training_wall_s(),
@@ -963,7 +965,7 @@ def _progress(it, total: int, desc: str, enabled: bool):
 
 
 def _version() -> str:
-    from forcediff import __version__
+    from forcediff.version import __version__
 
     return __version__
 

@@ -195,7 +195,7 @@ def test_dropout_ablation_composes_at_every_scale_and_validates_p():
         assert c.training.modality_dropout.as_dict() == DROPOUT_P
     base = validate_config(compose_train_config(["+ablation=wrench_tactile", "scale=desk"]))
     assert base.training.modality_dropout.as_dict() == {"wrench": 0.0, "tactile": 0.0}
-    assert "mask_input" not in compose_train_config(["+ablation=wrench_tactile"]).policy
+    assert compose_train_config(["+ablation=wrench_tactile"]).policy.mask_input is False
     for ov, msg in (
         (["training.modality_dropout.wrench=1.5"], "modality_dropout.wrench`: must be a probability"),
         (["training.modality_dropout.tactile=-0.1"], "modality_dropout.tactile"),

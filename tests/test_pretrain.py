@@ -79,7 +79,7 @@ def test_sim_pretrained_policy_starts_from_the_files_and_records_their_digests(e
         mine = enc.trunk.state_dict()
         for k, v in to_trunk_keys(state).items():
             assert torch.equal(mine[k], v), k
-        assert p.config[f"{kind}_init"] == {"kind": "sim", "path": str(out / f"{kind}.safetensors"),
+        assert getattr(p.config, f"{kind}_init") == {"kind": "sim", "path": str(out / f"{kind}.safetensors"),
                                             "digest": infos[kind]["digest"]}
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in p.modules())
 
@@ -144,7 +144,7 @@ def test_imagenet_option_loads_a_torchvision_state_dict_made_here(tmp_path):
     assert isinstance(trunk[1], torch.nn.BatchNorm2d)
     assert torch.equal(trunk[4][0].conv1.weight, ref.layer1[0].conv1.weight)
     assert torch.equal(trunk[7][1].bn2.running_var, ref.layer4[1].bn2.running_var)
-    assert p.config["camera_init"]["kind"] == "imagenet" and p.config["camera_init"]["path"] == str(path)
+    assert p.config.camera_init["kind"] == "imagenet" and p.config.camera_init["path"] == str(path)
     from forcediff.model.vision import pretrained_kind
 
     assert [pretrained_kind(v) for v in (True, "imagenet", False, None, "sim")] == \
@@ -256,7 +256,8 @@ def test_training_from_sim_weights_frozen_reads_the_cache_and_its_checkpoint_nee
     train(compose_train_config([
         "+ablation=wrench_tactile", "scale=test", f"task.dataset_path={buf}", "task.n_demos=2",
         "task.n_val_demos=1", "data.batch_size=4", "training.num_epochs=1", "training.max_steps_per_epoch=2",
-        "training.val_max_batches=1", "training.num_threads=1", "logging.progress_bar=false", f"run_dir={run}",
+        "training.val_max_batches=1", "training.num_threads=1", "logging.progress_bar=false",
+        f"run_dir={run}",
         "policy.camera_resize=[64,64]", "policy.crop_size=[58,58]", "policy.camera_pretrained=sim",
         f"policy.camera_pretrained_path={weights}", "policy.freeze_camera=true", "policy.freeze_tactile=true",
         "policy.aux_target.enabled=false"]))

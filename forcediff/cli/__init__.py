@@ -41,11 +41,11 @@ def user_error_types() -> tuple[type[BaseException], ...]:
     from forcediff.collect import CollectionError
     from forcediff.data.replay_buffer import ReplayBufferError
     from forcediff.schema import SchemaError
+    from forcediff.stored.targets import TargetError
     from forcediff.workspace.checkpoint import CheckpointError
     from forcediff.workspace.config import ConfigError, MissingPathError
     from forcediff.workspace.evaluate import EvaluationError
     from forcediff.workspace.study import StudyError
-    from forcediff.stored.targets import TargetError
 
     return (ConfigError, MissingPathError, CheckpointError, EvaluationError, SchemaError,
             ReplayBufferError, CollectionError, StudyError, TargetError)

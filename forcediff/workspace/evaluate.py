@@ -162,8 +162,8 @@ def evaluation_env(user_env: Mapping[str, Any] | None, infos: list[dict]):
         CheckpointError: a stored env names an unregistered target or holds Hydra keys,
             interpolations or non-plain values, naming the checkpoint and key.
     """
-    from forcediff.workspace.checkpoint import CheckpointError
     from forcediff.stored.targets import StoredSpec, TargetError
+    from forcediff.workspace.checkpoint import CheckpointError
 
     if user_env is not None:
         if not isinstance(user_env, Mapping) or "_target_" not in user_env:

@@ -38,7 +38,7 @@ def episode_recorded(job: PolicyJob, index: int, max_steps) -> bool:
 
 def _spec_identity(spec: Any) -> Any:
     """A JSON-comparable description of an env or agent spec (dict, stored block or callable)."""
-    from forcediff.workspace.targets import StoredSpec
+    from forcediff.stored.targets import StoredSpec
 
     if isinstance(spec, StoredSpec):
         return json_safe(dict(spec.block))

@@ -141,7 +141,7 @@ def evaluation_env(user_env: Mapping[str, Any] | None, infos: list[dict]):
 
     ``user_env`` (typed by the user, e.g. ``env=...`` on the command line) is used as given and
     built with Hydra. Otherwise the training task's env stored in the checkpoints (which must
-    agree) is used as a :class:`~forcediff.workspace.targets.StoredSpec`: untrusted, so only
+    agree) is used as a :class:`~forcediff.stored.targets.StoredSpec`: untrusted, so only
     registered targets are built. Without a stored env: the simulator (:data:`DEFAULT_ENV`).
 
     Raises:
@@ -149,8 +149,8 @@ def evaluation_env(user_env: Mapping[str, Any] | None, infos: list[dict]):
         CheckpointError: a stored env names an unregistered target or holds Hydra keys,
             interpolations or non-plain values, naming the checkpoint and key.
     """
+    from forcediff.stored.targets import StoredSpec, TargetError
     from forcediff.workspace.checkpoint import CheckpointError
-    from forcediff.workspace.targets import StoredSpec, TargetError
 
     if user_env is not None:
         if not isinstance(user_env, Mapping) or "_target_" not in user_env:
@@ -184,9 +184,11 @@ def policy_agent(checkpoint: str, device: str = "auto", seed: int = 0, num_infer
     evaluation time: hides modalities on top of the trained mask,
     :func:`forcediff.modalities.combine`).
     """
-    from forcediff.agents import load_policy_agent
+    from forcediff.agents import PolicyAgent
+    from forcediff.workspace.export import load_policy
 
-    agent = load_policy_agent(checkpoint, device=resolve_device(device), seed=seed)
+    dev = resolve_device(device)
+    agent = PolicyAgent(load_policy(checkpoint, device=dev), device=dev, seed=seed)
     policy = agent.policy
     for name, value in (("num_inference_steps", num_inference_steps), ("inference_dtype", inference_dtype),
                         ("n_action_steps", n_action_steps), ("set_eval_modalities", modalities)):
@@ -215,7 +217,7 @@ def policy_agent(checkpoint: str, device: str = "auto", seed: int = 0, num_infer
 
 
 def build_spec(spec, **kwargs):
-    """Build an env or agent from its spec: a callable (a :class:`~forcediff.workspace.targets.StoredSpec`
+    """Build an env or agent from its spec: a callable (a :class:`~forcediff.stored.targets.StoredSpec`
     of a checkpoint's stored env, or a factory) is called, a ``{"_target_": ...}`` block is
     instantiated; ``kwargs`` are passed on (e.g. ``env=`` for an expert)."""
     if callable(spec) and not isinstance(spec, Mapping):

@@ -288,9 +288,10 @@ def test_no_module_imports_the_root_package():
     assert not bad, "\n".join(bad)
 
 
-MODEL_MAY_USE: tuple[str, ...] = ("schema", "tactile", "modalities", "data", "adapters", "stored", "version")
-"""What ``model`` stands on: the data contract, the data room, the interface adapters and the
-stored-file checks (the policy's own export format lives in ``model``)."""
+MODEL_MAY_USE: tuple[str, ...] = ("schema", "tactile", "modalities", "data", "adapters", "stored", "version",
+                                  "atomic")
+"""What ``model`` stands on: the data contract, the data room, the interface adapters, atomic
+file writes and the stored-file checks (the policy's own export format lives in ``model``)."""
 
 
 def test_model_imports_nothing_above_it():

@@ -49,13 +49,13 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
 import torch
 
+from forcediff.atomic import write_bytes_atomic
 from forcediff.stored.integrity import CheckpointError, payload_digest
 from forcediff.stored.limits import StoredConfigError, load_json_bounded
 from forcediff.stored.targets import TARGET_KEY, TargetError, build_stored, resolve_target
@@ -77,20 +77,6 @@ INT8_METHOD = "symmetric int8, one float32 scale per output channel"
 # ----------------------------------------------------------------------------- helpers
 def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temp file in the same folder, fsync, rename."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def target_name(policy: torch.nn.Module) -> str:
@@ -235,8 +221,8 @@ def write_export(path: str | os.PathLike, config: Mapping[str, Any],
     meta = {"format": "pt", "forcediff_format": EXPORT_FORMAT,
             "format_version": str(EXPORT_FORMAT_VERSION),
             "config_sha256": _sha256(config_bytes), "tensors_sha256": payload_digest(state)}
-    _atomic_write(path / WEIGHTS_FILE, st_save(dict(state), metadata=meta))
-    _atomic_write(path / CONFIG_FILE, config_bytes)
+    write_bytes_atomic(path / WEIGHTS_FILE, st_save(dict(state), metadata=meta))
+    write_bytes_atomic(path / CONFIG_FILE, config_bytes)
     return path
 
 

@@ -9,11 +9,11 @@ match (:func:`episode_recorded`)."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any, Mapping
 
 from forcediff.analysis.records import episode_path, json_safe, read_record
+from forcediff.atomic import write_json_atomic
 from forcediff.workspace.eval_job import EvaluationError, PolicyJob
 
 
@@ -142,6 +142,4 @@ def prepare_output(job: PolicyJob, identity: dict, resume: bool) -> None:
                 f"(checkpoint, max_steps) {sorted(wrote)}, not only of {want}; use another out=DIR or "
                 "resume=false")
     out.mkdir(parents=True, exist_ok=True)
-    tmp = run_file.with_name(f".{RUN_FILE}.tmp")
-    tmp.write_text(json.dumps(identity, indent=2) + "\n")
-    os.replace(tmp, run_file)
+    write_json_atomic(run_file, identity)

@@ -1,7 +1,7 @@
-"""experiments/beyond_study.py: arguments, resume (finished training and recorded rows are kept),
-options eval.py rejects, and the report on synthetic records; end to end at smoke scale (slow)."""
+"""The study beyond the paper (forcediff/study/beyond*.py, run by experiments/beyond_study.py):
+arguments, resume (finished training and recorded rows are kept), options eval.py rejects, and
+the report on synthetic records; end to end at smoke scale (slow)."""
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -14,6 +14,8 @@ from test_eval_ablation_study import ENV, fake_run
 from forcediff.analysis.records import summarize, write_record
 from forcediff.analysis.stats import two_proportion_ztest
 from forcediff.analysis.synthetic import synthetic_records
+from forcediff.study import beyond_report
+from forcediff.study.log import Log
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = {"env": ENV, "agent": {"_target_": "forcediff.sim.expert.ScriptedExpert"}}
@@ -21,11 +23,9 @@ TASK = {"env": ENV, "agent": {"_target_": "forcediff.sim.expert.ScriptedExpert"}
 
 @pytest.fixture(scope="module")
 def beyond():
-    spec = importlib.util.spec_from_file_location("beyond_study", ROOT / "experiments" / "beyond_study.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod   # its dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
+    from forcediff.study import beyond
+
+    return beyond
 
 
 def _opts(beyond, tmp_path, *extra):
@@ -179,7 +179,7 @@ def test_report_on_synthetic_records_against_the_study(beyond, tmp_path):
     (opts["out"] / "train" / "dropout" / "summary.json").write_text(json.dumps({"training_wall_s": 100.0}))
     (opts["study_results"] / "training.json").write_text(
         json.dumps({a: {"wall_time_s": 50.0} for a in ("baseline", "wrench", "tactile", "wrench_tactile")}))
-    assert beyond.training_walls(opts) == (100.0, 200.0)
+    assert beyond_report.training_walls(opts) == (100.0, 200.0)
     md = beyond.report(opts).read_text()
     assert "One training took 100 s; the study's four dedicated policies took 200 s" in md
 
@@ -190,13 +190,13 @@ def test_handoff_table_puts_each_handoff_row_beside_its_study_row(beyond):
     guard = dict(row, chunks=99)
     study_row = {"chunks": 4, "boundary_jump_mm": 12.5, "within_jump_mm": None, "max_jump_mm": 43.6,
                  "failed_reactions": 41}
-    lines = beyond.handoff_table({"baseline+guard": guard, "wrench_tactile+blend": row},
+    lines = beyond_report.handoff_table({"baseline+guard": guard, "wrench_tactile+blend": row},
                                  {"wrench_tactile": study_row, "baseline": guard})
     assert lines[2:4] == ["| `wrench_tactile` (study) | 4 | 12.5 | – | 43.6 | 41 |",
                           "| `wrench_tactile+blend` | 10 | 6.1 | 7.0 | 28.0 | 3 |"]
     assert sum(line.startswith("| `") for line in lines) == 2  # a guard row is no hand-off
-    assert beyond.handoff_table({"baseline+guard": guard}, {"baseline": guard}) == []
-    assert beyond.shown_path(beyond.ROOT / "results" / "desk") == "results/desk"
+    assert beyond_report.handoff_table({"baseline+guard": guard}, {"baseline": guard}) == []
+    assert beyond_report.shown_path(beyond.ROOT / "results" / "desk") == "results/desk"
 
 
 @pytest.mark.slow
@@ -305,7 +305,7 @@ def test_archive_carries_rows_to_a_fresh_machine(beyond, tmp_path, monkeypatch):
     _record(beyond, opts, "dropout:tactile")
     _record(beyond, opts, "baseline+guard")
     _record(beyond, opts, "wrench_tactile+guard", n=2)  # one scene missing
-    log = beyond.study.Log(opts["out"])
+    log = Log(opts["out"])
     log.commands.append("# beyond: a call")
     assert beyond.save_archive(opts, 8, log) > 0
     arch = opts["results"] / "archive"

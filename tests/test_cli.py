@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 
 from forcediff.cli import CONF_DIR, USER_ERROR_EXIT, exit_on_user_error, one_line
-from forcediff.cli.study import study_argv
 from forcediff.cli.train import evaluation_command, run_dir_overrides, shown, update_latest
+from forcediff.study.cli import study_argv
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,7 +64,7 @@ def test_train_user_errors_are_one_line(tmp_path):
 
 @pytest.mark.slow
 def test_study_and_convert_user_errors_are_one_line(tmp_path):
-    r = _run(["-c", "from forcediff.cli.study import main; main()", "only=bogus"], tmp_path)
+    r = _run(["-c", "from forcediff.study.cli import main; main()", "only=bogus"], tmp_path)
     assert r.returncode != 0 and "Traceback" not in r.stderr
     assert len([s for s in r.stderr.splitlines() if s.strip()]) == 1, r.stderr
     _one_line_error(_run(["-m", "forcediff.data.convert", "to-lerobot", str(tmp_path / "none.zarr"),
@@ -163,5 +163,5 @@ def test_packaged_conf_is_the_checkouts():
     """forcediff/conf (what a wheel carries) is the top-level conf/ of the checkout."""
     assert CONF_DIR.resolve() == (ROOT / "conf").resolve()
     root = Path(__file__).resolve().parents[1] / "forcediff" / "cli" / "study_root"
-    for name in ("conf", "train.py", "experiments/ablation_study.py"):
+    for name in ("train.py", "eval.py"):
         assert (root / name).resolve() == (ROOT / name).resolve(), name

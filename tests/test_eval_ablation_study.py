@@ -1,11 +1,11 @@
-"""experiments/ablation_study.py: arguments, stage selection and per-stage resume on constructed
-working folders (real checkpoint files, real records on disk; nothing is trained or rolled out
-here: the full study needs hours, docs/study.md), and the results folder built from
-synthetic records."""
+"""The ablation study (forcediff/study/, run by experiments/ablation_study.py): arguments,
+stage selection and per-stage resume on constructed working folders (real checkpoint files,
+real records on disk; nothing is trained or rolled out here: the full study needs hours,
+docs/study.md), and the results folder built from synthetic records."""
 
 import csv
-import importlib.util
 import json
+import types
 from pathlib import Path
 
 import numpy as np
@@ -17,16 +17,9 @@ from forcediff.analysis.records import summarize, write_record
 from forcediff.analysis.study_report import StudyResults, success_times, write_study_report
 from forcediff.analysis.synthetic import synthetic_records
 from forcediff.data.synthetic import make_synthetic_buffer
+from forcediff.study.resume import TrainStatus, curve_epochs, next_stop, train_command, train_status
+from forcediff.study.selection import Selection, StudyError
 from forcediff.workspace.checkpoint import save_checkpoint
-from forcediff.workspace.study import (
-    Selection,
-    StudyError,
-    TrainStatus,
-    curve_epochs,
-    next_stop,
-    train_command,
-    train_status,
-)
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True, "n_obstacles": [16, 20]}
@@ -47,12 +40,16 @@ SUMMARY_FIELDS = (
 
 @pytest.fixture(scope="module")
 def study():
-    spec = importlib.util.spec_from_file_location(
-        "ablation_study", ROOT / "experiments" / "ablation_study.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    """The study's functions under the names these tests call (forcediff.study's modules)."""
+    from forcediff.study import archive, evaluation, log, plan, report, training
+
+    return types.SimpleNamespace(
+        ABLATIONS=plan.ABLATIONS, parse_args=plan.parse_args, run_dir=plan.run_dir,
+        curve_dir=plan.curve_dir, study_config=plan.study_config, Log=log.Log,
+        train_policy=training.train_policy, curve_overrides=training.curve_overrides,
+        evaluate_all=evaluation.evaluate_all, evaluation_jobs=evaluation.evaluation_jobs,
+        shipped_policy=evaluation.shipped_policy, restore_archive=archive.restore_archive,
+        save_archive=archive.save_archive, curve_rows=report.curve_rows, run_wall_s=report.run_wall_s)
 
 
 def fake_run(
@@ -149,7 +146,7 @@ def test_training_wall_counts_only_the_stages_of_the_current_run(tmp_path):
     import calendar
     import time
 
-    from forcediff.workspace.study import run_started_s, training_wall_s
+    from forcediff.study.resume import run_started_s, training_wall_s
 
     stages = [{"stage": "train:wrench_tactile", "wall_s": 4925.2, "when": "2026-12-18 18:15"},
               {"stage": "train:baseline", "wall_s": 1058.1, "when": "2026-12-18 19:08"},
@@ -168,7 +165,7 @@ def test_training_wall_counts_only_the_stages_of_the_current_run(tmp_path):
 def test_a_runs_wall_is_what_train_recorded_else_never_less_than_its_logged_epochs(study, tmp_path):
     """A run trained in pieces whose first piece was killed (its stage never recorded): its
     train.log still times those epochs, and the report's wall counts them."""
-    from forcediff.workspace.study import logged_epoch_seconds
+    from forcediff.study.resume import logged_epoch_seconds
 
     assert logged_epoch_seconds(tmp_path) is None
     head = "[forcediff.train][INFO] - "
@@ -407,7 +404,7 @@ def _archived_study(study, tmp_path):
 
 
 def test_archive_keeps_records_and_finished_runs_but_no_checkpoints(study, tmp_path):
-    from forcediff.workspace import study_archive
+    from forcediff.study import archive as study_archive
 
     opts, _ = _archived_study(study, tmp_path)
     arc = tmp_path / "res" / "archive"

@@ -44,11 +44,10 @@ def user_error_types() -> tuple[type[BaseException], ...]:
     from forcediff.workspace.checkpoint import CheckpointError
     from forcediff.workspace.config import ConfigError, MissingPathError
     from forcediff.workspace.evaluate import EvaluationError
-    from forcediff.workspace.study import StudyError
     from forcediff.workspace.targets import TargetError
 
     return (ConfigError, MissingPathError, CheckpointError, EvaluationError, SchemaError,
-            ReplayBufferError, CollectionError, StudyError, TargetError)
+            ReplayBufferError, CollectionError, TargetError)
 
 
 def one_line(err: BaseException) -> str:

@@ -17,7 +17,7 @@ and is mirrored into ``RESULTS/archive/`` with the same relative paths as in ``O
 :func:`save` copies them from ``OUT`` after each stage (an episode record is final once it is
 written, so a half-done evaluation keeps its episodes); :func:`restore` copies back what
 ``OUT`` lacks at the start of a study call. A restored run has its ``summary.json`` but no
-``latest.pt``: :func:`forcediff.workspace.study.train_status` calls it ``archived``, the study
+``latest.pt``: :func:`forcediff.study.resume.train_status` calls it ``archived``, the study
 skips its training and, when all its scenes are recorded, its evaluation. An archived run
 whose training settings differ from the study's is refused (:func:`check_archived_config`), so
 results of another configuration never mix into a report.
@@ -29,6 +29,10 @@ import filecmp
 import shutil
 from pathlib import Path
 from typing import Iterator
+
+from forcediff.study.plan import ABLATIONS, run_dir
+from forcediff.study.resume import train_status
+from forcediff.study.selection import StudyError
 
 ARCHIVE_DIR = "archive"
 RUN_FILES: tuple[str, ...] = ("summary.json", "config.yaml", "eval_during_training.csv")
@@ -147,8 +151,6 @@ def check_archived_config(run_dir: Path, current: dict, results: Path) -> None:
     resolved training config), naming the keys and what to remove to retrain it."""
     from omegaconf import OmegaConf
 
-    from forcediff.workspace.study import StudyError
-
     archived = OmegaConf.to_container(OmegaConf.load(Path(run_dir) / "config.yaml"), resolve=True)
     diff = settings_differences(archived, current)
     if diff:
@@ -158,3 +160,21 @@ def check_archived_config(run_dir: Path, current: dict, results: Path) -> None:
             f"settings than this study's: {', '.join(diff)}. Its results cannot join this report; remove "
             f"{archive_dir(results) / 'train' / name}, {archive_dir(results) / 'eval' / name} and "
             f"{Path(run_dir)} to train it again")
+
+
+# ----------------------------------------------------------------------------- the study's calls
+def restore_archive(opts: dict) -> int:
+    """Copy the archive of earlier sessions (``RESULTS/archive``) into ``OUT`` where it lacks it."""
+    if Path(opts["results"]).resolve() == Path(opts["out"]).resolve():
+        return 0
+    return restore(opts["out"], opts["results"])
+
+
+def save_archive(opts: dict, num_epochs: int, log) -> None:
+    """Mirror what is final in ``OUT`` (records, finished runs' summaries, influence, the log)
+    into ``RESULTS/archive``, so that another machine goes on from it."""
+    if Path(opts["results"]).resolve() == Path(opts["out"]).resolve():
+        return
+    log.save()
+    finished = [a for a in ABLATIONS if train_status(run_dir(opts, a), num_epochs).done]
+    save(opts["out"], opts["results"], finished)

@@ -1,6 +1,6 @@
-"""Resume logic of the ablation study (``experiments/ablation_study.py``): what is finished,
-what is half done and the command line that continues it. Pure functions of the files on
-disk, so a killed study picks up where it stopped, in this session or the next.
+"""Resume logic of the studies (:mod:`forcediff.study.ablation`, :mod:`forcediff.study.beyond`):
+what is finished, what is half done and the command line that continues it. Pure functions of
+the files on disk, so a killed study picks up where it stopped, in this session or the next.
 
 Working folder layout (``OUT`` = ``outputs/ablation_<scale>``)::
 
@@ -18,58 +18,11 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from forcediff.study.selection import StudyError
 from forcediff.workspace.train import CHECKPOINT_DIR, LATEST, SUMMARY
 
-STAGES: tuple[str, ...] = ("collect", "train", "evaluate", "influence", "report")
-"""The study's stages in order; ``train`` includes the learning curve's evaluations."""
 TRAIN_DIR, CURVE_DIR, EVAL_DIR = "train", "curve", "eval"
-
-
-class StudyError(RuntimeError):
-    """The study cannot go on (bad option, stale or inconsistent working folder)."""
-
-
-# ----------------------------------------------------------------------------- stage selection
-@dataclass(frozen=True)
-class Selection:
-    """Which stages (and which policies within a stage) this call runs.
-
-    ``only``: {stage: None (every policy) or a set of names}; empty = every stage.
-    ``stop_after``: the last stage to run (None = through ``report``).
-    """
-
-    only: dict
-    stop_after: str | None = None
-
-    @classmethod
-    def parse(cls, only: str | None, stop_after: str | None) -> "Selection":
-        """``only="train:wrench_tactile,evaluate"`` -> train of that policy, then every evaluation."""
-        sel: dict = {}
-        for part in [p.strip() for p in (only or "").split(",") if p.strip()]:
-            stage, _, name = part.partition(":")
-            if stage not in STAGES:
-                raise StudyError(f"only={only!r}: unknown stage {stage!r}; stages: {list(STAGES)}")
-            if name:
-                if sel.get(stage, set()) is not None:
-                    sel.setdefault(stage, set()).add(name)
-            else:
-                sel[stage] = None
-        if stop_after is not None and stop_after not in STAGES:
-            raise StudyError(f"stop_after={stop_after!r}: choose one of {list(STAGES)}")
-        return cls(sel, stop_after)
-
-    def stage(self, stage: str) -> bool:
-        """Whether ``stage`` runs in this call."""
-        if self.stop_after is not None and STAGES.index(stage) > STAGES.index(self.stop_after):
-            return False
-        return not self.only or stage in self.only
-
-    def wants(self, stage: str, name: str) -> bool:
-        """Whether ``stage`` runs for policy (or ``expert``) ``name``."""
-        if not self.stage(stage):
-            return False
-        names = self.only.get(stage) if self.only else None
-        return names is None or name in names
+"""Folders of the working folder ``OUT`` (see the layout above)."""
 
 
 # ----------------------------------------------------------------------------- training
@@ -79,7 +32,7 @@ class TrainStatus:
     after ``epoch`` < ``num_epochs`` epochs, or the final one without its ``summary.json``),
     ``done``, or ``archived``: finished in an earlier session, restored from the results'
     archive with its ``summary.json`` but without checkpoints
-    (:mod:`forcediff.workspace.study_archive`). ``global_step`` is the checkpoint's optimiser
+    (:mod:`forcediff.study.archive`). ``global_step`` is the checkpoint's optimiser
     step (the summary's for an archived run)."""
 
     state: str

@@ -1,1 +1,0 @@
-../../../../experiments/ablation_study.py

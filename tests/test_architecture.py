@@ -22,6 +22,7 @@ FORBIDDEN: dict[str, tuple[str, ...]] = {
     "rollout": ("sim", "hardware", "workspace", "sessions"),
     "workspace": ("hardware", "sessions"),
     "dagger": ("hardware", "sessions"),
+    "study": ("hardware", "sessions"),
     "operator": ("sim", "hardware", "workspace", "sessions"),
     "pretrain": ("hardware", "workspace", "sessions"),
 }
@@ -205,3 +206,71 @@ def test_no_long_function_without_a_reason():
             if n > MAX_FUNCTION_LINES and "Long:" not in doc:
                 long.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno} {node.name} ({n} lines)")
     assert not long, "\n".join(long)
+
+
+EXPERIMENTS = PACKAGE.parent / "experiments"
+
+
+def experiments_imports(path: Path, modules: dict[str, Path]) -> list[tuple[str, int]]:
+    """(name, line) of every import in ``path`` of a module of ``experiments/`` (by its file
+    name, as a script's own folder on ``sys.path`` would find it, or as ``experiments.x``),
+    lazy ones and ``importlib.import_module("x")`` included, in line order."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            names = [node.module or ""] if not node.level else [f".{node.module or ''}"]
+        elif (isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None))
+              == "import_module" and node.args and isinstance(node.args[0], ast.Constant)):
+            names = [str(node.args[0].value)]
+        else:
+            continue
+        for name in names:
+            top = name.lstrip(".").split(".")[0]
+            if top == "experiments" or top in modules or name.startswith("."):
+                out.append((name, node.lineno))
+    return sorted(out, key=lambda x: x[1])
+
+
+def experiments_violations(root: Path) -> list[str]:
+    """``file:line imports name`` for every import in ``root`` (an ``experiments/`` tree) of
+    another of its modules, except a private helper (``_name.py``) of the importer's own folder."""
+    files = sorted(root.rglob("*.py"))
+    modules = {p.stem: p for p in files}
+    assert len(modules) == len(files), "two experiments modules share a file name"
+    bad = []
+    for path in files:
+        for name, line in experiments_imports(path, modules):
+            target = modules.get(name.lstrip(".").split(".")[0])
+            private = target is not None and target.stem.startswith("_") and target.parent == path.parent
+            if not private:
+                bad.append(f"{path.relative_to(root.parent)}:{line} imports {name}")
+    return bad
+
+
+def test_no_experiments_module_imports_another():
+    """``experiments/`` holds thin entry scripts, benchmarks and reliability cases, each standing
+    on the library alone: none imports another module of ``experiments/``, apart from its own
+    folder's private helpers (``_name.py``: the reliability cases' shared fixtures, the
+    benchmarks' shared inputs)."""
+    assert {"ablation_study.py", "beyond_study.py"} <= {p.name for p in EXPERIMENTS.glob("*.py")}
+    bad = experiments_violations(EXPERIMENTS)
+    assert not bad, "\n".join(bad)
+
+
+def test_experiments_rule_sees_sibling_package_and_foreign_private_imports(tmp_path):
+    """The rule flags a script importing a sibling (as beyond_study once imported
+    ablation_study), lazily, through ``experiments.``, through importlib, and another folder's
+    private helper; a folder's own private helper passes."""
+    root = tmp_path / "experiments"
+    for f in ("one.py", "a/_shared.py", "a/case.py", "b/two.py"):
+        (root / f).parent.mkdir(parents=True, exist_ok=True)
+        (root / f).write_text("")
+    (root / "a" / "case.py").write_text("import os\nfrom _shared import x\n")
+    (root / "b" / "two.py").write_text("import one\ndef f():\n    from experiments import one\n"
+                                        "    import importlib\n    importlib.import_module('one')\n"
+                                        "from _shared import x\n")
+    assert experiments_violations(root) == [
+        "experiments/b/two.py:1 imports one", "experiments/b/two.py:3 imports experiments",
+        "experiments/b/two.py:5 imports one", "experiments/b/two.py:6 imports _shared"]

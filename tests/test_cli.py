@@ -162,6 +162,6 @@ def test_study_results_default_when_installed():
 def test_packaged_conf_is_the_checkouts():
     """forcediff/conf (what a wheel carries) is the top-level conf/ of the checkout."""
     assert CONF_DIR.resolve() == (ROOT / "conf").resolve()
-    root = Path(__file__).resolve().parents[1] / "forcediff" / "cli" / "study_root"
+    root = Path(__file__).resolve().parents[1] / "forcediff" / "study" / "run_root"
     for name in ("train.py", "eval.py"):
         assert (root / name).resolve() == (ROOT / name).resolve(), name

@@ -22,25 +22,9 @@ import time
 
 import numpy as np
 import torch
+from _synthetic import camera_buffer  # this folder's shared synthetic buffer
 
 from forcediff.data.dataset import SequenceDataset, StreamingLoader
-from forcediff.data.replay_buffer import ReplayBuffer
-from forcediff.data.synthetic import synthetic_episode
-from forcediff.schema import ALL_FIELDS
-
-
-def build(path, n_episodes: int, steps: int) -> ReplayBuffer:
-    buf = ReplayBuffer.create(path)
-    rng = np.random.default_rng(0)
-    others = [k for k in ALL_FIELDS if k != "camera"]
-    for i in range(n_episodes):
-        ep = synthetic_episode(steps, seed=i, keys=others)
-        base = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8).repeat(8, 0).repeat(8, 1)
-        shift = np.arange(steps) % 128
-        cols = (np.arange(128)[None, :] + shift[:, None]) % 128
-        ep["camera"] = base[:, cols].transpose(1, 0, 2, 3).copy()  # (T, 128, 128, 3)
-        buf.add_episode(ep, {"seed": i, "source": "synthetic"})
-    return buf
 
 
 def rate(fn, n_batches: int, batch: int) -> tuple[float, float]:
@@ -66,7 +50,7 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "bench.zarr")
         t = time.perf_counter()
-        build(path, args.episodes, args.steps).close()
+        camera_buffer(path, args.episodes, args.steps).close()
         t_build = time.perf_counter() - t
         t = time.perf_counter()
         ds = SequenceDataset(path)

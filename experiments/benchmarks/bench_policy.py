@@ -45,8 +45,9 @@ import sys
 import time
 
 import torch
+from _synthetic import CAMERA, HORIZON, N_OBS, forcediff_batch, raw_obs  # this folder's shared inputs
 
-CAMERA, STATE_DIM, ACTION_DIM, N_OBS, HORIZON = 128, 14, 8, 2, 16
+STATE_DIM, ACTION_DIM = 14, 8
 CROP = (116, 116)
 DOWN_DIMS = [512, 1024, 2048]
 FD_DTYPES = ("bfloat16", "int8", "float32")
@@ -134,23 +135,6 @@ def lerobot_sizes(policy, batch) -> dict:
 
 
 # ------------------------------------------------------------------------------ forcediff side
-def raw_obs(b: int, t: int) -> dict:
-    """Random raw schema observations (B, t, ...)."""
-    return {"camera": torch.randint(0, 256, (b, t, CAMERA, CAMERA, 3), dtype=torch.uint8),
-            "tactile": torch.randn(b, t, 2, 49, 3),
-            "wrench": torch.randn(b, t, 6) * 5,
-            "tcp_pose": torch.cat([torch.rand(b, t, 3) * 0.3, torch.zeros(b, t, 2),
-                                   torch.full((b, t, 1), 0.1), torch.ones(b, t, 1)], dim=-1),
-            "pressure": -40 * torch.rand(b, t, 1)}
-
-
-def forcediff_batch(b: int) -> dict:
-    batch = raw_obs(b, N_OBS)
-    batch["action"] = torch.cat([torch.rand(b, HORIZON, 3) * 0.3, torch.zeros(b, HORIZON, 2),
-                                 torch.full((b, HORIZON, 2), 0.7071), torch.zeros(b, HORIZON, 1)], dim=-1)
-    return batch
-
-
 def build_forcediff(full: bool):
     from forcediff.data.normalizer import Normalizer
     from forcediff.data.synthetic import synthetic_episode

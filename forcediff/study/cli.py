@@ -3,7 +3,7 @@
 ``conf/study/ablation.yaml``, listed by ``forcediff-study --help``); :func:`run_beyond` is
 ``python experiments/beyond_study.py`` (``conf/study/beyond.yaml``).
 
-Installed, the study's ``train.py`` and ``eval.py`` calls run in ``forcediff/cli/study_root/``
+Installed, the study's ``train.py`` and ``eval.py`` calls run in ``forcediff/study/run_root/``
 (copies of the checkout's; links to them in a source tree), and the default results folder of
 ``scale=desk`` is ``results/desk`` below the current directory (in a checkout: below the
 checkout).
@@ -14,10 +14,10 @@ from __future__ import annotations
 import sys
 
 from forcediff.cli import exit_on_user_error
-from forcediff.study.plan import STUDY_ROOT
+from forcediff.study.plan import PACKAGED_ROOT
 
-INSTALLED = not (STUDY_ROOT / "train.py").is_symlink()
-"""Whether this forcediff is an installed wheel (its study_root holds copies, not links)."""
+INSTALLED = not (PACKAGED_ROOT / "train.py").is_symlink()
+"""Whether this forcediff is an installed wheel (its run_root holds copies, not links)."""
 
 
 def study_argv(argv: list[str], installed: bool) -> list[str]:

@@ -18,11 +18,12 @@ from forcediff.study.selection import Selection, StudyError
 
 CHECKOUT = Path(__file__).resolve().parents[2]
 """The folder above the package: a source checkout's root, or site-packages when installed."""
-STUDY_ROOT = Path(__file__).resolve().parents[1] / "cli" / "study_root"
-"""What an installed study runs its ``train.py`` / ``eval.py`` calls in (copies of the checkout's)."""
-ROOT = CHECKOUT if (CHECKOUT / "train.py").is_file() else STUDY_ROOT
+PACKAGED_ROOT = Path(__file__).resolve().parent / "run_root"
+"""``forcediff/study/run_root/``: ``train.py`` and ``eval.py`` for an installed study to run
+(links to the checkout's in a source tree, copies in a wheel)."""
+ROOT = CHECKOUT if (CHECKOUT / "train.py").is_file() else PACKAGED_ROOT
 """Where the study runs ``python train.py`` and ``python eval.py`` (and, in a checkout, where
-``results/`` lies): the checkout, else :data:`STUDY_ROOT`."""
+``results/`` lies): the checkout, else :data:`PACKAGED_ROOT`."""
 ABLATIONS = POLICIES
 CURVE_POLICY = "wrench_tactile"
 SHIPPED_POLICY = CURVE_POLICY

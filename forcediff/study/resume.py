@@ -19,7 +19,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from forcediff.study.selection import StudyError
-from forcediff.workspace.train import CHECKPOINT_DIR, LATEST, SUMMARY
 
 TRAIN_DIR, CURVE_DIR, EVAL_DIR = "train", "curve", "eval"
 """Folders of the working folder ``OUT`` (see the layout above)."""
@@ -69,6 +68,8 @@ def checkpoint_progress(path: Path) -> dict:
 
 def train_status(run_dir: Path, num_epochs: int) -> TrainStatus:
     """Where the run in ``run_dir`` stands, from its ``checkpoints/latest.pt`` and ``summary.json``."""
+    from forcediff.workspace.train import CHECKPOINT_DIR, LATEST, SUMMARY  # (torch: imported when used)
+
     latest = Path(run_dir) / CHECKPOINT_DIR / LATEST
     summary = Path(run_dir) / SUMMARY
     if not latest.is_file():
@@ -145,6 +146,8 @@ def run_facts(run_dir: Path, status: TrainStatus) -> dict:
         "global_step": status.global_step,
         "run_dir": str(run_dir),
     }
+    from forcediff.workspace.train import SUMMARY
+
     summary = Path(run_dir) / SUMMARY
     if summary.is_file():
         s = json.loads(summary.read_text())

@@ -1,4 +1,3 @@
-# @package _global_
 # The evaluation side of each training scale (conf/scale/<name>.yaml sets the demos and the
 # training budget). A study key left at ??? in ablation.yaml / beyond.yaml takes its value here.
 scales:

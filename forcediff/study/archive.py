@@ -50,6 +50,7 @@ match."""
 
 
 def archive_dir(results: Path) -> Path:
+    """``RESULTS/archive``."""
     return Path(results) / ARCHIVE_DIR
 
 

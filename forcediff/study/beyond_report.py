@@ -197,6 +197,8 @@ def handoff_table(summaries: dict, reference: dict) -> list[str]:
 
 def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str],
                     reference: dict | None = None, kept: list[str] | None = None) -> str:
+    """``report.md``: the table of every row against its study row, then the dropout, guard and
+    hand-off sections, the rows kept from an earlier call and those not evaluated yet."""
     s = scenes(opts)
     lines = [
         f"# Beyond the paper ({opts['scale']} scale)",

@@ -119,6 +119,8 @@ def evaluation_jobs(opts: dict, task: dict, num_epochs: int, eval_o: list[str]):
 
 
 def evaluate_all(opts: dict, task: dict, num_epochs: int, log: Log, eval_o: list[str]) -> None:
+    """Evaluate every selected job (:func:`evaluation_jobs`) on the scenes it lacks, in one
+    call of the evaluation driver (``resume=True``: recorded episodes are kept)."""
     from forcediff.workspace.evaluate import evaluate, recorded_scenes
 
     jobs = evaluation_jobs(opts, task, num_epochs, eval_o)

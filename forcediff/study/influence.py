@@ -61,6 +61,7 @@ def influence(opts: dict, dataset: Path, num_epochs: int, log: Log) -> None:
 
 
 def read_influence(opts: dict) -> dict:
+    """{policy: InfluenceReport} of the cached influence of every policy that has one."""
     from forcediff.analysis.influence import InfluenceReport
 
     out = {}

@@ -33,6 +33,7 @@ from forcediff.study.training import training_evaluation
 
 
 def versions() -> dict:
+    """The software and machine of this call (forcediff, its git commit, torch, MuJoCo, ...)."""
     import mujoco
     import numpy
     import torch
@@ -118,6 +119,8 @@ def run_wall_s(facts: dict, stages_s: float) -> float:
 
 
 def report(opts: dict, cfg, dataset: Path, num_epochs: int, log: Log, argv: list[str]) -> Path:
+    """Write ``RESULTS/`` from the records, runs, curve, demonstrations, influence and log
+    found so far (:func:`forcediff.analysis.study_report.write_study_report`)."""
     from forcediff.analysis.records import read_records
     from forcediff.analysis.study_report import StudyResults, write_study_report
 

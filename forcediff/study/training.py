@@ -25,6 +25,9 @@ from forcediff.study.selection import StudyError
 
 
 def collect(opts: dict, task: dict, log: Log) -> Path:
+    """The demonstrations' buffer: ``dataset=`` as given (it must exist), else the task's
+    ``dataset_path``, collected (or topped up) with the task's expert and env when it holds
+    fewer than ``task.n_demos + task.n_val_demos`` episodes."""
     from forcediff.collect import ensure_dataset
     from forcediff.workspace.train import dataset_ready
 

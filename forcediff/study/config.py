@@ -167,9 +167,8 @@ def composition_error(err: BaseException, config_name: str) -> str:
     key = getattr(cause, "full_key", None)
     text = str(err).splitlines()[0] if str(err) else type(err).__name__
     if key and type(cause).__name__ in ("ConfigAttributeError", "ConfigKeyError"):
-        known = sorted(k for k in AblationStudyConfig.__dataclass_fields__ if k != "scales")
-        if config_name == BEYOND_CONFIG:
-            known = sorted(k for k in BeyondStudyConfig.__dataclass_fields__ if k != "scales")
+        schema = BeyondStudyConfig if config_name == BEYOND_CONFIG else AblationStudyConfig
+        known = sorted(k for k in schema.__dataclass_fields__ if k != "scales")
         return (f"unknown key {key!r} (conf/study/{config_name}.yaml); known: {known}, "
                 "train.<key>, eval.<key>")
     if key and type(cause).__name__ == "ValidationError":

@@ -54,7 +54,7 @@ HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
-from bench_policy import forcediff_batch  # noqa: E402  (random raw schema batch, same shapes)
+from _synthetic import forcediff_batch  # noqa: E402  (random raw schema batch, bench_policy's shapes)
 
 CONFIGS = {
     "pinned": {"down_dims": [32, 64, 128], "crop_size": [116, 116]},
@@ -233,7 +233,7 @@ def floor(captured: Captured, bf16: bool) -> tuple[float, int, list[dict]]:
 
 def data_batch_ms(batch: int) -> float:
     """Milliseconds for one batch of the batched in-RAM loader (small synthetic buffer)."""
-    from bench_data import build as build_buffer
+    from _synthetic import camera_buffer as build_buffer
 
     from forcediff.data.dataset import SequenceDataset
 

@@ -45,10 +45,9 @@ def user_error_types() -> tuple[type[BaseException], ...]:
     from forcediff.workspace.checkpoint import CheckpointError
     from forcediff.workspace.config import ConfigError, MissingPathError
     from forcediff.workspace.evaluate import EvaluationError
-    from forcediff.workspace.study import StudyError
 
     return (ConfigError, MissingPathError, CheckpointError, EvaluationError, SchemaError,
-            ReplayBufferError, CollectionError, StudyError, TargetError)
+            ReplayBufferError, CollectionError, TargetError)
 
 
 def one_line(err: BaseException) -> str:

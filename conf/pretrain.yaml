@@ -24,6 +24,7 @@ camera:
   scenes_per_chunk: 25
   camera_resize: [64, 64]         # the policy's input geometry (policy.camera_resize, policy.crop_size)
   crop_size: [58, 58]
+  random_crop: false              # centre crops: a random one shifts the view the offset labels are in
   steps: 2000
   batch_size: 64
   lr: 1.0e-3

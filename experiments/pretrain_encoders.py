@@ -6,7 +6,12 @@ job forcediff/pretrain/job.py. Rerunning it resumes (data chunks and training st
 under ``work_dir``).
 """
 
-from forcediff.pretrain.job import main
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's forcediff
+
+from forcediff.pretrain.job import main  # noqa: E402
 
 if __name__ == "__main__":
     main()

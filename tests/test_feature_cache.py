@@ -55,9 +55,11 @@ def test_cache_is_built_once_then_read_and_holds_each_frames_features(buffer):
     buf = ReplayBuffer.open(buffer)
     extra, replaced = cached_inputs(p, buf, buffer, progress=False)
     assert replaced == ["camera", "tactile"] and (cache_dir(buffer) / "camera.npz").is_file()
-    assert extra[CAMERA_FEATURE].shape == (buf.n_steps, 1, 512) and extra[TACTILE_FEATURE].shape == (buf.n_steps, 512)
+    assert extra[CAMERA_FEATURE].shape == (buf.n_steps, 1, 512)
+    assert extra[TACTILE_FEATURE].shape == (buf.n_steps, 512)
     frames = buf.zarr_array("camera")[5:7]
-    np.testing.assert_allclose(extra[CAMERA_FEATURE][5:7], encode_frames(p, "camera", frames), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(extra[CAMERA_FEATURE][5:7], encode_frames(p, "camera", frames),
+                               rtol=1e-5, atol=1e-6)
     with torch.no_grad():   # independently: /255, area resize, centre crop, the policy's encoder
         x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0
         x = torch.nn.functional.interpolate(x, size=(64, 64), mode="area")
@@ -99,7 +101,8 @@ def _batches(buffer, policy, idx):
 @pytest.mark.parametrize("setting", ["k1", "k3_dropout", "tactile_hidden"])
 def test_cached_features_give_the_loss_of_running_the_frozen_encoders(buffer, setting):
     mods = {"wrench": True, "tactile": setting != "tactile_hidden"}
-    p = _policy(mods, freeze_camera=True, freeze_tactile=True, frozen_crops=3 if setting == "k3_dropout" else 1)
+    p = _policy(mods, freeze_camera=True, freeze_tactile=True,
+                frozen_crops=3 if setting == "k3_dropout" else 1)
     dropout = {"wrench": 0.0, "tactile": 0.5} if setting == "k3_dropout" else None
     live, cached = _batches(buffer, p, np.arange(0, 13, 2))
     p.train()

@@ -70,6 +70,22 @@ def test_rerun_resumes_from_the_kept_chunks_and_state(encoders):
     assert again["camera"]["digest"] == infos["camera"]["digest"]   # nothing retrained or redrawn
 
 
+def test_a_chunk_of_another_label_version_is_generated_again(tmp_path):
+    """A tactile chunk written before the labels changed (no version: 1) is not reused."""
+    from forcediff.pretrain.job import CHUNK_VERSIONS, _chunk_scenes, chunk_version, load_chunks
+
+    c = _compose(TINY + [f"out_dir={tmp_path}"])
+    (path,) = _chunk_scenes("tactile", "train", c, tmp_path, 100000, 1, False)
+    assert chunk_version(path) == CHUNK_VERSIONS["tactile"] == 2
+    x, labels = load_chunks([path])
+    np.savez_compressed(path, x=x[:1], label_side=labels["side"][:1])   # an old-format chunk
+    assert chunk_version(path) == 1
+    _chunk_scenes("tactile", "train", c, tmp_path, 100000, 1, False)
+    x2, labels2 = load_chunks([path])
+    assert chunk_version(path) == 2 and len(x2) == len(x) and "peak" in labels2
+    np.testing.assert_array_equal(x2, x)                                # the same draws again
+
+
 def test_sim_pretrained_policy_starts_from_the_files_and_records_their_digests(encoders):
     out, infos = encoders
     p = _policy(camera_pretrained="sim", camera_pretrained_path=str(out / "camera.safetensors"),
@@ -211,6 +227,7 @@ def test_side_labels_from_taxel_forces():
     f[1, 0, AXIS_Z] = -0.2                              # right: below the contact threshold
     lab = side_labels(f)
     assert lab["side"] == 1
+    np.testing.assert_allclose(lab["peak"], [2.0, 0.2])
     np.testing.assert_allclose(lab["normal"], [4.0, 0.2])
     np.testing.assert_allclose(lab["shear"], [[0.5, -0.25], [0.0, 0.0]])
     np.testing.assert_allclose(lab["location"][0], [2.0, 1.0])
@@ -223,6 +240,39 @@ def test_side_labels_from_taxel_forces():
     wedged["normal"] = np.array([60.0, 1.0])
     both = {k: np.stack([side_labels(f)[k], wedged[k]]) for k in wedged}
     assert plausible(both).tolist() == [True, False]
+
+
+def test_contact_side_label_is_readable_from_the_encoders_input():
+    """Pushes in real scenes with the measurement noise on: a plain peak-pixel rule on the image
+    the encoder is given agrees with the side label (the label is identifiable from the input,
+    left and right blocks where the label has them); a label on a side's total normal force at
+    0.3 N, which the noise of 49 summed taxels (σ ≈ 1.05 N) hides, does not."""
+    from forcediff.pretrain.tactile_episodes import image_side_rule, plausible, tactile_scene
+    from forcediff.pretrain.training import side_scores, tactile_inputs
+    from forcediff.sim.env import CabinetEnv
+    from forcediff.task import train_seed
+
+    env = CabinetEnv(camera=False, n_obstacles=(16, 20), physics={"kp_lin": 1000.0, "damping_lin": 87.0})
+    forces, sides, normals = [], [], []
+    try:
+        for i in range(3):
+            x, lab = tactile_scene(env, train_seed(300000 + i), 12, np.random.default_rng(i))
+            ok = plausible(lab)
+            forces.append(x[ok])
+            sides.append(lab["side"][ok])
+            normals.append(lab["normal"][ok])
+    finally:
+        env.close()
+    side, normal = np.concatenate(sides), np.concatenate(normals)
+    assert len(side) > 200 and (side == 1).sum() >= 5 and (side == 2).sum() >= 5
+    rule = image_side_rule(tactile_inputs(np.concatenate(forces)).numpy())
+    scores = side_scores(rule, side)
+    assert scores["accuracy"] >= 0.95 and scores["balanced_accuracy"] >= 0.8, scores
+    total_03 = (normal[:, 0] > 0.3).astype(int) + 2 * (normal[:, 1] > 0.3)
+    measured = -np.concatenate(forces)[..., 2].sum(-1)
+    total_rule = (measured[:, 0] > 0.3).astype(int) + 2 * (measured[:, 1] > 0.3)
+    assert side_scores(total_rule, total_03)["accuracy"] < 0.8
+    assert side_scores(rule, total_03)["accuracy"] < 0.8
 
 
 def test_training_from_sim_weights_frozen_reads_the_cache_and_its_checkpoint_needs_no_weight_file(
@@ -255,7 +305,8 @@ def test_training_from_sim_weights_frozen_reads_the_cache_and_its_checkpoint_nee
     train(compose_train_config([
         "+ablation=wrench_tactile", "scale=test", f"task.dataset_path={buf}", "task.n_demos=2",
         "task.n_val_demos=1", "data.batch_size=4", "training.num_epochs=1", "training.max_steps_per_epoch=2",
-        "training.val_max_batches=1", "training.num_threads=1", "logging.progress_bar=false", f"run_dir={run}",
+        "training.val_max_batches=1", "training.num_threads=1", "logging.progress_bar=false",
+        f"run_dir={run}",
         "policy.camera_resize=[64,64]", "policy.crop_size=[58,58]", "policy.camera_pretrained=sim",
         f"policy.camera_pretrained_path={weights}", "policy.freeze_camera=true", "policy.freeze_tactile=true",
         "policy.aux_target.enabled=false"]))

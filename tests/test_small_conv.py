@@ -33,7 +33,35 @@ def test_dense_path_matches_plain_convolution(c_in, c_out, k, stride, pad, h, w,
         torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
 
 
-def test_large_maps_training_and_the_switch_take_the_plain_path():
+@pytest.mark.parametrize("c_in,c_out,k,stride,pad,h,w,bias", [
+    (16, 24, 3, 1, 1, 2, 2, True),      # the camera's layer4 at the desk crop
+    (16, 16, 3, 1, 1, 1, 1, False),     # the tactile layer4
+    (8, 12, 3, 2, 1, 2, 1, False),      # stride 2 down to 1x1
+    (8, 8, 3, 1, 1, 3, 1, True),
+])
+def test_dense_path_in_training_gives_the_convolutions_outputs_and_gradients(c_in, c_out, k, stride, pad,
+                                                                             h, w, bias):
+    torch.manual_seed(3)
+    conv = SmallMapConv2d(c_in, c_out, k, stride=stride, padding=pad, bias=bias).double()
+    x = torch.randn(4, c_in, h, w, dtype=torch.float64, requires_grad=True)
+    upstream = torch.randn_like(F.conv2d(x, conv.weight, conv.bias, stride, pad))
+    params = [x, conv.weight] + ([conv.bias] if bias else [])
+    ref = F.conv2d(x, conv.weight, conv.bias, stride, pad)
+    ref_grads = torch.autograd.grad((ref * upstream).sum(), params)
+    calls = []
+    orig = SmallMapConv2d._build_dense
+    SmallMapConv2d._build_dense = lambda self, *a: calls.append(a[0].requires_grad) or orig(self, *a)
+    try:
+        got = conv(x)
+    finally:
+        SmallMapConv2d._build_dense = orig
+    assert calls == [True] and not conv.__dict__.get("_dense_cache")   # built from the weight, not cached
+    torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
+    for g, r in zip(torch.autograd.grad((got * upstream).sum(), params), ref_grads):
+        torch.testing.assert_close(g, r, rtol=1e-12, atol=1e-12)
+
+
+def test_large_maps_autocast_training_and_the_switch_take_the_plain_path():
     torch.manual_seed(1)
     conv = SmallMapConv2d(8, 8, 3, padding=1)
     x = torch.randn(2, 8, 4, 4)          # 16 pixels > 9 / 2: no gain
@@ -41,8 +69,9 @@ def test_large_maps_training_and_the_switch_take_the_plain_path():
         torch.testing.assert_close(conv(x), F.conv2d(x, conv.weight, conv.bias, 1, 1), rtol=0, atol=0)
     assert not conv.__dict__.get("_dense_cache")
     small = torch.randn(2, 8, 2, 2, requires_grad=True)
-    conv(small).sum().backward()          # autograd on: plain path, gradients flow
-    assert not conv.__dict__.get("_dense_cache") and small.grad is not None
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not conv._use_dense(small)         # bf16 training keeps the plain convolution
+    assert conv._use_dense(small)
     SmallMapConv2d.dense_enabled = False
     try:
         with torch.no_grad():

@@ -323,9 +323,11 @@ def compare_frozen(args) -> dict:
 
 def report_frozen(r: dict) -> str:
     lines = [f"{r['config']} configuration, batch {r['batch']}, {r['dtype']}, {r['threads']} threads, "
-             f"median of {r['steps']} steps; load average {r['load_before']:.1f} -> {r['load_after']:.1f}", "",
+             f"median of {r['steps']} steps; load average {r['load_before']:.1f} -> "
+             f"{r['load_after']:.1f}", "",
              "| phase | end-to-end s | frozen encoders, cached features s |", "| --- | --- | --- |"]
-    lines += [f"| {k} | {v:.3f} | {r['frozen_phases_s'][k]:.3f} |" for k, v in r["end_to_end_phases_s"].items()]
+    lines += [f"| {k} | {v:.3f} | {r['frozen_phases_s'][k]:.3f} |"
+              for k, v in r["end_to_end_phases_s"].items()]
     lines += ["", f"trainable parameters: {r['trainable_params']['end_to_end'] / 1e6:.1f} M end-to-end, "
               f"{r['trainable_params']['frozen'] / 1e6:.1f} M frozen; the cache costs "
               f"{r['cache_s_per_frame'] * 1e3:.1f} ms per frame once", "",

@@ -45,7 +45,8 @@ def cache_key(obs_encoder, raw: str, buffer) -> dict:
     enc = obs_encoder.camera if raw == "camera" else obs_encoder.tactile
     key = {"version": CACHE_VERSION, "encoder": raw, "digest": state_digest(enc.state_dict()),
            "n_steps": int(buffer.n_steps),
-           "episode_ends": hashlib.sha256(np.asarray(buffer.episode_ends, np.int64).tobytes()).hexdigest()[:16]}
+           "episode_ends": hashlib.sha256(np.asarray(buffer.episode_ends, np.int64).tobytes()
+                                          ).hexdigest()[:16]}
     if raw == "camera":
         key.update(resize=list(obs_encoder.camera_resize or []), crop_size=list(obs_encoder.crop_size),
                    crop_offsets=obs_encoder.crop_offsets.tolist())
@@ -116,7 +117,8 @@ def frozen_keys(policy) -> list[str]:
                             ("tactile", getattr(enc, "freeze_tactile", False))) if on]
 
 
-def cached_inputs(policy, buffer, buffer_path, progress: bool = True) -> tuple[dict[str, np.ndarray], list[str]]:
+def cached_inputs(policy, buffer, buffer_path, progress: bool = True
+                  ) -> tuple[dict[str, np.ndarray], list[str]]:
     """(dataset ``extra`` arrays ``{"camera_feature": (n_steps, K, D), ...}``, the raw keys they
     replace) for the policy's frozen encoders; ``({}, [])`` when none is frozen."""
     extra, replaced = {}, []

@@ -79,6 +79,6 @@ def split_cached(batch: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor
     for raw, key in FEATURE_KEYS.items():
         if key in cached and raw not in out:
             field = OBS_FIELDS[raw]
-            out[raw] = torch.zeros((1, 1, *field.shape), dtype=torch.from_numpy(np.zeros(0, field.dtype)).dtype
-                                   ).expand(b, t, *field.shape)
+            dtype = torch.from_numpy(np.zeros(0, field.dtype)).dtype
+            out[raw] = torch.zeros((1, 1, *field.shape), dtype=dtype).expand(b, t, *field.shape)
     return out, cached

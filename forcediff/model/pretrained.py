@@ -135,8 +135,8 @@ def load_encoder(path: str | os.PathLike | None, encoder: str) -> tuple[dict[str
 
     p = Path(path) if path else default_path(encoder)
     if not p.is_file():
-        raise EncoderWeightsError(f"policy.{encoder}_pretrained=sim: no encoder weights at {p}; make them with "
-                                  f"{PRETRAIN_COMMAND} or set policy.{encoder}_pretrained_path")
+        raise EncoderWeightsError(f"policy.{encoder}_pretrained=sim: no encoder weights at {p}; make them "
+                                  f"with {PRETRAIN_COMMAND} or set policy.{encoder}_pretrained_path")
     try:
         with safe_open(str(p), framework="pt") as f:
             meta = f.metadata() or {}

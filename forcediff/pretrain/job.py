@@ -25,11 +25,26 @@ import platform
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
-from omegaconf import DictConfig, OmegaConf
+# Idle OpenMP threads sleep instead of spinning (read when torch loads its OpenMP runtime, so
+# before the import): on a machine whose cores other jobs also use, two spinning threads ran a
+# camera step 2-3x slower than one thread, sleeping ones as fast as it (docs/benchmarks.md).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from forcediff.task import train_seed
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+
+from forcediff.task import train_seed  # noqa: E402
+
+CHUNK_VERSIONS = {"camera": 1, "tactile": 2}
+"""Label version of each kind's data chunks (a chunk without one is version 1); a chunk of another
+version is generated again (tactile 2: contact from the peak taxel, :mod:`.tactile_episodes`)."""
+
+
+def chunk_version(path: Path) -> int:
+    """The label version a chunk file was written with (1 when it records none)."""
+    with np.load(path, allow_pickle=False) as z:
+        return int(z["version"]) if "version" in z.files else 1
 
 
 def _chunk_scenes(kind: str, split: str, c: DictConfig, work: Path, start: int, n_scenes: int,
@@ -56,7 +71,7 @@ def _chunk_scenes(kind: str, split: str, c: DictConfig, work: Path, start: int, 
         path = work / kind / f"{split}_{k:04d}.npz"
         paths.append(path)
         n = min(per, n_scenes - s0)
-        if path.is_file():
+        if path.is_file() and chunk_version(path) == CHUNK_VERSIONS[kind]:
             bar.update(n)
             continue
         if maker is None:
@@ -74,17 +89,18 @@ def _chunk_scenes(kind: str, split: str, c: DictConfig, work: Path, start: int, 
                 xs.append(x)
                 labs.append({**lab, "seed": np.full(len(x), seed)})
             bar.update(1)
-        _write_chunk(path, np.concatenate(xs), {k2: np.concatenate([d[k2] for d in labs]) for k2 in labs[0]})
+        _write_chunk(path, np.concatenate(xs), {k2: np.concatenate([d[k2] for d in labs]) for k2 in labs[0]},
+                     CHUNK_VERSIONS[kind])
     bar.close()
     if maker is not None:
         maker.close()
     return paths
 
 
-def _write_chunk(path: Path, x: np.ndarray, labels: dict) -> None:
+def _write_chunk(path: Path, x: np.ndarray, labels: dict, version: int) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp.npz")
-    np.savez_compressed(tmp, x=x, **{f"label_{k}": v for k, v in labels.items()})
+    np.savez_compressed(tmp, x=x, version=np.int64(version), **{f"label_{k}": v for k, v in labels.items()})
     os.replace(tmp, path)
 
 
@@ -109,7 +125,8 @@ def pretrain_encoder(kind: str, c: DictConfig, progress: bool = True) -> dict:
 
     e, work, t0 = c[kind], Path(c.work_dir), time.perf_counter()
     train_paths = _chunk_scenes(kind, "train", c, work, int(c.seed_offset), int(e.scenes), progress)
-    held_paths = _chunk_scenes(kind, "heldout", c, work, int(c.heldout_offset), int(e.heldout_scenes), progress)
+    held_paths = _chunk_scenes(kind, "heldout", c, work, int(c.heldout_offset), int(e.heldout_scenes),
+                               progress)
     t_data = time.perf_counter() - t0
     x_raw, labels = load_chunks(train_paths)
     hx_raw, hlabels = load_chunks(held_paths)
@@ -125,7 +142,7 @@ def pretrain_encoder(kind: str, c: DictConfig, progress: bool = True) -> dict:
         def prep(a):
             return (T.camera_inputs(a, e.camera_resize))
         targets, errors = T.camera_targets(labels), T.camera_errors
-        model = T.EncoderWithHead("camera", crop_size=e.crop_size)
+        model = T.EncoderWithHead("camera", crop_size=e.crop_size, random_crop=bool(e.random_crop))
     else:
         prep, targets, errors = T.tactile_inputs, T.tactile_targets(labels), T.tactile_errors
         model = T.EncoderWithHead("tactile", tactile_upsample=e.tactile_upsample)
@@ -137,18 +154,26 @@ def pretrain_encoder(kind: str, c: DictConfig, progress: bool = True) -> dict:
                     work / f"{kind}_train.pt", int(c.save_every), int(c.seed), progress)
     t_train = time.perf_counter() - t1
     held = errors(T.predictions(model, hx, stats), hlabels)
+    if kind == "tactile":   # what a plain rule on the same input reaches (tactile_episodes)
+        from forcediff.pretrain.tactile_episodes import image_side_rule
+
+        rule = T.side_scores(image_side_rule(hx.numpy()), hlabels["side"])
+        held.update({f"side_{k}_image_rule": v for k, v in rule.items()})
     train_err = errors(T.predictions(model, x[:len(hx)], stats), {k: v[:len(hx)] for k, v in labels.items()})
     info = {"input": geometry, "pool": "avg", "normalisation": "GroupNorm (channels // 16)",
             "data": {"scenes": int(e.scenes), "samples": int(len(x)), "heldout_scenes": int(e.heldout_scenes),
-                     "heldout_samples": int(len(hx)), "seed_indices": [int(c.seed_offset), int(c.heldout_offset)],
+                     "heldout_samples": int(len(hx)),
+                     "seed_indices": [int(c.seed_offset), int(c.heldout_offset)],
                      "n_obstacles": list(c.n_obstacles) if c.n_obstacles else None,
                      "per_scene": int(e.poses_per_scene if kind == "camera" else e.pushes_per_scene),
                      "poses_from": str(e.poses_from) if kind == "camera" and e.get("poses_from") else None},
             "training": {"steps": int(e.steps), "batch_size": int(e.batch_size), "lr": float(e.lr),
-                         "seed": int(c.seed)},
+                         "seed": int(c.seed), "random_crop": bool(e.get("random_crop", False))},
+            "labels_version": CHUNK_VERSIONS[kind],
             "heldout_errors": held, "train_errors_same_count": train_err,
             "wall_s": {"data_this_call": t_data, "training_this_call": t_train},
-            "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads()},
+            "machine": {"cpu": platform.processor() or platform.machine(),
+                        "threads": torch.get_num_threads()},
             "date": time.strftime("%Y-%m-%d", time.gmtime())}
     out = Path(c.out_dir) / f"{kind}.safetensors"
     info["digest"] = save_encoder(out, kind, model.encoder.trunk, info)

@@ -11,12 +11,21 @@ taxel forces, as the policy sees them, and labels from the noise-free sensor mea
 label             shape       meaning
 ================  ==========  ========================================================
 ``side``          ()  int     0 no contact, 1 left, 2 right, 3 both (a side is in contact
-                              when its total normal force exceeds :data:`CONTACT_N`)
+                              when its peak taxel normal force exceeds :data:`CONTACT_N`)
+``peak``          (2,) N      peak taxel normal force per side, compression positive
 ``normal``        (2,) N      total normal force per side (left, right), compression positive
 ``shear``         (2, 2) N    total shear (x along the end-effector toward the wrist, y) per side
 ``location``      (2, 2)      force-weighted taxel (column, row) per side, 0..6 (column 0 at the
                               tip); NaN for a side without contact
 ================  ==========  ========================================================
+
+Contact is defined on the peak taxel, above the measurement noise, so that it can be told from
+the image the encoder sees: each taxel axis carries Gaussian noise of σ = 0.15 N
+(:class:`forcediff.sim.env.NoiseConfig`), so a side's *summed* normal force has σ ≈ 1.05 N, and
+most grazing pushes spread well under 1 N over many taxels (median peak taxel 0.13 N): a
+threshold on the total at a fraction of a newton labels contacts no image shows.
+:func:`image_side_rule` is the plain detector on the encoder's input that the label must agree
+with (tests/test_pretrain.py, and the reference beside the encoder's accuracy in the JSON).
 """
 
 from __future__ import annotations
@@ -27,12 +36,20 @@ import numpy as np
 
 from forcediff.pretrain.camera_frames import check_training_seed, clear_overlaps, scene_geoms
 from forcediff.schema import AXIS_X, AXIS_Y, AXIS_Z, N_TACTILE_SENSORS, TAXEL_COLS, yaw_to_quat
-from forcediff.sim.env import WORKSPACE_HIGH, WORKSPACE_LOW, CabinetEnv
+from forcediff.sim.env import WORKSPACE_HIGH, WORKSPACE_LOW, CabinetEnv, NoiseConfig
 from forcediff.sim.mjcf import EE_THICKNESS
 from forcediff.sim.objects import OBJECT_KINDS
+from forcediff.tactile import BLOCK_ROWS, NORMAL_RANGE_N
 
-CONTACT_N = 0.3
-"""N: a side's total normal force above this counts as contact."""
+TAXEL_NOISE_N = NoiseConfig().tactile
+"""N: the simulator's measurement noise (σ) per taxel axis."""
+CONTACT_N = 4.0 * TAXEL_NOISE_N
+"""N: a side is in contact when its noise-free peak taxel normal force exceeds this (0.6 N)."""
+RULE_N = CONTACT_N + TAXEL_NOISE_N
+"""N: :func:`image_side_rule`'s threshold on the measured peak (the maximum of 49 noisy taxels
+is biased up by about the noise σ)."""
+LABELS_VERSION = 2
+"""Version of the chunk labels (1: side from the total normal force > 0.3 N, no ``peak``)."""
 PUSH_STEPS = 6
 HOLD_STEPS = 2
 PUSH_DEPTH = (0.0, 0.035)
@@ -56,8 +73,9 @@ def side_labels(tactile_true: np.ndarray) -> dict:
     """Labels of one observation from the noise-free taxel forces (2, 49, 3) N (see the module)."""
     f = np.asarray(tactile_true, np.float64)
     normal = -f[..., AXIS_Z].sum(-1)                                   # (2,)
+    peak = np.clip((-f[..., AXIS_Z]).max(-1), 0.0, None)                # (2,)
     shear = np.stack([f[..., AXIS_X].sum(-1), f[..., AXIS_Y].sum(-1)], -1)  # (2, 2)
-    touch = normal > CONTACT_N
+    touch = peak > CONTACT_N
     side = int(touch[0]) + 2 * int(touch[1])
     loc = np.full((N_TACTILE_SENSORS, 2), np.nan)
     idx = np.arange(f.shape[1])
@@ -65,7 +83,21 @@ def side_labels(tactile_true: np.ndarray) -> dict:
         w = np.clip(-f[s, :, AXIS_Z], 0.0, None)
         if touch[s] and w.sum() > 0:
             loc[s] = [(w * (idx % TAXEL_COLS)).sum() / w.sum(), (w * (idx // TAXEL_COLS)).sum() / w.sum()]
-    return {"side": side, "normal": normal, "shear": shear, "location": loc}
+    return {"side": side, "peak": peak, "normal": normal, "shear": shear, "location": loc}
+
+
+def image_side_rule(image: np.ndarray) -> np.ndarray:
+    """(N,) contact side 0..3 read off the encoder's input by a plain rule: a side is in contact
+    when its block's largest normal-force pixel exceeds :data:`RULE_N`.
+
+    ``image``: (N, 3, 20, 5) in [-1, 1] (:func:`forcediff.pretrain.training.tactile_inputs`),
+    channel 0 the normal force (0 .. 5 N of compression -> -1 .. 1), rows 0-9 left, 10-19 right."""
+    x = np.asarray(image, np.float64)
+    scale = abs(NORMAL_RANGE_N[1] - NORMAL_RANGE_N[0])
+    normal = (x[:, 0] + 1.0) / 2.0 * scale                             # (N, 20, 5) N
+    peak = np.stack([normal[:, :BLOCK_ROWS].max((1, 2)), normal[:, BLOCK_ROWS:].max((1, 2))], -1)
+    touch = peak > RULE_N
+    return touch[:, 0].astype(np.int64) + 2 * touch[:, 1].astype(np.int64)
 
 
 def _pose_beside(rng, xy, radius, side: int) -> np.ndarray:
@@ -120,7 +152,8 @@ def push_episode(env: CabinetEnv, rng: np.random.Generator, clear) -> tuple[list
     return forces, labels
 
 
-def tactile_scene(env: CabinetEnv, seed: int, pushes: int, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+def tactile_scene(env: CabinetEnv, seed: int, pushes: int, rng: np.random.Generator
+                  ) -> tuple[np.ndarray, dict]:
     """(measured taxel forces (S, 2, 49, 3) float32 N, labels key -> (S, ...)) of ``pushes``
     pushes in training scene ``seed``, each from the settled scene (restored between pushes);
     a push whose start pose is blocked is drawn again (at most 4 x ``pushes`` draws)."""

@@ -3,9 +3,11 @@
 The encoder is the policy's own (:class:`forcediff.model.vision.ResNet18Encoder`, GroupNorm,
 average pool, built with the arguments :class:`forcediff.model.obs_encoder.ObsEncoder` gives
 it) with one linear head on its 512-d feature. Inputs are prepared as the policy prepares them:
-camera frames /255, area-resized to ``camera_resize``, randomly cropped to ``crop_size`` in
-training and centre-cropped for evaluation; tactile forces -> the 20 x 5 tactile image in
-[-1, 1] (:func:`forcediff.tactile.tactile_image_torch`).
+camera frames /255, area-resized to ``camera_resize``, centre-cropped to ``crop_size`` (in
+training too unless ``random_crop``: a random crop shifts the view by up to (resize - crop) / 2
+pixels, 3 of 64 at the desk geometry, about 4° of the camera's 80° field of view or 12 mm across
+at the target's median distance, 0.18 m, which a fixed target-offset label cannot follow);
+tactile forces -> the 20 x 5 tactile image in [-1, 1] (:func:`forcediff.tactile.tactile_image_torch`).
 
 Heads and losses (regression targets standardised by the training labels' mean and std; a
 masked term averages over its valid samples):
@@ -37,9 +39,10 @@ TACTILE_OUT = {"side": 4, "normal": 2, "shear": 4, "location": 4}
 class EncoderWithHead(nn.Module):
     """The policy's encoder + a linear head: (N, 3, H, W) inputs -> (N, sum of head sizes)."""
 
-    def __init__(self, encoder: str, crop_size=(58, 58), tactile_upsample=None):
+    def __init__(self, encoder: str, crop_size=(58, 58), tactile_upsample=None, random_crop: bool = False):
         super().__init__()
         self.kind = encoder
+        self.random_crop = bool(random_crop)
         if encoder == "camera":
             self.encoder = ResNet18Encoder(tuple(crop_size), "avg", 32, False, None, "unit", None, True)
             self.outputs = CAMERA_OUT
@@ -52,7 +55,7 @@ class EncoderWithHead(nn.Module):
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         if self.kind == "camera":
-            x = crop_images(x.float(), self.crop_size, random=self.training)
+            x = crop_images(x.float(), self.crop_size, random=self.training and self.random_crop)
         out, i = {}, 0
         y = self.head(self.encoder(x))
         for k, n in self.outputs.items():
@@ -109,7 +112,10 @@ def label_stats(targets: dict, kind: str) -> dict[str, tuple[np.ndarray, np.ndar
     for k in REGRESSION[kind]:
         y = targets[k]
         m = targets.get(f"mask_{k}")
-        m = np.ones_like(y, bool) if m is None else (m if m.ndim == 2 else np.repeat(m[:, None], y.shape[1], 1))
+        if m is None:
+            m = np.ones_like(y, bool)
+        elif m.ndim == 1:
+            m = np.repeat(m[:, None], y.shape[1], 1)
         mean = np.array([y[m[:, j], j].mean() if m[:, j].any() else 0.0 for j in range(y.shape[1])])
         std = np.array([y[m[:, j], j].std() if m[:, j].any() else 1.0 for j in range(y.shape[1])])
         out[k] = (mean.astype(np.float32), np.maximum(std, 1e-3).astype(np.float32))
@@ -171,20 +177,35 @@ def camera_errors(pred: dict, labels: dict) -> dict[str, float]:
             "nearest_mm_median": med(np.abs(pred["nearest"][:, 0] - labels["nearest"]) * 1e3)}
 
 
+def side_scores(pred_side: np.ndarray, side: np.ndarray) -> dict[str, float]:
+    """Accuracy and balanced accuracy (the mean of the per-class recalls over the classes present)
+    of predicted contact sides (N,) against labels (N,), 0..3."""
+    recalls = [float((pred_side[side == c] == c).mean()) for c in range(4) if (side == c).any()]
+    return {"accuracy": float((pred_side == side).mean()),
+            "balanced_accuracy": float(np.mean(recalls)) if recalls else float("nan")}
+
+
 def tactile_errors(pred: dict, labels: dict) -> dict[str, float]:
-    """Held-out tactile label errors: side accuracy (4 classes); normal and shear force mean
-    absolute error (N) over the sides in contact; location error (taxels) where in contact."""
+    """Held-out tactile label errors: side accuracy and balanced accuracy (4 classes) and the
+    majority class's accuracy; normal and shear force mean absolute error (N) over the sides in
+    contact, and the normal force's median absolute error there; location error (taxels) there."""
     side = labels["side"]
     touch = np.stack([(side & 1) > 0, (side & 2) > 0], -1)
     shear = labels["shear"].reshape(-1, 2, 2)
     loc = labels["location"].reshape(-1, 2, 2)
+
     def mean(a):
         return (float(np.mean(a)) if a.size else float("nan"))
+    scores = side_scores(pred["side"].argmax(-1), side)
+    normal_err = np.abs(pred["normal"] - labels["normal"])[touch]
+    loc_err = np.abs(pred["location"].reshape(-1, 2, 2) - np.nan_to_num(loc))[touch]
     return {"n_samples": int(len(side)), "n_contact_sides": int(touch.sum()),
-            "side_accuracy": float((pred["side"].argmax(-1) == side).mean()),
-            "normal_N_mae": mean(np.abs(pred["normal"] - labels["normal"])[touch]),
+            "side_accuracy": scores["accuracy"], "side_balanced_accuracy": scores["balanced_accuracy"],
+            "side_majority_accuracy": float(np.bincount(side, minlength=4).max() / max(1, len(side))),
+            "normal_N_mae": mean(normal_err),
+            "normal_N_median_abs": float(np.median(normal_err)) if normal_err.size else float("nan"),
             "shear_N_mae": mean(np.abs(pred["shear"].reshape(-1, 2, 2) - shear)[touch]),
-            "location_taxels_mae": mean(np.abs(pred["location"].reshape(-1, 2, 2) - np.nan_to_num(loc))[touch])}
+            "location_taxels_mae": mean(loc_err)}
 
 
 def save_state(path: Path, model, opt, step: int, stats: dict) -> None:
@@ -204,7 +225,7 @@ def train_encoder(model: EncoderWithHead, x: torch.Tensor, targets: dict, stats:
     Returns the steps done."""
     from tqdm.auto import tqdm
 
-    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4, fused=True)   # one kernel
     step = 0
     if state_path.is_file():
         st = torch.load(state_path, map_location="cpu", weights_only=True)
@@ -216,7 +237,8 @@ def train_encoder(model: EncoderWithHead, x: torch.Tensor, targets: dict, stats:
         torch.manual_seed(seed)
     tt = {k: torch.from_numpy(v) for k, v in targets.items()}
     model.train()
-    bar = tqdm(range(step, steps), initial=step, total=steps, desc=f"{model.kind} encoder", disable=not progress)
+    bar = tqdm(range(step, steps), initial=step, total=steps, desc=f"{model.kind} encoder",
+               disable=not progress)
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = lr * 0.5 * (1 + math.cos(math.pi * step / max(1, steps)))

@@ -20,12 +20,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from forcediff.atomic import atomic_path
 from forcediff.model.frozen import FEATURE_KEYS, crop_at
 from forcediff.model.pretrained import state_digest
 
@@ -102,9 +102,8 @@ def load_or_compute(policy, raw: str, buffer, buffer_path, progress: bool = True
             pass                               # unreadable: recomputed below
     feats = compute_features(policy, raw, buffer, progress).astype(np.float32)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-    np.savez(tmp, features=feats, key=np.array(json.dumps(key, sort_keys=True)))
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, features=feats, key=np.array(json.dumps(key, sort_keys=True)))
     return feats, True
 
 

@@ -31,6 +31,8 @@ from typing import Any, Mapping
 
 import torch
 
+from forcediff.atomic import atomic_path, write_json_atomic
+
 ENCODER_NAMES: tuple[str, ...] = ("camera", "tactile")
 DEFAULT_DIR = Path("data") / "encoders"
 """Where ``forcediff-pretrain`` writes by default (relative to the working directory; not in git)."""
@@ -99,14 +101,11 @@ def save_encoder(path: str | os.PathLike, encoder: str, trunk: torch.nn.Module,
     path.parent.mkdir(parents=True, exist_ok=True)
     state = trunk_state(trunk)
     digest = state_digest(state)
-    tmp = path.with_name(f".{path.name}.tmp")
-    save_file(state, str(tmp), metadata={"format": FORMAT, "encoder": encoder, "digest": digest})
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        save_file(state, str(tmp), metadata={"format": FORMAT, "encoder": encoder, "digest": digest})
     meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "encoder": encoder, "digest": digest,
             "weights": path.name, **dict(info)}
-    jtmp = info_path(path).with_name(f".{info_path(path).name}.tmp")
-    jtmp.write_text(json.dumps(_finite(meta), indent=2, allow_nan=False) + "\n")
-    os.replace(jtmp, info_path(path))
+    write_json_atomic(info_path(path), _finite(meta), allow_nan=False)
     return digest
 
 

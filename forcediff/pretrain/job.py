@@ -34,6 +34,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
+from forcediff.atomic import atomic_path
 from forcediff.task import train_seed  # noqa: E402
 
 CHUNK_VERSIONS = {"camera": 1, "tactile": 2}
@@ -99,9 +100,9 @@ def _chunk_scenes(kind: str, split: str, c: DictConfig, work: Path, start: int, 
 
 def _write_chunk(path: Path, x: np.ndarray, labels: dict, version: int) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.npz")
-    np.savez_compressed(tmp, x=x, version=np.int64(version), **{f"label_{k}": v for k, v in labels.items()})
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez_compressed(tmp, x=x, version=np.int64(version),
+                            **{f"label_{k}": v for k, v in labels.items()})
 
 
 def _subset(x: np.ndarray, labels: dict, keep: np.ndarray) -> tuple[np.ndarray, dict]:

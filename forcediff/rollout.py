@@ -35,6 +35,7 @@ from forcediff.schema import (
     CONTROL_HZ,
     MAX_EPISODE_STEPS,
     OBS_KEYS,
+    PERCEPTION_KEYS,
     POSE_POS,
     binary_pressure,
 )
@@ -50,6 +51,10 @@ class Agent(Protocol):
         name: short identifier stored in episode metadata.
         version: version string stored in episode metadata.
         n_obs_steps: observation frames ``act`` receives (1 for reactive agents).
+
+    Optional: ``perception_keys``, perception keys (:data:`~forcediff.schema.PERCEPTION_KEYS`)
+    the agent reads beside the schema's observations (a demonstrator's stand-in for what a person
+    sees; the loop asks the env for them and never records them; no policy names any).
 
     Optional, for an agent that joins chunks itself and returns one action per call
     (:class:`~forcediff.hardware.async_agent.AsyncChunkAgent`): ``chunk_starts`` (steps at which
@@ -133,12 +138,14 @@ def _check_chunk(chunk, agent_name: str) -> np.ndarray:
 
 
 class ObsHistory:
-    """The last ``n`` observations, padded at the start by repeating the first frame."""
+    """The last ``n`` observations, padded at the start by repeating the first frame; the
+    schema's observation keys, plus the perception keys in ``perception_keys``."""
 
-    def __init__(self, n: int):
+    def __init__(self, n: int, perception_keys: tuple[str, ...] = ()):
         if n < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {n}")
         self.n = n
+        self.keys = OBS_KEYS + tuple(perception_keys)
         self._frames: deque = deque(maxlen=n)
 
     def reset(self, obs: Mapping[str, np.ndarray]) -> None:
@@ -152,12 +159,31 @@ class ObsHistory:
     def stacked(self) -> dict[str, np.ndarray]:
         """key -> (n, *shape), oldest first. Raises RuntimeError when a frame in the window
         was not rendered (``obs["camera"]`` None: see :meth:`CabinetEnv.skip_camera_once`)."""
-        keys = [k for k in OBS_KEYS if k in self._frames[-1]]
+        keys = [k for k in self.keys if k in self._frames[-1]]
         for k in keys:
             if any(f[k] is None for f in self._frames):
                 raise RuntimeError(f"observation '{k}' was skipped for a step the agent reads; "
                                    "the rollout loop's camera schedule is wrong")
         return {k: np.stack([f[k] for f in self._frames]) for k in keys}
+
+
+def perception_keys_of(agent, env) -> tuple[str, ...]:
+    """The perception keys (:data:`~forcediff.schema.PERCEPTION_KEYS`) ``agent`` reads (its
+    ``perception_keys``, default none: no policy reads any), after asking ``env`` to produce
+    them (``env.enable_perception``); ValueError when ``env`` cannot."""
+    keys = tuple(getattr(agent, "perception_keys", ()) or ())
+    if not keys:
+        return ()
+    unknown = [k for k in keys if k not in PERCEPTION_KEYS]
+    if unknown:
+        raise ValueError(f"agent '{getattr(agent, 'name', agent)}' asks for unknown perception key(s) "
+                         f"{unknown}; the schema has {list(PERCEPTION_KEYS)}")
+    enable = getattr(env, "enable_perception", None)
+    if enable is None:
+        raise ValueError(f"agent '{getattr(agent, 'name', agent)}' reads {list(keys)}, which "
+                         f"{type(env).__name__} cannot produce (no enable_perception)")
+    enable(keys)
+    return keys
 
 
 def _outcome_of(info: Mapping[str, Any], terminated: bool, truncated: bool) -> Outcome:
@@ -356,9 +382,10 @@ def episode_loop(env, agent: Agent, seed: int | None = None, *,
     latency_steps = checked_int("latency_steps", latency_steps, 0)
     execution = execution if execution is not None else ExecutionConfig()
     wall0 = time.perf_counter()
+    perception = perception_keys_of(agent, env)    # before reset: its observation holds them too
     obs, info = env.reset(seed=seed)
     (agent.reset if reset is None else reset)(seed)
-    history = ObsHistory(int(getattr(agent, "n_obs_steps", 1)))
+    history = ObsHistory(int(getattr(agent, "n_obs_steps", 1)), perception)
     history.reset(obs)
     trace = EpisodeTrace(obs, info, record)
     gentle = GentlenessGuard(guard) if guard is not None and guard.enabled else None

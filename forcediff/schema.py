@@ -108,6 +108,24 @@ OBS_FIELDS: dict[str, Field] = {
     "pressure": Field((1,), np.dtype(np.float32), "kPa", "suction line gauge pressure"),
 }
 OBS_KEYS: tuple[str, ...] = tuple(OBS_FIELDS)
+
+MAX_SCENE_OBJECTS: int = 35
+"""Rows of :data:`PERCEPTION_FIELDS` ``visible_objects``: one per cell of the shelf's 5 x 7 grid."""
+VISIBLE_PIXELS, VISIBLE_POS, VISIBLE_YAW, VISIBLE_HALF_WIDTH, VISIBLE_BOX = 0, slice(1, 4), 4, 5, 6
+"""Columns of a ``visible_objects`` row."""
+PERCEPTION_FIELDS: dict[str, Field] = {
+    "visible_objects": Field((MAX_SCENE_OBJECTS, 7), np.dtype(np.float32), "px, m, rad, m, -",
+                             "per scene object (row 0 the target, then the obstacles, unused rows "
+                             "0 px): the eye-in-hand image's pixels it covers (renderer "
+                             "segmentation), and only while it covers at least one: its position "
+                             "xyz (cabinet frame), yaw, half width and 1 for a box / 0 for a can "
+                             "(NaN while it covers none)"),
+}
+"""Observation keys a demonstrator may read but no policy ever receives: a stand-in for a
+person's perception of what the camera image shows. The rollout loop hands them only to an
+agent that names them in ``perception_keys`` (asking the env to produce them); they are never
+recorded in an episode or a replay buffer (``OBS_KEYS`` holds none of them)."""
+PERCEPTION_KEYS: tuple[str, ...] = tuple(PERCEPTION_FIELDS)
 LOWDIM_OBS_KEYS: tuple[str, ...] = ("tcp_pose", "wrench", "pressure")
 
 ACTION_KEY: str = "action"

@@ -158,6 +158,35 @@ def test_acquires_near_the_back_row_with_suction_and_centres_the_red():
     assert chunk[-1, 1] > 0.0                        # red centred left of the image: shift left
 
 
+def seen_pose(obs: dict, xy, yaw=0.0, box=False, pixels=400) -> dict:
+    """``obs`` with a ``visible_objects`` key showing the target at ``xy`` (m), ``yaw``."""
+    from forcediff.schema import PERCEPTION_FIELDS
+
+    table = np.full(PERCEPTION_FIELDS["visible_objects"].shape, np.nan, np.float32)
+    table[:, 0] = 0.0
+    table[0] = (pixels, xy[0], xy[1], 0.06, yaw, 0.037 if box else 0.033, float(box))
+    return {**obs, "visible_objects": np.stack([table] * len(obs["tcp_pose"]))}
+
+
+def test_visible_pose_puts_a_can_axis_on_the_cup_line_where_pixels_look_centred():
+    x = TARGET_FACE_X - 0.05
+    image = image_with_red(slice(44, 84), rows=slice(20, 128))      # red centred in the view
+    obs = observation(x=x, y=0.0, image=image)
+    pixel_rule, pixel_chunk = act_once(OperatorAgent(), obs)
+    assert pixel_rule == "acquire" and abs(pixel_chunk[-1, 1]) < 1e-6 and pixel_chunk[-1, 0] > x
+    agent = OperatorAgent(visible_pose=True)
+    assert agent.perception_keys == ("visible_objects",) and OperatorAgent().perception_keys == ()
+    rule, chunk = act_once(agent, seen_pose(obs, (x + 0.06, 0.008)))    # the can's axis 8 mm left
+    assert rule == "acquire" and chunk[-1, 1] > 0.003                  # shifts left onto it ...
+    assert chunk[-1, 0] == pytest.approx(x, abs=1e-6)                 # ... before advancing
+    from forcediff.schema import quat_to_yaw
+    rule, chunk = act_once(OperatorAgent(visible_pose=True),
+                           seen_pose(obs, (x + 0.06, 0.0), yaw=0.15, box=True))
+    assert rule == "acquire" and quat_to_yaw(chunk[-1, 3:7]) == pytest.approx(0.08)   # turns to face it
+    few = seen_pose(obs, (x + 0.06, 0.008), pixels=5)                  # too few pixels: pixels only
+    np.testing.assert_array_equal(act_once(OperatorAgent(visible_pose=True), few)[1], pixel_chunk)
+
+
 def test_stall_reenters_through_the_opening():
     agent = OperatorAgent(stall_s=2.0)
     obs = observation(x=0.3, y=0.0)
@@ -174,30 +203,59 @@ def test_bad_settings_are_refused():
 
 
 # ------------------------------------------------------------------------------ no env needed
-def test_replayed_observation_stream_gives_the_live_chunks():
-    """The operator needs no environment: fed the recorded observations of a live episode
-    (no env object, empty info) a fresh operator returns the same chunks."""
+class Recorder:
+    """Keeps every observation an env returns (reset and steps); otherwise the env."""
+
+    def __init__(self, env):
+        self.env, self.stream = env, []
+
+    def reset(self, **kw):
+        obs, info = self.env.reset(**kw)
+        self.stream.append(obs)
+        return obs, info
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.stream.append(out[0])
+        return out
+
+    def __getattr__(self, name):
+        if name == "env":
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+
+@pytest.mark.parametrize("visible_pose", [False, True])
+def test_replayed_observation_stream_gives_the_live_chunks(visible_pose):
+    """The operator needs no environment: fed the recorded observation stream of a live
+    episode (no env object, empty info) a fresh operator returns the same chunks; with
+    ``visible_pose`` the stream holds the ``visible_objects`` key too."""
     from forcediff.rollout import run_episode
     from forcediff.sim import CabinetEnv
 
-    env = CabinetEnv(**DESK_ENV)
-    live = OperatorAgent()
+    env = Recorder(CabinetEnv(**DESK_ENV))
+    live = OperatorAgent(visible_pose=visible_pose)
     chunks = []
     act = live.act
     live.act = lambda h, info: chunks.append(act(h, info)) or chunks[-1]
-    seed = train_seed(1)
+    seed = train_seed(2)
     r = run_episode(env, live, seed=seed, record=True, max_steps=120)
     env.close()
     assert r.n_steps == 120 and len(chunks) == 120 // CHUNK
-    episode = r.episode
-    replay = OperatorAgent()
+    keys = ("camera", "tactile", "wrench", "tcp_pose", "pressure") + (("visible_objects",) if visible_pose else ())
+    stream = {k: np.stack([o[k] for o in env.stream]) for k in keys}
+    np.testing.assert_array_equal(stream["tcp_pose"][:-1], r.episode["tcp_pose"])
+    replay = OperatorAgent(visible_pose=visible_pose)
     replay.reset(seed)
     for i, live_chunk in enumerate(chunks):
         t = i * CHUNK
         idx = [max(t - CHUNK + 1 + j, 0) for j in range(CHUNK)]
-        history = {k: episode[k][idx] for k in ("camera", "tactile", "wrench", "tcp_pose", "pressure")}
-        np.testing.assert_array_equal(replay.act(history, {}), live_chunk)
-    assert replay.log == live.log and set(live.log) >= {"search"}
+        np.testing.assert_array_equal(replay.act({k: v[idx] for k, v in stream.items()}, {}), live_chunk)
+    assert replay.log == live.log and set(live.log) >= {"steer"}
+    if visible_pose:
+        with pytest.raises(KeyError, match="visible_objects"):
+            OperatorAgent(visible_pose=True).act({k: v[:CHUNK] for k, v in stream.items()
+                                                  if k != "visible_objects"}, {})
 
 
 # ------------------------------------------------------------------------------ configs, collection

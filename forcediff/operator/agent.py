@@ -46,7 +46,18 @@ from forcediff.operator.knowledge import (
 )
 from forcediff.operator.motion import limit_step, ramp, rotate
 from forcediff.operator.perception import ForcePortions, TargetView, force_portions, see_target
-from forcediff.schema import CONTROL_DT, GRASP_PRESSURE_KPA, POSE_POS, POSE_QUAT, quat_to_yaw
+from forcediff.schema import (
+    CONTROL_DT,
+    GRASP_PRESSURE_KPA,
+    POSE_POS,
+    POSE_QUAT,
+    VISIBLE_BOX,
+    VISIBLE_HALF_WIDTH,
+    VISIBLE_PIXELS,
+    VISIBLE_POS,
+    VISIBLE_YAW,
+    quat_to_yaw,
+)
 from forcediff.task import HOME_POSE
 
 OPERATOR_VERSION = "0.1"
@@ -76,11 +87,22 @@ REALIGN_S: float = 1.6
 REALIGN_BACK: float = 0.03
 """How far (m) that back-off goes."""
 SWEEP_M: float = 0.015
-"""Sideways sweep while acquiring against an obstacle in front of the target, m."""
+"""Sideways sweep while acquiring against an obstacle in front of the target, m (peak to peak:
+each sweep chunk ends half of it to one side of the TCP)."""
 ACQUIRE_DEPTH: float = 0.09
 """Acquisition starts this close (m, along x) to where the target's face stands."""
 ALIGNED_BEARING: float = 0.04
 """The red region counts as centred on the cup's line within this bearing, rad."""
+POSE_MIN_PIXELS: int = 12
+"""The target's pose (``visible_objects``) is used only while it covers at least this many
+pixels of the image (the same count below which its red does not count as visible)."""
+POSE_AXIS_TOL: float = 0.002
+"""With the pose: a can's axis counts as on the cup's line within this, m (the seal allows 4 mm)."""
+POSE_FACE_TOL: float = 0.012
+"""With the pose: a box face's centre counts as on the cup's line within this, m (the cup must
+stay 8 mm inside the 3.7 cm half face)."""
+POSE_FACE_YAW: float = 0.2
+"""With the pose: a box face counts as faced within this yaw error, rad (the seal allows 20°)."""
 RULES: tuple[str, ...] = ("carry", "let_go", "react", "reenter", "acquire", "steer", "search")
 """The operator's rules in the order they are checked."""
 
@@ -97,6 +119,10 @@ class OperatorAgent:
         push_lead_m: a push starts from the last push's command pulled to within this of the
             measured TCP, m, so that a blocked push builds force (about 10 N per cm at the desk
             scale's 1000 N/m) up to the warning instead of resting on the obstacle.
+        visible_pose: also read the ``visible_objects`` perception key (the renderer's
+            segmentation of the policy's own image) and use the target's pose while it covers
+            at least :data:`POSE_MIN_PIXELS` pixels: its y for steering, its axis (can) or face
+            (box) for the alignment before the seal. False: pixels only.
         env: ignored (drivers build every agent with ``env=``); never stored or read.
     """
 
@@ -106,7 +132,7 @@ class OperatorAgent:
 
     def __init__(self, stall_s: float = 5.0, snake_m: float = 0.008, home_dwell_s: float = 1.6,
                  home_lift_m: float = 0.015, home_settle_m: float = 0.01, push_lead_m: float = 0.01,
-                 env: Any = None):
+                 visible_pose: bool = False, env: Any = None):
         del env
         for key, v in (("stall_s", stall_s), ("home_dwell_s", home_dwell_s)):
             if not float(v) > 0:
@@ -118,6 +144,8 @@ class OperatorAgent:
         self.stall_s, self.snake_m = float(stall_s), float(snake_m)
         self.home_dwell_s, self.home_lift_m = float(home_dwell_s), float(home_lift_m)
         self.home_settle_m, self.push_lead_m = float(home_settle_m), float(push_lead_m)
+        self.visible_pose = bool(visible_pose)
+        self.perception_keys: tuple[str, ...] = ("visible_objects",) if self.visible_pose else ()
         self.reset(None)
 
     def reset(self, seed: int | None) -> None:
@@ -147,10 +175,29 @@ class OperatorAgent:
         return {"xy": np.asarray(pose[POSE_POS][:2], dtype=np.float64),
                 "yaw": float(quat_to_yaw(pose[POSE_QUAT])),
                 "view": see_target(latest["camera"]), "forces": worst,
-                "sealed": float(np.asarray(latest["pressure"]).reshape(-1)[0]) < GRASP_PRESSURE_KPA}
+                "sealed": float(np.asarray(latest["pressure"]).reshape(-1)[0]) < GRASP_PRESSURE_KPA,
+                "pose": self._target_pose(latest)}
+
+    def _target_pose(self, latest: Mapping[str, np.ndarray]) -> dict | None:
+        """The target's pose from ``visible_objects`` (row 0) while it covers enough of the
+        image and ``visible_pose`` is on, else None: x, y (m), yaw (rad), half width (m), box."""
+        table = latest.get("visible_objects") if self.visible_pose else None
+        if table is None:
+            if self.visible_pose:
+                raise KeyError("OperatorAgent(visible_pose=True) needs the 'visible_objects' "
+                               "observation key (the rollout loop asks the env for it)")
+            return None
+        row = np.asarray(table, dtype=np.float64)[0]
+        if not row[VISIBLE_PIXELS] >= POSE_MIN_PIXELS:
+            return None
+        return {"xy": row[VISIBLE_POS][:2].copy(), "yaw": float(row[VISIBLE_YAW]),
+                "half": float(row[VISIBLE_HALF_WIDTH]), "box": bool(row[VISIBLE_BOX] > 0.5)}
 
     def _update_target(self, s: dict) -> None:
         """Where the target stands (y, m), from its bearing and the back row's depth."""
+        if s["pose"] is not None:
+            self.target_y = float(s["pose"]["xy"][1])
+            return
         v: TargetView = s["view"]
         if not v.visible or v.touches_left and v.touches_right:
             return
@@ -306,22 +353,47 @@ class OperatorAgent:
         elif self.t - self.acquire_t > REALIGN_S:        # stuck short of a seal: back off, re-aim
             self.acquire_x, self.acquire_t = float(xy[0]) - REALIGN_BACK, self.t
             return self._back_off(s, REALIGN_BACK, 0.0, suction=False)
-        depth = max(TARGET_FACE_X - float(xy[0]), 0.0) / max(math.cos(yaw), 0.5)
-        to_axis = min(v.range_m, depth) + CAMERA_BEHIND_TCP + TARGET_WIDTH / 2
-        centred = v.touches_left and v.touches_right or abs(v.bearing) < ALIGNED_BEARING
-        lateral = 0.0 if v.touches_left and v.touches_right else CENTRING_GAIN * to_axis * math.tan(v.bearing)
-        lateral = float(np.clip(lateral, -0.01, 0.01))
+        align = self._pose_alignment if s["pose"] is not None else self._pixel_alignment
+        lateral, turn, centred = align(s)
         pressing = s["forces"].centre > 0.2
         clear = v.ahead > CLEAR_AHEAD
         if not clear and (pressing or v.fill < HELD_FILL / 2):   # an obstacle in front of it
             self.snake = -self.snake                              # push it aside: diagonal sweeps
-            fwd, lateral = 0.004, self.snake * SWEEP_M
+            fwd, lateral = 0.004, 0.5 * self.snake * SWEEP_M
         else:
             fwd = self._step_len(s, 0.01) if centred else (-0.01 if pressing else 0.0)
-        end = xy + rotate((fwd, 0.5 * lateral), yaw)
-        turn = 0.0 if v.touches_left and v.touches_right else CENTRING_GAIN * v.bearing
+        end = xy + rotate((fwd, lateral), yaw)
         yaw1 = float(np.clip(self._turn(yaw, yaw + turn, 0.08), -ACQUIRE_YAW, ACQUIRE_YAW))
         return ramp(xy, end, yaw, yaw1, HOME_POSE[2], HOME_POSE[2], clear, CHUNK)
+
+    def _pixel_alignment(self, s: dict) -> tuple[float, float, bool]:
+        """(sideways shift m, turn rad, centred) that put the red region's centre on the cup's
+        line: turn toward it and shift half as much sideways (at most 5 mm)."""
+        xy, yaw, v = s["xy"], s["yaw"], s["view"]
+        if v.touches_left and v.touches_right:
+            return 0.0, 0.0, True
+        depth = max(TARGET_FACE_X - float(xy[0]), 0.0) / max(math.cos(yaw), 0.5)
+        to_axis = min(v.range_m, depth) + CAMERA_BEHIND_TCP + TARGET_WIDTH / 2
+        lateral = 0.5 * float(np.clip(CENTRING_GAIN * to_axis * math.tan(v.bearing), -0.01, 0.01))
+        return lateral, CENTRING_GAIN * v.bearing, abs(v.bearing) < ALIGNED_BEARING
+
+    def _pose_alignment(self, s: dict) -> tuple[float, float, bool]:
+        """(sideways shift m, turn rad, centred) from the target's seen pose: a can's axis onto
+        the cup's line (turn half-way toward it, shift the rest); a box: turn to face the face
+        nearest the cup's heading and shift its centre onto the line."""
+        xy, yaw, pose = s["xy"], s["yaw"], s["pose"]
+        d = pose["xy"] - xy
+        if pose["box"]:
+            quarter = math.pi / 2
+            goal = pose["yaw"] + quarter * round((yaw - pose["yaw"]) / quarter)
+            turn = float(np.clip(goal - yaw, -0.08, 0.08))
+            tol, yaw_ok = POSE_FACE_TOL, abs(goal - yaw) < POSE_FACE_YAW
+        else:
+            turn = float(np.clip(0.5 * math.atan2(*rotate(d, -yaw)[::-1]), -0.08, 0.08))
+            tol, yaw_ok = POSE_AXIS_TOL, True
+        yaw1 = float(np.clip(yaw + turn, -ACQUIRE_YAW, ACQUIRE_YAW))
+        left = float(rotate(d, -yaw1)[1])       # the target's centre left of the new cup line
+        return float(np.clip(left, -0.01, 0.01)), yaw1 - yaw, yaw_ok and abs(left) < tol
 
     def _carry(self, s: dict) -> np.ndarray:
         """``carry``: pull the sealed target out, carry it home, dwell lifting, release."""

@@ -56,6 +56,7 @@ from forcediff.schema import (
     MAX_EPISODE_STEPS,
     N_TAXELS,
     OBS_FIELDS,
+    PERCEPTION_KEYS,
     canonicalize_quat,
     quat_to_yaw,
     quat_wxyz_to_xyzw,
@@ -198,6 +199,7 @@ class CabinetEnv(gym.Env):
         self._ext_renderer = None
         self._fisheye_maps = None
         self._skip_camera = False
+        self._visible_objects = None   # a VisibleObjects once enable_perception asked for it
         self.judge = EpisodeJudge()
         self.monitor = self.judge.monitor
         self.timing = {"physics": 0.0, "sensors": 0.0, "render": 0.0, "steps": 0, "frames": 0}
@@ -241,6 +243,23 @@ class CabinetEnv(gym.Env):
     def close(self) -> None:
         """Release the renderers (GL contexts)."""
         self._close_renderers()
+        if self._visible_objects is not None:
+            self._visible_objects.close()
+
+    def enable_perception(self, keys) -> None:
+        """Add the perception keys ``keys`` (of :data:`forcediff.schema.PERCEPTION_KEYS`) to
+        every observation from now on (``visible_objects``: :mod:`forcediff.sim.visibility`);
+        the rollout loop calls it for an agent that reads them. Skipped with the camera."""
+        from forcediff.sim.visibility import VisibleObjects
+
+        unknown = [k for k in keys if k not in PERCEPTION_KEYS]
+        if unknown:
+            raise ValueError(f"unknown perception key(s) {unknown}; CabinetEnv offers "
+                             f"{list(PERCEPTION_KEYS)}")
+        if keys and (self.fisheye or not self.camera_enabled):
+            raise ValueError("perception keys need the plain eye-in-hand camera (camera=True, fisheye=False)")
+        if keys and self._visible_objects is None:
+            self._visible_objects = VisibleObjects()
 
     # ----------------------------------------------------------------------------------
     # gymnasium API
@@ -503,6 +522,8 @@ class CabinetEnv(gym.Env):
             "tcp_pose": self._tcp_pose().astype(np.float32),
             "pressure": np.array([pressure], dtype=np.float32),
         }
+        if self._visible_objects is not None:
+            obs["visible_objects"] = None if skip else self._visible_objects(self)
         return obs, true
 
     def _check_success(self) -> bool:

@@ -6,11 +6,16 @@ how often the first 3 s move away from the target's lane; and the force–motion
     python experiments/operator_study.py --agent oracle --density desk --scenes 0-9
     python experiments/operator_study.py --heatmap outputs/operator_study/desk_operator.json \
         outputs/operator_study/desk_oracle.json
-    python experiments/operator_study.py --buffer data/sim_cabinet_desk_operator/demos.zarr --density desk
+    python experiments/operator_study.py --buffer data/sim_cabinet_desk_operator/demos.zarr \
+        --density desk
+    python experiments/operator_study.py --perturb --scenes 0-39      # the desk perturbation
+    python experiments/operator_study.py --arm paper --density paper  # the 3000 N/m arm
 
 Scenes are training seeds (``task.train_seed``); ``--eval`` uses ``eval_seed`` (tune only on
-40–99). Desk physics (kp_lin 1000, damping 87) at both densities. Results: one JSON per run
-under ``outputs/operator_study/`` with per-scene rows and the summary.
+40–99). Desk physics (kp_lin 1000, damping 87) at both densities unless ``--arm paper`` (the
+simulator's default 3000 N/m); ``--perturb`` executes every chunk through the desk scale's
+collection perturbation (``conf/scale/desk.yaml``, ``task.collect_perturbation``). Results: one
+JSON per run under ``outputs/operator_study/`` with per-scene rows and the summary.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import argparse
 import json
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from forcediff.analysis.reactions import (  # noqa: E402
-    MIN_REACTION_DISPLACEMENT,  # noqa: E402
+    MIN_REACTION_DISPLACEMENT,
     REACTION_STEPS,
     count_failed_reactions,
     displacement_next,
@@ -34,7 +40,10 @@ from forcediff.analysis.reactions import (  # noqa: E402
 from forcediff.safety import F_NET, F_PEAK, WARNING_FRACTION  # noqa: E402
 
 OUT = Path("outputs/operator_study")
+ROOT = Path(__file__).resolve().parents[1]
 DENSITY = {"desk": (16, 20), "paper": (25, 28)}
+ARMS = {"desk": {"kp_lin": 1000.0, "damping_lin": 87.0}, "paper": {}}
+"""TCP stiffness / damping: the desk scale's 1000 N/m arm, or the simulator's default 3000 N/m."""
 DESK_HOME = {"home_dwell_s": 1.6, "home_lift_m": 0.015, "home_settle_m": 0.01}
 AGENTS = {"operator": {"_target_": "forcediff.operator.agent.OperatorAgent", **DESK_HOME},
           "oracle": {"_target_": "forcediff.sim.expert.ScriptedExpert", "max_extract": 0,
@@ -46,7 +55,8 @@ FIRST_S = 3.0
 def warnings_and_reactions(f_net, f_peak, tcp_pos) -> tuple[int, int]:
     """Warning onsets (either instantaneous force rising past 80 % of its threshold) and those
     followed by >= 0.5 cm of TCP motion within 0.8 s."""
-    over = (np.asarray(f_net) >= WARNING_FRACTION * F_NET) | (np.asarray(f_peak) >= WARNING_FRACTION * F_PEAK)
+    over = np.asarray(f_net) >= WARNING_FRACTION * F_NET
+    over |= np.asarray(f_peak) >= WARNING_FRACTION * F_PEAK
     onsets = np.flatnonzero(over & ~np.r_[False, over[:-1]])
     disp = displacement_next(tcp_pos, REACTION_STEPS)
     judged = [t for t in onsets if np.isfinite(disp[t])]
@@ -62,14 +72,31 @@ def lane_away(tcp_pos, target_y: float) -> bool:
 _W: dict = {}
 
 
-def _init(agent: str, density: str, overrides: dict | None = None) -> None:
+def desk_perturbation() -> dict:
+    """The desk scale's collection perturbation (``conf/scale/desk.yaml``)."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(ROOT / "conf/scale/desk.yaml")
+    return dict(OmegaConf.to_container(cfg.task.collect_perturbation))
+
+
+def env_spec(density: str, arm: str = "desk", perturb: bool = False) -> dict:
+    """The Hydra spec of the study's env: sensor noise, camera, ``density``, ``arm``; wrapped in
+    the desk perturbation when ``perturb``."""
+    from forcediff.sim.perturbation import perturbed_env_spec
+
+    spec = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True,
+            "n_obstacles": list(DENSITY[density]), "physics": dict(ARMS[arm])}
+    return perturbed_env_spec(spec, desk_perturbation() if perturb else None)
+
+
+def _init(agent: str, density: str, overrides: dict | None = None, arm: str = "desk",
+          perturb: bool = False) -> None:
     from forcediff.collect import build
-    from forcediff.sim import CabinetEnv
     from forcediff.workers import set_worker_threads
 
     set_worker_threads(1)
-    _W["env"] = CabinetEnv(sensor_noise=True, n_obstacles=DENSITY[density],
-                           physics={"kp_lin": 1000.0, "damping_lin": 87.0})
+    _W["env"] = build(env_spec(density, arm, perturb))
     _W["agent"] = build({**AGENTS[agent], **(overrides or {})}, env=_W["env"])
 
 
@@ -81,11 +108,13 @@ def _episode(seed: int) -> dict:
     r = run_episode(env, _W["agent"], seed=seed, record=False)
     tr = r.traces
     n_warn, n_react = warnings_and_reactions(tr["f_net"], tr["f_peak"], tr["tcp_pos"])
-    return {"seed": seed, "outcome": r.outcome.value, "limit": r.limit, "sim_time": round(r.sim_time, 1),
-            "steps": r.n_steps, "wall_s": round(time.perf_counter() - t0, 1),
-            "warnings": n_warn, "reacted": n_react,
+    return {"seed": seed, "outcome": r.outcome.value, "limit": r.limit,
+            "sim_time": round(r.sim_time, 1), "steps": r.n_steps,
+            "wall_s": round(time.perf_counter() - t0, 1), "warnings": n_warn, "reacted": n_react,
             "failed_reactions": count_failed_reactions(tr["f_net"], tr["f_peak"], tr["tcp_pos"]),
-            "peak_f_net": round(float(tr["f_net"].max()), 2), "peak_f_peak": round(float(tr["f_peak"].max()), 2),
+            "peak_f_net": round(float(tr["f_net"].max()), 2),
+            "peak_f_peak": round(float(tr["f_peak"].max()), 2),
+            "rules": dict(Counter(getattr(_W["agent"], "log", []))),
             "tcp_pos": np.round(tr["tcp_pos"], 4).tolist(), "f_net": np.round(tr["f_net"], 2).tolist(),
             "f_peak": np.round(tr["f_peak"], 2).tolist()}
 
@@ -101,9 +130,11 @@ def summary(rows: list[dict]) -> dict:
     """Per-attempt success and the force figures over the successful episodes (the kept
     demonstrations) and over all attempts."""
     ok = [r for r in rows if r["outcome"] == "success"]
+    outcomes = sorted({r["outcome"] for r in rows})
+    limits = sorted({str(r["limit"]) for r in rows})
     out = {"attempts": len(rows), "successes": len(ok),
-           "outcomes": {o: sum(r["outcome"] == o for r in rows) for o in sorted({r["outcome"] for r in rows})},
-           "limits": {str(k): sum(str(r["limit"]) == k for r in rows) for k in sorted({str(r["limit"]) for r in rows})}}
+           "outcomes": {o: sum(r["outcome"] == o for r in rows) for o in outcomes},
+           "limits": {k: sum(str(r["limit"]) == k for r in rows) for k in limits}}
     for name, group in (("kept", ok), ("all", rows)):
         if not group:
             continue
@@ -114,6 +145,7 @@ def summary(rows: list[dict]) -> dict:
             "warnings": sum(r["warnings"] for r in group),
             "reacted_within_0.8s": sum(r["reacted"] for r in group),
             "episodes_with_reaction": sum(r["reacted"] > 0 for r in group),
+            "share_with_reaction": round(sum(r["reacted"] > 0 for r in group) / len(group), 3),
             "failed_reactions": sum(r["failed_reactions"] for r in group),
             "median_peak_f_net": float(np.median([r["peak_f_net"] for r in group])),
             "max_peak_f_net": float(max(r["peak_f_net"] for r in group)),
@@ -125,32 +157,38 @@ def summary(rows: list[dict]) -> dict:
 
 
 def run(agent: str, density: str, scenes: list[int], eval_scenes: bool, workers: int,
-        overrides: dict | None = None, tag: str = "") -> Path:
+        overrides: dict | None = None, tag: str = "", arm: str = "desk", perturb: bool = False) -> Path:
+    """Run ``agent`` on ``scenes`` and write the JSON of per-scene rows and the summary."""
     from tqdm.auto import tqdm
 
     from forcediff.task import eval_seed, train_seed
     from forcediff.workers import process_pool
 
     seeds = [(eval_seed if eval_scenes else train_seed)(i) for i in scenes]
+    init_args = (agent, density, overrides, arm, perturb)
     rows = []
+    desc = f"{agent} {density}"
     if workers <= 1:
-        _init(agent, density, overrides)
-        results = (_episode(s) for s in seeds)
-        for r in tqdm(results, total=len(seeds), desc=f"{agent} {density}"):
+        _init(*init_args)
+        for r in tqdm((_episode(s) for s in seeds), total=len(seeds), desc=desc):
             rows.append(r)
     else:
-        with process_pool(workers, _init, (agent, density, overrides)) as pool:
-            for r in tqdm(pool.map(_episode, seeds), total=len(seeds), desc=f"{agent} {density}"):
+        with process_pool(workers, _init, init_args) as pool:
+            for r in tqdm(pool.map(_episode, seeds), total=len(seeds), desc=desc):
                 rows.append(r)
     for r in rows:
         r["lane_away"] = lane_away(r["tcp_pos"], _target_y(r["seed"], density))
     OUT.mkdir(parents=True, exist_ok=True)
-    path = OUT / f"{density}_{agent}{'_eval' if eval_scenes else ''}{tag}.json"
+    name = (f"{density}_{agent}{'_eval' if eval_scenes else ''}{'_arm-paper' if arm == 'paper' else ''}"
+            f"{'_perturbed' if perturb else ''}{tag}")
+    path = OUT / f"{name}.json"
     summ = summary(rows)
-    path.write_text(json.dumps({"agent": agent, "density": density, "scenes": scenes, "overrides": overrides or {},
+    path.write_text(json.dumps({"agent": agent, "density": density, "scenes": scenes, "arm": arm,
+                                "perturbed": perturb, "overrides": overrides or {},
                                 "eval_scenes": eval_scenes, "summary": summ, "rows": rows}))
     print(json.dumps(summ, indent=1))
     print("per scene:", " ".join(f"{r['seed']}:{r['outcome'][:4]}" for r in rows))
+    print(f"wrote {path}")
     return path
 
 
@@ -180,23 +218,70 @@ def buffer_rows(path: str, density: str) -> Path:
     rows = []
     for i, tr in enumerate(demonstration_traces(buf, range(buf.n_episodes))):
         n_warn, n_react = warnings_and_reactions(tr["f_net"], tr["f_peak"], tr["tcp_pos"])
-        rows.append({"seed": int(seeds[i]), "outcome": "success", "limit": None, "steps": len(tr["f_net"]),
-                     "sim_time": len(tr["f_net"]) / 10, "wall_s": 0.0, "warnings": n_warn, "reacted": n_react,
+        n = len(tr["f_net"])
+        rows.append({"seed": int(seeds[i]), "outcome": "success", "limit": None, "steps": n,
+                     "sim_time": n / 10, "wall_s": 0.0, "warnings": n_warn, "reacted": n_react,
                      "failed_reactions": count_failed_reactions(tr["f_net"], tr["f_peak"], tr["tcp_pos"]),
                      "peak_f_net": float(np.max(tr["f_net"])), "peak_f_peak": float(np.max(tr["f_peak"])),
                      "lane_away": lane_away(tr["tcp_pos"], _target_y(int(seeds[i]), density)),
-                     "tcp_pos": tr["tcp_pos"].tolist(), "f_net": tr["f_net"].tolist(), "f_peak": tr["f_peak"].tolist()})
-    attempts = [json.loads(line) for line in (Path(path) / ATTEMPTS_LOG).read_text().splitlines() if line.strip()]
+                     "tcp_pos": tr["tcp_pos"].tolist(), "f_net": tr["f_net"].tolist(),
+                     "f_peak": tr["f_peak"].tolist()})
+    lines = (Path(path) / ATTEMPTS_LOG).read_text().splitlines()
+    attempts = [json.loads(line) for line in lines if line.strip()]
+    discarded = [str(a.get("reason")) for a in attempts if not a.get("kept")]
     summ = {"buffer": str(path), "attempts_logged": len(attempts),
             "kept": sum(bool(a.get("kept")) for a in attempts),
-            "discard_reasons": {r: sum(a.get("reason") == r for a in attempts if not a.get("kept"))
-                                for r in sorted({str(a.get("reason")) for a in attempts if not a.get("kept")})},
+            "discard_reasons": {r: discarded.count(r) for r in sorted(set(discarded))},
             "demonstrations": summary(rows)["kept"]}
     OUT.mkdir(parents=True, exist_ok=True)
     out = OUT / f"{density}_buffer.json"
     out.write_text(json.dumps({"agent": "collected", "density": density, "summary": summ, "rows": rows}))
     print(json.dumps(summ, indent=1))
     return out
+
+
+LEARN_OUT = Path("outputs/operator_learnability")
+ORACLE_BUFFER = Path("data/sim_cabinet_desk_oracle/demos.zarr")
+OPERATOR_BUFFER = Path("data/sim_cabinet_desk_operator/demos.zarr")
+LEARN_DEMOS = 110
+"""The desk study's 100 training + 10 validation demonstrations."""
+
+
+def learnability_commands(buffers: dict[str, Path], workers: int) -> dict[str, list[str]]:
+    """The ablation study's command that trains ``wrench_tactile`` with the desk budget and seed
+    on one demonstrator's buffer and measures it on ``eval_seed`` 40–49 (closed loop, modality
+    influence, report): one per demonstrator, each in its own working folder."""
+    cmds = {}
+    for name, buf in buffers.items():
+        out = LEARN_OUT / name
+        cmds[name] = [sys.executable, str(ROOT / "experiments/ablation_study.py"), "scale=desk",
+                      f"dataset={buf}", f"out={out}", f"results={out / 'results'}",
+                      "only=train:wrench_tactile,evaluate:wrench_tactile,influence:wrench_tactile,report",
+                      "first_scene=40", "n_scenes=10", "curve=false", "expert=false", "ship=false",
+                      f"workers={workers}"]
+    return cmds
+
+
+def learnability(workers: int, which: list[str], dry_run: bool) -> None:
+    """The learnability comparison, resumable stage by stage: the oracle's desk demonstrations
+    (collected once into :data:`ORACLE_BUFFER` with the desk density, arm and perturbation, topped
+    up when short), then for each demonstrator in ``which`` the ablation study's training,
+    evaluation and influence of ``wrench_tactile`` (which keep what is finished)."""
+    import subprocess
+
+    from forcediff.collect import ensure_dataset
+
+    buffers = {"operator": OPERATOR_BUFFER, "oracle": ORACLE_BUFFER}
+    cmds = learnability_commands({k: buffers[k] for k in which}, workers)
+    if "oracle" in which:
+        print(f"collect: {ORACLE_BUFFER} ({LEARN_DEMOS} oracle demonstrations, desk perturbation)")
+        if not dry_run:
+            ensure_dataset(ORACLE_BUFFER, LEARN_DEMOS, env=env_spec("desk"), agent=AGENTS["oracle"],
+                           workers=workers, progress=True, perturbation=desk_perturbation())
+    for name, cmd in cmds.items():
+        print(f"{name}: {' '.join(cmd)}")
+        if not dry_run:
+            subprocess.run(cmd, check=True, cwd=ROOT)
 
 
 def scene_list(spec: str) -> list[int]:
@@ -217,9 +302,20 @@ def main() -> None:
     ap.add_argument("--heatmap", nargs="+", help="JSON results to draw side by side")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="agent settings, e.g. push_lead_m=0.02 (numbers)")
-    ap.add_argument("--buffer", help="a replay buffer of demonstrations to measure instead of running episodes")
+    ap.add_argument("--arm", choices=sorted(ARMS), default="desk",
+                    help="desk: 1000 N/m TCP stiffness; paper: the simulator's 3000 N/m")
+    ap.add_argument("--perturb", action="store_true",
+                    help="execute through the desk scale's collection perturbation")
+    ap.add_argument("--buffer", help="a replay buffer of demonstrations to measure instead of episodes")
     ap.add_argument("--out", default=str(OUT / "force_motion"))
+    ap.add_argument("--learnability", nargs="*", choices=["operator", "oracle"], metavar="DEMONSTRATOR",
+                    help="train and evaluate wrench_tactile on each demonstrator's desk demonstrations "
+                         "(default both; hours, resumable)")
+    ap.add_argument("--dry-run", action="store_true", help="with --learnability: print the commands")
     a = ap.parse_args()
+    if a.learnability is not None:
+        learnability(a.workers, a.learnability or ["operator", "oracle"], a.dry_run)
+        return
     if a.heatmap:
         heatmap(a.heatmap, a.out)
         return
@@ -228,7 +324,7 @@ def main() -> None:
         return
     overrides = {k: float(v) for k, v in (kv.split("=", 1) for kv in a.set)}
     tag = "".join(f"_{k}{v:g}" for k, v in overrides.items())
-    run(a.agent, a.density, scene_list(a.scenes), a.eval, a.workers, overrides, tag)
+    run(a.agent, a.density, scene_list(a.scenes), a.eval, a.workers, overrides, tag, a.arm, a.perturb)
 
 
 if __name__ == "__main__":

@@ -94,7 +94,8 @@ def test_task_knowledge_matches_the_simulator():
     assert k.CELL_WIDTH == scene.CELL_WIDTH
     rows = {r for _, r in scene.TARGET_CELLS}
     assert rows == {scene.GRID_ROWS - 1} and k.TARGET_ROW_X == pytest.approx(scene.cell_center(2, 6)[0])
-    assert sorted(k.TARGET_LANES) == pytest.approx(sorted(scene.cell_center(c, r)[1] for c, r in scene.TARGET_CELLS))
+    lanes = sorted(scene.cell_center(c, r)[1] for c, r in scene.TARGET_CELLS)
+    assert sorted(k.TARGET_LANES) == pytest.approx(lanes)
     assert k.CAMERA_FOVY_DEG == mjcf.CAMERA_FOVY_DEG and k.CAMERA_BEHIND_TCP == -mjcf.CAMERA_POS[0]
     assert mjcf.CAMERA_POS[1] == 0.0
 
@@ -140,6 +141,20 @@ def test_left_portion_warning_moves_right_and_back():
     assert rule == "react" and chunk[-1, 0] < 0.3 - 0.015        # net force: back off
 
 
+def test_pushes_ease_off_above_ease_load():
+    """At half of F_net the default operator halves its push; with ease_load 0.8 it pushes at
+    its full step until the warning shows."""
+    obs = observation(x=0.2, y=0.0, image=image_with_red(slice(54, 74)), f_net=0.5 * F_NET)
+    free = 0.05 * CHUNK * 0.1                              # 5 cm/s for one chunk
+    advance = {}
+    for ease in (0.3, 0.8):
+        rule, chunk = act_once(OperatorAgent(ease_load=ease, snake_m=0.0), obs)
+        assert rule == "steer"
+        advance[ease] = float(np.hypot(chunk[-1, 0] - 0.2, chunk[-1, 1]))
+    assert advance[0.3] == pytest.approx(0.5 * free, abs=1e-5)
+    assert advance[0.8] == pytest.approx(free, abs=1e-5)
+
+
 def test_sealed_on_the_target_retracts_and_on_an_obstacle_lets_go():
     full_red = image_with_red(slice(0, CAMERA_SIZE), rows=slice(0, CAMERA_SIZE))
     sealed = GRASP_PRESSURE_KPA - 20.0
@@ -153,7 +168,8 @@ def test_sealed_on_the_target_retracts_and_on_an_obstacle_lets_go():
 def test_acquires_near_the_back_row_with_suction_and_centres_the_red():
     agent = OperatorAgent()
     x = TARGET_FACE_X - 0.05
-    rule, chunk = act_once(agent, observation(x=x, y=0.0, image=image_with_red(slice(10, 80), rows=slice(20, 128))))
+    image = image_with_red(slice(10, 80), rows=slice(20, 128))
+    rule, chunk = act_once(agent, observation(x=x, y=0.0, image=image))
     assert rule == "acquire" and (chunk[:, 7] == 1.0).all()
     assert chunk[-1, 1] > 0.0                        # red centred left of the image: shift left
 
@@ -176,13 +192,19 @@ def test_visible_pose_puts_a_can_axis_on_the_cup_line_where_pixels_look_centred(
     assert pixel_rule == "acquire" and abs(pixel_chunk[-1, 1]) < 1e-6 and pixel_chunk[-1, 0] > x
     agent = OperatorAgent(visible_pose=True)
     assert agent.perception_keys == ("visible_objects",) and OperatorAgent().perception_keys == ()
-    rule, chunk = act_once(agent, seen_pose(obs, (x + 0.06, 0.008)))    # the can's axis 8 mm left
-    assert rule == "acquire" and chunk[-1, 1] > 0.003                  # shifts left onto it ...
-    assert chunk[-1, 0] == pytest.approx(x, abs=1e-6)                 # ... before advancing
     from forcediff.schema import quat_to_yaw
-    rule, chunk = act_once(OperatorAgent(visible_pose=True),
-                           seen_pose(obs, (x + 0.06, 0.0), yaw=0.15, box=True))
-    assert rule == "acquire" and quat_to_yaw(chunk[-1, 3:7]) == pytest.approx(0.08)   # turns to face it
+
+    rule, chunk = act_once(agent, seen_pose(obs, (x + 0.06, 0.008)))    # the can's axis 8 mm left
+    assert rule == "acquire" and quat_to_yaw(chunk[-1, 3:7]) == pytest.approx(0.08)  # turns to it,
+    left = 0.008 * math.cos(0.08) - 0.06 * math.sin(0.08)                 # 3.2 mm still off the line:
+    assert chunk[-1, 1] == pytest.approx(0.5 * left, abs=1e-6)            # shifts by half of it ...
+    assert chunk[-1, 0] == pytest.approx(x, abs=1e-6)                    # ... before advancing
+    rule, chunk = act_once(OperatorAgent(visible_pose=True), seen_pose(obs, (x + 0.06, 0.0)))
+    assert chunk[-1, 0] > x + 0.005 and abs(chunk[-1, 1]) < 1e-6          # on the axis: advances
+    box = seen_pose(obs, (x + 0.06, -0.03), yaw=0.1, box=True)         # a box 3 cm right of the line
+    rule, chunk = act_once(OperatorAgent(visible_pose=True), box)
+    assert rule == "acquire" and quat_to_yaw(chunk[-1, 3:7]) == pytest.approx(-0.08)  # turns to it
+    assert chunk[-1, 0] == pytest.approx(x, abs=1e-6)        # 25 mm off its middle: not yet centred
     few = seen_pose(obs, (x + 0.06, 0.008), pixels=5)                  # too few pixels: pixels only
     np.testing.assert_array_equal(act_once(OperatorAgent(visible_pose=True), few)[1], pixel_chunk)
 
@@ -200,6 +222,8 @@ def test_bad_settings_are_refused():
         OperatorAgent(stall_s=0)
     with pytest.raises(ValueError, match="snake_m"):
         OperatorAgent(snake_m=0.2)
+    with pytest.raises(ValueError, match="ease_load"):
+        OperatorAgent(ease_load=0.9)
 
 
 # ------------------------------------------------------------------------------ no env needed
@@ -242,7 +266,8 @@ def test_replayed_observation_stream_gives_the_live_chunks(visible_pose):
     r = run_episode(env, live, seed=seed, record=True, max_steps=120)
     env.close()
     assert r.n_steps == 120 and len(chunks) == 120 // CHUNK
-    keys = ("camera", "tactile", "wrench", "tcp_pose", "pressure") + (("visible_objects",) if visible_pose else ())
+    keys = ("camera", "tactile", "wrench", "tcp_pose", "pressure")
+    keys += ("visible_objects",) if visible_pose else ()
     stream = {k: np.stack([o[k] for o in env.stream]) for k in keys}
     np.testing.assert_array_equal(stream["tcp_pose"][:-1], r.episode["tcp_pose"])
     replay = OperatorAgent(visible_pose=visible_pose)
@@ -318,8 +343,10 @@ def test_discard_reasons_name_the_limit():
     from forcediff.collect import CollectionReport, discard_reason
     from forcediff.safety import Outcome
 
-    assert discard_reason(SimpleNamespace(outcome=Outcome.EXCESSIVE_FORCE, limit="peak")) == "excessive_force:peak"
+    peak = SimpleNamespace(outcome=Outcome.EXCESSIVE_FORCE, limit="peak")
+    assert discard_reason(peak) == "excessive_force:peak"
     assert discard_reason(SimpleNamespace(outcome=Outcome.TIMEOUT, limit=None)) == "timeout"
     rep = CollectionReport(path=Path("d.zarr"), n_demos=4, added=3, discarded=1, attempts=4,
                            discarded_by_outcome={"excessive_force:net": 1})
-    assert "4 attempts, 3 successes (75 % of the judged attempts), 1 discarded (excessive_force:net: 1)" in rep.summary()
+    assert ("4 attempts, 3 successes (75 % of the judged attempts), 1 discarded "
+            "(excessive_force:net: 1)") in rep.summary()

@@ -46,6 +46,7 @@ from forcediff.operator.knowledge import (
 )
 from forcediff.operator.motion import limit_step, ramp, rotate
 from forcediff.operator.perception import ForcePortions, TargetView, force_portions, see_target
+from forcediff.safety import WARNING_FRACTION
 from forcediff.schema import (
     CONTROL_DT,
     GRASP_PRESSURE_KPA,
@@ -101,8 +102,12 @@ POSE_AXIS_TOL: float = 0.002
 POSE_FACE_TOL: float = 0.012
 """With the pose: a box face's centre counts as on the cup's line within this, m (the cup must
 stay 8 mm inside the 3.7 cm half face)."""
-POSE_FACE_YAW: float = 0.2
-"""With the pose: a box face counts as faced within this yaw error, rad (the seal allows 20°)."""
+POSE_FACE_YAW: float = 0.3
+"""With the pose: a box face counts as faced within this yaw error, rad (the seal allows 20°,
+0.35 rad)."""
+POSE_SHIFT_GAIN: float = 0.5
+"""With the pose: fraction of the seen sideways offset corrected per chunk (the measured TCP
+lags the chunk's command, so a full correction overshoots)."""
 RULES: tuple[str, ...] = ("carry", "let_go", "react", "reenter", "acquire", "steer", "search")
 """The operator's rules in the order they are checked."""
 
@@ -119,10 +124,15 @@ class OperatorAgent:
         push_lead_m: a push starts from the last push's command pulled to within this of the
             measured TCP, m, so that a blocked push builds force (about 10 N per cm at the desk
             scale's 1000 N/m) up to the warning instead of resting on the obstacle.
+        ease_load: a push advances at its full step while the largest portion of the
+            excessive-force image stays below this fraction of its threshold, at half from there,
+            at a fifth from 0.25 above it (1.5x while below 0.15); at 0.8 it pushes at full step
+            until the warning shows.
         visible_pose: also read the ``visible_objects`` perception key (the renderer's
-            segmentation of the policy's own image) and use the target's pose while it covers
-            at least :data:`POSE_MIN_PIXELS` pixels: its y for steering, its axis (can) or face
-            (box) for the alignment before the seal. False: pixels only.
+            segmentation of the policy's own image) and, in the last centimetres (``acquire``
+            with red straight ahead of the cup), align the cup on the target's seen axis (can)
+            or face (box) while it covers at least :data:`POSE_MIN_PIXELS` pixels. False:
+            pixels only.
         env: ignored (drivers build every agent with ``env=``); never stored or read.
     """
 
@@ -132,7 +142,7 @@ class OperatorAgent:
 
     def __init__(self, stall_s: float = 5.0, snake_m: float = 0.008, home_dwell_s: float = 1.6,
                  home_lift_m: float = 0.015, home_settle_m: float = 0.01, push_lead_m: float = 0.01,
-                 visible_pose: bool = False, env: Any = None):
+                 ease_load: float = 0.3, visible_pose: bool = False, env: Any = None):
         del env
         for key, v in (("stall_s", stall_s), ("home_dwell_s", home_dwell_s)):
             if not float(v) > 0:
@@ -144,6 +154,10 @@ class OperatorAgent:
         self.stall_s, self.snake_m = float(stall_s), float(snake_m)
         self.home_dwell_s, self.home_lift_m = float(home_dwell_s), float(home_lift_m)
         self.home_settle_m, self.push_lead_m = float(home_settle_m), float(push_lead_m)
+        if not 0.15 <= float(ease_load) <= WARNING_FRACTION:
+            raise ValueError(f"OperatorAgent ease_load must be in [0.15, {WARNING_FRACTION}], "
+                             f"got {ease_load}")
+        self.ease_load = float(ease_load)
         self.visible_pose = bool(visible_pose)
         self.perception_keys: tuple[str, ...] = ("visible_objects",) if self.visible_pose else ()
         self.reset(None)
@@ -195,9 +209,6 @@ class OperatorAgent:
 
     def _update_target(self, s: dict) -> None:
         """Where the target stands (y, m), from its bearing and the back row's depth."""
-        if s["pose"] is not None:
-            self.target_y = float(s["pose"]["xy"][1])
-            return
         v: TargetView = s["view"]
         if not v.visible or v.touches_left and v.touches_right:
             return
@@ -268,12 +279,13 @@ class OperatorAgent:
 
     def _step_len(self, s: dict, free: float) -> float:
         """How far the next chunk advances, m: ``free`` while the last chunk pushed lightly,
-        1.5x that while it touched almost nothing, less the harder it pushed."""
+        1.5x that while it touched almost nothing, less the harder it pushed (``ease_load``)."""
         f = s["forces"]
         load = max(f.centre, f.left, f.right)
         if load < 0.15:
             return FREE_SPEEDUP * free
-        return free if load < 0.3 else 0.5 * free if load < 0.55 else 0.2 * free
+        ease = self.ease_load
+        return free if load < ease else 0.5 * free if load < ease + 0.25 else 0.2 * free
 
     def _advance(self, s: dict) -> np.ndarray:
         """``steer`` / ``search``: toward the aim through the current lane, snaking."""
@@ -353,10 +365,10 @@ class OperatorAgent:
         elif self.t - self.acquire_t > REALIGN_S:        # stuck short of a seal: back off, re-aim
             self.acquire_x, self.acquire_t = float(xy[0]) - REALIGN_BACK, self.t
             return self._back_off(s, REALIGN_BACK, 0.0, suction=False)
-        align = self._pose_alignment if s["pose"] is not None else self._pixel_alignment
-        lateral, turn, centred = align(s)
         pressing = s["forces"].centre > 0.2
         clear = v.ahead > CLEAR_AHEAD
+        align = self._pose_alignment if clear and s["pose"] is not None else self._pixel_alignment
+        lateral, turn, centred = align(s)
         if not clear and (pressing or v.fill < HELD_FILL / 2):   # an obstacle in front of it
             self.snake = -self.snake                              # push it aside: diagonal sweeps
             fwd, lateral = 0.004, 0.5 * self.snake * SWEEP_M
@@ -378,22 +390,21 @@ class OperatorAgent:
         return lateral, CENTRING_GAIN * v.bearing, abs(v.bearing) < ALIGNED_BEARING
 
     def _pose_alignment(self, s: dict) -> tuple[float, float, bool]:
-        """(sideways shift m, turn rad, centred) from the target's seen pose: a can's axis onto
-        the cup's line (turn half-way toward it, shift the rest); a box: turn to face the face
-        nearest the cup's heading and shift its centre onto the line."""
+        """(sideways shift m, turn rad, centred) from the target's seen pose: the cup's line
+        onto the target's centre (a can's axis, a box's middle), turning toward it (at most
+        0.08 rad a chunk) and shifting by half of what is left (at most 5 mm); a box counts as
+        faced while the line is within :data:`POSE_FACE_YAW` of one of its face normals."""
         xy, yaw, pose = s["xy"], s["yaw"], s["pose"]
         d = pose["xy"] - xy
-        if pose["box"]:
-            quarter = math.pi / 2
-            goal = pose["yaw"] + quarter * round((yaw - pose["yaw"]) / quarter)
-            turn = float(np.clip(goal - yaw, -0.08, 0.08))
-            tol, yaw_ok = POSE_FACE_TOL, abs(goal - yaw) < POSE_FACE_YAW
-        else:
-            turn = float(np.clip(0.5 * math.atan2(*rotate(d, -yaw)[::-1]), -0.08, 0.08))
-            tol, yaw_ok = POSE_AXIS_TOL, True
+        turn = float(np.clip(math.atan2(*rotate(d, -yaw)[::-1]), -0.08, 0.08))
         yaw1 = float(np.clip(yaw + turn, -ACQUIRE_YAW, ACQUIRE_YAW))
         left = float(rotate(d, -yaw1)[1])       # the target's centre left of the new cup line
-        return float(np.clip(left, -0.01, 0.01)), yaw1 - yaw, yaw_ok and abs(left) < tol
+        shift = float(np.clip(POSE_SHIFT_GAIN * left, -0.005, 0.005))
+        if pose["box"]:
+            quarter = math.pi / 2
+            off_face = (yaw1 - pose["yaw"] + quarter / 2) % quarter - quarter / 2
+            return shift, yaw1 - yaw, abs(off_face) < POSE_FACE_YAW and abs(left) < POSE_FACE_TOL
+        return shift, yaw1 - yaw, abs(left) < POSE_AXIS_TOL
 
     def _carry(self, s: dict) -> np.ndarray:
         """``carry``: pull the sealed target out, carry it home, dwell lifting, release."""

@@ -87,9 +87,9 @@ REALIGN_S: float = 1.6
 """Acquiring without 5 mm of progress this long (s) backs off to re-aim in free space."""
 REALIGN_BACK: float = 0.03
 """How far (m) that back-off goes."""
-SWEEP_M: float = 0.015
-"""Sideways sweep while acquiring against an obstacle in front of the target, m (peak to peak:
-each sweep chunk ends half of it to one side of the TCP)."""
+SWEEP_M: float = 0.0075
+"""Sideways sweep while acquiring against an obstacle in front of the target: each sweep chunk
+ends this far (m) to one side of the TCP, alternating."""
 ACQUIRE_DEPTH: float = 0.09
 """Acquisition starts this close (m, along x) to where the target's face stands."""
 ALIGNED_BEARING: float = 0.04
@@ -102,9 +102,9 @@ POSE_AXIS_TOL: float = 0.002
 POSE_FACE_TOL: float = 0.012
 """With the pose: a box face's centre counts as on the cup's line within this, m (the cup must
 stay 8 mm inside the 3.7 cm half face)."""
-POSE_FACE_YAW: float = 0.3
+POSE_FACE_YAW: float = 0.34
 """With the pose: a box face counts as faced within this yaw error, rad (the seal allows 20°,
-0.35 rad)."""
+0.349 rad)."""
 POSE_SHIFT_GAIN: float = 0.5
 """With the pose: fraction of the seen sideways offset corrected per chunk (the measured TCP
 lags the chunk's command, so a full correction overshoots)."""
@@ -124,6 +124,8 @@ class OperatorAgent:
         push_lead_m: a push starts from the last push's command pulled to within this of the
             measured TCP, m, so that a blocked push builds force (about 10 N per cm at the desk
             scale's 1000 N/m) up to the warning instead of resting on the obstacle.
+        sweep_m: sideways reach of each diagonal sweep that pushes an obstacle in front of the
+            target aside, m (alternating sides).
         ease_load: a push advances at its full step while the largest portion of the
             excessive-force image stays below this fraction of its threshold, at half from there,
             at a fifth from 0.25 above it (1.5x while below 0.15); at 0.8 it pushes at full step
@@ -142,13 +144,14 @@ class OperatorAgent:
 
     def __init__(self, stall_s: float = 5.0, snake_m: float = 0.008, home_dwell_s: float = 1.6,
                  home_lift_m: float = 0.015, home_settle_m: float = 0.01, push_lead_m: float = 0.01,
-                 ease_load: float = 0.3, visible_pose: bool = False, env: Any = None):
+                 ease_load: float = 0.3, sweep_m: float = SWEEP_M, visible_pose: bool = False,
+                 env: Any = None):
         del env
         for key, v in (("stall_s", stall_s), ("home_dwell_s", home_dwell_s)):
             if not float(v) > 0:
                 raise ValueError(f"OperatorAgent {key} must be > 0 s, got {v}")
         for key, v in (("snake_m", snake_m), ("home_lift_m", home_lift_m), ("home_settle_m", home_settle_m),
-                       ("push_lead_m", push_lead_m)):
+                       ("push_lead_m", push_lead_m), ("sweep_m", sweep_m)):
             if not 0 <= float(v) <= 0.05:
                 raise ValueError(f"OperatorAgent {key} must be in [0, 0.05] m, got {v}")
         self.stall_s, self.snake_m = float(stall_s), float(snake_m)
@@ -157,7 +160,7 @@ class OperatorAgent:
         if not 0.15 <= float(ease_load) <= WARNING_FRACTION:
             raise ValueError(f"OperatorAgent ease_load must be in [0.15, {WARNING_FRACTION}], "
                              f"got {ease_load}")
-        self.ease_load = float(ease_load)
+        self.ease_load, self.sweep_m = float(ease_load), float(sweep_m)
         self.visible_pose = bool(visible_pose)
         self.perception_keys: tuple[str, ...] = ("visible_objects",) if self.visible_pose else ()
         self.reset(None)
@@ -371,7 +374,7 @@ class OperatorAgent:
         lateral, turn, centred = align(s)
         if not clear and (pressing or v.fill < HELD_FILL / 2):   # an obstacle in front of it
             self.snake = -self.snake                              # push it aside: diagonal sweeps
-            fwd, lateral = 0.004, 0.5 * self.snake * SWEEP_M
+            fwd, lateral = 0.004, self.snake * self.sweep_m
         else:
             fwd = self._step_len(s, 0.01) if centred else (-0.01 if pressing else 0.0)
         end = xy + rotate((fwd, lateral), yaw)

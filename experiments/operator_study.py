@@ -307,6 +307,7 @@ def main() -> None:
     ap.add_argument("--perturb", action="store_true",
                     help="execute through the desk scale's collection perturbation")
     ap.add_argument("--buffer", help="a replay buffer of demonstrations to measure instead of episodes")
+    ap.add_argument("--tag", default="", help="appended to the result file's name")
     ap.add_argument("--out", default=str(OUT / "force_motion"))
     ap.add_argument("--learnability", nargs="*", choices=["operator", "oracle"], metavar="DEMONSTRATOR",
                     help="train and evaluate wrench_tactile on each demonstrator's desk demonstrations "
@@ -323,7 +324,7 @@ def main() -> None:
         buffer_rows(a.buffer, a.density)
         return
     overrides = {k: float(v) for k, v in (kv.split("=", 1) for kv in a.set)}
-    tag = "".join(f"_{k}{v:g}" for k, v in overrides.items())
+    tag = "".join(f"_{k}{v:g}" for k, v in overrides.items()) + (f"_{a.tag}" if a.tag else "")
     run(a.agent, a.density, scene_list(a.scenes), a.eval, a.workers, overrides, tag, a.arm, a.perturb)
 
 

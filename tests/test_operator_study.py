@@ -1,0 +1,63 @@
+"""experiments/operator_study.py: the warning / reaction count, the study's env specs (arm,
+desk perturbation) and the learnability commands the ablation study accepts."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+study = _load("operator_study")
+
+
+def test_warnings_and_reactions_count_onsets_and_motion_within_0_8_s():
+    from forcediff.safety import F_NET, F_PEAK
+
+    n = 40
+    f_net, f_peak = np.zeros(n), np.zeros(n)
+    pos = np.zeros((n, 3))
+    f_net[5:8] = 0.85 * F_NET            # onset at 5: the TCP moves 1 cm at step 9 -> reacted
+    pos[9:, 0] = -0.01
+    f_peak[20] = 0.9 * F_PEAK            # onset at 20: it stays put -> not reacted
+    f_net[30] = 0.79 * F_NET             # below 80 %: no warning
+    assert study.warnings_and_reactions(f_net, f_peak, pos) == (2, 1)
+
+
+def test_env_spec_arms_and_the_desk_perturbation():
+    from omegaconf import OmegaConf
+
+    desk = study.env_spec("desk")
+    assert desk["physics"] == {"kp_lin": 1000.0, "damping_lin": 87.0} and desk["n_obstacles"] == [16, 20]
+    paper = study.env_spec("paper", arm="paper", perturb=True)
+    assert paper["_target_"].endswith("PerturbedExecution")
+    assert paper["env"]["physics"] == {} and paper["env"]["n_obstacles"] == [25, 28]
+    want = OmegaConf.to_container(OmegaConf.load(ROOT / "conf/scale/desk.yaml").task.collect_perturbation)
+    assert {k: paper[k] for k in want} == want and want["p_chunk"] == 0.4
+
+
+def test_learnability_commands_are_the_ablation_study_s():
+    ablation = _load("ablation_study")
+    cmds = study.learnability_commands({"operator": Path("a.zarr"), "oracle": Path("b.zarr")}, 2)
+    assert set(cmds) == {"operator", "oracle"}
+    opts, train_o, eval_o = ablation.parse_args(cmds["oracle"][2:])
+    assert opts["dataset"] == "b.zarr" and opts["scale"] == "desk"
+    assert (opts["first_scene"], opts["n_scenes"], opts["curve"], opts["expert"]) == (40, 10, False, False)
+    assert opts["out"] == (Path.cwd() / study.LEARN_OUT / "oracle").resolve()
+    assert "train:wrench_tactile" in str(opts["only"]) and not train_o and not eval_o
+
+
+@pytest.mark.parametrize("spec, out", [("0-3", [0, 1, 2, 3]), ("0,5,7-8", [0, 5, 7, 8])])
+def test_scene_list(spec, out):
+    assert study.scene_list(spec) == out

@@ -8,13 +8,15 @@ how often the first 3 s move away from the target's lane; and the force–motion
         outputs/operator_study/desk_oracle.json
     python experiments/operator_study.py --buffer data/sim_cabinet_desk_operator/demos.zarr \
         --density desk
-    python experiments/operator_study.py --perturb --scenes 0-39      # the desk perturbation
+    python experiments/operator_study.py --perturb --scenes 20-39     # the desk perturbation
+    python experiments/operator_study.py --perturb overshoot          # its overshoot past home alone
     python experiments/operator_study.py --arm paper --density paper  # the 3000 N/m arm
 
 Scenes are training seeds (``task.train_seed``); ``--eval`` uses ``eval_seed`` (tune only on
 40–99). Desk physics (kp_lin 1000, damping 87) at both densities unless ``--arm paper`` (the
 simulator's default 3000 N/m); ``--perturb`` executes every chunk through the desk scale's
-collection perturbation (``conf/scale/desk.yaml``, ``task.collect_perturbation``). Results: one
+collection perturbation (``conf/scale/desk.yaml``, ``task.collect_perturbation``; ``--perturb
+overshoot``: its overshoot past home alone). Results: one
 JSON per run under ``outputs/operator_study/`` with per-scene rows and the summary.
 """
 
@@ -80,18 +82,33 @@ def desk_perturbation() -> dict:
     return dict(OmegaConf.to_container(cfg.task.collect_perturbation))
 
 
-def env_spec(density: str, arm: str = "desk", perturb: bool = False) -> dict:
+PERTURBATIONS = ("desk", "overshoot")
+"""``desk``: the desk scale's collection perturbation (sideways chunk offsets and the overshoot
+past home); ``overshoot``: the overshoot past home alone (``p_chunk`` 0)."""
+
+
+def perturbation(kind: str | None) -> dict | None:
+    """The perturbation settings of ``kind`` (:data:`PERTURBATIONS`), None for none."""
+    if kind is None:
+        return None
+    if kind not in PERTURBATIONS:
+        raise ValueError(f"perturbation {kind!r}: choose one of {PERTURBATIONS}")
+    cfg = desk_perturbation()
+    return {**cfg, "p_chunk": 0.0} if kind == "overshoot" else cfg
+
+
+def env_spec(density: str, arm: str = "desk", perturb: str | None = None) -> dict:
     """The Hydra spec of the study's env: sensor noise, camera, ``density``, ``arm``; wrapped in
-    the desk perturbation when ``perturb``."""
+    the perturbation ``perturb`` (:data:`PERTURBATIONS`) unless None."""
     from forcediff.sim.perturbation import perturbed_env_spec
 
     spec = {"_target_": "forcediff.sim.env.CabinetEnv", "sensor_noise": True,
             "n_obstacles": list(DENSITY[density]), "physics": dict(ARMS[arm])}
-    return perturbed_env_spec(spec, desk_perturbation() if perturb else None)
+    return perturbed_env_spec(spec, perturbation(perturb))
 
 
 def _init(agent: str, density: str, overrides: dict | None = None, arm: str = "desk",
-          perturb: bool = False) -> None:
+          perturb: str | None = None) -> None:
     from forcediff.collect import build
     from forcediff.workers import set_worker_threads
 
@@ -157,7 +174,7 @@ def summary(rows: list[dict]) -> dict:
 
 
 def run(agent: str, density: str, scenes: list[int], eval_scenes: bool, workers: int,
-        overrides: dict | None = None, tag: str = "", arm: str = "desk", perturb: bool = False) -> Path:
+        overrides: dict | None = None, tag: str = "", arm: str = "desk", perturb: str | None = None) -> Path:
     """Run ``agent`` on ``scenes`` and write the JSON of per-scene rows and the summary."""
     from tqdm.auto import tqdm
 
@@ -179,8 +196,9 @@ def run(agent: str, density: str, scenes: list[int], eval_scenes: bool, workers:
     for r in rows:
         r["lane_away"] = lane_away(r["tcp_pos"], _target_y(r["seed"], density))
     OUT.mkdir(parents=True, exist_ok=True)
+    perturbed = "" if perturb is None else "_perturbed" if perturb == "desk" else f"_perturbed-{perturb}"
     name = (f"{density}_{agent}{'_eval' if eval_scenes else ''}{'_arm-paper' if arm == 'paper' else ''}"
-            f"{'_perturbed' if perturb else ''}{tag}")
+            f"{perturbed}{tag}")
     path = OUT / f"{name}.json"
     summ = summary(rows)
     path.write_text(json.dumps({"agent": agent, "density": density, "scenes": scenes, "arm": arm,
@@ -277,7 +295,7 @@ def learnability(workers: int, which: list[str], dry_run: bool) -> None:
         print(f"collect: {ORACLE_BUFFER} ({LEARN_DEMOS} oracle demonstrations, desk perturbation)")
         if not dry_run:
             ensure_dataset(ORACLE_BUFFER, LEARN_DEMOS, env=env_spec("desk"), agent=AGENTS["oracle"],
-                           workers=workers, progress=True, perturbation=desk_perturbation())
+                           workers=workers, progress=True, perturbation=perturbation("desk"))
     for name, cmd in cmds.items():
         print(f"{name}: {' '.join(cmd)}")
         if not dry_run:
@@ -304,8 +322,9 @@ def main() -> None:
                     help="agent settings, e.g. push_lead_m=0.02 (numbers)")
     ap.add_argument("--arm", choices=sorted(ARMS), default="desk",
                     help="desk: 1000 N/m TCP stiffness; paper: the simulator's 3000 N/m")
-    ap.add_argument("--perturb", action="store_true",
-                    help="execute through the desk scale's collection perturbation")
+    ap.add_argument("--perturb", nargs="?", const="desk", choices=PERTURBATIONS,
+                    help="execute through the desk scale's collection perturbation (desk, the "
+                         "default) or its overshoot past home alone (overshoot)")
     ap.add_argument("--buffer", help="a replay buffer of demonstrations to measure instead of episodes")
     ap.add_argument("--tag", default="", help="appended to the result file's name")
     ap.add_argument("--out", default=str(OUT / "force_motion"))

@@ -40,11 +40,15 @@ def test_env_spec_arms_and_the_desk_perturbation():
 
     desk = study.env_spec("desk")
     assert desk["physics"] == {"kp_lin": 1000.0, "damping_lin": 87.0} and desk["n_obstacles"] == [16, 20]
-    paper = study.env_spec("paper", arm="paper", perturb=True)
+    paper = study.env_spec("paper", arm="paper", perturb="desk")
     assert paper["_target_"].endswith("PerturbedExecution")
     assert paper["env"]["physics"] == {} and paper["env"]["n_obstacles"] == [25, 28]
     want = OmegaConf.to_container(OmegaConf.load(ROOT / "conf/scale/desk.yaml").task.collect_perturbation)
     assert {k: paper[k] for k in want} == want and want["p_chunk"] == 0.4
+    home_only = study.env_spec("desk", perturb="overshoot")
+    assert home_only["p_chunk"] == 0.0 and home_only["p_overshoot"] == want["p_overshoot"] == 0.5
+    with pytest.raises(ValueError, match="choose one of"):
+        study.env_spec("desk", perturb="sideways")
 
 
 def test_learnability_commands_are_the_ablation_study_s():

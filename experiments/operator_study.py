@@ -9,15 +9,16 @@ how often the first 3 s move away from the target's lane; and the force–motion
     python experiments/operator_study.py --buffer data/sim_cabinet_desk_operator/demos.zarr \
         --density desk
     python experiments/operator_study.py --perturb --scenes 20-39     # the desk perturbation
-    python experiments/operator_study.py --perturb overshoot          # its overshoot past home alone
+    python experiments/operator_study.py --perturb offsets            # with chunk offsets too
     python experiments/operator_study.py --arm paper --density paper  # the 3000 N/m arm
 
 Scenes are training seeds (``task.train_seed``); ``--eval`` uses ``eval_seed`` (tune only on
 40–99). Desk physics (kp_lin 1000, damping 87) at both densities unless ``--arm paper`` (the
 simulator's default 3000 N/m); ``--perturb`` executes every chunk through the desk scale's
-collection perturbation (``conf/scale/desk.yaml``, ``task.collect_perturbation``; ``--perturb
-overshoot``: its overshoot past home alone). Results: one
-JSON per run under ``outputs/operator_study/`` with per-scene rows and the summary.
+collection perturbation (``conf/scale/desk.yaml``, ``task.collect_perturbation``: the overshoot
+past home; ``--perturb offsets``: sideways chunk offsets too, as the oracle's desk
+demonstrations). Results: one JSON per run under ``outputs/operator_study/`` with per-scene rows
+and the summary.
 """
 
 from __future__ import annotations
@@ -82,9 +83,11 @@ def desk_perturbation() -> dict:
     return dict(OmegaConf.to_container(cfg.task.collect_perturbation))
 
 
-PERTURBATIONS = ("desk", "overshoot")
-"""``desk``: the desk scale's collection perturbation (sideways chunk offsets and the overshoot
-past home); ``overshoot``: the overshoot past home alone (``p_chunk`` 0)."""
+PERTURBATIONS = ("desk", "offsets")
+"""``desk``: the desk scale's collection perturbation (``conf/scale/desk.yaml``: the overshoot
+past home, no chunk offsets); ``offsets``: the same with sideways offsets in 40 % of the chunks
+(``p_chunk`` 0.4, the desk perturbation of the oracle's demonstrations)."""
+OFFSETS_P_CHUNK = 0.4
 
 
 def perturbation(kind: str | None) -> dict | None:
@@ -94,7 +97,7 @@ def perturbation(kind: str | None) -> dict | None:
     if kind not in PERTURBATIONS:
         raise ValueError(f"perturbation {kind!r}: choose one of {PERTURBATIONS}")
     cfg = desk_perturbation()
-    return {**cfg, "p_chunk": 0.0} if kind == "overshoot" else cfg
+    return {**cfg, "p_chunk": OFFSETS_P_CHUNK} if kind == "offsets" else cfg
 
 
 def env_spec(density: str, arm: str = "desk", perturb: str | None = None) -> dict:
@@ -282,9 +285,10 @@ def learnability_commands(buffers: dict[str, Path], workers: int) -> dict[str, l
 
 def learnability(workers: int, which: list[str], dry_run: bool) -> None:
     """The learnability comparison, resumable stage by stage: the oracle's desk demonstrations
-    (collected once into :data:`ORACLE_BUFFER` with the desk density, arm and perturbation, topped
-    up when short), then for each demonstrator in ``which`` the ablation study's training,
-    evaluation and influence of ``wrench_tactile`` (which keep what is finished)."""
+    (collected once into :data:`ORACLE_BUFFER` with the desk density, arm and the perturbation its
+    earlier desk demonstrations had, ``offsets``; topped up when short), then for each
+    demonstrator in ``which`` the ablation study's training, evaluation and influence of
+    ``wrench_tactile`` (which keep what is finished)."""
     import subprocess
 
     from forcediff.collect import ensure_dataset
@@ -295,7 +299,7 @@ def learnability(workers: int, which: list[str], dry_run: bool) -> None:
         print(f"collect: {ORACLE_BUFFER} ({LEARN_DEMOS} oracle demonstrations, desk perturbation)")
         if not dry_run:
             ensure_dataset(ORACLE_BUFFER, LEARN_DEMOS, env=env_spec("desk"), agent=AGENTS["oracle"],
-                           workers=workers, progress=True, perturbation=perturbation("desk"))
+                           workers=workers, progress=True, perturbation=perturbation("offsets"))
     for name, cmd in cmds.items():
         print(f"{name}: {' '.join(cmd)}")
         if not dry_run:
@@ -324,7 +328,7 @@ def main() -> None:
                     help="desk: 1000 N/m TCP stiffness; paper: the simulator's 3000 N/m")
     ap.add_argument("--perturb", nargs="?", const="desk", choices=PERTURBATIONS,
                     help="execute through the desk scale's collection perturbation (desk, the "
-                         "default) or its overshoot past home alone (overshoot)")
+                         "default: the overshoot past home) or with chunk offsets too (offsets)")
     ap.add_argument("--buffer", help="a replay buffer of demonstrations to measure instead of episodes")
     ap.add_argument("--tag", default="", help="appended to the result file's name")
     ap.add_argument("--out", default=str(OUT / "force_motion"))

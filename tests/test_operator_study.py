@@ -44,9 +44,9 @@ def test_env_spec_arms_and_the_desk_perturbation():
     assert paper["_target_"].endswith("PerturbedExecution")
     assert paper["env"]["physics"] == {} and paper["env"]["n_obstacles"] == [25, 28]
     want = OmegaConf.to_container(OmegaConf.load(ROOT / "conf/scale/desk.yaml").task.collect_perturbation)
-    assert {k: paper[k] for k in want} == want and want["p_chunk"] == 0.4
-    home_only = study.env_spec("desk", perturb="overshoot")
-    assert home_only["p_chunk"] == 0.0 and home_only["p_overshoot"] == want["p_overshoot"] == 0.5
+    assert {k: paper[k] for k in want} == want and (want["p_chunk"], want["p_overshoot"]) == (0.0, 0.5)
+    offsets = study.env_spec("desk", perturb="offsets")
+    assert offsets["p_chunk"] == 0.4 and offsets["sigma"] == want["sigma"] == 0.008
     with pytest.raises(ValueError, match="choose one of"):
         study.env_spec("desk", perturb="sideways")
 

@@ -28,7 +28,11 @@ task:
   # held and the recorded commands lead straight back to it (at the carrying speed). Policies
   # that carried the target out kept pulling past home to the workspace edge (x = -0.20 m),
   # where no demonstration had been.
-  collect_perturbation: {p_chunk: 0.4, sigma: 0.008, max_offset: 0.016, p_overshoot: 0.5,
+  # With the operator as the demonstrator (departure 10) the chunk offsets of departure 8 are
+  # off (p_chunk 0): the operator makes and corrects its own few-millimetre errors, and the offsets
+  # cost kept demonstrations (train_seed 20-39: 12 of 20 with them, 13 without; the same
+  # reaction content) (docs/expert.md). The oracle's demonstrations used p_chunk 0.4.
+  collect_perturbation: {p_chunk: 0.0, sigma: 0.008, max_offset: 0.016, p_overshoot: 0.5,
                          overshoot_min: 0.05, overshoot_max: 0.10}
   # Departure 10, the demonstrator: the operator (forcediff/operator/agent.py), which decides
   # only from the policy's observations, the excessive-force image and fixed task knowledge,

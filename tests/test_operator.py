@@ -262,7 +262,7 @@ def test_replayed_observation_stream_gives_the_live_chunks(visible_pose):
     chunks = []
     act = live.act
     live.act = lambda h, info: chunks.append(act(h, info)) or chunks[-1]
-    seed = train_seed(2)
+    seed = train_seed(13)                            # reaches the target within 12 s
     r = run_episode(env, live, seed=seed, record=True, max_steps=120)
     env.close()
     assert r.n_steps == 120 and len(chunks) == 120 // CHUNK
@@ -270,13 +270,18 @@ def test_replayed_observation_stream_gives_the_live_chunks(visible_pose):
     keys += ("visible_objects",) if visible_pose else ()
     stream = {k: np.stack([o[k] for o in env.stream]) for k in keys}
     np.testing.assert_array_equal(stream["tcp_pose"][:-1], r.episode["tcp_pose"])
-    replay = OperatorAgent(visible_pose=visible_pose)
+    replay, pixels = OperatorAgent(visible_pose=visible_pose), OperatorAgent()
     replay.reset(seed)
+    pixels.reset(seed)
+    differs = False
     for i, live_chunk in enumerate(chunks):
         t = i * CHUNK
         idx = [max(t - CHUNK + 1 + j, 0) for j in range(CHUNK)]
-        np.testing.assert_array_equal(replay.act({k: v[idx] for k, v in stream.items()}, {}), live_chunk)
-    assert replay.log == live.log and set(live.log) >= {"steer"}
+        history = {k: v[idx] for k, v in stream.items()}
+        np.testing.assert_array_equal(replay.act(history, {}), live_chunk)
+        differs |= not np.array_equal(pixels.act(history, {}), live_chunk)
+    assert replay.log == live.log and set(live.log) >= {"steer", "acquire"}
+    assert differs == visible_pose                   # the pose changed the last centimetres
     if visible_pose:
         with pytest.raises(KeyError, match="visible_objects"):
             OperatorAgent(visible_pose=True).act({k: v[:CHUNK] for k, v in stream.items()

@@ -283,12 +283,13 @@ def learnability_commands(buffers: dict[str, Path], workers: int) -> dict[str, l
     return cmds
 
 
-def learnability(workers: int, which: list[str], dry_run: bool) -> None:
+def learnability(workers: int, which: list[str], dry_run: bool, collect_only: bool = False) -> None:
     """The learnability comparison, resumable stage by stage: the oracle's desk demonstrations
     (collected once into :data:`ORACLE_BUFFER` with the desk density, arm and the perturbation its
     earlier desk demonstrations had, ``offsets``; topped up when short), then for each
     demonstrator in ``which`` the ablation study's training, evaluation and influence of
-    ``wrench_tactile`` (which keep what is finished)."""
+    ``wrench_tactile`` (which keep what is finished); ``collect_only``: stop after the oracle's
+    demonstrations."""
     import subprocess
 
     from forcediff.collect import ensure_dataset
@@ -300,7 +301,7 @@ def learnability(workers: int, which: list[str], dry_run: bool) -> None:
         if not dry_run:
             ensure_dataset(ORACLE_BUFFER, LEARN_DEMOS, env=env_spec("desk"), agent=AGENTS["oracle"],
                            workers=workers, progress=True, perturbation=perturbation("offsets"))
-    for name, cmd in cmds.items():
+    for name, cmd in ({} if collect_only else cmds).items():
         print(f"{name}: {' '.join(cmd)}")
         if not dry_run:
             subprocess.run(cmd, check=True, cwd=ROOT)
@@ -336,9 +337,11 @@ def main() -> None:
                     help="train and evaluate wrench_tactile on each demonstrator's desk demonstrations "
                          "(default both; hours, resumable)")
     ap.add_argument("--dry-run", action="store_true", help="with --learnability: print the commands")
+    ap.add_argument("--collect-only", action="store_true",
+                    help="with --learnability: only collect the oracle's demonstrations")
     a = ap.parse_args()
     if a.learnability is not None:
-        learnability(a.workers, a.learnability or ["operator", "oracle"], a.dry_run)
+        learnability(a.workers, a.learnability or ["operator", "oracle"], a.dry_run, a.collect_only)
         return
     if a.heatmap:
         heatmap(a.heatmap, a.out)

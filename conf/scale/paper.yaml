@@ -6,7 +6,8 @@ task:
   dataset_path: data/${task.name}_operator/demos_${task.n_demos}.zarr
   # The demonstrator: the operator, which sees only what the paper's teleoperator saw
   # (docs/expert.md); task.agent._target_=forcediff.sim.expert.ScriptedExpert for the oracle.
-  # (The operator was tuned and measured at the desk arm's 1000 N/m, not this scale's 3000 N/m.)
+  # (The operator was tuned at the desk arm's 1000 N/m. At this scale's 3000 N/m and 25-28
+  # obstacles it retrieved 1 of 10 training scenes, 6 ended by excessive force: docs/expert.md.)
   agent:
     _target_: forcediff.operator.agent.OperatorAgent
 data:

@@ -6,7 +6,9 @@ the two tactile images, the suction pressure and the excessive-force image, and 
 history the rollout loop gives every agent (``camera``, ``tactile``, ``wrench``, ``tcp_pose``,
 ``pressure``) plus :mod:`forcediff.operator.knowledge`. It never reads ``info`` (no privileged
 state), holds no environment and simulates nothing ahead, so it runs as well on a recorded
-observation stream as live (``tests/test_operator.py`` replays one).
+observation stream as live (``tests/test_operator.py`` replays one). With ``visible_pose`` it
+also reads the ``visible_objects`` perception key (which objects the policy's own image shows,
+and their poses while shown) for the last centimetres of ``acquire``; never anything else.
 
 The paper's criteria, one named rule each (checked in this order every chunk, 0.4 s):
 

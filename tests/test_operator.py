@@ -94,7 +94,8 @@ def test_task_knowledge_matches_the_simulator():
     assert k.CELL_WIDTH == scene.CELL_WIDTH
     rows = {r for _, r in scene.TARGET_CELLS}
     assert rows == {scene.GRID_ROWS - 1} and k.TARGET_ROW_X == pytest.approx(scene.cell_center(2, 6)[0])
-    assert sorted(k.TARGET_LANES) == pytest.approx(sorted(scene.cell_center(c, r)[1] for c, r in scene.TARGET_CELLS))
+    lanes = sorted(scene.cell_center(c, r)[1] for c, r in scene.TARGET_CELLS)
+    assert sorted(k.TARGET_LANES) == pytest.approx(lanes)
     assert k.CAMERA_FOVY_DEG == mjcf.CAMERA_FOVY_DEG and k.CAMERA_BEHIND_TCP == -mjcf.CAMERA_POS[0]
     assert mjcf.CAMERA_POS[1] == 0.0
 
@@ -140,6 +141,20 @@ def test_left_portion_warning_moves_right_and_back():
     assert rule == "react" and chunk[-1, 0] < 0.3 - 0.015        # net force: back off
 
 
+def test_pushes_ease_off_above_ease_load():
+    """At half of F_net the default operator halves its push; with ease_load 0.8 it pushes at
+    its full step until the warning shows."""
+    obs = observation(x=0.2, y=0.0, image=image_with_red(slice(54, 74)), f_net=0.5 * F_NET)
+    free = 0.05 * CHUNK * 0.1                              # 5 cm/s for one chunk
+    advance = {}
+    for ease in (0.3, 0.8):
+        rule, chunk = act_once(OperatorAgent(ease_load=ease, snake_m=0.0), obs)
+        assert rule == "steer"
+        advance[ease] = float(np.hypot(chunk[-1, 0] - 0.2, chunk[-1, 1]))
+    assert advance[0.3] == pytest.approx(0.5 * free, abs=1e-5)
+    assert advance[0.8] == pytest.approx(free, abs=1e-5)
+
+
 def test_sealed_on_the_target_retracts_and_on_an_obstacle_lets_go():
     full_red = image_with_red(slice(0, CAMERA_SIZE), rows=slice(0, CAMERA_SIZE))
     sealed = GRASP_PRESSURE_KPA - 20.0
@@ -153,9 +168,45 @@ def test_sealed_on_the_target_retracts_and_on_an_obstacle_lets_go():
 def test_acquires_near_the_back_row_with_suction_and_centres_the_red():
     agent = OperatorAgent()
     x = TARGET_FACE_X - 0.05
-    rule, chunk = act_once(agent, observation(x=x, y=0.0, image=image_with_red(slice(10, 80), rows=slice(20, 128))))
+    image = image_with_red(slice(10, 80), rows=slice(20, 128))
+    rule, chunk = act_once(agent, observation(x=x, y=0.0, image=image))
     assert rule == "acquire" and (chunk[:, 7] == 1.0).all()
     assert chunk[-1, 1] > 0.0                        # red centred left of the image: shift left
+
+
+def seen_pose(obs: dict, xy, yaw=0.0, box=False, pixels=400) -> dict:
+    """``obs`` with a ``visible_objects`` key showing the target at ``xy`` (m), ``yaw``."""
+    from forcediff.schema import PERCEPTION_FIELDS
+
+    table = np.full(PERCEPTION_FIELDS["visible_objects"].shape, np.nan, np.float32)
+    table[:, 0] = 0.0
+    table[0] = (pixels, xy[0], xy[1], 0.06, yaw, 0.037 if box else 0.033, float(box))
+    return {**obs, "visible_objects": np.stack([table] * len(obs["tcp_pose"]))}
+
+
+def test_visible_pose_puts_a_can_axis_on_the_cup_line_where_pixels_look_centred():
+    x = TARGET_FACE_X - 0.05
+    image = image_with_red(slice(44, 84), rows=slice(20, 128))      # red centred in the view
+    obs = observation(x=x, y=0.0, image=image)
+    pixel_rule, pixel_chunk = act_once(OperatorAgent(), obs)
+    assert pixel_rule == "acquire" and abs(pixel_chunk[-1, 1]) < 1e-6 and pixel_chunk[-1, 0] > x
+    agent = OperatorAgent(visible_pose=True)
+    assert agent.perception_keys == ("visible_objects",) and OperatorAgent().perception_keys == ()
+    from forcediff.schema import quat_to_yaw
+
+    rule, chunk = act_once(agent, seen_pose(obs, (x + 0.06, 0.008)))    # the can's axis 8 mm left
+    assert rule == "acquire" and quat_to_yaw(chunk[-1, 3:7]) == pytest.approx(0.08)  # turns to it,
+    left = 0.008 * math.cos(0.08) - 0.06 * math.sin(0.08)                 # 3.2 mm still off the line:
+    assert chunk[-1, 1] == pytest.approx(0.5 * left, abs=1e-6)            # shifts by half of it ...
+    assert chunk[-1, 0] == pytest.approx(x, abs=1e-6)                    # ... before advancing
+    rule, chunk = act_once(OperatorAgent(visible_pose=True), seen_pose(obs, (x + 0.06, 0.0)))
+    assert chunk[-1, 0] > x + 0.005 and abs(chunk[-1, 1]) < 1e-6          # on the axis: advances
+    box = seen_pose(obs, (x + 0.06, -0.03), yaw=0.1, box=True)         # a box 3 cm right of the line
+    rule, chunk = act_once(OperatorAgent(visible_pose=True), box)
+    assert rule == "acquire" and quat_to_yaw(chunk[-1, 3:7]) == pytest.approx(-0.08)  # turns to it
+    assert chunk[-1, 0] == pytest.approx(x, abs=1e-6)        # 25 mm off its middle: not yet centred
+    few = seen_pose(obs, (x + 0.06, 0.008), pixels=5)                  # too few pixels: pixels only
+    np.testing.assert_array_equal(act_once(OperatorAgent(visible_pose=True), few)[1], pixel_chunk)
 
 
 def test_stall_reenters_through_the_opening():
@@ -171,33 +222,70 @@ def test_bad_settings_are_refused():
         OperatorAgent(stall_s=0)
     with pytest.raises(ValueError, match="snake_m"):
         OperatorAgent(snake_m=0.2)
+    with pytest.raises(ValueError, match="ease_load"):
+        OperatorAgent(ease_load=0.9)
 
 
 # ------------------------------------------------------------------------------ no env needed
-def test_replayed_observation_stream_gives_the_live_chunks():
-    """The operator needs no environment: fed the recorded observations of a live episode
-    (no env object, empty info) a fresh operator returns the same chunks."""
+class Recorder:
+    """Keeps every observation an env returns (reset and steps); otherwise the env."""
+
+    def __init__(self, env):
+        self.env, self.stream = env, []
+
+    def reset(self, **kw):
+        obs, info = self.env.reset(**kw)
+        self.stream.append(obs)
+        return obs, info
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.stream.append(out[0])
+        return out
+
+    def __getattr__(self, name):
+        if name == "env":
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+
+@pytest.mark.parametrize("visible_pose", [False, True])
+def test_replayed_observation_stream_gives_the_live_chunks(visible_pose):
+    """The operator needs no environment: fed the recorded observation stream of a live
+    episode (no env object, empty info) a fresh operator returns the same chunks; with
+    ``visible_pose`` the stream holds the ``visible_objects`` key too."""
     from forcediff.rollout import run_episode
     from forcediff.sim import CabinetEnv
 
-    env = CabinetEnv(**DESK_ENV)
-    live = OperatorAgent()
+    env = Recorder(CabinetEnv(**DESK_ENV))
+    live = OperatorAgent(visible_pose=visible_pose)
     chunks = []
     act = live.act
     live.act = lambda h, info: chunks.append(act(h, info)) or chunks[-1]
-    seed = train_seed(1)
+    seed = train_seed(13)                            # reaches the target within 12 s
     r = run_episode(env, live, seed=seed, record=True, max_steps=120)
     env.close()
     assert r.n_steps == 120 and len(chunks) == 120 // CHUNK
-    episode = r.episode
-    replay = OperatorAgent()
+    keys = ("camera", "tactile", "wrench", "tcp_pose", "pressure")
+    keys += ("visible_objects",) if visible_pose else ()
+    stream = {k: np.stack([o[k] for o in env.stream]) for k in keys}
+    np.testing.assert_array_equal(stream["tcp_pose"][:-1], r.episode["tcp_pose"])
+    replay, pixels = OperatorAgent(visible_pose=visible_pose), OperatorAgent()
     replay.reset(seed)
+    pixels.reset(seed)
+    differs = False
     for i, live_chunk in enumerate(chunks):
         t = i * CHUNK
         idx = [max(t - CHUNK + 1 + j, 0) for j in range(CHUNK)]
-        history = {k: episode[k][idx] for k in ("camera", "tactile", "wrench", "tcp_pose", "pressure")}
+        history = {k: v[idx] for k, v in stream.items()}
         np.testing.assert_array_equal(replay.act(history, {}), live_chunk)
-    assert replay.log == live.log and set(live.log) >= {"search"}
+        differs |= not np.array_equal(pixels.act(history, {}), live_chunk)
+    assert replay.log == live.log and set(live.log) >= {"steer", "acquire"}
+    assert differs == visible_pose                   # the pose changed the last centimetres
+    if visible_pose:
+        with pytest.raises(KeyError, match="visible_objects"):
+            OperatorAgent(visible_pose=True).act({k: v[:CHUNK] for k, v in stream.items()
+                                                  if k != "visible_objects"}, {})
 
 
 # ------------------------------------------------------------------------------ configs, collection
@@ -260,8 +348,10 @@ def test_discard_reasons_name_the_limit():
     from forcediff.collect import CollectionReport, discard_reason
     from forcediff.safety import Outcome
 
-    assert discard_reason(SimpleNamespace(outcome=Outcome.EXCESSIVE_FORCE, limit="peak")) == "excessive_force:peak"
+    peak = SimpleNamespace(outcome=Outcome.EXCESSIVE_FORCE, limit="peak")
+    assert discard_reason(peak) == "excessive_force:peak"
     assert discard_reason(SimpleNamespace(outcome=Outcome.TIMEOUT, limit=None)) == "timeout"
     rep = CollectionReport(path=Path("d.zarr"), n_demos=4, added=3, discarded=1, attempts=4,
                            discarded_by_outcome={"excessive_force:net": 1})
-    assert "4 attempts, 3 successes (75 % of the judged attempts), 1 discarded (excessive_force:net: 1)" in rep.summary()
+    assert ("4 attempts, 3 successes (75 % of the judged attempts), 1 discarded "
+            "(excessive_force:net: 1)") in rep.summary()

@@ -109,7 +109,8 @@ class ObsEncoder(nn.Module):
                              f"(after camera_resize), got {list(crop_size)}")
         self.camera = ResNet18Encoder(self.crop_size, camera_pool, num_keypoints, camera_pretrained,
                                       camera_pretrained_path, "unit", None, channels_last, name="camera",
-                                      geometry={"camera_resize": self.camera_resize, "crop_size": self.crop_size},
+                                      geometry={"camera_resize": self.camera_resize,
+                                                "crop_size": self.crop_size},
                                       init=camera_init)
         self.tactile = None
         if use_tactile_encoder:
@@ -217,7 +218,8 @@ class ObsEncoder(nn.Module):
             return f[torch.arange(n, device=f.device), k.to(f.device)].float()
         with torch.no_grad():
             cam = self.resize_camera(nobs["camera"].flatten(0, 1))
-            return self.camera(crop_at(cam, self.crop_offsets[k.to(self.crop_offsets.device)], self.crop_size))
+            offsets = self.crop_offsets[k.to(self.crop_offsets.device)]
+            return self.camera(crop_at(cam, offsets, self.crop_size))
 
     def tactile_features(self, nobs: dict[str, torch.Tensor], modalities=None, visible=None) -> torch.Tensor:
         """(B * T, D) tactile features: cached when the batch has them (frozen encoder; a hidden

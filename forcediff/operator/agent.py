@@ -6,7 +6,9 @@ the two tactile images, the suction pressure and the excessive-force image, and 
 history the rollout loop gives every agent (``camera``, ``tactile``, ``wrench``, ``tcp_pose``,
 ``pressure``) plus :mod:`forcediff.operator.knowledge`. It never reads ``info`` (no privileged
 state), holds no environment and simulates nothing ahead, so it runs as well on a recorded
-observation stream as live (``tests/test_operator.py`` replays one).
+observation stream as live (``tests/test_operator.py`` replays one). With ``visible_pose`` it
+also reads the ``visible_objects`` perception key (which objects the policy's own image shows,
+and their poses while shown) for the last centimetres of ``acquire``; never anything else.
 
 The paper's criteria, one named rule each (checked in this order every chunk, 0.4 s):
 
@@ -46,7 +48,19 @@ from forcediff.operator.knowledge import (
 )
 from forcediff.operator.motion import limit_step, ramp, rotate
 from forcediff.operator.perception import ForcePortions, TargetView, force_portions, see_target
-from forcediff.schema import CONTROL_DT, GRASP_PRESSURE_KPA, POSE_POS, POSE_QUAT, quat_to_yaw
+from forcediff.safety import WARNING_FRACTION
+from forcediff.schema import (
+    CONTROL_DT,
+    GRASP_PRESSURE_KPA,
+    POSE_POS,
+    POSE_QUAT,
+    VISIBLE_BOX,
+    VISIBLE_HALF_WIDTH,
+    VISIBLE_PIXELS,
+    VISIBLE_POS,
+    VISIBLE_YAW,
+    quat_to_yaw,
+)
 from forcediff.task import HOME_POSE
 
 OPERATOR_VERSION = "0.1"
@@ -75,12 +89,27 @@ REALIGN_S: float = 1.6
 """Acquiring without 5 mm of progress this long (s) backs off to re-aim in free space."""
 REALIGN_BACK: float = 0.03
 """How far (m) that back-off goes."""
-SWEEP_M: float = 0.015
-"""Sideways sweep while acquiring against an obstacle in front of the target, m."""
+SWEEP_M: float = 0.0075
+"""Sideways sweep while acquiring against an obstacle in front of the target: each sweep chunk
+ends this far (m) to one side of the TCP, alternating."""
 ACQUIRE_DEPTH: float = 0.09
 """Acquisition starts this close (m, along x) to where the target's face stands."""
 ALIGNED_BEARING: float = 0.04
 """The red region counts as centred on the cup's line within this bearing, rad."""
+POSE_MIN_PIXELS: int = 12
+"""The target's pose (``visible_objects``) is used only while it covers at least this many
+pixels of the image (the same count below which its red does not count as visible)."""
+POSE_AXIS_TOL: float = 0.002
+"""With the pose: a can's axis counts as on the cup's line within this, m (the seal allows 4 mm)."""
+POSE_FACE_TOL: float = 0.012
+"""With the pose: a box face's centre counts as on the cup's line within this, m (the cup must
+stay 8 mm inside the 3.7 cm half face)."""
+POSE_FACE_YAW: float = 0.34
+"""With the pose: a box face counts as faced within this yaw error, rad (the seal allows 20°,
+0.349 rad)."""
+POSE_SHIFT_GAIN: float = 0.5
+"""With the pose: fraction of the seen sideways offset corrected per chunk (the measured TCP
+lags the chunk's command, so a full correction overshoots)."""
 RULES: tuple[str, ...] = ("carry", "let_go", "react", "reenter", "acquire", "steer", "search")
 """The operator's rules in the order they are checked."""
 
@@ -97,6 +126,17 @@ class OperatorAgent:
         push_lead_m: a push starts from the last push's command pulled to within this of the
             measured TCP, m, so that a blocked push builds force (about 10 N per cm at the desk
             scale's 1000 N/m) up to the warning instead of resting on the obstacle.
+        sweep_m: sideways reach of each diagonal sweep that pushes an obstacle in front of the
+            target aside, m (alternating sides).
+        ease_load: a push advances at its full step while the largest portion of the
+            excessive-force image stays below this fraction of its threshold, at half from there,
+            at a fifth from 0.25 above it (1.5x while below 0.15); at 0.8 it pushes at full step
+            until the warning shows.
+        visible_pose: also read the ``visible_objects`` perception key (the renderer's
+            segmentation of the policy's own image) and, in the last centimetres (``acquire``
+            with red straight ahead of the cup), align the cup on the target's seen axis (can)
+            or face (box) while it covers at least :data:`POSE_MIN_PIXELS` pixels. False:
+            pixels only.
         env: ignored (drivers build every agent with ``env=``); never stored or read.
     """
 
@@ -106,18 +146,25 @@ class OperatorAgent:
 
     def __init__(self, stall_s: float = 5.0, snake_m: float = 0.008, home_dwell_s: float = 1.6,
                  home_lift_m: float = 0.015, home_settle_m: float = 0.01, push_lead_m: float = 0.01,
+                 ease_load: float = 0.3, sweep_m: float = SWEEP_M, visible_pose: bool = False,
                  env: Any = None):
         del env
         for key, v in (("stall_s", stall_s), ("home_dwell_s", home_dwell_s)):
             if not float(v) > 0:
                 raise ValueError(f"OperatorAgent {key} must be > 0 s, got {v}")
         for key, v in (("snake_m", snake_m), ("home_lift_m", home_lift_m), ("home_settle_m", home_settle_m),
-                       ("push_lead_m", push_lead_m)):
+                       ("push_lead_m", push_lead_m), ("sweep_m", sweep_m)):
             if not 0 <= float(v) <= 0.05:
                 raise ValueError(f"OperatorAgent {key} must be in [0, 0.05] m, got {v}")
         self.stall_s, self.snake_m = float(stall_s), float(snake_m)
         self.home_dwell_s, self.home_lift_m = float(home_dwell_s), float(home_lift_m)
         self.home_settle_m, self.push_lead_m = float(home_settle_m), float(push_lead_m)
+        if not 0.15 <= float(ease_load) <= WARNING_FRACTION:
+            raise ValueError(f"OperatorAgent ease_load must be in [0.15, {WARNING_FRACTION}], "
+                             f"got {ease_load}")
+        self.ease_load, self.sweep_m = float(ease_load), float(sweep_m)
+        self.visible_pose = bool(visible_pose)
+        self.perception_keys: tuple[str, ...] = ("visible_objects",) if self.visible_pose else ()
         self.reset(None)
 
     def reset(self, seed: int | None) -> None:
@@ -147,7 +194,8 @@ class OperatorAgent:
         return {"xy": np.asarray(pose[POSE_POS][:2], dtype=np.float64),
                 "yaw": float(quat_to_yaw(pose[POSE_QUAT])),
                 "view": see_target(latest["camera"]), "forces": worst,
-                "sealed": float(np.asarray(latest["pressure"]).reshape(-1)[0]) < GRASP_PRESSURE_KPA}
+                "sealed": float(np.asarray(latest["pressure"]).reshape(-1)[0]) < GRASP_PRESSURE_KPA,
+                "pose": seen_target_pose(latest, self.visible_pose)}
 
     def _update_target(self, s: dict) -> None:
         """Where the target stands (y, m), from its bearing and the back row's depth."""
@@ -221,12 +269,13 @@ class OperatorAgent:
 
     def _step_len(self, s: dict, free: float) -> float:
         """How far the next chunk advances, m: ``free`` while the last chunk pushed lightly,
-        1.5x that while it touched almost nothing, less the harder it pushed."""
+        1.5x that while it touched almost nothing, less the harder it pushed (``ease_load``)."""
         f = s["forces"]
         load = max(f.centre, f.left, f.right)
         if load < 0.15:
             return FREE_SPEEDUP * free
-        return free if load < 0.3 else 0.5 * free if load < 0.55 else 0.2 * free
+        ease = self.ease_load
+        return free if load < ease else 0.5 * free if load < ease + 0.25 else 0.2 * free
 
     def _advance(self, s: dict) -> np.ndarray:
         """``steer`` / ``search``: toward the aim through the current lane, snaking."""
@@ -235,7 +284,7 @@ class OperatorAgent:
         if xy[0] < ENTRY_X:                        # outside: line up with the lane
             goal = np.array([ENTRY_X + 0.01, self._lane_y()])
             step = limit_step(goal - xy, MAX_SPEED_OUTSIDE * CHUNK * CONTROL_DT)
-            yaw1 = self._turn(yaw, self._heading_yaw(goal, aim), 0.15)
+            yaw1 = turn_toward(yaw, heading_yaw(goal, aim), 0.15)
             return ramp(xy, xy + step, yaw, yaw1, HOME_POSE[2], HOME_POSE[2], False, CHUNK)
         heading = aim - xy
         dist = float(np.linalg.norm(heading))
@@ -247,18 +296,9 @@ class OperatorAgent:
             xy = xy + limit_step(self.last_end - xy, self.push_lead_m)
         end = xy + step + perp
         end[1] = np.clip(end[1], -SHELF_WIDTH / 2 + WALL_MARGIN, SHELF_WIDTH / 2 - WALL_MARGIN)
-        yaw1 = self._turn(yaw, self._heading_yaw(xy, aim), 0.06)
+        yaw1 = turn_toward(yaw, heading_yaw(xy, aim), 0.06)
         self.last_end = end
         return ramp(xy, end, yaw, yaw1, HOME_POSE[2], HOME_POSE[2], False, CHUNK)
-
-    @staticmethod
-    def _heading_yaw(frm, to) -> float:
-        d = np.asarray(to) - np.asarray(frm)
-        return float(np.clip(math.atan2(d[1], max(d[0], 0.05)), -MAX_YAW, MAX_YAW))
-
-    @staticmethod
-    def _turn(yaw: float, goal: float, max_step: float) -> float:
-        return yaw + float(np.clip(goal - yaw, -max_step, max_step))
 
     def _react(self, s: dict) -> np.ndarray:
         """``react``: away from the side whose portion warns, and back; net force alone: back
@@ -306,21 +346,17 @@ class OperatorAgent:
         elif self.t - self.acquire_t > REALIGN_S:        # stuck short of a seal: back off, re-aim
             self.acquire_x, self.acquire_t = float(xy[0]) - REALIGN_BACK, self.t
             return self._back_off(s, REALIGN_BACK, 0.0, suction=False)
-        depth = max(TARGET_FACE_X - float(xy[0]), 0.0) / max(math.cos(yaw), 0.5)
-        to_axis = min(v.range_m, depth) + CAMERA_BEHIND_TCP + TARGET_WIDTH / 2
-        centred = v.touches_left and v.touches_right or abs(v.bearing) < ALIGNED_BEARING
-        lateral = 0.0 if v.touches_left and v.touches_right else CENTRING_GAIN * to_axis * math.tan(v.bearing)
-        lateral = float(np.clip(lateral, -0.01, 0.01))
         pressing = s["forces"].centre > 0.2
         clear = v.ahead > CLEAR_AHEAD
+        align = pose_alignment if clear and s["pose"] is not None else pixel_alignment
+        lateral, turn, centred = align(s)
         if not clear and (pressing or v.fill < HELD_FILL / 2):   # an obstacle in front of it
             self.snake = -self.snake                              # push it aside: diagonal sweeps
-            fwd, lateral = 0.004, self.snake * SWEEP_M
+            fwd, lateral = 0.004, self.snake * self.sweep_m
         else:
             fwd = self._step_len(s, 0.01) if centred else (-0.01 if pressing else 0.0)
-        end = xy + rotate((fwd, 0.5 * lateral), yaw)
-        turn = 0.0 if v.touches_left and v.touches_right else CENTRING_GAIN * v.bearing
-        yaw1 = float(np.clip(self._turn(yaw, yaw + turn, 0.08), -ACQUIRE_YAW, ACQUIRE_YAW))
+        end = xy + rotate((fwd, lateral), yaw)
+        yaw1 = float(np.clip(turn_toward(yaw, yaw + turn, 0.08), -ACQUIRE_YAW, ACQUIRE_YAW))
         return ramp(xy, end, yaw, yaw1, HOME_POSE[2], HOME_POSE[2], clear, CHUNK)
 
     def _carry(self, s: dict) -> np.ndarray:
@@ -339,14 +375,14 @@ class OperatorAgent:
                 self.carry_stage = "home"
             back = 0.016 if not s["forces"].any_warning else 0.004
             end = xy + np.array([-back, 0.0])
-            return ramp(xy, end, yaw, self._turn(yaw, 0.0, 0.03), z, z, True, CHUNK)
+            return ramp(xy, end, yaw, turn_toward(yaw, 0.0, 0.03), z, z, True, CHUNK)
         if self.carry_stage == "home":
             d = HOME_POSE[:2] - xy
             if float(np.linalg.norm(d)) <= self.home_settle_m:
                 self.carry_stage, self.dwell_steps = "dwell", 0
             else:
                 step = limit_step(d, MAX_SPEED_OUTSIDE * CHUNK * CONTROL_DT)
-                return ramp(xy, xy + step, yaw, self._turn(yaw, 0.0, 0.1), z, z, True, CHUNK)
+                return ramp(xy, xy + step, yaw, turn_toward(yaw, 0.0, 0.1), z, z, True, CHUNK)
         return self._dwell(s)
 
     def _dwell(self, s: dict) -> np.ndarray:
@@ -365,3 +401,58 @@ class OperatorAgent:
     def _hold(self, s: dict, suction: bool) -> np.ndarray:
         z = HOME_POSE[2] + self.home_lift_m
         return ramp(HOME_POSE[:2], HOME_POSE[:2], 0.0, 0.0, z, z, suction, CHUNK)
+
+
+def heading_yaw(frm, to) -> float:
+    """Yaw (rad) of the line from ``frm`` to ``to`` (x, y in m), within the yaw limit."""
+    d = np.asarray(to) - np.asarray(frm)
+    return float(np.clip(math.atan2(d[1], max(d[0], 0.05)), -MAX_YAW, MAX_YAW))
+
+def turn_toward(yaw: float, goal: float, max_step: float) -> float:
+    """``yaw`` turned toward ``goal`` by at most ``max_step`` (rad)."""
+    return yaw + float(np.clip(goal - yaw, -max_step, max_step))
+
+def pixel_alignment(s: dict) -> tuple[float, float, bool]:
+    """(sideways shift m, turn rad, centred) that put the red region's centre on the cup's
+    line: turn toward it and shift half as much sideways (at most 5 mm)."""
+    xy, yaw, v = s["xy"], s["yaw"], s["view"]
+    if v.touches_left and v.touches_right:
+        return 0.0, 0.0, True
+    depth = max(TARGET_FACE_X - float(xy[0]), 0.0) / max(math.cos(yaw), 0.5)
+    to_axis = min(v.range_m, depth) + CAMERA_BEHIND_TCP + TARGET_WIDTH / 2
+    lateral = 0.5 * float(np.clip(CENTRING_GAIN * to_axis * math.tan(v.bearing), -0.01, 0.01))
+    return lateral, CENTRING_GAIN * v.bearing, abs(v.bearing) < ALIGNED_BEARING
+
+def pose_alignment(s: dict) -> tuple[float, float, bool]:
+    """(sideways shift m, turn rad, centred) from the target's seen pose: the cup's line
+    onto the target's centre (a can's axis, a box's middle), turning toward it (at most
+    0.08 rad a chunk) and shifting by half of what is left (at most 5 mm); a box counts as
+    faced while the line is within :data:`POSE_FACE_YAW` of one of its face normals."""
+    xy, yaw, pose = s["xy"], s["yaw"], s["pose"]
+    d = pose["xy"] - xy
+    turn = float(np.clip(math.atan2(*rotate(d, -yaw)[::-1]), -0.08, 0.08))
+    yaw1 = float(np.clip(yaw + turn, -ACQUIRE_YAW, ACQUIRE_YAW))
+    left = float(rotate(d, -yaw1)[1])       # the target's centre left of the new cup line
+    shift = float(np.clip(POSE_SHIFT_GAIN * left, -0.005, 0.005))
+    if pose["box"]:
+        quarter = math.pi / 2
+        off_face = (yaw1 - pose["yaw"] + quarter / 2) % quarter - quarter / 2
+        return shift, yaw1 - yaw, abs(off_face) < POSE_FACE_YAW and abs(left) < POSE_FACE_TOL
+    return shift, yaw1 - yaw, abs(left) < POSE_AXIS_TOL
+
+
+def seen_target_pose(latest: Mapping[str, np.ndarray], visible_pose: bool) -> dict | None:
+    """The target's pose from ``visible_objects`` (row 0) of the last observation ``latest``
+    while it covers enough of the image and ``visible_pose`` is on, else None: x, y (m), yaw
+    (rad), half width (m), box."""
+    table = latest.get("visible_objects") if visible_pose else None
+    if table is None:
+        if visible_pose:
+            raise KeyError("OperatorAgent(visible_pose=True) needs the 'visible_objects' "
+                           "observation key (the rollout loop asks the env for it)")
+        return None
+    row = np.asarray(table, dtype=np.float64)[0]
+    if not row[VISIBLE_PIXELS] >= POSE_MIN_PIXELS:
+        return None
+    return {"xy": row[VISIBLE_POS][:2].copy(), "yaw": float(row[VISIBLE_YAW]),
+            "half": float(row[VISIBLE_HALF_WIDTH]), "box": bool(row[VISIBLE_BOX] > 0.5)}

@@ -203,6 +203,7 @@ class CabinetEnv(LookaheadMixin, gym.Env):
         self.data: mujoco.MjData | None = None
         self.scene: Scene | None = None
         self._skip_camera = False
+        self._visible_objects = None   # a VisibleObjects once enable_perception asked for it
         self.judge = EpisodeJudge()
         self.monitor = self.judge.monitor
         self.timing = {"physics": 0.0, "sensors": 0.0, "render": 0.0, "steps": 0, "frames": 0}
@@ -240,6 +241,16 @@ class CabinetEnv(LookaheadMixin, gym.Env):
     def close(self) -> None:
         """Release the renderers (GL contexts)."""
         self.renderers.close()
+        if self._visible_objects is not None:
+            self._visible_objects.close()
+
+    def enable_perception(self, keys) -> None:
+        """Add the perception keys ``keys`` (of :data:`forcediff.schema.PERCEPTION_KEYS`) to
+        every observation from now on (:func:`forcediff.sim.visibility.perception_for`); the
+        rollout loop calls it for an agent that reads them. Skipped with the camera."""
+        from forcediff.sim.visibility import perception_for
+
+        self._visible_objects = perception_for(self, keys, self._visible_objects)
 
     # ----------------------------------------------------------------------------------
     # gymnasium API
@@ -400,6 +411,8 @@ class CabinetEnv(LookaheadMixin, gym.Env):
             "tcp_pose": self._tcp_pose().astype(np.float32),
             "pressure": np.array([pressure], dtype=np.float32),
         }
+        if self._visible_objects is not None:
+            obs["visible_objects"] = None if skip else self._visible_objects(self)
         return obs, true
 
     def _check_success(self) -> bool:
@@ -409,33 +422,7 @@ class CabinetEnv(LookaheadMixin, gym.Env):
 
     def privileged(self) -> dict:
         """Ground-truth state for experts and analysis (see the module docstring)."""
-        d = self.data
-        xyz = d.xpos[self.obj_body].copy()
-        quat = d.xquat[self.obj_body]
-        yaw = quat_to_yaw(quat_wxyz_to_xyzw(quat))   # (n,), element by element as one array
-        held = self.suction.state.held
-        t_pose = np.concatenate([xyz[0], quat_wxyz_to_xyzw(quat[0])])
-        contacts = {}
-        for b, f in self.sensors.last_ee_contacts:
-            name = self._body_label.get(b, "world")
-            contacts[name] = contacts.get(name, 0.0) + f
-        return {
-            "names": list(self.obj_names),
-            "kinds": list(self.obj_kinds),
-            "cells": list(self.obj_cells),
-            "target_index": 0,
-            "xyz": xyz,
-            "yaw": yaw,
-            "tilt": self._tilts(),
-            "target_pose": t_pose,
-            "target_held": held == 0,
-            "held_object": None if held < 0 else self.obj_names[held],
-            "pressure_true": float(self.suction.state.pressure),
-            "setpoint": self._setpoint.copy(),
-            "n_contacts": int(d.ncon),
-            "ee_contacts": contacts,
-            "scene_seed": self.scene.seed,
-        }
+        return privileged_state(self)
 
     def _info(self, status, true: dict) -> dict:
         priv = self.privileged()
@@ -453,3 +440,35 @@ class CabinetEnv(LookaheadMixin, gym.Env):
 
 
 assert N_TAXELS == 49 and EPISODE_TIMEOUT_S == 120.0
+
+
+def privileged_state(env: "CabinetEnv") -> dict:
+    """Ground-truth state of ``env`` for experts and analysis (see the module docstring):
+    :meth:`CabinetEnv.privileged`."""
+    d = env.data
+    xyz = d.xpos[env.obj_body].copy()
+    quat = d.xquat[env.obj_body]
+    yaw = quat_to_yaw(quat_wxyz_to_xyzw(quat))   # (n,), element by element as one array
+    held = env.suction.state.held
+    t_pose = np.concatenate([xyz[0], quat_wxyz_to_xyzw(quat[0])])
+    contacts = {}
+    for b, f in env.sensors.last_ee_contacts:
+        name = env._body_label.get(b, "world")
+        contacts[name] = contacts.get(name, 0.0) + f
+    return {
+        "names": list(env.obj_names),
+        "kinds": list(env.obj_kinds),
+        "cells": list(env.obj_cells),
+        "target_index": 0,
+        "xyz": xyz,
+        "yaw": yaw,
+        "tilt": env._tilts(),
+        "target_pose": t_pose,
+        "target_held": held == 0,
+        "held_object": None if held < 0 else env.obj_names[held],
+        "pressure_true": float(env.suction.state.pressure),
+        "setpoint": env._setpoint.copy(),
+        "n_contacts": int(d.ncon),
+        "ee_contacts": contacts,
+        "scene_seed": env.scene.seed,
+    }

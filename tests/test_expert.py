@@ -293,6 +293,7 @@ def test_empty_shelf_runs_at_the_top_of_the_speed_ladder():
     assert np.median(top_prog) == pytest.approx(RETRACT_LADDER[0], rel=0.05), top_prog
 
 
+@pytest.mark.slow
 def test_line_probe_restores_the_state_and_tells_reachable_from_walled_off(env):
     """A probe runs the expert's own search ahead on a copy: afterwards the physics, the
     expert's search state and its trace are exactly as before; on a free line it reaches

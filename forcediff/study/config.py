@@ -44,8 +44,8 @@ class ScaleSettings:
 
 
 @dataclass
-class AblationStudyConfig:
-    """``conf/study/ablation.yaml`` (every key is described there)."""
+class StudySettings:
+    """The settings both studies share: scale, folders, workers, which stages, which scenes."""
 
     scale: str = "smoke"
     out: Optional[str] = None
@@ -56,40 +56,32 @@ class AblationStudyConfig:
     only: Optional[str] = None
     stop_after: Optional[str] = None
     first_scene: int = 0
-    expert: bool = True
-    curve_first_scene: int = 40
-    curve_n_scenes: int = 10
-    curve_points: int = 4
     n_scenes: int = MISSING
     max_steps: Optional[int] = MISSING
     n_videos: int = MISSING
-    influence_windows: int = MISSING
-    curve: bool = MISSING
-    ship: bool = MISSING
     envs_per_worker: int = MISSING
     scales: Dict[str, ScaleSettings] = field(default_factory=dict)
 
 
 @dataclass
-class BeyondStudyConfig:
+class AblationStudyConfig(StudySettings):
+    """``conf/study/ablation.yaml`` (every key is described there)."""
+
+    expert: bool = True
+    curve_first_scene: int = 40
+    curve_n_scenes: int = 10
+    curve_points: int = 4
+    influence_windows: int = MISSING
+    curve: bool = MISSING
+    ship: bool = MISSING
+
+
+@dataclass
+class BeyondStudyConfig(StudySettings):
     """``conf/study/beyond.yaml`` (every key is described there)."""
 
-    scale: str = "smoke"
-    out: Optional[str] = None
     study_out: Optional[str] = None
-    results: Optional[str] = None
     study_results: Optional[str] = None
-    workers: str = "auto"
-    device: str = "auto"
-    dataset: Optional[str] = None
-    only: Optional[str] = None
-    stop_after: Optional[str] = None
-    first_scene: int = 0
-    n_scenes: int = MISSING
-    max_steps: Optional[int] = MISSING
-    n_videos: int = MISSING
-    envs_per_worker: int = MISSING
-    scales: Dict[str, ScaleSettings] = field(default_factory=dict)
 
 
 def register_study_configs() -> None:

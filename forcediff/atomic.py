@@ -4,7 +4,8 @@ Every file the library writes for later reading (checkpoints, exports, summaries
 per-episode records, resume state) goes through :func:`atomic_path`: the content is written
 to a temporary file in the same folder (so the final rename stays on one file system),
 flushed to disk, and renamed onto the destination. The temporary file gets the permissions
-a plain ``open(path, "w")`` would (``0o666`` less the umask), not ``mkstemp``'s ``0o600``.
+a plain ``open(path, "w")`` would (``0o666`` less the umask the process had when this
+module was imported), not ``mkstemp``'s ``0o600``.
 """
 from __future__ import annotations
 
@@ -19,10 +20,15 @@ from typing import Any
 __all__ = ["atomic_path", "write_bytes_atomic", "write_text_atomic", "write_json_atomic"]
 
 
-def _umask() -> int:
-    mask = os.umask(0)
+def _read_umask() -> int:
+    """The process's umask. Read once, at import: setting and restoring it per write would
+    leave a window in which another thread's new files get no umask at all."""
+    mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+_UMASK = _read_umask()
 
 
 def _fsync_file(path: Path) -> None:
@@ -50,7 +56,7 @@ def atomic_path(path: str | os.PathLike, *, suffix: str = ".tmp",
     os.close(fd)
     tmp = Path(name)
     try:
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, 0o666 & ~_UMASK)
         yield tmp
         if fsync:
             _fsync_file(tmp)

@@ -42,6 +42,16 @@ def _assert_episodes(path: Path, n: int | None = None) -> int:
     return buf.n_episodes
 
 
+def _try_append_open(path, send):
+    """In a child: open ``path`` for appending; send ``r`` when refused, ``x`` when it opened."""
+    try:
+        ReplayBuffer.open(path, mode="a")
+    except ReplayBufferError:
+        send(b"r")
+    else:
+        send(b"x")
+
+
 @contextlib.contextmanager
 def _child(fn, *args):
     """Run ``fn(*args, write)`` in a forked process; yield a reader of its one-byte messages.
@@ -136,15 +146,7 @@ def test_overwrite_keeps_the_lock_so_no_second_writer_gets_in_meanwhile(tmp_path
     assert os.stat(path / WRITER_LOCK).st_ino == inode and (path / COMMIT_LOCK).is_file()
     assert fresh.n_episodes == 0
 
-    def try_open(p, send):
-        try:
-            ReplayBuffer.open(p, mode="a")
-        except ReplayBufferError:
-            send(b"r")
-        else:
-            send(b"x")
-
-    with _child(try_open, path) as (recv, _):
+    with _child(_try_append_open, path) as (recv, _):
         assert recv() == b"r"
     fresh.add_episode(_ep(0), {"seed": 0})
     fresh.close()
@@ -204,15 +206,7 @@ def test_forked_child_cannot_append_through_the_parents_buffer_nor_unlock_it(tmp
         assert recv() + recv() == b"rc"
     assert status["exit"] == 0
 
-    def third_writer(p, send):
-        try:
-            ReplayBuffer.open(p, mode="a")
-        except ReplayBufferError:
-            send(b"r")
-        else:
-            send(b"x")
-
-    with _child(third_writer, path) as (recv, _):
+    with _child(_try_append_open, path) as (recv, _):
         assert recv() == b"r"  # the parent's lock survived the child's close
     buf.add_episode(_ep(1), {"seed": 1})
     buf.close()

@@ -11,6 +11,8 @@ def compose_train_config(overrides: list[str]):
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
+    import forcediff.workspace.config  # noqa: F401  (registers the typed schemas the defaults name)
+
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(Path(__file__).parents[1] / "conf"), version_base="1.3"):
         return compose(config_name="config", overrides=overrides)

@@ -68,3 +68,31 @@ def test_learnability_commands_are_the_ablation_study_s():
 @pytest.mark.parametrize("spec, out", [("0-3", [0, 1, 2, 3]), ("0,5,7-8", [0, 5, 7, 8])])
 def test_scene_list(spec, out):
     assert study.scene_list(spec) == out
+
+
+def test_encoder_comparison_commands_compose_and_fill_the_same_budget():
+    from conftest import compose_train_config
+
+    from forcediff.study.config import ABLATION_CONFIG, compose_study, split_arguments
+
+    comparison = _load("encoder_comparison")
+    bench = {"end_to_end_step_s": 2.0, "frozen_step_s": 0.5}
+    steps = {}
+    for name in ("scratch", "finetune", "frozen"):
+        cmd = comparison.variant_command(name, bench, 1600.0, Path("a.zarr"), 2)
+        mine, train_o, eval_o = split_arguments(cmd[2:], "ablation_study.py")
+        cfg = compose_study(ABLATION_CONFIG, mine)
+        assert (cfg.dataset, cfg.first_scene, cfg.n_scenes, cfg.ship) == ("a.zarr", 40, 10, False)
+        assert Path(cfg.out) == comparison.OUT / name and not eval_o
+        given = dict(o.split("=", 1) for o in train_o)
+        steps[name] = int(given["training.num_epochs"]) * int(given["training.max_steps_per_epoch"])
+        assert given.get("policy.freeze_camera") == given.get("policy.freeze_tactile")
+        assert (given.get("policy.freeze_camera") == "true") == (name == "frozen")
+        assert (given.get("policy.camera_pretrained") == "sim") == (name != "scratch")
+    # 1600 s at 2.0 s a step is 800 steps; at 0.5 s, 3200
+    assert steps == {"scratch": 800, "finetune": 800, "frozen": 3200}
+    train = compose_train_config(["+ablation=wrench_tactile", "scale=desk", *train_o])  # frozen's
+    assert train.policy.freeze_camera and train.policy.tactile_pretrained == "sim"
+    assert train.training.num_epochs * train.training.max_steps_per_epoch == 3200
+    with pytest.raises(SystemExit, match="frozen_step_s"):
+        comparison.variant_command("frozen", {"end_to_end_step_s": 2.0}, 1600.0, Path("a.zarr"), 2)

@@ -215,7 +215,7 @@ def test_partial_run_continues_with_resume_and_its_run_dir(tmp_path):
     assert "resume=true" not in fresh and not any("stop_after_epoch" in a for a in fresh)
 
 
-TASK = {"env": ENV, "agent": {"_target_": "forcediff.sim.expert.ScriptedExpert"}}
+TASK = {"env": ENV, "agent": {"_target_": "forcediff.operator.agent.OperatorAgent"}}
 
 
 def _write(recs, job, out, offset=0):
@@ -259,20 +259,20 @@ def test_missing_scenes_are_evaluated_and_half_trained_policies_wait(study, tmp_
 
     opts = _study_folder(study, tmp_path)
     jobs = {j.name: j for j in study.evaluation_jobs(opts, TASK, 8, [])}
-    assert set(jobs) == {*study.ABLATIONS, "expert"}
+    assert set(jobs) == {*study.ABLATIONS, "operator", "oracle"}   # the demonstrator and the oracle
     assert recorded_scenes(jobs["baseline"], range(3)) == [0, 1, 2]
     assert recorded_scenes(jobs["baseline"], range(4)) == [0, 1, 2]  # scene 3 still to do
     (jobs["wrench"].out / "episodes" / "episode_0001.npz").unlink()  # a killed evaluation
     assert recorded_scenes(jobs["wrench"], range(3)) == [0, 2]
-    # an expert with other settings is a different evaluation: its scenes are not recorded
+    # a demonstrator with other settings is a different evaluation: its scenes are not recorded
     other = {**TASK, "agent": {**TASK["agent"], "home_dwell_s": 1.6, "home_lift_m": 0.015}}
-    moved = [j for j in study.evaluation_jobs(opts, other, 8, []) if j.name == "expert"]
-    assert recorded_scenes(jobs["expert"], range(3)) == [0, 1, 2]
+    moved = [j for j in study.evaluation_jobs(opts, other, 8, []) if j.name == "operator"]
+    assert recorded_scenes(jobs["operator"], range(3)) == [0, 1, 2]
     assert recorded_scenes(moved[0], range(3)) == []
     fake_run(study.run_dir(opts, "tactile"), epoch=5)  # half-trained: not evaluated
     assert "tactile" not in {j.name for j in study.evaluation_jobs(opts, TASK, 8, [])}
-    sel = study.parse_args(["scale=desk", "only=evaluate:expert"])[0]["selection"]
-    assert [j.name for j in study.evaluation_jobs({**opts, "selection": sel}, TASK, 8, [])] == ["expert"]
+    sel = study.parse_args(["scale=desk", "only=evaluate:oracle"])[0]["selection"]
+    assert [j.name for j in study.evaluation_jobs({**opts, "selection": sel}, TASK, 8, [])] == ["oracle"]
 
 
 def test_study_refuses_policies_trained_on_another_env(study, tmp_path):
@@ -285,7 +285,7 @@ def test_study_refuses_policies_trained_on_another_env(study, tmp_path):
 def test_report_writes_every_file_from_synthetic_records(tmp_path):
     records = {
         a: synthetic_records(a, n=6, p_success=0.2 * i, n_steps=40, seed=i)
-        for i, a in enumerate(("baseline", "wrench", "tactile", "wrench_tactile", "expert"))
+        for i, a in enumerate(("baseline", "wrench", "tactile", "wrench_tactile", "operator", "oracle"))
     }
     buf = make_synthetic_buffer(tmp_path / "demos.zarr", 4, (20, 30))
     traces = demonstration_traces(buf, range(4))
@@ -307,11 +307,13 @@ def test_report_writes_every_file_from_synthetic_records(tmp_path):
         },
         stages=[{"stage": "train:wrench", "wall_s": 12.0, "rc": 0}],
         commands=["python train.py x"],
+        references=("operator", "oracle"),
+        demonstrator="operator",
     )
     md = write_study_report(tmp_path / "res", res).read_text()
     out = tmp_path / "res"
     summaries = json.loads((out / "summaries.json").read_text())
-    assert list(summaries) == ["baseline", "wrench", "tactile", "wrench_tactile", "expert"]
+    assert list(summaries) == ["baseline", "wrench", "tactile", "wrench_tactile", "operator", "oracle"]
     for name, s in summaries.items():  # the fields of eval.py's summary.json, same numbers
         assert all(k in s for k in SUMMARY_FIELDS)
         assert s["success"] == sum(r.outcome == "success" for r in records[name]) and s["n"] == 6
@@ -319,14 +321,16 @@ def test_report_writes_every_file_from_synthetic_records(tmp_path):
         assert [r["policy"] for r in csv.DictReader(f)] == list(summaries)
     with (out / "episodes.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 30 and {r["policy"] for r in rows} == set(summaries)
+    assert len(rows) == 36 and {r["policy"] for r in rows} == set(summaries)
     assert [r["step"] for r in read_curve(out / "learning_curve.csv")] == [200, 400, 600, 800]
     assert json.loads((out / "demonstrations.json").read_text())["n_episodes"] == 4
     for fig in ("outcomes", "heatmaps", "demonstrations_heatmap", "learning_curve"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 0
     for paper in ("412", "17 (0.4 per episode)", "72", "22"):
         assert paper in md
-    assert "| wrench_tactile | 6 |" in md and "What it implies" in md and "eval_seed` indices 0–99" in md
+    assert "| wrench_tactile | 6 |" in md and "What it implies" in md
+    assert "`eval_seed` indices 40–99" in md and "`eval_seed` indices 0–99" in md   # operator, oracle notes
+    assert "the reference rows `operator`, `oracle`" in md and "## The paper's direction" in md
     assert "| wrench | 8 / 8 | 3200 | 1.10 |" in md and "python train.py x" in md
     wins = sum(r.outcome == "success" for r in records["wrench_tactile"])
     assert f"| wrench_tactile | 6 | – | – | – | – | {wins} |" in md     # synthetic records: no grasp traces
@@ -440,7 +444,8 @@ def test_study_goes_on_from_the_archive_on_a_fresh_machine(study, tmp_path):
         assert study.train_policy(fresh, a, tmp_path / "d.zarr", 8, ENV, log, [], []) is True
     task = {**TASK, "env": study.study_config(fresh)["task"]["env"]}
     jobs = study.evaluation_jobs(fresh, task, 8, [])
-    assert [j.name for j in jobs] == ["expert"] and recorded_scenes(jobs[0], range(3)) == [0, 1, 2]
+    assert [j.name for j in jobs] == ["operator", "oracle"]
+    assert all(recorded_scenes(j, range(3)) == [0, 1, 2] for j in jobs)
     study.evaluate_all(fresh, task, 8, log, [])
     assert (log.stages, log.commands) == (stages, commands)   # nothing trained or evaluated
     rows, missing = study.curve_rows(fresh, 8)

@@ -17,7 +17,14 @@ workers: auto              # evaluation worker processes (auto = one per core)
 device: auto               # inference device of the evaluation and the influence analysis
 dataset: null              # an existing buffer instead of collecting task.dataset_path
 first_scene: 0             # the study's scenes: eval_seed(first_scene .. first_scene + n_scenes - 1)
-expert: true               # evaluate the task's demonstrator as the row `expert`
+expert: true               # evaluate the task's demonstrator as a row: `operator` (the operator), `oracle` (the scripted expert), else `expert`
+oracle: ???                # also evaluate the oracle (oracle_agent: the scripted expert with the simulator's state) as the row `oracle`, an upper bound
+oracle_agent:              # the oracle's settings at desk physics (those of the desk studies it demonstrated)
+  _target_: forcediff.sim.expert.ScriptedExpert
+  max_extract: 0
+  release_sealed: true
+  home_dwell_s: 1.6
+earlier_results: ???       # an earlier study's results folder (relative to the checkout) put beside this one in the report; null = none
 curve_first_scene: 40      # the learning curve's scenes: eval_seed 40-49 (tuning scenes, never the study's)
 curve_n_scenes: 10
 curve_points: 4            # the learning curve: after each quarter of the budget

@@ -34,20 +34,51 @@ from forcediff.analysis.heatmaps import common_edges, force_motion_samples, plot
 from forcediff.analysis.learning_curve import plot_curve, write_curve
 from forcediff.analysis.milestones import milestone_counts, milestone_markdown
 from forcediff.analysis.records import EpisodeRecord, json_safe, summarize
+from forcediff.analysis.study_comparison import (
+    PAPER_EPISODES,
+    PAPER_FAILED_REACTIONS,
+    PAPER_HEADLINE,
+    EarlierStudy,
+    beside_markdown,
+    changes_markdown,
+    direction_markdown,
+)
 from forcediff.analysis.tables import ordered_policies, outcome_rows, plot_outcomes, to_markdown, write_csv
 from forcediff.modalities import ABLATIONS
 
 POLICIES: tuple[str, ...] = tuple(ABLATIONS)
 """The study's four trained policies, by ablation name (:data:`forcediff.modalities.ABLATIONS`)."""
 EXPERT: str = "expert"
-PAPER_FAILED_REACTIONS: dict[str, int] = {"baseline": 412, "wrench": 17, "tactile": 72, "wrench_tactile": 22}
-"""The paper's failed reactions over its 40 evaluations per policy."""
-PAPER_EPISODES: int = 40
-EXPERT_NOTE: str = (
-    "The scripted expert was developed (its parameters chosen) on `eval_seed` indices "
-    "0–99 at the paper's scene density (25–28 obstacles per shelf), which include "
-    "this study's evaluation scenes; its row is a reference, not a held-out result."
-)
+"""The row of a demonstrator that has no name of its own (:data:`DEMONSTRATOR_ROWS`)."""
+OPERATOR, ORACLE = "operator", "oracle"
+DEMONSTRATOR_ROWS: dict[str, str] = {
+    "forcediff.operator.agent.OperatorAgent": OPERATOR,
+    "forcediff.sim.expert.ScriptedExpert": ORACLE,
+}
+"""The evaluation row of an agent, by its ``_target_``."""
+REFERENCE_NOTES: dict[str, str] = {
+    OPERATOR: (
+        "The operator (the demonstrator: it decides only from the policy's observations and the "
+        "excessive-force image) had its rules and settings chosen on training seeds and "
+        "`eval_seed` indices 40–99, never on this study's scenes; its row is the demonstrator on "
+        "the same scenes."
+    ),
+    ORACLE: (
+        "The oracle (the scripted expert: the simulator's true object poses and a lookahead) was "
+        "developed on `eval_seed` indices 0–99 at the paper's scene density, which include this "
+        "study's scenes; its row is an upper bound, not a held-out result."
+    ),
+    EXPERT: "The `expert` row is the demonstrator on the same scenes, a reference, not a held-out result.",
+}
+
+
+def demonstrator_row(agent: dict | str) -> str:
+    """The evaluation row of an agent (its spec or its ``_target_``): ``operator``, ``oracle``,
+    else ``expert``."""
+    target = agent.get("_target_", "") if isinstance(agent, dict) else str(agent)
+    return DEMONSTRATOR_ROWS.get(target, EXPERT)
+
+
 EPISODE_COLUMNS: tuple[str, ...] = (
     "policy",
     "index",
@@ -84,6 +115,11 @@ class StudyResults:
         influence: {policy: :class:`forcediff.analysis.influence.InfluenceReport`}.
         stages: [{stage, wall_s, rc, ...}], commands: the exact commands, versions: dict.
         notes: extra Markdown paragraphs (departures, shipped policy, ...).
+        references: the reference rows the study evaluates beside the policies (the
+            demonstrator's :func:`demonstrator_row`, ``oracle``); demonstrator: the row of the
+            agent that recorded the demonstrations.
+        earlier: an earlier study's results to put beside these (its ``expert`` row renamed
+            by :func:`demonstrator_row`); earlier_missing: the folder named for it when absent.
     """
 
     scale: str
@@ -102,6 +138,10 @@ class StudyResults:
     commands: list[str] = field(default_factory=list)
     versions: dict = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    references: tuple[str, ...] = (EXPERT,)
+    demonstrator: str = EXPERT
+    earlier: EarlierStudy | None = None
+    earlier_missing: str | None = None
 
 
 def study_summaries(res: StudyResults) -> dict[str, dict]:
@@ -214,7 +254,7 @@ def _demo_section(res: StudyResults) -> str:
     if s is None:
         return (
             "_The demonstrations have not been analysed yet (run the `report` stage with the dataset)._\n\n"
-            + EXPERT_NOTE
+            + _reference_notes(res)
         )
     return f"""{s.n_episodes} training demonstrations, {s.steps} steps ({s.judged_steps} judged: a full 0.8 s
 future). Steps over F_net: {s.over_net}; over F_peak: {s.over_peak}; of the steps over a limit,
@@ -227,7 +267,27 @@ largest: {s.median_episode_max_f_net:.1f} N), largest peak taxel force {s.max_f_
 
 ![demonstrations' force–motion heatmap](figures/demonstrations_heatmap.png)
 
-{EXPERT_NOTE}"""
+{_reference_notes(res)}"""
+
+
+def _reference_notes(res: StudyResults) -> str:
+    """What each reference row is (:data:`REFERENCE_NOTES`), one paragraph each."""
+    return "\n\n".join(REFERENCE_NOTES.get(n, REFERENCE_NOTES[EXPERT]) for n in res.references)
+
+
+def _comparison_section(res: StudyResults, summaries: dict) -> str:
+    """The paper's direction tested, and the earlier study beside this one (when given)."""
+    md = f"## The paper's direction\n\n{PAPER_HEADLINE}\n\n"
+    md += direction_markdown(summaries) or "_`baseline` has not been evaluated yet._\n"
+    if res.earlier is not None:
+        earlier = res.earlier.with_reference_rows(demonstrator_row)
+        demo_before = next((n for n in earlier.summaries if n not in POLICIES), EXPERT)
+        md += (f"\n## Beside the earlier study (`{earlier.label}`)\n\nWhat changed:\n\n"
+               f"{changes_markdown(res.training, earlier, res.demonstrator, demo_before)}\n"
+               f"{beside_markdown(summaries, earlier)}")
+    elif res.earlier_missing:
+        md += f"\n_The earlier study's results ({res.earlier_missing}) are not there._\n"
+    return md
 
 
 FIGURE_FORMATS: tuple[str, ...] = (".png",)
@@ -270,7 +330,7 @@ def write_study_report(results_dir, res: StudyResults) -> Path:
         EPISODE_COLUMNS,
         out / "episodes.csv",
     )
-    missing = [n for n in (*POLICIES, EXPERT) if n not in summaries]
+    missing = [n for n in (*POLICIES, *res.references) if n not in summaries]
     table = _write_outcomes(out, figs, summaries)
     _write_heatmaps(figs, res, summaries)
     if res.demo_stats is not None:
@@ -354,6 +414,13 @@ def _milestone_section(res: StudyResults) -> str:
             "existed):\n\n" + milestone_markdown(counts) + "\n")
 
 
+def _rows_in_words(rows) -> str:
+    names = [f"`{n}`" for n in rows]
+    if not names:
+        return "no reference row"
+    return "the reference row " + names[0] if len(names) == 1 else "the reference rows " + ", ".join(names)
+
+
 def _report_markdown(res: StudyResults, summaries: dict, missing: list, table: str, curve: str,
                      influence: str) -> str:
     """report.md's text (a template over the sections written above)."""
@@ -374,8 +441,8 @@ def _report_markdown(res: StudyResults, summaries: dict, missing: list, table: s
 {res.command}
 ```
 
-Every policy (and the scripted expert) ran on the same {len(res.scenes)} unseen evaluation scenes,
-`eval_seed` indices {scenes}. {cut}
+Every policy (and {_rows_in_words(res.references)}) ran on the same {len(res.scenes)} unseen
+evaluation scenes, `eval_seed` indices {scenes}. {cut}
 {"**Not evaluated yet:** " + ", ".join(f"`{m}`" for m in missing) + "." if missing else ""}
 
 ## Outcomes (paper Fig. 6)
@@ -385,6 +452,7 @@ Success time (mean ± standard error over successful episodes): {times or "–"}
 
 {_milestone_section(res)}
 
+{_comparison_section(res, summaries)}
 ## Failed reactions and force–motion heatmaps (paper Fig. 7)
 
 {_failed_reaction_table(summaries, res.demo_stats)}

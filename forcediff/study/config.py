@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Optional
+from typing import Any, Dict, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -41,6 +41,8 @@ class ScaleSettings:
     curve: bool = MISSING
     ship: bool = MISSING
     envs_per_worker: int = MISSING
+    oracle: bool = False
+    earlier_results: Optional[str] = None
 
 
 @dataclass
@@ -68,6 +70,9 @@ class AblationStudyConfig(StudySettings):
     """``conf/study/ablation.yaml`` (every key is described there)."""
 
     expert: bool = True
+    oracle: bool = MISSING
+    oracle_agent: Dict[str, Any] = field(default_factory=dict)
+    earlier_results: Optional[str] = MISSING
     curve_first_scene: int = 40
     curve_n_scenes: int = 10
     curve_points: int = 4

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from forcediff.analysis.study_report import EXPERT
+from forcediff.analysis.study_report import ORACLE, demonstrator_row
 from forcediff.study import archive
 from forcediff.study.archive import archive_dir
 from forcediff.study.log import Log, say
@@ -74,9 +74,22 @@ def exported_from(ship: Path, checkpoint: Path) -> bool:
     return stored == policy_source(checkpoint).content_id
 
 
+def reference_agents(opts: dict, task: dict) -> dict[str, dict]:
+    """{row: agent spec} of the reference rows the study evaluates beside its policies: the
+    task's demonstrator (``expert=true``; its row by :func:`demonstrator_row`) and the oracle
+    (``oracle=true``, ``oracle_agent``) unless the demonstrator is the oracle."""
+    rows = {}
+    if opts["expert"] and task.get("agent"):
+        rows[demonstrator_row(dict(task["agent"]))] = dict(task["agent"])
+    if opts.get("oracle") and ORACLE not in rows:
+        rows[ORACLE] = dict(opts["oracle_agent"])
+    return rows
+
+
 def evaluation_jobs(opts: dict, task: dict, num_epochs: int, eval_o: list[str]):
-    """PolicyJobs of every finished policy selected, and the expert (identified by its settings,
-    so that records of an expert with other settings are evaluated again)."""
+    """PolicyJobs of every finished policy selected, and the reference rows
+    (:func:`reference_agents`; identified by their settings, so that records of an agent with
+    other settings are evaluated again)."""
     from forcediff.analysis.records import json_safe
     from forcediff.workspace.evaluate import PolicyJob, checkpoint_jobs
 
@@ -105,16 +118,16 @@ def evaluation_jobs(opts: dict, task: dict, num_epochs: int, eval_o: list[str]):
             ck = str(shipped_policy(opts, rd, st))
         jobs += checkpoint_jobs([ck], opts["out"] / EVAL_DIR / a, names=[a], device=opts["device"],
                                 **eval_kwargs(eval_o)[0])
-    if opts["expert"] and opts["selection"].wants("evaluate", EXPERT):
-        spec = dict(task["agent"])
-        jobs.append(
-            PolicyJob(
-                EXPERT,
-                opts["out"] / EVAL_DIR / EXPERT,
-                spec,
-                {"checkpoint": spec["_target_"], "modalities": {}, "epoch": -1, "agent": json_safe(spec)},
+    for name, spec in reference_agents(opts, task).items():
+        if opts["selection"].wants("evaluate", name):
+            jobs.append(
+                PolicyJob(
+                    name,
+                    opts["out"] / EVAL_DIR / name,
+                    spec,
+                    {"checkpoint": spec["_target_"], "modalities": {}, "epoch": -1, "agent": json_safe(spec)},
+                )
             )
-        )
     return jobs
 
 

@@ -9,7 +9,8 @@ import platform
 import subprocess
 from pathlib import Path
 
-from forcediff.analysis.study_report import EXPERT
+from forcediff.analysis.study_report import EXPERT, demonstrator_row
+from forcediff.study.evaluation import reference_agents
 from forcediff.study.influence import read_influence
 from forcediff.study.log import Log
 from forcediff.study.plan import (
@@ -118,15 +119,33 @@ def run_wall_s(facts: dict, stages_s: float) -> float:
     return max(stages_s, facts.get("logged_epoch_s") or 0.0)
 
 
+def earlier_study(opts: dict):
+    """(the earlier study named by ``earlier_results``, read back, or None; the folder's name
+    when it is named but absent)."""
+    from forcediff.analysis.study_comparison import EarlierStudy
+
+    if not opts.get("earlier_results"):
+        return None, None
+    folder = Path(opts["earlier_results"])
+    folder = folder if folder.is_absolute() else ROOT / folder
+    if not (folder / "summaries.json").is_file():
+        return None, str(opts["earlier_results"])
+    return EarlierStudy.read(folder, label=str(opts["earlier_results"])), None
+
+
 def report(opts: dict, cfg, dataset: Path, num_epochs: int, log: Log, argv: list[str]) -> Path:
     """Write ``RESULTS/`` from the records, runs, curve, demonstrations, influence and log
     found so far (:func:`forcediff.analysis.study_report.write_study_report`)."""
+    from omegaconf import OmegaConf
+
     from forcediff.analysis.records import read_records
     from forcediff.analysis.study_report import StudyResults, write_study_report
 
     scenes = list(range(opts["first_scene"], opts["first_scene"] + opts["n_scenes"]))
+    task = OmegaConf.to_container(cfg.task, resolve=True)
+    references = tuple(reference_agents(opts, task))
     records = {}
-    for name in (*ABLATIONS, EXPERT):
+    for name in (*ABLATIONS, *references):
         d = opts["out"] / EVAL_DIR / name
         if (d / "episodes").is_dir():
             records[name] = [r for r in read_records(d) if r.index in set(scenes)]
@@ -146,6 +165,7 @@ def report(opts: dict, cfg, dataset: Path, num_epochs: int, log: Log, argv: list
         cs = curve_scenes(opts)
         notes.append(f"Learning curve: `{CURVE_POLICY}` after each of {opts['curve_points']} parts of its "
                      f"budget, on `eval_seed` indices {cs.start}–{cs.stop - 1}.")
+    earlier, earlier_missing = earlier_study(opts)
     res = StudyResults(
         scale=opts["scale"],
         command=f"{ABLATION_PROGRAM} scale={opts['scale']}",
@@ -163,5 +183,9 @@ def report(opts: dict, cfg, dataset: Path, num_epochs: int, log: Log, argv: list
         commands=log.commands,
         versions=versions(),
         notes=notes,
+        references=references,
+        demonstrator=demonstrator_row(task["agent"]) if task.get("agent") else EXPERT,
+        earlier=earlier,
+        earlier_missing=earlier_missing,
     )
     return write_study_report(opts["results"], res)

@@ -166,7 +166,26 @@ def run_facts(run_dir: Path, status: TrainStatus) -> dict:
             }
         )
     facts["logged_epoch_s"] = logged_epoch_seconds(run_dir)
+    encoders = run_encoders(run_dir)
+    if encoders is not None:
+        facts["encoders"] = encoders
     return facts
+
+
+ENCODER_KEYS: tuple[str, ...] = ("camera_pretrained", "freeze_camera", "tactile_pretrained", "freeze_tactile")
+"""The policy keys that say which weights a run's encoders started from and whether they trained."""
+
+
+def run_encoders(run_dir: Path) -> dict | None:
+    """{key: value} of :data:`ENCODER_KEYS` in the run's ``config.yaml`` (False where a key is
+    absent: a run made before the key existed); None without a config."""
+    import yaml
+
+    path = Path(run_dir) / "config.yaml"
+    if not path.is_file():
+        return None
+    policy = (yaml.safe_load(path.read_text()) or {}).get("policy") or {}
+    return {k: policy.get(k, False) for k in ENCODER_KEYS}
 
 
 def logged_epoch_seconds(run_dir: Path) -> float | None:

@@ -1,0 +1,119 @@
+"""A study beside an earlier one and the paper (forcediff/analysis/study_comparison.py), the
+study's reference rows (the demonstrator by name, the oracle) and the encoder record of a run."""
+
+import json
+
+import pytest
+import yaml
+
+from forcediff.analysis.study_comparison import (
+    EarlierStudy,
+    beside_markdown,
+    changes_markdown,
+    direction_markdown,
+    direction_rows,
+)
+from forcediff.analysis.study_report import demonstrator_row
+
+
+def _summary(n=40, success=0, excessive_force=0, **kw):
+    return {"n": n, "success": success, "excessive_force": excessive_force,
+            "timeout": n - success - excessive_force, "failed_reactions": 0, **kw}
+
+
+SUMMARIES = {
+    "baseline": _summary(success=10, excessive_force=12),
+    "wrench": _summary(success=20, excessive_force=5),
+    "tactile": _summary(success=8, excessive_force=4),
+    "wrench_tactile": _summary(success=24, excessive_force=2, success_time_mean=41.25),
+}
+
+
+def test_the_paper_s_direction_and_its_z_tests_match_statsmodels():
+    from statsmodels.stats.proportion import proportions_ztest
+
+    rows = {r["policy"]: r for r in direction_rows(SUMMARIES)}
+    assert list(rows) == ["wrench", "tactile", "wrench_tactile"]
+    assert rows["wrench"]["paper_direction"] and rows["wrench_tactile"]["paper_direction"]
+    assert not rows["tactile"]["paper_direction"]          # fewer successes than baseline
+    for name, r in rows.items():
+        for o in ("success", "excessive_force"):
+            _, p = proportions_ztest([SUMMARIES[name][o], SUMMARIES["baseline"][o]], [40, 40])
+            assert r[f"{o}_p"] == pytest.approx(p, rel=1e-9)
+    md = direction_markdown(SUMMARIES)
+    assert "| wrench | 20 / 40 (10 / 40) |" in md and "| tactile |" in md and md.count("| yes |") == 2
+    assert direction_rows({"wrench": SUMMARIES["wrench"]}) == [] and direction_markdown({}) == ""
+
+
+def test_the_earlier_study_is_read_back_and_put_beside_with_its_expert_as_the_oracle(tmp_path):
+    folder = tmp_path / "desk_first"
+    folder.mkdir()
+    earlier = {"baseline": _summary(success=0, excessive_force=13),
+               "wrench_tactile": _summary(success=1, excessive_force=19, success_time_mean=52.9),
+               "expert": _summary(success=35, checkpoint="forcediff.sim.expert.ScriptedExpert")}
+    (folder / "summaries.json").write_text(json.dumps(earlier))
+    (folder / "training.json").write_text(json.dumps({"wrench_tactile": {"global_step": 1600}}))
+    study = EarlierStudy.read(folder).with_reference_rows(demonstrator_row)
+    assert study.label == "desk_first" and set(study.summaries) == {"baseline", "wrench_tactile", "oracle"}
+    now = {**SUMMARIES, "operator": _summary(success=30), "oracle": _summary(success=34)}
+    md = beside_markdown(now, study)
+    assert "| wrench_tactile | 1 → 24 | 19 → 2 | 20 → 14 | 52.9 → 41.2 | 0 → 0 | 22 |" in md
+    assert "| oracle | 35 → 34 |" in md and "| operator | – → 30 |" in md and "| wrench | – → 20 |" in md
+    frozen_sim = {"camera_pretrained": "sim", "freeze_camera": True, "tactile_pretrained": "sim",
+                  "freeze_tactile": True}
+    training = {"wrench_tactile": {"global_step": 6800, "encoders": frozen_sim}}
+    changes = changes_markdown(training, study, "operator", "oracle")
+    assert "- demonstrator: `oracle` → `operator`" in changes
+    assert ("- `wrench_tactile`: steps 1600 → 6800; encoders both random init, trained → camera sim, "
+            "frozen; tactile sim, frozen") in changes
+    with pytest.raises(FileNotFoundError, match="no summaries.json"):
+        EarlierStudy.read(tmp_path / "nowhere")
+
+
+@pytest.mark.parametrize("agent, expert, oracle, rows", [
+    ("forcediff.operator.agent.OperatorAgent", True, True, ["operator", "oracle"]),
+    ("forcediff.sim.expert.ScriptedExpert", True, True, ["oracle"]),     # the demonstrator is the oracle
+    ("forcediff.operator.agent.OperatorAgent", False, True, ["oracle"]),
+    ("forcediff.operator.agent.OperatorAgent", True, False, ["operator"]),
+    ("my.Agent", True, False, ["expert"]),
+])
+def test_reference_rows_name_the_demonstrator_and_add_the_oracle(agent, expert, oracle, rows):
+    from forcediff.study.evaluation import reference_agents
+    from forcediff.study.plan import parse_args
+
+    opts = parse_args(["scale=desk", f"expert={str(expert).lower()}", f"oracle={str(oracle).lower()}"])[0]
+    task = {"agent": {"_target_": agent, "home_dwell_s": 1.6}}
+    got = reference_agents(opts, task)
+    assert list(got) == rows
+    if "oracle" in got and agent.endswith("OperatorAgent"):   # the oracle's own desk settings
+        assert got["oracle"] == {"_target_": "forcediff.sim.expert.ScriptedExpert", "max_extract": 0,
+                                 "release_sealed": True, "home_dwell_s": 1.6}
+    else:
+        assert got[rows[0]] == task["agent"]
+
+
+def test_a_run_records_which_encoder_weights_it_started_from(tmp_path):
+    from forcediff.study.resume import TrainStatus, run_encoders, run_facts
+
+    assert run_encoders(tmp_path) is None
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(
+        {"policy": {"camera_pretrained": "sim", "freeze_camera": True, "down_dims": [8]}}))
+    want = {"camera_pretrained": "sim", "freeze_camera": True, "tactile_pretrained": False,
+            "freeze_tactile": False}
+    assert run_encoders(tmp_path) == want
+    facts = run_facts(tmp_path, TrainStatus("done", 8, 8, 1600))
+    assert facts["encoders"] == want
+
+
+def test_the_study_finds_its_earlier_results_or_names_them_missing(tmp_path):
+    from forcediff.study.plan import parse_args
+    from forcediff.study.report import earlier_study
+
+    (tmp_path / "summaries.json").write_text(json.dumps({"baseline": _summary()}))
+    opts = parse_args(["scale=desk", f"earlier_results={tmp_path}"])[0]
+    study, missing = earlier_study(opts)
+    assert missing is None and study.summaries == {"baseline": _summary()}
+    gone = str(tmp_path / "gone")
+    assert earlier_study({**opts, "earlier_results": gone}) == (None, gone)
+    assert earlier_study({**opts, "earlier_results": None}) == (None, None)
+    assert parse_args(["scale=desk"])[0]["earlier_results"] == "results/desk_first"

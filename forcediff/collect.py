@@ -277,6 +277,44 @@ def refuse_while_importing_main(what: str) -> None:
             "`if __name__ == \"__main__\":`")
 
 
+def agent_name(agent: Mapping[str, Any] | None) -> str:
+    """The name an agent spec's episodes carry in their ``agent`` record (the class's ``name``,
+    else its class name, as the rollout writes it)."""
+    from hydra.utils import get_class
+
+    cls = get_class(dict(agent or DEFAULT_AGENT)["_target_"])
+    return str(getattr(cls, "name", cls.__name__))
+
+
+def collection_mismatch(path: str | os.PathLike, agent: Mapping[str, Any] | None = None,
+                        perturbation: Mapping[str, Any] | None = None) -> str | None:
+    """Why the episodes already in the buffer at ``path`` were not collected the way ``agent``
+    and ``perturbation`` collect (another agent's name, or other perturbation settings: every
+    field of :class:`~forcediff.perturbation.Perturbation`), as one sentence; None when they
+    were, or when the buffer is absent or empty. Episodes recorded without the record (older
+    buffers) are not judged."""
+    from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.perturbation import Perturbation
+
+    if not Path(path).exists():
+        return None
+    buf = ReplayBuffer.open(path, mode="r")
+    try:
+        agents, perturbations = buf.meta_values("agent"), buf.meta_values("perturbation")
+    finally:
+        buf.close()
+    want_agent = agent_name(agent)
+    want = dataclasses.asdict(Perturbation(**dict(perturbation))) if perturbation else None
+    other_agents = sorted({a for a in agents if a is not None and a != want_agent})
+    if other_agents:
+        return f"its demonstrations were collected by {other_agents}, this collection uses {want_agent!r}"
+    differing = [p for a, p in zip(agents, perturbations) if a is not None and p != want]
+    if differing:
+        return (f"{len(differing)} of its demonstrations were collected with perturbation {differing[0]}, "
+                f"this collection uses {want}")
+    return None
+
+
 def ensure_dataset(path: str | os.PathLike, n_demos: int, env: Mapping[str, Any] | None = None,
                    agent: Mapping[str, Any] | None = None, workers: int | str | None = "auto",
                    max_attempts: int | None = None, progress: bool = True,
@@ -295,6 +333,10 @@ def ensure_dataset(path: str | os.PathLike, n_demos: int, env: Mapping[str, Any]
         have = ReplayBuffer.open(path, mode="r").n_episodes if path.exists() else 0
         if have >= n_demos:
             return path
+        why = collection_mismatch(path, agent, perturbation) if have else None
+        if why:
+            raise CollectionError(f"cannot top up {path} ({have} of {n_demos} demonstrations): {why}; "
+                                  "move it away to collect again, or collect into another path")
         _LOG.info(f"dataset {path} has {have}/{n_demos} demonstrations: collecting the missing "
                   f"{n_demos - have} with {(agent or DEFAULT_AGENT)['_target_']} first (this happens once).")
         report = collect_demos(path, n_demos, env=env, agent=agent, workers=workers,

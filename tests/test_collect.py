@@ -110,3 +110,50 @@ def test_unguarded_script_fails_with_the_fix_instead_of_waiting_forever(tmp_path
                           text=True, timeout=180, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode != 0
     assert 'if __name__ == "__main__":' in proc.stderr and "CollectionError" in proc.stderr
+
+
+def _buffer_from(path, metas):
+    from forcediff.data.synthetic import synthetic_episode
+
+    buf = ReplayBuffer.create(path, overwrite=True)
+    for i, meta in enumerate(metas):
+        buf.add_episode(synthetic_episode(5, i), {"seed": i, "outcome": "success", **meta})
+    buf.close()
+    return path
+
+
+def test_a_buffer_collected_otherwise_is_named_and_never_topped_up(tmp_path):
+    from forcediff.collect import collection_mismatch, ensure_dataset
+
+    operator = {"_target_": "forcediff.operator.agent.OperatorAgent"}
+    offsets = {"p_chunk": 0.4, "sigma": 0.008, "max_offset": 0.016, "p_overshoot": 0.5}
+    recorded = {**offsets, "chunk": 8, "overshoot_min": 0.03, "overshoot_max": 0.08}   # all fields
+    path = _buffer_from(tmp_path / "d.zarr", [{"agent": "operator", "perturbation": recorded}] * 2)
+    assert collection_mismatch(path, operator, offsets) is None
+    assert collection_mismatch(tmp_path / "absent.zarr", operator, None) is None
+    why = collection_mismatch(path, operator, {**offsets, "p_chunk": 0.0})
+    assert why.startswith("2 of its demonstrations were collected with perturbation {'p_chunk': 0.4")
+    assert "this collection uses {'p_chunk': 0.0" in why
+    assert collection_mismatch(path, operator, None).endswith("this collection uses None")
+    assert collection_mismatch(path, None, offsets) == (
+        "its demonstrations were collected by ['operator'], this collection uses 'scripted_expert'")
+    legacy = _buffer_from(tmp_path / "old.zarr", [{}])           # no record: not judged
+    assert collection_mismatch(legacy, operator, offsets) is None
+    with pytest.raises(CollectionError, match=r"cannot top up .*d.zarr \(2 of 3 demonstrations\): 2 of its"):
+        ensure_dataset(path, 3, agent=operator, perturbation={**offsets, "p_chunk": 0.0}, workers=0)
+    assert ReplayBuffer.open(path, mode="r").n_episodes == 2
+
+
+def test_the_study_refuses_its_own_dataset_collected_otherwise(tmp_path):
+    from forcediff.study.log import Log
+    from forcediff.study.plan import parse_args
+    from forcediff.study.training import collect
+
+    path = _buffer_from(tmp_path / "d.zarr", [{"agent": "scripted_expert"}])
+    opts = parse_args(["scale=test", f"out={tmp_path / 'out'}"])[0]
+    task = {"dataset_path": str(path), "n_demos": 1, "n_val_demos": 0,
+            "agent": {"_target_": "forcediff.operator.agent.OperatorAgent"}}
+    with pytest.raises(SystemExit, match=r"collect: .*d.zarr: its demonstrations were collected by "
+                                         r"\['scripted_expert'\].*or pass dataset="):
+        collect(opts, task, Log(tmp_path / "out"))
+    assert collect({**opts, "dataset": str(path)}, task, Log(tmp_path / "out")) == path   # as it is

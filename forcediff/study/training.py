@@ -27,8 +27,10 @@ from forcediff.study.selection import StudyError
 def collect(opts: dict, task: dict, log: Log) -> Path:
     """The demonstrations' buffer: ``dataset=`` as given (it must exist), else the task's
     ``dataset_path``, collected (or topped up) with the task's expert and env when it holds
-    fewer than ``task.n_demos + task.n_val_demos`` episodes."""
-    from forcediff.collect import ensure_dataset
+    fewer than ``task.n_demos + task.n_val_demos`` episodes; refused (SystemExit) when the
+    episodes it holds were collected by another agent or with other perturbation settings
+    than the task's (:func:`forcediff.collect.collection_mismatch`)."""
+    from forcediff.collect import collection_mismatch, ensure_dataset
     from forcediff.workspace.train import dataset_ready
 
     path = dataset_path(opts, task)
@@ -37,6 +39,10 @@ def collect(opts: dict, task: dict, log: Log) -> Path:
         if not path.exists():
             raise SystemExit(f"dataset={path} does not exist")
         return path
+    why = collection_mismatch(path, task.get("agent"), task.get("collect_perturbation"))
+    if why:
+        raise SystemExit(f"[ablation] collect: {path}: {why}; move it away to collect the study's "
+                         f"demonstrations again, or pass dataset={path} to train on it as it is")
     if dataset_ready(path, wanted):
         say(f"collect: {path} already holds >= {wanted} demonstrations, skipped")
         return path

@@ -117,3 +117,28 @@ def test_the_study_finds_its_earlier_results_or_names_them_missing(tmp_path):
     assert earlier_study({**opts, "earlier_results": gone}) == (None, gone)
     assert earlier_study({**opts, "earlier_results": None}) == (None, None)
     assert parse_args(["scale=desk"])[0]["earlier_results"] == "results/desk_first"
+
+
+def test_the_pretrain_stage_builds_only_the_missing_sim_encoders(tmp_path, monkeypatch):
+    from forcediff.study import pretraining
+    from forcediff.study.log import Log
+
+    policy = {"camera_pretrained": "sim", "camera_pretrained_path": None, "tactile_pretrained": "sim",
+              "tactile_pretrained_path": str(tmp_path / "enc" / "tactile.safetensors")}
+    wanted = pretraining.wanted_encoders(policy, tmp_path)
+    assert wanted == {"camera": tmp_path / "data/encoders/camera.safetensors",
+                      "tactile": tmp_path / "enc/tactile.safetensors"}
+    assert pretraining.wanted_encoders({"camera_pretrained": "imagenet", "tactile_pretrained": False},
+                                       tmp_path) == {}
+    (tmp_path / "enc").mkdir()
+    (tmp_path / "enc" / "tactile.safetensors").write_bytes(b"x")     # exists: not rebuilt
+    calls = []
+    monkeypatch.setattr("forcediff.pretrain.job.run", lambda c, progress: calls.append(c) or {})
+    log = Log(tmp_path / "out")
+    pretraining.pretrain_missing(policy, tmp_path, log)
+    assert [(list(c.encoders), c.out_dir) for c in calls] == [(["camera"], str(tmp_path / "data/encoders"))]
+    assert calls[0].camera.steps == 2000 and calls[0].work_dir == str(tmp_path / "data/encoders/work")
+    assert [s["stage"] for s in log.stages] == ["pretrain:camera"]
+    odd = {"camera_pretrained": "sim", "camera_pretrained_path": str(tmp_path / "mine.safetensors")}
+    with pytest.raises(SystemExit, match="not named camera.safetensors"):
+        pretraining.pretrain_missing(odd, tmp_path, log)

@@ -12,13 +12,16 @@
 keeps what is finished and continues what is half done, so the same command, run again after a
 kill or in the next session, goes on:
 
+0. ``pretrain``: the encoder weights the training config starts from
+   (``policy.camera_pretrained=sim`` / ``tactile_pretrained=sim``), built by
+   ``forcediff-pretrain``'s job when a file is missing;
 1. ``collect``: the demonstrations (``task.n_demos`` + ``task.n_val_demos``) with the task's
-   expert and env, once (``dataset=PATH`` gives a buffer instead);
+   demonstrator and env, once (``dataset=PATH`` gives a buffer instead);
 2. ``train``: the four policies one after the other, each in its fixed run dir
    ``OUT/train/<ablation>/`` (a finished one is skipped, a partial one continues from its
    ``latest.pt`` with ``resume=true``); the learning-curve policy (``wrench_tactile``) is
    evaluated after each quarter of its budget on the learning-curve scenes;
-3. ``evaluate``: the four policies and the scripted expert on the same scenes
+3. ``evaluate``: the four policies and the reference rows (the demonstrator, the oracle) on the same scenes
    ``eval_seed(first_scene ..)`` (``OUT/eval/<name>/``; recorded episodes are kept);
 4. ``influence``: modality influence of every policy on real observations (cached per policy);
 5. ``report``: ``RESULTS/`` (report.md, summaries.json, table.csv, episodes.csv,
@@ -40,7 +43,8 @@ from forcediff.study.archive import archive_dir, restore_archive, save_archive
 from forcediff.study.evaluation import evaluate_all
 from forcediff.study.influence import influence
 from forcediff.study.log import Log, say
-from forcediff.study.plan import ABLATIONS, dataset_path, parse_args, training_config
+from forcediff.study.plan import ABLATIONS, ROOT, dataset_path, parse_args, training_config
+from forcediff.study.pretraining import pretrain_missing
 from forcediff.study.report import report
 from forcediff.study.training import collect, train_policy
 
@@ -79,6 +83,8 @@ def run_study(argv: list[str], program: str) -> Path | None:
     cfg = training_config(opts["scale"], train_o)
     task = OmegaConf.to_container(cfg.task, resolve=True)
     num_epochs = int(cfg.training.num_epochs)
+    if sel.stage("pretrain"):
+        pretrain_missing(OmegaConf.to_container(cfg.policy, resolve=True), ROOT, log)
     needs_data = sel.stage("collect") or sel.stage("train")
     dataset = collect(opts, task, log) if needs_data else dataset_path(opts, task)
     waiting = False

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from forcediff.workspace.config import ConfigError
 
-STAGES: tuple[str, ...] = ("collect", "train", "evaluate", "influence", "report")
+STAGES: tuple[str, ...] = ("pretrain", "collect", "train", "evaluate", "influence", "report")
 """The study's stages in order; ``train`` includes the learning curve's evaluations."""
 
 

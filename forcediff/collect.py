@@ -95,6 +95,7 @@ def _init_worker(env_spec: dict, agent_spec: dict) -> None:
     env = build(env_spec)
     _WORKER["env"] = env
     _WORKER["agent"] = make_agent(agent_spec, env)
+    _WORKER["agent_spec"] = json.loads(json.dumps(dict(agent_spec)))
 
 
 def _run_seed(seed: int):
@@ -102,7 +103,9 @@ def _run_seed(seed: int):
 
     env = _WORKER["env"]
     perturbation = getattr(env, "perturbation", None)
-    meta = None if perturbation is None else {"perturbation": dataclasses.asdict(perturbation)}
+    meta = {"agent_spec": _WORKER["agent_spec"]}
+    if perturbation is not None:
+        meta["perturbation"] = dataclasses.asdict(perturbation)
     return run_episode(env, _WORKER["agent"], seed=seed, record=True, meta=meta)
 
 
@@ -289,10 +292,11 @@ def agent_name(agent: Mapping[str, Any] | None) -> str:
 def collection_mismatch(path: str | os.PathLike, agent: Mapping[str, Any] | None = None,
                         perturbation: Mapping[str, Any] | None = None) -> str | None:
     """Why the episodes already in the buffer at ``path`` were not collected the way ``agent``
-    and ``perturbation`` collect (another agent's name, or other perturbation settings: every
-    field of :class:`~forcediff.perturbation.Perturbation`), as one sentence; None when they
-    were, or when the buffer is absent or empty. Episodes recorded without the record (older
-    buffers) are not judged."""
+    and ``perturbation`` collect (another agent's name, other agent settings — the spec each
+    episode records as ``agent_spec`` — or other perturbation settings: every field of
+    :class:`~forcediff.perturbation.Perturbation`), as one sentence; None when they were, or
+    when the buffer is absent or empty. Episodes recorded without a record (older buffers) are
+    not judged on it."""
     from forcediff.data.replay_buffer import ReplayBuffer
     from forcediff.perturbation import Perturbation
 
@@ -301,6 +305,7 @@ def collection_mismatch(path: str | os.PathLike, agent: Mapping[str, Any] | None
     buf = ReplayBuffer.open(path, mode="r")
     try:
         agents, perturbations = buf.meta_values("agent"), buf.meta_values("perturbation")
+        specs = buf.meta_values("agent_spec")
     finally:
         buf.close()
     want_agent = agent_name(agent)
@@ -308,6 +313,11 @@ def collection_mismatch(path: str | os.PathLike, agent: Mapping[str, Any] | None
     other_agents = sorted({a for a in agents if a is not None and a != want_agent})
     if other_agents:
         return f"its demonstrations were collected by {other_agents}, this collection uses {want_agent!r}"
+    want_spec = json.loads(json.dumps(dict(agent or DEFAULT_AGENT)))
+    other_specs = [sp for sp in specs if sp is not None and sp != want_spec]
+    if other_specs:
+        return (f"{len(other_specs)} of its demonstrations were collected with agent settings "
+                f"{other_specs[0]}, this collection uses {want_spec}")
     differing = [p for a, p in zip(agents, perturbations) if a is not None and p != want]
     if differing:
         return (f"{len(differing)} of its demonstrations were collected with perturbation {differing[0]}, "

@@ -36,6 +36,7 @@ def test_only_successes_kept_and_resume_tops_up_exactly(tmp_path):
     assert seeds_of(out) == [train_seed(i) for i in (0, 2, 4, 6, 8)]
     buf = ReplayBuffer.open(out, mode="r")
     assert all(buf.episode_meta(i)["outcome"] == "success" for i in range(buf.n_episodes))
+    assert buf.meta_values("agent_spec") == [AGENT] * 5     # each episode records its agent's settings
     r3 = collect_demos(out, 5, env=ENV, agent=AGENT, workers=1, progress=False)
     assert r3.added == 0 and r3.attempts == 0
 
@@ -137,6 +138,12 @@ def test_a_buffer_collected_otherwise_is_named_and_never_topped_up(tmp_path):
     assert collection_mismatch(path, operator, None).endswith("this collection uses None")
     assert collection_mismatch(path, None, offsets) == (
         "its demonstrations were collected by ['operator'], this collection uses 'scripted_expert'")
+    tuned = {**operator, "push_lead_m": 0.02}
+    spec_path = _buffer_from(tmp_path / "s.zarr", [{"agent": "operator", "agent_spec": tuned}])
+    assert collection_mismatch(spec_path, tuned, None) is None
+    assert collection_mismatch(spec_path, operator, None) == (
+        f"1 of its demonstrations were collected with agent settings {tuned}, "
+        f"this collection uses {operator}")
     legacy = _buffer_from(tmp_path / "old.zarr", [{}])           # no record: not judged
     assert collection_mismatch(legacy, operator, offsets) is None
     with pytest.raises(CollectionError, match=r"cannot top up .*d.zarr \(2 of 3 demonstrations\): 2 of its"):

@@ -155,6 +155,38 @@ def test_pushes_ease_off_above_ease_load():
     assert advance[0.8] == pytest.approx(free, abs=1e-5)
 
 
+def test_blocked_sweeps_keep_their_lead_up_to_push_lead_m():
+    """An obstacle in front of the target (red above the cup's view, pressed at 40 % of F_net)
+    while the TCP stays put: each sweep goes 4 mm forward (``sweep_fwd_m`` halved at that load)
+    and 7.5 mm aside, alternating, from the last sweep's command, so the command's lead grows by
+    4 mm a chunk until ``push_lead_m`` caps it; the realignment back-off drops the lead. Nothing
+    pressing: every sweep goes 4 mm forward from the TCP."""
+    x = TARGET_FACE_X - 0.05
+    obs = observation(x=x, y=0.0, image=image_with_red(slice(44, 84), rows=slice(20, 80)),
+                      f_net=0.4 * F_NET)
+    agent = OperatorAgent(push_lead_m=0.01)
+    chunks = [act_once(agent, obs) for _ in range(6)]
+    assert [r for r, _ in chunks] == ["acquire"] * 6
+    assert all((c[:, 7] == 0.0).all() for _, c in chunks)          # suction off while sweeping
+    first, second, third, fourth = (c for _, c in chunks[:4])
+    np.testing.assert_allclose(first[0, :2], [x + 0.001, -0.0075 / 4], atol=1e-6)  # from the TCP
+    np.testing.assert_allclose(first[-1, :2], [x + 0.004, -0.0075], atol=1e-6)
+    np.testing.assert_allclose(second[-1, :2], [x + 0.008, 0.0], atol=1e-6)      # the lead grows
+    np.testing.assert_allclose(third[-1, :2], [x + 0.012, -0.0075], atol=1e-6)
+    lead = np.array([0.012, -0.0075])
+    start = x + 0.01 * lead[0] / np.linalg.norm(lead), 0.01 * lead[1] / np.linalg.norm(lead)
+    np.testing.assert_allclose(fourth[-1, :2], [start[0] + 0.004, start[1] + 0.0075], atol=1e-6)
+    back = chunks[5][1]                                  # 1.6 s without progress: back off 3 cm
+    np.testing.assert_allclose(back[-1, :2], [x - 0.03, 0.0], atol=1e-6)
+    rule, after = act_once(agent, obs)                   # and start again from the TCP
+    assert rule == "acquire"
+    np.testing.assert_allclose(after[-1, :2], [x + 0.004, 0.0075], atol=1e-6)
+    free = OperatorAgent(push_lead_m=0.01)               # nothing pressing: 4 mm from the TCP
+    ends = [act_once(free, {**obs, "wrench": np.zeros_like(obs["wrench"])})[1][-1, :2]
+            for _ in range(2)]
+    np.testing.assert_allclose(ends, [[x + 0.004, -0.0075], [x + 0.004, 0.0075]], atol=1e-6)
+
+
 def test_sealed_on_the_target_retracts_and_on_an_obstacle_lets_go():
     full_red = image_with_red(slice(0, CAMERA_SIZE), rows=slice(0, CAMERA_SIZE))
     sealed = GRASP_PRESSURE_KPA - 20.0

@@ -92,6 +92,11 @@ REALIGN_BACK: float = 0.03
 SWEEP_M: float = 0.0075
 """Sideways sweep while acquiring against an obstacle in front of the target: each sweep chunk
 ends this far (m) to one side of the TCP, alternating."""
+SWEEP_FWD_M: float = 0.008
+"""Forward part of each sweep that presses on the obstacle, m (eased with the load like a push)."""
+SWEEP_FREE_FWD_M: float = 0.004
+"""Forward part of each sweep while nothing presses (the target small in the view, something
+else straight ahead), m."""
 ACQUIRE_DEPTH: float = 0.09
 """Acquisition starts this close (m, along x) to where the target's face stands."""
 ALIGNED_BEARING: float = 0.04
@@ -123,11 +128,15 @@ class OperatorAgent:
         home_dwell_s: seconds held at home with the target before the release.
         home_lift_m: height gained steadily over the dwell, m (the release happens up there).
         home_settle_m: the dwell starts once the TCP is this close to home, m.
-        push_lead_m: a push starts from the last push's command pulled to within this of the
-            measured TCP, m, so that a blocked push builds force (about 10 N per cm at the desk
-            scale's 1000 N/m) up to the warning instead of resting on the obstacle.
+        push_lead_m: a push (and a sweep) starts from the last push's (sweep's) command pulled
+            to within this of the measured TCP, m, so that a blocked push builds force (about
+            10 N per cm at the desk scale's 1000 N/m) up to the warning instead of resting on the
+            obstacle; with the eased last step the command force tops out near
+            ``push_lead_m`` + 4 mm (2.4 cm ≈ 24 N at 1000 N/m, between the warning's 20.8 N and
+            F_net's 26 N).
         sweep_m: sideways reach of each diagonal sweep that pushes an obstacle in front of the
             target aside, m (alternating sides).
+        sweep_fwd_m: forward part of each sweep, m (eased with the load like a push's step).
         ease_load: a push advances at its full step while the largest portion of the
             excessive-force image stays below this fraction of its threshold, at half from there,
             at a fifth from 0.25 above it (1.5x while below 0.15); at 0.8 it pushes at full step
@@ -145,15 +154,15 @@ class OperatorAgent:
     n_obs_steps = CHUNK
 
     def __init__(self, stall_s: float = 5.0, snake_m: float = 0.008, home_dwell_s: float = 1.6,
-                 home_lift_m: float = 0.015, home_settle_m: float = 0.01, push_lead_m: float = 0.01,
-                 ease_load: float = 0.3, sweep_m: float = SWEEP_M, visible_pose: bool = False,
-                 env: Any = None):
+                 home_lift_m: float = 0.015, home_settle_m: float = 0.01, push_lead_m: float = 0.02,
+                 ease_load: float = 0.3, sweep_m: float = SWEEP_M, sweep_fwd_m: float = SWEEP_FWD_M,
+                 visible_pose: bool = False, env: Any = None):
         del env
         for key, v in (("stall_s", stall_s), ("home_dwell_s", home_dwell_s)):
             if not float(v) > 0:
                 raise ValueError(f"OperatorAgent {key} must be > 0 s, got {v}")
         for key, v in (("snake_m", snake_m), ("home_lift_m", home_lift_m), ("home_settle_m", home_settle_m),
-                       ("push_lead_m", push_lead_m), ("sweep_m", sweep_m)):
+                       ("push_lead_m", push_lead_m), ("sweep_m", sweep_m), ("sweep_fwd_m", sweep_fwd_m)):
             if not 0 <= float(v) <= 0.05:
                 raise ValueError(f"OperatorAgent {key} must be in [0, 0.05] m, got {v}")
         self.stall_s, self.snake_m = float(stall_s), float(snake_m)
@@ -163,6 +172,7 @@ class OperatorAgent:
             raise ValueError(f"OperatorAgent ease_load must be in [0.15, {WARNING_FRACTION}], "
                              f"got {ease_load}")
         self.ease_load, self.sweep_m = float(ease_load), float(sweep_m)
+        self.sweep_fwd_m = float(sweep_fwd_m)
         self.visible_pose = bool(visible_pose)
         self.perception_keys: tuple[str, ...] = ("visible_objects",) if self.visible_pose else ()
         self.reset(None)
@@ -239,6 +249,7 @@ class OperatorAgent:
         v = s["view"]
         near = TARGET_FACE_X - float(s["xy"][0]) < ACQUIRE_DEPTH
         if v.visible and near and v.fill > 0.04 and abs(v.bearing) < 0.35:
+            self.last_end = last_end
             return "acquire", self._acquire(s)
         self.last_end = last_end
         return ("steer" if self.target_y is not None else "search"), self._advance(s)
@@ -339,6 +350,7 @@ class OperatorAgent:
         slowly until the pressure says sealed. Something else straight ahead (an obstacle in
         front of the target): suction off, sweep it aside diagonally."""
         xy, yaw, v = s["xy"], s["yaw"], s["view"]
+        last_end, self.last_end = self.last_end, None
         if self.phase != "acquire":
             self.phase, self.acquire_x, self.acquire_t = "acquire", float(xy[0]), self.t
         if xy[0] > self.acquire_x + 0.005:
@@ -350,13 +362,16 @@ class OperatorAgent:
         clear = v.ahead > CLEAR_AHEAD
         align = pose_alignment if clear and s["pose"] is not None else pixel_alignment
         lateral, turn, centred = align(s)
-        if not clear and (pressing or v.fill < HELD_FILL / 2):   # an obstacle in front of it
-            self.snake = -self.snake                              # push it aside: diagonal sweeps
-            fwd, lateral = 0.004, self.snake * self.sweep_m
-        else:
-            fwd = self._step_len(s, 0.01) if centred else (-0.01 if pressing else 0.0)
-        end = xy + rotate((fwd, lateral), yaw)
         yaw1 = float(np.clip(turn_toward(yaw, yaw + turn, 0.08), -ACQUIRE_YAW, ACQUIRE_YAW))
+        if not clear and (pressing or v.fill < HELD_FILL / 2):   # an obstacle in front of it:
+            self.snake = -self.snake                              # sweep it aside (sweep_chunk)
+            fwd = self._step_len(s, self.sweep_fwd_m) if pressing else SWEEP_FREE_FWD_M
+            chunk, end = sweep_chunk(s, yaw1, last_end if pressing else None, self.push_lead_m,
+                                     fwd, self.snake * self.sweep_m)
+            self.last_end = end if pressing else None
+            return chunk
+        fwd = self._step_len(s, 0.01) if centred else (-0.01 if pressing else 0.0)
+        end = xy + rotate((fwd, lateral), yaw)
         return ramp(xy, end, yaw, yaw1, HOME_POSE[2], HOME_POSE[2], clear, CHUNK)
 
     def _carry(self, s: dict) -> np.ndarray:
@@ -411,6 +426,20 @@ def heading_yaw(frm, to) -> float:
 def turn_toward(yaw: float, goal: float, max_step: float) -> float:
     """``yaw`` turned toward ``goal`` by at most ``max_step`` (rad)."""
     return yaw + float(np.clip(goal - yaw, -max_step, max_step))
+
+def sweep_chunk(s: dict, yaw1: float, last_end, lead: float, fwd: float,
+                lateral: float) -> tuple[np.ndarray, np.ndarray]:
+    """``acquire`` with something other than the target straight ahead: the diagonal sweep that
+    pushes it aside, suction off, ``fwd`` m forward and ``lateral`` m to the left of the TCP
+    (turning to ``yaw1`` rad), started from the previous sweep's command ``last_end`` pulled to
+    within ``lead`` m of the TCP (None: from the TCP). The operator keeps the lead while it
+    presses on the obstacle, so a blocked sweep builds force up to the warning (and ``react``)
+    instead of resting on it. Returns the chunk (CHUNK, 8) and where its command ends (x, y)."""
+    xy, yaw = s["xy"], s["yaw"]
+    if last_end is not None:
+        xy = xy + limit_step(last_end - xy, lead)
+    end = xy + rotate((fwd, lateral), yaw)
+    return ramp(xy, end, yaw, yaw1, HOME_POSE[2], HOME_POSE[2], False, CHUNK), end
 
 def pixel_alignment(s: dict) -> tuple[float, float, bool]:
     """(sideways shift m, turn rad, centred) that put the red region's centre on the cup's

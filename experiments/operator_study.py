@@ -83,6 +83,18 @@ def desk_perturbation() -> dict:
     return dict(OmegaConf.to_container(cfg.task.collect_perturbation))
 
 
+def agent_spec(agent: str, arm: str = "desk") -> dict:
+    """The Hydra spec of ``agent``: the operator at the desk arm is the desk scale's
+    (``conf/scale/desk.yaml``: its home conventions and its pushes' 2 cm lead); at the paper's
+    arm, and the oracle, :data:`AGENTS`."""
+    if agent != "operator" or arm != "desk":
+        return dict(AGENTS[agent])
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(ROOT / "conf/scale/desk.yaml")
+    return {**AGENTS[agent], **OmegaConf.to_container(cfg.task.agent)}
+
+
 PERTURBATIONS = ("desk", "offsets")
 """``desk``: the desk scale's collection perturbation (``conf/scale/desk.yaml``: the overshoot
 past home, no chunk offsets); ``offsets``: the same with sideways offsets in 40 % of the chunks
@@ -117,7 +129,7 @@ def _init(agent: str, density: str, overrides: dict | None = None, arm: str = "d
 
     set_worker_threads(1)
     _W["env"] = build(env_spec(density, arm, perturb))
-    _W["agent"] = build({**AGENTS[agent], **(overrides or {})}, env=_W["env"])
+    _W["agent"] = build({**agent_spec(agent, arm), **(overrides or {})}, env=_W["env"])
 
 
 def _episode(seed: int) -> dict:

@@ -155,16 +155,17 @@ def test_pushes_ease_off_above_ease_load():
     assert advance[0.8] == pytest.approx(free, abs=1e-5)
 
 
-def test_blocked_sweeps_keep_their_lead_up_to_push_lead_m():
+def test_blocked_sweeps_keep_their_lead_up_to_sweep_lead_m():
     """An obstacle in front of the target (red above the cup's view, pressed at 40 % of F_net)
     while the TCP stays put: each sweep goes 4 mm forward (``sweep_fwd_m`` halved at that load)
     and 7.5 mm aside, alternating, from the last sweep's command, so the command's lead grows by
-    4 mm a chunk until ``push_lead_m`` caps it; the realignment back-off drops the lead. Nothing
-    pressing: every sweep goes 4 mm forward from the TCP."""
+    4 mm a chunk until ``sweep_lead_m`` caps it; the realignment back-off drops the lead. Nothing
+    pressing: every sweep goes 4 mm forward from the TCP. The default (``sweep_lead_m`` 0, the
+    paper arm's): every sweep from the TCP."""
     x = TARGET_FACE_X - 0.05
     obs = observation(x=x, y=0.0, image=image_with_red(slice(44, 84), rows=slice(20, 80)),
                       f_net=0.4 * F_NET)
-    agent = OperatorAgent(push_lead_m=0.01)
+    agent = OperatorAgent(sweep_lead_m=0.01, sweep_fwd_m=0.008)
     chunks = [act_once(agent, obs) for _ in range(6)]
     assert [r for r, _ in chunks] == ["acquire"] * 6
     assert all((c[:, 7] == 0.0).all() for _, c in chunks)          # suction off while sweeping
@@ -181,10 +182,13 @@ def test_blocked_sweeps_keep_their_lead_up_to_push_lead_m():
     rule, after = act_once(agent, obs)                   # and start again from the TCP
     assert rule == "acquire"
     np.testing.assert_allclose(after[-1, :2], [x + 0.004, 0.0075], atol=1e-6)
-    free = OperatorAgent(push_lead_m=0.01)               # nothing pressing: 4 mm from the TCP
+    free = OperatorAgent(sweep_lead_m=0.01, sweep_fwd_m=0.008)  # nothing pressing: 4 mm
     ends = [act_once(free, {**obs, "wrench": np.zeros_like(obs["wrench"])})[1][-1, :2]
             for _ in range(2)]
     np.testing.assert_allclose(ends, [[x + 0.004, -0.0075], [x + 0.004, 0.0075]], atol=1e-6)
+    default = OperatorAgent()
+    ends = [act_once(default, obs)[1][-1, :2] for _ in range(2)]
+    np.testing.assert_allclose(ends, [[x + 0.002, -0.0075], [x + 0.002, 0.0075]], atol=1e-6)
 
 
 def test_sealed_on_the_target_retracts_and_on_an_obstacle_lets_go():
@@ -256,6 +260,8 @@ def test_bad_settings_are_refused():
         OperatorAgent(snake_m=0.2)
     with pytest.raises(ValueError, match="ease_load"):
         OperatorAgent(ease_load=0.9)
+    with pytest.raises(ValueError, match="sweep_lead_m"):
+        OperatorAgent(sweep_lead_m=-0.01)
 
 
 # ------------------------------------------------------------------------------ no env needed
@@ -342,7 +348,10 @@ def test_operator_is_the_demonstrator_of_desk_and_paper_scale(scale):
     cfg = compose_train_config(["+ablation=wrench_tactile", f"scale={scale}"])
     assert cfg.task.agent["_target_"] == "forcediff.operator.agent.OperatorAgent"
     assert "operator" in cfg.task.dataset_path
-    assert isinstance(instantiate(cfg.task.agent, env=None), OperatorAgent)
+    agent = instantiate(cfg.task.agent, env=None)
+    assert isinstance(agent, OperatorAgent)
+    leads = {"desk": (0.02, 0.02, 0.008), "paper": (0.01, 0.0, 0.004)}   # the arms: 1000 / 3000 N/m
+    assert (agent.push_lead_m, agent.sweep_lead_m, agent.sweep_fwd_m) == leads[scale]
 
 
 def test_short_collection_with_the_operator_discards_cleanly(tmp_path):

@@ -51,6 +51,17 @@ def test_env_spec_arms_and_the_desk_perturbation():
         study.env_spec("desk", perturb="sideways")
 
 
+def test_the_operator_at_the_desk_arm_is_the_desk_scale_s():
+    from omegaconf import OmegaConf
+
+    desk = OmegaConf.to_container(OmegaConf.load(ROOT / "conf/scale/desk.yaml").task.agent)
+    spec = study.agent_spec("operator", "desk")
+    assert spec == {**study.AGENTS["operator"], **desk} and spec["push_lead_m"] == 0.02
+    assert study.agent_spec("operator", "paper") == study.AGENTS["operator"]
+    assert "push_lead_m" not in study.AGENTS["operator"]
+    assert study.agent_spec("oracle", "desk") == study.AGENTS["oracle"]
+
+
 def test_learnability_commands_are_the_ablation_study_s():
     from forcediff.study.config import ABLATION_CONFIG, compose_study, split_arguments
 

@@ -42,11 +42,20 @@ task:
   # retrieved target steadily by 1.5 cm over 1.6 s, then releases it (the lift starts once the
   # TCP is within 1 cm of home): a still dwell looks the same at its first step and its last,
   # so a cloned policy cannot tell from its observations when to let go; the height can.
+  # Its pushes keep a 2 cm command lead, and so do its sweeps that press on an obstacle in front
+  # of the target (8 mm forward, eased with the load): at this 1000 N/m arm a blocked push or
+  # sweep tops out near 24 N, past the warning's 20.8 N and short of F_net's 26 N, so the
+  # demonstrations hold warnings answered by a reaction (train_seed 0-19 and 40-59: 7 of 25
+  # successes, against 3 of 24 with the 1 cm lead and sweeps from the TCP; the same success,
+  # no failed reaction) (docs/expert.md).
   agent:
     _target_: forcediff.operator.agent.OperatorAgent
     home_dwell_s: 1.6
     home_lift_m: 0.015
     home_settle_m: 0.01
+    push_lead_m: 0.02
+    sweep_lead_m: 0.02
+    sweep_fwd_m: 0.008
 data:
   batch_size: 64               # the paper's batch
   # Departure 12, windows up to the end of each demonstration: a training window may start at

@@ -92,8 +92,9 @@ REALIGN_BACK: float = 0.03
 SWEEP_M: float = 0.0075
 """Sideways sweep while acquiring against an obstacle in front of the target: each sweep chunk
 ends this far (m) to one side of the TCP, alternating."""
-SWEEP_FWD_M: float = 0.008
-"""Forward part of each sweep that presses on the obstacle, m (eased with the load like a push)."""
+SWEEP_FWD_M: float = 0.004
+"""Forward part of each sweep that presses on the obstacle, m (eased with the load like a push;
+the desk scale: 8 mm)."""
 SWEEP_FREE_FWD_M: float = 0.004
 """Forward part of each sweep while nothing presses (the target small in the view, something
 else straight ahead), m."""
@@ -128,15 +129,17 @@ class OperatorAgent:
         home_dwell_s: seconds held at home with the target before the release.
         home_lift_m: height gained steadily over the dwell, m (the release happens up there).
         home_settle_m: the dwell starts once the TCP is this close to home, m.
-        push_lead_m: a push (and a sweep) starts from the last push's (sweep's) command pulled
-            to within this of the measured TCP, m, so that a blocked push builds force (about
-            10 N per cm at the desk scale's 1000 N/m) up to the warning instead of resting on the
-            obstacle; with the eased last step the command force tops out near
-            ``push_lead_m`` + 4 mm (2.4 cm ≈ 24 N at 1000 N/m, between the warning's 20.8 N and
-            F_net's 26 N).
+        push_lead_m: a push starts from the last push's command pulled to within this of the
+            measured TCP, m, so that a blocked push builds force (about 10 N per cm at the desk
+            scale's 1000 N/m, 30 N per cm at the paper's 3000 N/m) up to the warning instead of
+            resting on the obstacle; with the eased last step a blocked push's command tops out
+            near ``push_lead_m`` + 4 mm ahead of the TCP (the desk scale's 2 cm: 2.4 cm ≈ 24 N,
+            between the warning's 20.8 N and F_net's 26 N).
         sweep_m: sideways reach of each diagonal sweep that pushes an obstacle in front of the
             target aside, m (alternating sides).
-        sweep_fwd_m: forward part of each sweep, m (eased with the load like a push's step).
+        sweep_fwd_m, sweep_lead_m: forward part (m, eased with the load like a push's step; 4 mm
+            while nothing presses) and command lead (m, like ``push_lead_m``; 0: from the TCP)
+            of each sweep that presses on the obstacle: a blocked sweep builds force like a push.
         ease_load: a push advances at its full step while the largest portion of the
             excessive-force image stays below this fraction of its threshold, at half from there,
             at a fifth from 0.25 above it (1.5x while below 0.15); at 0.8 it pushes at full step
@@ -154,15 +157,16 @@ class OperatorAgent:
     n_obs_steps = CHUNK
 
     def __init__(self, stall_s: float = 5.0, snake_m: float = 0.008, home_dwell_s: float = 1.6,
-                 home_lift_m: float = 0.015, home_settle_m: float = 0.01, push_lead_m: float = 0.02,
+                 home_lift_m: float = 0.015, home_settle_m: float = 0.01, push_lead_m: float = 0.01,
                  ease_load: float = 0.3, sweep_m: float = SWEEP_M, sweep_fwd_m: float = SWEEP_FWD_M,
-                 visible_pose: bool = False, env: Any = None):
+                 sweep_lead_m: float = 0.0, visible_pose: bool = False, env: Any = None):
         del env
         for key, v in (("stall_s", stall_s), ("home_dwell_s", home_dwell_s)):
             if not float(v) > 0:
                 raise ValueError(f"OperatorAgent {key} must be > 0 s, got {v}")
         for key, v in (("snake_m", snake_m), ("home_lift_m", home_lift_m), ("home_settle_m", home_settle_m),
-                       ("push_lead_m", push_lead_m), ("sweep_m", sweep_m), ("sweep_fwd_m", sweep_fwd_m)):
+                       ("push_lead_m", push_lead_m), ("sweep_m", sweep_m), ("sweep_fwd_m", sweep_fwd_m),
+                       ("sweep_lead_m", sweep_lead_m)):
             if not 0 <= float(v) <= 0.05:
                 raise ValueError(f"OperatorAgent {key} must be in [0, 0.05] m, got {v}")
         self.stall_s, self.snake_m = float(stall_s), float(snake_m)
@@ -172,7 +176,7 @@ class OperatorAgent:
             raise ValueError(f"OperatorAgent ease_load must be in [0.15, {WARNING_FRACTION}], "
                              f"got {ease_load}")
         self.ease_load, self.sweep_m = float(ease_load), float(sweep_m)
-        self.sweep_fwd_m = float(sweep_fwd_m)
+        self.sweep_fwd_m, self.sweep_lead_m = float(sweep_fwd_m), float(sweep_lead_m)
         self.visible_pose = bool(visible_pose)
         self.perception_keys: tuple[str, ...] = ("visible_objects",) if self.visible_pose else ()
         self.reset(None)
@@ -366,7 +370,7 @@ class OperatorAgent:
         if not clear and (pressing or v.fill < HELD_FILL / 2):   # an obstacle in front of it:
             self.snake = -self.snake                              # sweep it aside (sweep_chunk)
             fwd = self._step_len(s, self.sweep_fwd_m) if pressing else SWEEP_FREE_FWD_M
-            chunk, end = sweep_chunk(s, yaw1, last_end if pressing else None, self.push_lead_m,
+            chunk, end = sweep_chunk(s, yaw1, last_end if pressing else None, self.sweep_lead_m,
                                      fwd, self.snake * self.sweep_m)
             self.last_end = end if pressing else None
             return chunk

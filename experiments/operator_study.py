@@ -13,12 +13,13 @@ how often the first 3 s move away from the target's lane; and the force–motion
     python experiments/operator_study.py --arm paper --density paper  # the 3000 N/m arm
 
 Scenes are training seeds (``task.train_seed``); ``--eval`` uses ``eval_seed`` (tune only on
-40–99). Desk physics (kp_lin 1000, damping 87) at both densities unless ``--arm paper`` (the
-simulator's default 3000 N/m); ``--perturb`` executes every chunk through the desk scale's
-collection perturbation (``conf/scale/desk.yaml``, ``task.collect_perturbation``: the overshoot
-past home; ``--perturb offsets``: sideways chunk offsets too, as the oracle's desk
-demonstrations). Results: one JSON per run under ``outputs/operator_study/`` with per-scene rows
-and the summary.
+40–99). The operator at the desk arm is the desk scale's (``conf/scale/desk.yaml``: its home
+conventions and the pushes' 2 cm lead); ``--set`` changes its settings. Desk physics (kp_lin
+1000, damping 87) at both densities unless ``--arm paper`` (the simulator's default 3000 N/m);
+``--perturb`` executes every chunk through the desk scale's collection perturbation
+(``conf/scale/desk.yaml``, ``task.collect_perturbation``: the overshoot past home;
+``--perturb offsets``: sideways chunk offsets too, as the oracle's desk demonstrations).
+Results: one JSON per run under ``outputs/operator_study/`` with per-scene rows and the summary.
 """
 
 from __future__ import annotations

@@ -45,9 +45,9 @@ task:
   # Its pushes keep a 2 cm command lead, and so do its sweeps that press on an obstacle in front
   # of the target (8 mm forward, eased with the load): at this 1000 N/m arm a blocked push or
   # sweep tops out near 24 N, past the warning's 20.8 N and short of F_net's 26 N, so the
-  # demonstrations hold warnings answered by a reaction (train_seed 0-19 and 40-59: 7 of 25
-  # successes, against 3 of 24 with the 1 cm lead and sweeps from the TCP; the same success,
-  # no failed reaction) (docs/expert.md).
+  # demonstrations hold warnings answered by a reaction (train_seed 0-59: 10 of 39 successes,
+  # against 4 of 37 with the 1 cm lead and sweeps from the TCP; no failed reaction in a kept
+  # demonstration) (docs/expert.md).
   agent:
     _target_: forcediff.operator.agent.OperatorAgent
     home_dwell_s: 1.6

@@ -14,3 +14,22 @@ def compose_train_config(overrides: list[str]):
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(Path(__file__).parents[1] / "conf"), version_base="1.3"):
         return compose(config_name="config", overrides=overrides)
+
+
+TINY_POLICY = {"down_dims": [16, 32], "crop_size": [64, 64]}
+"""The size of the small policies the unit tests build (seconds to construct and run)."""
+
+
+def tiny_policy(episode: dict, **fields):
+    """A wrench + tactile ``DiffusionPolicy`` of :data:`TINY_POLICY`'s size (``fields`` add or
+    override settings), its weights drawn after ``torch.manual_seed(0)``, its normaliser fitted
+    to ``episode`` (key -> tensor, e.g. a synthetic episode), in eval mode."""
+    import torch
+
+    from forcediff.data.normalizer import Normalizer
+    from forcediff.model.policy import DiffusionPolicy
+
+    torch.manual_seed(0)
+    p = DiffusionPolicy({"wrench": True, "tactile": True}, **{**TINY_POLICY, **fields})
+    p.set_normalizer(Normalizer().fit({k: v.numpy() for k, v in episode.items()}))
+    return p.eval()

@@ -9,11 +9,11 @@ import json
 
 import pytest
 import torch
+from conftest import tiny_policy
 from torch import nn
 
 import forcediff
 from forcediff.adapters import DiffusionPolicyAdapter
-from forcediff.data.normalizer import Normalizer
 from forcediff.data.synthetic import synthetic_episode
 from forcediff.model.export import CONFIG_FILE, WEIGHTS_FILE, read_export, write_export
 from forcediff.model.policy import DiffusionPolicy
@@ -21,7 +21,6 @@ from forcediff.schema import OBS_KEYS, SchemaError
 from forcediff.stored.targets import register_target
 from forcediff.workspace.checkpoint import CheckpointError
 
-TINY = dict(down_dims=[16, 32], crop_size=[64, 64], num_inference_steps=3)
 STEPS = 18
 
 
@@ -32,10 +31,7 @@ def episode():
 
 @pytest.fixture(scope="module")
 def policy(episode):
-    torch.manual_seed(0)
-    p = DiffusionPolicy({"wrench": True, "tactile": True}, **TINY)
-    p.set_normalizer(Normalizer().fit({k: v.numpy() for k, v in episode.items()}))
-    return p.eval()
+    return tiny_policy(episode, num_inference_steps=3)
 
 
 def lerobot_batch(ep, t: int) -> dict[str, torch.Tensor]:

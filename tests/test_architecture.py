@@ -32,6 +32,7 @@ ALLOWED: dict[str, tuple[str, ...]] = {
     "hardware": ("schema", "tactile", "safety", "task", "handoff"),
     "operator": ("schema", "tactile", "safety", "task"),
     "perturbation": ("schema", "task"),
+    "testing": ("data",),
 }
 """room -> the only other rooms it may import (a backend: drivers over the shared contract)."""
 
@@ -298,6 +299,13 @@ file writes and the stored-file checks (the policy's own export format lives in 
 def test_model_imports_nothing_above_it():
     bad = [f"{path}:{line} imports {name}" for a, b, path, line, name in edges()
            if a == "model" and b not in MODEL_MAY_USE]
+    assert not bad, "\n".join(bad)
+
+
+def test_no_module_of_the_package_imports_the_testing_helpers():
+    """``testing`` (forked processes, storage faults, a writer process) serves ``tests/`` and
+    ``experiments/reliability/`` only: the library itself never depends on it."""
+    bad = [f"{path}:{line} imports {name}" for a, b, path, line, name in edges() if b == "testing"]
     assert not bad, "\n".join(bad)
 
 

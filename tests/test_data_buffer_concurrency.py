@@ -4,7 +4,6 @@ while another process appends reads one whole commit, never "damage"."""
 
 import contextlib
 import os
-import signal
 import time
 from pathlib import Path
 
@@ -14,6 +13,8 @@ from forcediff.data import buffer_state
 from forcediff.data.buffer_locks import COMMIT_LOCK, WRITER_LOCK
 from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError
 from forcediff.data.synthetic import synthetic_episode
+from forcediff.testing.buffers import append_until_told
+from forcediff.testing.processes import child
 
 KEYS = ("wrench", "tcp_pose", "pressure", "action")
 CHUNKS = {k: 8 for k in KEYS}
@@ -52,37 +53,6 @@ def _try_append_open(path, send):
         send(b"x")
 
 
-@contextlib.contextmanager
-def _child(fn, *args):
-    """Run ``fn(*args, write)`` in a forked process; yield a reader of its one-byte messages.
-    The child exits 0 when ``fn`` returns, 1 when it raises; killed on leaving the block."""
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:
-        os.close(r)
-        code = 1
-        try:
-            fn(*args, lambda b: os.write(w, b))
-            code = 0
-        finally:
-            os._exit(code)
-    os.close(w)
-    status = {}
-    try:
-        yield (lambda: os.read(r, 1)), status
-    finally:
-        os.close(r)
-        deadline = time.monotonic() + 10.0
-        while (done := os.waitpid(pid, os.WNOHANG))[0] == 0 and time.monotonic() < deadline:
-            time.sleep(0.01)
-        if done[0] == 0:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
-            done = os.waitpid(pid, 0)
-        st = done[1]
-        status["exit"] = os.WEXITSTATUS(st) if os.WIFEXITED(st) else -1
-
-
 def _hold_writer(path, wait_s, send):
     """Open ``path`` for appending, say so, hold it ``wait_s``, append one episode, exit."""
     buf = ReplayBuffer.open(path, mode="a")
@@ -100,7 +70,7 @@ def test_closed_buffer_refuses_writes_while_a_second_writer_appends(tmp_path):
     path = tmp_path / "b.zarr"
     first = _make(path, 1)
     first.close()
-    with _child(_hold_writer, path, 0.3) as (recv, status):
+    with child(_hold_writer, path, 0.3) as (recv, status):
         assert recv() == b"o"
         for _ in range(5):
             with pytest.raises(ReplayBufferError, match="was closed"):
@@ -126,7 +96,7 @@ def test_overwrite_while_another_process_holds_the_writer_lock_is_refused(tmp_pa
     that no longer opened."""
     path = tmp_path / "b.zarr"
     _make(path, 3).close()
-    with _child(_hold_writer, path, 0.3) as (recv, status):
+    with child(_hold_writer, path, 0.3) as (recv, status):
         assert recv() == b"o"
         with pytest.raises(ReplayBufferError, match="open for appending by another writer"):
             ReplayBuffer.create(path, keys=KEYS, overwrite=True)
@@ -146,7 +116,7 @@ def test_overwrite_keeps_the_lock_so_no_second_writer_gets_in_meanwhile(tmp_path
     assert os.stat(path / WRITER_LOCK).st_ino == inode and (path / COMMIT_LOCK).is_file()
     assert fresh.n_episodes == 0
 
-    with _child(_try_append_open, path) as (recv, _):
+    with child(_try_append_open, path) as (recv, _):
         assert recv() == b"r"
     fresh.add_episode(_ep(0), {"seed": 0})
     fresh.close()
@@ -192,7 +162,7 @@ def test_forked_child_cannot_append_through_the_parents_buffer_nor_unlock_it(tmp
     path = tmp_path / "b.zarr"
     buf = _make(path, 1)
 
-    def child(send):
+    def in_child(send):
         try:
             buf.add_episode(_ep(1), {"seed": 1})
         except ReplayBufferError as e:
@@ -202,11 +172,11 @@ def test_forked_child_cannot_append_through_the_parents_buffer_nor_unlock_it(tmp
         buf.close()
         send(b"c")
 
-    with _child(child) as (recv, status):
+    with child(in_child) as (recv, status):
         assert recv() + recv() == b"rc"
     assert status["exit"] == 0
 
-    with _child(_try_append_open, path) as (recv, _):
+    with child(_try_append_open, path) as (recv, _):
         assert recv() == b"r"  # the parent's lock survived the child's close
     buf.add_episode(_ep(1), {"seed": 1})
     buf.close()
@@ -214,20 +184,9 @@ def test_forked_child_cannot_append_through_the_parents_buffer_nor_unlock_it(tmp
 
 
 # ----------------------------------------------------------------- readers during appends
-def _append_until_told(path, stop_fd, send):
-    """Append episodes until a byte arrives on ``stop_fd`` (at most 1000)."""
-    os.set_blocking(stop_fd, False)
-    buf = ReplayBuffer.open(path, mode="a")
-    send(b"o")
-    for i in range(buf.n_episodes, 1000):
-        buf.add_episode(_ep(i), {"seed": i})
-        try:
-            if os.read(stop_fd, 1):
-                break
-        except BlockingIOError:
-            pass
-    buf.close()
-    send(b"d")
+def _numbered(i: int) -> tuple[dict, dict]:
+    """Episode ``i`` as :func:`_ep` makes it, with its seed: what the appending child adds."""
+    return _ep(i), {"seed": i}
 
 
 def _slow_node_reads(monkeypatch, pause_s=0.010):
@@ -251,7 +210,7 @@ def _open_while_appending(path: Path, n_opens: int) -> int:
     of episodes the opens saw appended."""
     stop_r, stop_w = os.pipe()
     first = last = ReplayBuffer.open(path).n_episodes
-    with _child(_append_until_told, path, stop_r) as (recv, status):
+    with child(append_until_told, path, _numbered, stop_r) as (recv, status):
         assert recv() == b"o"
         for _ in range(n_opens):
             buf = ReplayBuffer.open(path)

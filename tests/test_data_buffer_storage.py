@@ -8,7 +8,6 @@ runs everywhere.
 
 import contextlib
 import errno
-import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -18,6 +17,8 @@ import pytest
 
 from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError
 from forcediff.data.synthetic import synthetic_episode
+from forcediff.testing.faults import zarr_writes
+from forcediff.testing.processes import tmpfs
 
 KEYS = ("camera", "wrench", "tcp_pose", "action")
 CHUNKS = {"camera": 8, "wrench": 64, "tcp_pose": 64, "action": 64}
@@ -37,17 +38,11 @@ def _assert_episodes(path: Path, n: int) -> None:
 
 @contextlib.contextmanager
 def _tmpfs(where: Path, size: str):
-    where.mkdir()
-    if os.geteuid() != 0:
-        pytest.skip("mounting a tmpfs needs root")
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
-                       capture_output=True, text=True)
-    if r.returncode:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
-    try:
-        yield where
-    finally:
-        subprocess.run(["umount", "-l", str(where)], check=False)
+    """A tmpfs of ``size`` at ``where`` for the test; skips it where none can be mounted."""
+    with tmpfs(where, size) as mnt:
+        if mnt is None:
+            pytest.skip("mounting a tmpfs needs root and the mount privilege")
+        yield mnt
 
 
 def test_read_only_file_system_append_is_one_clear_error_and_reading_works(tmp_path):
@@ -106,34 +101,8 @@ def test_disk_full_while_appending_loses_nothing_and_says_so(tmp_path):
         assert not list(path.rglob("*.partial"))
 
 
-def _log_writes(monkeypatch) -> list:
-    import zarr.storage._local as zlocal
-    real, writes = zlocal._put, []
-
-    def put(path_, value, exclusive=False):
-        writes.append(Path(path_))
-        return real(path_, value, exclusive=exclusive)
-
-    monkeypatch.setattr(zlocal, "_put", put)
-    return writes
-
-
-def _raise_at(monkeypatch, k: int, code: int = errno.ENOSPC) -> None:
-    """From now on, zarr's k-th file write (1-based) raises ``code`` (ENOSPC: a full disk)."""
-    import zarr.storage._local as zlocal
-    real, count = zlocal._put, [0]
-
-    def put(path_, value, exclusive=False):
-        count[0] += 1
-        if count[0] == k:
-            raise OSError(code, os.strerror(code), str(path_))
-        return real(path_, value, exclusive=exclusive)
-
-    monkeypatch.setattr(zlocal, "_put", put)
-
-
 @pytest.mark.parametrize("every", [False, pytest.param(True, marks=pytest.mark.slow)])
-def test_disk_full_at_every_file_write_of_an_append(tmp_path, monkeypatch, every):
+def test_disk_full_at_every_file_write_of_an_append(tmp_path, every):
     """ENOSPC before each file an append writes (chunks, array zarr.json, records, ends; by
     default the first two, a data chunk, the records and the ends' two): one error, the
     committed episodes intact, and the same writer appends once space is back."""
@@ -145,10 +114,10 @@ def test_disk_full_at_every_file_write_of_an_append(tmp_path, monkeypatch, every
     b.close()
     dry = tmp_path / "dry.zarr"
     shutil.copytree(base, dry)
-    with ReplayBuffer.open(dry, mode="a") as buf:
-        writes = _log_writes(monkeypatch)
+    buf = ReplayBuffer.open(dry, mode="a")
+    with zarr_writes() as writes:
         buf.add_episode(eps[1], {"seed": 1})
-    monkeypatch.undo()
+        buf.close()
     assert len(writes) >= 2 * len(small) + 3
     n = len(writes)
     picked = range(1, n + 1) if every else (1, 2, n - 4, n - 2, n - 1, n)
@@ -157,11 +126,10 @@ def test_disk_full_at_every_file_write_of_an_append(tmp_path, monkeypatch, every
         path = tmp_path / f"full{k}-{code}.zarr"
         shutil.copytree(base, path)
         buf = ReplayBuffer.open(path, mode="a")
-        _raise_at(monkeypatch, k, code)
-        with pytest.raises(ReplayBufferError, match=rf"\({errno.errorcode[code]}\) while appending "
-                                                    r"episode 1: it was not committed, and the 1 "):
+        with zarr_writes(fail_at=k, code=code), pytest.raises(
+                ReplayBufferError, match=rf"\({errno.errorcode[code]}\) while appending "
+                                         r"episode 1: it was not committed, and the 1 "):
             buf.add_episode(eps[1], {"seed": 1})
-        monkeypatch.undo()
         assert ReplayBuffer.open(path).n_episodes == 1, f"failed at write {k} ({writes[k - 1]})"
         buf.add_episode(eps[2], {"seed": 2})  # the same writer, once the disk has room again
         buf.close()

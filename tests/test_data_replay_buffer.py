@@ -16,6 +16,7 @@ from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError, record
 from forcediff.data.synthetic import synthetic_episode
 from forcediff.safety import Outcome
 from forcediff.schema import ALL_FIELDS, SchemaError
+from forcediff.testing.processes import fork_and_kill
 
 SMALL_CHUNKS = {"camera": 16, "tactile": 32, "wrench": 32, "tcp_pose": 32, "pressure": 32, "action": 32}
 LENGTHS = [37, 23, 41, 30, 19, 44, 26]  # episodes start mid-chunk for every key
@@ -191,21 +192,6 @@ def _child_add_with_kill_point(path, episode, kill_op, kill_put, wfd):
         os._exit(1)
 
 
-def _fork_and_kill(target, *args):
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # child
-        os.close(r)
-        target(*args, w)
-    os.close(w)
-    msg = os.read(r, 1)
-    os.close(r)
-    os.kill(pid, signal.SIGKILL)
-    _, status = os.waitpid(pid, 0)
-    assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL
-    return msg
-
-
 # 6 keys x (resize, setitem), records, ends resize, ends setitem = 15 ops; 16 = never killed
 KILL_POINTS = [(1, 0), (2, 0), (4, 0), (7, 0), (12, 0), (13, 0), (14, 0), (15, 0), (16, 0),
                (0, 1), (0, 3), (0, 9)]
@@ -216,7 +202,7 @@ def test_killed_writer_leaves_earlier_episodes_intact(tmp_path, kill_op, kill_pu
     path = tmp_path / "b.zarr"
     n_pre = 3
     _make(path, n_pre).close()
-    msg = _fork_and_kill(_child_add_with_kill_point, path, _ep(n_pre), kill_op, kill_put)
+    msg = fork_and_kill(_child_add_with_kill_point, path, _ep(n_pre), kill_op, kill_put)
     committed = msg == b"d"
     assert committed == (kill_op == 16)
     buf = ReplayBuffer.open(path, mode="r")
@@ -294,7 +280,7 @@ def test_writer_killed_before_any_file_write_of_an_append(tmp_path, monkeypatch)
     for k in range(1, len(writes) + 1):
         path = tmp_path / f"kill{k}.zarr"
         shutil.copytree(base, path)
-        assert _fork_and_kill(_child_add_with_kill_point, path, _ep(1), 0, k) == b"k"
+        assert fork_and_kill(_child_add_with_kill_point, path, _ep(1), 0, k) == b"k"
         buf = ReplayBuffer.open(path)
         assert buf.n_episodes == 1, f"killed before write {k} ({writes[k - 1][0].relative_to(dry)})"
         _assert_episode_equal(buf, 0)

@@ -9,14 +9,14 @@ import math
 
 import pytest
 import torch
+from conftest import TINY_POLICY, tiny_policy
 
 from forcediff.adapters import FLOAT_IMAGE_TOLERANCE, DiffusionPolicyAdapter, image_from_float
-from forcediff.data.normalizer import Normalizer
 from forcediff.data.synthetic import synthetic_episode
 from forcediff.model.policy import DiffusionPolicy
 from forcediff.schema import OBS_KEYS, POSE_QUAT, QUAT_NORM_TOLERANCE, SchemaError
 
-TINY = dict(down_dims=[16, 32], crop_size=[64, 64], num_inference_steps=2)
+TINY = dict(TINY_POLICY, num_inference_steps=2)
 
 
 @pytest.fixture(scope="module")
@@ -26,10 +26,7 @@ def episode():
 
 @pytest.fixture(scope="module")
 def policy(episode):
-    torch.manual_seed(0)
-    p = DiffusionPolicy({"wrench": True, "tactile": True}, **TINY)
-    p.set_normalizer(Normalizer().fit({k: v.numpy() for k, v in episode.items()}))
-    return p.eval()
+    return tiny_policy(episode, **TINY)
 
 
 def history(ep, b: int = 1) -> dict[str, torch.Tensor]:

@@ -7,9 +7,7 @@ best, latest and summary.json agreeing once the run is resumed."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
 import time
 from pathlib import Path
 
@@ -19,6 +17,7 @@ from conftest import compose_train_config
 
 from forcediff.collect import collect_demos
 from forcediff.model.export import read_export
+from forcediff.testing.processes import fork_and_kill, killed_at_replace
 from forcediff.workspace.checkpoint import load_checkpoint
 from forcediff.workspace.config import ConfigError
 from forcediff.workspace.resume import best_epoch, check_resumed_config, config_changes, may_change
@@ -137,43 +136,6 @@ def test_a_setting_newer_than_the_checkpoint_resumes_only_while_it_is_off():
 
 
 # ----------------------------------------------------------------------------- SIGKILL during the saves
-def _child_train_killed_at_write(cfg, run: Path, kill_at: int, wfd: int) -> None:
-    """Forked: resume ``run`` and stop dead (await SIGKILL) before its ``kill_at``-th atomic
-    file replacement below the run folder (checkpoints, the export's two files, the summary)."""
-    real = os.replace
-    count = [0]
-
-    def replace(src, dst, *a, **kw):
-        if str(dst).startswith(str(run)):
-            count[0] += 1
-            if count[0] == kill_at:
-                os.write(wfd, b"k")
-                time.sleep(120)
-        return real(src, dst, *a, **kw)
-
-    try:
-        os.replace = replace
-        train(cfg)
-        os.write(wfd, b"d")
-        time.sleep(120)
-    finally:
-        os._exit(1)
-
-
-def _fork_and_kill(target, *args) -> bytes:
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:
-        os.close(r)
-        target(*args, w)
-    os.close(w)
-    msg = os.read(r, 1)
-    os.close(r)
-    os.kill(pid, signal.SIGKILL)
-    os.waitpid(pid, 0)
-    return msg
-
-
 def _assert_files_agree(run: Path) -> None:
     ck = run / "checkpoints"
     latest = load_checkpoint(ck / "latest.pt")
@@ -199,7 +161,7 @@ ALL_KILL_POINTS = [1, 2, 3, 4, 5, 6]
 def _kill_during_the_last_save(buffers, half_run, tmp_path, kill_at):
     run = _copy(half_run, tmp_path / "run")
     cfg = compose_train_config(_common(buffers["a"], run) + ["resume=true"])
-    got = _fork_and_kill(_child_train_killed_at_write, cfg, run, kill_at)
+    got = fork_and_kill(killed_at_replace, lambda: train(cfg), run, kill_at)
     assert got == (b"d" if kill_at == 6 else b"k")
     train(compose_train_config(_common(buffers["a"], run) + ["resume=true"]))
     _assert_files_agree(run)

@@ -26,28 +26,19 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _buffers import KEYS, LENGTHS, build, episode  # noqa: E402
-from _processes import child  # noqa: E402
 
 from forcediff.data import buffer_state  # noqa: E402
 from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError  # noqa: E402
+from forcediff.testing.buffers import append_until_told  # noqa: E402
+from forcediff.testing.processes import child  # noqa: E402
 
 CLASS_NAME = "buffer readers during appends"
 N_OPENS = 30
 
 
-def _append_until_told(path, stop_fd, send):
-    os.set_blocking(stop_fd, False)
-    buf = ReplayBuffer.open(path, mode="a")
-    send(b"o")
-    for n in range(buf.n_episodes, 2000):
-        buf.add_episode(episode(n % len(LENGTHS)), {"seed": n, "outcome": "success"})
-        try:
-            if os.read(stop_fd, 1):
-                break
-        except BlockingIOError:
-            pass
-    buf.close()
-    send(b"d")
+def _numbered(n: int) -> tuple[dict, dict]:
+    """The n-th episode the appending child adds, with its record."""
+    return episode(n % len(LENGTHS)), {"seed": n, "outcome": "success"}
 
 
 @contextlib.contextmanager
@@ -83,7 +74,7 @@ def _opens_during_appends(without_lock: bool):
             failed = wrong = 0
             n = first = len(LENGTHS)
             stop_r, stop_w = os.pipe()
-            with child(_append_until_told, path, stop_r) as recv:
+            with child(append_until_told, path, _numbered, stop_r) as (recv, _status):
                 recv()
                 for _ in range(N_OPENS):
                     try:

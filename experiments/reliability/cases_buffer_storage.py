@@ -14,7 +14,6 @@ works. The tmpfs cases need root (mount); elsewhere they run the store-level sim
 from __future__ import annotations
 
 import errno
-import os
 import shutil
 import subprocess
 import sys
@@ -24,9 +23,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _buffers import KEYS, LENGTHS, build, episode  # noqa: E402
-from _processes import tmpfs  # noqa: E402
 
 from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError  # noqa: E402
+from forcediff.testing.faults import zarr_writes  # noqa: E402
+from forcediff.testing.processes import tmpfs  # noqa: E402
 
 CLASS_NAME = "buffer storage full or read-only"
 
@@ -90,29 +90,17 @@ def _disk_full() -> str:
 def _simulated(k: int, code: int):
     """``code`` raised before zarr's ``k``-th file write of one append."""
     def run() -> str:
-        import zarr.storage._local as zlocal
-
         with tempfile.TemporaryDirectory() as tmp:
             path = build(Path(tmp) / "b.zarr")
             buf = ReplayBuffer.open(path, mode="a")
-            real, count = zlocal._put, [0]
-
-            def put(path_, value, exclusive=False):
-                count[0] += 1
-                if count[0] == k:
-                    raise OSError(code, os.strerror(code), str(path_))
-                return real(path_, value, exclusive=exclusive)
-
-            zlocal._put = put
             try:
-                buf.add_episode(episode(0), {"seed": 9})
+                with zarr_writes(fail_at=k, code=code):
+                    buf.add_episode(episode(0), {"seed": 9})
             except ReplayBufferError as e:
                 if f"({errno.errorcode[code]})" not in str(e) or "not committed" not in str(e):
                     raise AssertionError(str(e)) from e
             else:
                 return "lost"
-            finally:
-                zlocal._put = real
             ok = _intact(path, len(LENGTHS))
             buf.add_episode(episode(0), {"seed": 9})
             buf.close()

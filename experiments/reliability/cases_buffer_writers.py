@@ -22,9 +22,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _buffers import KEYS, LENGTHS, build, episode  # noqa: E402
-from _processes import child  # noqa: E402
 
 from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError  # noqa: E402
+from forcediff.testing.processes import child  # noqa: E402
 
 CLASS_NAME = "buffer writers and the lock"
 
@@ -59,7 +59,7 @@ def _closed_beside_a_writer() -> str:
         path = build(Path(tmp) / "b.zarr")
         first = ReplayBuffer.open(path, mode="a")
         first.close()
-        with child(_hold_and_append, path) as recv:
+        with child(_hold_and_append, path) as (recv, _):
             recv()
             refused = all(_refused(lambda: first.add_episode(episode(0), {"seed": 0})) for _ in range(5))
             recv()
@@ -69,7 +69,7 @@ def _closed_beside_a_writer() -> str:
 def _overwrite_beside_a_writer() -> str:
     with tempfile.TemporaryDirectory() as tmp:
         path = build(Path(tmp) / "b.zarr")
-        with child(_hold_and_append, path) as recv:
+        with child(_hold_and_append, path) as (recv, _):
             recv()
             refused = _refused(lambda: ReplayBuffer.create(path, keys=KEYS, overwrite=True))
             recv()
@@ -84,7 +84,7 @@ def _second_writer_during_overwrite() -> str:
         def second(p, send):
             send(b"r" if _refused(lambda: ReplayBuffer.open(p, mode="a")) else b"x")
 
-        with child(second, path) as recv:
+        with child(second, path) as (recv, _):
             got = recv()
         fresh.close()
         return "fine" if got == b"r" else "lost"
@@ -102,14 +102,14 @@ def _forked_child(action: str):
                 buf.close()
                 send(b"c")
 
-            with child(in_child) as recv:
+            with child(in_child) as (recv, _):
                 got = recv() if action == "append" else b"r"
                 recv()
 
             def third(p, send):
                 send(b"r" if _refused(lambda: ReplayBuffer.open(p, mode="a")) else b"x")
 
-            with child(third, path) as recv:
+            with child(third, path) as (recv, _):
                 locked = recv() == b"r"
             buf.close()
             return "fine" if got == b"r" and locked and _intact(path, len(LENGTHS)) else "lost"

@@ -15,12 +15,9 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import shutil
-import signal
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 CLASS_NAME = "resume consistency"
@@ -107,6 +104,7 @@ def _allowed_change_is_recorded() -> str:
 def _killed_after_latest_then_resumed() -> str:
     """SIGKILL before the 2nd atomic replace of the last save (latest.pt done, best.pt not)."""
     from forcediff.model.export import read_export
+    from forcediff.testing.processes import fork_and_kill, killed_at_replace
     from forcediff.workspace.checkpoint import load_checkpoint
     from forcediff.workspace.resume import best_epoch
     from forcediff.workspace.train import train
@@ -114,31 +112,7 @@ def _killed_after_latest_then_resumed() -> str:
     buf, _, _ = _half()
     run_dir = _copy()
     cfg = _compose(_common(buf, run_dir) + ["resume=true"])
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:
-        os.close(r)
-        real, count = os.replace, [0]
-
-        def replace(src, dst, *a, **kw):
-            if str(dst).startswith(str(run_dir)):
-                count[0] += 1
-                if count[0] == 2:
-                    os.write(w, b"k")
-                    time.sleep(120)
-            return real(src, dst, *a, **kw)
-        try:
-            os.replace = replace
-            train(cfg)
-            os.write(w, b"d")
-            time.sleep(120)
-        finally:
-            os._exit(1)
-    os.close(w)
-    got = os.read(r, 1)
-    os.close(r)
-    os.kill(pid, signal.SIGKILL)
-    os.waitpid(pid, 0)
+    got = fork_and_kill(killed_at_replace, lambda: train(cfg), run_dir, 2)
     if got != b"k":
         raise AssertionError("the save was not interrupted")
     train(_compose(_common(buf, run_dir) + ["resume=true"]))

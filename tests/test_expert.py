@@ -20,6 +20,11 @@ from forcediff.sim.expert_search import chunk_actions
 from forcediff.task import eval_seed
 
 SHORT_STEPS = 48
+SHORT_PROBE_CHUNKS = 4
+"""The short runs' line probes: 3 lines probed, each at most 4 chunks past its entry (the
+default, 24, spends about 12 s of each run's first chunk simulating ahead). The probes still
+run, state restored, before the first chunk; the full-length probes and what they choose are
+the slow tests' (the line-probe test, the first eval scenes)."""
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +43,7 @@ def short_runs(env):
 
     out = []
     for _ in range(2):
-        agent = ScriptedExpert(env=env)
+        agent = ScriptedExpert(env=env, probe_chunks=SHORT_PROBE_CHUNKS)
         chunks = []
         orig = agent.act
 
@@ -70,8 +75,9 @@ def test_expert_needs_env():
 
 
 def test_actions_respect_interface(short_runs, env):
-    r, chunks, _ = short_runs[0]
+    r, chunks, agent = short_runs[0]
     assert r.n_steps == SHORT_STEPS
+    assert agent.n_probes == 3 and agent.n_probe_evals > 0   # the first chunk probed its lines
     for c in chunks:
         assert c.shape == (8, ACTION_DIM) and c.dtype == np.float32
     a = r.traces["action"]

@@ -33,3 +33,14 @@ def tiny_policy(episode: dict, **fields):
     p = DiffusionPolicy({"wrench": True, "tactile": True}, **{**TINY_POLICY, **fields})
     p.set_normalizer(Normalizer().fit({k: v.numpy() for k, v in episode.items()}))
     return p.eval()
+
+
+def run_at_once(run, commands: list) -> list:
+    """``[run(c) for c in commands]`` with every call started at once (a thread each): for
+    commands that launch subprocesses, whose start-ups (Python, torch, Hydra) then overlap on a
+    machine with two or more cores. Results in the order of ``commands``; the first exception
+    raised is re-raised."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max(1, len(commands))) as pool:
+        return list(pool.map(run, commands))

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import run_at_once
 
 from forcediff.cli import CONF_DIR, USER_ERROR_EXIT, exit_on_user_error, one_line
 from forcediff.cli.train import evaluation_command, run_dir_overrides, shown, update_latest
@@ -27,6 +28,11 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
                           timeout=300)
 
 
+def _run_all(commands: list[list[str]], cwd: Path) -> list[subprocess.CompletedProcess]:
+    """The commands run at once, each as :func:`_run` would (one thread each), in order."""
+    return run_at_once(lambda args: _run(args, cwd), commands)
+
+
 def _one_line_error(r: subprocess.CompletedProcess, *needles: str) -> str:
     assert r.returncode == USER_ERROR_EXIT, r.stdout[-2000:] + r.stderr[-2000:]
     lines = [s for s in r.stderr.splitlines() if s.strip()]
@@ -40,14 +46,16 @@ def _one_line_error(r: subprocess.CompletedProcess, *needles: str) -> str:
 # ----------------------------------------------------------------------------- user errors (subprocesses)
 def test_eval_user_errors_are_one_line(tmp_path):
     eval_py = str(ROOT / "eval.py")
-    _one_line_error(_run([eval_py, f"out={tmp_path / 'o'}"], tmp_path), "no checkpoint")
     missing = tmp_path / "nope.pt"
-    _one_line_error(_run([eval_py, f"checkpoint={missing}", f"out={tmp_path / 'o'}"], tmp_path),
-                    f"checkpoint={missing}", "no such file")
     text = tmp_path / "notes.pt"
     text.write_text("not a checkpoint\n")
-    line = _one_line_error(_run([eval_py, f"checkpoint={text}", "env=sim", f"out={tmp_path / 'o'}"],
-                                tmp_path), str(text))
+    none, absent, garbled = _run_all([[eval_py, f"out={tmp_path / 'o'}"],
+                                      [eval_py, f"checkpoint={missing}", f"out={tmp_path / 'o'}"],
+                                      [eval_py, f"checkpoint={text}", "env=sim", f"out={tmp_path / 'o'}"]],
+                                     tmp_path)
+    _one_line_error(none, "no checkpoint")
+    _one_line_error(absent, f"checkpoint={missing}", "no such file")
+    line = _one_line_error(garbled, str(text))
     assert "weights_only" not in line
 
 
@@ -95,22 +103,22 @@ def test_exit_on_user_error_keeps_bugs_and_joins_lines(capsys):
 
 # ----------------------------------------------------------------------------- eval env=sim, --help
 def test_eval_env_is_a_config_group(tmp_path):
-    r = _run([str(ROOT / "eval.py"), "env=sim", "env.sensor_noise=false", "--cfg", "job"], tmp_path)
+    r, default = _run_all([[str(ROOT / "eval.py"), "env=sim", "env.sensor_noise=false", "--cfg", "job"],
+                           [str(ROOT / "eval.py"), "--cfg", "job"]], tmp_path)
     assert r.returncode == 0, r.stderr
     assert "_target_: forcediff.sim.env.CabinetEnv" in r.stdout and "sensor_noise: false" in r.stdout
-    r = _run([str(ROOT / "eval.py"), "--cfg", "job"], tmp_path)
-    assert "\nenv: null" in r.stdout
+    assert "\nenv: null" in default.stdout
 
 
 def test_help_says_what_each_command_does_and_its_groups(tmp_path):
-    train = _run([str(ROOT / "train.py"), "--help"], tmp_path).stdout
+    train, ev, col = (r.stdout for r in _run_all(
+        [[str(ROOT / "train.py"), "--help"], [str(ROOT / "eval.py"), "--help"],
+         [str(ROOT / "experiments" / "collect_sim_demos.py"), "--help"]], tmp_path))
     assert train.startswith("Train a force-informed diffusion policy")
     assert "+ablation" in train and "scale" in train and "agent" not in train
     assert "| dropout (" in train           # the fifth choice of +ablation
-    ev = _run([str(ROOT / "eval.py"), "--help"], tmp_path).stdout
     assert ev.startswith("Evaluate trained policies") and "No other config groups apply" in ev
     assert "n_scenes: 40" in ev
-    col = _run([str(ROOT / "experiments" / "collect_sim_demos.py"), "--help"], tmp_path).stdout
     assert col.startswith("Collect simulated demonstrations") and "n_demos: 100" in col
     for out in (train, ev, col):
         assert "Powered by Hydra" not in out

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import run_at_once
 
 from forcediff.study import beyond
 from forcediff.study.ablation import help_text, plan_text
@@ -131,11 +132,12 @@ def test_thin_script_and_forcediff_study_run_the_same_plan():
     one this process builds; a bad key ends either in one line, exit status not 0."""
     argv = ["scale=desk", "only=train:wrench_tactile,evaluate", "n_scenes=3", "train.seed=1",
             "train.training.stop_after_epoch=2", "eval.latency_steps=1"]
-    script = _run([str(ROOT / "experiments" / "ablation_study.py"), *argv, "--cfg", "job"])
-    installed = _run(["-c", "from forcediff.study.cli import main; main()", *argv, "--cfg", "job"])
+    script, installed, bad = run_at_once(_run, [
+        [str(ROOT / "experiments" / "ablation_study.py"), *argv, "--cfg", "job"],
+        ["-c", "from forcediff.study.cli import main; main()", *argv, "--cfg", "job"],
+        [str(ROOT / "experiments" / "ablation_study.py"), "n_scene=3"]])
     assert script.returncode == 0 and installed.returncode == 0, script.stderr + installed.stderr
     assert script.stdout == installed.stdout == plan_text(*parse_args(argv))
     assert "stop_after_epoch: 2" in script.stdout and "- seed=1" in script.stdout
-    bad = _run([str(ROOT / "experiments" / "ablation_study.py"), "n_scene=3"])
     lines = [s for s in bad.stderr.splitlines() if s.strip()]
     assert bad.returncode != 0 and len(lines) == 1 and "unknown key 'n_scene'" in lines[0], bad.stderr

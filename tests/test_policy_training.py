@@ -31,12 +31,14 @@ def eval_loss(policy, batch, repeats=8):
 def trained():
     torch.manual_seed(0)
     ep = synthetic_episode(40, seed=11)
-    policy = DiffusionPolicy(MODS, down_dims=[32, 64], crop_size=[32, 32], prediction_type="sample")
+    policy = DiffusionPolicy(MODS, down_dims=[32, 64], crop_size=[16, 16], prediction_type="sample")
     policy.set_normalizer(Normalizer().fit(ep))
     batch = toy_batch(ep, 2)
     # every parameter trains, encoders included. Sample (x_0) prediction: the same network and
-    # loss form, but it memorises 2 windows in ~100 steps (measured: 0.05x); epsilon prediction
-    # needs far more steps on CPU (0.55x after 300), too slow for the default suite.
+    # loss form, but it memorises 2 windows in ~100 steps (measured: 0.04x; 0.06x after 90, but
+    # 0.12x after 80: fewer steps are not safe); epsilon prediction needs far more steps on CPU
+    # (0.55x after 300), too slow for the default suite. 16 x 16 crops: each step 11 % cheaper
+    # than 32 x 32, and the bf16 check below stays well inside its bound (0.002 m of 0.01).
     before = eval_loss(policy, batch)
     opt = torch.optim.AdamW(policy.parameters(), lr=2e-3)
     start = {n: p.detach().clone() for n, p in policy.obs_encoder.named_parameters()}

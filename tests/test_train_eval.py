@@ -15,6 +15,7 @@ from conftest import compose_train_config
 
 from forcediff.collect import collect_demos
 from forcediff.task import eval_seed
+from forcediff.testing.processes import child
 from forcediff.workspace.checkpoint import load_checkpoint
 from forcediff.workspace.config import ConfigError, validate_config
 from forcediff.workspace.train import train
@@ -83,11 +84,31 @@ def wandb_history(run_file: Path) -> list[dict]:
     return rows
 
 
+def _train_plain(buffer: Path, run_dir: Path, send) -> None:
+    """In a forked child: the same 2-epoch run without evaluation, then ``b"d"``."""
+    train(_compose(_common(buffer) + [f"run_dir={run_dir}"]))
+    send(b"d")
+
+
 def test_eval_logs_csv_and_wandb_survives_resume_and_leaves_training_unchanged(tmp_path, buffer):
     """A 2-epoch run with offline wandb, stopped after epoch 1 and resumed: one CSV row per
     evaluated epoch (a stale row of a crashed epoch 2 is dropped), the eval scalars and one
-    video per evaluation in the offline run files, and the same weights as without evaluation."""
+    video per evaluation in the offline run files, and the same weights as without evaluation
+    (that run trains in a forked process meanwhile: on a second core it costs no wall time)."""
     run, plain = tmp_path / "run", tmp_path / "plain"
+    with child(_train_plain, buffer, plain) as (plain_done, plain_status):
+        _evaluated_run(buffer, run)
+        assert plain_done() == b"d"
+    assert plain_status["exit"] == 0
+    # evaluation draws no training randomness: the same weights as a run without it
+    a, b = (load_checkpoint(d / "checkpoints" / "latest.pt") for d in (plain, run))
+    for key in ("model", "ema_model"):
+        for k in a[key]:
+            assert torch.equal(a[key][k], b[key][k]), f"{key}.{k}: evaluation changed training"
+
+
+def _evaluated_run(buffer: Path, run: Path) -> None:
+    """The run with evaluation, stopped after epoch 1 and resumed, and its outputs checked."""
     train(_compose(_common(buffer) + EVAL + [f"run_dir={run}", "logging.mode=offline",
                                              "training.stop_after_epoch=1"]))
     assert [r["epoch"] for r in _rows(run)] == ["1"]
@@ -122,12 +143,6 @@ def test_eval_logs_csv_and_wandb_survives_resume_and_leaves_training_unchanged(t
     assert all(h["eval/max_net_force_n"] == pytest.approx(60.0) for _, h in evals)
     assert all(h["eval/video/_type"] == "video-file" for _, h in evals)
     assert all((d / "files" / h["eval/video/path"]).stat().st_size > 0 for d, h in evals)
-    # evaluation draws no training randomness: the same weights as a run without it
-    train(_compose(_common(buffer) + [f"run_dir={plain}"]))
-    a, b = (load_checkpoint(d / "checkpoints" / "latest.pt") for d in (plain, run))
-    for key in ("model", "ema_model"):
-        for k in a[key]:
-            assert torch.equal(a[key][k], b[key][k]), f"{key}.{k}: evaluation changed training"
 
 
 def test_eval_settings_are_checked_naming_the_key(tmp_path):

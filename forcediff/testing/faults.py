@@ -14,8 +14,9 @@ def zarr_writes(fail_at: int | None = None, code: int = errno.ENOSPC):
     """For the block, log every file zarr's local store writes and, when ``fail_at`` is given,
     raise ``OSError(code)`` in place of the ``fail_at``-th write (1-based) of the block.
 
-    Yields the list of the paths written so far (the failed one included). zarr's own writer is
-    back when the block ends."""
+    Yields the list of the paths zarr has asked to write so far, in the order asked (the failed
+    one included; zarr may write an array's chunks concurrently). zarr's own writer is back when
+    the block ends."""
     import zarr.storage._local as zlocal
 
     real, written = zlocal._put, []

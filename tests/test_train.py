@@ -53,17 +53,49 @@ def mixed_buffer(tmp_path_factory) -> Path:
     return path
 
 
+LAUNCH_TIMEOUT_S = 600
+"""Limit of each launched command below (s): they share the machine's cores while they run."""
+
+
+@pytest.fixture(scope="module")
+def launched(tmp_path_factory, mixed_buffer):
+    """The ``train.py`` command lines the CLI tests below check, all started at once on first
+    use, each in a fresh directory of its own: name -> ``result()``, which waits for that
+    command and returns (its CompletedProcess, its directory). Each command runs on one thread
+    (the DDP run on two ranks), so on a machine with two or more cores their Python, torch and
+    Hydra start-up and their tiny trainings overlap instead of running one after another."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    commands = {
+        "cli_run": [TRAIN, "+ablation=wrench_tactile", "scale=test", "run_dir=run",
+                    "training.num_epochs=4", "training.max_steps_per_epoch=3", "data.batch_size=8",
+                    "training.lr=2e-3", *ENV_OVERRIDES],
+        "no_ablation": [TRAIN, "scale=test"],
+        # one epoch of 2 steps (one save): each rank trains on its own batches, so
+        # unsynchronised gradients would leave the ranks' weights apart after the first step
+        "ddp": ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", TRAIN,
+                "+ablation=wrench", "scale=test", f"task.dataset_path={mixed_buffer}", "task.n_demos=0",
+                "training.num_epochs=1", "run_dir=ddp"],
+        "multirun": [TRAIN, "-m", "+ablation=baseline,wrench", "seed=0,1", "scale=test",
+                     "training.num_epochs=1", "training.max_steps_per_epoch=1",
+                     "training.val_max_batches=1", "hydra.sweep.dir=sweep", *ENV_OVERRIDES],
+    }
+    dirs = {name: tmp_path_factory.mktemp(name) for name in commands}
+    with ThreadPoolExecutor(len(commands)) as pool:
+        futures = {name: pool.submit(_run, [sys.executable, *args], dirs[name], LAUNCH_TIMEOUT_S)
+                   for name, args in commands.items()}
+        yield {name: (lambda f=f, d=dirs[name]: (f.result(), d)) for name, f in futures.items()}
+
+
 def _summary(run_dir: Path) -> dict:
     return json.loads((run_dir / "summary.json").read_text())
 
 
-def test_cli_run_collects_first_trains_and_checkpoints(tmp_path):
+def test_cli_run_collects_first_trains_and_checkpoints(launched):
     """`python train.py +ablation=wrench_tactile scale=test` from a fresh directory: the dataset
     (a relative path, resolved against the start directory) is collected first, loss falls,
     latest/best and the resolved config appear, and every episode trained on is a success."""
-    r = _run([sys.executable, TRAIN, "+ablation=wrench_tactile", "scale=test", "run_dir=run",
-              "training.num_epochs=4", "training.max_steps_per_epoch=3", "data.batch_size=8",
-              "training.lr=2e-3", *ENV_OVERRIDES], cwd=tmp_path)
+    r, tmp_path = launched["cli_run"]()
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     out = r.stdout + r.stderr
     assert "collecting" in out and "demos_3.zarr" in out
@@ -112,8 +144,8 @@ def test_cli_run_collects_first_trains_and_checkpoints(tmp_path):
     assert cfg["source"]["epoch"] == best_pt["progress"]["epoch"]
 
 
-def test_cli_without_ablation_stops_naming_the_choices(tmp_path):
-    r = _run([sys.executable, TRAIN, "scale=test"], cwd=tmp_path, timeout=120)
+def test_cli_without_ablation_stops_naming_the_choices(launched):
+    r, _ = launched["no_ablation"]()
     assert r.returncode != 0
     out = r.stdout + r.stderr
     for name in ("baseline", "wrench", "tactile", "wrench_tactile", "+ablation="):
@@ -198,10 +230,8 @@ def test_paper_scale_on_cpu_prints_duration_and_suggests_smoke(tmp_path, caplog,
     assert "expected duration on this machine's CPU: 200 steps x ~9 s = 0 h" in out
 
 
-def test_two_process_gloo_ddp_ranks_end_identical(tmp_path, mixed_buffer):
-    r = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", TRAIN,
-              "+ablation=wrench", "scale=test", f"task.dataset_path={mixed_buffer}", "task.n_demos=0",
-              "run_dir=ddp"], cwd=tmp_path)
+def test_two_process_gloo_ddp_ranks_end_identical(launched):
+    r, tmp_path = launched["ddp"]()
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     s = _summary(tmp_path / "ddp")
     assert s["world_size"] == 2
@@ -214,12 +244,10 @@ def test_two_process_gloo_ddp_ranks_end_identical(tmp_path, mixed_buffer):
     assert len(ck["rng"]) == 2  # every rank's RNG state, for an exact resume
 
 
-def test_multirun_sweep_collects_once_then_runs_every_job(tmp_path):
+def test_multirun_sweep_collects_once_then_runs_every_job(launched):
     """`train.py -m +ablation=baseline,wrench seed=0,1`: the missing dataset is collected once,
     before the jobs (Hydra callback), then the 4 jobs train with their own masks and seeds."""
-    r = _run([sys.executable, TRAIN, "-m", "+ablation=baseline,wrench", "seed=0,1", "scale=test",
-              "training.num_epochs=1", "training.max_steps_per_epoch=1", "training.val_max_batches=1",
-              "hydra.sweep.dir=sweep", *ENV_OVERRIDES], cwd=tmp_path)
+    r, tmp_path = launched["multirun"]()
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     out = r.stdout + r.stderr
     assert out.count("multirun: collecting the dataset") == 1

@@ -30,3 +30,12 @@ def build(path: Path, zero_wrench: tuple[int, ...] = ()) -> Path:
         buf.add_episode(ep, {"seed": i, "outcome": "success"})
     buf.close()
     return path
+
+
+def intact(path: Path, n: int) -> bool:
+    """The buffer at ``path`` holds exactly ``n`` episodes, episode i's data that of
+    :func:`episode` ``(i % len(LENGTHS))`` (what :func:`build` and the appending cases write)."""
+    buf = ReplayBuffer.open(path)
+    return buf.n_episodes == n and all(
+        buf.get_episode(i)[k].tobytes() == episode(i % len(LENGTHS))[k].tobytes()
+        for i in range(n) for k in KEYS)

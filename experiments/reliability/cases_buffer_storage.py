@@ -22,20 +22,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _buffers import KEYS, LENGTHS, build, episode  # noqa: E402
+from _buffers import KEYS, LENGTHS, build, episode, intact  # noqa: E402
 
 from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError  # noqa: E402
 from forcediff.testing.faults import zarr_writes  # noqa: E402
 from forcediff.testing.processes import tmpfs  # noqa: E402
 
 CLASS_NAME = "buffer storage full or read-only"
-
-
-def _intact(path: Path, n: int) -> bool:
-    buf = ReplayBuffer.open(path)
-    return buf.n_episodes == n and all(
-        buf.get_episode(i)[k].tobytes() == episode(i % len(LENGTHS))[k].tobytes()
-        for i in range(n) for k in KEYS)
 
 
 def _read_only() -> str:
@@ -58,7 +51,7 @@ def _read_only() -> str:
                 raise AssertionError(str(e)) from e
         else:
             return "lost"
-        return "fine" if _intact(path, len(LENGTHS)) else "lost"
+        return "fine" if intact(path, len(LENGTHS)) else "lost"
 
 
 def _disk_full() -> str:
@@ -79,12 +72,12 @@ def _disk_full() -> str:
                 break
         else:
             raise AssertionError("the tmpfs never filled up")
-        if not _intact(path, i):
+        if not intact(path, i):
             return "lost"
         filler.unlink()
         buf.add_episode(episode(i % len(LENGTHS)), {"seed": i})
         buf.close()
-        return "fine" if _intact(path, i + 1) else "lost"
+        return "fine" if intact(path, i + 1) else "lost"
 
 
 def _simulated(k: int, code: int):
@@ -101,10 +94,10 @@ def _simulated(k: int, code: int):
                     raise AssertionError(str(e)) from e
             else:
                 return "lost"
-            ok = _intact(path, len(LENGTHS))
+            ok = intact(path, len(LENGTHS))
             buf.add_episode(episode(0), {"seed": 9})
             buf.close()
-            return "fine" if ok and _intact(path, len(LENGTHS) + 1) else "lost"
+            return "fine" if ok and intact(path, len(LENGTHS) + 1) else "lost"
     return run
 
 

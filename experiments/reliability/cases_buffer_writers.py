@@ -21,19 +21,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _buffers import KEYS, LENGTHS, build, episode  # noqa: E402
+from _buffers import KEYS, LENGTHS, build, episode, intact  # noqa: E402
 
 from forcediff.data.replay_buffer import ReplayBuffer, ReplayBufferError  # noqa: E402
 from forcediff.testing.processes import child  # noqa: E402
 
 CLASS_NAME = "buffer writers and the lock"
-
-
-def _intact(path: Path, n: int) -> bool:
-    buf = ReplayBuffer.open(path)
-    return buf.n_episodes == n and all(
-        buf.get_episode(i)[k].tobytes() == episode(i % len(LENGTHS))[k].tobytes()
-        for i in range(n) for k in KEYS)
 
 
 def _hold_and_append(path, send):
@@ -63,7 +56,7 @@ def _closed_beside_a_writer() -> str:
             recv()
             refused = all(_refused(lambda: first.add_episode(episode(0), {"seed": 0})) for _ in range(5))
             recv()
-        return "fine" if refused and _intact(path, len(LENGTHS) + 5) else "lost"
+        return "fine" if refused and intact(path, len(LENGTHS) + 5) else "lost"
 
 
 def _overwrite_beside_a_writer() -> str:
@@ -73,7 +66,7 @@ def _overwrite_beside_a_writer() -> str:
             recv()
             refused = _refused(lambda: ReplayBuffer.create(path, keys=KEYS, overwrite=True))
             recv()
-        return "fine" if refused and _intact(path, len(LENGTHS) + 5) else "lost"
+        return "fine" if refused and intact(path, len(LENGTHS) + 5) else "lost"
 
 
 def _second_writer_during_overwrite() -> str:
@@ -112,7 +105,7 @@ def _forked_child(action: str):
             with child(third, path) as (recv, _):
                 locked = recv() == b"r"
             buf.close()
-            return "fine" if got == b"r" and locked and _intact(path, len(LENGTHS)) else "lost"
+            return "fine" if got == b"r" and locked and intact(path, len(LENGTHS)) else "lost"
     return run
 
 

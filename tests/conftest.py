@@ -46,3 +46,21 @@ def run_at_once(run, commands: list) -> list:
 
     with ThreadPoolExecutor(max(1, len(commands))) as pool:
         return list(pool.map(run, commands))
+
+
+def write_random_encoders(folder) -> dict:
+    """``forcediff-pretrain``-format files of randomly initialised camera and tactile trunks in
+    ``folder`` (``camera.safetensors``, ``tactile.safetensors`` + their JSON, no input geometry
+    recorded): ``{"camera": path, "tactile": path}``, for configs that start from sim-pretrained
+    encoders on a machine that has none."""
+    import torch
+
+    from forcediff.model.pretrained import save_encoder
+    from forcediff.model.vision import ResNet18Encoder
+
+    torch.manual_seed(0)
+    out = {}
+    for kind in ("camera", "tactile"):
+        out[kind] = Path(folder) / f"{kind}.safetensors"
+        save_encoder(out[kind], kind, ResNet18Encoder((58, 58), name=kind).trunk, {"input": {}})
+    return out

@@ -12,12 +12,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import compose_train_config
+from conftest import compose_train_config, write_random_encoders
 
 import forcediff
 from forcediff.collect import collect_demos
 from forcediff.data.dataset import SequenceDataset
 from forcediff.data.replay_buffer import ReplayBuffer
+from forcediff.model.feature_cache import cache_dir
 from forcediff.workspace.checkpoint import load_checkpoint
 from forcediff.workspace.train import train
 
@@ -340,13 +341,17 @@ def test_desk_scale_trains_two_steps_with_validation_demos_after_the_training_on
     """scale=desk on a tiny buffer: the n_demos successful episodes train, the next n_val_demos
     validate (not a share of the n_demos), and the relative-position normaliser is fitted."""
     run = tmp_path / "desk"
+    encoders = write_random_encoders(tmp_path / "encoders")   # the desk scale's frozen sim encoders
     train(_compose(["+ablation=wrench_tactile", "scale=desk", f"task.dataset_path={mixed_buffer}",
+                    f"policy.camera_pretrained_path={encoders['camera']}",
+                    f"policy.tactile_pretrained_path={encoders['tactile']}",
                     "task.n_demos=2", "task.n_val_demos=1", "data.batch_size=4", "training.num_epochs=1",
                     "training.max_steps_per_epoch=2", "training.val_max_batches=1",
                     "training.num_threads=1", "logging.progress_bar=false", f"run_dir={run}"]))
     s = _summary(run)
     assert s["scale"] == "desk" and s["global_step"] == 2
     assert (s["train_episodes"], s["val_episodes"]) == ([0, 2], [4])   # successes only, val after train
+    assert {p.name for p in cache_dir(mixed_buffer).iterdir()} >= {"camera.npz", "tactile.npz"}
     ck = load_checkpoint(run / "checkpoints" / "latest.pt")
     assert ck["dataset"]["val_episodes"] == [4]
     # relative targets: the trace env's x advances 1 mm per step and its command leads the TCP by

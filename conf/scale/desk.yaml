@@ -65,17 +65,33 @@ data:
   pad_after: 14
 training:
   # Departure 2, the training budget: a fixed step count, the same for every policy:
-  # num_epochs x max_steps_per_epoch = 1600 optimiser steps of batch 64 (~3 passes over the
-  # ~34k training windows; the paper trains 200 epochs). An "epoch" here is one eighth of the
-  # budget, so checkpoints and the learning curve fall at fixed steps.
+  # num_epochs x max_steps_per_epoch = 4000 optimiser steps of batch 64 (~7.5 passes over the
+  # ~34k training windows; the paper trains 200 epochs), under 60 min per policy at the frozen
+  # encoders' step (departure 13: 0.525 s quiet, 2 threads; 1600 steps at the end-to-end
+  # step's 1.8-2.6 s before them). An "epoch" here is one eighth of the budget, so checkpoints
+  # and the learning curve fall at fixed steps.
   num_epochs: 8
-  max_steps_per_epoch: 200
+  max_steps_per_epoch: 500
   lr_warmup_steps: 100
   val_max_batches: 16
   # fp32: bf16 autocast only pays on CPUs with native bf16 (AVX-512 BF16 / AMX); on an AVX2-only
   # CPU the bf16 convolutions fall back to a reference kernel that is ~25x slower.
   bf16: false
 policy:
+  # Departure 13, pre-trained encoders: both ResNet-18s start from weights pre-trained on
+  # simulated frames and contacts (forcediff-pretrain, data/encoders/; the study's pretrain stage
+  # builds them when missing) instead of ImageNet weights (the paper's; nothing is downloaded
+  # here), and stay frozen: training computes each frame's features once (a cache beside the
+  # buffer) and runs only the rest of the network, a 3.4x cheaper step. Against random
+  # encoders and against the same weights fine-tuned, at one wall budget (wrench_tactile,
+  # eval_seed 40-49), frozen gave the fewest excessive-force failures (2 vs 5 and 3), the most
+  # grasps carried out of the shelf (4 vs 2 and 0), a 4 mm median offset at the target's depth
+  # (32 and 21 mm) and 4-9x the force inputs' influence; none of the three succeeded
+  # (docs/desk_scale.md).
+  camera_pretrained: sim
+  tactile_pretrained: sim
+  freeze_camera: true
+  freeze_tactile: true
   # Departure 3, camera resolution: the 128x128 image is area-resized to 64x64 and cropped to
   # 58x58 (the paper's ~0.9 crop ratio) instead of cropped to 116x116: the camera ResNet-18 is
   # ~60 % of a training step on a CPU, and its cost scales with the pixels.

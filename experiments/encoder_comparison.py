@@ -31,14 +31,17 @@ EPOCHS = 8
 """Epochs of each variant's budget (checkpoints and validation fall at its eighths, as at desk
 scale)."""
 
+RANDOM = ["train.policy.camera_pretrained=false", "train.policy.tactile_pretrained=false"]
 PRETRAINED = ["train.policy.camera_pretrained=sim", "train.policy.tactile_pretrained=sim"]
+TRAINED = ["train.policy.freeze_camera=false", "train.policy.freeze_tactile=false"]
 FROZEN = ["train.policy.freeze_camera=true", "train.policy.freeze_tactile=true"]
 VARIANTS = {
-    "scratch": ([], "end_to_end_step_s"),
-    "finetune": (PRETRAINED, "end_to_end_step_s"),
+    "scratch": (RANDOM + TRAINED, "end_to_end_step_s"),
+    "finetune": (PRETRAINED + TRAINED, "end_to_end_step_s"),
     "frozen": (PRETRAINED + FROZEN, "frozen_step_s"),
 }
-"""variant -> (train.py overrides, the bench key of its step time)."""
+"""variant -> (train.py overrides, the bench key of its step time): every encoder setting
+explicit, whatever the desk scale's defaults are."""
 
 
 def steps_per_epoch(budget_s: float, step_s: float) -> int:

@@ -97,9 +97,10 @@ def test_encoder_comparison_commands_compose_and_fill_the_same_budget():
         assert Path(cfg.out) == comparison.OUT / name and not eval_o
         given = dict(o.split("=", 1) for o in train_o)
         steps[name] = int(given["training.num_epochs"]) * int(given["training.max_steps_per_epoch"])
-        assert given.get("policy.freeze_camera") == given.get("policy.freeze_tactile")
-        assert (given.get("policy.freeze_camera") == "true") == (name == "frozen")
-        assert (given.get("policy.camera_pretrained") == "sim") == (name != "scratch")
+        assert given["policy.freeze_camera"] == given["policy.freeze_tactile"]
+        assert (given["policy.freeze_camera"] == "true") == (name == "frozen")
+        assert given["policy.camera_pretrained"] == given["policy.tactile_pretrained"]
+        assert (given["policy.camera_pretrained"] == "sim") == (name != "scratch")
     # 1600 s at 2.0 s a step is 800 steps; at 0.5 s, 3200
     assert steps == {"scratch": 800, "finetune": 800, "frozen": 3200}
     train = compose_train_config(["+ablation=wrench_tactile", "scale=desk", *train_o])  # frozen's

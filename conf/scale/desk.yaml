@@ -84,9 +84,9 @@ policy:
   # here), and stay frozen: training computes each frame's features once (a cache beside the
   # buffer) and runs only the rest of the network, a 3.4x cheaper step. Against random
   # encoders and against the same weights fine-tuned, at one wall budget (wrench_tactile,
-  # eval_seed 40-49), frozen gave the fewest excessive-force failures (2 vs 5 and 3), the most
+  # eval_seed 40-49), frozen gave the fewest excessive-force failures (2 vs 4 and 3), the most
   # grasps carried out of the shelf (4 vs 2 and 0), a 4 mm median offset at the target's depth
-  # (32 and 21 mm) and 4-9x the force inputs' influence; none of the three succeeded
+  # (27 and 21 mm) and 2-9x the force inputs' influence; none of the three succeeded
   # (docs/desk_scale.md).
   camera_pretrained: sim
   tactile_pretrained: sim

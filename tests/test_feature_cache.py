@@ -121,3 +121,40 @@ def test_cached_features_give_the_loss_of_running_the_frozen_encoders(buffer, se
         enc = [k for k in after if k.startswith(("obs_encoder.camera.", "obs_encoder.tactile."))]
         assert enc and all(torch.equal(after[k], before[k]) for k in enc)
         assert any(not torch.equal(after[k], before[k]) for k in after if k.startswith("unet."))
+
+
+def test_a_grown_buffer_encodes_only_its_new_episodes(buffer, monkeypatch):
+    """Appended episodes (DAgger's rounds, a top-up) keep the cached rows: only the new frames
+    are encoded, and the result equals a cache built from scratch. A rewritten buffer whose
+    earlier episodes changed length is encoded again in full."""
+    import forcediff.model.feature_cache as fc
+
+    p = _policy(freeze_camera=True)
+    first, _ = load_or_compute(p, "camera", ReplayBuffer.open(buffer), buffer, progress=False)
+    buf = ReplayBuffer.open(buffer, mode="a")
+    buf.add_episode(synthetic_episode(9, seed=7), {"seed": 7, "source": "synthetic"})
+    buf.close()
+    encoded = []
+    real = fc.encode_frames
+    monkeypatch.setattr(fc, "encode_frames",
+                        lambda pol, raw, frames: encoded.append(len(frames)) or real(pol, raw, frames))
+    grown = ReplayBuffer.open(buffer)
+    feats, built = load_or_compute(p, "camera", grown, buffer, progress=False)
+    assert built and encoded == [9] and feats.shape[0] == grown.n_steps == len(first) + 9
+    np.testing.assert_array_equal(feats[: len(first)], first)
+    np.testing.assert_allclose(feats[len(first):], real(p, "camera", grown.zarr_array("camera")[len(first):]),
+                               rtol=1e-5, atol=1e-6)
+    _, again = load_or_compute(p, "camera", grown, buffer, progress=False)
+    assert not again and encoded == [9]
+
+    other = buffer.with_name("other.zarr")     # the grown buffer's step count, other boundaries
+    b2 = ReplayBuffer.create(other)
+    for n, seed in ((13, 0), (14, 1), (9, 7)):
+        b2.add_episode(synthetic_episode(n, seed=seed), {"seed": seed, "source": "synthetic"})
+    b2.close()
+    import shutil
+
+    shutil.copytree(cache_dir(buffer), cache_dir(other))
+    encoded.clear()
+    load_or_compute(p, "camera", ReplayBuffer.open(other), other, progress=False)
+    assert encoded == [36] and ReplayBuffer.open(other).n_steps == grown.n_steps

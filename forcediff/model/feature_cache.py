@@ -9,8 +9,11 @@ gives each frame the same feature at every step, so training computes them once 
 Each file stores its **key** (JSON): the encoder's weight digest
 (:func:`forcediff.model.pretrained.state_digest` of its state dict), the input geometry (resize,
 crop size, the K crop offsets; the tactile upsampling), the buffer's step count and a digest of
-its ``episode_ends``. A file whose key differs from the policy's (other weights, another crop, a
-grown buffer) is recomputed and replaced (written to a temporary file, then renamed).
+its ``episode_ends``, and the ``episode_ends`` themselves. A file whose encoder or geometry differs
+from the policy's is recomputed and replaced (written to a temporary file, then renamed). A
+buffer that has grown by appended episodes (its earlier ``episode_ends`` unchanged, as DAgger's
+rounds and a collection's top-up leave them) keeps the cached rows and only the new episodes'
+frames are encoded.
 
 :func:`cached_inputs` returns the per-step arrays for the dataset's ``extra`` (batch keys
 ``camera_feature``, ``tactile_feature``) and the raw keys the dataset then need not load.
@@ -72,9 +75,9 @@ def encode_frames(policy, raw: str, frames: np.ndarray) -> np.ndarray:
     return torch.stack(out, 1).float().cpu().numpy()
 
 
-def compute_features(policy, raw: str, buffer, progress: bool = True) -> np.ndarray:
-    """Every step's features of ``raw`` in ``buffer`` (:func:`encode_frames`), in chunks of
-    :data:`CHUNK_FRAMES` frames, with a progress bar."""
+def compute_features(policy, raw: str, buffer, progress: bool = True, start: int = 0) -> np.ndarray:
+    """The features of ``raw`` (:func:`encode_frames`) of the buffer's steps ``start`` .. its
+    last, (n_steps - start, ...), in chunks of :data:`CHUNK_FRAMES` frames, with a progress bar."""
     from tqdm.auto import tqdm
 
     arr = buffer.zarr_array(raw)
@@ -82,28 +85,67 @@ def compute_features(policy, raw: str, buffer, progress: bool = True) -> np.ndar
     was = policy.training
     policy.eval()
     parts = []
-    for s in tqdm(range(0, n, CHUNK_FRAMES), desc=f"{raw} features", disable=not progress, leave=False):
+    for s in tqdm(range(start, n, CHUNK_FRAMES), desc=f"{raw} features", disable=not progress, leave=False):
         parts.append(encode_frames(policy, raw, arr[s:min(n, s + CHUNK_FRAMES)]))
     policy.train(was)
     return np.concatenate(parts) if parts else np.zeros((0,), np.float32)
 
 
+BUFFER_FIELDS = ("n_steps", "episode_ends")
+"""The parts of a cache key that describe the buffer (the rest describe the encoder and its input)."""
+
+
+def _read_cache(path: Path) -> tuple[dict, np.ndarray, np.ndarray | None] | None:
+    """(key, features, the buffer's episode_ends when cached) of a cache file, or None when it
+    is missing or unreadable."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            ends = z["episode_ends"] if "episode_ends" in z.files else None
+            return json.loads(str(z["key"])), z["features"], ends
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def cached_prefix(cached: tuple[dict, np.ndarray, np.ndarray | None] | None, key: dict,
+                  episode_ends: np.ndarray) -> np.ndarray | None:
+    """The cached features still valid for a buffer that has grown from the cached one by
+    appended episodes: same encoder and geometry, the cached ``episode_ends`` a prefix of the
+    buffer's. None when nothing can be kept."""
+    if cached is None:
+        return None
+    old_key, feats, old_ends = cached
+    same_encoder = {k: v for k, v in old_key.items() if k not in BUFFER_FIELDS} == {
+        k: v for k, v in key.items() if k not in BUFFER_FIELDS}
+    if not same_encoder or old_ends is None or len(old_ends) > len(episode_ends):
+        return None
+    n_old = int(old_ends[-1]) if len(old_ends) else 0
+    if not np.array_equal(old_ends, episode_ends[: len(old_ends)]) or len(feats) != n_old:
+        return None
+    return feats
+
+
 def load_or_compute(policy, raw: str, buffer, buffer_path, progress: bool = True) -> tuple[np.ndarray, bool]:
-    """(features of ``raw`` for every buffer step, whether they were computed now): the cache
-    file when its key is the policy's, else computed and written (replacing a stale file)."""
+    """(features of ``raw`` for every buffer step, whether any were computed now): the cache
+    file when its key is the policy's; the cached rows plus the new episodes' when the buffer
+    has grown by appended episodes; else all computed. What was computed is written (replacing
+    the earlier file)."""
     key = cache_key(policy.obs_encoder, raw, buffer)
     path = cache_dir(buffer_path) / f"{raw}.npz"
-    if path.is_file():
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if json.loads(str(z["key"])) == key:
-                    return z["features"], False
-        except (OSError, ValueError, KeyError):
-            pass                               # unreadable: recomputed below
-    feats = compute_features(policy, raw, buffer, progress).astype(np.float32)
+    cached = _read_cache(path)
+    if cached is not None and cached[0] == key:
+        return cached[1], False
+    ends = np.asarray(buffer.episode_ends, np.int64)
+    kept = cached_prefix(cached, key, ends)
+    if kept is not None:
+        new = compute_features(policy, raw, buffer, progress, start=len(kept)).astype(np.float32)
+        feats = np.concatenate([kept, new]) if len(kept) and len(new) else (new if not len(kept) else kept)
+    else:
+        feats = compute_features(policy, raw, buffer, progress).astype(np.float32)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path, suffix=".npz") as tmp:
-        np.savez(tmp, features=feats, key=np.array(json.dumps(key, sort_keys=True)))
+        np.savez(tmp, features=feats, key=np.array(json.dumps(key, sort_keys=True)), episode_ends=ends)
     return feats, True
 
 

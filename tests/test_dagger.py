@@ -135,9 +135,12 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
     assert set(state) == {"rollout"} and state["rollout"]["episodes"] == 2
     monkeypatch.setattr(stages, "train_round", real_train)
     lines: list[str] = []
-    results = tmp_path / "results"
+    results, study = tmp_path / "results", tmp_path / "study"
+    study.mkdir()
+    (study / "summaries.json").write_text(json.dumps(
+        {"wrench_tactile": {"n": 40, "success": 3, "excessive_force": 9, "timeout": 28}}))
     run([*argv, "final_evaluation=true", "final_first_scene=41", "final_n_scenes=1", "eval_max_steps=8",
-         "workers=1", "envs_per_worker=1", f"results={results}", f"study_results={ROOT / 'results' / 'desk'}",
+         "workers=1", "envs_per_worker=1", f"results={results}", f"study_results={study}",
          "training.lr=1e-12"], log=lines.append)
 
     buf = ReplayBuffer.open(out / "buffer.zarr")
@@ -171,6 +174,34 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
     assert any(line.startswith("round 1: beta 0, +2 episodes (32 labelled steps, 0 % executed by the "
                                "operator")
                for line in lines), lines
+
+
+def test_the_buffer_copy_takes_the_base_buffers_caches_along(base, tmp_path):
+    """OUT/buffer.zarr holds the base buffer's episodes and meta, and its sidecar caches (the
+    frozen encoders' features, the aux loss's target poses) come along, byte for byte."""
+    from types import SimpleNamespace
+
+    from forcediff.dagger.rounds import prepare_buffer
+    from forcediff.data.aux_target import cache_path
+    from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.model.feature_cache import cache_dir
+
+    buffer, _ = base
+    src = tmp_path / "base" / "demos.zarr"
+    import shutil
+
+    shutil.copytree(buffer, src)
+    cache_dir(src).mkdir()
+    (cache_dir(src) / "camera.npz").write_bytes(b"camera features")
+    cache_path(src).write_bytes(b"target poses")
+    s = SimpleNamespace(out=tmp_path / "out", base_buffer=src, progress=False)
+    path = prepare_buffer(s)
+    a, b = ReplayBuffer.open(src), ReplayBuffer.open(path)
+    assert b.n_episodes == a.n_episodes == 3 and b.episode_meta(2)["seed"] == a.episode_meta(2)["seed"]
+    np.testing.assert_array_equal(a.get_episode(1)["action"], b.get_episode(1)["action"])
+    assert (cache_dir(path) / "camera.npz").read_bytes() == b"camera features"
+    assert cache_path(path).read_bytes() == b"target poses"
+    assert not (s.out / "buffer.zarr.partial").exists()
 
 
 def test_policy_chunks_are_not_the_labels(base):

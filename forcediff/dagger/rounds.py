@@ -143,8 +143,12 @@ class RoundState:
 def prepare_buffer(s: Settings) -> Path:
     """``OUT/buffer.zarr``: the base buffer's episodes (with their meta) copied once, through
     the buffer's own append (its integrity checks apply); built beside and renamed, so a kill
-    leaves no half copy."""
+    leaves no half copy. The base buffer's sidecar caches (frozen encoders' features, the
+    auxiliary loss's target poses) are copied with it: they hold for the same episodes, and a
+    round's training then encodes only the episodes it appended."""
+    from forcediff.data.aux_target import cache_path as aux_cache_path
     from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.model.feature_cache import cache_dir
 
     path = s.out / "buffer.zarr"
     if path.exists():
@@ -159,6 +163,11 @@ def prepare_buffer(s: Settings) -> Path:
         for i in _bar(range(src.n_episodes), "copying demonstrations", s.progress):
             meta = {k: v for k, v in src.episode_meta(i).items() if k != "length"}
             dst.add_episode(src.get_episode(i), meta=meta)
+    if cache_dir(s.base_buffer).is_dir():
+        shutil.rmtree(cache_dir(path), ignore_errors=True)
+        shutil.copytree(cache_dir(s.base_buffer), cache_dir(path))
+    if aux_cache_path(s.base_buffer).is_file():
+        shutil.copyfile(aux_cache_path(s.base_buffer), aux_cache_path(path))
     os.replace(tmp, path)
     return path
 

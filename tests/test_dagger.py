@@ -271,7 +271,7 @@ def test_desk_defaults_fit_the_issue():
 
 
 def test_final_row_is_compared_with_the_study_by_z_tests(tmp_path):
-    """The final row beside the study's row of the same mask (results/desk/summaries.json):
+    """The final row beside the study's row of the same mask (the study's summaries.json):
     the pooled two-proportion z of success and excessive force, computed here by hand."""
     import math
 
@@ -280,9 +280,11 @@ def test_final_row_is_compared_with_the_study_by_z_tests(tmp_path):
     from forcediff.dagger.stages import final_row
 
     train_cfg = compose("config", ["+ablation=wrench_tactile", "scale=desk"])
-    study = ROOT / "results" / "desk"
+    study = tmp_path / "study"
+    study.mkdir()
+    ref = {"n": 40, "success": 2, "excessive_force": 17, "timeout": 21}
+    (study / "summaries.json").write_text(json.dumps({"wrench_tactile": ref, "baseline": dict(ref, success=0)}))
     s = settings(compose("dagger", [f"study_results={study}"]), train_cfg, "wrench_tactile")
-    ref = json.loads((ROOT / "results" / "desk" / "summaries.json").read_text())["wrench_tactile"]
     final = {"scenes": [0, 39], "n": 40, "success": 6, "excessive_force": 10, "timeout": 24}
     row = final_row(s, "wrench_tactile", final)
     assert row["row"] == "wrench_tactile+dagger" and row["reference"] == "wrench_tactile"

@@ -100,7 +100,7 @@ def documented_commands() -> list[tuple[str, str, list[str]]]:
 def test_every_documented_and_recorded_study_command_composes():
     found = documented_commands()
     assert len(found) >= 20 and {s for _, s, _ in found} == set(SCRIPTS)
-    assert any(w.startswith("results/desk/commands.txt") for w, _, _ in found)
+    assert any(w.startswith("results/desk_first/commands.txt") for w, _, _ in found)
     seen = set()
     for where, script, argv in found:
         if {"--help", "-h"} & set(argv) or (script, *argv) in seen:

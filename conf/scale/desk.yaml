@@ -65,12 +65,12 @@ data:
   pad_after: 14
 training:
   # Departure 2, the training budget: a fixed step count, the same for every policy:
-  # num_epochs x max_steps_per_epoch = 4000 optimiser steps of batch 64 (~7.5 passes over the
+  # num_epochs x max_steps_per_epoch = 6000 optimiser steps of batch 64 (~11 passes over the
   # ~34k training windows; the paper trains 200 epochs), under 60 min per policy at the frozen
-  # encoders' step (departure 13: 0.525 s quiet, 2 threads; 1600 steps at the end-to-end
-  # step's 1.8-2.6 s before them). An "epoch" here is one eighth of the budget, so checkpoints
-  # and the learning curve fall at fixed steps.
-  num_epochs: 8
+  # encoders' step (departure 13: 0.46-0.53 s quiet, 2 threads, i.e. 46-53 min; 1600 steps at
+  # the end-to-end step's 1.8-2.6 s before them). An "epoch" here is one twelfth of the budget,
+  # so checkpoints and the learning curve (every 3 epochs) fall at fixed steps.
+  num_epochs: 12
   max_steps_per_epoch: 500
   lr_warmup_steps: 100
   val_max_batches: 16

@@ -283,7 +283,8 @@ def test_final_row_is_compared_with_the_study_by_z_tests(tmp_path):
     study = tmp_path / "study"
     study.mkdir()
     ref = {"n": 40, "success": 2, "excessive_force": 17, "timeout": 21}
-    (study / "summaries.json").write_text(json.dumps({"wrench_tactile": ref, "baseline": dict(ref, success=0)}))
+    summaries = {"wrench_tactile": ref, "baseline": dict(ref, success=0)}
+    (study / "summaries.json").write_text(json.dumps(summaries))
     s = settings(compose("dagger", [f"study_results={study}"]), train_cfg, "wrench_tactile")
     final = {"scenes": [0, 39], "n": 40, "success": 6, "excessive_force": 10, "timeout": 24}
     row = final_row(s, "wrench_tactile", final)

@@ -45,9 +45,10 @@ def user_error_types() -> tuple[type[BaseException], ...]:
     from forcediff.workspace.checkpoint import CheckpointError
     from forcediff.workspace.config import ConfigError, MissingPathError
     from forcediff.workspace.evaluate import EvaluationError
+    from forcediff.workspace.run_lock import RunDirBusy
 
     return (ConfigError, MissingPathError, CheckpointError, EvaluationError, SchemaError,
-            ReplayBufferError, CollectionError, TargetError)
+            ReplayBufferError, CollectionError, TargetError, RunDirBusy)
 
 
 def one_line(err: BaseException) -> str:

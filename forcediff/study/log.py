@@ -6,12 +6,40 @@ from __future__ import annotations
 import json
 import os
 import shlex
+import signal
 import subprocess
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, TypeVar
+from typing import Callable, Iterator, TypeVar
 
 T = TypeVar("T")
+
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+"""Signals that end a study (``kill``, a closed terminal, a session's end)."""
+
+
+@contextmanager
+def terminations_raise() -> Iterator[None]:
+    """Within the block, :data:`STOP_SIGNALS` raise SystemExit(128 + signal) instead of ending
+    the process on the spot, so that ``subprocess.run`` stops its child before the study ends:
+    a killed study leaves no trainer running on, which its rerun would meet in the same run
+    directory. Outside the main thread (where handlers cannot be set) it changes nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, _frame):
+        raise SystemExit(128 + signum)
+
+    previous = {s: signal.signal(s, stop) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def say(msg: str, tag: str = "ablation") -> None:
@@ -51,7 +79,8 @@ class Log:
         print(f"\n[ablation] {name}: {shlex.join(cmd)}", flush=True)
         t0 = time.perf_counter()
         env = dict(os.environ, WANDB_MODE=os.environ.get("WANDB_MODE", "disabled"))
-        r = subprocess.run(cmd, cwd=self.cwd, env=env)
+        with terminations_raise():
+            r = subprocess.run(cmd, cwd=self.cwd, env=env)
         self._stage(name, t0, r.returncode)
         if r.returncode != 0:
             raise SystemExit(

@@ -33,6 +33,7 @@ import hashlib
 import math
 import sys
 import time
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,7 @@ from forcediff.workspace.distributed import Dist, init_distributed
 from forcediff.workspace.optim import make_optimizer, make_scheduler
 from forcediff.workspace.resume import check_resumed_dataset, dataset_content_id, write_json_atomic
 from forcediff.workspace.run_context import hydra_run_dir, log, resolve_path
+from forcediff.workspace.run_lock import RunDirBusy, run_dir_lock
 from forcediff.workspace.train_checkpoints import init_from, load_for_resume, resume_run, save_checkpoints
 from forcediff.workspace.training_data import (
     aux_target_labels,
@@ -141,7 +143,9 @@ def train(cfg: DictConfig) -> float:
             torch.distributed.destroy_process_group()
 
 
-def _run_dir(c: TrainConfig, dist: Dist) -> Path:
+def _run_dir(c: TrainConfig, dist: Dist, held: ExitStack) -> Path:
+    """The run directory, created; the main rank holds its lock (:mod:`forcediff.workspace.run_lock`)
+    until ``held`` closes, so a second training of the same run dir fails at once."""
     if dist.is_main:
         if c.run_dir is not None:
             run_dir = resolve_path(c.run_dir)
@@ -150,9 +154,17 @@ def _run_dir(c: TrainConfig, dist: Dist) -> Path:
                 f"outputs/train/{time.strftime('%Y-%m-%d/%H-%M-%S')}")
         run_dir.mkdir(parents=True, exist_ok=True)
         run_dir = run_dir.resolve()
+        busy = None
+        try:
+            held.enter_context(run_dir_lock(run_dir))
+        except RunDirBusy as e:
+            busy = str(e)
     else:
-        run_dir = None
-    return Path(dist.broadcast_object(str(run_dir) if run_dir else None))
+        run_dir = busy = None
+    run_dir, busy = dist.broadcast_object((str(run_dir) if run_dir else None, busy))
+    if busy:                 # every rank stops, not only the main one
+        raise RunDirBusy(busy)
+    return Path(run_dir)
 
 
 def _warn_about_device(c: TrainConfig, dist: Dist, name: str, paper_on_cpu: bool) -> None:
@@ -168,14 +180,15 @@ def _warn_about_device(c: TrainConfig, dist: Dist, name: str, paper_on_cpu: bool
             f"For a CPU run use scale=smoke: python train.py +ablation={name} scale=smoke", dist.rank)
 
 
-def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist) -> TrainingRun:
-    """Run directory, policy (built first: a wrong argument fails before any data work), data,
-    normaliser, optimiser, schedule, EMA and the (DDP-wrapped) loss module, in that order."""
+def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist, held: ExitStack) -> TrainingRun:
+    """Run directory (locked until ``held`` closes), policy (built first: a wrong argument fails
+    before any data work), data, normaliser, optimiser, schedule, EMA and the (DDP-wrapped) loss
+    module, in that order."""
     from forcediff.data.normalizer import Normalizer
     from forcediff.model.ema import EMAModel
     from forcediff.model.pretrained import record_init
 
-    run_dir = _run_dir(c, dist)
+    run_dir = _run_dir(c, dist, held)
     name = ablation_name(OmegaConf.to_container(cfg.modalities))
     modalities = dict(ABLATIONS[name])
     if cfg.policy.get("mask_input", False):   # the modality-dropout policy
@@ -342,9 +355,15 @@ def _write_summary(run: TrainingRun, last_train: float, val_loss: float,
 
 def _train(cfg: DictConfig, c: TrainConfig, dist: Dist) -> float:
     """Set up, resume or seed, then epochs of training, validation, evaluation and checkpoints;
-    the summary last. See the module docstring for the order of work."""
+    the summary last. See the module docstring for the order of work. The run directory stays
+    locked to this training until it returns or fails."""
+    with ExitStack() as held:
+        return _train_locked(cfg, c, dist, held)
+
+
+def _train_locked(cfg: DictConfig, c: TrainConfig, dist: Dist, held: ExitStack) -> float:
     t_start = time.perf_counter()
-    run = _setup(cfg, c, dist)
+    run = _setup(cfg, c, dist, held)
     run.t_start = t_start   # a call's training wall includes its set-up (and a resume's checks)
     if c.resume:
         resume_run(run)

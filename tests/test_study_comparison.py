@@ -142,3 +142,74 @@ def test_the_pretrain_stage_builds_only_the_missing_sim_encoders(tmp_path, monke
     odd = {"camera_pretrained": "sim", "camera_pretrained_path": str(tmp_path / "mine.safetensors")}
     with pytest.raises(SystemExit, match="not named camera.safetensors"):
         pretraining.pretrain_missing(odd, tmp_path, log)
+
+
+def test_data_scaling_rows_sit_beside_the_study_s_with_z_tests():
+    from statsmodels.stats.proportion import proportions_ztest
+
+    from forcediff.analysis.study_comparison import ScalingPoint, scaling_markdown, scaling_rows
+
+    more = EarlierStudy("results/desk_300demos", "results/desk_300demos",
+                        {"baseline": _summary(success=14, excessive_force=6),
+                         "wrench_tactile": _summary(success=31, excessive_force=1)}, {})
+    points = [ScalingPoint(300, "results/desk_300demos", "cmd 300", more),
+              ScalingPoint(1000, "results/desk_1000demos", "python experiments/ablation_study.py "
+                           "scale=desk demos=1000")]
+    rows = scaling_rows(SUMMARIES, 100, points)
+    assert [(r["policy"], r["demos"]) for r in rows] == [
+        ("baseline", 100), ("baseline", 300), ("wrench_tactile", 100), ("wrench_tactile", 300)]
+    for r in rows[1::2]:
+        for o in ("success", "excessive_force"):
+            _, p = proportions_ztest([more.summaries[r["policy"]][o], SUMMARIES[r["policy"]][o]], [40, 40])
+            assert r[f"{o}_p"] == pytest.approx(p, rel=1e-9)
+    md = scaling_markdown(SUMMARIES, 100, points)
+    assert "| wrench_tactile | 100 | 24 / 40 | 2 / 40 | 14 / 40 | this study | – |" in md
+    assert f"| wrench_tactile | 300 | 31 / 40 | 1 / 40 | 8 / 40 | {rows[3]['success_p']:.3f} |" in md
+    assert ("_The point of 1000 demonstrations (results/desk_1000demos) has not run: "
+            "`python experiments/ablation_study.py scale=desk demos=1000`._") in md
+    assert scaling_markdown(SUMMARIES, 100, []) == ""
+
+
+def test_demos_makes_a_data_scaling_point_with_its_own_buffer_and_folders(tmp_path, monkeypatch):
+    from forcediff.study.plan import ROOT, SCALING_POLICIES, parse_args
+
+    opts, train_o, _ = parse_args(["scale=desk", "demos=300"])
+    assert train_o == ["task.n_demos=300",
+                       "task.dataset_path=data/sim_cabinet_desk_operator_300demos/demos.zarr"]
+    assert opts["train_overrides"] == train_o
+    assert opts["out"].name == "ablation_desk_300demos"
+    assert opts["results"] == ROOT / "results" / "desk_300demos"
+    assert not any(opts[k] for k in ("expert", "oracle", "curve", "ship"))
+    assert opts["earlier_results"] is None and opts["scaling"] == []
+    sel = opts["selection"]
+    assert sel.names == frozenset(SCALING_POLICIES)
+    assert sel.wants("train", "wrench_tactile") and not sel.wants("train", "wrench")
+    assert not sel.wants("evaluate", "operator")
+    kept, train_o, _ = parse_args(["scale=desk", "demos=300", "curve=true", f"dataset={tmp_path}"])
+    assert kept["curve"] and train_o == ["task.n_demos=300"]          # dataset= is used as it is
+    assert parse_args(["scale=desk"])[0]["scaling"] == [300]
+    assert parse_args(["scale=desk"])[0]["selection"].names is None
+    with pytest.raises(SystemExit, match="at least 1"):
+        parse_args(["scale=desk", "demos=0"])
+    with pytest.raises(SystemExit, match="not both"):
+        parse_args(["scale=desk", "demos=300", "train.task.n_demos=50"])
+
+
+def test_the_study_report_shows_its_scaling_points(tmp_path, monkeypatch):
+    from forcediff.analysis.study_report import StudyResults, write_study_report
+    from forcediff.study.plan import parse_args
+    from forcediff.study.report import scaling_points
+
+    monkeypatch.chdir(tmp_path)                        # scale=test: the point's results are its out folder
+    opts = parse_args(["scale=test", "scaling=[300,500]"])[0]
+    task = {"dataset_path": "data/x/demos.zarr", "n_demos": 100}
+    folder = tmp_path / "outputs" / "ablation_test_300demos"
+    folder.mkdir(parents=True)
+    (folder / "summaries.json").write_text(json.dumps({"wrench_tactile": _summary(success=30)}))
+    points = scaling_points(opts, task)
+    assert [(p.demos, p.study is not None) for p in points] == [(300, True), (500, False)]
+    assert points[1].command.endswith("scale=test demos=500")
+    md = write_study_report(tmp_path / "results", StudyResults(
+        "test", "cmd", [0], base_demos=100, scaling=points)).read_text()
+    assert "## Data scaling" in md and "| wrench_tactile | 300 | 30 / 40 |" in md
+    assert "demos=500`._" in md

@@ -25,6 +25,8 @@ oracle_agent:              # the oracle's settings at desk physics (those of the
   release_sealed: true
   home_dwell_s: 1.6
 earlier_results: ???       # an earlier study's results folder (relative to the checkout) put beside this one in the report; null = none
+demos: null                # a data-scaling point: baseline and wrench_tactile trained on this many demonstrations (own buffer and folders, no reference rows, curve or shipping; docs/study.md)
+scaling: ???               # the data-scaling points (demos=N runs) whose rows this study's report shows beside its own
 curve_first_scene: 40      # the learning curve's scenes: eval_seed 40-49 (tuning scenes, never the study's)
 curve_n_scenes: 10
 curve_points: 4            # the learning curve: after each quarter of the budget

@@ -167,3 +167,66 @@ def changes_markdown(training: dict[str, dict], earlier: EarlierStudy, demonstra
         enc = f"{encoders_text(a or {})} → {encoders_text(b or {})}"
         lines.append(f"- `{name}`: steps {steps}; encoders {enc}")
     return "\n".join(lines) + "\n"
+
+
+@dataclass(frozen=True)
+class ScalingPoint:
+    """A data-scaling point: the same study trained on ``demos`` demonstrations, read back from
+    its results folder (``study``), or only named (``study`` None) when it has not run;
+    ``command`` runs it."""
+
+    demos: int
+    path: str
+    command: str
+    study: EarlierStudy | None = None
+
+
+def scaling_rows(summaries: dict[str, dict], base_demos: int, points: list[ScalingPoint]) -> list[dict]:
+    """One row per policy of each data-scaling point that was run: its success, excessive-force
+    and timeout counts and the two-sided z-test p of success and of excessive force against the
+    same policy of this study (trained on ``base_demos``); preceded by that policy's row here."""
+    rows = []
+    for point in points:
+        if point.study is None:
+            continue
+        for name in POLICY_ORDER:
+            s = point.study.summaries.get(name)
+            if s is None:
+                continue
+            here = summaries.get(name)
+            if here is not None and not any(r["policy"] == name and r["demos"] == base_demos for r in rows):
+                rows.append({"policy": name, "demos": base_demos, **_counts(here)})
+            row = {"policy": name, "demos": point.demos, **_counts(s)}
+            for o in ("success", "excessive_force"):
+                row[f"{o}_p"] = (math.nan if here is None else two_proportion_ztest(
+                    int(s[o]), int(s["n"]), int(here[o]), int(here["n"])).p)
+            rows.append(row)
+    return rows
+
+
+def _counts(s: dict) -> dict:
+    return {"n": int(s["n"]), **{o: int(s[o]) for o in ("success", "excessive_force", "timeout")}}
+
+
+def scaling_markdown(summaries: dict[str, dict], base_demos: int, points: list[ScalingPoint]) -> str:
+    """:func:`scaling_rows` as a Markdown table, and a line per point that has not run (with
+    its command); '' without points."""
+    if not points:
+        return ""
+    rows = scaling_rows(summaries, base_demos, points)
+    lines = []
+    if rows:
+        lines = ["| policy | demonstrations | success | excessive force | timeout | success p | "
+                 "excessive force p |", "|---|---|---|---|---|---|---|"]
+        for r in rows:
+            p_cells = ("this study | –" if r["demos"] == base_demos
+                       else f"{_p(r['success_p'])} | {_p(r['excessive_force_p'])}")
+            lines.append(f"| {r['policy']} | {r['demos']} | {r['success']} / {r['n']} | "
+                         f"{r['excessive_force']} / {r['n']} | {r['timeout']} / {r['n']} | {p_cells} |")
+        lines += ["", f"p: two-sided two-proportion z-test against the same policy trained on "
+                  f"{base_demos} demonstrations (this study's row)."]
+    for point in points:
+        if point.study is None:
+            lines.append(f"\n_The point of {point.demos} demonstrations ({point.path}) has not run: "
+                         f"`{point.command}`._")
+    return "\n".join(lines).lstrip("\n") + "\n"

@@ -39,9 +39,11 @@ from forcediff.analysis.study_comparison import (
     PAPER_FAILED_REACTIONS,
     PAPER_HEADLINE,
     EarlierStudy,
+    ScalingPoint,
     beside_markdown,
     changes_markdown,
     direction_markdown,
+    scaling_markdown,
 )
 from forcediff.analysis.tables import ordered_policies, outcome_rows, plot_outcomes, to_markdown, write_csv
 from forcediff.modalities import ABLATIONS
@@ -120,6 +122,8 @@ class StudyResults:
             agent that recorded the demonstrations.
         earlier: an earlier study's results to put beside these (its ``expert`` row renamed
             by :func:`demonstrator_row`); earlier_missing: the folder named for it when absent.
+        scaling: data-scaling points (:class:`ScalingPoint`: the same study on another number
+            of demonstrations), shown as extra rows; base_demos: this study's demonstrations.
     """
 
     scale: str
@@ -142,6 +146,8 @@ class StudyResults:
     demonstrator: str = EXPERT
     earlier: EarlierStudy | None = None
     earlier_missing: str | None = None
+    scaling: list[ScalingPoint] = field(default_factory=list)
+    base_demos: int | None = None
 
 
 def study_summaries(res: StudyResults) -> dict[str, dict]:
@@ -287,6 +293,10 @@ def _comparison_section(res: StudyResults, summaries: dict) -> str:
                f"{beside_markdown(summaries, earlier)}")
     elif res.earlier_missing:
         md += f"\n_The earlier study's results ({res.earlier_missing}) are not there._\n"
+    if res.scaling:
+        md += ("\n## Data scaling\n\nThe same study with more demonstrations (`baseline` and "
+               "`wrench_tactile` only, the same training budget), beside this study's rows:\n\n"
+               f"{scaling_markdown(summaries, res.base_demos or 0, res.scaling)}")
     return md
 
 

@@ -59,6 +59,7 @@ def plan_text(opts: dict, train_o: list[str], eval_o: list[str]) -> str:
     shown["selection"] = {
         "only": {s: None if n is None else sorted(n) for s, n in sel.only.items()},
         "stop_after": sel.stop_after,
+        "names": None if sel.names is None else sorted(sel.names),
     }
     shown["train_overrides"], shown["eval_overrides"] = list(train_o), list(eval_o)
     return yaml.safe_dump(shown, sort_keys=False)

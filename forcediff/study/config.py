@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -43,6 +43,7 @@ class ScaleSettings:
     envs_per_worker: int = MISSING
     oracle: bool = False
     earlier_results: Optional[str] = None
+    scaling: List[int] = field(default_factory=list)
 
 
 @dataclass
@@ -73,6 +74,8 @@ class AblationStudyConfig(StudySettings):
     oracle: bool = MISSING
     oracle_agent: Dict[str, Any] = field(default_factory=dict)
     earlier_results: Optional[str] = MISSING
+    demos: Optional[int] = None
+    scaling: List[int] = MISSING
     curve_first_scene: int = 40
     curve_n_scenes: int = 10
     curve_points: int = 4

@@ -9,6 +9,7 @@ The settings are a plain dict (``opts``) of the composed config's keys, resolved
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 from forcediff.analysis.study_report import POLICIES
@@ -30,6 +31,11 @@ SHIPPED_POLICY = CURVE_POLICY
 """The one trained policy committed with the results (``RESULTS/<name>/``), and evaluated from there."""
 SHIP_DTYPE = "int8"
 """Storage of the shipped export: per-channel int8 weights (about a quarter of float32)."""
+SCALING_POLICIES: tuple[str, ...] = ("baseline", "wrench_tactile")
+"""The policies a data-scaling point (``demos=N``) trains and evaluates."""
+SCALING_OFF: tuple[str, ...] = ("expert", "oracle", "curve", "ship")
+"""Settings a data-scaling point turns off unless its command line sets them: the reference
+rows, the learning curve and the shipped policy belong to the study itself."""
 STOP_AFTER_EPOCH = "training.stop_after_epoch"
 ABLATION_PROGRAM = "python experiments/ablation_study.py"
 """The study's command in a checkout (as its report names it)."""
@@ -68,12 +74,64 @@ def parse_args(argv: list[str], program: str = ABLATION_PROGRAM) -> tuple[dict, 
     mine, train_o, eval_o = split_arguments(argv, program)
     opts = settings(compose_study(ABLATION_CONFIG, mine))
     opts["stop_after_epoch"] = take_stop_after_epoch(train_o)
-    opts["out"] = Path(opts["out"] or f"outputs/ablation_{opts['scale']}").resolve()
-    default_results = ROOT / "results" / "desk" if opts["scale"] == "desk" else opts["out"]
+    folders = {"out": Path(f"outputs/ablation_{opts['scale']}").resolve(),
+               "results": ROOT / "results" / "desk" if opts["scale"] == "desk" else None}
+    if opts["demos"] is not None:
+        folders = scaling_point(opts, mine, train_o)
+    opts["out"] = Path(opts["out"]).resolve() if opts["out"] else folders["out"]
+    default_results = folders["results"] or opts["out"]
     opts["results"] = Path(opts["results"]).resolve() if opts["results"] else default_results
     opts["selection"] = parse_selection(opts)
+    if opts["demos"] is not None:
+        opts["selection"] = replace(opts["selection"], names=frozenset(SCALING_POLICIES))
     opts["train_overrides"] = list(train_o)
     return opts, train_o, eval_o
+
+
+def scaling_folders(scale: str, demos: int, dataset: str | Path) -> dict[str, Path | None]:
+    """The folders of the data-scaling point of ``demos`` demonstrations at ``scale``: its
+    working folder ``outputs/ablation_<scale>_<N>demos``, its results (at the desk scale
+    ``results/desk_<N>demos``, else None: the working folder) and its buffer, the scale's
+    ``dataset`` with ``_<N>demos`` added to its folder (``data/x/demos.zarr`` ->
+    ``data/x_300demos/demos.zarr``)."""
+    tag = f"{demos}demos"
+    ds = Path(dataset)
+    return {"out": Path(f"outputs/ablation_{scale}_{tag}").resolve(),
+            "results": ROOT / "results" / f"desk_{tag}" if scale == "desk" else None,
+            "dataset": ds.parent.with_name(f"{ds.parent.name}_{tag}") / ds.name}
+
+
+def scaling_command(scale: str, demos: int) -> str:
+    """The command that runs the data-scaling point of ``demos`` demonstrations."""
+    return f"{ABLATION_PROGRAM} scale={scale} demos={demos}"
+
+
+def scaling_point(opts: dict, mine: list[str], train_o: list[str]) -> dict[str, Path | None]:
+    """Settle a data-scaling point's settings in place (``demos=N``): ``task.n_demos=N`` and its
+    own buffer (unless ``dataset=`` or ``train.task.dataset_path=`` names one) added to the
+    train.py overrides ``train_o``; the reference rows, the learning curve, the shipped policy,
+    the earlier study and the scaling rows off unless the command line sets them. Returns its
+    folders (:func:`scaling_folders`); SystemExit naming a bad value."""
+    n = opts["demos"]
+    if n < 1:
+        raise SystemExit(f"demos={n}: the number of training demonstrations must be at least 1")
+    if any(o.startswith("task.n_demos=") for o in train_o):
+        raise SystemExit("demos=N sets the training's task.n_demos: give demos= or train.task.n_demos=, "
+                         "not both")
+    given = {o.split("=", 1)[0] for o in mine}
+    for key in SCALING_OFF:
+        if key not in given:
+            opts[key] = False
+    if "earlier_results" not in given:
+        opts["earlier_results"] = None
+    if "scaling" not in given:
+        opts["scaling"] = []
+    base = training_config(opts["scale"], train_o).task.dataset_path
+    folders = scaling_folders(opts["scale"], n, base)
+    train_o.append(f"task.n_demos={n}")
+    if not opts["dataset"] and not any(o.startswith("task.dataset_path=") for o in train_o):
+        train_o.append(f"task.dataset_path={folders['dataset']}")
+    return folders
 
 
 def run_dir(opts: dict, ablation: str) -> Path:

@@ -21,6 +21,8 @@ from forcediff.study.plan import (
     curve_dir,
     curve_scenes,
     run_dir,
+    scaling_command,
+    scaling_folders,
 )
 from forcediff.study.resume import (
     EVAL_DIR,
@@ -160,15 +162,19 @@ def report(opts: dict, cfg, dataset: Path, num_epochs: int, log: Log, argv: list
     rows, missing = curve_rows(opts, num_epochs) if opts["curve"] else ([], [])
     traces, stats = demonstrations(cfg, dataset)
     notes = [f"Settings: `conf/scale/{opts['scale']}.yaml` (its comments name every departure from the "
-             f"paper); training budget {num_epochs} epochs, the same for all four policies."]
+             f"paper); training budget {num_epochs} epochs, the same for every policy."]
     if opts["curve"]:
         cs = curve_scenes(opts)
         notes.append(f"Learning curve: `{CURVE_POLICY}` after each of {opts['curve_points']} parts of its "
                      f"budget, on `eval_seed` indices {cs.start}–{cs.stop - 1}.")
     earlier, earlier_missing = earlier_study(opts)
+    if opts.get("demos") is not None:
+        notes.append(f"A data-scaling point: `baseline` and `wrench_tactile` trained on {opts['demos']} "
+                     f"demonstrations, everything else as the study at `scale={opts['scale']}`.")
     res = StudyResults(
         scale=opts["scale"],
-        command=f"{ABLATION_PROGRAM} scale={opts['scale']}",
+        command=f"{ABLATION_PROGRAM} scale={opts['scale']}" + (
+            f" demos={opts['demos']}" if opts.get("demos") is not None else ""),
         scenes=scenes,
         records=records,
         max_steps=opts["max_steps"],
@@ -187,5 +193,25 @@ def report(opts: dict, cfg, dataset: Path, num_epochs: int, log: Log, argv: list
         demonstrator=demonstrator_row(task["agent"]) if task.get("agent") else EXPERT,
         earlier=earlier,
         earlier_missing=earlier_missing,
+        scaling=scaling_points(opts, task),
+        base_demos=int(task["n_demos"]),
     )
     return write_study_report(opts["results"], res)
+
+
+def scaling_points(opts: dict, task: dict) -> list:
+    """The data-scaling points of ``opts["scaling"]`` (:class:`ScalingPoint`), each read back
+    from its results folder when it has run."""
+    from forcediff.analysis.study_comparison import EarlierStudy, ScalingPoint
+
+    points = []
+    for n in opts.get("scaling") or []:
+        folders = scaling_folders(opts["scale"], n, task["dataset_path"])
+        folder = folders["results"] or folders["out"]
+        try:
+            shown = str(folder.relative_to(ROOT))
+        except ValueError:
+            shown = str(folder)
+        study = EarlierStudy.read(folder, label=shown) if (folder / "summaries.json").is_file() else None
+        points.append(ScalingPoint(n, shown, scaling_command(opts["scale"], n), study))
+    return points

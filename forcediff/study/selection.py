@@ -21,10 +21,13 @@ class Selection:
 
     ``only``: {stage: None (every policy) or a set of names}; empty = every stage.
     ``stop_after``: the last stage to run (None = through ``report``).
+    ``names``: the only policies and rows any stage runs for (None = all; a data-scaling
+    point's two policies).
     """
 
     only: dict
     stop_after: str | None = None
+    names: frozenset | None = None
 
     @classmethod
     def parse(cls, only: str | None, stop_after: str | None) -> "Selection":
@@ -51,7 +54,7 @@ class Selection:
 
     def wants(self, stage: str, name: str) -> bool:
         """Whether ``stage`` runs for policy (or ``expert``) ``name``."""
-        if not self.stage(stage):
+        if not self.stage(stage) or (self.names is not None and name not in self.names):
             return False
         names = self.only.get(stage) if self.only else None
         return names is None or name in names

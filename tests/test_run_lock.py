@@ -1,7 +1,8 @@
 """One training per run directory, and no trainer left running after its study is killed:
 the run dir's lock refuses a second training (in this process or another) and is free again
 once the first ends; train() on a busy run dir stops before it writes anything; a study
-stage killed with SIGTERM stops the train.py / eval.py it was running."""
+stage killed with SIGTERM stops the train.py / eval.py it was running, and one killed with
+SIGKILL takes it along too."""
 
 from __future__ import annotations
 
@@ -99,3 +100,28 @@ def test_a_study_stage_killed_by_sigterm_stops_its_child(tmp_path):
     while _alive(pid) and time.monotonic() - t0 < 10:
         time.sleep(0.05)
     assert not _alive(pid), "the study's child outlived it"
+
+
+def test_a_command_of_a_study_killed_by_sigkill_ends_with_it(tmp_path):
+    """No signal handler runs on SIGKILL: the command's own parent-death signal ends it (the
+    study sets FORCEDIFF_DIE_WITH_PARENT for the commands it runs; the forcediff commands' user-
+    error wrapper asks the kernel for the signal)."""
+    pid_file = tmp_path / "child.pid"
+    child = ("import os, time\nfrom forcediff.cli import exit_on_user_error\n@exit_on_user_error\n"
+             f"def main():\n    open({str(pid_file)!r}, 'w').write(str(os.getpid()))\n"
+             "    time.sleep(120)\nmain()")
+    study = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from pathlib import Path; from forcediff.study.log import Log\n"
+         f"Log(Path({str(tmp_path / 'out')!r}), cwd=Path({str(tmp_path)!r})).run("
+         f"'evaluate:baseline', [sys.executable, '-c', {child!r}])"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    pid = int(_wait_for(pid_file))
+    study.kill()
+    study.wait(timeout=30)
+    t0 = time.monotonic()
+    while _alive(pid) and time.monotonic() - t0 < 10:
+        time.sleep(0.05)
+    alive = _alive(pid)
+    if alive:
+        os.kill(pid, signal.SIGKILL)
+    assert not alive, "the study's command outlived a SIGKILL of the study"

@@ -16,6 +16,7 @@ turned into the same one line by :func:`forcediff.cli.hydra_errors.run_hydra_mai
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from pathlib import Path
 
@@ -23,6 +24,9 @@ CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 """The Hydra config directory (``config.yaml`` for training, ``eval.yaml``, ``collect.yaml``)."""
 USER_ERROR_EXIT = 2
 """Exit status of a command stopped by a user error (argparse's status for bad arguments)."""
+DIE_WITH_PARENT_ENV = "FORCEDIFF_DIE_WITH_PARENT"
+"""Set to ``1`` by a study for the ``train.py`` / ``eval.py`` it runs: the command then ends
+(SIGTERM) when the study's process dies, even by SIGKILL (:func:`forcediff.workers.die_with_parent`)."""
 
 
 class _CommandState:
@@ -65,6 +69,10 @@ def exit_on_user_error(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         command_state.started = True
+        if os.environ.pop(DIE_WITH_PARENT_ENV, "") == "1":
+            from forcediff.workers import die_with_parent
+
+            die_with_parent(os.getppid())
         try:
             return fn(*args, **kwargs)
         except Exception as e:

@@ -14,6 +14,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator, TypeVar
 
+from forcediff.cli import DIE_WITH_PARENT_ENV
+
 T = TypeVar("T")
 
 
@@ -79,6 +81,7 @@ class Log:
         print(f"\n[ablation] {name}: {shlex.join(cmd)}", flush=True)
         t0 = time.perf_counter()
         env = dict(os.environ, WANDB_MODE=os.environ.get("WANDB_MODE", "disabled"))
+        env[DIE_WITH_PARENT_ENV] = "1"      # the command ends with the study, even on SIGKILL
         with terminations_raise():
             r = subprocess.run(cmd, cwd=self.cwd, env=env)
         self._stage(name, t0, r.returncode)

@@ -64,7 +64,8 @@ def one_line(err: BaseException) -> str:
 def exit_on_user_error(fn):
     """Decorator for a command's main function: a user error (:func:`user_error_types`)
     prints ``error: <message>`` to stderr and exits with :data:`USER_ERROR_EXIT`, without a
-    traceback; every other exception propagates unchanged."""
+    traceback; every other exception propagates unchanged. With :data:`DIE_WITH_PARENT_ENV`
+    set (a study's command) the command first asks to end with its parent process."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):

@@ -120,10 +120,9 @@ def cached_prefix(cached: tuple[dict, np.ndarray, np.ndarray | None] | None, key
         k: v for k, v in key.items() if k not in BUFFER_FIELDS}
     if not same_encoder or old_ends is None or len(old_ends) > len(episode_ends):
         return None
-    n_old = int(old_ends[-1]) if len(old_ends) else 0
-    if not np.array_equal(old_ends, episode_ends[: len(old_ends)]) or len(feats) != n_old:
-        return None
-    return feats
+    if not len(old_ends) or not np.array_equal(old_ends, episode_ends[: len(old_ends)]):
+        return None                            # nothing cached to keep, or other boundaries
+    return feats if len(feats) == int(old_ends[-1]) else None
 
 
 def load_or_compute(policy, raw: str, buffer, buffer_path, progress: bool = True) -> tuple[np.ndarray, bool]:
@@ -139,8 +138,9 @@ def load_or_compute(policy, raw: str, buffer, buffer_path, progress: bool = True
     ends = np.asarray(buffer.episode_ends, np.int64)
     kept = cached_prefix(cached, key, ends)
     if kept is not None:
-        new = compute_features(policy, raw, buffer, progress, start=len(kept)).astype(np.float32)
-        feats = np.concatenate([kept, new]) if len(kept) and len(new) else (new if not len(kept) else kept)
+        # kept is not the whole buffer (the key would have matched): new frames follow it
+        feats = np.concatenate([kept, compute_features(policy, raw, buffer, progress, start=len(kept))
+                                .astype(np.float32)])
     else:
         feats = compute_features(policy, raw, buffer, progress).astype(np.float32)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from forcediff.modalities import ABLATIONS, DROPOUT_ABLATION
 from forcediff.study.beyond_rows import OUTCOMES_COMPARED, ROWS, row_dir, say, scenes
-from forcediff.study.plan import ROOT
+from forcediff.study.plan import shown_path
 from forcediff.study.resume import EVAL_DIR, TRAIN_DIR
 from forcediff.task import eval_seed
 
@@ -75,14 +75,6 @@ def comparisons(summaries: dict[str, dict], reference: dict[str, dict]) -> dict[
             }
         out[name] = c
     return out
-
-
-def shown_path(path: Path) -> str:
-    """``path`` relative to the repository when inside it (as a report names it), else as is."""
-    try:
-        return str(Path(path).resolve().relative_to(ROOT))
-    except ValueError:
-        return str(path)
 
 
 def _count(x) -> str:

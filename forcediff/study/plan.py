@@ -88,6 +88,14 @@ def parse_args(argv: list[str], program: str = ABLATION_PROGRAM) -> tuple[dict, 
     return opts, train_o, eval_o
 
 
+def shown_path(path: Path) -> str:
+    """``path`` relative to the repository when inside it (as a report names it), else as is."""
+    try:
+        return str(Path(path).resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
 def scaling_folders(scale: str, demos: int, dataset: str | Path) -> dict[str, Path | None]:
     """The folders of the data-scaling point of ``demos`` demonstrations at ``scale``: its
     working folder ``outputs/ablation_<scale>_<N>demos``, its results (at the desk scale

@@ -23,6 +23,7 @@ from forcediff.study.plan import (
     run_dir,
     scaling_command,
     scaling_folders,
+    shown_path,
 )
 from forcediff.study.resume import (
     EVAL_DIR,
@@ -208,10 +209,7 @@ def scaling_points(opts: dict, task: dict) -> list:
     for n in opts.get("scaling") or []:
         folders = scaling_folders(opts["scale"], n, task["dataset_path"])
         folder = folders["results"] or folders["out"]
-        try:
-            shown = str(folder.relative_to(ROOT))
-        except ValueError:
-            shown = str(folder)
+        shown = shown_path(folder)
         study = EarlierStudy.read(folder, label=shown) if (folder / "summaries.json").is_file() else None
         points.append(ScalingPoint(n, shown, scaling_command(opts["scale"], n), study))
     return points

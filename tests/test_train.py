@@ -19,7 +19,10 @@ from forcediff.collect import collect_demos
 from forcediff.data.dataset import SequenceDataset
 from forcediff.data.replay_buffer import ReplayBuffer
 from forcediff.model.feature_cache import cache_dir
-from forcediff.workspace.checkpoint import load_checkpoint
+from forcediff.model.pretrained import save_encoder
+from forcediff.model.vision import ResNet18Encoder
+from forcediff.workspace.checkpoint import load_checkpoint, stored_config
+from forcediff.workspace.config import ConfigError
 from forcediff.workspace.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -339,17 +342,28 @@ def test_compiled_training_runs_and_its_checkpoint_loads_eager(tmp_path, mixed_b
 
 def test_desk_scale_trains_two_steps_with_validation_demos_after_the_training_ones(tmp_path, mixed_buffer):
     """scale=desk on a tiny buffer: the n_demos successful episodes train, the next n_val_demos
-    validate (not a share of the n_demos), and the relative-position normaliser is fitted."""
+    validate (not a share of the n_demos), and the relative-position normaliser is fitted. The
+    run stops after epoch 1 of 2 and resumes, though its stored config holds the pretrained
+    encoders' records that a composed config lacks; weights whose content changed are refused."""
     run = tmp_path / "desk"
     encoders = write_random_encoders(tmp_path / "encoders")   # the desk scale's frozen sim encoders
-    train(_compose(["+ablation=wrench_tactile", "scale=desk", f"task.dataset_path={mixed_buffer}",
-                    f"policy.camera_pretrained_path={encoders['camera']}",
-                    f"policy.tactile_pretrained_path={encoders['tactile']}",
-                    "task.n_demos=2", "task.n_val_demos=1", "data.batch_size=4", "training.num_epochs=1",
-                    "training.max_steps_per_epoch=2", "training.val_max_batches=1",
-                    "training.num_threads=1", "logging.progress_bar=false", f"run_dir={run}"]))
+    args = ["+ablation=wrench_tactile", "scale=desk", f"task.dataset_path={mixed_buffer}",
+            f"policy.camera_pretrained_path={encoders['camera']}",
+            f"policy.tactile_pretrained_path={encoders['tactile']}",
+            "task.n_demos=2", "task.n_val_demos=1", "data.batch_size=4", "training.num_epochs=2",
+            "training.max_steps_per_epoch=1", "training.val_max_batches=1",
+            "training.num_threads=1", "logging.progress_bar=false", f"run_dir={run}"]
+    train(_compose(args + ["training.stop_after_epoch=1"]))
+    stored = stored_config(load_checkpoint(run / "checkpoints" / "latest.pt"))["policy"]["camera_init"]
+    assert stored["digest"].startswith("sha256:")
+    train(_compose(args + ["resume=true"]))
     s = _summary(run)
-    assert s["scale"] == "desk" and s["global_step"] == 2
+    assert s["scale"] == "desk" and s["global_step"] == 2 and len(s["history"]) == 2
+    torch.manual_seed(1)   # same path, new content
+    save_encoder(encoders["camera"], "camera", ResNet18Encoder((58, 58), name="camera").trunk, {"input": {}})
+    with pytest.raises(ConfigError, match=r"other encoder weights .*policy\.camera_init\.digest: "
+                                          r"'sha256:"):
+        train(_compose(args + ["resume=true", "training.num_epochs=3"]))
     assert (s["train_episodes"], s["val_episodes"]) == ([0, 2], [4])   # successes only, val after train
     assert {p.name for p in cache_dir(mixed_buffer).iterdir()} >= {"camera.npz", "tactile.npz"}
     ck = load_checkpoint(run / "checkpoints" / "latest.pt")

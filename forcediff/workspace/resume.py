@@ -9,7 +9,11 @@ A resumed run continues ``checkpoints/latest.pt`` only when it would train the s
   setting newer than the checkpoint (absent from its config) is accepted while it is off
   (``null``, ``false`` or empty), so a run resumes across a forcediff update that adds one. A
   change of an allowed key is logged and recorded (``progress.resumes`` in the checkpoint and
-  ``resumes`` in ``summary.json``: the epoch it took effect and ``{key: [old, new]}``);
+  ``resumes`` in ``summary.json``: the epoch it took effect and ``{key: [old, new]}``). The
+  records a build writes into the stored config (:data:`BUILD_RECORDS`: which pretrained
+  encoder weights the run started from) are not part of the composed config; they are compared
+  once the policy is built (:func:`check_resumed_records`), so a resume refuses weight files
+  whose content changed;
 * the dataset has the same content: :func:`dataset_content_id` of the episodes it selects
   equals the id stored at the last save (``task.dataset_path`` may name another copy of the
   same buffer, never another buffer).
@@ -38,6 +42,10 @@ MAY_CHANGE_ON_RESUME: tuple[str, ...] = (
 """Config keys (a trailing ``.``: every key below) a resumed run may set differently from the
 stored config. ``training.num_epochs`` changes where the cosine schedule ends (the steps taken
 so far are unchanged); ``task.dataset_path`` may move, its content may not (checked by id)."""
+BUILD_RECORDS: tuple[str, ...] = ("policy.camera_init", "policy.tactile_init")
+"""Config blocks the training writes after building the policy (the pretrained encoders'
+``{kind, path, digest}``), absent from a freshly composed config: a resume leaves them to
+:func:`check_resumed_records`."""
 DATASET_ID_KEYS: tuple[str, ...] = ("action", "tcp_pose", "wrench")
 """The per-step arrays hashed into :func:`dataset_content_id` (with every episode record): the
 demonstrations' commands and proprioception identify a collection; hashing the camera frames
@@ -66,6 +74,11 @@ def _same(a: Any, b: Any) -> bool:
 def may_change(key: str) -> bool:
     """Whether ``key`` is one of :data:`MAY_CHANGE_ON_RESUME`."""
     return any(key == k or (k.endswith(".") and key.startswith(k)) for k in MAY_CHANGE_ON_RESUME)
+
+
+def _build_record(key: str) -> bool:
+    """Whether ``key`` lies in one of :data:`BUILD_RECORDS`."""
+    return any(key == k or key.startswith(k + ".") for k in BUILD_RECORDS)
 
 
 def _new_setting_off(stored: Any, now: Any) -> bool:
@@ -97,7 +110,7 @@ def check_resumed_config(stored: Mapping[str, Any], now: Mapping[str, Any], sour
     """
     from forcediff.workspace.config import ConfigError
 
-    changes = config_changes(stored, now)
+    changes = {k: v for k, v in config_changes(stored, now).items() if not _build_record(k)}
     refused = {k: v for k, v in changes.items() if not (may_change(k) or _new_setting_off(*v))}
     if refused:
         shown = "; ".join(f"{k}: {_short(a)} in the checkpoint, {_short(b)} now"
@@ -107,6 +120,29 @@ def check_resumed_config(stored: Mapping[str, Any], now: Mapping[str, Any], sour
                           f"{shown}. A resumed run keeps its settings (only {allowed} may change); "
                           "start a new run_dir to train with other settings")
     return {k: [a, b] for k, (a, b) in changes.items() if k not in ("resume", "run_dir")}
+
+
+def check_resumed_records(stored: Mapping[str, Any], now: Mapping[str, Any], source: str) -> None:
+    """Refuse a resume whose policy, built again, records other pretrained encoder weights
+    (:data:`BUILD_RECORDS`: another file or the same file with other content) than the stored
+    config of ``source``; ``stored`` and ``now`` are whole configs (``now`` after the build
+    wrote its records).
+
+    Raises:
+        ConfigError: one line naming each differing record with both values.
+    """
+    from forcediff.workspace.config import ConfigError
+
+    a, b = flatten(stored), flatten(now)
+    keys = sorted(k for k in set(a) | set(b) if _build_record(k))
+    differ = {k: (a.get(k, "(absent)"), b.get(k, "(absent)")) for k in keys
+              if not _same(a.get(k, "(absent)"), b.get(k, "(absent)"))}
+    if differ:
+        shown = "; ".join(f"{k}: {_short(x)} in the checkpoint, {_short(y)} now"
+                          for k, (x, y) in differ.items())
+        raise ConfigError(f"resume=true: the policy starts from other encoder weights than the run it "
+                          f"continues ({source}): {shown}. Restore the weight files the run was "
+                          "trained from, or start a new run_dir")
 
 
 def _short(v: Any) -> str:

@@ -44,11 +44,16 @@ from omegaconf import DictConfig, OmegaConf
 from forcediff.data.aux_target import AUX_TARGET_KEY, AUX_VALID_KEY
 from forcediff.modalities import ABLATIONS, DROPOUT_ABLATION, ablation_name, check_dropout
 from forcediff.task import DEFAULT_ENV
-from forcediff.workspace.checkpoint import build_policy
+from forcediff.workspace.checkpoint import build_policy, stored_config
 from forcediff.workspace.config import TaskConfig, TrainConfig, validate_config
 from forcediff.workspace.distributed import Dist, init_distributed
 from forcediff.workspace.optim import make_optimizer, make_scheduler
-from forcediff.workspace.resume import check_resumed_dataset, dataset_content_id, write_json_atomic
+from forcediff.workspace.resume import (
+    check_resumed_dataset,
+    check_resumed_records,
+    dataset_content_id,
+    write_json_atomic,
+)
 from forcediff.workspace.run_context import hydra_run_dir, log, resolve_path
 from forcediff.workspace.run_lock import RunDirBusy, run_dir_lock
 from forcediff.workspace.train_checkpoints import init_from, load_for_resume, resume_run, save_checkpoints
@@ -206,8 +211,12 @@ def _setup(cfg: DictConfig, c: TrainConfig, dist: Dist, held: ExitStack) -> Trai
     policy = build_policy(cfg.policy, modalities)
     if record_init(cfg.policy, policy):   # pretrained encoders: the stored config names their weights
         resolved_yaml = OmegaConf.to_yaml(cfg, resolve=True)
-        if dist.is_main:
+        if dist.is_main and resumed is None:
             (run_dir / RESOLVED_CONFIG).write_text(resolved_yaml)
+    if resumed is not None:   # the same weight files as when the run started
+        latest = run_dir / CHECKPOINT_DIR / LATEST
+        check_resumed_records(stored_config(resumed, latest), OmegaConf.to_container(cfg, resolve=True),
+                              str(latest))
 
     data_path, buffer, episodes, dataset_id = _open_training_data(c, dist, modalities, run_dir, resumed)
     if dist.is_main and resumed is not None:   # the config and the data are the checkpoint's

@@ -17,6 +17,7 @@ first_scene: 500          # rollouts use train_seed(first_scene + (round - 1) * 
 max_steps: null           # per rollout episode; null = the task's 120 s
 rollout_seed: 0           # base seed of the per-chunk draws and of the policy's sampling noise (seed= is the training's)
 device: auto              # rollout inference device
+rollout_workers: auto     # processes running a round's rollout episodes (one thread each; auto = one per core, 1 = in this process)
 steps_per_round: 200      # optimiser steps of each round's training (one epoch of this many steps)
 lr_warmup_steps: 20
 val_fraction: 0.05        # held-out episodes of each round's training (the validation loss)

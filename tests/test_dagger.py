@@ -109,7 +109,8 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
     out = tmp_path / "dagger"
     argv = [*TRAIN, f"out={out}", f"base_checkpoint={ckpt}", f"base_buffer={buffer}", "rounds=1",
             "episodes_per_round=2", "beta=[0.0]", f"max_steps={STEPS}", "steps_per_round=2",
-            "evaluate_every_round=false", "final_evaluation=false", "progress=false", "device=cpu"]
+            "evaluate_every_round=false", "final_evaluation=false", "progress=false", "device=cpu",
+            "rollout_workers=1"]   # in this process: the kill below patches its run_episode
     real_episode, calls = rollout.run_episode, []
 
     def killed_on_second(*a, **kw):
@@ -174,6 +175,45 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
     assert any(line.startswith("round 1: beta 0, +2 episodes (32 labelled steps, 0 % executed by the "
                                "operator")
                for line in lines), lines
+
+
+def test_rollouts_in_two_worker_processes_append_the_episodes_one_process_would(base, tmp_path):
+    """rollout_workers=2 runs a round's episodes in two processes (one thread each) and appends
+    them in seed order, each equal, array for array, to the same round run in this process with
+    one thread (β = 0.5: policy and operator chunks mixed); a rerun appends nothing."""
+    import shutil
+    from types import SimpleNamespace
+
+    from forcediff.dagger.rounds import rollout
+    from forcediff.data.replay_buffer import ReplayBuffer
+    from forcediff.sim import CabinetEnv
+
+    buffer, ckpt = base
+    env_spec = {"_target_": f"{CabinetEnv.__module__}.CabinetEnv", "sensor_noise": True}
+    labeller = {"_target_": f"{OperatorAgent.__module__}.OperatorAgent"}
+    got = {}
+    threads = torch.get_num_threads()
+    for workers in (2, 1):
+        path = tmp_path / f"w{workers}.zarr"
+        shutil.copytree(buffer, path)
+        s = SimpleNamespace(betas=[0.5], device="cpu", seed=0, max_steps=STEPS, rollout_workers=workers,
+                            progress=False, first_scene=500, episodes_per_round=2)
+        torch.set_num_threads(1)
+        try:
+            summary = rollout(s, 1, ckpt, env_spec, labeller, path)
+            assert rollout(s, 1, ckpt, env_spec, labeller, path)["episodes"] == 2   # nothing new
+        finally:
+            torch.set_num_threads(threads)
+        assert summary["workers"] == workers and summary["episodes"] == 2
+        buf = ReplayBuffer.open(path)
+        assert buf.n_episodes == 5
+        got[workers] = [(buf.episode_meta(i), buf.get_episode(i)) for i in range(3, 5)]
+    assert [m["seed"] for m, _ in got[2]] == [train_seed(500), train_seed(501)]
+    assert 0.0 < sum(m["operator_fraction"] for m, _ in got[2]) < 2.0   # both kinds of chunk ran
+    for (m2, e2), (m1, e1) in zip(got[2], got[1]):
+        assert m2["operator_fraction"] == m1["operator_fraction"] and m2["outcome"] == m1["outcome"]
+        for k in e1:
+            np.testing.assert_array_equal(e2[k], e1[k], err_msg=k)
 
 
 def test_the_buffer_copy_takes_the_base_buffers_caches_along(base, tmp_path):

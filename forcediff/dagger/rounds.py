@@ -72,6 +72,7 @@ class Settings:
     final_n_scenes: int
     eval_max_steps: int | None
     workers: Any
+    rollout_workers: Any
     envs_per_worker: int
     results: Path
     study_results: Path
@@ -106,6 +107,7 @@ def settings(d: DictConfig, train_cfg: DictConfig, ablation: str) -> Settings:
         eval_n_scenes=_int(d, "eval_n_scenes", 1), final_evaluation=bool(d.final_evaluation),
         final_first_scene=_int(d, "final_first_scene", 0), final_n_scenes=_int(d, "final_n_scenes", 1),
         eval_max_steps=_int(d, "eval_max_steps", 1, optional=True), workers=d.workers,
+        rollout_workers=d.get("rollout_workers", 1),
         envs_per_worker=_int(d, "envs_per_worker", 1), results=Path(results),
         study_results=Path(d.study_results), progress=bool(d.progress))
 
@@ -195,39 +197,98 @@ def labeller_spec(train_cfg: DictConfig) -> dict:
 def rollout(s: Settings, k: int, checkpoint: Path, env_spec: Mapping[str, Any], labeller: Mapping[str, Any],
             buffer_path: Path) -> dict:
     """Round ``k``'s episodes: the policy of ``checkpoint`` mixed with the operator (β of the
-    round), labelled by the operator, appended to the buffer; seeds already there are skipped.
-    Returns the round's rollout summary (outcomes, steps, fraction the operator executed)."""
-    from forcediff.collect import build
-    from forcediff.dagger.mixture import MixtureAgent, labelled_episode
+    round), labelled by the operator, appended to the buffer in seed order; seeds already there
+    are skipped. With ``rollout_workers`` > 1 the episodes run in that many processes (one
+    thread each); an episode is the same wherever it runs (its draws and the policy's noise are
+    seeded by the scene). Returns the round's rollout summary (outcomes, steps, fraction the
+    operator executed)."""
     from forcediff.data.replay_buffer import ReplayBuffer
-    from forcediff.rollout import run_episode
-    from forcediff.workspace.evaluate import policy_agent
+    from forcediff.workers import process_pool, resolve_workers
 
     beta = s.betas[k - 1]
-    env = build(dict(env_spec))
-    policy = None if beta >= 1.0 else policy_agent(str(checkpoint), device=s.device, seed=s.seed)
-    agent = MixtureAgent(policy, build(dict(labeller)), beta, seed=s.seed)
+    spec = (str(checkpoint), dict(env_spec), dict(labeller), beta, s.device, s.seed, s.max_steps, k)
     t0 = time.perf_counter()
     with ReplayBuffer.open(buffer_path, mode="a") as buf:
         recorded = _round_seeds_recorded(buf, k)
-        for seed in _bar(round_seeds(s, k), f"round {k} rollouts (beta {beta:g})", s.progress):
-            if seed in recorded:
-                continue
-            result = run_episode(env, agent, seed=seed, record=True, max_steps=s.max_steps)
-            if result.n_steps == 0:
-                continue
-            mine = agent.by_operator[: result.n_steps]
-            meta = {**result.meta, "collection": COLLECTION, "round": k, "beta": beta,
-                    "agent": agent.operator.name, "agent_version": str(agent.operator.version),
-                    "executed_by": agent.name,
-                    "policy_checkpoint": str(checkpoint), "operator_fraction": float(mine.mean())}
-            episode = {key: v for key, v in labelled_episode(result, agent).items() if key in buf.keys}
-            buf.add_episode(episode, meta=meta)
+        todo = [seed for seed in round_seeds(s, k) if seed not in recorded]
+        bar = _bar(None, f"round {k} rollouts (beta {beta:g})", s.progress, total=len(todo))
+        n_workers = min(resolve_workers(s.rollout_workers, error=DaggerError), len(todo))
+
+        def append(labelled) -> None:
+            if labelled is not None:
+                episode, meta = labelled
+                buf.add_episode({key: v for key, v in episode.items() if key in buf.keys}, meta=meta)
+            bar.update(1)
+
+        try:
+            if not todo:
+                pass
+            elif n_workers <= 1:
+                _init_rollout_worker(*spec, threads=None)
+                for seed in todo:
+                    append(_rollout_seed(seed))
+            else:
+                with process_pool(n_workers, _init_rollout_worker, spec) as pool:
+                    futures = [pool.submit(_rollout_seed, seed) for seed in todo]
+                    try:
+                        for fut in futures:   # in seed order: the buffer's order does not depend on timing
+                            append(fut.result())
+                    finally:
+                        for fut in futures:
+                            fut.cancel()
+        finally:
+            bar.close()
+            _close_rollout_worker()
         summary = rollout_summary(buf, k)
+    return {**summary, "beta": beta, "wall_s": time.perf_counter() - t0, "workers": max(1, n_workers)}
+
+
+_ROLLOUT: dict[str, Any] = {}
+"""The environment and mixture agent of this process's rollouts (a worker's, or the caller's)."""
+
+
+def _init_rollout_worker(checkpoint: str, env_spec: dict, labeller: dict, beta: float, device: str,
+                         seed: int, max_steps: int | None, k: int, threads: int | None = 1) -> None:
+    """Build this process's environment and :class:`~forcediff.dagger.mixture.MixtureAgent`
+    (the policy of ``checkpoint`` unless β = 1); ``threads``: the worker's math threads (None:
+    leave the caller's)."""
+    from forcediff.collect import build
+    from forcediff.dagger.mixture import MixtureAgent
+    from forcediff.workers import set_worker_threads
+    from forcediff.workspace.evaluate import policy_agent
+
+    if threads is not None:
+        set_worker_threads(threads)
+    policy = None if beta >= 1.0 else policy_agent(checkpoint, device=device, seed=seed)
+    _ROLLOUT.update(env=build(env_spec), agent=MixtureAgent(policy, build(labeller), beta, seed=seed),
+                    checkpoint=checkpoint, beta=beta, max_steps=max_steps, round=k)
+
+
+def _rollout_seed(seed: int) -> tuple[dict, dict] | None:
+    """One labelled episode on scene ``seed`` with this process's agent: ``(episode, meta)``
+    (the episode's actions are the operator's labels), or None when it recorded no step."""
+    from forcediff.dagger.mixture import labelled_episode
+    from forcediff.rollout import run_episode
+
+    env, agent = _ROLLOUT["env"], _ROLLOUT["agent"]
+    result = run_episode(env, agent, seed=seed, record=True, max_steps=_ROLLOUT["max_steps"])
+    if result.n_steps == 0:
+        return None
+    mine = agent.by_operator[: result.n_steps]
+    meta = {**result.meta, "collection": COLLECTION, "round": _ROLLOUT["round"], "beta": _ROLLOUT["beta"],
+            "agent": agent.operator.name, "agent_version": str(agent.operator.version),
+            "executed_by": agent.name, "policy_checkpoint": _ROLLOUT["checkpoint"],
+            "operator_fraction": float(mine.mean())}
+    return labelled_episode(result, agent), meta
+
+
+def _close_rollout_worker() -> None:
+    """Close this process's rollout environment (when it built one)."""
+    env = _ROLLOUT.pop("env", None)
+    _ROLLOUT.clear()
     close = getattr(env, "close", None)
     if close is not None:
         close()
-    return {**summary, "beta": beta, "wall_s": time.perf_counter() - t0}
 
 
 def _round_seeds_recorded(buf, k: int) -> set[int]:

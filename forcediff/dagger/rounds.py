@@ -107,7 +107,7 @@ def settings(d: DictConfig, train_cfg: DictConfig, ablation: str) -> Settings:
         eval_n_scenes=_int(d, "eval_n_scenes", 1), final_evaluation=bool(d.final_evaluation),
         final_first_scene=_int(d, "final_first_scene", 0), final_n_scenes=_int(d, "final_n_scenes", 1),
         eval_max_steps=_int(d, "eval_max_steps", 1, optional=True), workers=d.workers,
-        rollout_workers=d.get("rollout_workers", 1),
+        rollout_workers=d.rollout_workers,
         envs_per_worker=_int(d, "envs_per_worker", 1), results=Path(results),
         study_results=Path(d.study_results), progress=bool(d.progress))
 
@@ -221,13 +221,11 @@ def rollout(s: Settings, k: int, checkpoint: Path, env_spec: Mapping[str, Any], 
             bar.update(1)
 
         try:
-            if not todo:
-                pass
-            elif n_workers <= 1:
+            if todo and n_workers <= 1:
                 _init_rollout_worker(*spec, threads=None)
                 for seed in todo:
                     append(_rollout_seed(seed))
-            else:
+            elif todo:
                 with process_pool(n_workers, _init_rollout_worker, spec) as pool:
                     futures = [pool.submit(_rollout_seed, seed) for seed in todo]
                     try:

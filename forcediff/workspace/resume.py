@@ -133,10 +133,7 @@ def check_resumed_records(stored: Mapping[str, Any], now: Mapping[str, Any], sou
     """
     from forcediff.workspace.config import ConfigError
 
-    a, b = flatten(stored), flatten(now)
-    keys = sorted(k for k in set(a) | set(b) if _build_record(k))
-    differ = {k: (a.get(k, "(absent)"), b.get(k, "(absent)")) for k in keys
-              if not _same(a.get(k, "(absent)"), b.get(k, "(absent)"))}
+    differ = {k: v for k, v in config_changes(stored, now).items() if _build_record(k)}
     if differ:
         shown = "; ".join(f"{k}: {_short(x)} in the checkpoint, {_short(y)} now"
                           for k, (x, y) in differ.items())

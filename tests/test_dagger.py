@@ -142,7 +142,8 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
         {"wrench_tactile": {"n": 40, "success": 3, "excessive_force": 9, "timeout": 28}}))
     run([*argv, "final_evaluation=true", "final_first_scene=41", "final_n_scenes=1", "eval_max_steps=8",
          "workers=1", "envs_per_worker=1", f"results={results}", f"study_results={study}",
-         "training.lr=1e-12"], log=lines.append)
+         "evaluate_every_round=true", "eval_first_scene=42", "eval_n_scenes=1", "training.lr=1e-12"],
+        log=lines.append)
 
     buf = ReplayBuffer.open(out / "buffer.zarr")
     assert buf.n_episodes == 5
@@ -156,12 +157,21 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
         ep = buf.get_episode(i)
         np.testing.assert_array_equal(ep["action"], _operator_replay(ep, m["seed"]))
     state = json.loads((out / "round_1" / "summary.json").read_text())
-    assert set(state) == {"round", "rollout", "train"} and state["train"]["init_from"] == str(ckpt)
+    assert set(state) == {"round", "rollout", "train", "evaluate"}
+    assert state["train"]["init_from"] == str(ckpt)
+    assert state["evaluate"]["scenes"] == [42, 42] and state["evaluate"]["n"] == 1
     written = json.loads((results / "dagger.json").read_text())
     row = written["row"]
     assert row["row"] == "wrench_tactile+dagger" and row["scenes"] == [41, 41] and row["n"] == 1
     assert row["timeout"] == 1 and row["comparison"]["study_n"] == 40   # cut at 8 steps
     assert [r["round"] for r in written["rounds"]] == [1]
+    assert written["base"]["evaluate"]["scenes"] == [42, 42]      # round 0: the base policy
+    report = (results / "dagger.md").read_text()
+    assert "`python experiments/dagger.py " in report
+    assert "| `wrench_tactile+dagger` | 1 | 0 (0 %) |" in report
+    assert "| `wrench_tactile` (study) | 40 | 3 (8 %) |" in report
+    assert "| 0 (base) |" in report and "| 1 | 0 | 2 (2 timeout) | 32 | 0 % | 5 | 2 |" in report
+    assert (results / "figures" / "dagger_rounds.png").stat().st_size > 0
     # training.init_from: with a vanishing learning rate (1e-12: Adam moves a weight by about
     # that a step) the round's weights are the base policy's (its EMA weights), not the new
     # run's seeded initialisation
@@ -172,6 +182,7 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
         torch.testing.assert_close(got[k], v, rtol=0, atol=1e-9, msg=k)
     assert state["train"]["global_step"] == 2 and state["train"]["train_episodes"] >= 4
     assert "init_from: " + str(ckpt) in (out / "round_1" / "train" / "config.yaml").read_text()
+    assert any(line.startswith("round 0 (the base policy): eval_seed 42-42: success 0/1") for line in lines)
     assert any(line.startswith("round 1: beta 0, +2 episodes (32 labelled steps, 0 % executed by the "
                                "operator")
                for line in lines), lines
@@ -339,3 +350,36 @@ def test_final_row_is_compared_with_the_study_by_z_tests(tmp_path):
     elsewhere = settings(compose("dagger", [f"study_results={tmp_path}"]), train_cfg, "wrench_tactile")
     missing = final_row(elsewhere, "wrench_tactile", final)
     assert missing["comparison"].startswith("no row 'wrench_tactile'")
+
+
+def test_report_curve_starts_at_the_base_policy_and_counts_dagger_steps(tmp_path):
+    """The rounds' curve: round 0 is the base policy at step 0, round k at the optimiser steps
+    DAgger trained up to it; the table gives each round's outcomes; a round without an
+    evaluation has no point."""
+    from forcediff.dagger.report import curve_rows, rounds_table, write_report
+
+    def ev(success, ef, timeout, fr=0):
+        return {"scenes": [40, 49], "n": 10, "success": success, "excessive_force": ef,
+                "timeout": timeout, "success_rate": success / 10, "success_time_mean": None,
+                "failed_reactions": fr, "wall_s": 60.0}
+
+    def rnd(k, steps, e):
+        st = {"round": k,
+              "rollout": {"beta": 0.5 / k, "episodes": 5, "outcomes": {"success": 3, "timeout": 2},
+                          "labelled_steps": 4000, "operator_fraction": 0.25, "buffer_episodes": 110 + 5 * k,
+                          "wall_s": 120.0},
+              "train": {"global_step": steps, "final_train_loss": 0.0123, "wall_s": 240.0}}
+        return {**st, "evaluate": e} if e else st
+
+    base = {"evaluate": ev(0, 2, 8, 19)}
+    states = [rnd(1, 200, ev(1, 2, 7)), rnd(2, 200, None), rnd(3, 200, ev(3, 1, 6, 4))]
+    rows = curve_rows(base, states)
+    assert [(r["epoch"], r["step"], r["success"], r["excessive_force"]) for r in rows] == [
+        (0, 0, 0, 2), (1, 200, 1, 2), (3, 600, 3, 1)]
+    assert rows[2]["success_ci_lo"] > 0 and rows[0]["failed_reactions"] == 19
+    table = rounds_table(base, states)
+    assert table[2] == "| 0 (base) | – | – | – | – | – | – | – | 0/10 | 2 | 8 | 19 | – / – / 1.0 |"
+    assert table[4].startswith("| 2 | 0.25 | 5 (3 success, 2 timeout) | 4000 | 25 % | 120 | 200 | 0.0123 "
+                               "| – |")
+    path = write_report(tmp_path, "python experiments/dagger.py", None, base, states, ["settings"])
+    assert "## Rounds" in path.read_text() and (tmp_path / "figures" / "dagger_rounds.png").is_file()

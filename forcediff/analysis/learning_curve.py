@@ -95,15 +95,17 @@ def read_curve(path) -> list[dict]:
     return out
 
 
-def plot_curve(rows: list[dict], policy: str, out_stem=None):
-    """Success rate (Wilson 95 % band) and excessive-force rate against the training step.
-    Saves ``<out_stem>.png`` / ``.pdf`` when given; returns the figure."""
+def plot_curve(rows: list[dict], policy: str, out_stem=None, x: str = "step", xlabel: str = "training step",
+               title: str | None = None):
+    """Success rate (Wilson 95 % band) and excessive-force rate against the rows' ``x`` column
+    (the training step; DAgger plots its rounds from ``epoch``). Saves ``<out_stem>.png`` /
+    ``.pdf`` when given; returns the figure."""
     from forcediff.analysis.figures import pyplot
 
     plt = pyplot()
 
-    rows = sorted(rows, key=lambda r: r["step"])
-    steps = [r["step"] for r in rows]
+    rows = sorted(rows, key=lambda r: r[x])
+    steps = [r[x] for r in rows]
     fig, ax = plt.subplots(figsize=(5.5, 3.4))
     ax.plot(steps, [r["success_rate"] for r in rows], "o-", color="tab:green", label="success")
     ax.fill_between(
@@ -116,10 +118,13 @@ def plot_curve(rows: list[dict], policy: str, out_stem=None):
     )
     ax.plot(steps, [r["excessive_force_rate"] for r in rows], "s--", color="tab:red", label="excessive force")
     ax.set_ylim(-0.02, 1.02)
-    ax.set_xlabel("training step")
+    ax.set_xlabel(xlabel)
+    if x == "epoch":
+        ax.set_xticks(steps)
     ax.set_ylabel("fraction of episodes")
     n = ", ".join(sorted({str(r["n"]) for r in rows}))
-    ax.set_title(f"{policy}: closed-loop outcomes during training (n = {n} per point)", fontsize=9)
+    title = title or f"{policy}: closed-loop outcomes during training"
+    ax.set_title(f"{title} (n = {n} per point)", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     save_figure(fig, out_stem)

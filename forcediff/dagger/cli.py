@@ -58,7 +58,7 @@ def run(argv: list[str], conf_dir: Path = CONF_DIR, log=print) -> list[dict]:
     log(f"DAgger: {s.rounds} rounds of {s.episodes_per_round} episodes, beta {s.betas}, "
         f"{s.steps_per_round} training steps a round, from {s.base_checkpoint}; working folder {s.out}")
     return run_dagger(s, train_cfg, lambda extra: compose("config", train_overrides + extra, conf_dir),
-                      ablation, log)
+                      ablation, log, command=" ".join(["python experiments/dagger.py", *argv]))
 
 
 @exit_on_user_error

@@ -4,11 +4,13 @@ run's own buffer), then per round ``rollout`` → ``train`` → ``evaluate``, th
 Layout of the working folder ``OUT``::
 
     OUT/buffer.zarr               demonstrations + every round's labelled episodes
+    OUT/round_0/                  the base policy's evaluation on eval_seed(eval_first_scene ..)
     OUT/round_<k>/state.json      the stages of round k that are done, with their summaries
     OUT/round_<k>/train/          the round's training run (checkpoints/latest.pt)
     OUT/round_<k>/eval/           evaluation on eval_seed(eval_first_scene ..)
     OUT/round_<k>/summary.json    the round's summary (also printed as one line)
     OUT/final_eval/               the last round's policy on eval_seed(final_first_scene ..)
+    RESULTS/dagger.json, dagger.md, figures/dagger_rounds.png    the final row, the rounds, the report
 
 A kill at any point loses at most the episode or training epoch in flight: rollout episodes are
 appended atomically and found again by their meta (``collection: dagger``, ``round``); a round's

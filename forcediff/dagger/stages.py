@@ -10,6 +10,7 @@ from typing import Any, Callable, Mapping
 
 from omegaconf import DictConfig, OmegaConf
 
+from forcediff.dagger.report import write_report
 from forcediff.dagger.rounds import (
     EPOCH_STEPS,
     DaggerError,
@@ -25,6 +26,10 @@ CHECKPOINT = Path("train") / "checkpoints" / "latest.pt"
 """A round's policy, relative to its folder: the last weights of its training."""
 ROW_SUFFIX = "+dagger"
 OUTCOMES = ("success", "excessive_force", "timeout")
+SUMMARY_KEYS = ("n", *OUTCOMES, "failed_reactions")
+"""What the final row keeps of the study's row beside its z-tests."""
+BASE_ROUND = 0
+"""``OUT/round_0/``: the base policy's evaluation on the tuning scenes (the rounds' curve starts there)."""
 
 
 def training_overrides(s: Settings, k: int, buffer: Path, init_from: Path, run_dir: Path,
@@ -67,6 +72,7 @@ def evaluate_policy(s: Settings, checkpoint: Path, name: str, out: Path, first_s
     from forcediff.workspace.evaluate import checkpoint_jobs, evaluate
 
     jobs = checkpoint_jobs([str(checkpoint)], out, names=[name], device=s.device, seed=s.seed)
+    t0 = time.perf_counter()
     threads = torch.get_num_threads()   # an in-process evaluation (workers=1) sets its own
     try:
         summary = evaluate(jobs, n_scenes, out, env=dict(env_spec), workers=s.workers,
@@ -76,7 +82,9 @@ def evaluate_policy(s: Settings, checkpoint: Path, name: str, out: Path, first_s
         torch.set_num_threads(threads)
     return {"scenes": [first_scene, first_scene + n_scenes - 1], "n": summary["n"],
             **{o: summary[o] for o in OUTCOMES}, "success_rate": summary["success_rate"],
-            "summary": str(out / "summary.json")}
+            "success_time_mean": summary["success_time_mean"],
+            "failed_reactions": summary["failed_reactions"], "summary": str(out / "summary.json"),
+            "wall_s": time.perf_counter() - t0}
 
 
 def round_line(k: int, state: Mapping[str, Any]) -> str:
@@ -104,7 +112,8 @@ def final_row(s: Settings, ablation: str, final: Mapping[str, Any]) -> dict:
     if ref is None:
         row["comparison"] = f"no row {ablation!r} in {ref_path}"
         return row
-    row["comparison"] = {"study_summaries": str(ref_path), "study_n": ref["n"]}
+    row["comparison"] = {"study_summaries": str(ref_path), "study_n": ref["n"],
+                         "reference_summary": {k: ref.get(k) for k in (*SUMMARY_KEYS, "checkpoint")}}
     for o in ("success", "excessive_force"):
         z = two_proportion_ztest(int(final[o]), int(final["n"]), int(ref[o]), int(ref["n"]))
         row["comparison"][o] = {"study": ref[o], "z": z.z, "p": z.p}
@@ -112,9 +121,11 @@ def final_row(s: Settings, ablation: str, final: Mapping[str, Any]) -> dict:
 
 
 def run_dagger(s: Settings, train_cfg: DictConfig, compose: Callable[[list[str]], DictConfig],
-               ablation: str, log: Callable[[str], None] = print) -> list[dict]:
-    """Every round, then the final evaluation; returns the rounds' states. Each stage is
-    skipped when its round's state says done (see :mod:`forcediff.dagger.rounds`)."""
+               ablation: str, log: Callable[[str], None] = print, command: str = "") -> list[dict]:
+    """The base policy's evaluation on the tuning scenes (round 0), every round, then the final
+    evaluation and the report (:mod:`forcediff.dagger.report`, headed by ``command``); returns
+    the rounds' states. Each stage is skipped when its round's state says done (see
+    :mod:`forcediff.dagger.rounds`)."""
     if not s.base_checkpoint.exists():
         raise DaggerError(f"config key `base_checkpoint`: {s.base_checkpoint} does not exist (the policy "
                           "round 1 starts from: train it first, e.g. with the ablation study)")
@@ -122,6 +133,12 @@ def run_dagger(s: Settings, train_cfg: DictConfig, compose: Callable[[list[str]]
     labeller = labeller_spec(train_cfg)
     buffer = prepare_buffer(s)
     states, policy = [], s.base_checkpoint
+    base = RoundState(s.out, BASE_ROUND)
+    if s.evaluate_every_round and not base.done("evaluate"):
+        base.mark("evaluate", evaluate_policy(s, policy, f"{ablation}_base", base.dir / "eval",
+                                              s.eval_first_scene, s.eval_n_scenes, env_spec))
+    if base.done("evaluate"):
+        log(base_line(base.data["evaluate"]))
     for k in range(1, s.rounds + 1):
         st = RoundState(s.out, k)
         if not st.done("rollout"):
@@ -136,14 +153,31 @@ def run_dagger(s: Settings, train_cfg: DictConfig, compose: Callable[[list[str]]
         _write_json(st.dir / "summary.json", {"round": k, **st.data})
         log(round_line(k, st.data))
         states.append({"round": k, **st.data})
-    _write_json(s.out / "rounds.json", {"rounds": states})
+    _write_json(s.out / "rounds.json", {"base": base.data, "rounds": states})
     if s.final_evaluation:
         final = evaluate_policy(s, policy, ablation + ROW_SUFFIX, s.out / "final_eval", s.final_first_scene,
                                 s.final_n_scenes, env_spec)
         row = final_row(s, ablation, final)
         s.results.mkdir(parents=True, exist_ok=True)
-        _write_json(s.results / "dagger.json", {"row": row, "rounds": states})
+        _write_json(s.results / "dagger.json", {"row": row, "base": base.data, "rounds": states})
+        report = write_report(s.results, command, row, base.data, states, settings_lines(s))
         log(f"{row['row']} on eval_seed {final['scenes'][0]}-{final['scenes'][1]}: success "
             f"{final['success']}/{final['n']}, excessive force {final['excessive_force']}, timeout "
-            f"{final['timeout']}; written to {s.results / 'dagger.json'}")
+            f"{final['timeout']}; written to {s.results / 'dagger.json'} and {report}")
     return states
+
+
+def base_line(e: Mapping[str, Any]) -> str:
+    """One line of the base policy's evaluation on the tuning scenes."""
+    return (f"round 0 (the base policy): eval_seed {e['scenes'][0]}-{e['scenes'][1]}: success "
+            f"{e['success']}/{e['n']}, excessive force {e['excessive_force']}, timeout {e['timeout']}")
+
+
+def settings_lines(s: Settings) -> list[str]:
+    """What the report says about the run's settings (one sentence each)."""
+    first, last = s.first_scene, s.first_scene + s.rounds * s.episodes_per_round - 1
+    return [f"Base policy `{s.base_checkpoint}`, demonstrations `{s.base_buffer}`. {s.rounds} rounds of "
+            f"{s.episodes_per_round} rollout episodes on training scenes `train_seed` {first}–{last}, "
+            f"β (the probability that a chunk is the operator's) {', '.join(f'{b:g}' for b in s.betas)}, "
+            f"{s.steps_per_round} optimiser steps a round. Tuning scenes after every round: `eval_seed` "
+            f"{s.eval_first_scene}–{s.eval_first_scene + s.eval_n_scenes - 1}."]

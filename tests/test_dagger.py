@@ -1,8 +1,9 @@
 """DAgger with the operator as the labeller (forcediff/dagger): the mixture at β = 1 is a plain
 operator episode; a round on a tiny buffer appends episodes labelled with the operator's
 actions (checked by replaying a fresh operator on the recorded observations), tagged in their
-meta, and resumes after a kill in the rollout and between stages; training.init_from starts a
-new run from the given weights. Real simulator, real zarr buffer, real Hydra composition."""
+meta, and resumes after a kill in the rollout and between stages (a rerun with other settings
+is refused); training.init_from starts a new run from the given weights; the report starts its
+curve at the base policy. Real simulator, real zarr buffer, real Hydra composition."""
 
 from __future__ import annotations
 
@@ -102,6 +103,7 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
     import forcediff.rollout as rollout
     from forcediff import load_policy
     from forcediff.dagger.cli import run
+    from forcediff.dagger.rounds import DaggerError
     from forcediff.data.replay_buffer import ReplayBuffer
     from forcediff.workspace.checkpoint import load_checkpoint
 
@@ -110,6 +112,8 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
     argv = [*TRAIN, f"out={out}", f"base_checkpoint={ckpt}", f"base_buffer={buffer}", "rounds=1",
             "episodes_per_round=2", "beta=[0.0]", f"max_steps={STEPS}", "steps_per_round=2",
             "evaluate_every_round=false", "final_evaluation=false", "progress=false", "device=cpu",
+            "eval_first_scene=42", "eval_n_scenes=1", "eval_max_steps=8", "final_first_scene=41",
+            "final_n_scenes=1", "training.lr=1e-12",
             "rollout_workers=1"]   # in this process: the kill below patches its run_episode
     real_episode, calls = rollout.run_episode, []
 
@@ -140,10 +144,11 @@ def test_round_appends_operator_labels_and_resumes_after_kills(base, tmp_path, m
     study.mkdir()
     (study / "summaries.json").write_text(json.dumps(
         {"wrench_tactile": {"n": 40, "success": 3, "excessive_force": 9, "timeout": 28}}))
-    run([*argv, "final_evaluation=true", "final_first_scene=41", "final_n_scenes=1", "eval_max_steps=8",
-         "workers=1", "envs_per_worker=1", f"results={results}", f"study_results={study}",
-         "evaluate_every_round=true", "eval_first_scene=42", "eval_n_scenes=1", "training.lr=1e-12"],
-        log=lines.append)
+    with pytest.raises(DaggerError, match=r"other settings \(episodes_per_round: 2 before, 3 now; "
+                       r"steps_per_round: 2 before, 4 now; training.training.lr: 1e-12 before, 0.1 now\)"):
+        run([*argv, "episodes_per_round=3", "steps_per_round=4", "training.lr=0.1"], log=lambda _: None)
+    run([*argv, "final_evaluation=true", "workers=1", "envs_per_worker=1", f"results={results}",
+         f"study_results={study}", "evaluate_every_round=true"], log=lines.append)
 
     buf = ReplayBuffer.open(out / "buffer.zarr")
     assert buf.n_episodes == 5
@@ -383,3 +388,22 @@ def test_report_curve_starts_at_the_base_policy_and_counts_dagger_steps(tmp_path
                                "| – |")
     path = write_report(tmp_path, "python experiments/dagger.py", None, base, states, ["settings"])
     assert "## Rounds" in path.read_text() and (tmp_path / "figures" / "dagger_rounds.png").is_file()
+
+
+def test_a_rerun_may_add_rounds_and_move_files_but_not_change_what_rounds_were_made_with():
+    """settings.json: more rounds (the earlier rounds' β unchanged), another path to the same
+    base content and the training keys a resume may change pass; another β for a recorded
+    round, another base content or a training setting are named."""
+    from forcediff.dagger.record import differences
+
+    stored = {"base_checkpoint": "a/best", "base_checkpoint_id": "sha256:1", "episodes_per_round": 5,
+              "beta": {"1": 0.5, "2": 0.25},
+              "training": {"training": {"lr": 1e-4, "num_epochs": 3}, "run_dir": "x", "seed": 0}}
+    grown = {**stored, "base_checkpoint": "b/best", "beta": {"1": 0.5, "2": 0.25, "3": 0.125},
+             "training": {"training": {"lr": 1e-4, "num_epochs": 5}, "run_dir": "y", "seed": 0}}
+    assert differences(stored, grown) == {}
+    assert differences(stored, {**stored, "beta": {"1": 0.5}}) == {}
+    changed = {**stored, "base_checkpoint_id": "sha256:2", "beta": {"1": 0.5, "2": 0.3},
+               "training": {"training": {"lr": 1e-3, "num_epochs": 3}, "run_dir": "x", "seed": 0}}
+    assert differences(stored, changed) == {"base_checkpoint_id": ("sha256:1", "sha256:2"),
+                                            "training.training.lr": (1e-4, 1e-3), "beta.2": (0.25, 0.3)}

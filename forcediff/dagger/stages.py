@@ -10,6 +10,7 @@ from typing import Any, Callable, Mapping
 
 from omegaconf import DictConfig, OmegaConf
 
+from forcediff.dagger.record import check_settings
 from forcediff.dagger.report import write_report
 from forcediff.dagger.rounds import (
     EPOCH_STEPS,
@@ -129,6 +130,7 @@ def run_dagger(s: Settings, train_cfg: DictConfig, compose: Callable[[list[str]]
     if not s.base_checkpoint.exists():
         raise DaggerError(f"config key `base_checkpoint`: {s.base_checkpoint} does not exist (the policy "
                           "round 1 starts from: train it first, e.g. with the ablation study)")
+    check_settings(s, train_cfg)
     env_spec = OmegaConf.to_container(train_cfg.task.env, resolve=True)
     labeller = labeller_spec(train_cfg)
     buffer = prepare_buffer(s)

@@ -12,14 +12,14 @@ out: null                 # working folder; null = outputs/dagger_<scale>_<ablat
 base_checkpoint: null     # the policy round 1 starts from; null = outputs/ablation_<scale>/train/<ablation>/checkpoints/best
 base_buffer: null         # demonstrations copied into OUT/buffer.zarr first; null = the training config's task.dataset_path
 rounds: 4
-episodes_per_round: 5
+episodes_per_round: 10
 beta: [0.5, 0.25, 0.125, 0.0]   # per round: probability that a chunk is the operator's (one value = every round; fewer rounds use the first values)
 first_scene: 500          # rollouts use train_seed(first_scene + (round - 1) * episodes_per_round + j): training scenes the demonstrations did not use
 max_steps: null           # per rollout episode; null = the task's 120 s
 rollout_seed: 0           # base seed of the per-chunk draws and of the policy's sampling noise (seed= is the training's)
 device: auto              # rollout inference device
 rollout_workers: auto     # processes running a round's rollout episodes (one thread each; auto = one per core, 1 = in this process)
-steps_per_round: 200      # optimiser steps of each round's training (one epoch of this many steps)
+steps_per_round: 1000     # optimiser steps of each round's training (checkpointed every 50: a kill loses at most 50)
 lr_warmup_steps: 20
 val_fraction: 0.05        # held-out episodes of each round's training (the validation loss)
 evaluate_every_round: true   # the base policy (round 0) and every round on eval_seed 40-49: the report's curve

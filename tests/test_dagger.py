@@ -323,7 +323,8 @@ def test_desk_defaults_fit_the_issue():
     assert s.base_buffer == Path(train_cfg.task.dataset_path) and s.results == Path("results/desk_beyond")
     assert (s.eval_first_scene, s.eval_n_scenes, s.final_first_scene, s.final_n_scenes) == (40, 10, 0, 40)
     seeds = [x for k in range(1, s.rounds + 1) for x in round_seeds(s, k)]
-    assert len(set(seeds)) == 20 and not any(is_eval_seed(x) for x in seeds)
+    assert s.episodes_per_round == 10 and s.steps_per_round == 1000
+    assert len(set(seeds)) == 40 and not any(is_eval_seed(x) for x in seeds)
 
 
 def test_final_row_is_compared_with_the_study_by_z_tests(tmp_path):

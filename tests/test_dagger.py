@@ -361,7 +361,8 @@ def test_final_row_is_compared_with_the_study_by_z_tests(tmp_path):
 def test_report_curve_starts_at_the_base_policy_and_counts_dagger_steps(tmp_path):
     """The rounds' curve: round 0 is the base policy at step 0, round k at the optimiser steps
     DAgger trained up to it; the table gives each round's outcomes; a round without an
-    evaluation has no point."""
+    evaluation has no point; a stage result without the failure details is completed from its
+    evaluation folder's summary.json."""
     from forcediff.dagger.report import curve_rows, rounds_table, write_report
 
     def ev(success, ef, timeout, fr=0):
@@ -378,16 +379,20 @@ def test_report_curve_starts_at_the_base_policy_and_counts_dagger_steps(tmp_path
         return {**st, "evaluate": e} if e else st
 
     base = {"evaluate": ev(0, 2, 8, 19)}
-    states = [rnd(1, 200, ev(1, 2, 7)), rnd(2, 200, None), rnd(3, 200, ev(3, 1, 6, 4))]
-    rows = curve_rows(base, states)
+    third = {k: v for k, v in ev(3, 1, 6).items() if k != "failed_reactions"}   # read from its folder
+    (tmp_path / "round_3" / "eval").mkdir(parents=True)
+    (tmp_path / "round_3" / "eval" / "summary.json").write_text(json.dumps({**third, "failed_reactions": 4}))
+    states = [rnd(1, 200, ev(1, 2, 7)), rnd(2, 200, None), rnd(3, 200, third)]
+    rows = curve_rows(base, states, tmp_path)
     assert [(r["epoch"], r["step"], r["success"], r["excessive_force"]) for r in rows] == [
         (0, 0, 0, 2), (1, 200, 1, 2), (3, 600, 3, 1)]
-    assert rows[2]["success_ci_lo"] > 0 and rows[0]["failed_reactions"] == 19
-    table = rounds_table(base, states)
+    assert rows[2]["success_ci_lo"] > 0
+    assert rows[0]["failed_reactions"] == 19 and rows[2]["failed_reactions"] == 4
+    table = rounds_table(base, states, tmp_path)
     assert table[2] == "| 0 (base) | – | – | – | – | – | – | – | 0/10 | 2 | 8 | 19 | – / – / 1.0 |"
     assert table[4].startswith("| 2 | 0.25 | 5 (3 success, 2 timeout) | 4000 | 25 % | 120 | 200 | 0.0123 "
                                "| – |")
-    path = write_report(tmp_path, "python experiments/dagger.py", None, base, states, ["settings"])
+    path = write_report(tmp_path, tmp_path, "python experiments/dagger.py", None, base, states, ["settings"])
     assert "## Rounds" in path.read_text() and (tmp_path / "figures" / "dagger_rounds.png").is_file()
 
 

@@ -15,29 +15,36 @@ FIGURE_STEM = Path("figures") / "dagger_rounds"
 REPORT_NAME = "dagger.md"
 
 
-def evaluation_summary(e: Mapping[str, Any]) -> dict:
+def eval_folder(out: Path, k: int | None) -> Path:
+    """The evaluation folder of round ``k`` (0 = the base policy) in the working folder
+    ``out``; ``None``: the final evaluation's."""
+    return Path(out) / ("final_eval" if k is None else f"round_{k}/eval")
+
+
+def evaluation_summary(e: Mapping[str, Any], folder: Path) -> dict:
     """The full evaluation summary of a stage result of
     :func:`~forcediff.dagger.stages.evaluate_policy`: the result itself when it carries the
-    failure details, else the ``summary.json`` it names."""
+    failure details, else the ``summary.json`` of its evaluation ``folder``."""
     if "failed_reactions" in e:
         return dict(e)
-    return {**json.loads(Path(e["summary"]).read_text()), **e}
+    return {**json.loads((Path(folder) / "summary.json").read_text()), **e}
 
 
-def curve_rows(base: Mapping[str, Any] | None, states: Sequence[Mapping[str, Any]]) -> list[dict]:
+def curve_rows(base: Mapping[str, Any] | None, states: Sequence[Mapping[str, Any]], out: Path) -> list[dict]:
     """Learning-curve rows (:func:`forcediff.analysis.learning_curve.curve_row`) of the
     evaluations on the tuning scenes: ``epoch`` is the round (0 = the base policy), ``step`` the
-    optimiser steps DAgger has trained after the base policy."""
+    optimiser steps DAgger has trained after the base policy; ``out``: the working folder."""
     from forcediff.analysis.learning_curve import curve_row
 
     rows, steps = [], 0
     if base and base.get("evaluate"):
-        rows.append(curve_row(0, 0, evaluation_summary(base["evaluate"]), _scenes(base["evaluate"])))
+        rows.append(curve_row(0, 0, evaluation_summary(base["evaluate"], eval_folder(out, 0)),
+                              _scenes(base["evaluate"])))
     for st in states:
         steps += int(st["train"]["global_step"])
         if st.get("evaluate"):
-            rows.append(curve_row(int(st["round"]), steps, evaluation_summary(st["evaluate"]),
-                                  _scenes(st["evaluate"])))
+            summary = evaluation_summary(st["evaluate"], eval_folder(out, int(st["round"])))
+            rows.append(curve_row(int(st["round"]), steps, summary, _scenes(st["evaluate"])))
     return rows
 
 
@@ -55,21 +62,21 @@ def _outcomes(counts: Mapping[str, int]) -> str:
     return ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in sorted(counts.items())) or "–"
 
 
-def _eval_cells(e: Mapping[str, Any] | None) -> list[str]:
+def _eval_cells(e: Mapping[str, Any] | None, folder: Path) -> list[str]:
     if not e:
         return ["–"] * 4
-    s = evaluation_summary(e)
+    s = evaluation_summary(e, folder)
     counts = (str(s[k]) for k in ("excessive_force", "timeout", "failed_reactions"))
     return [f"{s['success']}/{s['n']}", *counts]
 
 
-def final_table(row: Mapping[str, Any]) -> list[str]:
+def final_table(row: Mapping[str, Any], out: Path) -> list[str]:
     """The final row and the study's row of the same mask, with Wilson intervals and z-tests."""
     from forcediff.analysis.stats import wilson_interval
 
     lines = ["| row | n | success | 95 % CI | excessive force | timeout | failed reactions |",
              "|---|---|---|---|---|---|---|"]
-    s = evaluation_summary(row)
+    s = evaluation_summary(row, eval_folder(out, None))
     lo, hi = wilson_interval(int(s["success"]), int(s["n"]))
     lines.append(f"| `{row['row']}` | {s['n']} | {s['success']} ({100 * s['success'] / s['n']:.0f} %) | "
                  f"{100 * lo:.0f}–{100 * hi:.0f} % | {s['excessive_force']} | {s['timeout']} | "
@@ -98,21 +105,23 @@ def test_lines(row: Mapping[str, Any]) -> list[str]:
     return out
 
 
-def rounds_table(base: Mapping[str, Any] | None, states: Sequence[Mapping[str, Any]]) -> list[str]:
+def rounds_table(base: Mapping[str, Any] | None, states: Sequence[Mapping[str, Any]], out: Path) -> list[str]:
     """Every round: β, the rollouts, the training and the evaluation on the tuning scenes."""
     lines = ["| round | β | rollouts (outcomes) | labelled steps | executed by the operator "
              "| buffer episodes | steps trained | train loss | success | excessive force | timeout "
              "| failed reactions | wall rollout / train / eval (min) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     if base and base.get("evaluate"):
-        lines.append("| 0 (base) | – | – | – | – | – | – | – | " + " | ".join(_eval_cells(base["evaluate"]))
-                     + f" | – / – / {_wall(base['evaluate'])} |")
+        cells = ["0 (base)", *["–"] * 7, *_eval_cells(base["evaluate"], eval_folder(out, 0)),
+                 f"– / – / {_wall(base['evaluate'])}"]
+        lines.append("| " + " | ".join(cells) + " |")
     for st in states:
         r, t, e = st["rollout"], st["train"], st.get("evaluate")
         frac = "–" if math.isnan(r["operator_fraction"]) else f"{100 * r['operator_fraction']:.0f} %"
         cells = [str(st["round"]), f"{r['beta']:g}", f"{r['episodes']} ({_outcomes(r['outcomes'])})",
                  str(r["labelled_steps"]), frac, str(r["buffer_episodes"]), str(t["global_step"]),
-                 f"{t['final_train_loss']:.4f}", *_eval_cells(e), f"{_wall(r)} / {_wall(t)} / {_wall(e)}"]
+                 f"{t['final_train_loss']:.4f}", *_eval_cells(e, eval_folder(out, int(st["round"]))),
+                 f"{_wall(r)} / {_wall(t)} / {_wall(e)}"]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -125,22 +134,24 @@ def plot_rounds(rows: list[dict], policy: str, out_stem):
                       title=f"{policy}: DAgger rounds on the tuning scenes")
 
 
-def write_report(results: Path, command: str, row: Mapping[str, Any] | None, base: Mapping[str, Any] | None,
-                 states: Sequence[Mapping[str, Any]], settings_lines: Sequence[str]) -> Path:
-    """``results/dagger.md`` and the rounds' figure; returns the report's path."""
+def write_report(results: Path, out: Path, command: str, row: Mapping[str, Any] | None,
+                 base: Mapping[str, Any] | None, states: Sequence[Mapping[str, Any]],
+                 settings_lines: Sequence[str]) -> Path:
+    """``results/dagger.md`` and the rounds' figure from the states of the working folder
+    ``out``; returns the report's path."""
     import matplotlib.pyplot as plt
 
     results = Path(results)
     results.mkdir(parents=True, exist_ok=True)
     policy = row["row"] if row else "DAgger"
-    rows = curve_rows(base, states)
+    rows = curve_rows(base, states, out)
     text = [f"# DAgger with the operator as the labeller: `{policy}`", "",
             f"Command: `{command}`.", "", *settings_lines, ""]
     if row:
         text += [f"## The final policy on `eval_seed` {row['scenes'][0]}–{row['scenes'][1]}", "",
-                 *final_table(row), "", "Two-proportion z-tests against the study's row:", "",
+                 *final_table(row, out), "", "Two-proportion z-tests against the study's row:", "",
                  *test_lines(row), ""]
-    text += ["## Rounds", "", *rounds_table(base, states), ""]
+    text += ["## Rounds", "", *rounds_table(base, states, out), ""]
     if rows:
         plt.close(plot_rounds(rows, policy, results / FIGURE_STEM))
         figure = FIGURE_STEM.with_suffix(".png").as_posix()

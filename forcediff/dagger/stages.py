@@ -162,7 +162,7 @@ def run_dagger(s: Settings, train_cfg: DictConfig, compose: Callable[[list[str]]
         row = final_row(s, ablation, final)
         s.results.mkdir(parents=True, exist_ok=True)
         _write_json(s.results / "dagger.json", {"row": row, "base": base.data, "rounds": states})
-        report = write_report(s.results, command, row, base.data, states, settings_lines(s))
+        report = write_report(s.results, s.out, command, row, base.data, states, settings_lines(s))
         log(f"{row['row']} on eval_seed {final['scenes'][0]}-{final['scenes'][1]}: success "
             f"{final['success']}/{final['n']}, excessive force {final['excessive_force']}, timeout "
             f"{final['timeout']}; written to {s.results / 'dagger.json'} and {report}")

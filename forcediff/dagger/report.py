@@ -91,7 +91,16 @@ def final_table(row: Mapping[str, Any], out: Path) -> list[str]:
     return lines
 
 
-def test_lines(row: Mapping[str, Any]) -> list[str]:
+def _reference_note(row: Mapping[str, Any]) -> list[str]:
+    """Which policy the study's row evaluated (its shipped export, where the study ships one)."""
+    comp = row.get("comparison")
+    ref = comp.get("reference_summary", {}).get("checkpoint") if isinstance(comp, Mapping) else None
+    if not ref:
+        return []
+    return [f"The study's row evaluated `{Path(ref).as_posix()}` (from `{comp['study_summaries']}`).", ""]
+
+
+def ztest_lines(row: Mapping[str, Any]) -> list[str]:
     """One line per z-test of the final row against the study's (or why there is none)."""
     comp = row.get("comparison")
     if not isinstance(comp, Mapping):
@@ -131,7 +140,7 @@ def plot_rounds(rows: list[dict], policy: str, out_stem):
     from forcediff.analysis.learning_curve import plot_curve
 
     return plot_curve(rows, policy, out_stem, x="epoch", xlabel="DAgger round (0 = the base policy)",
-                      title=f"{policy}: DAgger rounds on the tuning scenes")
+                      title=f"{policy}, tuning scenes")
 
 
 def write_report(results: Path, out: Path, command: str, row: Mapping[str, Any] | None,
@@ -149,8 +158,8 @@ def write_report(results: Path, out: Path, command: str, row: Mapping[str, Any] 
             f"Command: `{command}`.", "", *settings_lines, ""]
     if row:
         text += [f"## The final policy on `eval_seed` {row['scenes'][0]}–{row['scenes'][1]}", "",
-                 *final_table(row, out), "", "Two-proportion z-tests against the study's row:", "",
-                 *test_lines(row), ""]
+                 *final_table(row, out), "", *_reference_note(row),
+                 "Two-proportion z-tests against the study's row:", "", *ztest_lines(row), ""]
     text += ["## Rounds", "", *rounds_table(base, states, out), ""]
     if rows:
         plt.close(plot_rounds(rows, policy, results / FIGURE_STEM))

@@ -97,7 +97,17 @@ def _reference_note(row: Mapping[str, Any]) -> list[str]:
     ref = comp.get("reference_summary", {}).get("checkpoint") if isinstance(comp, Mapping) else None
     if not ref:
         return []
-    return [f"The study's row evaluated `{Path(ref).as_posix()}` (from `{comp['study_summaries']}`).", ""]
+    return [f"The study's row evaluated `{_relative(ref)}` (from `{comp['study_summaries']}`).", ""]
+
+
+def _relative(path) -> str:
+    """``path`` relative to the working directory when it lies below it (as the project's
+    commands name it), else as given."""
+    p = Path(path)
+    try:
+        return p.resolve().relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return p.as_posix()
 
 
 def ztest_lines(row: Mapping[str, Any]) -> list[str]:

@@ -11,7 +11,7 @@ from typing import Any, Callable, Mapping
 from omegaconf import DictConfig, OmegaConf
 
 from forcediff.dagger.record import check_settings
-from forcediff.dagger.report import write_report
+from forcediff.dagger.report import eval_folder, write_report
 from forcediff.dagger.rounds import (
     EPOCH_STEPS,
     DaggerError,
@@ -137,7 +137,7 @@ def run_dagger(s: Settings, train_cfg: DictConfig, compose: Callable[[list[str]]
     states, policy = [], s.base_checkpoint
     base = RoundState(s.out, BASE_ROUND)
     if s.evaluate_every_round and not base.done("evaluate"):
-        base.mark("evaluate", evaluate_policy(s, policy, f"{ablation}_base", base.dir / "eval",
+        base.mark("evaluate", evaluate_policy(s, policy, f"{ablation}_base", eval_folder(s.out, BASE_ROUND),
                                               s.eval_first_scene, s.eval_n_scenes, env_spec))
     if base.done("evaluate"):
         log(base_line(base.data["evaluate"]))
@@ -150,15 +150,15 @@ def run_dagger(s: Settings, train_cfg: DictConfig, compose: Callable[[list[str]]
         policy = st.dir / CHECKPOINT
         if s.evaluate_every_round and not st.done("evaluate"):
             name = f"{ablation}{ROW_SUFFIX}_round{k}"
-            st.mark("evaluate", evaluate_policy(s, policy, name, st.dir / "eval", s.eval_first_scene,
+            st.mark("evaluate", evaluate_policy(s, policy, name, eval_folder(s.out, k), s.eval_first_scene,
                                                 s.eval_n_scenes, env_spec))
         _write_json(st.dir / "summary.json", {"round": k, **st.data})
         log(round_line(k, st.data))
         states.append({"round": k, **st.data})
     _write_json(s.out / "rounds.json", {"base": base.data, "rounds": states})
     if s.final_evaluation:
-        final = evaluate_policy(s, policy, ablation + ROW_SUFFIX, s.out / "final_eval", s.final_first_scene,
-                                s.final_n_scenes, env_spec)
+        final = evaluate_policy(s, policy, ablation + ROW_SUFFIX, eval_folder(s.out, None),
+                                s.final_first_scene, s.final_n_scenes, env_spec)
         row = final_row(s, ablation, final)
         s.results.mkdir(parents=True, exist_ok=True)
         _write_json(s.results / "dagger.json", {"row": row, "base": base.data, "rounds": states})

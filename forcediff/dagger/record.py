@@ -72,20 +72,18 @@ def check_settings(s: Settings, train_cfg: DictConfig) -> None:
     Raises:
         DaggerError: naming every differing key with both values, and the way out.
     """
+    from forcediff.workspace.resume import short_value
+
     path = s.out / RECORD
     now = current_record(s, train_cfg)
     if path.is_file():
         stored = json.loads(path.read_text())
         diff = differences(stored, now)
         if diff:
-            shown = "; ".join(f"{k}: {_short(a)} before, {_short(b)} now" for k, (a, b) in diff.items())
+            shown = "; ".join(f"{k}: {short_value(a)} before, {short_value(b)} now"
+                              for k, (a, b) in diff.items())
             raise DaggerError(f"{s.out} holds DAgger rounds made with other settings ({shown}). Pass "
                               "out=<a new folder> to run with these, or the earlier settings to go on")
         now["beta"] = {**stored["beta"], **now["beta"]}
     s.out.mkdir(parents=True, exist_ok=True)
     _write_json(path, now)
-
-
-def _short(v: Any, n: int = 60) -> str:
-    t = json.dumps(v) if not isinstance(v, str) else v
-    return t if len(t) <= n else t[: n - 3] + "..."

@@ -72,23 +72,23 @@ def _eval_cells(e: Mapping[str, Any] | None, folder: Path) -> list[str]:
 
 def final_table(row: Mapping[str, Any], out: Path) -> list[str]:
     """The final row and the study's row of the same mask, with Wilson intervals and z-tests."""
-    from forcediff.analysis.stats import wilson_interval
-
     lines = ["| row | n | success | 95 % CI | excessive force | timeout | failed reactions |",
-             "|---|---|---|---|---|---|---|"]
-    s = evaluation_summary(row, eval_folder(out, None))
-    lo, hi = wilson_interval(int(s["success"]), int(s["n"]))
-    lines.append(f"| `{row['row']}` | {s['n']} | {s['success']} ({100 * s['success'] / s['n']:.0f} %) | "
-                 f"{100 * lo:.0f}–{100 * hi:.0f} % | {s['excessive_force']} | {s['timeout']} | "
-                 f"{s.get('failed_reactions', '–')} |")
+             "|---|---|---|---|---|---|---|",
+             _outcome_line(f"`{row['row']}`", evaluation_summary(row, eval_folder(out, None)))]
     comp = row.get("comparison")
     if isinstance(comp, Mapping) and "reference_summary" in comp:
-        r = comp["reference_summary"]
-        lo, hi = wilson_interval(int(r["success"]), int(r["n"]))
-        lines.append(f"| `{row['reference']}` (study) | {r['n']} | {r['success']} "
-                     f"({100 * r['success'] / r['n']:.0f} %) | {100 * lo:.0f}–{100 * hi:.0f} % | "
-                     f"{r['excessive_force']} | {r['timeout']} | {r.get('failed_reactions', '–')} |")
+        lines.append(_outcome_line(f"`{row['reference']}` (study)", comp["reference_summary"]))
     return lines
+
+
+def _outcome_line(name: str, s: Mapping[str, Any]) -> str:
+    """One table line: episodes, successes with their Wilson 95 % interval, the other outcomes."""
+    from forcediff.analysis.stats import wilson_interval
+
+    lo, hi = wilson_interval(int(s["success"]), int(s["n"]))
+    return (f"| {name} | {s['n']} | {s['success']} ({100 * s['success'] / s['n']:.0f} %) | "
+            f"{100 * lo:.0f}–{100 * hi:.0f} % | {s['excessive_force']} | {s['timeout']} | "
+            f"{s.get('failed_reactions', '–')} |")
 
 
 def _reference_note(row: Mapping[str, Any]) -> list[str]:

@@ -113,7 +113,7 @@ def check_resumed_config(stored: Mapping[str, Any], now: Mapping[str, Any], sour
     changes = {k: v for k, v in config_changes(stored, now).items() if not _build_record(k)}
     refused = {k: v for k, v in changes.items() if not (may_change(k) or _new_setting_off(*v))}
     if refused:
-        shown = "; ".join(f"{k}: {_short(a)} in the checkpoint, {_short(b)} now"
+        shown = "; ".join(f"{k}: {short_value(a)} in the checkpoint, {short_value(b)} now"
                           for k, (a, b) in refused.items())
         allowed = ", ".join(k.rstrip(".") for k in MAY_CHANGE_ON_RESUME[2:])
         raise ConfigError(f"resume=true: this config differs from the run it continues ({source}): "
@@ -135,14 +135,15 @@ def check_resumed_records(stored: Mapping[str, Any], now: Mapping[str, Any], sou
 
     differ = {k: v for k, v in config_changes(stored, now).items() if _build_record(k)}
     if differ:
-        shown = "; ".join(f"{k}: {_short(x)} in the checkpoint, {_short(y)} now"
+        shown = "; ".join(f"{k}: {short_value(x)} in the checkpoint, {short_value(y)} now"
                           for k, (x, y) in differ.items())
         raise ConfigError(f"resume=true: the policy starts from other encoder weights than the run it "
                           f"continues ({source}): {shown}. Restore the weight files the run was "
                           "trained from, or start a new run_dir")
 
 
-def _short(v: Any) -> str:
+def short_value(v: Any) -> str:
+    """``repr(v)``, cut to 60 characters: a config value as a refusal names it."""
     s = repr(v)
     return s if len(s) <= 60 else s[:57] + "..."
 

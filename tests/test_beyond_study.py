@@ -360,3 +360,62 @@ def test_report_keeps_earlier_rows_without_records(beyond, tmp_path):
     md = path.read_text()
     assert "## Kept from an earlier call" in md and "`baseline+guard`: no episode records" in md
     assert "`wrench_tactile+blend`" in md.split("## Not evaluated yet")[1]
+
+
+def test_rows_of_another_policy_than_the_study_row_are_shown_but_not_compared(beyond, tmp_path):
+    """A row whose weights (content id, or the epoch for records without one) differ from its
+    study row's, or a dropout policy trained on other demonstrations than the study's, gets no
+    z-tests, no guard verdict and no study row beside it; the report says why."""
+    from forcediff.study.beyond_pairing import weights_mismatch
+    from forcediff.task import eval_seed
+
+    opts = _opts(beyond, tmp_path)
+    _trained(beyond, opts)
+    for name in ("baseline+guard", "wrench_tactile+ensemble", "dropout:tactile"):
+        _record(beyond, opts, name)
+    beyond.report(opts)   # no study results yet: the rows' own summaries, with their content ids
+    guard_id = json.loads((opts["results"] / "summaries.json").read_text())["baseline+guard"]["checkpoint_id"]
+    assert guard_id.startswith("sha256:")
+    seeds = [eval_seed(i) for i in range(3)]
+    kept_blend = {**summarize(synthetic_records("b", n=3, n_steps=30, seed=7), "wrench_tactile+blend"),
+                  "seeds": seeds, "max_steps": None, "epoch": 8}  # recorded before content ids
+    summaries = json.loads((opts["results"] / "summaries.json").read_text())
+    summaries["wrench_tactile+blend"] = kept_blend
+    (opts["results"] / "summaries.json").write_text(json.dumps(summaries))
+    study_rows = {
+        a: {**summarize(synthetic_records(a, n=3, n_steps=30, p_success=0.4, seed=20 + i), a), "epoch": 12}
+        for i, a in enumerate(("baseline", "wrench", "tactile", "wrench_tactile"))
+    }
+    study_rows["baseline"]["checkpoint_id"] = guard_id          # the same weights: compared
+    study_rows["wrench_tactile"]["checkpoint_id"] = "sha256:" + "f" * 64   # retrained since
+    opts["study_results"].mkdir(parents=True)
+    (opts["study_results"] / "summaries.json").write_text(json.dumps(study_rows))
+    for run, data in ((opts["out"] / "train" / "dropout", "desk_oracle"),
+                      (opts["study_out"] / "train" / "tactile", "desk_operator")):
+        (run / "config.yaml").write_text(json.dumps({"task": {"dataset_path": f"/d/{data}/demos.zarr"}}))
+
+    md = beyond.report(opts).read_text()
+    comps = json.loads((opts["results"] / "comparisons.json").read_text())
+    assert comps["baseline+guard"]["success"]["n_ref"] == 3
+    summaries = json.loads((opts["results"] / "summaries.json").read_text())
+    ens_id = summaries["wrench_tactile+ensemble"]["checkpoint_id"]
+    assert comps["wrench_tactile+ensemble"] == {
+        "reference": "wrench_tactile", "not_compared": f"weights {ens_id[7:15]}, the study's row ffffffff"}
+    assert comps["wrench_tactile+blend"]["not_compared"] == (
+        "a policy saved after epoch 8, the study's row after epoch 12")
+    assert comps["dropout:tactile"]["not_compared"] == (
+        "trained on desk_oracle, the study's `tactile` on desk_operator")
+    assert "| `wrench_tactile` | (not compared) | – |" in md.split("\n| `wrench_tactile+ensemble` |")[1]
+    apart = md.split("## Not compared")[1].split("##")[0]
+    assert "- `wrench_tactile+blend`: a policy saved after epoch 8" in apart
+    assert "`baseline+guard`" not in apart
+    assert "- `baseline+guard`:" in md.split("## The gentleness guard")[1]
+    assert "(study)" not in md.split("## Chunk hand-off")[1]       # no hand-off row is paired with it
+    dropout_row = [line for line in md.splitlines() if line.startswith("| `tactile` |")][0]
+    assert dropout_row.count(" / – |") == 4, dropout_row     # no dedicated policy beside it
+    shown = f"scale=desk study_out={tmp_path / 'study'} study_results={tmp_path / 'study_res'}"
+    assert f"Command: `python experiments/beyond_study.py {shown}`" in md   # the command that wrote it
+    assert beyond_report.command_line(beyond.parse_args(["scale=desk"])[0]) == (
+        "python experiments/beyond_study.py scale=desk")
+    assert weights_mismatch({"checkpoint_id": "a", "epoch": 1}, {"checkpoint_id": "a", "epoch": 2}) is None
+    assert weights_mismatch({}, {"epoch": 12}) is None                 # nothing to tell them apart by

@@ -94,7 +94,9 @@ EPISODE_COLUMNS: tuple[str, ...] = (
     "max_f_peak",
     "checkpoint",
 )
-SUMMARY_META_KEYS: tuple[str, ...] = ("checkpoint", "modalities", "epoch")
+SUMMARY_META_KEYS: tuple[str, ...] = ("checkpoint", "checkpoint_id", "modalities", "epoch")
+"""What each policy's summary copies from its records' meta (``checkpoint_id``: the weights'
+content id, which tells whether two summaries evaluated the same policy)."""
 
 
 @dataclass
@@ -152,7 +154,7 @@ class StudyResults:
 
 def study_summaries(res: StudyResults) -> dict[str, dict]:
     """{name: summary} of every evaluated policy (and the expert), on ``res.scenes`` only, with
-    the checkpoint / modalities / epoch of its records and the step limit (as eval.py writes)."""
+    its records' :data:`SUMMARY_META_KEYS` and the step limit (as eval.py writes)."""
     wanted = set(res.scenes)
     out = {}
     for name in ordered_policies(res.records):

@@ -44,7 +44,7 @@ from forcediff.modalities import DROPOUT_ABLATION
 from forcediff.study import archive
 from forcediff.study.archive import restore_archive
 from forcediff.study.beyond_report import report
-from forcediff.study.beyond_rows import ROWS, Row, row_dir, say, scenes
+from forcediff.study.beyond_rows import ROWS, Row, default_study_folders, row_dir, say, scenes
 from forcediff.study.config import BEYOND_CONFIG, compose_study, settings, split_arguments
 from forcediff.study.evaluation import check_env, exported_from
 from forcediff.study.log import Log
@@ -73,18 +73,13 @@ def parse_args(argv: list[str], program: str = BEYOND_PROGRAM) -> tuple[dict, li
     opts["stop_after_epoch"] = take_stop_after_epoch(train_o)
     opts["curve"] = False  # train_policy: no learning curve for the dropout policy
     opts["out"] = Path(opts["out"] or f"outputs/beyond_{scale}").resolve()
-    opts["study_out"] = Path(opts["study_out"] or f"outputs/ablation_{scale}").resolve()
-    desk = scale == "desk"
+    opts["study_out"], study_results = default_study_folders(scale, opts["study_out"])
     opts["results"] = (
         Path(opts["results"]).resolve()
         if opts["results"]
-        else (ROOT / "results" / "desk_beyond" if desk else opts["out"] / "results")
+        else (ROOT / "results" / "desk_beyond" if scale == "desk" else opts["out"] / "results")
     )
-    opts["study_results"] = (
-        Path(opts["study_results"]).resolve()
-        if opts["study_results"]
-        else (ROOT / "results" / "desk" if desk else opts["study_out"])
-    )
+    opts["study_results"] = Path(opts["study_results"]).resolve() if opts["study_results"] else study_results
     opts["selection"] = parse_selection(opts)
     return opts, train_o, eval_o
 

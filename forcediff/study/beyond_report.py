@@ -8,7 +8,8 @@ import json
 from pathlib import Path
 
 from forcediff.modalities import ABLATIONS, DROPOUT_ABLATION
-from forcediff.study.beyond_rows import OUTCOMES_COMPARED, ROWS, row_dir, say, scenes
+from forcediff.study.beyond_pairing import policy_mismatches
+from forcediff.study.beyond_rows import OUTCOMES_COMPARED, ROWS, default_study_folders, row_dir, say, scenes
 from forcediff.study.plan import shown_path
 from forcediff.study.resume import EVAL_DIR, TRAIN_DIR
 from forcediff.task import eval_seed
@@ -50,9 +51,12 @@ def earlier_rows(opts: dict, found: dict[str, dict]) -> dict[str, dict]:
     }
 
 
-def comparisons(summaries: dict[str, dict], reference: dict[str, dict]) -> dict[str, dict]:
+def comparisons(summaries: dict[str, dict], reference: dict[str, dict],
+                mismatches: dict[str, str] | None = None) -> dict[str, dict]:
     """{row: {"reference": name, outcome: {"k", "n", "k_ref", "n_ref", "z", "p"}}}: each row
-    against its study row (:func:`forcediff.analysis.stats.two_proportion_ztest`)."""
+    against its study row (:func:`forcediff.analysis.stats.two_proportion_ztest`); a row of
+    ``mismatches`` (:func:`forcediff.study.beyond_pairing.policy_mismatches`) gets
+    ``{"reference": name, "not_compared": why}`` instead."""
     from forcediff.analysis.stats import two_proportion_ztest
 
     out = {}
@@ -62,6 +66,9 @@ def comparisons(summaries: dict[str, dict], reference: dict[str, dict]) -> dict[
         if ref is None:
             continue
         c: dict = {"reference": ref_name}
+        if name in (mismatches or {}):
+            out[name] = {**c, "not_compared": mismatches[name]}
+            continue
         for o in OUTCOMES_COMPARED:
             t = two_proportion_ztest(int(s[o]), int(s["n"]), int(ref[o]), int(ref["n"]))
             c[o] = {
@@ -75,6 +82,11 @@ def comparisons(summaries: dict[str, dict], reference: dict[str, dict]) -> dict[
             }
         out[name] = c
     return out
+
+
+def compared(comps: dict | None, name: str) -> bool:
+    """Whether row ``name`` was compared with its study row (always, without ``comps``)."""
+    return comps is None or OUTCOMES_COMPARED[0] in comps.get(name, {})
 
 
 def _count(x) -> str:
@@ -129,9 +141,10 @@ def training_walls(opts: dict) -> tuple[float | None, float | None]:
     return mine, theirs
 
 
-def dropout_table(opts: dict, summaries: dict, reference: dict) -> list[str]:
+def dropout_table(opts: dict, summaries: dict, reference: dict, comps: dict | None = None) -> list[str]:
     """Markdown lines: each ``dropout:<mask>`` row beside its dedicated policy (outcomes and failed
-    reactions per episode) and the cost of one training against four; [] without a dropout row."""
+    reactions per episode; "–" where the row is not compared, see :func:`compared`) and the cost
+    of one training against four; [] without a dropout row."""
     names = [n for n in summaries if ROWS[n].trained_here]
     if not names:
         return []
@@ -141,7 +154,8 @@ def dropout_table(opts: dict, summaries: dict, reference: dict) -> list[str]:
         "|---|---|---|---|---|",
     ]
     for n in names:
-        sm, ref = summaries[n], reference.get(ROWS[n].reference)
+        sm = summaries[n]
+        ref = reference.get(ROWS[n].reference) if compared(comps, n) else None
         pair = [f"{sm[k]} / {_count(None if ref is None else ref.get(k))}"
                 for k in ("success", "excessive_force", "timeout")]
         fr = f"{per_episode(sm, 'failed_reactions')} / {per_episode(ref, 'failed_reactions')}"
@@ -159,9 +173,10 @@ HANDOFF_FIELDS = ("chunks", "boundary_jump_mm", "within_jump_mm", "max_jump_mm",
 """The summary fields of the hand-off table (the discontinuity at chunk boundaries, eval.py's)."""
 
 
-def handoff_table(summaries: dict, reference: dict) -> list[str]:
+def handoff_table(summaries: dict, reference: dict, comps: dict | None = None) -> list[str]:
     """Markdown lines: the commanded path's step-to-step jump of each hand-off row beside its
-    study row (the study executes whole chunks); [] without a hand-off row."""
+    study row (the study executes whole chunks; shown when a row is compared with it, see
+    :func:`compared`); [] without a hand-off row."""
     names = [n for n in summaries if any(o.startswith("execution.handoff=") for o in ROWS[n].overrides)]
     if not names:
         return []
@@ -170,7 +185,7 @@ def handoff_table(summaries: dict, reference: dict) -> list[str]:
         "| largest jump (mm) | failed reactions |",
         "|---|---|---|---|---|---|",
     ]
-    refs = list(dict.fromkeys(ROWS[n].reference for n in names))
+    refs = list(dict.fromkeys(ROWS[n].reference for n in names if compared(comps, n)))
     shown = [(f"`{r}` (study)", reference.get(r)) for r in refs] + [(f"`{n}`", summaries[n]) for n in names]
     for label, sm in shown:
         if sm is None:
@@ -187,6 +202,19 @@ def handoff_table(summaries: dict, reference: dict) -> list[str]:
     return lines
 
 
+def command_line(opts: dict) -> str:
+    """The command that writes these results: ``python experiments/beyond_study.py
+    scale=<scale>``, with ``study_out=`` / ``study_results=`` where they are not the scale's."""
+    parts = [f"python experiments/beyond_study.py scale={opts['scale']}"]
+    default_out, _ = default_study_folders(opts["scale"])
+    _, default_results = default_study_folders(opts["scale"], opts["study_out"])
+    if Path(opts["study_out"]).resolve() != default_out:
+        parts.append(f"study_out={shown_path(opts['study_out'])}")
+    if Path(opts["study_results"]).resolve() != default_results:
+        parts.append(f"study_results={shown_path(opts['study_results'])}")
+    return " ".join(parts)
+
+
 def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str],
                     reference: dict | None = None, kept: list[str] | None = None) -> str:
     """``report.md``: the table of every row against its study row, then the dropout, guard and
@@ -195,7 +223,7 @@ def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str]
     lines = [
         f"# Beyond the paper ({opts['scale']} scale)",
         "",
-        f"Command: `python experiments/beyond_study.py scale={opts['scale']}`. Scenes: `eval_seed` indices "
+        f"Command: `{command_line(opts)}`. Scenes: `eval_seed` indices "
         f"{s.start}–{s.stop - 1} (the study's), step limit {opts['max_steps'] or '120 s'}. Each row is "
         "compared with the study's row of the same mask "
         f"(`{shown_path(opts['study_results'])}/summaries.json`) by "
@@ -219,6 +247,8 @@ def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str]
         ]
         if c is None:
             cells += ["(no study row)"] + ["–"] * 6
+        elif not compared(comps, name):
+            cells += [f"`{c['reference']}`", "(not compared)"] + ["–"] * 5
         else:
             su, ef = c["success"], c["excessive_force"]
             cells += [
@@ -231,17 +261,31 @@ def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str]
                 _f(ef["p"], ".3f"),
             ]
         lines.append("| " + " | ".join(cells) + " |")
-    one_model = dropout_table(opts, summaries, reference or {})
+    one_model = dropout_table(opts, summaries, reference or {}, comps)
     if one_model:
         lines += ["", "## One model for every sensor set", "", *one_model]
     guard = [
         guard_verdict(n, summaries[n], comps[n]) for n in summaries if n.endswith("+guard") and n in comps
+        and compared(comps, n)
     ]
     if guard:
         lines += ["", "## The gentleness guard", "", *guard]
-    handoff = handoff_table(summaries, reference or {})
+    handoff = handoff_table(summaries, reference or {}, comps)
     if handoff:
         lines += ["", "## Chunk hand-off", "", *handoff]
+    apart = {n: c["not_compared"] for n, c in comps.items() if "not_compared" in c}
+    if apart:
+        lines += [
+            "",
+            "## Not compared",
+            "",
+            "These rows evaluated another policy than the study's row they would be compared with, "
+            "so they are shown without their tests; evaluating them again "
+            f"(`{command_line(opts)}`) compares them with the study's "
+            "current policies:",
+            "",
+            *(f"- `{n}`: {why}." for n, why in apart.items()),
+        ]
     if kept:
         lines += [
             "",
@@ -273,7 +317,7 @@ def report(opts: dict) -> Path:
     reference = json.loads(ref_path.read_text()) if ref_path.is_file() else {}
     if not reference:
         say(f"report: no study results at {ref_path}: the rows are not compared")
-    comps = comparisons(summaries, reference)
+    comps = comparisons(summaries, reference, policy_mismatches(opts, summaries, reference))
     (out / "summaries.json").write_text(json.dumps(json_safe(summaries), indent=2) + "\n")
     (out / "comparisons.json").write_text(json.dumps(json_safe(comps), indent=2) + "\n")
     path = out / "report.md"

@@ -5,6 +5,7 @@ compared with."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from forcediff.modalities import ABLATIONS, DROPOUT_ABLATION
 from forcediff.study import log
@@ -45,6 +46,16 @@ def row_dir(name: str) -> str:
 def scenes(opts: dict) -> range:
     """Scene indices of the rows (the study's): ``first_scene .. first_scene + n_scenes - 1``."""
     return range(opts["first_scene"], opts["first_scene"] + opts["n_scenes"])
+
+
+def default_study_folders(scale: str, study_out: Path | None = None) -> tuple[Path, Path]:
+    """(STUDY_OUT, STUDY_RESULTS) when not given: the ablation study's working folder
+    ``outputs/ablation_<scale>`` (or ``study_out``) and its results, ``results/desk`` at the desk
+    scale, else STUDY_OUT itself."""
+    from forcediff.study.plan import ROOT
+
+    out = Path(study_out or f"outputs/ablation_{scale}").resolve()
+    return out, (ROOT / "results" / "desk" if scale == "desk" else out)
 
 
 def say(msg: str) -> None:

@@ -215,6 +215,38 @@ def command_line(opts: dict) -> str:
     return " ".join(parts)
 
 
+def row_line(name: str, sm: dict, comps: dict) -> str:
+    """One line of the report's main table: the row's outcomes and, where it is compared, its
+    study row's counts with both z-tests."""
+    c = comps.get(name)
+    lo, hi = sm["success_ci95"]
+    cells = [
+        f"`{name}`",
+        " ".join(f"`{o}`" for o in ROWS[name].overrides),
+        str(sm["n"]),
+        f"{sm['success']} ({_f(sm['success_rate'] * 100, '.0f')} %)",
+        f"{_f(lo * 100, '.0f')}–{_f(hi * 100, '.0f')} %",
+        str(sm["excessive_force"]),
+        str(sm["timeout"]),
+    ]
+    if c is None:
+        cells += ["(no study row)"] + ["–"] * 6
+    elif not compared(comps, name):
+        cells += [f"`{c['reference']}`", "(not compared)"] + ["–"] * 5
+    else:
+        su, ef = c["success"], c["excessive_force"]
+        cells += [
+            f"`{c['reference']}`",
+            f"{su['k_ref']}/{su['n_ref']}",
+            _f(su["z"]),
+            _f(su["p"], ".3f"),
+            f"{ef['k_ref']}/{ef['n_ref']}",
+            _f(ef["z"]),
+            _f(ef["p"], ".3f"),
+        ]
+    return "| " + " | ".join(cells) + " |"
+
+
 def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str],
                     reference: dict | None = None, kept: list[str] | None = None) -> str:
     """``report.md``: the table of every row against its study row, then the dropout, guard and
@@ -233,34 +265,7 @@ def report_markdown(opts: dict, summaries: dict, comps: dict, missing: list[str]
         "ref. success | z (success) | p | ref. excessive force | z (exc. force) | p |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, sm in summaries.items():
-        c = comps.get(name)
-        lo, hi = sm["success_ci95"]
-        cells = [
-            f"`{name}`",
-            " ".join(f"`{o}`" for o in ROWS[name].overrides),
-            str(sm["n"]),
-            f"{sm['success']} ({_f(sm['success_rate'] * 100, '.0f')} %)",
-            f"{_f(lo * 100, '.0f')}–{_f(hi * 100, '.0f')} %",
-            str(sm["excessive_force"]),
-            str(sm["timeout"]),
-        ]
-        if c is None:
-            cells += ["(no study row)"] + ["–"] * 6
-        elif not compared(comps, name):
-            cells += [f"`{c['reference']}`", "(not compared)"] + ["–"] * 5
-        else:
-            su, ef = c["success"], c["excessive_force"]
-            cells += [
-                f"`{c['reference']}`",
-                f"{su['k_ref']}/{su['n_ref']}",
-                _f(su["z"]),
-                _f(su["p"], ".3f"),
-                f"{ef['k_ref']}/{ef['n_ref']}",
-                _f(ef["z"]),
-                _f(ef["p"], ".3f"),
-            ]
-        lines.append("| " + " | ".join(cells) + " |")
+    lines += [row_line(name, sm, comps) for name, sm in summaries.items()]
     one_model = dropout_table(opts, summaries, reference or {}, comps)
     if one_model:
         lines += ["", "## One model for every sensor set", "", *one_model]

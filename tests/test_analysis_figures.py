@@ -37,12 +37,18 @@ def test_influence_axis_shows_the_bars_and_names_an_off_scale_noise_floor(tmp_pa
     fig = plot_influence({"baseline": _report("baseline", (1.0, 2.0, 8.0), 1200.0),
                           "wrench": _report("wrench", (0.5, 4.0, 2.0), 3.0)}, tmp_path / "infl")
     a, b = fig.axes
-    assert a.get_ylim() == pytest.approx((0.0, 10.0))          # 1.25 x the largest bar, shared
+    assert a.get_yscale() == "log"
+    assert a.get_ylim() == pytest.approx((0.25, 16.0))         # half the smallest bar, twice the largest
     assert [t.get_text() for t in a.texts] == ["1.00", "2.00", "8.00", "noise floor 1200 mm (off scale)"]
     assert not a.lines                                           # no dashed line far above the axis
     assert [ln.get_ydata()[0] for ln in b.lines] == [3.0]
     assert [t.get_text() for t in b.texts] == ["0.50", "4.00", "2.00"]
     assert (tmp_path / "infl.png").stat().st_size > 5000
+    plt.close(fig)
+    blind = _report("baseline", (5.0, 0.0, 0.0), 3.0)
+    blind.masked = ["tactile", "wrench"]
+    fig = plot_influence({"baseline": blind})
+    assert [t.get_text() for t in fig.axes[0].texts] == ["5.00", "masked", "masked"]
     plt.close(fig)
 
 
@@ -55,10 +61,28 @@ def _summary(success: int, n: int = 10) -> dict:
 def test_outcome_panel_without_successes_says_so(tmp_path):
     fig = plot_outcomes({"baseline": _summary(0), "wrench": _summary(0)}, tmp_path / "none")
     texts = [t.get_text() for t in fig.axes[1].texts]
-    assert texts.count("no\nsuccess") == 2 and "no successful episodes:\nno success time to show" in texts
+    assert texts.count("no success") == 2 and "no successful episodes:\nno success time to show" in texts
     plt.close(fig)
     fig = plot_outcomes({"baseline": _summary(0), "wrench": _summary(4)}, tmp_path / "some")
-    assert [t.get_text() for t in fig.axes[1].texts] == ["no\nsuccess"]   # only the policy without
+    assert [t.get_text() for t in fig.axes[1].texts] == ["no success", " 4"]   # the count beside the bar
+    plt.close(fig)
+
+
+def test_outcome_figure_s_policy_names_do_not_overlap(tmp_path):
+    """The study's six long policy names stay apart on both panels' axes."""
+    names = ("baseline", "wrench", "tactile", "wrench_tactile", "operator", "oracle")
+    fig = plot_outcomes({n: _summary(i) for i, n in enumerate(names)}, tmp_path / "six")
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    for ax in fig.axes:
+        labels = ax.get_xticklabels() if ax is fig.axes[0] else ax.get_yticklabels()
+        boxes = [t.get_window_extent(renderer) for t in labels]
+        assert [t.get_text() for t in labels] == list(names)
+        if ax is fig.axes[0]:   # side by side, at least 3 px apart
+            gaps = [b.x0 - a.x1 for a, b in zip(boxes, boxes[1:])]
+        else:                   # one above the other (the first on top)
+            gaps = [a.y0 - b.y1 for a, b in zip(boxes, boxes[1:])]
+        assert min(gaps) >= 3, (ax.get_title(), gaps)
     plt.close(fig)
 
 

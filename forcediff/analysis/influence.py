@@ -207,12 +207,19 @@ def influence_markdown(reports: dict[str, InfluenceReport], metric: str = "pos_m
     return "\n".join(lines) + "\n"
 
 
-def plot_influence(reports: dict[str, InfluenceReport], out_stem=None, mode: str = "shuffle"):
-    """Bar chart per policy of pos_mm per modality (``mode``), each bar labelled in mm.
+FLOOR_SHOWN_WITHIN = 100.0
+"""The influence figure draws the noise floor when it is at most this many times its largest bar."""
 
-    The y axis is scaled to the bars (shared by the panels); the sampling-noise floor is a
-    dashed line where it falls inside that range, and otherwise written at the top of the
-    panel as off scale (an untrained policy's floor can be a thousand times the bars)."""
+
+def plot_influence(reports: dict[str, InfluenceReport], out_stem=None, mode: str = "shuffle"):
+    """Bar chart per policy of pos_mm per modality (``mode``), each bar labelled in mm (a
+    modality the policy does not see: "masked").
+
+    The y axis is logarithmic and shared by the panels, so that a force input's millimetre
+    stands beside the camera's and the TCP pose's centimetres: from half the smallest non-zero
+    bar to twice the largest. The sampling-noise floor is a dashed line when it lies within
+    :data:`FLOOR_SHOWN_WITHIN` times the largest bar, else written at the top of the panel as
+    off scale (an untrained policy's floor can be a thousand times the bars)."""
     from forcediff.analysis.figures import pyplot
 
     plt = pyplot()
@@ -220,20 +227,26 @@ def plot_influence(reports: dict[str, InfluenceReport], out_stem=None, mode: str
     names = list(reports)
     fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3), squeeze=False, sharey=True)
     values = {n: [reports[n].effects[k][mode]["pos_mm"] for k in reports[n].effects] for n in names}
-    finite = [v for vs in values.values() for v in vs if math.isfinite(v)]
-    top = 1.25 * max(finite) if finite and max(finite) > 0 else 1.0
+    positive = [v for vs in values.values() for v in vs if math.isfinite(v) and v > 0]
+    biggest = max(positive, default=1.0)
+    floors = {n: reports[n].noise["pos_mm"] for n in names}
+    shown = {n: f for n, f in floors.items() if math.isfinite(f) and 0 < f <= FLOOR_SHOWN_WITHIN * biggest}
+    lo = 0.5 * min(positive + list(shown.values()), default=0.5)
+    hi = 2.0 * max([biggest, *shown.values()])
     for ax, name in zip(axes[0], names):
-        r = reports[name]
-        mods = list(r.effects)
-        bars = ax.bar(range(len(mods)), values[name], color="tab:blue")
-        ax.bar_label(bars, fmt="%.2f", fontsize=7, padding=1)
-        floor = r.noise["pos_mm"]
-        if floor <= top:
-            ax.axhline(floor, color="k", ls="--", lw=1, label="noise floor")
+        mods = list(reports[name].effects)
+        ax.set_yscale("log")
+        ax.bar(range(len(mods)), [v if math.isfinite(v) and v > 0 else lo for v in values[name]],
+               color="tab:blue")
+        for i, (mod, v) in enumerate(zip(mods, values[name])):   # also of a bar too small for the axis
+            label = "masked" if mod in reports[name].masked else f"{v:.2f}"
+            ax.text(i, max(v, lo) if math.isfinite(v) else lo, label, ha="center", va="bottom", fontsize=7)
+        if name in shown:
+            ax.axhline(floors[name], color="k", ls="--", lw=1, label="noise floor")
         else:
-            ax.text(0.5, 0.97, f"noise floor {floor:.0f} mm (off scale)", transform=ax.transAxes,
+            ax.text(0.5, 0.97, f"noise floor {floors[name]:.0f} mm (off scale)", transform=ax.transAxes,
                     ha="center", va="top", fontsize=7)
-        ax.set_ylim(0, top)
+        ax.set_ylim(lo, hi)
         ax.set_xticks(range(len(mods)), mods, rotation=35, fontsize=8)
         ax.set_title(f"{name} ({mode})", fontsize=9)
     axes[0, 0].set_ylabel("Δ action position (mm)")

@@ -167,28 +167,37 @@ def plot_outcomes(summaries: dict[str, dict], out_stem=None):
             m = _markers(r, o, REFERENCE, SECOND_REFERENCE)
             if m:
                 ax.text(x, min(1.0, r[f"{o}_ci_hi"]) + 0.02, m, ha="center", fontsize=11)
-    ax.set_xticks(range(len(rows)), names)
-    ax.set_ylim(0, 1.12)
+    ax.set_xticks(range(len(rows)), names, fontsize=8 if len(rows) > 4 else None)
+    ax.set_ylim(0, 1.3)   # room for the legend's row above the bars and their markers
+    ax.set_yticks([0.0, 0.2, 0.4, 0.6, 0.8, 1.0])
     ax.set_ylabel("proportion of episodes")
-    ax.set_title(f"a) outcomes (n = {', '.join(str(r['n']) for r in rows)}; bars: Wilson 95 %)", fontsize=9)
-    ax.legend(fontsize=8, loc="upper left")
+    ax.set_title(f"a) outcomes (n = {', '.join(str(r['n']) for r in rows)}; bars: Wilson 95 %;\n"
+                 f"{MARK_REFERENCE} p < 0.05 against {REFERENCE}, {MARK_SECOND} against {SECOND_REFERENCE})",
+                 fontsize=9)
+    ax.legend(fontsize=8, loc="upper left", ncols=len(OUTCOMES), frameon=False)
     means = [r["success_time_mean"] for r in rows]
     sems = [r["success_time_sem"] if math.isfinite(r["success_time_sem"]) else 0.0 for r in rows]
-    bx.bar(range(len(rows)), [m if math.isfinite(m) else 0.0 for m in means], yerr=sems, capsize=3,
-           color="tab:blue")
-    for i, m in enumerate(means):
+    # horizontal bars: the policy names stay readable however many and however long
+    bx.barh(range(len(rows)), [m if math.isfinite(m) else 0.0 for m in means], xerr=sems, capsize=3,
+            color="tab:blue")
+    for i, (m, r) in enumerate(zip(means, rows)):
         if not math.isfinite(m):   # no successful episode: say so instead of an empty slot
-            bx.text(i, 0.02, "no\nsuccess", transform=bx.get_xaxis_transform(), ha="center",
-                    va="bottom", fontsize=8, color="0.35")
-    if not any(math.isfinite(m) for m in means):
-        bx.set_ylim(0, 1)
-        bx.set_yticks([])
-        bx.text(0.5, 0.6, "no successful episodes:\nno success time to show", transform=bx.transAxes,
+            bx.text(0.02, i, "no success", transform=bx.get_yaxis_transform(), ha="left",
+                    va="center", fontsize=8, color="0.35")
+        else:   # how many successes the mean is of (one success has no error bar)
+            bx.text(m + sems[i], i, f" {r['success']}", ha="left", va="center", fontsize=8, color="0.35")
+    tops = [m + e for m, e in zip(means, sems) if math.isfinite(m)]
+    if tops:   # room for the counts beside the longest bar
+        bx.set_xlim(0, 1.15 * max(tops))
+    else:
+        bx.set_xlim(0, 1)
+        bx.set_xticks([])
+        bx.text(0.5, 0.5, "no successful episodes:\nno success time to show", transform=bx.transAxes,
                 ha="center", va="center", fontsize=9)
-    bx.set_xlim(-0.6, len(rows) - 0.4)
-    bx.set_xticks(range(len(rows)), names, rotation=20)
-    bx.set_ylabel("success time (s)")
-    bx.set_title("b) success time, mean ± s.e.", fontsize=9)
+    bx.set_ylim(len(rows) - 0.4, -0.6)   # the first policy on top
+    bx.set_yticks(range(len(rows)), names)
+    bx.set_xlabel("success time (s)")
+    bx.set_title("b) success time, mean ± s.e.\n(beside each bar: its successes)", fontsize=9)
     fig.tight_layout()
     save_figure(fig, out_stem)
     return fig

@@ -7,8 +7,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from forcediff.modalities import DROPOUT_ABLATION
 from forcediff.study.beyond_rows import ROWS
-from forcediff.study.resume import TRAIN_DIR
+from forcediff.study.resume import TRAIN_DIR, run_config_section
 
 
 def _short_id(content_id: str) -> str:
@@ -32,23 +33,14 @@ def weights_mismatch(row: dict, study_row: dict) -> str | None:
 
 
 def _dataset(run_dir: Path) -> str | None:
-    """``task.dataset_path`` of a run's resolved ``config.yaml`` (None without it)."""
-    from omegaconf import OmegaConf
-
-    path = Path(run_dir) / "config.yaml"
-    if not path.is_file():
-        return None
-    cfg = OmegaConf.to_container(OmegaConf.load(path), resolve=False)
-    task = cfg.get("task") if isinstance(cfg, dict) else None
-    return task.get("dataset_path") if isinstance(task, dict) else None
+    """``task.dataset_path`` of a run's ``config.yaml`` (None without it)."""
+    return (run_config_section(run_dir, "task") or {}).get("dataset_path")
 
 
 def dataset_mismatch(opts: dict, study_policy: str) -> str | None:
     """Why the dropout policy (``OUT/train/dropout``) and the study's ``study_policy``
     (``STUDY_OUT/train/<policy>``) were trained on different demonstrations, or None (the same
     buffer, or a run's config is not on this machine)."""
-    from forcediff.modalities import DROPOUT_ABLATION
-
     mine = _dataset(opts["out"] / TRAIN_DIR / DROPOUT_ABLATION)
     theirs = _dataset(opts["study_out"] / TRAIN_DIR / study_policy)
     if mine is None or theirs is None or Path(mine) == Path(theirs):

@@ -176,16 +176,23 @@ ENCODER_KEYS: tuple[str, ...] = ("camera_pretrained", "freeze_camera", "tactile_
 """The policy keys that say which weights a run's encoders started from and whether they trained."""
 
 
-def run_encoders(run_dir: Path) -> dict | None:
-    """{key: value} of :data:`ENCODER_KEYS` in the run's ``config.yaml`` (False where a key is
-    absent: a run made before the key existed); None without a config."""
+def run_config_section(run_dir: Path, section: str) -> dict | None:
+    """The ``section`` block (e.g. ``policy``, ``task``) of the run's resolved ``config.yaml``
+    as written by train.py ({} where the block is absent); None without a config."""
     import yaml
 
     path = Path(run_dir) / "config.yaml"
     if not path.is_file():
         return None
-    policy = (yaml.safe_load(path.read_text()) or {}).get("policy") or {}
-    return {k: policy.get(k, False) for k in ENCODER_KEYS}
+    block = (yaml.safe_load(path.read_text()) or {}).get(section)
+    return block if isinstance(block, dict) else {}
+
+
+def run_encoders(run_dir: Path) -> dict | None:
+    """{key: value} of :data:`ENCODER_KEYS` in the run's ``config.yaml`` (False where a key is
+    absent: a run made before the key existed); None without a config."""
+    policy = run_config_section(run_dir, "policy")
+    return None if policy is None else {k: policy.get(k, False) for k in ENCODER_KEYS}
 
 
 def logged_epoch_seconds(run_dir: Path) -> float | None:
